@@ -1,0 +1,1 @@
+//! Input readers (raw, NRRD, MetaImage).

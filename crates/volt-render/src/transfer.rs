@@ -1,0 +1,1 @@
+//! transfer (being written).
