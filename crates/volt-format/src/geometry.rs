@@ -105,6 +105,17 @@ impl Geometry {
     /// Builds the levels and the octree. Fails on zero or oversized dims, an unusable brick
     /// size, or a tree with more nodes than [`MAX_NODES`].
     pub fn new(dims: [u64; 3], brick: u32, ghost: u32) -> Result<Geometry, FormatError> {
+        Geometry::with_max_nodes(dims, brick, ghost, MAX_NODES)
+    }
+
+    /// As [`Geometry::new`], refusing (before allocating anything) a tree of more than
+    /// `max_nodes` nodes: a reader passes the node count its file can actually hold.
+    pub fn with_max_nodes(
+        dims: [u64; 3],
+        brick: u32,
+        ghost: u32,
+        max_nodes: u64,
+    ) -> Result<Geometry, FormatError> {
         for (a, &d) in dims.iter().enumerate() {
             if d == 0 || d > MAX_DIM {
                 return Err(FormatError::malformed(
@@ -146,8 +157,9 @@ impl Geometry {
             total = total.saturating_add(count);
             levels.push(Level { scale_log2, dims: ldims, bricks, first_node: 0 });
         }
-        if total > MAX_NODES {
-            return Err(FormatError::limit("nodes", MAX_NODES, total));
+        let max_nodes = max_nodes.min(MAX_NODES);
+        if total > max_nodes {
+            return Err(FormatError::limit("nodes", max_nodes, total));
         }
         // Breadth-first from the root; each node's children are appended in octant order.
         let mut nodes: Vec<Node> = Vec::with_capacity(total as usize);

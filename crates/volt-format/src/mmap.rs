@@ -1,0 +1,42 @@
+//! Read-only memory mapping of a `.volt` file, so that payloads are read in place.
+#![allow(unsafe_code)]
+
+use std::fs::File;
+use std::path::{Path, PathBuf};
+
+use crate::error::{FormatError, Result};
+
+/// A file mapped read-only.
+pub struct MappedFile {
+    map: Option<memmap2::Mmap>,
+    path: PathBuf,
+}
+
+impl MappedFile {
+    /// Maps `path`. An empty file maps to an empty slice (mmap of length 0 is an error).
+    pub fn open(path: &Path) -> Result<MappedFile> {
+        let f = File::open(path).map_err(|e| FormatError::io(path, e))?;
+        let len = f.metadata().map_err(|e| FormatError::io(path, e))?.len();
+        let map = if len == 0 {
+            None
+        } else {
+            // SAFETY: the mapping is read-only and we never hand out a reference that outlives
+            // it. `.volt` files are written under a temporary name and renamed into place when
+            // complete, so a file we open is not written while mapped by Volt itself; another
+            // program truncating it underneath us could fault (SIGBUS), the documented caveat of
+            // every file mapping, which we accept for zero-copy reads.
+            Some(unsafe { memmap2::Mmap::map(&f) }.map_err(|e| FormatError::io(path, e))?)
+        };
+        Ok(MappedFile { map, path: path.to_path_buf() })
+    }
+
+    /// The mapped bytes.
+    pub fn bytes(&self) -> &[u8] {
+        self.map.as_deref().unwrap_or(&[])
+    }
+
+    /// The path mapped.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+}

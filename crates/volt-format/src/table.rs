@@ -1,0 +1,312 @@
+//! Fixed-size binary records: the header, node table entries and brick table entries.
+//! All integers little-endian; `docs/FORMAT.md` gives every offset.
+
+use crate::error::{FormatError, Result};
+use crate::geometry::Node;
+
+/// The eight magic bytes at offset 0.
+pub const MAGIC: [u8; 8] = *b"VOLT\r\n\x1a\n";
+/// Major version written; readers refuse a larger one.
+pub const MAJOR: u16 = 1;
+/// Minor version written; readers accept any minor of their major.
+pub const MINOR: u16 = 0;
+/// Size of the header record.
+pub const HEADER_LEN: usize = 128;
+/// Payload alignment of uncompressed bricks (and of the payload section).
+pub const PAGE: u64 = 4096;
+/// Payload alignment of compressed bricks.
+pub const COMPRESSED_ALIGN: u64 = 64;
+/// Size of a node table entry.
+pub const NODE_LEN: usize = 20;
+/// Size of a brick table entry.
+pub const BRICK_LEN: usize = 72;
+/// Header flag: at least one brick is zstd-compressed.
+pub const FLAG_COMPRESSED: u32 = 1;
+/// All flags this version defines.
+pub const KNOWN_FLAGS: u32 = FLAG_COMPRESSED;
+
+/// The fixed header.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct Header {
+    /// Major version.
+    pub major: u16,
+    /// Minor version.
+    pub minor: u16,
+    /// Flags (see `FLAG_*`).
+    pub flags: u32,
+    /// Offset of the JSON metadata block.
+    pub meta_offset: u64,
+    /// Length of the JSON metadata block.
+    pub meta_len: u64,
+    /// Offset of the node table.
+    pub nodes_offset: u64,
+    /// Number of nodes.
+    pub node_count: u64,
+    /// Offset of the brick table.
+    pub bricks_offset: u64,
+    /// Number of bricks (equals the node count).
+    pub brick_count: u64,
+    /// Offset of the payload section.
+    pub payload_offset: u64,
+    /// Length of the payload section.
+    pub payload_len: u64,
+    /// Length of the whole file.
+    pub file_len: u64,
+    /// xxh3-64 of metadata, node table and brick table bytes, in that order.
+    pub tables_checksum: u64,
+}
+
+fn u16_at(b: &[u8], o: usize) -> u16 {
+    u16::from_le_bytes([b[o], b[o + 1]])
+}
+fn u32_at(b: &[u8], o: usize) -> u32 {
+    u32::from_le_bytes(b[o..o + 4].try_into().expect("4 bytes"))
+}
+fn u64_at(b: &[u8], o: usize) -> u64 {
+    u64::from_le_bytes(b[o..o + 8].try_into().expect("8 bytes"))
+}
+fn f64_at(b: &[u8], o: usize) -> f64 {
+    f64::from_bits(u64_at(b, o))
+}
+fn f32_at(b: &[u8], o: usize) -> f32 {
+    f32::from_bits(u32_at(b, o))
+}
+
+impl Header {
+    /// Serialises to the 128-byte record, with its own checksum at offset 120.
+    pub fn to_bytes(&self) -> [u8; HEADER_LEN] {
+        let mut b = [0u8; HEADER_LEN];
+        b[0..8].copy_from_slice(&MAGIC);
+        b[8..10].copy_from_slice(&self.major.to_le_bytes());
+        b[10..12].copy_from_slice(&self.minor.to_le_bytes());
+        b[12..16].copy_from_slice(&self.flags.to_le_bytes());
+        b[16..20].copy_from_slice(&(HEADER_LEN as u32).to_le_bytes());
+        // 20..24 reserved, zero
+        let fields = [
+            self.meta_offset,
+            self.meta_len,
+            self.nodes_offset,
+            self.node_count,
+            self.bricks_offset,
+            self.brick_count,
+            self.payload_offset,
+            self.payload_len,
+            self.file_len,
+            self.tables_checksum,
+        ];
+        for (k, v) in fields.iter().enumerate() {
+            b[24 + 8 * k..32 + 8 * k].copy_from_slice(&v.to_le_bytes());
+        }
+        // 104..120 reserved, zero
+        let sum = xxhash_rust::xxh3::xxh3_64(&b[..120]);
+        b[120..128].copy_from_slice(&sum.to_le_bytes());
+        b
+    }
+
+    /// Parses and checks magic, version, header size, reserved bytes and the header checksum.
+    pub fn parse(b: &[u8]) -> Result<Header> {
+        if b.len() < 8 || b[..8] != MAGIC {
+            return Err(FormatError::BadMagic {
+                found: b[..b.len().min(8)].to_vec(),
+                expected: MAGIC.to_vec(),
+            });
+        }
+        if b.len() < HEADER_LEN {
+            return Err(FormatError::malformed(
+                "file length",
+                format!(">= {HEADER_LEN} bytes (a header)"),
+                b.len(),
+            ));
+        }
+        let major = u16_at(b, 8);
+        let minor = u16_at(b, 10);
+        if major > MAJOR {
+            return Err(FormatError::NewerVersion {
+                found_major: major,
+                found_minor: minor,
+                supported_major: MAJOR,
+            });
+        }
+        if major == 0 {
+            return Err(FormatError::malformed("header.major", format!("1..={MAJOR}"), major));
+        }
+        let stored = u64_at(b, 120);
+        let sum = xxhash_rust::xxh3::xxh3_64(&b[..120]);
+        if stored != sum {
+            return Err(FormatError::Checksum {
+                what: "header".into(),
+                expected: stored,
+                found: sum,
+            });
+        }
+        let flags = u32_at(b, 12);
+        if flags & !KNOWN_FLAGS != 0 {
+            return Err(FormatError::malformed(
+                "header.flags",
+                format!("only bits {KNOWN_FLAGS:#x}"),
+                format!("{flags:#x}"),
+            ));
+        }
+        let hl = u32_at(b, 16);
+        if hl as usize != HEADER_LEN {
+            return Err(FormatError::malformed("header.header_len", HEADER_LEN, hl));
+        }
+        if u32_at(b, 20) != 0 || b[104..120].iter().any(|&x| x != 0) {
+            return Err(FormatError::malformed("header reserved bytes", "all zero", "non-zero"));
+        }
+        let f = |k: usize| u64_at(b, 24 + 8 * k);
+        Ok(Header {
+            major,
+            minor,
+            flags,
+            meta_offset: f(0),
+            meta_len: f(1),
+            nodes_offset: f(2),
+            node_count: f(3),
+            bricks_offset: f(4),
+            brick_count: f(5),
+            payload_offset: f(6),
+            payload_len: f(7),
+            file_len: f(8),
+            tables_checksum: f(9),
+        })
+    }
+}
+
+/// Serialises a node table entry.
+pub fn node_to_bytes(n: &Node) -> [u8; NODE_LEN] {
+    let mut b = [0u8; NODE_LEN];
+    for a in 0..3 {
+        b[4 * a..4 * a + 4].copy_from_slice(&n.coord[a].to_le_bytes());
+    }
+    b[12..16].copy_from_slice(&n.first_child.to_le_bytes());
+    b[16] = n.level;
+    b[17] = n.child_mask;
+    b
+}
+
+/// Parses a node table entry (reserved bytes must be zero).
+pub fn node_from_bytes(b: &[u8]) -> Result<Node> {
+    if b[18] != 0 || b[19] != 0 {
+        return Err(FormatError::malformed("node reserved bytes", "zero", "non-zero"));
+    }
+    Ok(Node {
+        coord: [u32_at(b, 0), u32_at(b, 4), u32_at(b, 8)],
+        first_child: u32_at(b, 12),
+        level: b[16],
+        child_mask: b[17],
+    })
+}
+
+/// Payload codec of a brick.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Codec {
+    /// Stored as is: `B³` little-endian voxels, page aligned, mappable.
+    None = 0,
+    /// One zstd frame.
+    Zstd = 1,
+}
+
+/// What a brick stores.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BrickKind {
+    /// A payload of `B³` voxels.
+    Data = 0,
+    /// No voxel of the stored brick (ghosts included) is valid: nothing stored.
+    Empty = 1,
+    /// Every stored voxel is valid and equal to `min` (= `max`): nothing stored.
+    Constant = 2,
+}
+
+/// Statistics of one brick. `min`/`max` cover the whole stored brick, ghosts included (so
+/// that transfer-function culling is conservative for every sample inside the brick);
+/// `mean`, `valid_fraction` and the errors cover the core.
+#[derive(Clone, Copy, Debug, PartialEq, Default)]
+pub struct BrickStats {
+    /// Smallest valid value (NaN when none).
+    pub min: f64,
+    /// Largest valid value (NaN when none).
+    pub max: f64,
+    /// Mean of valid core voxels (NaN when none).
+    pub mean: f64,
+    /// Fraction of core voxels that are valid.
+    pub valid_fraction: f32,
+    /// Largest |fine − coarse| over the level-0 voxels the core stands for (0 at level 0).
+    pub err_max: f64,
+    /// RMS of fine − coarse over the valid level-0 voxels the core stands for.
+    pub err_rms: f64,
+}
+
+/// One brick table entry.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct BrickEntry {
+    /// Absolute file offset of the payload (0 when nothing is stored).
+    pub offset: u64,
+    /// Stored bytes.
+    pub stored_len: u32,
+    /// Codec of the stored bytes.
+    pub codec: Codec,
+    /// Payload kind.
+    pub kind: BrickKind,
+    /// xxh3-64 of the stored bytes (0 when nothing is stored).
+    pub checksum: u64,
+    /// Statistics.
+    pub stats: BrickStats,
+}
+
+/// Serialises a brick table entry.
+pub fn brick_to_bytes(e: &BrickEntry) -> [u8; BRICK_LEN] {
+    let mut b = [0u8; BRICK_LEN];
+    b[0..8].copy_from_slice(&e.offset.to_le_bytes());
+    b[8..12].copy_from_slice(&e.stored_len.to_le_bytes());
+    b[12] = e.codec as u8;
+    b[13] = e.kind as u8;
+    b[16..24].copy_from_slice(&e.checksum.to_le_bytes());
+    let s = &e.stats;
+    for (k, v) in [s.min, s.max, s.mean, s.err_max, s.err_rms].iter().enumerate() {
+        b[24 + 8 * k..32 + 8 * k].copy_from_slice(&v.to_bits().to_le_bytes());
+    }
+    b[64..68].copy_from_slice(&s.valid_fraction.to_bits().to_le_bytes());
+    b
+}
+
+/// Parses a brick table entry; checks codes and reserved bytes, not offsets (the reader
+/// checks those against the file).
+pub fn brick_from_bytes(b: &[u8]) -> Result<BrickEntry> {
+    let codec = match b[12] {
+        0 => Codec::None,
+        1 => Codec::Zstd,
+        c => return Err(FormatError::malformed("brick codec", "0 (none) or 1 (zstd)", c)),
+    };
+    let kind = match b[13] {
+        0 => BrickKind::Data,
+        1 => BrickKind::Empty,
+        2 => BrickKind::Constant,
+        k => {
+            return Err(FormatError::malformed(
+                "brick kind",
+                "0 (data), 1 (empty) or 2 (constant)",
+                k,
+            ))
+        }
+    };
+    if b[14] != 0 || b[15] != 0 || b[68..72].iter().any(|&x| x != 0) {
+        return Err(FormatError::malformed("brick reserved bytes", "zero", "non-zero"));
+    }
+    let valid_fraction = f32_at(b, 64);
+    Ok(BrickEntry {
+        offset: u64_at(b, 0),
+        stored_len: u32_at(b, 8),
+        codec,
+        kind,
+        checksum: u64_at(b, 16),
+        stats: BrickStats {
+            min: f64_at(b, 24),
+            max: f64_at(b, 32),
+            mean: f64_at(b, 40),
+            err_max: f64_at(b, 48),
+            err_rms: f64_at(b, 56),
+            valid_fraction,
+        },
+    })
+}

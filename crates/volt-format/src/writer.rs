@@ -1,0 +1,245 @@
+//! The streaming writer. Bricks arrive in any order from parallel workers; each is written at
+//! an offset handed out under a lock, the write itself outside it. The tables and the header
+//! are written by [`VoltWriter::finish`], which then renames the temporary file into place.
+
+use std::fs::{File, OpenOptions};
+use std::os::unix::fs::FileExt;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+
+use xxhash_rust::xxh3::{xxh3_64, Xxh3};
+
+use crate::dtype::DType;
+use crate::error::{FormatError, Result};
+use crate::geometry::Geometry;
+use crate::meta::Metadata;
+use crate::table::{self, BrickEntry, BrickKind, BrickStats, Codec, Header};
+
+struct State {
+    next: u64,
+    entries: Vec<Option<BrickEntry>>,
+    compressed: bool,
+    bytes_written: u64,
+}
+
+/// Writes one `.volt` file under a temporary name; removed on drop unless finished.
+pub struct VoltWriter {
+    file: File,
+    tmp: PathBuf,
+    path: PathBuf,
+    overwrite: bool,
+    geometry: Geometry,
+    stored: DType,
+    state: Mutex<State>,
+    done: bool,
+}
+
+/// Summary returned by [`VoltWriter::finish`].
+#[derive(Clone, Copy, Debug)]
+pub struct FinishReport {
+    /// Final file length.
+    pub file_len: u64,
+    /// Payload bytes stored (sum of stored lengths).
+    pub payload_bytes: u64,
+}
+
+fn align(x: u64, a: u64) -> u64 {
+    x.div_ceil(a) * a
+}
+
+impl VoltWriter {
+    /// Creates `<path>.tmp-<pid>` beside `path`. Refuses an existing `path` unless `overwrite`.
+    pub fn create(path: &Path, geometry: Geometry, stored: DType, overwrite: bool) -> Result<Self> {
+        if !overwrite && path.exists() {
+            return Err(FormatError::io(
+                path,
+                std::io::Error::new(
+                    std::io::ErrorKind::AlreadyExists,
+                    "output exists (use --force to replace it)",
+                ),
+            ));
+        }
+        let name = path.file_name().ok_or_else(|| {
+            FormatError::Misuse(format!("output path {} has no file name", path.display()))
+        })?;
+        let mut tmp_name = name.to_os_string();
+        tmp_name.push(format!(".tmp-{}", std::process::id()));
+        let tmp = path.with_file_name(tmp_name);
+        let file = OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(true)
+            .open(&tmp)
+            .map_err(|e| FormatError::io(&tmp, e))?;
+        let n = geometry.nodes.len();
+        Ok(VoltWriter {
+            file,
+            tmp,
+            path: path.to_path_buf(),
+            overwrite,
+            geometry,
+            stored,
+            state: Mutex::new(State {
+                next: table::PAGE,
+                entries: vec![None; n],
+                compressed: false,
+                bytes_written: 0,
+            }),
+            done: false,
+        })
+    }
+
+    /// The geometry being written.
+    pub fn geometry(&self) -> &Geometry {
+        &self.geometry
+    }
+
+    /// The temporary path being written.
+    pub fn temp_path(&self) -> &Path {
+        &self.tmp
+    }
+
+    /// Records brick `node`. `payload` holds the stored bytes for [`BrickKind::Data`]
+    /// (`B³` raw voxels for [`Codec::None`], one zstd frame for [`Codec::Zstd`]) and must be
+    /// empty otherwise. Safe to call from many threads.
+    pub fn write_brick(
+        &self,
+        node: u32,
+        kind: BrickKind,
+        codec: Codec,
+        stats: BrickStats,
+        payload: &[u8],
+    ) -> Result<()> {
+        let full = (self.geometry.brick_voxels() * self.stored.size()) as u64;
+        if node as usize >= self.geometry.nodes.len() {
+            return Err(FormatError::Misuse(format!("brick {node} is not a node of the tree")));
+        }
+        match kind {
+            BrickKind::Data if payload.is_empty() => {
+                return Err(FormatError::Misuse(format!("brick {node}: data brick with no payload")))
+            }
+            BrickKind::Data if codec == Codec::None && payload.len() as u64 != full => {
+                return Err(FormatError::Misuse(format!(
+                    "brick {node}: raw payload of {} bytes, expected {full}",
+                    payload.len()
+                )))
+            }
+            BrickKind::Empty | BrickKind::Constant if !payload.is_empty() => {
+                return Err(FormatError::Misuse(format!("brick {node}: {kind:?} with a payload")))
+            }
+            _ => {}
+        }
+        let len = u32::try_from(payload.len())
+            .map_err(|_| FormatError::limit("brick payload bytes", u32::MAX as u64, payload.len() as u64))?;
+        let offset = {
+            let mut st = self.state.lock().expect("writer lock");
+            if st.entries[node as usize].is_some() {
+                return Err(FormatError::Misuse(format!("brick {node} written twice")));
+            }
+            let off = if payload.is_empty() {
+                0
+            } else {
+                let a = if codec == Codec::None { table::PAGE } else { table::COMPRESSED_ALIGN };
+                let off = align(st.next, a);
+                st.next = off + len as u64;
+                st.bytes_written += len as u64;
+                off
+            };
+            st.compressed |= codec == Codec::Zstd && !payload.is_empty();
+            st.entries[node as usize] = Some(BrickEntry {
+                offset: off,
+                stored_len: len,
+                codec,
+                kind,
+                checksum: if payload.is_empty() { 0 } else { xxh3_64(payload) },
+                stats,
+            });
+            off
+        };
+        if !payload.is_empty() {
+            self.file.write_all_at(payload, offset).map_err(|e| FormatError::io(&self.tmp, e))?;
+        }
+        Ok(())
+    }
+
+    /// Writes metadata, tables and header, then renames into place. Fails if a brick is missing.
+    pub fn finish(mut self, meta: &Metadata) -> Result<FinishReport> {
+        let st = self.state.lock().expect("writer lock");
+        if let Some(i) = st.entries.iter().position(|e| e.is_none()) {
+            return Err(FormatError::Misuse(format!(
+                "finish with brick {i} (of {}) never written",
+                st.entries.len()
+            )));
+        }
+        let payload_end = align(st.next, table::PAGE);
+        let meta_bytes = serde_json::to_vec_pretty(meta)
+            .map_err(|e| FormatError::Misuse(format!("metadata does not serialise: {e}")))?;
+        let mut nodes = Vec::with_capacity(self.geometry.nodes.len() * table::NODE_LEN);
+        for n in &self.geometry.nodes {
+            nodes.extend_from_slice(&table::node_to_bytes(n));
+        }
+        let mut bricks = Vec::with_capacity(st.entries.len() * table::BRICK_LEN);
+        for e in st.entries.iter().flatten() {
+            bricks.extend_from_slice(&table::brick_to_bytes(e));
+        }
+        let meta_offset = payload_end;
+        let nodes_offset = align(meta_offset + meta_bytes.len() as u64, 8);
+        let bricks_offset = align(nodes_offset + nodes.len() as u64, 8);
+        let file_len = bricks_offset + bricks.len() as u64;
+        let mut h = Xxh3::new();
+        h.update(&meta_bytes);
+        h.update(&nodes);
+        h.update(&bricks);
+        let header = Header {
+            major: table::MAJOR,
+            minor: table::MINOR,
+            flags: if st.compressed { table::FLAG_COMPRESSED } else { 0 },
+            meta_offset,
+            meta_len: meta_bytes.len() as u64,
+            nodes_offset,
+            node_count: self.geometry.nodes.len() as u64,
+            bricks_offset,
+            brick_count: st.entries.len() as u64,
+            payload_offset: table::PAGE,
+            payload_len: payload_end - table::PAGE,
+            file_len,
+            tables_checksum: h.digest(),
+        };
+        let payload_bytes = st.bytes_written;
+        drop(st);
+        let io = |e| FormatError::io(&self.tmp, e);
+        // Padding between sections is written explicitly so that every byte is defined.
+        let mut tail = vec![0u8; (file_len - payload_end) as usize];
+        let put = |buf: &mut Vec<u8>, at: u64, b: &[u8]| {
+            let o = (at - payload_end) as usize;
+            buf[o..o + b.len()].copy_from_slice(b);
+        };
+        put(&mut tail, meta_offset, &meta_bytes);
+        put(&mut tail, nodes_offset, &nodes);
+        put(&mut tail, bricks_offset, &bricks);
+        self.file.set_len(payload_end).map_err(io)?;
+        self.file.write_all_at(&tail, payload_end).map_err(io)?;
+        let mut head = vec![0u8; table::PAGE as usize];
+        head[..table::HEADER_LEN].copy_from_slice(&header.to_bytes());
+        self.file.write_all_at(&head, 0).map_err(io)?;
+        self.file.sync_data().map_err(io)?;
+        if !self.overwrite && self.path.exists() {
+            return Err(FormatError::io(
+                &self.path,
+                std::io::Error::new(std::io::ErrorKind::AlreadyExists, "output appeared while writing"),
+            ));
+        }
+        std::fs::rename(&self.tmp, &self.path).map_err(|e| FormatError::io(&self.path, e))?;
+        self.done = true;
+        Ok(FinishReport { file_len, payload_bytes })
+    }
+}
+
+impl Drop for VoltWriter {
+    fn drop(&mut self) {
+        if !self.done {
+            let _ = std::fs::remove_file(&self.tmp);
+        }
+    }
+}
