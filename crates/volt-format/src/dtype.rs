@@ -22,7 +22,14 @@ pub enum DType {
 
 impl DType {
     /// Every type, in code order.
-    pub const ALL: [DType; 6] = [DType::U8, DType::U16, DType::I16, DType::U32, DType::F32, DType::F64];
+    pub const ALL: [DType; 6] = [
+        DType::U8,
+        DType::U16,
+        DType::I16,
+        DType::U32,
+        DType::F32,
+        DType::F64,
+    ];
 
     /// Bytes per voxel.
     pub const fn size(self) -> usize {

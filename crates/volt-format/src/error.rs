@@ -113,19 +113,29 @@ impl FormatError {
 
     /// A [`FormatError::Limit`].
     pub fn limit(what: impl Into<String>, limit: u64, found: u64) -> Self {
-        FormatError::Limit { what: what.into(), limit, found }
+        FormatError::Limit {
+            what: what.into(),
+            limit,
+            found,
+        }
     }
 
     /// An I/O error on `path`.
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
-        FormatError::Io { path: path.into(), source }
+        FormatError::Io {
+            path: path.into(),
+            source,
+        }
     }
 
     /// Attaches a path, unless the error already names one.
     pub fn in_file(self, path: impl Into<PathBuf>) -> Self {
         match self {
             e @ (FormatError::Io { .. } | FormatError::InFile { .. }) => e,
-            e => FormatError::InFile { path: path.into(), source: Box::new(e) },
+            e => FormatError::InFile {
+                path: path.into(),
+                source: Box::new(e),
+            },
         }
     }
 }

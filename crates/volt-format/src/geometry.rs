@@ -132,7 +132,8 @@ impl Geometry {
                 brick,
             ));
         }
-        if ghost == 0 || 2 * ghost + 4 > brick {
+        // u64: a hostile `ghost` near u32::MAX must not overflow `2 * ghost`.
+        if ghost == 0 || 2 * ghost as u64 + 4 > brick as u64 {
             return Err(FormatError::malformed(
                 "ghost",
                 format!("1..={} for brick size {brick}", (brick - 4) / 2),
@@ -153,9 +154,15 @@ impl Geometry {
             let scale_log2 = axis_log2.map(|a| l.min(a));
             let ldims = [0, 1, 2].map(|a| ceil_div(dims[a], 1u64 << scale_log2[a]));
             let bricks = ldims.map(|d| ceil_div(d, core));
-            let count: u64 = bricks.iter().product();
-            total = total.saturating_add(count);
-            levels.push(Level { scale_log2, dims: ldims, bricks, first_node: 0 });
+            // Checked: 2^23 bricks along each of three axes is 2^69 bricks, past u64.
+            let count = bricks.iter().try_fold(1u64, |acc, &b| acc.checked_mul(b));
+            total = total.saturating_add(count.unwrap_or(u64::MAX));
+            levels.push(Level {
+                scale_log2,
+                dims: ldims,
+                bricks,
+                first_node: 0,
+            });
         }
         let max_nodes = max_nodes.min(MAX_NODES);
         if total > max_nodes {
@@ -167,7 +174,12 @@ impl Geometry {
             .iter()
             .map(|lv| vec![u32::MAX; lv.brick_count() as usize])
             .collect();
-        nodes.push(Node { coord: [0; 3], first_child: 0, level: depth as u8, child_mask: 0 });
+        nodes.push(Node {
+            coord: [0; 3],
+            first_child: 0,
+            level: depth as u8,
+            child_mask: 0,
+        });
         level_index[depth as usize][0] = 0;
         levels[depth as usize].first_node = 0;
         let mut i = 0;
@@ -195,7 +207,11 @@ impl Geometry {
                                     ok = false;
                                     break;
                                 }
-                                let c = if active { 2 * n.coord[a] + o[a] } else { n.coord[a] };
+                                let c = if active {
+                                    2 * n.coord[a] + o[a]
+                                } else {
+                                    n.coord[a]
+                                };
                                 if c as u64 >= child.bricks[a] {
                                     ok = false;
                                     break;
@@ -223,7 +239,15 @@ impl Geometry {
             i += 1;
         }
         debug_assert_eq!(nodes.len() as u64, total);
-        Ok(Geometry { dims, brick, ghost, axis_log2, levels, nodes, level_index })
+        Ok(Geometry {
+            dims,
+            brick,
+            ghost,
+            axis_log2,
+            levels,
+            nodes,
+            level_index,
+        })
     }
 
     /// Core edge `B − 2G`: the voxels a brick owns along each axis.
@@ -262,6 +286,9 @@ impl Geometry {
     }
 
     /// Children of node `i` (empty for leaves).
+    ///
+    /// # Panics
+    /// If `i` is not a node index (`i >= nodes.len()`).
     pub fn children(&self, i: u32) -> std::ops::Range<u32> {
         let n = &self.nodes[i as usize];
         n.first_child..n.first_child + n.child_count()
@@ -269,6 +296,9 @@ impl Geometry {
 
     /// Voxel range (in its own level's voxels) covered by the core of node `i`,
     /// clipped to the level's extent: `[lo, hi)` per axis.
+    ///
+    /// # Panics
+    /// If `i` is not a node index.
     pub fn node_core_range(&self, i: u32) -> [std::ops::Range<u64>; 3] {
         let n = &self.nodes[i as usize];
         let lv = &self.levels[n.level as usize];
@@ -280,6 +310,9 @@ impl Geometry {
     }
 
     /// The part of the volume (level-0 voxels, `[lo, hi)` per axis) that node `i` stands for.
+    ///
+    /// # Panics
+    /// If `i` is not a node index.
     pub fn node_fine_range(&self, i: u32) -> [std::ops::Range<u64>; 3] {
         let n = &self.nodes[i as usize];
         let lv = &self.levels[n.level as usize];
@@ -404,6 +437,19 @@ mod tests {
         assert!(Geometry::new([1, 1, 1], 8, 3).is_err());
         assert!(Geometry::new([1 << 33, 1, 1], 64, 2).is_err());
         assert!(Geometry::new([1 << 32, 1 << 32, 1 << 20], 16, 2).is_err());
+    }
+
+    /// Found in review: both of these overflowed (a panic in debug builds) before the checks.
+    #[test]
+    fn hostile_values_do_not_overflow() {
+        // 2^23 leaf bricks per axis: 24 levels, within MAX_LEVELS, but 2^69 bricks.
+        let d = (1u64 << 23) * 4;
+        assert!(matches!(
+            Geometry::new([d, d, d], 8, 2),
+            Err(FormatError::Limit { .. })
+        ));
+        assert!(Geometry::new([1, 1, 1], 64, u32::MAX).is_err());
+        assert!(Geometry::new([1, 1, 1], 64, 1 << 31).is_err());
     }
 
     #[test]

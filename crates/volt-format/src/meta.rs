@@ -3,6 +3,8 @@
 use serde::{Deserialize, Serialize};
 
 use crate::dtype::DType;
+use crate::error::{FormatError, Result};
+use crate::geometry::Geometry;
 
 /// How missing voxels were recognised in the source.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -42,8 +44,8 @@ pub struct Provenance {
     pub options: serde_json::Value,
 }
 
-/// The metadata block. Unknown fields are kept out of the way of older readers: a newer minor
-/// version may add fields, which this version ignores.
+/// The metadata block, stored as one JSON object. A newer minor version may add keys, which this
+/// version ignores (they are not kept: re-writing a file drops them).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Metadata {
     /// Volume extent in voxels (x, y, z); x varies fastest.
@@ -76,4 +78,110 @@ pub struct Metadata {
     /// Axis descriptions (names, units, coordinates) from self-describing sources.
     #[serde(default)]
     pub axes: Option<serde_json::Value>,
+}
+
+fn finite(field: &str, v: f64) -> Result<()> {
+    if v.is_finite() {
+        Ok(())
+    } else {
+        Err(FormatError::malformed(field, "a finite number", v))
+    }
+}
+
+impl Metadata {
+    /// Checks the values a reader relies on: spacing finite and positive, origin, value range,
+    /// fill values and quantisation finite, `valid_voxels` at most the voxel count. (JSON cannot
+    /// hold NaN or infinity, but a `Metadata` built in memory can, and serde_json would write
+    /// them as `null`, which no reader accepts.) The writer applies it before writing.
+    pub fn validate(&self) -> Result<()> {
+        for (axis, (&spacing, &origin)) in ["x", "y", "z"]
+            .iter()
+            .zip(self.spacing.iter().zip(&self.origin))
+        {
+            if !(spacing.is_finite() && spacing > 0.0) {
+                return Err(FormatError::malformed(
+                    format!("metadata.spacing.{axis}"),
+                    "finite and > 0",
+                    spacing,
+                ));
+            }
+            finite(&format!("metadata.origin.{axis}"), origin)?;
+        }
+        if let Some([lo, hi]) = self.value_range {
+            if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
+                return Err(FormatError::malformed(
+                    "metadata.value_range",
+                    "finite lo <= hi",
+                    format!("[{lo}, {hi}]"),
+                ));
+            }
+        }
+        for (k, &v) in self.missing.fill_values.iter().enumerate() {
+            finite(&format!("metadata.missing.fill_values[{k}]"), v)?;
+        }
+        if let Some(q) = &self.quantization {
+            if !(q.scale.is_finite() && q.scale != 0.0) {
+                return Err(FormatError::malformed(
+                    "metadata.quantization.scale",
+                    "finite and non-zero",
+                    q.scale,
+                ));
+            }
+            finite("metadata.quantization.offset", q.offset)?;
+            if !(q.max_error.is_finite() && q.max_error >= 0.0) {
+                return Err(FormatError::malformed(
+                    "metadata.quantization.max_error",
+                    "finite and >= 0",
+                    q.max_error,
+                ));
+            }
+        }
+        let total = self
+            .dims
+            .iter()
+            .try_fold(1u64, |acc, &d| acc.checked_mul(d))
+            .unwrap_or(u64::MAX);
+        if self.valid_voxels > total {
+            return Err(FormatError::malformed(
+                "metadata.valid_voxels",
+                format!("<= {total} (the voxel count)"),
+                self.valid_voxels,
+            ));
+        }
+        Ok(())
+    }
+
+    /// Checks that `dims`, `brick_size`, `ghost` and `levels` describe geometry `g`.
+    pub fn check_geometry(&self, g: &Geometry) -> Result<()> {
+        if self.dims != g.dims {
+            return Err(FormatError::malformed(
+                "metadata.dims",
+                format!("{:?}", g.dims),
+                format!("{:?}", self.dims),
+            ));
+        }
+        if self.brick_size != g.brick {
+            return Err(FormatError::malformed(
+                "metadata.brick_size",
+                g.brick,
+                self.brick_size,
+            ));
+        }
+        if self.ghost != g.ghost {
+            return Err(FormatError::malformed(
+                "metadata.ghost",
+                g.ghost,
+                self.ghost,
+            ));
+        }
+        let levels: Vec<[u32; 3]> = g.levels.iter().map(|l| l.scale_log2).collect();
+        if levels != self.levels {
+            return Err(FormatError::malformed(
+                "metadata.levels",
+                format!("{levels:?}"),
+                format!("{:?}", self.levels),
+            ));
+        }
+        Ok(())
+    }
 }

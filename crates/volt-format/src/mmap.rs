@@ -27,7 +27,10 @@ impl MappedFile {
             // every file mapping, which we accept for zero-copy reads.
             Some(unsafe { memmap2::Mmap::map(&f) }.map_err(|e| FormatError::io(path, e))?)
         };
-        Ok(MappedFile { map, path: path.to_path_buf() })
+        Ok(MappedFile {
+            map,
+            path: path.to_path_buf(),
+        })
     }
 
     /// The mapped bytes.

@@ -63,7 +63,7 @@ impl Entry {
                 if first_child > PAYLOAD_MASK {
                     return Err(FormatError::malformed(
                         "page-table first_child",
-                        format!("< 2^30"),
+                        "< 2^30",
                         first_child,
                     ));
                 }
@@ -92,7 +92,9 @@ impl Entry {
     pub fn decode(word: u32) -> Result<Entry> {
         let payload = word & PAYLOAD_MASK;
         match word >> STATUS_SHIFT {
-            STATUS_INNER => Ok(Entry::Inner { first_child: payload }),
+            STATUS_INNER => Ok(Entry::Inner {
+                first_child: payload,
+            }),
             STATUS_DATA => Ok(Entry::Data {
                 block: [
                     (payload >> BLOCK_X_SHIFT) & ((1 << BLOCK_X_BITS) - 1),
@@ -157,13 +159,18 @@ impl DeviceGeometry {
             ));
         }
         let mut dims = [0u32; 4];
-        for a in 0..3 {
-            dims[a] = u32::try_from(g.dims[a])
-                .map_err(|_| FormatError::limit("device dims", u32::MAX as u64, g.dims[a]))?;
+        for (d, &gd) in dims.iter_mut().zip(&g.dims) {
+            *d = u32::try_from(gd)
+                .map_err(|_| FormatError::limit("device dims", u32::MAX as u64, gd))?;
         }
         for (l, lv) in g.levels.iter().enumerate() {
             levels[l] = DeviceLevel {
-                bricks: [lv.bricks[0] as u32, lv.bricks[1] as u32, lv.bricks[2] as u32, 0],
+                bricks: [
+                    lv.bricks[0] as u32,
+                    lv.bricks[1] as u32,
+                    lv.bricks[2] as u32,
+                    0,
+                ],
                 scale_log2: [lv.scale_log2[0], lv.scale_log2[1], lv.scale_log2[2], 0],
             };
         }
@@ -182,6 +189,10 @@ impl DeviceGeometry {
 /// contiguous children, child coordinate). The same arithmetic runs in the CUDA kernel:
 /// per axis that halves its scale between the two levels, the child is the high one when `p`
 /// lies past the split plane and the high child exists.
+///
+/// # Panics
+/// If `level` is 0 or not below `g.num_levels` (a caller bug: the traversal descends only
+/// from inner nodes).
 #[inline]
 pub fn child_containing(
     g: &DeviceGeometry,
@@ -198,7 +209,8 @@ pub fn child_containing(
         if child.scale_log2[a] < parent.scale_log2[a] {
             let lo = 2 * coord[a];
             let has_high = lo + 1 < child.bricks[a];
-            let split = ((lo + 1) as f32) * (g.core as f32) * ((1u32 << child.scale_log2[a]) as f32);
+            let split =
+                ((lo + 1) as f32) * (g.core as f32) * ((1u32 << child.scale_log2[a]) as f32);
             let bit = (has_high && p[a] >= split) as u32;
             cc[a] = lo + bit;
             rank += bit * stride;
@@ -228,25 +240,48 @@ mod tests {
             let e = Entry::Inner { first_child: fc };
             assert_eq!(Entry::decode(e.encode().unwrap()).unwrap(), e);
         }
-        assert_eq!(Entry::decode(Entry::Empty.encode().unwrap()).unwrap(), Entry::Empty);
+        assert_eq!(
+            Entry::decode(Entry::Empty.encode().unwrap()).unwrap(),
+            Entry::Empty
+        );
         assert_eq!(Entry::Empty.encode().unwrap(), 0x8000_0000);
     }
 
     #[test]
     fn out_of_range_fields_refused() {
-        assert!(Entry::Data { block: [4096, 0, 0] }.encode().is_err());
-        assert!(Entry::Data { block: [0, 2048, 0] }.encode().is_err());
+        assert!(Entry::Data {
+            block: [4096, 0, 0]
+        }
+        .encode()
+        .is_err());
+        assert!(Entry::Data {
+            block: [0, 2048, 0]
+        }
+        .encode()
+        .is_err());
         assert!(Entry::Data { block: [0, 0, 128] }.encode().is_err());
-        assert!(Entry::Inner { first_child: 1 << 30 }.encode().is_err());
+        assert!(Entry::Inner {
+            first_child: 1 << 30
+        }
+        .encode()
+        .is_err());
         assert!(Entry::decode(0xC000_0000).is_err());
         assert!(Entry::decode(0x8000_0001).is_err());
     }
 
     #[test]
     fn field_positions() {
-        let w = Entry::Data { block: [4095, 0, 0] }.encode().unwrap();
+        let w = Entry::Data {
+            block: [4095, 0, 0],
+        }
+        .encode()
+        .unwrap();
         assert_eq!(w, 0x4000_0000 | (4095 << 18));
-        let w = Entry::Data { block: [0, 2047, 0] }.encode().unwrap();
+        let w = Entry::Data {
+            block: [0, 2047, 0],
+        }
+        .encode()
+        .unwrap();
         assert_eq!(w, 0x4000_0000 | (2047 << 7));
         let w = Entry::Data { block: [0, 0, 127] }.encode().unwrap();
         assert_eq!(w, 0x4000_0000 | 127);
@@ -257,7 +292,12 @@ mod tests {
         let geo = Geometry::new([3602, 2394, 80], 64, 2).unwrap();
         let dg = DeviceGeometry::new(&geo).unwrap();
         // descend from the root to the leaf holding a point; it must contain the point
-        for p in [[0.5f32, 0.5, 0.5], [3601.5, 2393.5, 79.5], [1800.0, 61.0, 60.5], [59.9, 60.0, 0.0]] {
+        for p in [
+            [0.5f32, 0.5, 0.5],
+            [3601.5, 2393.5, 79.5],
+            [1800.0, 61.0, 60.5],
+            [59.9, 60.0, 0.0],
+        ] {
             let mut idx = 0u32;
             let mut coord = [0u32; 3];
             let mut level = geo.depth() as usize;
@@ -271,7 +311,10 @@ mod tests {
             }
             let r = geo.node_fine_range(idx);
             for a in 0..3 {
-                assert!(r[a].start as f32 <= p[a] && p[a] < r[a].end as f32, "{p:?} {r:?}");
+                assert!(
+                    r[a].start as f32 <= p[a] && p[a] < r[a].end as f32,
+                    "{p:?} {r:?}"
+                );
             }
         }
     }

@@ -1,6 +1,10 @@
 //! Fixed-size binary records: the header, node table entries and brick table entries.
 //! All integers little-endian; `docs/FORMAT.md` gives every offset.
+//!
+//! The parsers here take any byte slice and never panic: a slice of the wrong length is an
+//! error, not an index out of bounds.
 
+use crate::dtype::DType;
 use crate::error::{FormatError, Result};
 use crate::geometry::Node;
 
@@ -8,7 +12,8 @@ use crate::geometry::Node;
 pub const MAGIC: [u8; 8] = *b"VOLT\r\n\x1a\n";
 /// Major version written; readers refuse a larger one.
 pub const MAJOR: u16 = 1;
-/// Minor version written; readers accept any minor of their major.
+/// Minor version written. Readers accept any minor of their major: a newer minor may only add
+/// metadata keys, which older readers ignore (`docs/FORMAT.md`, "Versioning").
 pub const MINOR: u16 = 0;
 /// Size of the header record.
 pub const HEADER_LEN: usize = 128;
@@ -24,6 +29,21 @@ pub const BRICK_LEN: usize = 72;
 pub const FLAG_COMPRESSED: u32 = 1;
 /// All flags this version defines.
 pub const KNOWN_FLAGS: u32 = FLAG_COMPRESSED;
+/// Byte offset of the header checksum (the checksum covers bytes `0..HEADER_CHECKSUM_AT`).
+pub const HEADER_CHECKSUM_AT: usize = 120;
+/// Alignment of the node table and of the brick table.
+pub const TABLE_ALIGN: u64 = 8;
+
+/// `ZSTD_compressBound(n)`: the largest frame zstd produces for `n` input bytes, and so the
+/// largest `stored_len` a zstd brick of `n` decoded bytes may have.
+pub const fn zstd_bound(n: u64) -> u64 {
+    let small = if n < (128 << 10) {
+        ((128 << 10) - n) >> 11
+    } else {
+        0
+    };
+    n + (n >> 8) + small
+}
 
 /// The fixed header.
 #[derive(Clone, Debug, Default, PartialEq, Eq)]
@@ -98,12 +118,14 @@ impl Header {
             b[24 + 8 * k..32 + 8 * k].copy_from_slice(&v.to_le_bytes());
         }
         // 104..120 reserved, zero
-        let sum = xxhash_rust::xxh3::xxh3_64(&b[..120]);
-        b[120..128].copy_from_slice(&sum.to_le_bytes());
+        let sum = xxhash_rust::xxh3::xxh3_64(&b[..HEADER_CHECKSUM_AT]);
+        b[HEADER_CHECKSUM_AT..HEADER_LEN].copy_from_slice(&sum.to_le_bytes());
         b
     }
 
-    /// Parses and checks magic, version, header size, reserved bytes and the header checksum.
+    /// Parses and checks magic, version, header size, reserved bytes and the header checksum,
+    /// in that order (the version comes before the checksum: a newer major may lay its header
+    /// out differently). `b` may be the whole file; only its first 128 bytes are read.
     pub fn parse(b: &[u8]) -> Result<Header> {
         if b.len() < 8 || b[..8] != MAGIC {
             return Err(FormatError::BadMagic {
@@ -128,10 +150,14 @@ impl Header {
             });
         }
         if major == 0 {
-            return Err(FormatError::malformed("header.major", format!("1..={MAJOR}"), major));
+            return Err(FormatError::malformed(
+                "header.major",
+                format!("1..={MAJOR}"),
+                major,
+            ));
         }
-        let stored = u64_at(b, 120);
-        let sum = xxhash_rust::xxh3::xxh3_64(&b[..120]);
+        let stored = u64_at(b, HEADER_CHECKSUM_AT);
+        let sum = xxhash_rust::xxh3::xxh3_64(&b[..HEADER_CHECKSUM_AT]);
         if stored != sum {
             return Err(FormatError::Checksum {
                 what: "header".into(),
@@ -141,19 +167,22 @@ impl Header {
         }
         let flags = u32_at(b, 12);
         if flags & !KNOWN_FLAGS != 0 {
+            // A feature an older reader cannot ignore takes a flag bit, so that it is refused
+            // here rather than misread.
             return Err(FormatError::malformed(
                 "header.flags",
-                format!("only bits {KNOWN_FLAGS:#x}"),
-                format!("{flags:#x}"),
+                format!("only bits {KNOWN_FLAGS:#x} (known to format {MAJOR}.{MINOR})"),
+                format!(
+                    "{flags:#x} in a file of format {major}.{minor} (a feature of a newer volt?)"
+                ),
             ));
         }
         let hl = u32_at(b, 16);
         if hl as usize != HEADER_LEN {
             return Err(FormatError::malformed("header.header_len", HEADER_LEN, hl));
         }
-        if u32_at(b, 20) != 0 || b[104..120].iter().any(|&x| x != 0) {
-            return Err(FormatError::malformed("header reserved bytes", "all zero", "non-zero"));
-        }
+        nonzero_check("header bytes 20..24 (reserved)", &b[20..24], 20)?;
+        nonzero_check("header bytes 104..120 (reserved)", &b[104..120], 104)?;
         let f = |k: usize| u64_at(b, 24 + 8 * k);
         Ok(Header {
             major,
@@ -173,6 +202,29 @@ impl Header {
     }
 }
 
+/// Fails, naming the first non-zero byte, unless `bytes` (at file-relative `at`) are all zero.
+fn nonzero_check(field: &str, bytes: &[u8], at: usize) -> Result<()> {
+    match bytes.iter().position(|&x| x != 0) {
+        None => Ok(()),
+        Some(k) => Err(FormatError::malformed(
+            field,
+            "all zero",
+            format!("{:#04x} at byte {}", bytes[k], at + k),
+        )),
+    }
+}
+
+fn check_len(what: &str, b: &[u8], want: usize) -> Result<()> {
+    if b.len() != want {
+        return Err(FormatError::malformed(
+            format!("{what} length"),
+            want,
+            b.len(),
+        ));
+    }
+    Ok(())
+}
+
 /// Serialises a node table entry.
 pub fn node_to_bytes(n: &Node) -> [u8; NODE_LEN] {
     let mut b = [0u8; NODE_LEN];
@@ -185,11 +237,10 @@ pub fn node_to_bytes(n: &Node) -> [u8; NODE_LEN] {
     b
 }
 
-/// Parses a node table entry (reserved bytes must be zero).
+/// Parses a node table entry of exactly [`NODE_LEN`] bytes (reserved bytes must be zero).
 pub fn node_from_bytes(b: &[u8]) -> Result<Node> {
-    if b[18] != 0 || b[19] != 0 {
-        return Err(FormatError::malformed("node reserved bytes", "zero", "non-zero"));
-    }
+    check_len("node entry", b, NODE_LEN)?;
+    nonzero_check("node bytes 18..20 (reserved)", &b[18..20], 18)?;
     Ok(Node {
         coord: [u32_at(b, 0), u32_at(b, 4), u32_at(b, 8)],
         first_child: u32_at(b, 12),
@@ -263,20 +314,31 @@ pub fn brick_to_bytes(e: &BrickEntry) -> [u8; BRICK_LEN] {
     b[13] = e.kind as u8;
     b[16..24].copy_from_slice(&e.checksum.to_le_bytes());
     let s = &e.stats;
-    for (k, v) in [s.min, s.max, s.mean, s.err_max, s.err_rms].iter().enumerate() {
+    for (k, v) in [s.min, s.max, s.mean, s.err_max, s.err_rms]
+        .iter()
+        .enumerate()
+    {
         b[24 + 8 * k..32 + 8 * k].copy_from_slice(&v.to_bits().to_le_bytes());
     }
     b[64..68].copy_from_slice(&s.valid_fraction.to_bits().to_le_bytes());
     b
 }
 
-/// Parses a brick table entry; checks codes and reserved bytes, not offsets (the reader
-/// checks those against the file).
+/// Parses a brick table entry of exactly [`BRICK_LEN`] bytes; checks codes and reserved bytes.
+/// Statistics and lengths are checked by [`BrickEntry::validate`], offsets by the reader
+/// (they depend on the file).
 pub fn brick_from_bytes(b: &[u8]) -> Result<BrickEntry> {
+    check_len("brick entry", b, BRICK_LEN)?;
     let codec = match b[12] {
         0 => Codec::None,
         1 => Codec::Zstd,
-        c => return Err(FormatError::malformed("brick codec", "0 (none) or 1 (zstd)", c)),
+        c => {
+            return Err(FormatError::malformed(
+                "brick codec",
+                "0 (none) or 1 (zstd)",
+                c,
+            ))
+        }
     };
     let kind = match b[13] {
         0 => BrickKind::Data,
@@ -290,9 +352,8 @@ pub fn brick_from_bytes(b: &[u8]) -> Result<BrickEntry> {
             ))
         }
     };
-    if b[14] != 0 || b[15] != 0 || b[68..72].iter().any(|&x| x != 0) {
-        return Err(FormatError::malformed("brick reserved bytes", "zero", "non-zero"));
-    }
+    nonzero_check("brick bytes 14..16 (reserved)", &b[14..16], 14)?;
+    nonzero_check("brick bytes 68..72 (reserved)", &b[68..72], 68)?;
     let valid_fraction = f32_at(b, 64);
     Ok(BrickEntry {
         offset: u64_at(b, 0),
@@ -309,4 +370,148 @@ pub fn brick_from_bytes(b: &[u8]) -> Result<BrickEntry> {
             valid_fraction,
         },
     })
+}
+
+/// Whether `v` converts to `dt` and back without change (what a constant brick's value must
+/// satisfy, so that decoding it yields exactly `min`).
+pub fn representable(dt: DType, v: f64) -> bool {
+    match dt {
+        DType::F64 => v.is_finite(),
+        DType::F32 => v.is_finite() && (v as f32) as f64 == v,
+        _ => {
+            let (lo, hi) = dt.limits();
+            v.is_finite() && v.fract() == 0.0 && lo <= v && v <= hi
+        }
+    }
+}
+
+impl BrickEntry {
+    /// Checks everything about the entry that does not depend on where it lies in a file:
+    /// lengths, codec, and statistics that are consistent with the kind (`docs/FORMAT.md`,
+    /// "Brick statistics"). `brick_bytes` is `B³ · stored dtype size`. The reader and the
+    /// writer both apply it, so the writer cannot produce an entry the reader refuses.
+    /// The offset is not checked, except that a brick storing nothing must have offset 0.
+    pub fn validate(&self, brick_bytes: u64, dt: DType) -> Result<()> {
+        let s = &self.stats;
+        let vf = s.valid_fraction;
+        if !(0.0..=1.0).contains(&vf) {
+            return Err(FormatError::malformed("valid_fraction", "0..=1", vf));
+        }
+        for (name, v) in [("err_max", s.err_max), ("err_rms", s.err_rms)] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(FormatError::malformed(name, "finite and >= 0", v));
+            }
+        }
+        match self.kind {
+            BrickKind::Data => {
+                if !(s.min.is_finite() && s.max.is_finite() && s.min <= s.max) {
+                    return Err(FormatError::malformed(
+                        "min/max",
+                        "finite with min <= max (a data brick holds a valid voxel)",
+                        format!("{}/{}", s.min, s.max),
+                    ));
+                }
+                if s.mean.is_infinite() || s.mean.is_nan() != (vf == 0.0) {
+                    return Err(FormatError::malformed(
+                        "mean",
+                        "finite when valid_fraction > 0, NaN when it is 0",
+                        format!("{} with valid_fraction {vf}", s.mean),
+                    ));
+                }
+                let len = self.stored_len as u64;
+                match self.codec {
+                    Codec::None if len != brick_bytes => {
+                        return Err(FormatError::malformed(
+                            "stored_len",
+                            format!("{brick_bytes} (B³ voxels, codec none)"),
+                            len,
+                        ));
+                    }
+                    Codec::Zstd if len == 0 || len > zstd_bound(brick_bytes) => {
+                        return Err(FormatError::malformed(
+                            "stored_len",
+                            format!(
+                                "1..={} (zstd bound of {brick_bytes})",
+                                zstd_bound(brick_bytes)
+                            ),
+                            len,
+                        ));
+                    }
+                    _ => {}
+                }
+            }
+            BrickKind::Empty | BrickKind::Constant => {
+                if self.offset != 0
+                    || self.stored_len != 0
+                    || self.checksum != 0
+                    || self.codec != Codec::None
+                {
+                    return Err(FormatError::malformed(
+                        "offset/stored_len/checksum/codec of a brick that stores nothing",
+                        "0/0/0/0",
+                        format!(
+                            "{}/{}/{:#x}/{}",
+                            self.offset, self.stored_len, self.checksum, self.codec as u8
+                        ),
+                    ));
+                }
+                if self.kind == BrickKind::Empty {
+                    if !dt.is_float() {
+                        return Err(FormatError::malformed(
+                            "brick kind",
+                            format!("data or constant ({dt} cannot hold missing voxels)"),
+                            "empty",
+                        ));
+                    }
+                    if !(s.min.is_nan() && s.max.is_nan() && s.mean.is_nan() && vf == 0.0) {
+                        return Err(FormatError::malformed(
+                            "min/max/mean/valid_fraction of an empty brick",
+                            "NaN/NaN/NaN/0",
+                            format!("{}/{}/{}/{vf}", s.min, s.max, s.mean),
+                        ));
+                    }
+                } else {
+                    if !(representable(dt, s.min) && s.min == s.max) {
+                        return Err(FormatError::malformed(
+                            "min/max of a constant brick",
+                            format!("equal, finite and exactly representable as {dt}"),
+                            format!("{}/{}", s.min, s.max),
+                        ));
+                    }
+                    if !s.mean.is_finite() || vf != 1.0 {
+                        return Err(FormatError::malformed(
+                            "mean/valid_fraction of a constant brick",
+                            "finite/1",
+                            format!("{}/{vf}", s.mean),
+                        ));
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Checks that `frame` is exactly one zstd frame and, if its header declares a content size,
+/// that the size is `want`. Cheap: reads only frame and block headers.
+pub(crate) fn check_zstd_frame(frame: &[u8], want: u64) -> std::result::Result<(), String> {
+    let n = zstd::zstd_safe::find_frame_compressed_size(frame).map_err(|code| {
+        format!(
+            "not a zstd frame ({})",
+            zstd::zstd_safe::get_error_name(code)
+        )
+    })?;
+    if n != frame.len() {
+        return Err(format!(
+            "expected exactly one zstd frame of {} bytes, found a frame of {n} bytes",
+            frame.len()
+        ));
+    }
+    match zstd::zstd_safe::get_frame_content_size(frame) {
+        Ok(Some(size)) if size != want => Err(format!(
+            "zstd frame declares {size} decoded bytes, expected {want}"
+        )),
+        Ok(_) => Ok(()),
+        Err(_) => Err("zstd frame header is corrupt".into()),
+    }
 }

@@ -1,6 +1,13 @@
 //! The streaming writer. Bricks arrive in any order from parallel workers; each is written at
 //! an offset handed out under a lock, the write itself outside it. The tables and the header
 //! are written by [`VoltWriter::finish`], which then renames the temporary file into place.
+//!
+//! Payloads are laid out in the order they arrive, each at the next offset aligned for its
+//! codec (4096 for raw bricks, 64 for zstd bricks). The gaps between them are never written:
+//! they are holes of the temporary file and read as zero. Everything else (the header page,
+//! the padding after the last payload, between and after the tables) is written explicitly
+//! as zeros. Every entry and the metadata are checked with the reader's own rules before they
+//! are written, so a file that `finish` produces is one the reader accepts.
 
 use std::fs::{File, OpenOptions};
 use std::os::unix::fs::FileExt;
@@ -18,7 +25,6 @@ use crate::table::{self, BrickEntry, BrickKind, BrickStats, Codec, Header};
 struct State {
     next: u64,
     entries: Vec<Option<BrickEntry>>,
-    compressed: bool,
     bytes_written: u64,
 }
 
@@ -83,7 +89,6 @@ impl VoltWriter {
             state: Mutex::new(State {
                 next: table::PAGE,
                 entries: vec![None; n],
-                compressed: false,
                 bytes_written: 0,
             }),
             done: false,
@@ -102,7 +107,9 @@ impl VoltWriter {
 
     /// Records brick `node`. `payload` holds the stored bytes for [`BrickKind::Data`]
     /// (`B³` raw voxels for [`Codec::None`], one zstd frame for [`Codec::Zstd`]) and must be
-    /// empty otherwise. Safe to call from many threads.
+    /// empty otherwise; `codec` is ignored (recorded as [`Codec::None`]) for bricks that store
+    /// nothing. `stats` must satisfy [`BrickEntry::validate`]. Safe to call from many threads.
+    /// If writing the payload fails, the brick counts as never written (it may be retried).
     pub fn write_brick(
         &self,
         node: u32,
@@ -113,11 +120,15 @@ impl VoltWriter {
     ) -> Result<()> {
         let full = (self.geometry.brick_voxels() * self.stored.size()) as u64;
         if node as usize >= self.geometry.nodes.len() {
-            return Err(FormatError::Misuse(format!("brick {node} is not a node of the tree")));
+            return Err(FormatError::Misuse(format!(
+                "brick {node} is not a node of the tree"
+            )));
         }
         match kind {
             BrickKind::Data if payload.is_empty() => {
-                return Err(FormatError::Misuse(format!("brick {node}: data brick with no payload")))
+                return Err(FormatError::Misuse(format!(
+                    "brick {node}: data brick with no payload"
+                )))
             }
             BrickKind::Data if codec == Codec::None && payload.len() as u64 != full => {
                 return Err(FormatError::Misuse(format!(
@@ -126,12 +137,38 @@ impl VoltWriter {
                 )))
             }
             BrickKind::Empty | BrickKind::Constant if !payload.is_empty() => {
-                return Err(FormatError::Misuse(format!("brick {node}: {kind:?} with a payload")))
+                return Err(FormatError::Misuse(format!(
+                    "brick {node}: {kind:?} with a payload"
+                )))
             }
             _ => {}
         }
-        let len = u32::try_from(payload.len())
-            .map_err(|_| FormatError::limit("brick payload bytes", u32::MAX as u64, payload.len() as u64))?;
+        let len = u32::try_from(payload.len()).map_err(|_| {
+            FormatError::limit("brick payload bytes", u32::MAX as u64, payload.len() as u64)
+        })?;
+        let codec = if kind == BrickKind::Data {
+            codec
+        } else {
+            Codec::None
+        };
+        let mut entry = BrickEntry {
+            offset: 0,
+            stored_len: len,
+            codec,
+            kind,
+            checksum: if payload.is_empty() {
+                0
+            } else {
+                xxh3_64(payload)
+            },
+            stats,
+        };
+        let misuse = |e: FormatError| FormatError::Misuse(format!("brick {node}: {e}"));
+        entry.validate(full, self.stored).map_err(misuse)?;
+        if kind == BrickKind::Data && codec == Codec::Zstd {
+            table::check_zstd_frame(payload, full)
+                .map_err(|m| FormatError::Misuse(format!("brick {node}: {m}")))?;
+        }
         let offset = {
             let mut st = self.state.lock().expect("writer lock");
             if st.entries[node as usize].is_some() {
@@ -140,31 +177,48 @@ impl VoltWriter {
             let off = if payload.is_empty() {
                 0
             } else {
-                let a = if codec == Codec::None { table::PAGE } else { table::COMPRESSED_ALIGN };
+                let a = if codec == Codec::None {
+                    table::PAGE
+                } else {
+                    table::COMPRESSED_ALIGN
+                };
                 let off = align(st.next, a);
                 st.next = off + len as u64;
                 st.bytes_written += len as u64;
                 off
             };
-            st.compressed |= codec == Codec::Zstd && !payload.is_empty();
-            st.entries[node as usize] = Some(BrickEntry {
-                offset: off,
-                stored_len: len,
-                codec,
-                kind,
-                checksum: if payload.is_empty() { 0 } else { xxh3_64(payload) },
-                stats,
-            });
+            entry.offset = off;
+            st.entries[node as usize] = Some(entry);
             off
         };
         if !payload.is_empty() {
-            self.file.write_all_at(payload, offset).map_err(|e| FormatError::io(&self.tmp, e))?;
+            if let Err(e) = self.file.write_all_at(payload, offset) {
+                // Forget the entry, so that `finish` cannot seal a file with a hole where
+                // this payload should be.
+                let mut st = self.state.lock().expect("writer lock");
+                st.entries[node as usize] = None;
+                st.bytes_written -= len as u64;
+                return Err(FormatError::io(&self.tmp, e));
+            }
         }
         Ok(())
     }
 
-    /// Writes metadata, tables and header, then renames into place. Fails if a brick is missing.
+    /// Writes metadata, tables and header, then renames into place. Fails, leaving no output
+    /// (the temporary file is removed), if a brick is missing, if `meta` does not describe the
+    /// geometry and stored type being written or fails [`Metadata::validate`], or on I/O errors.
     pub fn finish(mut self, meta: &Metadata) -> Result<FinishReport> {
+        let misuse =
+            |e: FormatError| FormatError::Misuse(format!("metadata does not fit the file: {e}"));
+        meta.validate().map_err(misuse)?;
+        meta.check_geometry(&self.geometry).map_err(misuse)?;
+        if meta.stored_dtype != self.stored {
+            return Err(misuse(FormatError::malformed(
+                "metadata.stored_dtype",
+                self.stored,
+                meta.stored_dtype,
+            )));
+        }
         let st = self.state.lock().expect("writer lock");
         if let Some(i) = st.entries.iter().position(|e| e.is_none()) {
             return Err(FormatError::Misuse(format!(
@@ -172,6 +226,11 @@ impl VoltWriter {
                 st.entries.len()
             )));
         }
+        let compressed = st
+            .entries
+            .iter()
+            .flatten()
+            .any(|e| e.kind == BrickKind::Data && e.codec == Codec::Zstd);
         let payload_end = align(st.next, table::PAGE);
         let meta_bytes = serde_json::to_vec_pretty(meta)
             .map_err(|e| FormatError::Misuse(format!("metadata does not serialise: {e}")))?;
@@ -184,8 +243,8 @@ impl VoltWriter {
             bricks.extend_from_slice(&table::brick_to_bytes(e));
         }
         let meta_offset = payload_end;
-        let nodes_offset = align(meta_offset + meta_bytes.len() as u64, 8);
-        let bricks_offset = align(nodes_offset + nodes.len() as u64, 8);
+        let nodes_offset = align(meta_offset + meta_bytes.len() as u64, table::TABLE_ALIGN);
+        let bricks_offset = align(nodes_offset + nodes.len() as u64, table::TABLE_ALIGN);
         let file_len = bricks_offset + bricks.len() as u64;
         let mut h = Xxh3::new();
         h.update(&meta_bytes);
@@ -194,7 +253,11 @@ impl VoltWriter {
         let header = Header {
             major: table::MAJOR,
             minor: table::MINOR,
-            flags: if st.compressed { table::FLAG_COMPRESSED } else { 0 },
+            flags: if compressed {
+                table::FLAG_COMPRESSED
+            } else {
+                0
+            },
             meta_offset,
             meta_len: meta_bytes.len() as u64,
             nodes_offset,
@@ -227,12 +290,18 @@ impl VoltWriter {
         if !self.overwrite && self.path.exists() {
             return Err(FormatError::io(
                 &self.path,
-                std::io::Error::new(std::io::ErrorKind::AlreadyExists, "output appeared while writing"),
+                std::io::Error::new(
+                    std::io::ErrorKind::AlreadyExists,
+                    "output appeared while writing",
+                ),
             ));
         }
         std::fs::rename(&self.tmp, &self.path).map_err(|e| FormatError::io(&self.path, e))?;
         self.done = true;
-        Ok(FinishReport { file_len, payload_bytes })
+        Ok(FinishReport {
+            file_len,
+            payload_bytes,
+        })
     }
 }
 

@@ -1,1 +1,389 @@
-//! Input readers (raw, NRRD, MetaImage).
+//! Input readers: open a raw, NRRD or MetaImage volume and stream voxels out of it.
+//!
+//! [`open`] reads the header (if any), applies command-line [`Overrides`], validates what can
+//! be validated without decoding (dimensions, sizes of uncompressed data files, presence of
+//! detached data files) and returns a [`VolumeSource`]. Nothing is read in full: uncompressed
+//! data is read with positioned reads (`pread`), compressed and text data is decoded forward
+//! with a bounded amount of buffering, so inputs far larger than RAM work.
+//!
+//! Formats:
+//! * `.nrrd` / `.nhdr`, or any file whose content starts with `NRRD000` ([`nrrd`]);
+//! * `.mhd` / `.mha` MetaImage ([`metaimage`]);
+//! * anything else is headerless raw, described entirely by [`Overrides`] ([`raw`]).
+
+mod layout;
+mod metaimage;
+mod nrrd;
+mod raw;
+mod stream;
+#[cfg(test)]
+mod tests;
+
+use std::io;
+use std::ops::Range;
+use std::path::{Path, PathBuf};
+
+pub use volt_format::DType;
+
+/// Byte order of multi-byte voxels in a file.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Endian {
+    /// Least significant byte first.
+    Little,
+    /// Most significant byte first.
+    Big,
+}
+
+impl Endian {
+    /// The byte order of the machine we run on.
+    pub const NATIVE: Endian = if cfg!(target_endian = "big") {
+        Endian::Big
+    } else {
+        Endian::Little
+    };
+
+    /// `"little"` or `"big"`.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Endian::Little => "little",
+            Endian::Big => "big",
+        }
+    }
+}
+
+/// What the file (plus command-line overrides) says about the volume.
+#[derive(Clone, Debug)]
+pub struct VolumeDesc {
+    /// Voxel counts along x, y, z (x fastest in the file).
+    pub dims: [u64; 3],
+    /// Voxel type.
+    pub dtype: DType,
+    /// Byte order of the stored voxels (for text data: the order the decoder emits, irrelevant
+    /// to callers because [`VolumeSource::read_box`] always returns native order).
+    pub endian: Endian,
+    /// Distance between voxel centres along x, y, z, if the file (or a flag) says.
+    pub spacing: Option<[f64; 3]>,
+    /// World position of voxel (0, 0, 0), if the file says.
+    pub origin: Option<[f64; 3]>,
+    /// `"raw"`, `"nrrd"` or `"metaimage"`.
+    pub format: &'static str,
+    /// The path as given to [`open`].
+    pub source_name: String,
+    /// Bytes of the data file(s) on disk (for attached headers, the whole file).
+    pub source_size: u64,
+}
+
+impl VolumeDesc {
+    /// Number of voxels. [`open`] has checked that this (times the voxel size) fits in `u64`.
+    pub fn voxel_count(&self) -> u64 {
+        self.dims[0]
+            .saturating_mul(self.dims[1])
+            .saturating_mul(self.dims[2])
+    }
+}
+
+/// Command-line flags; each overrides the header field of the same meaning.
+#[derive(Clone, Debug, Default)]
+pub struct Overrides {
+    /// `--dims X,Y,Z`: required for raw input.
+    pub dims: Option<[u64; 3]>,
+    /// `--dtype`: required for raw input.
+    pub dtype: Option<DType>,
+    /// `--endian`: raw input defaults to little.
+    pub endian: Option<Endian>,
+    /// `--header-bytes`: bytes before the voxels in each data file. For raw input the default
+    /// is 0; for NRRD it replaces `byte skip`, for MetaImage `HeaderSize`.
+    pub header_bytes: Option<u64>,
+    /// `--spacing X,Y,Z`.
+    pub spacing: Option<[f64; 3]>,
+}
+
+/// Options that are not header fields.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct OpenOptions {
+    /// Accept uncompressed data files that are longer than header + voxels, ignoring the extra
+    /// bytes at the end. Off by default because a size mismatch usually means wrong dims or
+    /// type, and reading such a file silently would produce garbage.
+    pub allow_trailing_bytes: bool,
+}
+
+/// Why a volume could not be opened or read. Every message names the file and the problem.
+#[derive(Debug, thiserror::Error)]
+pub enum InputError {
+    /// The file could not be opened, inspected or read.
+    #[error("{}: {action}: {source}", .path.display())]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// What we were doing, e.g. "cannot open".
+        action: &'static str,
+        /// The OS error.
+        #[source]
+        source: io::Error,
+    },
+    /// A header names a data file that cannot be opened.
+    #[error("{}: data file {} cannot be opened: {source}", .header.display(), .data.display())]
+    MissingDataFile {
+        /// The header that names the data file.
+        header: PathBuf,
+        /// The data file, resolved against the header's folder.
+        data: PathBuf,
+        /// The OS error.
+        #[source]
+        source: io::Error,
+    },
+    /// A header line is malformed or contradicts another line.
+    #[error("{}: line {line}: {message}", .path.display())]
+    Header {
+        /// The header file.
+        path: PathBuf,
+        /// 1-based line number.
+        line: usize,
+        /// What is wrong with it.
+        message: String,
+    },
+    /// Something required is missing, or a value cannot be used.
+    #[error("{}: {message}", .path.display())]
+    Invalid {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
+    /// The voxel type is unknown or has no [`DType`].
+    #[error("{}: unsupported type {name:?}{} (supported: {supported})", .path.display(), line_suffix(.line))]
+    UnsupportedType {
+        /// The file.
+        path: PathBuf,
+        /// The type as written.
+        name: String,
+        /// Header line, if the type came from a header.
+        line: Option<usize>,
+        /// The type names that would work.
+        supported: &'static str,
+    },
+    /// A valid feature of the format that this reader does not implement.
+    #[error("{}: unsupported: {message}", .path.display())]
+    Unsupported {
+        /// The file.
+        path: PathBuf,
+        /// What is not supported.
+        message: String,
+    },
+    /// Dimensions are zero, overflow, or cannot be made 3-D.
+    #[error("{}: bad dimensions {dims:?}: {reason}", .path.display())]
+    BadDims {
+        /// The file.
+        path: PathBuf,
+        /// The dimensions as given (all axes).
+        dims: Vec<u64>,
+        /// What is wrong with them.
+        reason: String,
+    },
+    /// An uncompressed data file's length does not match header + voxels.
+    #[error("{}: size mismatch: expected {expected} bytes ({detail}), found {found} bytes", .path.display())]
+    SizeMismatch {
+        /// The data file.
+        path: PathBuf,
+        /// Bytes the description implies.
+        expected: u64,
+        /// Bytes on disk.
+        found: u64,
+        /// How `expected` was computed.
+        detail: String,
+    },
+    /// A positioned read hit end of file: the file shrank after it was validated.
+    #[error("{}: unexpected end of file reading {len} bytes at offset {offset} (was the file truncated while streaming?)", .path.display())]
+    Truncated {
+        /// The data file.
+        path: PathBuf,
+        /// File offset of the failed read.
+        offset: u64,
+        /// Bytes requested.
+        len: usize,
+    },
+    /// A compressed or text stream is corrupt.
+    #[error("{}: {encoding} data is corrupt at decoded byte {offset}: {source}", .path.display())]
+    Decode {
+        /// The data file.
+        path: PathBuf,
+        /// `"gzip"`, `"bzip2"`, `"zlib"` or `"text"`.
+        encoding: &'static str,
+        /// Decoded bytes produced before the failure.
+        offset: u64,
+        /// The decoder's error.
+        #[source]
+        source: io::Error,
+    },
+    /// A compressed or text stream ended before the volume was complete.
+    #[error("{}: {encoding} data ends after {found} decoded bytes, expected {expected}", .path.display())]
+    StreamShort {
+        /// The data file.
+        path: PathBuf,
+        /// Encoding name.
+        encoding: &'static str,
+        /// Decoded bytes needed (including any byte skip).
+        expected: u64,
+        /// Decoded bytes available.
+        found: u64,
+    },
+    /// A compressed or text stream holds more data than the description implies.
+    #[error("{}: {encoding} data holds more than the expected {expected} decoded bytes (wrong dims or type?)", .path.display())]
+    StreamLong {
+        /// The data file.
+        path: PathBuf,
+        /// Encoding name.
+        encoding: &'static str,
+        /// Decoded bytes expected (including any byte skip).
+        expected: u64,
+    },
+    /// [`VolumeSource::read_box`] was called with a box outside the volume or a wrong buffer.
+    #[error("{}: bad read_box request: {message}", .path.display())]
+    BadBox {
+        /// The volume.
+        path: PathBuf,
+        /// What is wrong with the request.
+        message: String,
+    },
+}
+
+fn line_suffix(line: &Option<usize>) -> String {
+    match line {
+        Some(l) => format!(" on line {l}"),
+        None => String::new(),
+    }
+}
+
+/// A volume that can be read box by box.
+pub trait VolumeSource: Send {
+    /// What the file says about the volume.
+    fn desc(&self) -> &VolumeDesc;
+
+    /// Reads z-layers `z.start..z.end`, rows `y`, columns `x` into `out` as NATIVE-endian
+    /// values of `desc().dtype`, x fastest, then y, then z (`out.len() == nz*ny*nx*dtype.size()`).
+    ///
+    /// Any order of calls works. Uncompressed sources are random access. Compressed and text
+    /// sources decode forward, so calls should go with z increasing; asking for an earlier z
+    /// than the decoder has passed restarts it (the few most recently decoded layers are
+    /// cached, so re-reading a recent layer with another x/y box is cheap). For those sources
+    /// prefer full-row boxes (whole x and y): they decode straight into `out`.
+    fn read_box(
+        &mut self,
+        z: Range<u64>,
+        y: Range<u64>,
+        x: Range<u64>,
+        out: &mut [u8],
+    ) -> Result<(), InputError>;
+}
+
+/// Opens a volume file; see the [module documentation](self) for the formats.
+pub fn open(path: &Path, ov: &Overrides) -> Result<Box<dyn VolumeSource>, InputError> {
+    open_with(path, ov, &OpenOptions::default())
+}
+
+/// [`open`] with extra options.
+pub fn open_with(
+    path: &Path,
+    ov: &Overrides,
+    opts: &OpenOptions,
+) -> Result<Box<dyn VolumeSource>, InputError> {
+    let layout = match detect(path) {
+        Format::Nrrd => nrrd::parse(path, ov)?,
+        Format::MetaImage => metaimage::parse(path, ov)?,
+        Format::Raw => raw::parse(path, ov)?,
+    };
+    layout::build(layout, opts)
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Format {
+    Raw,
+    Nrrd,
+    MetaImage,
+}
+
+fn detect(path: &Path) -> Format {
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(str::to_ascii_lowercase);
+    match ext.as_deref() {
+        Some("nrrd" | "nhdr") => return Format::Nrrd,
+        Some("mhd" | "mha") => return Format::MetaImage,
+        _ => {}
+    }
+    // NRRD files are often renamed; the magic is unambiguous. Failing to read the magic is not
+    // an error here: the raw reader will report the file problem itself.
+    let mut magic = [0u8; 7];
+    if let Ok(f) = std::fs::File::open(path) {
+        use std::io::Read;
+        if f.take(7).read_exact(&mut magic).is_ok() && &magic == b"NRRD000" {
+            return Format::Nrrd;
+        }
+    }
+    Format::Raw
+}
+
+/// Checks a `read_box` request; returns `(nz, ny, nx)` as usize.
+fn check_box(
+    desc: &VolumeDesc,
+    z: &Range<u64>,
+    y: &Range<u64>,
+    x: &Range<u64>,
+    out_len: usize,
+) -> Result<(usize, usize, usize), InputError> {
+    let bad = |message: String| InputError::BadBox {
+        path: PathBuf::from(&desc.source_name),
+        message,
+    };
+    let d = desc.dims;
+    for (name, r, n) in [("z", z, d[2]), ("y", y, d[1]), ("x", x, d[0])] {
+        if r.start > r.end || r.end > n {
+            return Err(bad(format!(
+                "{name} range {}..{} outside 0..{n}",
+                r.start, r.end
+            )));
+        }
+    }
+    // The ranges are inside dims, whose byte product fits u64 (checked at open), so these
+    // products cannot overflow u64; they can still exceed usize on 32-bit targets.
+    let len = (z.end - z.start) * (y.end - y.start) * (x.end - x.start) * desc.dtype.size() as u64;
+    let to_usize = |v: u64| {
+        usize::try_from(v).map_err(|_| bad(format!("box of {len} bytes does not fit in memory")))
+    };
+    if len != out_len as u64 {
+        return Err(bad(format!(
+            "out has {out_len} bytes, box {}..{} x {}..{} x {}..{} of {} needs {len}",
+            x.start, x.end, y.start, y.end, z.start, z.end, desc.dtype
+        )));
+    }
+    Ok((
+        to_usize(z.end - z.start)?,
+        to_usize(y.end - y.start)?,
+        to_usize(x.end - x.start)?,
+    ))
+}
+
+/// Converts voxels stored in `endian` to native order in place.
+fn to_native(buf: &mut [u8], dtype: DType, endian: Endian) {
+    if endian == Endian::NATIVE {
+        return;
+    }
+    match dtype.size() {
+        2 => buf.chunks_exact_mut(2).for_each(|c| c.swap(0, 1)),
+        4 => buf.chunks_exact_mut(4).for_each(|c| c.reverse()),
+        8 => buf.chunks_exact_mut(8).for_each(|c| c.reverse()),
+        _ => {}
+    }
+}
+
+/// Allocates a zeroed buffer, reporting failure instead of aborting: sizes come from headers.
+fn alloc(path: &Path, len: usize, what: &str) -> Result<Vec<u8>, InputError> {
+    let mut v = Vec::new();
+    v.try_reserve_exact(len).map_err(|_| InputError::Invalid {
+        path: path.to_path_buf(),
+        message: format!("cannot allocate {len} bytes for {what}"),
+    })?;
+    v.resize(len, 0);
+    Ok(v)
+}

@@ -1,0 +1,223 @@
+//! Options and helpers shared by the subcommands that write `.volt` files.
+
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context};
+use volt_brick::ingest::{IngestOptions, IngestReport};
+use volt_brick::input::VolumeSource;
+use volt_brick::pipeline::CodecChoice;
+use volt_brick::units::{format_bytes, parse_bytes};
+
+/// When to draw a progress bar.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum ProgressMode {
+    /// A bar on a terminal, plain lines otherwise.
+    Auto,
+    /// Always a bar.
+    Always,
+    /// Nothing.
+    Never,
+}
+
+/// Bricking options common to `ingest` and `synth`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct BrickArgs {
+    /// Stored brick edge in voxels, ghosts included (core = brick − 4).
+    #[arg(long, default_value_t = 64)]
+    pub brick: u32,
+    /// Payload codec: none, zstd or zstd:LEVEL.
+    #[arg(long, default_value = "none")]
+    pub codec: String,
+    /// Memory budget (e.g. 1G, 512M).
+    #[arg(long, default_value = "1G")]
+    pub memory: String,
+    /// Worker threads (default: all cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Progress display.
+    #[arg(long, value_enum, default_value_t = ProgressMode::Auto)]
+    pub progress: ProgressMode,
+    /// Replace an existing output file.
+    #[arg(long)]
+    pub force: bool,
+}
+
+/// Parses `none`, `zstd`, `zstd:LEVEL`.
+pub fn parse_codec(s: &str) -> anyhow::Result<CodecChoice> {
+    match s.split_once(':') {
+        None if s == "none" => Ok(CodecChoice::None),
+        None if s == "zstd" => Ok(CodecChoice::Zstd(3)),
+        Some(("zstd", l)) => {
+            let level: i32 = l
+                .parse()
+                .with_context(|| format!("invalid zstd level {l:?}"))?;
+            if !(1..=22).contains(&level) {
+                bail!("zstd level {level} is out of range 1..=22");
+            }
+            Ok(CodecChoice::Zstd(level))
+        }
+        _ => bail!("unknown codec {s:?} (expected none, zstd or zstd:LEVEL)"),
+    }
+}
+
+/// Parses `X,Y,Z` as three numbers.
+pub fn parse_triple<T: std::str::FromStr>(s: &str, what: &str) -> anyhow::Result<[T; 3]> {
+    let parts: Vec<&str> = s.split(',').map(str::trim).collect();
+    if parts.len() != 3 {
+        bail!("{what} must be X,Y,Z (three comma-separated numbers), got {s:?}");
+    }
+    let mut out = Vec::with_capacity(3);
+    for p in parts {
+        out.push(
+            p.parse::<T>()
+                .map_err(|_| anyhow::anyhow!("{what}: {p:?} is not a valid number"))?,
+        );
+    }
+    let [a, b, c]: [T; 3] = out
+        .try_into()
+        .map_err(|_| anyhow::anyhow!("three values"))?;
+    Ok([a, b, c])
+}
+
+static CLEANUP: Mutex<Option<PathBuf>> = Mutex::new(None);
+
+/// Removes the temporary output if the process is interrupted (SIGINT, or SIGTERM as Slurm
+/// sends at a time limit), so that nothing half-written is left behind.
+pub fn guard_output(out: &Path) {
+    let mut tmp_name = out.file_name().unwrap_or_default().to_os_string();
+    tmp_name.push(format!(".tmp-{}", std::process::id()));
+    *CLEANUP.lock().expect("cleanup lock") = Some(out.with_file_name(tmp_name));
+    let _ = ctrlc::set_handler(|| {
+        if let Some(p) = CLEANUP.lock().ok().and_then(|g| g.clone()) {
+            let _ = std::fs::remove_file(p);
+        }
+        eprintln!("volt-brick: interrupted; no output written");
+        std::process::exit(130);
+    });
+}
+
+/// A progress reporter: an indicatif bar on a terminal, plain lines every 10 s otherwise.
+pub struct Progress {
+    bar: Option<indicatif::ProgressBar>,
+    plain: bool,
+    last: Mutex<Instant>,
+    start: Instant,
+}
+
+impl Progress {
+    /// A reporter for `mode`.
+    pub fn new(mode: ProgressMode, label: &str) -> Progress {
+        let tty = std::io::stderr().is_terminal();
+        let bar = match mode {
+            ProgressMode::Always => true,
+            ProgressMode::Auto => tty,
+            ProgressMode::Never => false,
+        };
+        let pb = bar.then(|| {
+            let pb = indicatif::ProgressBar::new(0);
+            pb.set_style(
+                indicatif::ProgressStyle::with_template(
+                    "{msg} [{elapsed_precise}] {wide_bar} {percent}% {binary_bytes_per_sec} eta {eta}",
+                )
+                .expect("template")
+                .progress_chars("=> "),
+            );
+            pb.set_message(label.to_string());
+            pb
+        });
+        Progress {
+            bar: pb,
+            plain: mode == ProgressMode::Auto && !tty,
+            last: Mutex::new(Instant::now()),
+            start: Instant::now(),
+        }
+    }
+
+    /// Reports `done` of `total` units of `unit_bytes` bytes.
+    pub fn update(&self, done: u64, total: u64, unit_bytes: u64) {
+        if let Some(pb) = &self.bar {
+            pb.set_length(total * unit_bytes);
+            pb.set_position(done * unit_bytes);
+        } else if self.plain {
+            let mut last = self.last.lock().expect("progress lock");
+            if last.elapsed() >= Duration::from_secs(10) || done == total {
+                *last = Instant::now();
+                let t = self.start.elapsed().as_secs_f64();
+                let rate = done as f64 * unit_bytes as f64 / t.max(1e-9);
+                eprintln!(
+                    "volt-brick: {:5.1}% {} of {} read, {}/s, {:.0} s",
+                    100.0 * done as f64 / total.max(1) as f64,
+                    format_bytes(done * unit_bytes),
+                    format_bytes(total * unit_bytes),
+                    format_bytes(rate as u64),
+                    t
+                );
+            }
+        }
+    }
+
+    /// Clears the bar.
+    pub fn finish(&self) {
+        if let Some(pb) = &self.bar {
+            pb.finish_and_clear();
+        }
+    }
+}
+
+/// Runs the ingest pipeline with the common options; prints a one-paragraph summary.
+pub fn run_ingest(
+    src: Box<dyn VolumeSource>,
+    out: &Path,
+    args: &BrickArgs,
+    fill_values: Vec<f64>,
+    spacing: Option<[f64; 3]>,
+    recorded: serde_json::Value,
+) -> anyhow::Result<IngestReport> {
+    let memory = parse_bytes(&args.memory).map_err(anyhow::Error::msg)?;
+    let codec = parse_codec(&args.codec)?;
+    let opts = IngestOptions {
+        brick: args.brick,
+        ghost: 2,
+        codec,
+        memory,
+        overwrite: args.force,
+        fill_values,
+        spacing,
+        recorded,
+    };
+    if !args.force && out.exists() {
+        bail!(
+            "{}: output exists (use --force to replace it)",
+            out.display()
+        );
+    }
+    guard_output(out);
+    let unit = src.desc().dtype.size() as u64;
+    let progress = Progress::new(args.progress, "bricking");
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(args.threads.unwrap_or(0))
+        .build()
+        .context("starting worker threads")?;
+    let rep = pool
+        .install(|| {
+            volt_brick::ingest::ingest(src, out, &opts, &|d, t| progress.update(d, t, unit))
+        })
+        .with_context(|| format!("writing {}", out.display()))?;
+    progress.finish();
+    let t = &rep.totals;
+    eprintln!(
+        "volt-brick: wrote {} ({}, {} levels, {} bricks: {} data, {} empty, {} constant) in {:.2} s",
+        out.display(),
+        format_bytes(rep.file_len),
+        rep.meta.levels.len(),
+        t.kinds.iter().sum::<u64>(),
+        t.kinds[0],
+        t.kinds[1],
+        t.kinds[2],
+        rep.seconds
+    );
+    Ok(rep)
+}

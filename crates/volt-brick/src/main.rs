@@ -1,0 +1,20 @@
+//! `volt-brick`: bricks huge volumes into `.volt` files, and inspects, verifies and extracts them.
+
+mod commands;
+
+use clap::Parser;
+
+fn main() {
+    let cli = commands::Cli::parse();
+    if let Err(e) = cli.run() {
+        // A closed pipe (`volt-brick info … | head`) is not an error worth a message.
+        if e.chain().any(|c| {
+            c.downcast_ref::<std::io::Error>()
+                .is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)
+        }) {
+            std::process::exit(0);
+        }
+        eprintln!("volt-brick: error: {e:#}");
+        std::process::exit(1);
+    }
+}

@@ -1,0 +1,853 @@
+//! The ingest pipeline: streams a volume layer by layer (z increasing) through a pyramid of
+//! levels, each holding only the `C + 2G` layers its current row of bricks needs, and writes
+//! bricks as soon as their layers are complete.
+//!
+//! Memory is bounded by tiling: when whole layers of the volume do not fit the budget, the
+//! volume is cut into columns of level-`t` bricks (full z); each column runs the pyramid for
+//! levels `0..=t` over its region plus a margin of `2·2^t` voxels, so ghosts and averages at
+//! the column's edges come out exactly as in one pass (averages only ever combine aligned
+//! blocks). Each column hands its level-`t` voxels to a collector; the levels above `t` are
+//! made from the collector in a second, small pyramid.
+//!
+//! Alongside each coarse voxel the pipeline carries the count, mean, M2, min and max of the
+//! level-0 voxels it stands for (Chan's parallel merge), so that every brick's error against the
+//! finest data (max and RMS) is exact, computed in the same pass.
+
+use std::collections::{BTreeMap, VecDeque};
+use std::ops::Range;
+use std::sync::{Arc, Mutex};
+
+use rayon::prelude::*;
+use volt_format::{BrickKind, BrickStats, Codec, Geometry, VoltWriter};
+
+use crate::voxel::Voxel;
+
+/// Statistics of the level-0 voxels inside one coarse voxel.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct FineStats {
+    /// Valid level-0 voxels (f64: exact to 2^53).
+    pub n: f64,
+    /// Their mean.
+    pub mean: f64,
+    /// Sum of squared deviations from the mean.
+    pub m2: f64,
+    /// Their minimum.
+    pub min: f64,
+    /// Their maximum.
+    pub max: f64,
+}
+
+impl FineStats {
+    #[inline]
+    fn of(v: f64) -> FineStats {
+        FineStats {
+            n: 1.0,
+            mean: v,
+            m2: 0.0,
+            min: v,
+            max: v,
+        }
+    }
+    #[inline]
+    fn merge(&mut self, o: &FineStats) {
+        if o.n == 0.0 {
+            return;
+        }
+        if self.n == 0.0 {
+            *self = *o;
+            return;
+        }
+        let n = self.n + o.n;
+        let d = o.mean - self.mean;
+        self.mean += d * (o.n / n);
+        self.m2 += o.m2 + d * d * (self.n * o.n / n);
+        self.n = n;
+        self.min = self.min.min(o.min);
+        self.max = self.max.max(o.max);
+    }
+}
+
+#[derive(Clone, Copy, Debug, Default)]
+struct ErrAcc {
+    max: f64,
+    sumsq: f64,
+    n: f64,
+}
+
+/// Chosen payload codec.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum CodecChoice {
+    /// Uncompressed, page aligned.
+    None,
+    /// zstd at this level.
+    Zstd(i32),
+}
+
+/// Running totals, shared by the brick workers.
+#[derive(Clone, Debug, Default)]
+pub struct Totals {
+    /// Valid level-0 voxels.
+    pub valid: u64,
+    /// Smallest valid level-0 value.
+    pub min: f64,
+    /// Largest valid level-0 value.
+    pub max: f64,
+    /// Bricks by kind: data, empty, constant.
+    pub kinds: [u64; 3],
+    /// Bricks written per level.
+    pub per_level: Vec<u64>,
+    /// Stored payload bytes.
+    pub stored_bytes: u64,
+    /// Uncompressed bytes of the data bricks.
+    pub raw_bytes: u64,
+}
+
+/// Where bricks go and how they are encoded.
+pub struct Sink<'a> {
+    /// Geometry of the whole volume.
+    pub geo: &'a Geometry,
+    /// The file being written.
+    pub writer: &'a VoltWriter,
+    /// Payload codec.
+    pub codec: CodecChoice,
+    /// Totals.
+    pub totals: Mutex<Totals>,
+}
+
+/// A level-`t` layer handed from a column to the collector.
+struct Layer<T> {
+    z: u64,
+    vals: Arc<Vec<T>>,
+}
+
+/// One level of a pyramid over a region (x, y ranges in this level's voxels; z is whole).
+struct LevelRun<T> {
+    l: usize,
+    dims: [u64; 3],
+    rx: Range<u64>,
+    ry: Range<u64>,
+    own_bx: Range<u64>,
+    own_by: Range<u64>,
+    emit: bool,
+    window: VecDeque<Layer<T>>,
+    next_row: u64,
+    err: BTreeMap<u64, Vec<ErrAcc>>,
+}
+
+impl<T: Voxel> LevelRun<T> {
+    fn nx(&self) -> usize {
+        (self.rx.end - self.rx.start) as usize
+    }
+    fn ny(&self) -> usize {
+        (self.ry.end - self.ry.start) as usize
+    }
+
+    /// Adds the error contribution of layer `z` (values with their fine statistics).
+    fn accumulate_error(&mut self, z: u64, vals: &[T], stats: &[FineStats], core: u64) {
+        let row = z / core;
+        let nbx = (self.own_bx.end - self.own_bx.start) as usize;
+        let nby = (self.own_by.end - self.own_by.start) as usize;
+        let (nx, rx0, ry0) = (self.nx(), self.rx.start, self.ry.start);
+        let acc = self
+            .err
+            .entry(row)
+            .or_insert_with(|| vec![ErrAcc::default(); nbx * nby]);
+        let (dx, dy) = (self.dims[0], self.dims[1]);
+        let (bx0, by0) = (self.own_bx.start, self.own_by.start);
+        acc.par_chunks_mut(nbx).enumerate().for_each(|(j, accrow)| {
+            let by = by0 + j as u64;
+            let y_lo = by * core;
+            let y_hi = ((by + 1) * core).min(dy);
+            for y in y_lo..y_hi {
+                let off = (y - ry0) as usize * nx;
+                for (i, a) in accrow.iter_mut().enumerate() {
+                    let bx = bx0 + i as u64;
+                    let x_lo = bx * core;
+                    let x_hi = ((bx + 1) * core).min(dx);
+                    for x in x_lo..x_hi {
+                        let k = off + (x - rx0) as usize;
+                        let s = &stats[k];
+                        if s.n > 0.0 {
+                            let p = vals[k].to_f64();
+                            a.max = a.max.max((s.max - p).max(p - s.min));
+                            let d = s.mean - p;
+                            a.sumsq += s.m2 + s.n * d * d;
+                            a.n += s.n;
+                        }
+                    }
+                }
+            }
+        });
+    }
+
+    /// Emits every brick row whose layers are all in the window (all rows if `last`).
+    fn emit_ready(&mut self, sink: &Sink<'_>, last: bool) -> Result<(), volt_format::FormatError> {
+        let core = sink.geo.core() as u64;
+        let g = sink.geo.ghost as u64;
+        let rows = sink.geo.levels[self.l].bricks[2];
+        while self.next_row < rows {
+            let k = self.next_row;
+            let need = ((k + 1) * core + g - 1).min(self.dims[2] - 1);
+            let have = self.window.back().map(|l| l.z);
+            if !last && have.is_none_or(|h| h < need) {
+                break;
+            }
+            if self.emit {
+                self.emit_row(sink, k)?;
+            }
+            self.err.remove(&k);
+            self.next_row += 1;
+            let keep_from = ((k + 1) * core).saturating_sub(g);
+            while self.window.front().is_some_and(|l| l.z < keep_from) {
+                self.window.pop_front();
+            }
+        }
+        Ok(())
+    }
+
+    fn emit_row(&self, sink: &Sink<'_>, k: u64) -> Result<(), volt_format::FormatError> {
+        let geo = sink.geo;
+        let b = geo.brick as usize;
+        let core = geo.core() as u64;
+        let g = geo.ghost as i64;
+        let z0 = self.window.front().map(|l| l.z).unwrap_or(0);
+        let err = self.err.get(&k);
+        let nbx = (self.own_bx.end - self.own_bx.start) as usize;
+        let coords: Vec<(u64, u64)> = self
+            .own_by
+            .clone()
+            .flat_map(|by| self.own_bx.clone().map(move |bx| (bx, by)))
+            .collect();
+        coords.par_iter().try_for_each(|&(bx, by)| {
+            let mut vox: Vec<T> = Vec::with_capacity(b * b * b);
+            let clamp = |v: i64, d: u64| v.clamp(0, d as i64 - 1) as u64;
+            for kz in 0..b as i64 {
+                let z = clamp((k * core) as i64 - g + kz, self.dims[2]);
+                let layer = &self.window[(z - z0) as usize].vals;
+                for jy in 0..b as i64 {
+                    let y = clamp((by * core) as i64 - g + jy, self.dims[1]);
+                    let row = &layer[(y - self.ry.start) as usize * self.nx()..][..self.nx()];
+                    let x_first = (bx * core) as i64 - g;
+                    let x_last = x_first + b as i64 - 1;
+                    if x_first >= 0 && (x_last as u64) < self.dims[0] {
+                        let s = (x_first as u64 - self.rx.start) as usize;
+                        vox.extend_from_slice(&row[s..s + b]);
+                    } else {
+                        for ix in 0..b as i64 {
+                            let x = clamp(x_first + ix, self.dims[0]);
+                            vox.push(row[(x - self.rx.start) as usize]);
+                        }
+                    }
+                }
+            }
+            let e = err.map(|v| {
+                v[(by - self.own_by.start) as usize * nbx + (bx - self.own_bx.start) as usize]
+            });
+            self.write_brick(sink, [bx, by, k], &vox, e)
+        })
+    }
+
+    fn write_brick(
+        &self,
+        sink: &Sink<'_>,
+        coord: [u64; 3],
+        vox: &[T],
+        err: Option<ErrAcc>,
+    ) -> Result<(), volt_format::FormatError> {
+        let geo = sink.geo;
+        let b = geo.brick as usize;
+        let g = geo.ghost as usize;
+        let core = geo.core() as u64;
+        let (mut min, mut max) = (f64::INFINITY, f64::NEG_INFINITY);
+        let mut any_missing = false;
+        let first = vox[0];
+        let mut all_equal = true;
+        for &v in vox {
+            if v.is_missing() {
+                any_missing = true;
+            } else {
+                let f = v.to_f64();
+                min = min.min(f);
+                max = max.max(f);
+            }
+            all_equal &= v == first;
+        }
+        // core statistics, over the voxels inside the level's extent
+        let ext = [0, 1, 2].map(|a| (self.dims[a] - coord[a] * core).min(core) as usize);
+        let (mut valid, mut sum, mut cmin, mut cmax) =
+            (0u64, 0.0f64, f64::INFINITY, f64::NEG_INFINITY);
+        for kz in 0..ext[2] {
+            for jy in 0..ext[1] {
+                let o = ((kz + g) * b + jy + g) * b + g;
+                for &v in &vox[o..o + ext[0]] {
+                    if !v.is_missing() {
+                        let f = v.to_f64();
+                        valid += 1;
+                        sum += f;
+                        cmin = cmin.min(f);
+                        cmax = cmax.max(f);
+                    }
+                }
+            }
+        }
+        let core_voxels = (ext[0] * ext[1] * ext[2]) as f64;
+        let all_missing = min > max;
+        let kind = if all_missing {
+            BrickKind::Empty
+        } else if all_equal && !any_missing {
+            BrickKind::Constant
+        } else {
+            BrickKind::Data
+        };
+        let (err_max, err_rms) = match err {
+            Some(e) if e.n > 0.0 => (e.max, (e.sumsq.max(0.0) / e.n).sqrt()),
+            _ => (0.0, 0.0),
+        };
+        let stats = BrickStats {
+            min: if all_missing { f64::NAN } else { min },
+            max: if all_missing { f64::NAN } else { max },
+            mean: if valid > 0 {
+                sum / valid as f64
+            } else {
+                f64::NAN
+            },
+            valid_fraction: (valid as f64 / core_voxels) as f32,
+            err_max,
+            err_rms,
+        };
+        let node = geo.node_index(self.l, coord).ok_or_else(|| {
+            volt_format::FormatError::Misuse(format!("no node at level {} {coord:?}", self.l))
+        })?;
+        let mut raw_len = 0;
+        let (codec, payload) = if kind == BrickKind::Data {
+            let mut bytes = Vec::new();
+            T::extend_le(vox, &mut bytes);
+            raw_len = bytes.len() as u64;
+            match sink.codec {
+                CodecChoice::None => (Codec::None, bytes),
+                CodecChoice::Zstd(level) => {
+                    let c = zstd::bulk::compress(&bytes, level).map_err(|e| {
+                        volt_format::FormatError::Codec {
+                            brick: node,
+                            message: e.to_string(),
+                        }
+                    })?;
+                    if c.len() < bytes.len() {
+                        (Codec::Zstd, c)
+                    } else {
+                        (Codec::None, bytes)
+                    }
+                }
+            }
+        } else {
+            (Codec::None, Vec::new())
+        };
+        sink.writer
+            .write_brick(node, kind, codec, stats, &payload)?;
+        let mut t = sink.totals.lock().expect("totals");
+        t.kinds[kind as usize] += 1;
+        if t.per_level.len() <= self.l {
+            t.per_level.resize(self.l + 1, 0);
+        }
+        t.per_level[self.l] += 1;
+        t.stored_bytes += payload.len() as u64;
+        t.raw_bytes += raw_len;
+        if self.l == 0 && valid > 0 {
+            t.valid += valid;
+            t.min = t.min.min(cmin);
+            t.max = t.max.max(cmax);
+        }
+        Ok(())
+    }
+}
+
+/// Pending child layer of a pair that is averaged along z.
+struct Pending<T> {
+    z: u64,
+    vals: Arc<Vec<T>>,
+    stats: Option<Arc<Vec<FineStats>>>,
+}
+
+/// Where the top level of a column pyramid sends its layers.
+pub struct Collector<T> {
+    level: usize,
+    dims: [u64; 3],
+    vals: Vec<T>,
+    stats: Vec<FineStats>,
+}
+
+impl<T: Voxel> Collector<T> {
+    fn new(geo: &Geometry, level: usize) -> Self {
+        let dims = geo.levels[level].dims;
+        let n = (dims[0] * dims[1] * dims[2]) as usize;
+        Collector {
+            level,
+            dims,
+            vals: vec![T::missing(); n],
+            stats: vec![FineStats::default(); n],
+        }
+    }
+}
+
+/// A pyramid over levels `base..=top` of one region.
+struct Pyramid<'s, 'a, T> {
+    sink: &'s Sink<'a>,
+    levels: Vec<LevelRun<T>>,
+    pending: Vec<Option<Pending<T>>>,
+    /// Owned x, y ranges (level-`top` voxels) to copy into the collector.
+    collect: Option<(&'s mut Collector<T>, Range<u64>, Range<u64>)>,
+}
+
+impl<'s, 'a, T: Voxel> Pyramid<'s, 'a, T> {
+    /// `region0`: x, y data ranges at level `base`; `own0`: owned brick ranges at level `top`
+    /// expressed as level-`base` voxel ranges (aligned).
+    fn new(
+        sink: &'s Sink<'a>,
+        base: usize,
+        top: usize,
+        region: [Range<u64>; 2],
+        own: [Range<u64>; 2],
+        emit_base: bool,
+        collect: Option<&'s mut Collector<T>>,
+    ) -> Self {
+        let geo = sink.geo;
+        let core = geo.core() as u64;
+        let bs = geo.levels[base].scale_log2;
+        let mut levels = Vec::new();
+        for l in base..=top {
+            let lv = &geo.levels[l];
+            let sh = [lv.scale_log2[0] - bs[0], lv.scale_log2[1] - bs[1]];
+            let down = |r: &Range<u64>, a: usize| {
+                (r.start >> sh[a])..(r.end.div_ceil(1 << sh[a])).min(lv.dims[a])
+            };
+            let rx = down(&region[0], 0);
+            let ry = down(&region[1], 1);
+            let ox = down(&own[0], 0);
+            let oy = down(&own[1], 1);
+            levels.push(LevelRun {
+                l,
+                dims: lv.dims,
+                rx,
+                ry,
+                own_bx: (ox.start / core)..ox.end.div_ceil(core),
+                own_by: (oy.start / core)..oy.end.div_ceil(core),
+                emit: l != base || emit_base,
+                window: VecDeque::new(),
+                next_row: 0,
+                err: BTreeMap::new(),
+            });
+        }
+        let collect = collect.map(|c| {
+            let top_run = levels.last().expect("a level");
+            let tl = &geo.levels[top];
+            let ox = (top_run.own_bx.start * core)..(top_run.own_bx.end * core).min(tl.dims[0]);
+            let oy = (top_run.own_by.start * core)..(top_run.own_by.end * core).min(tl.dims[1]);
+            (c, ox, oy)
+        });
+        let n = levels.len();
+        Pyramid {
+            sink,
+            levels,
+            pending: (0..n).map(|_| None).collect(),
+            collect,
+        }
+    }
+
+    fn push(
+        &mut self,
+        i: usize,
+        z: u64,
+        vals: Arc<Vec<T>>,
+        stats: Option<Arc<Vec<FineStats>>>,
+    ) -> Result<(), volt_format::FormatError> {
+        let core = self.sink.geo.core() as u64;
+        {
+            let lv = &mut self.levels[i];
+            if lv.emit {
+                if let Some(s) = &stats {
+                    lv.accumulate_error(z, &vals, s, core);
+                }
+            }
+            lv.window.push_back(Layer {
+                z,
+                vals: vals.clone(),
+            });
+            lv.emit_ready(self.sink, false)?;
+        }
+        if i + 1 < self.levels.len() {
+            let geo = self.sink.geo;
+            let (cl, pl) = (self.levels[i].l, self.levels[i + 1].l);
+            let halve_z = geo.levels[pl].scale_log2[2] > geo.levels[cl].scale_log2[2];
+            if halve_z && z % 2 == 0 {
+                if z + 1 < self.levels[i].dims[2] {
+                    self.pending[i] = Some(Pending { z, vals, stats });
+                    return Ok(());
+                }
+                return self.make_parent(i, None, Pending { z, vals, stats });
+            }
+            let prev = if halve_z {
+                self.pending[i].take()
+            } else {
+                None
+            };
+            self.make_parent(i, prev, Pending { z, vals, stats })
+        } else if let Some((c, ox, oy)) = &mut self.collect {
+            let lv = &self.levels[i];
+            let s = stats.expect("collector levels have statistics");
+            for y in oy.clone() {
+                let src = (y - lv.ry.start) as usize * lv.nx();
+                let dst = ((z * c.dims[1] + y) * c.dims[0]) as usize;
+                for x in ox.clone() {
+                    let k = src + (x - lv.rx.start) as usize;
+                    c.vals[dst + x as usize] = vals[k];
+                    c.stats[dst + x as usize] = s[k];
+                }
+            }
+            Ok(())
+        } else {
+            Ok(())
+        }
+    }
+
+    /// Averages one or two child layers of level run `i` into a layer of run `i + 1`.
+    fn make_parent(
+        &mut self,
+        i: usize,
+        a: Option<Pending<T>>,
+        b: Pending<T>,
+    ) -> Result<(), volt_format::FormatError> {
+        let geo = self.sink.geo;
+        let (c, p) = (&self.levels[i], &self.levels[i + 1]);
+        let hx = geo.levels[p.l].scale_log2[0] > geo.levels[c.l].scale_log2[0];
+        let hy = geo.levels[p.l].scale_log2[1] > geo.levels[c.l].scale_log2[1];
+        let halve_z = geo.levels[p.l].scale_log2[2] > geo.levels[c.l].scale_log2[2];
+        let pz = if halve_z { b.z / 2 } else { b.z };
+        let (pnx, pny) = (p.nx(), p.ny());
+        let (cnx, crx, cry) = (c.nx(), c.rx.clone(), c.ry.clone());
+        let (prx0, pry0) = (p.rx.start, p.ry.start);
+        let srcs: Vec<&Pending<T>> = a.iter().chain(std::iter::once(&b)).collect();
+        let mut pv = vec![T::missing(); pnx * pny];
+        let mut ps = vec![FineStats::default(); pnx * pny];
+        pv.par_chunks_mut(pnx)
+            .zip(ps.par_chunks_mut(pnx))
+            .enumerate()
+            .for_each(|(j, (vrow, srow))| {
+                let py = pry0 + j as u64;
+                let ys: &[u64] = &if hy {
+                    [2 * py, 2 * py + 1]
+                } else {
+                    [py, u64::MAX]
+                };
+                for (ii, (vo, so)) in vrow.iter_mut().zip(srow.iter_mut()).enumerate() {
+                    let px = prx0 + ii as u64;
+                    let xs = if hx {
+                        [2 * px, 2 * px + 1]
+                    } else {
+                        [px, u64::MAX]
+                    };
+                    let (mut sum, mut cnt) = (0.0f64, 0u32);
+                    let mut st = FineStats::default();
+                    for src in &srcs {
+                        for &y in ys {
+                            if y == u64::MAX || !cry.contains(&y) {
+                                continue;
+                            }
+                            let row = (y - cry.start) as usize * cnx;
+                            for &x in &xs {
+                                if x == u64::MAX || !crx.contains(&x) {
+                                    continue;
+                                }
+                                let k = row + (x - crx.start) as usize;
+                                let v = src.vals[k];
+                                if v.is_missing() {
+                                    continue;
+                                }
+                                let f = v.to_f64();
+                                sum += f;
+                                cnt += 1;
+                                match &src.stats {
+                                    Some(s) => st.merge(&s[k]),
+                                    None => st.merge(&FineStats::of(f)),
+                                }
+                            }
+                        }
+                    }
+                    if cnt > 0 {
+                        *vo = T::from_f64(sum / cnt as f64);
+                        *so = st;
+                    }
+                }
+            });
+        self.push(i + 1, pz, Arc::new(pv), Some(Arc::new(ps)))
+    }
+
+    /// Flushes every level once the last base layer has been pushed.
+    fn finish(&mut self) -> Result<(), volt_format::FormatError> {
+        for i in 0..self.levels.len() {
+            if let Some(p) = self.pending[i].take() {
+                self.make_parent(i, None, p)?;
+            }
+            self.levels[i].emit_ready(self.sink, true)?;
+        }
+        Ok(())
+    }
+}
+
+/// How the volume is cut to fit the memory budget.
+#[derive(Clone, Debug)]
+pub struct Plan {
+    /// Top level of the column pyramids (`levels − 1` when the volume runs as one column).
+    pub top: usize,
+    /// Column rectangles in level-`top` brick coordinates (x range, y range).
+    pub columns: Vec<[Range<u64>; 2]>,
+    /// Estimated peak bytes of the pipeline.
+    pub estimate: u64,
+}
+
+const STATS_BYTES: u64 = std::mem::size_of::<FineStats>() as u64;
+
+/// Estimated bytes held by a column pyramid with a level-0 region of `wx × wy` voxels.
+fn column_bytes(geo: &Geometry, top: usize, wx: u64, wy: u64, tsize: u64, ssize: u64) -> u64 {
+    let win = (geo.core() + 2 * geo.ghost + 2) as u64;
+    let mut total = 0u64;
+    for l in 0..=top {
+        let s = geo.levels[l].scale_log2;
+        let area = wx.div_ceil(1 << s[0]) * wy.div_ceil(1 << s[1]);
+        total += win * area * tsize;
+        if l > 0 {
+            total += 3 * area * STATS_BYTES;
+        }
+    }
+    // read-ahead queue (core layers) and the conversion buffer
+    total + (geo.core() as u64 + 2) * wx * wy * tsize + 8 * wx * wy * ssize
+}
+
+/// Chooses the tiling for a memory budget. `tsize`: stored voxel bytes, `ssize`: source bytes.
+pub fn plan(geo: &Geometry, memory: u64, tsize: u64, ssize: u64) -> Plan {
+    let top_all = geo.levels.len() - 1;
+    let whole = column_bytes(geo, top_all, geo.dims[0], geo.dims[1], tsize, ssize);
+    // headroom for the allocator, the output writer and the per-thread brick buffers
+    let budget = memory - memory / 16;
+    let per_brick =
+        (geo.brick_voxels() as u64) * (tsize + 1) * 4 * rayon::current_num_threads() as u64;
+    if whole + per_brick <= budget {
+        return Plan {
+            top: top_all,
+            columns: vec![[0..1, 0..1]],
+            estimate: whole + per_brick,
+        };
+    }
+    let core = geo.core() as u64;
+    // the smallest `top` whose collector fits a quarter of the budget; then the widest bands
+    for top in 0..top_all {
+        let lv = &geo.levels[top];
+        let collector = lv.voxel_count() * (tsize + STATS_BYTES);
+        if collector > budget / 4 {
+            continue;
+        }
+        let s = lv.scale_log2;
+        let margin = [2u64 << s[0], 2u64 << s[1]];
+        let span = [core << s[0], core << s[1]];
+        let avail = budget - collector - per_brick.min(budget - collector);
+        let fits = |gx: u64, gy: u64| {
+            let wx = (gx * span[0] + 2 * margin[0]).min(geo.dims[0]);
+            let wy = (gy * span[1] + 2 * margin[1]).min(geo.dims[1]);
+            column_bytes(geo, top, wx, wy, tsize, ssize) <= avail
+        };
+        let (nbx, nby) = (lv.bricks[0], lv.bricks[1]);
+        // prefer full rows in x (contiguous reads), as many bricks of y as fit
+        let (gx, gy) = if fits(nbx, 1) {
+            let mut gy = 1;
+            while gy < nby && fits(nbx, gy + 1) {
+                gy += 1;
+            }
+            (nbx, gy)
+        } else if fits(1, 1) {
+            let mut gx = 1;
+            while gx < nbx && fits(gx + 1, 1) {
+                gx += 1;
+            }
+            (gx, 1)
+        } else {
+            continue;
+        };
+        let mut columns = Vec::new();
+        let mut y = 0;
+        while y < nby {
+            let mut x = 0;
+            while x < nbx {
+                columns.push([x..(x + gx).min(nbx), y..(y + gy).min(nby)]);
+                x += gx;
+            }
+            y += gy;
+        }
+        let wx = (gx * span[0] + 2 * margin[0]).min(geo.dims[0]);
+        let wy = (gy * span[1] + 2 * margin[1]).min(geo.dims[1]);
+        let estimate = collector + column_bytes(geo, top, wx, wy, tsize, ssize) + per_brick;
+        return Plan {
+            top,
+            columns,
+            estimate,
+        };
+    }
+    // nothing fits: run with the smallest columns at level 0 and say what it will take
+    let lv = &geo.levels[0];
+    let mut columns = Vec::new();
+    for y in 0..lv.bricks[1] {
+        for x in 0..lv.bricks[0] {
+            columns.push([x..x + 1, y..y + 1]);
+        }
+    }
+    let w = core + 4;
+    let estimate =
+        lv.voxel_count() * (tsize + STATS_BYTES) + column_bytes(geo, 0, w, w, tsize, ssize);
+    Plan {
+        top: 0,
+        columns,
+        estimate,
+    }
+}
+
+/// A source of level-0 layers for a region: fills `out` with layers `z` (x fastest) of the
+/// region `x × y`, already converted to the stored type.
+pub trait LayerSource<T>: Send {
+    /// Reads layers `z` of region (`x`, `y`) into `out`.
+    fn read(
+        &mut self,
+        z: Range<u64>,
+        y: Range<u64>,
+        x: Range<u64>,
+        out: &mut [T],
+    ) -> Result<(), String>;
+}
+
+/// Errors of a pipeline run.
+#[derive(Debug, thiserror::Error)]
+pub enum PipelineError {
+    /// Reading the source failed.
+    #[error("{0}")]
+    Source(String),
+    /// Writing the output failed.
+    #[error(transparent)]
+    Format(#[from] volt_format::FormatError),
+}
+
+/// Runs the whole pipeline: every column, then the levels above the columns.
+/// `progress(voxels)` is called with level-0 voxels read so far (regions include margins).
+pub fn run<T: Voxel>(
+    sink: &Sink<'_>,
+    plan: &Plan,
+    source: &mut dyn LayerSource<T>,
+    progress: &(dyn Fn(u64) + Sync),
+) -> Result<(), PipelineError> {
+    let geo = sink.geo;
+    let top_all = geo.levels.len() - 1;
+    let core = geo.core() as u64;
+    let whole = plan.top == top_all;
+    let mut collector = (!whole).then(|| Collector::<T>::new(geo, plan.top));
+    let mut done_voxels = 0u64;
+    for col in &plan.columns {
+        let (region, own) = if whole {
+            (
+                [0..geo.dims[0], 0..geo.dims[1]],
+                [0..geo.dims[0], 0..geo.dims[1]],
+            )
+        } else {
+            let s = geo.levels[plan.top].scale_log2;
+            let own = [0, 1].map(|a| {
+                let lo = (col[a].start * core) << s[a];
+                let hi = ((col[a].end * core) << s[a]).min(geo.dims[a]);
+                lo..hi
+            });
+            let region = [0, 1].map(|a| {
+                let m = 2u64 << s[a];
+                own[a].start.saturating_sub(m)..(own[a].end + m).min(geo.dims[a])
+            });
+            (region, own)
+        };
+        let mut pyr = Pyramid::new(
+            sink,
+            0,
+            plan.top,
+            region.clone(),
+            own,
+            true,
+            collector.as_mut(),
+        );
+        let (nx, ny) = (
+            region[0].end - region[0].start,
+            region[1].end - region[1].start,
+        );
+        let area = (nx * ny) as usize;
+        // Read ahead on a second thread so that I/O overlaps the averaging and bricking.
+        let chunk = (core as usize / 4).max(1) as u64;
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Result<Vec<Arc<Vec<T>>>, String>>(4);
+        let dims_z = geo.dims[2];
+        let res: Result<(), PipelineError> = std::thread::scope(|s| {
+            let reg = region.clone();
+            let src = &mut *source;
+            s.spawn(move || {
+                let mut z = 0;
+                while z < dims_z {
+                    let n = chunk.min(dims_z - z);
+                    let mut buf = vec![T::default(); area * n as usize];
+                    let r = src.read(z..z + n, reg[1].clone(), reg[0].clone(), &mut buf);
+                    let msg = r.map(|()| {
+                        buf.chunks_exact(area)
+                            .map(|c| Arc::new(c.to_vec()))
+                            .collect::<Vec<_>>()
+                    });
+                    let failed = msg.is_err();
+                    if tx.send(msg).is_err() || failed {
+                        return;
+                    }
+                    z += n;
+                }
+            });
+            let mut z = 0u64;
+            for msg in rx {
+                let layers = msg.map_err(PipelineError::Source)?;
+                for l in layers {
+                    pyr.push(0, z, l, None)?;
+                    z += 1;
+                    done_voxels += area as u64;
+                    progress(done_voxels);
+                }
+            }
+            if z != dims_z {
+                return Err(PipelineError::Source(format!(
+                    "source ended after {z} of {dims_z} layers"
+                )));
+            }
+            pyr.finish()?;
+            Ok(())
+        });
+        res?;
+    }
+    if let Some(c) = collector {
+        // The levels above the columns, from the collected level-`top` grid.
+        let top = c.level;
+        let d = c.dims;
+        let mut pyr = Pyramid::<T>::new(
+            sink,
+            top,
+            top_all,
+            [0..d[0], 0..d[1]],
+            [0..d[0], 0..d[1]],
+            false,
+            None,
+        );
+        let area = (d[0] * d[1]) as usize;
+        for z in 0..d[2] {
+            let r = z as usize * area..(z as usize + 1) * area;
+            pyr.push(
+                0,
+                z,
+                Arc::new(c.vals[r.clone()].to_vec()),
+                Some(Arc::new(c.stats[r].to_vec())),
+            )?;
+        }
+        pyr.finish()?;
+    }
+    Ok(())
+}

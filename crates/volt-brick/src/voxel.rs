@@ -1,0 +1,124 @@
+//! The stored voxel types, generic so that each pipeline is monomorphised per type.
+
+use volt_format::DType;
+
+/// A stored voxel value.
+pub trait Voxel: Copy + Send + Sync + PartialEq + Default + std::fmt::Debug + 'static {
+    /// The format's name for the type.
+    const DTYPE: DType;
+    /// Widens to f64 (NaN for missing).
+    fn to_f64(self) -> f64;
+    /// Narrows an average: integers rounded to nearest, ties to even (unbiased), clamped to
+    /// the type's range; floats rounded to nearest by the cast (f64 → f32 cannot overflow
+    /// here because the average of finite f32 values is within the f32 range).
+    fn from_f64(v: f64) -> Self;
+    /// Whether the value is missing (NaN; integers are never missing).
+    fn is_missing(self) -> bool;
+    /// The missing marker (NaN for floats; integer types have none and return 0).
+    fn missing() -> Self;
+    /// Appends the little-endian bytes of `vals` to `out`.
+    fn extend_le(vals: &[Self], out: &mut Vec<u8>);
+    /// Reads native-endian values from `bytes` of this type.
+    fn from_ne_bytes(bytes: &[u8], out: &mut [Self]);
+}
+
+macro_rules! int_voxel {
+    ($t:ty, $d:expr) => {
+        impl Voxel for $t {
+            const DTYPE: DType = $d;
+            #[inline]
+            fn to_f64(self) -> f64 {
+                self as f64
+            }
+            #[inline]
+            fn from_f64(v: f64) -> Self {
+                v.round_ties_even()
+                    .clamp(<$t>::MIN as f64, <$t>::MAX as f64) as $t
+            }
+            #[inline]
+            fn is_missing(self) -> bool {
+                false
+            }
+            fn missing() -> Self {
+                0
+            }
+            fn extend_le(vals: &[Self], out: &mut Vec<u8>) {
+                out.reserve(vals.len() * std::mem::size_of::<$t>());
+                for v in vals {
+                    out.extend_from_slice(&v.to_le_bytes());
+                }
+            }
+            fn from_ne_bytes(bytes: &[u8], out: &mut [Self]) {
+                const S: usize = std::mem::size_of::<$t>();
+                for (o, c) in out.iter_mut().zip(bytes.chunks_exact(S)) {
+                    *o = <$t>::from_ne_bytes(c.try_into().expect("chunk"));
+                }
+            }
+        }
+    };
+}
+int_voxel!(u8, DType::U8);
+int_voxel!(u16, DType::U16);
+int_voxel!(i16, DType::I16);
+int_voxel!(u32, DType::U32);
+
+macro_rules! float_voxel {
+    ($t:ty, $d:expr) => {
+        impl Voxel for $t {
+            const DTYPE: DType = $d;
+            #[inline]
+            fn to_f64(self) -> f64 {
+                self as f64
+            }
+            #[inline]
+            fn from_f64(v: f64) -> Self {
+                v as $t
+            }
+            #[inline]
+            fn is_missing(self) -> bool {
+                self.is_nan()
+            }
+            fn missing() -> Self {
+                <$t>::NAN
+            }
+            fn extend_le(vals: &[Self], out: &mut Vec<u8>) {
+                out.reserve(vals.len() * std::mem::size_of::<$t>());
+                for v in vals {
+                    out.extend_from_slice(&v.to_le_bytes());
+                }
+            }
+            fn from_ne_bytes(bytes: &[u8], out: &mut [Self]) {
+                const S: usize = std::mem::size_of::<$t>();
+                for (o, c) in out.iter_mut().zip(bytes.chunks_exact(S)) {
+                    *o = <$t>::from_ne_bytes(c.try_into().expect("chunk"));
+                }
+            }
+        }
+    };
+}
+float_voxel!(f32, DType::F32);
+float_voxel!(f64, DType::F64);
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn integer_rounding_is_unbiased_and_clamped() {
+        assert_eq!(u8::from_f64(2.5), 2);
+        assert_eq!(u8::from_f64(3.5), 4);
+        assert_eq!(u8::from_f64(-3.0), 0);
+        assert_eq!(u8::from_f64(300.0), 255);
+        assert_eq!(i16::from_f64(-2.5), -2);
+        assert_eq!(u32::from_f64(4294967295.4), u32::MAX);
+    }
+
+    #[test]
+    fn floats_keep_extremes() {
+        let m = f32::MAX as f64;
+        assert_eq!(f32::from_f64((m + m) / 2.0), f32::MAX);
+        assert!(f32::missing().is_missing());
+        let d = f32::from_bits(1) as f64;
+        assert_eq!(f32::from_f64((d + d) / 2.0), f32::from_bits(1));
+    }
+}
