@@ -6,13 +6,12 @@ use std::path::PathBuf;
 #[derive(Debug, thiserror::Error)]
 pub enum FormatError {
     /// An operating-system error on a named path.
-    #[error("{path}: {source}")]
+    #[error("{}: {error}", path.display())]
     Io {
         /// The file involved.
         path: PathBuf,
-        /// The underlying error.
-        #[source]
-        source: std::io::Error,
+        /// The underlying error (part of the message, not a `source`, to avoid repetition).
+        error: std::io::Error,
     },
     /// The file does not start with the `.volt` magic.
     #[error("not a .volt file: magic is {found:02x?}, expected {expected:02x?}")]
@@ -87,13 +86,14 @@ pub enum FormatError {
     #[error("misuse: {0}")]
     Misuse(String),
     /// An error in a named file.
-    #[error("{}: {source}", path.display())]
+    // The inner error is part of this message and deliberately not a `source`, so that
+    // error-chain printers (anyhow's `{:#}`) do not repeat it.
+    #[error("{}: {inner}", path.display())]
     InFile {
         /// The file.
         path: PathBuf,
         /// What went wrong in it.
-        #[source]
-        source: Box<FormatError>,
+        inner: Box<FormatError>,
     },
 }
 
@@ -124,7 +124,7 @@ impl FormatError {
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
         FormatError::Io {
             path: path.into(),
-            source,
+            error: source,
         }
     }
 
@@ -134,7 +134,7 @@ impl FormatError {
             e @ (FormatError::Io { .. } | FormatError::InFile { .. }) => e,
             e => FormatError::InFile {
                 path: path.into(),
-                source: Box::new(e),
+                inner: Box::new(e),
             },
         }
     }

@@ -121,6 +121,8 @@ pub fn sample(spec: Spec) -> Sample {
     for i in 0..g.nodes.len() as u32 {
         let (content, stats) = brick_content(&g, dt, i);
         let kind = match i % 4 {
+            // A brick with no valid voxel stores nothing.
+            _ if stats.min.is_infinite() => BrickKind::Empty,
             0 | 1 => BrickKind::Data,
             2 if dt.is_float() => BrickKind::Empty,
             _ => BrickKind::Constant,

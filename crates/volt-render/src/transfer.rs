@@ -37,11 +37,10 @@ use serde::{Deserialize, Serialize};
 /// Colormap used when a scene names none.
 pub const DEFAULT_COLORMAP: &str = "viridis";
 
-/// Opacity at the top of the default ramp (0 at the range minimum, this at the maximum).
-///
-/// Low on purpose: with the per-voxel convention a 1000-voxel ray through values at the top of
-/// the range still lets some light through (`0.95¹⁰⁰⁰ ≈ 5·10⁻²³` would not), so the default
-/// image shows the interior rather than an opaque shell. See [`default_opacity`].
+/// Opacity at the top of the default ramp (0 at the range minimum, this at the maximum), per
+/// level-0 voxel. The ramp starts at 0 so that low values, often background, vanish; it is only
+/// a starting point: 0.05 per voxel still saturates after ~100 voxels of top-of-range values,
+/// so real scenes give their own opacity. See [`default_opacity`].
 pub const DEFAULT_MAX_OPACITY: f32 = 0.05;
 
 /// Names accepted by [`builtin`] (case-insensitive), in the order they are listed to users.

@@ -34,6 +34,9 @@ pub struct Ingest {
     /// Missing values: `nan` and/or fill values, comma separated (e.g. `-999` or `nan,1e20`).
     #[arg(long)]
     pub missing: Option<String>,
+    /// Accept a raw data file longer than header + voxels (e.g. a trailing newline).
+    #[arg(long)]
+    pub allow_trailing_bytes: bool,
     #[command(flatten)]
     pub brick: BrickArgs,
 }
@@ -70,6 +73,7 @@ impl Ingest {
             header_bytes,
             spacing,
             missing,
+            allow_trailing_bytes,
             brick,
         } = self;
         let dims = dims
@@ -107,8 +111,9 @@ impl Ingest {
             header_bytes: *header_bytes,
             spacing,
         };
-        let src =
-            input::open(input, &ov).with_context(|| format!("opening {}", input.display()))?;
+        let oo = input::OpenOptions { allow_trailing_bytes: *allow_trailing_bytes };
+        // The input errors name the path already.
+        let src = input::open_with(input, &ov, &oo)?;
         let recorded = serde_json::json!({
             "command": "ingest",
             "brick": brick.brick,

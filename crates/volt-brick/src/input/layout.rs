@@ -102,6 +102,16 @@ pub(crate) fn build(
     layout: Layout,
     opts: &OpenOptions,
 ) -> Result<Box<dyn VolumeSource>, InputError> {
+    build_with_cache(layout, opts, stream::CACHE_BYTES)
+}
+
+/// [`build`] with the decoded-layer cache budget of stream sources given (tests use 0 to
+/// exercise the uncached path).
+pub(crate) fn build_with_cache(
+    layout: Layout,
+    opts: &OpenOptions,
+    cache_bytes: u64,
+) -> Result<Box<dyn VolumeSource>, InputError> {
     let Layout {
         mut desc,
         encoding,
@@ -186,10 +196,17 @@ pub(crate) fn build(
                     _ => false,
                 };
                 if !ok {
-                    let detail = match spec.skip {
-                        Skip::Bytes(b) => format!("{start} header/skipped + {b} skip + {piece_len} voxel bytes{which}"),
-                        Skip::FromEnd => format!("at least {start} header + {piece_len} voxel bytes (byte skip -1){which}"),
-                    };
+                    let mut parts = Vec::new();
+                    if start > 0 {
+                        parts.push(format!("{start} header"));
+                    }
+                    match spec.skip {
+                        Skip::Bytes(0) => {}
+                        Skip::Bytes(b) => parts.push(format!("{b} byte skip")),
+                        Skip::FromEnd => parts.insert(0, "at least".to_string()),
+                    }
+                    parts.push(format!("{piece_len} voxel bytes{which}"));
+                    let detail = parts.join(" + ").replacen("at least + ", "at least ", 1);
                     let detail = if n == 1 {
                         format!("{detail}: {}", shape(&desc))
                     } else {
@@ -272,7 +289,7 @@ pub(crate) fn build(
     desc.source_size = source_size;
     Ok(match encoding {
         Encoding::Raw => Box::new(PreadSource::new(desc, out)),
-        _ => Box::new(StreamSource::new(desc, encoding, out)),
+        _ => Box::new(StreamSource::new(desc, encoding, out, cache_bytes)),
     })
 }
 
@@ -358,7 +375,11 @@ pub(crate) fn parse_pattern(value: &str) -> Option<Result<DataFiles, String>> {
                 "file number max {max} is not reached from min {min} by step {step}"
             ));
         }
-        let count = (span / step) as u64 + 1;
+        // checked: i64::MIN / -1 overflows.
+        let count = span
+            .checked_div(step)
+            .ok_or("file number range overflows")? as u64
+            + 1;
         if count > MAX_DATA_FILES {
             return Err(format!(
                 "{count} data files is more than the {MAX_DATA_FILES} supported"

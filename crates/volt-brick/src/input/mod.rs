@@ -6,10 +6,32 @@
 //! data is read with positioned reads (`pread`), compressed and text data is decoded forward
 //! with a bounded amount of buffering, so inputs far larger than RAM work.
 //!
-//! Formats:
-//! * `.nrrd` / `.nhdr`, or any file whose content starts with `NRRD000` ([`nrrd`]);
-//! * `.mhd` / `.mha` MetaImage ([`metaimage`]);
-//! * anything else is headerless raw, described entirely by [`Overrides`] ([`raw`]).
+//! Formats, chosen by extension, then by content:
+//! * `.nrrd` / `.nhdr`, or any file starting with `NRRD000`: attached or detached header;
+//!   one data file, numbered files (`data file: slice.%03d 1 93 1 [subdim]`) or `LIST`;
+//!   encodings raw, gzip, bzip2 and text (ascii); `line skip`, `byte skip` (including -1);
+//! * `.mhd` / `.mha` MetaImage: `ElementDataFile` a file, `LOCAL`, `LIST` or a numbered
+//!   pattern; `CompressedData` (zlib, or gzip by magic); `HeaderSize` (including -1);
+//! * anything else is headerless raw, described entirely by [`Overrides`] (`--dims` and
+//!   `--dtype` required, little-endian and no header unless the flags say otherwise).
+//!
+//! Conventions worth knowing:
+//! * Length checks. Headerless raw files must be exactly header + voxels long: the length
+//!   is the only check that the flags are right (so `ironProt.vtk` read as raw, which ends
+//!   in one stray newline, is refused unless [`OpenOptions::allow_trailing_bytes`]). Header
+//!   formats, like teem and MetaIO, ignore bytes after the voxels, unless `--dims` or
+//!   `--dtype` replaced the header's, which makes the check exact again. Compressed and text
+//!   streams must hold exactly skip + voxels decoded bytes; this is checked when the last
+//!   voxel is read, since it cannot be known without decoding.
+//! * NRRD `key:=value` lines are key/value pairs and never fields, as the spec says, even
+//!   when the key spells a field name (pynrrd's `_gz_byteskip_minus_one` file writes
+//!   `byte skip:= -1`; its stream is exactly the voxels either way). For gzip/bzip2 a real
+//!   `byte skip` applies to the decoded stream, and -1 means "the last N decoded bytes"
+//!   (pynrrd's reading), found by decoding once at open.
+//! * Fewer than three axes are padded with size-1 axes; more than three are reduced by
+//!   dropping size-1 axes (non-spatial ones first, then leading ones); otherwise an error.
+//! * MetaImage `CompressedDataSize` is ignored: the zlib stream marks its own end, and
+//!   writers get it wrong.
 
 mod layout;
 mod metaimage;

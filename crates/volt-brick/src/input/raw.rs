@@ -41,9 +41,11 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
         encoding: Encoding::Raw,
         pieces: vec![PieceSpec {
             path: path.to_path_buf(),
-            base: 0,
+            // The header bytes of a raw file are its "attached header", so error messages
+            // call them that.
+            base: ov.header_bytes.unwrap_or(0),
             line_skip: 0,
-            skip: Skip::Bytes(ov.header_bytes.unwrap_or(0)),
+            skip: Skip::Bytes(0),
         }],
         header: path.to_path_buf(),
         exact_size: true,

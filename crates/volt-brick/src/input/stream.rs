@@ -10,7 +10,7 @@ use super::layout::{Encoding, Piece};
 use super::{alloc, check_box, to_native, DType, Endian, InputError, VolumeDesc, VolumeSource};
 
 /// Decoded bytes we are willing to keep as a cache of recent layers.
-const CACHE_BYTES: u64 = 256 << 20;
+pub(crate) const CACHE_BYTES: u64 = 256 << 20;
 /// At most this many layers are cached, however small.
 const CACHE_LAYERS: u64 = 4;
 /// Chunk used to throw away decoded bytes we skip over.
@@ -104,7 +104,12 @@ pub(crate) struct StreamSource {
 }
 
 impl StreamSource {
-    pub(crate) fn new(desc: VolumeDesc, encoding: Encoding, pieces: Vec<Piece>) -> StreamSource {
+    pub(crate) fn new(
+        desc: VolumeDesc,
+        encoding: Encoding,
+        pieces: Vec<Piece>,
+        cache_bytes: u64,
+    ) -> StreamSource {
         let starts = pieces
             .iter()
             .scan(0u64, |acc, p| {
@@ -114,7 +119,7 @@ impl StreamSource {
             })
             .collect();
         let layer = desc.dims[0] * desc.dims[1] * desc.dtype.size() as u64;
-        let cache_cap = (CACHE_BYTES / layer.max(1)).min(CACHE_LAYERS) as usize;
+        let cache_cap = (cache_bytes / layer.max(1)).min(CACHE_LAYERS) as usize;
         StreamSource {
             desc,
             encoding,
@@ -168,7 +173,7 @@ impl StreamSource {
                     &mut *c.reader,
                     piece,
                     enc,
-                    piece.skip + c.pos,
+                    piece.skip.saturating_add(c.pos),
                     within - c.pos,
                     &mut self.discard,
                 )?;
@@ -176,7 +181,13 @@ impl StreamSource {
             }
             let n = (piece.len - within).min(buf.len() as u64) as usize;
             let (now, rest) = buf.split_at_mut(n);
-            read_full(&mut *c.reader, now, piece, enc, piece.skip + c.pos)?;
+            read_full(
+                &mut *c.reader,
+                now,
+                piece,
+                enc,
+                piece.skip.saturating_add(c.pos),
+            )?;
             c.pos += n as u64;
             if c.pos == piece.len {
                 check_end(&mut *c.reader, piece, enc)?;
@@ -227,7 +238,7 @@ fn read_full(
                 return Err(InputError::StreamShort {
                     path: piece.path.clone(),
                     encoding: enc.name(),
-                    expected: piece.skip + piece.len,
+                    expected: piece.skip.saturating_add(piece.len),
                     found: decoded,
                 })
             }
@@ -277,13 +288,13 @@ fn check_end(r: &mut dyn Read, piece: &Piece, enc: Encoding) -> Result<(), Input
             Ok(_) => Err(InputError::StreamLong {
                 path: piece.path.clone(),
                 encoding: enc.name(),
-                expected: piece.skip + piece.len,
+                expected: piece.skip.saturating_add(piece.len),
             }),
             Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
             Err(source) => Err(InputError::Decode {
                 path: piece.path.clone(),
                 encoding: enc.name(),
-                offset: piece.skip + piece.len,
+                offset: piece.skip.saturating_add(piece.len),
                 source,
             }),
         };

@@ -1,1 +1,968 @@
-//! Tests.
+//! Tests against the real files in /work/shared/data (see its README.md) plus synthetic
+//! files for the error paths.
+
+use std::fs;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use super::layout;
+use super::*;
+
+/// The shared data folder. Fails loudly (never skips) when it is missing.
+fn data_dir() -> PathBuf {
+    let d = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data");
+    assert!(
+        d.join("README.md").is_file(),
+        "shared test data not found at {} (expected the checkout at /work/main and the data at /work/shared/data)",
+        d.display()
+    );
+    d
+}
+
+fn data(rel: &str) -> PathBuf {
+    let p = data_dir().join(rel);
+    assert!(p.is_file(), "shared test file missing: {}", p.display());
+    p
+}
+
+fn open_ok(path: &Path, ov: &Overrides) -> Box<dyn VolumeSource> {
+    open(path, ov).unwrap_or_else(|e| panic!("open {}: {e}", path.display()))
+}
+
+fn open_err(path: &Path, ov: &Overrides) -> InputError {
+    match open(path, ov) {
+        Ok(s) => panic!("open {} should fail, got {:?}", path.display(), s.desc()),
+        Err(e) => e,
+    }
+}
+
+fn raw_ov(dims: [u64; 3], dtype: DType) -> Overrides {
+    Overrides {
+        dims: Some(dims),
+        dtype: Some(dtype),
+        ..Default::default()
+    }
+}
+
+/// Reads the whole volume in full-row slabs of `step` layers (native order).
+fn read_all_step(src: &mut dyn VolumeSource, step: u64) -> Vec<u8> {
+    let d = src.desc().clone();
+    let layer = (d.dims[0] * d.dims[1]) as usize * d.dtype.size();
+    let mut out = vec![0u8; layer * d.dims[2] as usize];
+    let mut z = 0;
+    while z < d.dims[2] {
+        let z1 = (z + step).min(d.dims[2]);
+        let dst = &mut out[z as usize * layer..z1 as usize * layer];
+        src.read_box(z..z1, 0..d.dims[1], 0..d.dims[0], dst)
+            .unwrap_or_else(|e| panic!("read_box z {z}..{z1}: {e}"));
+        z = z1;
+    }
+    out
+}
+
+fn read_all(src: &mut dyn VolumeSource) -> Vec<u8> {
+    read_all_step(src, 5)
+}
+
+/// The box `z, y, x` cut out of a full native-order volume.
+fn slice(full: &[u8], d: &VolumeDesc, z: Range<u64>, y: Range<u64>, x: Range<u64>) -> Vec<u8> {
+    let s = d.dtype.size();
+    let (dx, dy) = (d.dims[0] as usize, d.dims[1] as usize);
+    let mut out = Vec::new();
+    for zi in z {
+        for yi in y.clone() {
+            let at = ((zi as usize * dy + yi as usize) * dx + x.start as usize) * s;
+            out.extend_from_slice(&full[at..at + (x.end - x.start) as usize * s]);
+        }
+    }
+    out
+}
+
+fn read_box_vec(
+    src: &mut dyn VolumeSource,
+    z: Range<u64>,
+    y: Range<u64>,
+    x: Range<u64>,
+) -> Vec<u8> {
+    let d = src.desc().clone();
+    let n = (z.end - z.start) * (y.end - y.start) * (x.end - x.start);
+    let mut out = vec![0u8; n as usize * d.dtype.size()];
+    src.read_box(z.clone(), y.clone(), x.clone(), &mut out)
+        .unwrap_or_else(|e| panic!("read_box {z:?} {y:?} {x:?}: {e}"));
+    out
+}
+
+/// Sub-boxes in an order that forces forward skips, z restarts and cache hits; each must
+/// equal the same box cut from `full`.
+fn check_sub_boxes(src: &mut dyn VolumeSource, full: &[u8]) {
+    let d = src.desc().clone();
+    let [dx, dy, dz] = d.dims;
+    let boxes = [
+        (dz / 2..dz, 0..dy, 0..dx),                       // full rows, second half
+        (0..1, 0..dy, 0..dx),                             // restart at 0
+        (1..dz.min(4), dy / 3..dy / 2 + 1, 0..dx),        // full x, y subset
+        (2..dz.min(3), 1..dy.min(5), dx / 4..dx / 2 + 1), // x and y subset (cached layer)
+        (dz - 1..dz, dy - 1..dy, dx - 1..dx),             // last voxel
+        (0..dz, dy / 2..dy / 2 + 1, dx / 3..dx / 3 + 2),  // thin column through all z
+        (dz / 3..dz / 3 + 1, 0..dy, 0..dx),               // back again, full layer
+        (0..dz, 0..dy, 0..dx),                            // everything
+        (dz / 2..dz / 2, 0..dy, 0..dx),                   // empty
+    ];
+    for (z, y, x) in boxes {
+        let got = read_box_vec(src, z.clone(), y.clone(), x.clone());
+        assert!(
+            got == slice(full, &d, z.clone(), y.clone(), x.clone()),
+            "{}: box {z:?} {y:?} {x:?} differs",
+            d.source_name
+        );
+    }
+}
+
+fn le_i16(b: &[u8]) -> Vec<i16> {
+    b.chunks_exact(2)
+        .map(|c| i16::from_le_bytes([c[0], c[1]]))
+        .collect()
+}
+
+fn ne_i16(b: &[u8]) -> Vec<i16> {
+    b.chunks_exact(2)
+        .map(|c| i16::from_ne_bytes([c[0], c[1]]))
+        .collect()
+}
+
+fn ne_u16(b: &[u8]) -> Vec<u16> {
+    b.chunks_exact(2)
+        .map(|c| u16::from_ne_bytes([c[0], c[1]]))
+        .collect()
+}
+
+fn ne_f32(b: &[u8]) -> Vec<f32> {
+    b.chunks_exact(4)
+        .map(|c| f32::from_ne_bytes([c[0], c[1], c[2], c[3]]))
+        .collect()
+}
+
+fn tmpdir() -> tempfile::TempDir {
+    tempfile::tempdir().expect("temp dir")
+}
+
+fn write(dir: &Path, name: &str, bytes: &[u8]) -> PathBuf {
+    let p = dir.join(name);
+    fs::write(&p, bytes).expect("write temp file");
+    p
+}
+
+fn gzip(bytes: &[u8]) -> Vec<u8> {
+    let mut e = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::default());
+    e.write_all(bytes).unwrap();
+    e.finish().unwrap()
+}
+
+/// A 5x4x3 int16 test volume, value = linear index * 7 - 100, little-endian.
+fn small_i16_le() -> Vec<u8> {
+    (0..60i16)
+        .flat_map(|i| (i * 7 - 100).to_le_bytes())
+        .collect()
+}
+
+// ---------------------------------------------------------------------------------------
+// Real files
+
+#[test]
+fn scivis_nucleon_raw_u8() {
+    let p = data("scivis/nucleon/nucleon_41x41x41_uint8.raw");
+    let bytes = fs::read(&p).unwrap();
+    let mut src = open_ok(&p, &raw_ov([41, 41, 41], DType::U8));
+    let d = src.desc().clone();
+    assert_eq!(
+        (d.format, d.dims, d.dtype, d.source_size),
+        ("raw", [41, 41, 41], DType::U8, 68_921)
+    );
+    assert_eq!(d.spacing, None);
+    let all = read_all(&mut *src);
+    assert!(all == bytes);
+    assert_eq!(all.iter().max(), Some(&249));
+    check_sub_boxes(&mut *src, &bytes);
+}
+
+#[test]
+fn voreen_walnut_raw_u16_le() {
+    let p = data("voreen_walnut/walnut.raw");
+    let bytes = fs::read(&p).unwrap();
+    let ov = Overrides {
+        spacing: Some([0.015625; 3]),
+        ..raw_ov([128, 96, 114], DType::U16)
+    };
+    let mut src = open_ok(&p, &ov);
+    assert_eq!(src.desc().spacing, Some([0.015625; 3]));
+    assert_eq!(src.desc().endian, Endian::Little);
+    let all = read_all(&mut *src);
+    let v = ne_u16(&all);
+    let manual: Vec<u16> = bytes
+        .chunks_exact(2)
+        .map(|c| u16::from_le_bytes([c[0], c[1]]))
+        .collect();
+    assert!(v == manual);
+    assert_eq!(v.iter().max(), Some(&22526));
+    check_sub_boxes(&mut *src, &all);
+
+    // The README's endianness check: read big-endian the maximum would be 65364.
+    let ov = Overrides {
+        endian: Some(Endian::Big),
+        ..raw_ov([128, 96, 114], DType::U16)
+    };
+    let mut be = open_ok(&p, &ov);
+    assert_eq!(ne_u16(&read_all(&mut *be)).iter().max(), Some(&65364));
+}
+
+#[test]
+fn mitgcm_lev_t_raw_f32_big_endian() {
+    let p = data("mitgcm_global_ocean/lev_t.bin");
+    let bytes = fs::read(&p).unwrap();
+    let ov = Overrides {
+        endian: Some(Endian::Big),
+        ..raw_ov([90, 40, 180], DType::F32)
+    };
+    let mut src = open_ok(&p, &ov);
+    let all = read_all_step(&mut *src, 7);
+    let v = ne_f32(&all);
+    assert_eq!(v.len(), 648_000);
+    let manual = |i: usize| f32::from_be_bytes(bytes[4 * i..4 * i + 4].try_into().unwrap());
+    for i in [0, 1, 89, 90, 3599, 3600, 54_000, 323_456, 647_999] {
+        assert_eq!(v[i].to_bits(), manual(i).to_bits(), "voxel {i}");
+    }
+    assert_eq!(v.iter().filter(|&&t| t == 0.0).count(), 295_176);
+    let (lo, hi) = v
+        .iter()
+        .filter(|&&t| t != 0.0)
+        .fold((f32::MAX, f32::MIN), |(a, b), &t| (a.min(t), b.max(t)));
+    assert!(
+        (lo - -5.59).abs() < 0.01 && (hi - 30.27).abs() < 0.01,
+        "range {lo}..{hi}"
+    );
+    // One voxel: month 3, level 2 -> z = 3*15+2, at lat 20, lon 45.
+    let z = 3 * 15 + 2;
+    let one = read_box_vec(&mut *src, z..z + 1, 20..21, 45..46);
+    assert_eq!(
+        f32::from_ne_bytes(one[..4].try_into().unwrap()).to_bits(),
+        manual((z as usize * 40 + 20) * 90 + 45).to_bits()
+    );
+    check_sub_boxes(&mut *src, &all);
+}
+
+const BALL_FILES: [&str; 7] = [
+    "BallBinary30x30x30.nrrd",
+    "BallBinary30x30x30.nhdr",
+    "BallBinary30x30x30_gz.nrrd",
+    "BallBinary30x30x30_bz2.nrrd",
+    "BallBinary30x30x30_gz_lineskip.nrrd",
+    "BallBinary30x30x30_byteskip_minus_one.nhdr",
+    "BallBinary30x30x30_gz_byteskip_minus_one.nrrd",
+];
+
+#[test]
+fn pynrrd_ball_all_variants_identical() {
+    let reference = le_i16(&fs::read(data("pynrrd_ball/BallBinary30x30x30.raw")).unwrap());
+    for name in BALL_FILES {
+        let p = data(&format!("pynrrd_ball/{name}"));
+        let mut src = open_ok(&p, &Overrides::default());
+        let d = src.desc().clone();
+        assert_eq!(
+            (d.format, d.dims, d.dtype),
+            ("nrrd", [30, 30, 30], DType::I16),
+            "{name}"
+        );
+        assert_eq!(d.spacing, Some([1.0; 3]), "{name}");
+        assert_eq!(d.origin, Some([0.0; 3]), "{name}");
+        let all = read_all_step(&mut *src, 4);
+        let v = ne_i16(&all);
+        assert!(
+            v == reference,
+            "{name}: voxels differ from BallBinary30x30x30.raw"
+        );
+        let mut set: Vec<i16> = v.clone();
+        set.sort_unstable();
+        set.dedup();
+        assert_eq!(set, [0, 257], "{name}");
+        check_sub_boxes(&mut *src, &all);
+    }
+}
+
+#[test]
+fn voreen_nucleon_nrrd_equals_scivis() {
+    let p = data("voreen_nucleon_nrrd/nucleon.nrrd");
+    let mut src = open_ok(&p, &Overrides::default());
+    let d = src.desc().clone();
+    assert_eq!(
+        (d.dims, d.dtype, d.spacing),
+        ([41, 41, 41], DType::U8, Some([1.0; 3]))
+    );
+    assert_eq!(d.source_size, 68_921);
+    let scivis = fs::read(data("scivis/nucleon/nucleon_41x41x41_uint8.raw")).unwrap();
+    assert!(read_all(&mut *src) == scivis);
+}
+
+#[test]
+fn vtk_headsq_multi_file() {
+    let p = data("vtk_headsq/quarter.nhdr");
+    let mut src = open_ok(&p, &Overrides::default());
+    let d = src.desc().clone();
+    assert_eq!(
+        (d.dims, d.dtype, d.endian),
+        ([64, 64, 93], DType::I16, Endian::Little)
+    );
+    assert_eq!(d.spacing, Some([3.2, 3.2, 1.5]));
+    assert_eq!(d.source_size, 93 * 8192);
+    let manual: Vec<u8> = (1..=93)
+        .flat_map(|i| fs::read(data(&format!("vtk_headsq/quarter.{i}"))).unwrap())
+        .collect();
+    // 3-layer slabs straddle file boundaries in every call.
+    let all = read_all_step(&mut *src, 3);
+    let v = ne_i16(&all);
+    assert!(v == le_i16(&manual));
+    assert_eq!((v.iter().min(), v.iter().max()), (Some(&0), Some(&3926)));
+    check_sub_boxes(&mut *src, &all);
+}
+
+#[test]
+fn vtk_headmr_metaimage() {
+    let p = data("vtk_headmr/HeadMRVolume.mhd");
+    let mut src = open_ok(&p, &Overrides::default());
+    let d = src.desc().clone();
+    assert_eq!(
+        (d.format, d.dims, d.dtype),
+        ("metaimage", [48, 62, 42], DType::U8)
+    );
+    assert_eq!(d.spacing, Some([4.0; 3]));
+    let raw = fs::read(data("vtk_headmr/HeadMRVolume.raw")).unwrap();
+    let all = read_all(&mut *src);
+    assert!(all == raw);
+    assert_eq!(all.iter().max(), Some(&255));
+    check_sub_boxes(&mut *src, &all);
+}
+
+#[test]
+fn vtk_frogtissue_zlib_metaimage() {
+    let p = data("vtk_frogtissue/frogtissue.mhd");
+    let mut src = open_ok(&p, &Overrides::default());
+    let d = src.desc().clone();
+    assert_eq!((d.dims, d.dtype), ([500, 470, 136], DType::U8));
+    assert_eq!(d.spacing, Some([1.0, 1.0, 1.5]));
+    assert_eq!(d.origin, Some([0.0; 3]));
+    assert_eq!(d.source_size, 262_087);
+    // Reading the last layer checks that the stream ends exactly there.
+    let all = read_all_step(&mut *src, 16);
+    assert_eq!(all.len(), 31_960_000);
+    let mut seen = [false; 256];
+    all.iter().for_each(|&b| seen[b as usize] = true);
+    let allowed: Vec<usize> = (0..=17)
+        .chain([20, 21])
+        .chain(23..=27)
+        .chain([29])
+        .collect();
+    for (label, &s) in seen.iter().enumerate() {
+        assert!(!s || allowed.contains(&label), "unexpected label {label}");
+    }
+    // Independent inflate of the whole file: same bytes, same total length.
+    let z = fs::read(data("vtk_frogtissue/frogtissue.zraw")).unwrap();
+    let mut inflated = Vec::new();
+    std::io::Read::read_to_end(&mut flate2::read::ZlibDecoder::new(&z[..]), &mut inflated).unwrap();
+    assert_eq!(inflated.len(), 31_960_000);
+    assert!(inflated == all);
+    check_sub_boxes(&mut *src, &all);
+}
+
+#[test]
+fn vtk_ironprot_trailing_byte() {
+    let p = data("vtk_ironprot/ironProt.vtk");
+    let ov = Overrides {
+        header_bytes: Some(209),
+        ..raw_ov([68, 68, 68], DType::U8)
+    };
+    // 209 + 68^3 = 314641 but the file has one more byte (a trailing newline): by default a
+    // size mismatch, since for raw input the length is the only check of the flags.
+    let e = open_err(&p, &ov);
+    assert!(
+        matches!(
+            e,
+            InputError::SizeMismatch {
+                expected: 314_641,
+                found: 314_642,
+                ..
+            }
+        ),
+        "{e}"
+    );
+    let msg = e.to_string();
+    assert!(
+        msg.contains("314641") && msg.contains("314642") && msg.contains("ironProt.vtk"),
+        "{msg}"
+    );
+    // With allow_trailing_bytes the extra byte is ignored.
+    let mut src = open_with(
+        &p,
+        &ov,
+        &OpenOptions {
+            allow_trailing_bytes: true,
+        },
+    )
+    .unwrap();
+    let bytes = fs::read(&p).unwrap();
+    let all = read_all(&mut *src);
+    assert!(all[..] == bytes[209..209 + 314_432]);
+    let zeros = all.iter().filter(|&&b| b == 0).count() as f64 / all.len() as f64;
+    assert!((0.6..0.7).contains(&zeros), "zero fraction {zeros}");
+}
+
+#[test]
+fn pynrrd_simple4d_squeezed() {
+    let p = data("pynrrd_ball/test_simple4d_raw.nrrd");
+    let mut src = open_ok(&p, &Overrides::default());
+    let d = src.desc().clone();
+    assert_eq!((d.dims, d.dtype), ([1, 1, 1], DType::F64));
+    // The 4th axis has direction `none` and is the one dropped.
+    assert_eq!(d.spacing, Some([1.5, 1.5, 1.0]));
+    let bytes = fs::read(&p).unwrap();
+    // The file ends with a stray newline after the 8 data bytes: ignored for headers.
+    let at = bytes.len() - 9;
+    let want = f64::from_le_bytes(bytes[at..at + 8].try_into().unwrap());
+    let got = read_box_vec(&mut *src, 0..1, 0..1, 0..1);
+    assert_eq!(
+        f64::from_ne_bytes(got[..8].try_into().unwrap()).to_bits(),
+        want.to_bits()
+    );
+    // With a --dtype flag the length must match exactly, and then the newline is an error.
+    let e = open_err(
+        &p,
+        &Overrides {
+            dtype: Some(DType::F64),
+            ..Default::default()
+        },
+    );
+    assert!(
+        matches!(e, InputError::SizeMismatch { found: 339, .. }),
+        "{e}"
+    );
+}
+
+#[test]
+fn pynrrd_custom_fields_ascii() {
+    let p = data("pynrrd_ball/test_customFields.nrrd");
+    let mut src = open_ok(&p, &Overrides::default());
+    let d = src.desc().clone();
+    assert_eq!((d.dims, d.dtype), ([27, 1, 1], DType::U8));
+    assert_eq!(
+        d.spacing,
+        Some(["1.0458000000000001".parse().unwrap(), 1.0, 1.0])
+    );
+    let all = read_all(&mut *src);
+    assert_eq!(all, (1..=27).collect::<Vec<u8>>());
+    assert_eq!(read_box_vec(&mut *src, 0..1, 0..1, 10..13), [11, 12, 13]);
+}
+
+// ---------------------------------------------------------------------------------------
+// Behaviour on synthetic files
+
+#[test]
+fn uncached_stream_path_matches() {
+    // Cache budget 0: sub-boxes are decoded row by row, straight into `out`.
+    let p = data("pynrrd_ball/BallBinary30x30x30_gz.nrrd");
+    let reference = fs::read(data("pynrrd_ball/BallBinary30x30x30.raw")).unwrap();
+    let reference: Vec<u8> = le_i16(&reference)
+        .iter()
+        .flat_map(|v| v.to_ne_bytes())
+        .collect();
+    let lay = nrrd::parse(&p, &Overrides::default()).unwrap();
+    let mut src = layout::build_with_cache(lay, &OpenOptions::default(), 0).unwrap();
+    check_sub_boxes(&mut *src, &reference);
+}
+
+#[test]
+fn gzip_byte_skip_applies_after_decompression() {
+    let dir = tmpdir();
+    let vol = small_i16_le();
+    let mut junk = b"0123456789abcdefghij".to_vec(); // 20 decoded bytes before the voxels
+    junk.extend_from_slice(&vol);
+    let z = gzip(&junk);
+    let head = |skip: &str| {
+        format!("NRRD0004\ntype: int16\ndimension: 3\nsizes: 5 4 3\nendian: little\nencoding: gzip\nbyte skip: {skip}\n\n")
+    };
+    let want: Vec<u8> = le_i16(&vol).iter().flat_map(|v| v.to_ne_bytes()).collect();
+    for skip in ["20", "-1"] {
+        let mut f = head(skip).into_bytes();
+        f.extend_from_slice(&z);
+        let p = write(dir.path(), &format!("skip{skip}.nrrd"), &f);
+        let mut src = open_ok(&p, &Overrides::default());
+        let all = read_all_step(&mut *src, 2);
+        assert!(all == want, "byte skip {skip}");
+        check_sub_boxes(&mut *src, &want);
+    }
+    // Without the skip the stream is 20 bytes too long: caught at the end of the data.
+    let mut f = head("0").into_bytes();
+    f.extend_from_slice(&z);
+    let p = write(dir.path(), "noskip.nrrd", &f);
+    let mut src = open_ok(&p, &Overrides::default());
+    let mut out = vec![0u8; 120];
+    let e = src.read_box(0..3, 0..4, 0..5, &mut out).unwrap_err();
+    assert!(
+        matches!(e, InputError::StreamLong { expected: 120, .. }),
+        "{e}"
+    );
+}
+
+#[test]
+fn nrrd_big_endian_bzip2_and_list_files() {
+    let dir = tmpdir();
+    let vol = small_i16_le();
+    let want: Vec<u8> = le_i16(&vol).iter().flat_map(|v| v.to_ne_bytes()).collect();
+    let be: Vec<u8> = le_i16(&vol).iter().flat_map(|v| v.to_be_bytes()).collect();
+    let mut e = bzip2::write::BzEncoder::new(Vec::new(), bzip2::Compression::default());
+    e.write_all(&be).unwrap();
+    let mut f = b"NRRD0005\ntype: signed short int\ndimension: 3\nsizes: 5 4 3\nendian: big\nencoding: bz2\nspacings: 0.5 -2 3\n\n".to_vec();
+    f.extend_from_slice(&e.finish().unwrap());
+    let p = write(dir.path(), "be.nrrd", &f);
+    let mut src = open_ok(&p, &Overrides::default());
+    assert_eq!(src.desc().spacing, Some([0.5, 2.0, 3.0]));
+    assert!(read_all(&mut *src) == want);
+
+    // LIST of 3 per-layer files (implicit subdim 2), and LIST 3 with slabs of z.
+    for (i, layer) in be.chunks(40).enumerate() {
+        write(dir.path(), &format!("part{i}.bin"), layer);
+    }
+    let h = "NRRD0004\ntype: short\ndimension: 3\nsizes: 5 4 3\nendian: big\nencoding: raw\ndata file: LIST\npart0.bin\npart1.bin\npart2.bin\n";
+    let p = write(dir.path(), "list.nhdr", h.as_bytes());
+    let mut src = open_ok(&p, &Overrides::default());
+    assert!(read_all_step(&mut *src, 2) == want);
+    check_sub_boxes(&mut *src, &want);
+    write(dir.path(), "slab0.bin", &be[..40]);
+    write(dir.path(), "slab1.bin", &be[40..80]);
+    let h = "NRRD0004\ntype: short\ndimension: 3\nsizes: 5 4 2\nendian: big\nencoding: raw\ndata file: LIST 3\nslab0.bin\nslab1.bin\n";
+    let p = write(dir.path(), "list3.nhdr", h.as_bytes());
+    let mut src = open_ok(&p, &Overrides::default());
+    assert!(read_all(&mut *src) == want[..80]);
+    // Numbered files with a zero-padded template and a negative step.
+    write(dir.path(), "s002.bin", &be[..40]);
+    write(dir.path(), "s001.bin", &be[40..80]);
+    write(dir.path(), "s000.bin", &be[80..]);
+    let h = "NRRD0004\ntype: short\ndimension: 3\nsizes: 5 4 3\nendian: big\nencoding: raw\ndata file: s%03d.bin 2 0 -1\n";
+    let p = write(dir.path(), "num.nhdr", h.as_bytes());
+    let mut src = open_ok(&p, &Overrides::default());
+    assert!(read_all(&mut *src) == want);
+}
+
+#[test]
+fn metaimage_local_msb_and_header_size() {
+    let dir = tmpdir();
+    let vol = small_i16_le();
+    let want: Vec<u8> = le_i16(&vol).iter().flat_map(|v| v.to_ne_bytes()).collect();
+    let be: Vec<u8> = le_i16(&vol).iter().flat_map(|v| v.to_be_bytes()).collect();
+    let mut f = b"ObjectType = Image\nNDims = 3\nDimSize = 5 4 3\nElementType = MET_SHORT\nBinaryDataByteOrderMSB = True\nElementSpacing = 1 2 3\nOffset = -1 -2 -3\nElementDataFile = LOCAL\n".to_vec();
+    f.extend_from_slice(&be);
+    let p = write(dir.path(), "v.mha", &f);
+    let mut src = open_ok(&p, &Overrides::default());
+    let d = src.desc().clone();
+    assert_eq!(
+        (d.dims, d.endian, d.spacing, d.origin),
+        (
+            [5, 4, 3],
+            Endian::Big,
+            Some([1.0, 2.0, 3.0]),
+            Some([-1.0, -2.0, -3.0])
+        )
+    );
+    assert!(read_all(&mut *src) == want);
+
+    // HeaderSize = -1: the voxels are the last bytes of the data file.
+    let mut data_file = vec![0xAAu8; 33];
+    data_file.extend_from_slice(&vol);
+    write(dir.path(), "v.raw", &data_file);
+    let h = "NDims = 3\nDimSize = 5 4 3\nElementType = MET_SHORT\nHeaderSize = -1\nElementDataFile = v.raw\n";
+    let p = write(dir.path(), "v.mhd", h.as_bytes());
+    assert!(read_all(&mut *open_ok(&p, &Overrides::default())) == want);
+    let h = "NDims = 3\nDimSize = 5 4 3\nElementType = MET_SHORT\nHeaderSize = 33\nElementDataFile = v.raw\n";
+    let p = write(dir.path(), "v33.mhd", h.as_bytes());
+    assert!(read_all(&mut *open_ok(&p, &Overrides::default())) == want);
+    // --header-bytes replaces HeaderSize.
+    let h = "NDims = 3\nDimSize = 5 4 3\nElementType = MET_SHORT\nHeaderSize = 7\nElementDataFile = v.raw\n";
+    let p = write(dir.path(), "v7.mhd", h.as_bytes());
+    let ov = Overrides {
+        header_bytes: Some(33),
+        ..Default::default()
+    };
+    assert!(read_all(&mut *open_ok(&p, &ov)) == want);
+}
+
+#[test]
+fn nrrd_detected_by_content() {
+    let dir = tmpdir();
+    let bytes = fs::read(data("pynrrd_ball/BallBinary30x30x30_gz.nrrd")).unwrap();
+    let p = write(dir.path(), "ball.dat", &bytes);
+    let src = open_ok(&p, &Overrides::default());
+    assert_eq!(src.desc().format, "nrrd");
+}
+
+#[test]
+fn flags_override_header() {
+    let p = data("pynrrd_ball/BallBinary30x30x30.nrrd");
+    // Same bytes read as 60x30x15 u16 with a new spacing: fine, sizes agree.
+    let ov = Overrides {
+        dims: Some([60, 30, 15]),
+        dtype: Some(DType::U16),
+        spacing: Some([2.0; 3]),
+        ..Default::default()
+    };
+    let src = open_ok(&p, &ov);
+    assert_eq!(
+        (src.desc().dims, src.desc().dtype, src.desc().spacing),
+        ([60, 30, 15], DType::U16, Some([2.0; 3]))
+    );
+    // Dims that do not match the file's length: error with both numbers.
+    let ov = Overrides {
+        dims: Some([30, 30, 29]),
+        ..Default::default()
+    };
+    let e = open_err(&p, &ov);
+    let msg = e.to_string();
+    assert!(
+        matches!(e, InputError::SizeMismatch { .. })
+            && msg.contains("52496")
+            && msg.contains("54296"),
+        "{msg}"
+    );
+}
+
+// ---------------------------------------------------------------------------------------
+// Bad input
+
+#[test]
+fn raw_size_mismatch_names_both_sizes() {
+    let p = data("scivis/nucleon/nucleon_41x41x41_uint8.raw");
+    let e = open_err(&p, &raw_ov([40, 41, 41], DType::U8));
+    let msg = e.to_string();
+    assert!(
+        msg.contains("67240")
+            && msg.contains("68921")
+            && msg.contains("nucleon_41x41x41_uint8.raw"),
+        "{msg}"
+    );
+    let e = open_err(
+        &p,
+        &Overrides {
+            header_bytes: Some(1),
+            ..raw_ov([41, 41, 41], DType::U8)
+        },
+    );
+    assert!(e.to_string().contains("68922"), "{e}");
+}
+
+#[test]
+fn raw_needs_dims_and_dtype() {
+    let p = data("scivis/nucleon/nucleon_41x41x41_uint8.raw");
+    let e = open_err(&p, &Overrides::default());
+    assert!(
+        matches!(e, InputError::Invalid { .. }) && e.to_string().contains("--dims"),
+        "{e}"
+    );
+    let e = open_err(
+        &p,
+        &Overrides {
+            dims: Some([41, 41, 41]),
+            ..Default::default()
+        },
+    );
+    assert!(e.to_string().contains("--dtype"), "{e}");
+}
+
+#[test]
+fn zero_and_overflowing_dims() {
+    let p = data("scivis/nucleon/nucleon_41x41x41_uint8.raw");
+    let e = open_err(&p, &raw_ov([41, 0, 41], DType::U8));
+    assert!(
+        matches!(e, InputError::BadDims { .. }) && e.to_string().contains("at least 1"),
+        "{e}"
+    );
+    let e = open_err(&p, &raw_ov([u64::MAX / 2, 3, 1], DType::U16));
+    assert!(
+        matches!(e, InputError::BadDims { .. }) && e.to_string().contains("overflows"),
+        "{e}"
+    );
+    let dir = tmpdir();
+    let h = "NRRD0004\ntype: uchar\ndimension: 3\nsizes: 4 0 4\nencoding: raw\n\n";
+    let e = open_err(
+        &write(dir.path(), "zero.nrrd", h.as_bytes()),
+        &Overrides::default(),
+    );
+    assert!(matches!(e, InputError::BadDims { .. }), "{e}");
+    let h =
+        "NRRD0004\ntype: uchar\ndimension: 3\nsizes: 4294967296 4294967296 2\nencoding: raw\n\n";
+    let e = open_err(
+        &write(dir.path(), "huge.nrrd", h.as_bytes()),
+        &Overrides::default(),
+    );
+    assert!(
+        matches!(e, InputError::BadDims { .. }) && e.to_string().contains("overflows"),
+        "{e}"
+    );
+}
+
+#[test]
+fn unsupported_and_unknown_types() {
+    let dir = tmpdir();
+    for (ty, line_has) in [
+        ("int32", "int32"),
+        ("signed char", "signed char"),
+        ("quux", "quux"),
+        ("int64_t", "int64_t"),
+    ] {
+        let h = format!("NRRD0004\ndimension: 3\ntype: {ty}\nsizes: 1 1 1\nendian: little\nencoding: raw\n\n\0\0\0\0\0\0\0\0");
+        let p = write(dir.path(), "t.nrrd", h.as_bytes());
+        let e = open_err(&p, &Overrides::default());
+        let msg = e.to_string();
+        assert!(
+            matches!(e, InputError::UnsupportedType { line: Some(3), .. }),
+            "{msg}"
+        );
+        assert!(
+            msg.contains(line_has) && msg.contains("supported: ") && msg.contains("t.nrrd"),
+            "{msg}"
+        );
+    }
+    let h = "NDims = 3\nDimSize = 1 1 1\nElementType = MET_CHAR\nElementDataFile = LOCAL\n\0";
+    let e = open_err(
+        &write(dir.path(), "t.mha", h.as_bytes()),
+        &Overrides::default(),
+    );
+    assert!(
+        matches!(e, InputError::UnsupportedType { .. }) && e.to_string().contains("MET_UCHAR"),
+        "{e}"
+    );
+}
+
+#[test]
+fn malformed_header_line() {
+    let dir = tmpdir();
+    let h = "NRRD0004\ntype: uchar\nthis line has no colon\ndimension: 3\n\n";
+    let e = open_err(
+        &write(dir.path(), "m.nrrd", h.as_bytes()),
+        &Overrides::default(),
+    );
+    assert!(
+        matches!(e, InputError::Header { line: 3, .. }) && e.to_string().contains("m.nrrd"),
+        "{e}"
+    );
+    let h = "NRRD0004\ntype: uchar\ndimension: three\nsizes: 1 1 1\nencoding: raw\n\n\0";
+    let e = open_err(
+        &write(dir.path(), "m2.nrrd", h.as_bytes()),
+        &Overrides::default(),
+    );
+    assert!(matches!(e, InputError::Header { line: 3, .. }), "{e}");
+    let h = "NRRD0004\ntype: float\ndimension: 3\nsizes: 1 1 1\nencoding: raw\nspace directions: (1,0,0) (0,1 (0,0,1)\nendian: little\n\n\0\0\0\0";
+    let e = open_err(
+        &write(dir.path(), "m3.nrrd", h.as_bytes()),
+        &Overrides::default(),
+    );
+    assert!(matches!(e, InputError::Header { line: 6, .. }), "{e}");
+    let e = open_err(
+        &write(dir.path(), "m4.nrrd", b"NRRD0009\n"),
+        &Overrides::default(),
+    );
+    assert!(matches!(e, InputError::Header { line: 1, .. }), "{e}");
+    let h = "NDims = 3\nDimSize 1 1 1\nElementDataFile = LOCAL\n";
+    let e = open_err(
+        &write(dir.path(), "m.mhd", h.as_bytes()),
+        &Overrides::default(),
+    );
+    assert!(matches!(e, InputError::Header { line: 2, .. }), "{e}");
+}
+
+#[test]
+fn contradictory_header() {
+    let dir = tmpdir();
+    let h = "NRRD0004\ntype: short\ndimension: 3\nsizes: 30 30\nendian: little\nencoding: raw\n\n";
+    let e = open_err(
+        &write(dir.path(), "c.nrrd", h.as_bytes()),
+        &Overrides::default(),
+    );
+    let msg = e.to_string();
+    assert!(
+        matches!(e, InputError::Header { line: 4, .. })
+            && msg.contains("sizes has 2 entries")
+            && msg.contains("is 3"),
+        "{msg}"
+    );
+    let h = "NRRD0004\ntype: short\ndimension: 3\nsizes: 2 2 2\nspacings: 1 1 1\nspace directions: (1,0,0) (0,1,0) (0,0,1)\nendian: little\nencoding: raw\n\n";
+    let e = open_err(
+        &write(dir.path(), "c2.nrrd", h.as_bytes()),
+        &Overrides::default(),
+    );
+    assert!(
+        matches!(e, InputError::Header { line: 6, .. }) && e.to_string().contains("only one"),
+        "{e}"
+    );
+    let h = "NRRD0004\ntype: short\ndimension: 3\ntype: float\n\n";
+    let e = open_err(
+        &write(dir.path(), "c3.nrrd", h.as_bytes()),
+        &Overrides::default(),
+    );
+    assert!(
+        matches!(e, InputError::Header { line: 4, .. }) && e.to_string().contains("twice"),
+        "{e}"
+    );
+    let h = "NDims = 3\nDimSize = 2 2 2\nElementType = MET_UCHAR\nElementByteOrderMSB = True\nBinaryDataByteOrderMSB = False\nElementDataFile = LOCAL\n";
+    let e = open_err(
+        &write(dir.path(), "c.mha", h.as_bytes()),
+        &Overrides::default(),
+    );
+    assert!(matches!(e, InputError::Header { line: 5, .. }), "{e}");
+    // Multi-byte data without byte order.
+    let h = "NRRD0004\ntype: short\ndimension: 3\nsizes: 1 1 1\nencoding: raw\n\n\0\0";
+    let e = open_err(
+        &write(dir.path(), "c4.nrrd", h.as_bytes()),
+        &Overrides::default(),
+    );
+    assert!(e.to_string().contains("endian"), "{e}");
+    // A 4-D volume whose extra axis is not size 1.
+    let h = "NRRD0004\ntype: uchar\ndimension: 4\nsizes: 3 2 2 2\nencoding: raw\n\n";
+    let e = open_err(
+        &write(dir.path(), "c5.nrrd", h.as_bytes()),
+        &Overrides::default(),
+    );
+    assert!(
+        matches!(e, InputError::BadDims { .. }) && e.to_string().contains("size-1"),
+        "{e}"
+    );
+    // Wrong number of numbered files.
+    let h =
+        "NRRD0004\ntype: uchar\ndimension: 3\nsizes: 2 2 3\nencoding: raw\ndata file: f%d 1 4 1\n";
+    let e = open_err(
+        &write(dir.path(), "c6.nhdr", h.as_bytes()),
+        &Overrides::default(),
+    );
+    assert!(
+        matches!(e, InputError::Header { line: 6, .. }) && e.to_string().contains("found 4"),
+        "{e}"
+    );
+}
+
+#[test]
+fn missing_detached_data_file() {
+    let dir = tmpdir();
+    let h =
+        "NRRD0004\ntype: uchar\ndimension: 3\nsizes: 2 2 2\nencoding: raw\ndata file: nope.raw\n";
+    let p = write(dir.path(), "d.nhdr", h.as_bytes());
+    let e = open_err(&p, &Overrides::default());
+    let msg = e.to_string();
+    assert!(
+        matches!(e, InputError::MissingDataFile { .. })
+            && msg.contains("nope.raw")
+            && msg.contains("d.nhdr"),
+        "{msg}"
+    );
+    let h = "NDims = 3\nDimSize = 2 2 2\nElementType = MET_UCHAR\nElementDataFile = gone.raw\n";
+    let e = open_err(
+        &write(dir.path(), "d.mhd", h.as_bytes()),
+        &Overrides::default(),
+    );
+    assert!(
+        matches!(e, InputError::MissingDataFile { .. }) && e.to_string().contains("gone.raw"),
+        "{e}"
+    );
+}
+
+#[test]
+fn truncated_gzip_while_streaming() {
+    let dir = tmpdir();
+    let bytes = fs::read(data("pynrrd_ball/BallBinary30x30x30_gz.nrrd")).unwrap();
+    let p = write(dir.path(), "cut.nrrd", &bytes[..bytes.len() - 600]);
+    let mut src = open_ok(&p, &Overrides::default());
+    let mut out = vec![0u8; 30 * 30 * 2 * 30];
+    let e = src.read_box(0..30, 0..30, 0..30, &mut out).unwrap_err();
+    let msg = e.to_string();
+    assert!(
+        matches!(
+            e,
+            InputError::Decode { .. } | InputError::StreamShort { .. }
+        ),
+        "{msg}"
+    );
+    assert!(msg.contains("cut.nrrd") && msg.contains("gzip"), "{msg}");
+    // Losing only the 8-byte trailer (CRC and length) is still an error.
+    let p = write(dir.path(), "cut8.nrrd", &bytes[..bytes.len() - 8]);
+    let mut src = open_ok(&p, &Overrides::default());
+    assert!(src.read_box(0..30, 0..30, 0..30, &mut out).is_err());
+}
+
+#[test]
+fn raw_truncated_while_streaming() {
+    let dir = tmpdir();
+    let p = write(dir.path(), "shrink.raw", &[7u8; 4 * 4 * 4]);
+    let mut src = open_ok(&p, &raw_ov([4, 4, 4], DType::U8));
+    fs::OpenOptions::new()
+        .write(true)
+        .open(&p)
+        .unwrap()
+        .set_len(40)
+        .unwrap();
+    let mut out = vec![0u8; 32];
+    let e = src.read_box(2..4, 0..4, 0..4, &mut out).unwrap_err();
+    let msg = e.to_string();
+    assert!(
+        matches!(e, InputError::Truncated { offset: 32, .. })
+            && msg.contains("shrink.raw")
+            && msg.contains("32"),
+        "{msg}"
+    );
+}
+
+#[test]
+fn bad_read_box_requests() {
+    let p = data("scivis/nucleon/nucleon_41x41x41_uint8.raw");
+    let mut src = open_ok(&p, &raw_ov([41, 41, 41], DType::U8));
+    let mut out = vec![0u8; 10];
+    assert!(matches!(
+        src.read_box(0..1, 0..1, 0..10, &mut out[..9]),
+        Err(InputError::BadBox { .. })
+    ));
+    assert!(matches!(
+        src.read_box(40..42, 0..1, 0..5, &mut out),
+        Err(InputError::BadBox { .. })
+    ));
+    #[allow(clippy::reversed_empty_ranges)]
+    let r = src.read_box(3..2, 0..1, 0..1, &mut out);
+    assert!(matches!(r, Err(InputError::BadBox { .. })));
+}
+
+#[test]
+fn header_size_is_capped() {
+    let dir = tmpdir();
+    let mut h = b"NRRD0004\n".to_vec();
+    while h.len() <= layout::HEADER_CAP + 10 {
+        h.extend_from_slice(b"# filler comment line\n");
+    }
+    let e = open_err(&write(dir.path(), "big.nrrd", &h), &Overrides::default());
+    assert!(e.to_string().contains("longer than"), "{e}");
+}
+
+#[test]
+fn file_name_templates() {
+    let many = |s: &str| match layout::parse_pattern(s) {
+        Some(Ok(layout::DataFiles::Many { names, subdim })) => (names, subdim),
+        other => panic!("{s}: {other:?}"),
+    };
+    assert_eq!(
+        many("quarter.%d 1 3 1").0,
+        ["quarter.1", "quarter.2", "quarter.3"]
+    );
+    assert_eq!(
+        many("s%03d.raw 9 11 2 2"),
+        (
+            vec!["s009.raw".to_string(), "s011.raw".to_string()],
+            Some(2)
+        )
+    );
+    assert_eq!(many("a%-3d| 5 5 1").0, ["a5  |"]);
+    assert!(layout::parse_pattern("plain name.raw").is_none());
+    assert!(matches!(layout::parse_pattern("x%d 1 5 -1"), Some(Err(_))));
+    assert!(matches!(layout::parse_pattern("x%d 1 5 0"), Some(Err(_))));
+    assert!(matches!(layout::parse_pattern("x%d%d 1 5 1"), Some(Err(_))));
+}

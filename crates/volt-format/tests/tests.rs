@@ -1,0 +1,9 @@
+//! The integration tests of volt-format, as one binary (so they link once).
+
+mod hostile;
+mod replay;
+mod roundtrip;
+mod seeds;
+mod util;
+mod versions;
+mod writer;

@@ -1,0 +1,5 @@
+//! End-to-end tests: the real `volt-brick` and `volt-render` binaries on real and synthetic
+//! volumes, in temporary directories. One test binary, so that it links once.
+
+mod brick;
+mod util;

@@ -1,0 +1,87 @@
+//! Helpers: locating the binaries and the shared data, running commands, reading raw files.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+/// Path of a workspace binary built alongside this test (target/<profile>/NAME).
+pub fn bin(name: &str) -> PathBuf {
+    let exe = std::env::current_exe().expect("test executable path");
+    let dir = exe.parent().and_then(Path::parent).expect("target/<profile>");
+    let p = dir.join(name);
+    assert!(
+        p.exists(),
+        "{} not found: build the workspace first (cargo test --workspace builds it)",
+        p.display()
+    );
+    p
+}
+
+/// The shared test data (../shared/data beside the checkout). Tests that need it fail, with
+/// this message, when it is absent: they must not pass by skipping.
+pub fn data(rel: &str) -> PathBuf {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data");
+    let p = root.join(rel);
+    assert!(p.exists(), "shared test data missing: {} (expected ../shared/data beside the checkout)", p.display());
+    p
+}
+
+/// Runs `volt-brick ARGS`, returning its output.
+pub fn brick(args: &[&str]) -> Output {
+    Command::new(bin("volt-brick")).args(args).output().expect("run volt-brick")
+}
+
+/// Runs `volt-brick ARGS` and asserts success.
+pub fn brick_ok(args: &[&str]) -> Output {
+    let o = brick(args);
+    assert!(
+        o.status.success(),
+        "volt-brick {args:?} failed:\n{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    o
+}
+
+/// Runs `volt-brick ARGS`, asserts failure, returns stderr.
+pub fn brick_err(args: &[&str]) -> String {
+    let o = brick(args);
+    assert!(!o.status.success(), "volt-brick {args:?} should have failed");
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// A path string.
+pub fn s(p: &Path) -> &str {
+    p.to_str().expect("utf-8 path")
+}
+
+/// Reads little-endian f32 values.
+pub fn read_f32(p: &Path) -> Vec<f32> {
+    std::fs::read(p)
+        .expect("read")
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+        .collect()
+}
+
+/// Writes little-endian f32 values.
+pub fn write_f32(p: &Path, v: &[f32]) {
+    let b: Vec<u8> = v.iter().flat_map(|x| x.to_le_bytes()).collect();
+    std::fs::write(p, b).expect("write");
+}
+
+/// `info --json` of a file.
+pub fn info(p: &Path) -> serde_json::Value {
+    let o = brick_ok(&["info", "--json", s(p)]);
+    serde_json::from_slice(&o.stdout).expect("info json")
+}
+
+/// A small deterministic generator (xorshift) for test data.
+pub struct Rng(pub u64);
+impl Rng {
+    /// Next value in [0, 1).
+    pub fn next_f64(&mut self) -> f64 {
+        self.0 ^= self.0 << 13;
+        self.0 ^= self.0 >> 7;
+        self.0 ^= self.0 << 17;
+        (self.0 >> 11) as f64 / (1u64 << 53) as f64
+    }
+}
