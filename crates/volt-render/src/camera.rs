@@ -467,7 +467,7 @@ fn slerp(a: Quat, b: Quat, t: f64) -> Quat {
 /// Centripetal Catmull-Rom (Barry–Goldman) between `p1` (t = 0) and `p2` (t = 1).
 fn catmull_rom(p0: V3, p1: V3, p2: V3, p3: V3, t: f64) -> V3 {
     let d12 = distance(p1, p2);
-    if !(d12 > 0.0) {
+    if d12.is_nan() || d12 <= 0.0 {
         return p1;
     }
     // A neighbour on top of its end point would give a zero knot interval; mirror instead.

@@ -425,7 +425,7 @@ pub enum SceneError {
         field: String,
         /// The underlying error (which carries the preset's own path, line and column).
         #[source]
-        source: TransferError,
+        source: Box<TransferError>,
     },
 }
 
@@ -1093,7 +1093,7 @@ fn scene_error(p: Problem, path: Option<PathBuf>, pos: Option<(usize, usize)>) -
             line,
             column,
             field,
-            source,
+            source: Box::new(source),
         },
     }
 }
@@ -1587,6 +1587,16 @@ mod tests {
             .resolve((0.0, 1.0), ([0.0; 3], [f64::INFINITY; 3]))
             .unwrap_err();
         assert_eq!(e.field(), Some("volume"));
+    }
+
+    #[test]
+    fn serialised_scene_parses_back() {
+        let text = r#"{"camera": {"keyframes": [{"position": [1, 2, 3], "frames": 4}, {}]},
+            "transfer_function": {"opacity": [[0, 0], [1, 0.5]], "range": [0, 1]},
+            "quality": {"early_termination": null}, "missing": {"color": [1, 0, 0, 1]}}"#;
+        let s = parse(text).unwrap();
+        let again = parse(&serde_json::to_string_pretty(&s).unwrap()).unwrap();
+        assert_eq!(s, again);
     }
 
     #[test]

@@ -63,7 +63,7 @@ pub struct ColorPoint {
     pub rgb: [f32; 3],
 }
 
-/// An opacity control point: `x` (see [`ColorPoint::x`]), `alpha` in `[0, 1]` per
+/// An opacity control point: `x` (as for [`ColorPoint`]), `alpha` in `[0, 1]` per
 /// `unit_length` (see the module documentation). Serialises as the pair `[x, alpha]`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(from = "[f64; 2]", into = "[f64; 2]")]
@@ -505,7 +505,8 @@ fn rescale<P: Knot + Copy>(
     with_x: impl Fn(&P, f64) -> P,
 ) -> Vec<P> {
     let (first, last) = (points[0].x(), points[points.len() - 1].x());
-    if !(last > first) {
+    // Positions were checked finite by the caller.
+    if last <= first {
         let p = points[points.len() - 1];
         return vec![with_x(&p, range.0), with_x(&p, range.1)];
     }
@@ -559,7 +560,7 @@ pub struct LutMapping {
 impl LutMapping {
     /// The mapping for a table of `n` entries over `range` (`n < 2` maps everything to 0).
     pub fn new(range: (f64, f64), n: usize) -> Self {
-        if n < 2 || !(range.1 > range.0) {
+        if n < 2 || range.0.is_nan() || range.1.is_nan() || range.1 <= range.0 {
             return LutMapping {
                 lo: range.0 as f32,
                 scale: 0.0,
@@ -629,7 +630,7 @@ pub fn max_opacity_in_lut(lut: &[[f32; 4]], range: (f64, f64), lo: f64, hi: f64)
 /// `alpha0`: `−expm1(ratio·log1p(−alpha0))` (accurate for tiny `alpha0`, unlike
 /// `1 − (1 − alpha0)^ratio`). `alpha0` is clamped to `[0, 1]`; a non-positive ratio gives 0.
 pub fn corrected_opacity(alpha0: f64, ratio: f64) -> f64 {
-    if !(ratio > 0.0) || !(alpha0 > 0.0) {
+    if ratio.is_nan() || alpha0.is_nan() || ratio <= 0.0 || alpha0 <= 0.0 {
         return 0.0;
     }
     if alpha0 >= 1.0 {
@@ -642,7 +643,7 @@ pub fn corrected_opacity(alpha0: f64, ratio: f64) -> f64 {
 /// renderer accumulates (with compensated summation) instead of multiplying transmittances.
 /// `alpha0 ≥ 1` gives infinity.
 pub fn optical_depth(alpha0: f64, ratio: f64) -> f64 {
-    if !(ratio > 0.0) || !(alpha0 > 0.0) {
+    if ratio.is_nan() || alpha0.is_nan() || ratio <= 0.0 || alpha0 <= 0.0 {
         return 0.0;
     }
     if alpha0 >= 1.0 {
@@ -972,7 +973,7 @@ fn paraview_opacity_points(v: &[f64]) -> Result<Vec<OpacityPoint>, String> {
             break;
         };
         let (x1, a1) = (next[0], unit32(next[1]));
-        if !(x1 > x) {
+        if x1 <= x {
             continue;
         }
         // vtk clamps the midpoint the same way.
@@ -1429,7 +1430,7 @@ mod tests {
         assert_eq!(cw.color_space.as_deref(), Some("Diverging"));
         assert_eq!(cw.colors.len(), 3);
         assert_eq!(cw.colors[0].x, -1.0);
-        assert!((cw.colors[2].rgb[0] - 0.705_882_35).abs() < 1e-6);
+        assert!((cw.colors[2].rgb[0] - 0.705_882).abs() < 1e-6);
         assert_eq!(cw.nan_color, Some([1.0, 1.0, 0.0, 1.0]));
         assert_eq!(cw.opacity.as_ref().unwrap().len(), 2);
         // The string with a quote, a comma and a bracket inside survived the comma stripping.

@@ -200,13 +200,14 @@ pub(crate) fn build_with_cache(
                     if start > 0 {
                         parts.push(format!("{start} header"));
                     }
-                    match spec.skip {
-                        Skip::Bytes(0) => {}
-                        Skip::Bytes(b) => parts.push(format!("{b} byte skip")),
-                        Skip::FromEnd => parts.insert(0, "at least".to_string()),
+                    if let Skip::Bytes(b @ 1..) = spec.skip {
+                        parts.push(format!("{b} byte skip"));
                     }
                     parts.push(format!("{piece_len} voxel bytes{which}"));
-                    let detail = parts.join(" + ").replacen("at least + ", "at least ", 1);
+                    let detail = match spec.skip {
+                        Skip::FromEnd => format!("at least {} (byte skip -1)", parts.join(" + ")),
+                        Skip::Bytes(_) => parts.join(" + "),
+                    };
                     let detail = if n == 1 {
                         format!("{detail}: {}", shape(&desc))
                     } else {

@@ -144,29 +144,27 @@ impl StreamSource {
             let idx = self.starts.partition_point(|&s| s <= off) - 1;
             let within = off - self.starts[idx];
             let piece = &self.pieces[idx];
-            let reuse = matches!(&self.cursor, Some(c) if c.piece == idx && c.pos <= within);
-            if !reuse {
-                // Drop the old decoder first: it may hold the only open handle to a big file.
-                self.cursor = None;
-                let mut reader = open_decoder(
-                    &piece.path,
-                    enc,
-                    piece.offset,
-                    self.desc.dtype,
-                    self.desc.endian,
-                )?;
-                skip_decoded(&mut *reader, piece, enc, 0, piece.skip, &mut self.discard)?;
-                self.cursor = Some(Cursor {
-                    piece: idx,
-                    reader,
-                    pos: 0,
-                });
-            }
-            let Some(c) = self.cursor.as_mut() else {
-                return Err(InputError::Invalid {
-                    path: piece.path.clone(),
-                    message: "internal error: no decoder".into(),
-                });
+            // The cursor is taken out and put back only on success: after an error its
+            // position is unknown, and reusing it would return shifted data.
+            let mut c = match self.cursor.take() {
+                Some(c) if c.piece == idx && c.pos <= within => c,
+                old => {
+                    // Drop the old decoder first: it may hold the only handle to a big file.
+                    drop(old);
+                    let mut reader = open_decoder(
+                        &piece.path,
+                        enc,
+                        piece.offset,
+                        self.desc.dtype,
+                        self.desc.endian,
+                    )?;
+                    skip_decoded(&mut *reader, piece, enc, 0, piece.skip, &mut self.discard)?;
+                    Cursor {
+                        piece: idx,
+                        reader,
+                        pos: 0,
+                    }
+                }
             };
             if c.pos < within {
                 skip_decoded(
@@ -192,6 +190,7 @@ impl StreamSource {
             if c.pos == piece.len {
                 check_end(&mut *c.reader, piece, enc)?;
             }
+            self.cursor = Some(c);
             off += n as u64;
             buf = rest;
         }

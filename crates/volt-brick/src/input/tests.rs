@@ -886,6 +886,15 @@ fn truncated_gzip_while_streaming() {
         "{msg}"
     );
     assert!(msg.contains("cut.nrrd") && msg.contains("gzip"), "{msg}");
+    // After the error the decoder restarts: the intact first layer still reads right, and the
+    // damaged part fails again instead of returning shifted data.
+    let reference = fs::read(data("pynrrd_ball/BallBinary30x30x30.raw")).unwrap();
+    let first: Vec<u8> = le_i16(&reference[..1800])
+        .iter()
+        .flat_map(|v| v.to_ne_bytes())
+        .collect();
+    assert!(read_box_vec(&mut *src, 0..1, 0..30, 0..30) == first);
+    assert!(src.read_box(0..30, 0..30, 0..30, &mut out).is_err());
     // Losing only the 8-byte trailer (CRC and length) is still an error.
     let p = write(dir.path(), "cut8.nrrd", &bytes[..bytes.len() - 8]);
     let mut src = open_ok(&p, &Overrides::default());
