@@ -4,6 +4,11 @@ mod commands;
 
 use clap::Parser;
 
+// The pipeline allocates and frees many layer- and brick-sized buffers; glibc returns each to
+// the kernel and faults it in again (seconds of system time per GB), mimalloc reuses them.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 fn main() {
     let cli = commands::Cli::parse();
     if let Err(e) = cli.run() {

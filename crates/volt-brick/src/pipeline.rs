@@ -319,31 +319,36 @@ impl<T: Voxel> LevelRun<T> {
             volt_format::FormatError::Misuse(format!("no node at level {} {coord:?}", self.l))
         })?;
         let mut raw_len = 0;
-        let (codec, payload) = if kind == BrickKind::Data {
-            let mut bytes = Vec::new();
-            T::extend_le(vox, &mut bytes);
-            raw_len = bytes.len() as u64;
+        // Little-endian hosts write the voxels as they lie in memory; others convert.
+        let converted: Vec<u8>;
+        let le: &[u8] = if cfg!(target_endian = "little") {
+            bytemuck::cast_slice(vox)
+        } else {
+            let mut b = Vec::new();
+            T::extend_le(vox, &mut b);
+            converted = b;
+            &converted
+        };
+        let compressed: Vec<u8>;
+        let (codec, payload): (Codec, &[u8]) = if kind == BrickKind::Data {
+            raw_len = le.len() as u64;
             match sink.codec {
-                CodecChoice::None => (Codec::None, bytes),
+                CodecChoice::None => (Codec::None, le),
                 CodecChoice::Zstd(level) => {
-                    let c = zstd::bulk::compress(&bytes, level).map_err(|e| {
-                        volt_format::FormatError::Codec {
-                            brick: node,
-                            message: e.to_string(),
-                        }
+                    compressed = zstd::bulk::compress(le, level).map_err(|e| {
+                        volt_format::FormatError::Codec { brick: node, message: e.to_string() }
                     })?;
-                    if c.len() < bytes.len() {
-                        (Codec::Zstd, c)
+                    if compressed.len() < le.len() {
+                        (Codec::Zstd, &compressed)
                     } else {
-                        (Codec::None, bytes)
+                        (Codec::None, le)
                     }
                 }
             }
         } else {
-            (Codec::None, Vec::new())
+            (Codec::None, &[])
         };
-        sink.writer
-            .write_brick(node, kind, codec, stats, &payload)?;
+        sink.writer.write_brick(node, kind, codec, stats, payload)?;
         let mut t = sink.totals.lock().expect("totals");
         t.kinds[kind as usize] += 1;
         if t.per_level.len() <= self.l {
@@ -790,13 +795,17 @@ pub fn run<T: Voxel>(
                 let mut z = 0;
                 while z < dims_z {
                     let n = chunk.min(dims_z - z);
-                    let mut buf = vec![T::default(); area * n as usize];
-                    let r = src.read(z..z + n, reg[1].clone(), reg[0].clone(), &mut buf);
-                    let msg = r.map(|()| {
-                        buf.chunks_exact(area)
-                            .map(|c| Arc::new(c.to_vec()))
-                            .collect::<Vec<_>>()
-                    });
+                    let mut layers = Vec::with_capacity(n as usize);
+                    let mut r = Ok(());
+                    for k in 0..n {
+                        let mut buf = vec![T::default(); area];
+                        r = src.read(z + k..z + k + 1, reg[1].clone(), reg[0].clone(), &mut buf);
+                        if r.is_err() {
+                            break;
+                        }
+                        layers.push(Arc::new(buf));
+                    }
+                    let msg = r.map(|()| layers);
                     let failed = msg.is_err();
                     if tx.send(msg).is_err() || failed {
                         return;

@@ -3,7 +3,9 @@
 use volt_format::DType;
 
 /// A stored voxel value.
-pub trait Voxel: Copy + Send + Sync + PartialEq + Default + std::fmt::Debug + 'static {
+pub trait Voxel:
+    Copy + Send + Sync + PartialEq + Default + std::fmt::Debug + bytemuck::Pod + 'static
+{
     /// The format's name for the type.
     const DTYPE: DType;
     /// Widens to f64 (NaN for missing).

@@ -1,0 +1,235 @@
+//! Which frames this process renders and where they go: output patterns (`frame_%04d.png`),
+//! frame ranges, shards (from `--shard I/N` or Slurm array variables) and resume.
+
+use std::path::{Path, PathBuf};
+
+/// Errors in frame selection and output naming.
+#[derive(Debug, thiserror::Error, PartialEq, Eq)]
+pub enum FramesError {
+    /// Several frames but no `%0Nd` in the output path.
+    #[error("{frames} frames need a numbered output pattern such as 'out/frame_%04d.png' (got '{pattern}')")]
+    NeedsPattern {
+        /// Frames to render.
+        frames: usize,
+        /// The output given.
+        pattern: String,
+    },
+    /// A malformed pattern, range or shard.
+    #[error("{0}")]
+    Invalid(String),
+}
+
+/// An output path, with or without a printf-style frame number (`%d`, `%04d`).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct OutputPattern {
+    prefix: String,
+    suffix: String,
+    width: Option<usize>,
+}
+
+impl OutputPattern {
+    /// Parses `out/frame_%04d.png` (one `%0Nd` or `%d`; `%%` is a literal `%`).
+    pub fn parse(s: &str) -> Result<OutputPattern, FramesError> {
+        let mut prefix = String::new();
+        let mut rest = s;
+        let mut found: Option<(usize, usize)> = None; // (width, index after)
+        while let Some(i) = rest.find('%') {
+            prefix.push_str(&rest[..i]);
+            let tail = &rest[i + 1..];
+            if let Some(t) = tail.strip_prefix('%') {
+                prefix.push('%');
+                rest = t;
+                continue;
+            }
+            let digits: String = tail.chars().take_while(|c| c.is_ascii_digit()).collect();
+            if tail[digits.len()..].starts_with('d') {
+                if found.is_some() {
+                    return Err(FramesError::Invalid(format!("output pattern '{s}' has more than one %d")));
+                }
+                let w = if digits.is_empty() { 0 } else { digits.parse().unwrap_or(0) };
+                if w > 12 {
+                    return Err(FramesError::Invalid(format!("output pattern '{s}': width {w} is too large")));
+                }
+                found = Some((w, 0));
+                let after = &tail[digits.len() + 1..];
+                return Ok(OutputPattern {
+                    prefix,
+                    suffix: after.replace("%%", "%"),
+                    width: Some(w),
+                });
+            }
+            return Err(FramesError::Invalid(format!(
+                "output pattern '{s}': only %d, %0Nd and %% are understood"
+            )));
+        }
+        prefix.push_str(rest);
+        Ok(OutputPattern { prefix, suffix: String::new(), width: None })
+    }
+
+    /// Whether the pattern numbers frames.
+    pub fn is_numbered(&self) -> bool {
+        self.width.is_some()
+    }
+
+    /// The path of frame `i`.
+    pub fn path(&self, i: usize) -> PathBuf {
+        match self.width {
+            None => PathBuf::from(&self.prefix),
+            Some(w) => PathBuf::from(format!("{}{:0w$}{}", self.prefix, i, self.suffix, w = w)),
+        }
+    }
+}
+
+/// Shard `index` of `count` (0-based index).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Shard {
+    /// This shard.
+    pub index: usize,
+    /// Number of shards.
+    pub count: usize,
+}
+
+impl Shard {
+    /// The whole job.
+    pub const ALL: Shard = Shard { index: 0, count: 1 };
+
+    /// Parses `I/N` with 0 ≤ I < N.
+    pub fn parse(s: &str) -> Result<Shard, FramesError> {
+        let bad = || FramesError::Invalid(format!("--shard must be I/N with 0 <= I < N, got '{s}'"));
+        let (i, n) = s.split_once('/').ok_or_else(bad)?;
+        let (index, count) = (i.trim().parse().map_err(|_| bad())?, n.trim().parse().map_err(|_| bad())?);
+        if count == 0 || index >= count {
+            return Err(bad());
+        }
+        Ok(Shard { index, count })
+    }
+
+    /// The shard of a Slurm array task: `SLURM_ARRAY_TASK_ID` with `SLURM_ARRAY_TASK_COUNT`,
+    /// or with `SLURM_ARRAY_TASK_MIN`/`MAX` (ids counted from MIN) when the count is absent.
+    pub fn from_env(get: impl Fn(&str) -> Option<String>) -> Result<Option<Shard>, FramesError> {
+        let Some(id) = get("SLURM_ARRAY_TASK_ID") else { return Ok(None) };
+        let num = |k: &str| -> Result<Option<usize>, FramesError> {
+            get(k)
+                .map(|v| v.trim().parse::<usize>().map_err(|_| FramesError::Invalid(format!("{k}={v} is not a number"))))
+                .transpose()
+        };
+        let id: usize = id
+            .trim()
+            .parse()
+            .map_err(|_| FramesError::Invalid(format!("SLURM_ARRAY_TASK_ID={id} is not a number")))?;
+        let min = num("SLURM_ARRAY_TASK_MIN")?.unwrap_or(0);
+        let count = match (num("SLURM_ARRAY_TASK_COUNT")?, num("SLURM_ARRAY_TASK_MAX")?) {
+            (Some(c), _) => c,
+            (None, Some(max)) => max + 1 - min,
+            (None, None) => {
+                return Err(FramesError::Invalid(
+                    "SLURM_ARRAY_TASK_ID is set but neither SLURM_ARRAY_TASK_COUNT nor SLURM_ARRAY_TASK_MAX".into(),
+                ))
+            }
+        };
+        let index = id.checked_sub(min).ok_or_else(|| {
+            FramesError::Invalid(format!("SLURM_ARRAY_TASK_ID {id} is below SLURM_ARRAY_TASK_MIN {min}"))
+        })?;
+        if count == 0 || index >= count {
+            return Err(FramesError::Invalid(format!(
+                "array task {id} is outside the array (min {min}, count {count})"
+            )));
+        }
+        Ok(Some(Shard { index, count }))
+    }
+}
+
+/// Parses `A..B` (end exclusive), `A..=B`, `A..` or a single frame `A`.
+pub fn parse_range(s: &str, total: usize) -> Result<std::ops::Range<usize>, FramesError> {
+    let bad = || FramesError::Invalid(format!("--frames must be A..B, A..=B, A.. or A (got '{s}')"));
+    let r = if let Some((a, b)) = s.split_once("..") {
+        let a: usize = if a.is_empty() { 0 } else { a.parse().map_err(|_| bad())? };
+        let b: usize = if let Some(b) = b.strip_prefix('=') {
+            b.parse::<usize>().map_err(|_| bad())? + 1
+        } else if b.is_empty() {
+            total
+        } else {
+            b.parse().map_err(|_| bad())?
+        };
+        a..b
+    } else {
+        let a: usize = s.parse().map_err(|_| bad())?;
+        a..a + 1
+    };
+    if r.start >= r.end || r.end > total {
+        return Err(FramesError::Invalid(format!(
+            "--frames {s} is outside the camera path's {total} frames (0..{total})"
+        )));
+    }
+    Ok(r)
+}
+
+/// The frames of `range` that belong to `shard` (round robin, so that neighbouring frames,
+/// which cost about the same, spread evenly over the shards).
+pub fn shard_frames(range: std::ops::Range<usize>, shard: Shard) -> Vec<usize> {
+    range.filter(|f| f % shard.count == shard.index).collect()
+}
+
+/// Whether frame output `p` is complete: frames are written under a temporary name and
+/// renamed, so an existing non-empty file is a complete frame.
+pub fn is_complete(p: &Path) -> bool {
+    std::fs::metadata(p).map(|m| m.is_file() && m.len() > 0).unwrap_or(false)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn patterns() {
+        let p = OutputPattern::parse("out/frame_%04d.png").unwrap();
+        assert!(p.is_numbered());
+        assert_eq!(p.path(7), PathBuf::from("out/frame_0007.png"));
+        assert_eq!(OutputPattern::parse("a%db").unwrap().path(12), PathBuf::from("a12b"));
+        let p = OutputPattern::parse("view.png").unwrap();
+        assert!(!p.is_numbered());
+        assert_eq!(p.path(3), PathBuf::from("view.png"));
+        assert_eq!(OutputPattern::parse("100%%_%02d.png").unwrap().path(1), PathBuf::from("100%_01.png"));
+        assert!(OutputPattern::parse("a%s.png").is_err());
+        assert!(OutputPattern::parse("a%d%d.png").is_err());
+    }
+
+    #[test]
+    fn shards_and_slurm() {
+        assert_eq!(Shard::parse("1/4").unwrap(), Shard { index: 1, count: 4 });
+        assert!(Shard::parse("4/4").is_err());
+        assert!(Shard::parse("x").is_err());
+        let env = |pairs: &'static [(&'static str, &'static str)]| {
+            move |k: &str| pairs.iter().find(|(a, _)| *a == k).map(|(_, v)| v.to_string())
+        };
+        assert_eq!(Shard::from_env(env(&[])).unwrap(), None);
+        assert_eq!(
+            Shard::from_env(env(&[("SLURM_ARRAY_TASK_ID", "2"), ("SLURM_ARRAY_TASK_COUNT", "4")])).unwrap(),
+            Some(Shard { index: 2, count: 4 })
+        );
+        // ids 10..=13: count from min/max
+        assert_eq!(
+            Shard::from_env(env(&[
+                ("SLURM_ARRAY_TASK_ID", "12"),
+                ("SLURM_ARRAY_TASK_MIN", "10"),
+                ("SLURM_ARRAY_TASK_MAX", "13")
+            ]))
+            .unwrap(),
+            Some(Shard { index: 2, count: 4 })
+        );
+        assert!(Shard::from_env(env(&[("SLURM_ARRAY_TASK_ID", "5"), ("SLURM_ARRAY_TASK_COUNT", "4")])).is_err());
+    }
+
+    #[test]
+    fn ranges_and_sharding_cover_every_frame_once() {
+        assert_eq!(parse_range("2..5", 10).unwrap(), 2..5);
+        assert_eq!(parse_range("2..=5", 10).unwrap(), 2..6);
+        assert_eq!(parse_range("3..", 10).unwrap(), 3..10);
+        assert_eq!(parse_range("4", 10).unwrap(), 4..5);
+        assert!(parse_range("8..12", 10).is_err());
+        assert!(parse_range("5..5", 10).is_err());
+        let mut all: Vec<usize> = (0..3).flat_map(|i| shard_frames(0..10, Shard { index: i, count: 3 })).collect();
+        all.sort();
+        assert_eq!(all, (0..10).collect::<Vec<_>>());
+    }
+}
