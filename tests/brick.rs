@@ -10,36 +10,67 @@ use crate::util::*;
 fn round_trip(input: &Path, extra: &[&str], brick_size: &str, expected: &[u8]) {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("v.volt");
-    let mut args = vec!["ingest", s(input), "-o", s(&out), "--brick", brick_size, "--progress", "never"];
+    let mut args = vec![
+        "ingest",
+        s(input),
+        "-o",
+        s(&out),
+        "--brick",
+        brick_size,
+        "--progress",
+        "never",
+    ];
     args.extend_from_slice(extra);
     brick_ok(&args);
     brick_ok(&["verify", s(&out)]);
     let raw = dir.path().join("l0.raw");
     brick_ok(&["extract", s(&out), "--level", "0", "-o", s(&raw)]);
     let got = std::fs::read(&raw).unwrap();
-    assert_eq!(got.len(), expected.len(), "{}: level-0 size", input.display());
+    assert_eq!(
+        got.len(),
+        expected.len(),
+        "{}: level-0 size",
+        input.display()
+    );
     if got != expected {
         let i = got.iter().zip(expected).position(|(a, b)| a != b).unwrap();
-        panic!("{}: level 0 differs from the input at byte {i}", input.display());
+        panic!(
+            "{}: level 0 differs from the input at byte {i}",
+            input.display()
+        );
     }
 }
 
 fn swap4(b: &[u8]) -> Vec<u8> {
-    b.chunks_exact(4).flat_map(|c| [c[3], c[2], c[1], c[0]]).collect()
+    b.chunks_exact(4)
+        .flat_map(|c| [c[3], c[2], c[1], c[0]])
+        .collect()
 }
 
 #[test]
 fn raw_scivis_volumes_round_trip() {
     let sets: &[(&str, &str)] = &[
         ("scivis/nucleon/nucleon_41x41x41_uint8.raw", "41,41,41"),
-        ("scivis/marschner_lobb/marschner_lobb_41x41x41_uint8.raw", "41,41,41"),
+        (
+            "scivis/marschner_lobb/marschner_lobb_41x41x41_uint8.raw",
+            "41,41,41",
+        ),
         ("scivis/fuel/fuel_64x64x64_uint8.raw", "64,64,64"),
         ("scivis/neghip/neghip_64x64x64_uint8.raw", "64,64,64"),
         ("scivis/silicium/silicium_98x34x34_uint8.raw", "98,34,34"),
-        ("scivis/hydrogen_atom/hydrogen_atom_128x128x128_uint8.raw", "128,128,128"),
-        ("scivis/shockwave/shockwave_64x64x512_uint8.raw", "64,64,512"),
+        (
+            "scivis/hydrogen_atom/hydrogen_atom_128x128x128_uint8.raw",
+            "128,128,128",
+        ),
+        (
+            "scivis/shockwave/shockwave_64x64x512_uint8.raw",
+            "64,64,512",
+        ),
         ("scivis/frog/frog_256x256x44_uint8.raw", "256,256,44"),
-        ("scivis/blunt_fin/blunt_fin_256x128x64_uint8.raw", "256,128,64"),
+        (
+            "scivis/blunt_fin/blunt_fin_256x128x64_uint8.raw",
+            "256,128,64",
+        ),
         ("scivis/bucky/Bucky.raw", "32,32,32"),
     ];
     for (i, (f, dims)) in sets.iter().enumerate() {
@@ -53,14 +84,29 @@ fn raw_scivis_volumes_round_trip() {
 #[test]
 fn raw_u16_walnut_and_big_endian_ocean_round_trip() {
     let p = data("voreen_walnut/walnut.raw");
-    round_trip(&p, &["--dims", "128,96,114", "--dtype", "u16"], "32", &std::fs::read(&p).unwrap());
+    round_trip(
+        &p,
+        &["--dims", "128,96,114", "--dtype", "u16"],
+        "32",
+        &std::fs::read(&p).unwrap(),
+    );
     // MITgcm: 12 months × 15 levels stacked along z, big-endian f32, land stored as 0.0
     let p = data("mitgcm_global_ocean/lev_t.bin");
     let le = swap4(&std::fs::read(&p).unwrap());
-    round_trip(&p, &["--dims", "90,40,180", "--dtype", "f32", "--endian", "big"], "32", &le);
+    round_trip(
+        &p,
+        &["--dims", "90,40,180", "--dtype", "f32", "--endian", "big"],
+        "32",
+        &le,
+    );
     let p = data("mitgcm_global_ocean/bathymetry.bin");
     let le = swap4(&std::fs::read(&p).unwrap());
-    round_trip(&p, &["--dims", "90,40,1", "--dtype", "f32", "--endian", "big"], "16", &le);
+    round_trip(
+        &p,
+        &["--dims", "90,40,1", "--dtype", "f32", "--endian", "big"],
+        "16",
+        &le,
+    );
 }
 
 #[test]
@@ -78,7 +124,12 @@ fn nrrd_variants_round_trip() {
         round_trip(&data(&format!("pynrrd_ball/{f}")), &[], "16", &ball);
     }
     let nucleon = std::fs::read(data("voreen_nucleon_nrrd/nucleon.raw")).unwrap();
-    round_trip(&data("voreen_nucleon_nrrd/nucleon.nrrd"), &[], "16", &nucleon);
+    round_trip(
+        &data("voreen_nucleon_nrrd/nucleon.nrrd"),
+        &[],
+        "16",
+        &nucleon,
+    );
     let mut headsq = Vec::new();
     for i in 1..=93 {
         headsq.extend(std::fs::read(data(&format!("vtk_headsq/quarter.{i}"))).unwrap());
@@ -92,9 +143,16 @@ fn metaimage_round_trip() {
     round_trip(&data("vtk_headmr/HeadMRVolume.mhd"), &[], "16", &raw);
     let z = std::fs::read(data("vtk_frogtissue/frogtissue.zraw")).unwrap();
     let mut frog = Vec::new();
-    flate2::read::ZlibDecoder::new(&z[..]).read_to_end(&mut frog).unwrap();
+    flate2::read::ZlibDecoder::new(&z[..])
+        .read_to_end(&mut frog)
+        .unwrap();
     assert_eq!(frog.len(), 500 * 470 * 136);
-    round_trip(&data("vtk_frogtissue/frogtissue.mhd"), &["--codec", "zstd"], "64", &frog);
+    round_trip(
+        &data("vtk_frogtissue/frogtissue.mhd"),
+        &["--codec", "zstd"],
+        "64",
+        &frog,
+    );
 }
 
 #[test]
@@ -104,21 +162,50 @@ fn legacy_vtk_as_raw_with_header_bytes() {
     let body = &bytes[209..209 + 68 * 68 * 68];
     round_trip(
         &p,
-        &["--dims", "68,68,68", "--dtype", "u8", "--header-bytes", "209", "--allow-trailing-bytes"],
+        &[
+            "--dims",
+            "68,68,68",
+            "--dtype",
+            "u8",
+            "--header-bytes",
+            "209",
+            "--allow-trailing-bytes",
+        ],
         "32",
         body,
     );
     // without the flag the trailing newline is a size mismatch, reported with both numbers
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("x.volt");
-    let e = brick_err(&["ingest", s(&p), "-o", s(&out), "--dims", "68,68,68", "--dtype", "u8", "--header-bytes", "209"]);
+    let e = brick_err(&[
+        "ingest",
+        s(&p),
+        "-o",
+        s(&out),
+        "--dims",
+        "68,68,68",
+        "--dtype",
+        "u8",
+        "--header-bytes",
+        "209",
+    ]);
     assert!(e.contains("314642") && e.contains("314641"), "{e}");
     assert!(!out.exists());
 }
 
 fn synth(dir: &Path, kind: &str, dims: &str, extra: &[&str]) -> PathBuf {
     let out = dir.join(format!("{kind}.volt"));
-    let mut a = vec!["synth", kind, "--dims", dims, "-o", s(&out), "--progress", "never", "--force"];
+    let mut a = vec![
+        "synth",
+        kind,
+        "--dims",
+        dims,
+        "-o",
+        s(&out),
+        "--progress",
+        "never",
+        "--force",
+    ];
     a.extend_from_slice(extra);
     brick_ok(&a);
     out
@@ -138,8 +225,18 @@ fn linear_ramp_is_exact_at_every_level() {
     let inf = info(&f);
     for lv in inf["levels"].as_array().unwrap() {
         let l = lv["level"].as_u64().unwrap() as usize;
-        let d: Vec<u64> = lv["dims"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).collect();
-        let sc: Vec<u32> = lv["scale_log2"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as u32).collect();
+        let d: Vec<u64> = lv["dims"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_u64().unwrap())
+            .collect();
+        let sc: Vec<u32> = lv["scale_log2"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_u64().unwrap() as u32)
+            .collect();
         let v = extract_level(&f, l);
         for z in 0..d[2] {
             for y in 0..d[1] {
@@ -160,11 +257,26 @@ fn constant_under_random_nan_mask_stays_constant() {
     let dir = tempfile::tempdir().unwrap();
     let (nx, ny, nz) = (70usize, 45usize, 33usize);
     let mut rng = Rng(12345);
-    let v: Vec<f32> = (0..nx * ny * nz).map(|_| if rng.next_f64() < 0.6 { f32::NAN } else { 7.25 }).collect();
+    let v: Vec<f32> = (0..nx * ny * nz)
+        .map(|_| if rng.next_f64() < 0.6 { f32::NAN } else { 7.25 })
+        .collect();
     let raw = dir.path().join("c.raw");
     write_f32(&raw, &v);
     let out = dir.path().join("c.volt");
-    brick_ok(&["ingest", s(&raw), "-o", s(&out), "--dims", "70,45,33", "--dtype", "f32", "--brick", "16", "--progress", "never"]);
+    brick_ok(&[
+        "ingest",
+        s(&raw),
+        "-o",
+        s(&out),
+        "--dims",
+        "70,45,33",
+        "--dtype",
+        "f32",
+        "--brick",
+        "16",
+        "--progress",
+        "never",
+    ]);
     brick_ok(&["verify", s(&out)]);
     let inf = info(&out);
     let valid = v.iter().filter(|x| !x.is_nan()).count() as u64;
@@ -172,7 +284,10 @@ fn constant_under_random_nan_mask_stays_constant() {
     assert_eq!(inf["value_range"], serde_json::json!([7.25, 7.25]));
     for l in 0..inf["levels"].as_array().unwrap().len() {
         let lv = extract_level(&out, l);
-        assert!(lv.iter().all(|x| x.is_nan() || *x == 7.25), "level {l} leaked a value");
+        assert!(
+            lv.iter().all(|x| x.is_nan() || *x == 7.25),
+            "level {l} leaked a value"
+        );
         if l > 0 {
             assert!(lv.iter().any(|x| *x == 7.25), "level {l} lost every value");
         }
@@ -196,11 +311,27 @@ fn extreme_values_average_without_overflow() {
     let raw = dir.path().join("e.raw");
     write_f32(&raw, &v);
     let out = dir.path().join("e.volt");
-    brick_ok(&["ingest", s(&raw), "-o", s(&out), "--dims", "40,40,40", "--dtype", "f32", "--brick", "16", "--progress", "never"]);
+    brick_ok(&[
+        "ingest",
+        s(&raw),
+        "-o",
+        s(&out),
+        "--dims",
+        "40,40,40",
+        "--dtype",
+        "f32",
+        "--brick",
+        "16",
+        "--progress",
+        "never",
+    ]);
     brick_ok(&["verify", s(&out)]);
     for l in 1..info(&out)["levels"].as_array().unwrap().len() {
         for x in extract_level(&out, l) {
-            assert!(x.is_finite(), "level {l}: {x} (±Inf is missing; averages must not overflow)");
+            assert!(
+                x.is_finite(),
+                "level {l}: {x} (±Inf is missing; averages must not overflow)"
+            );
         }
     }
     // level 0 keeps the extremes and denormals bit for bit; Inf became missing (NaN)
@@ -218,23 +349,65 @@ fn extreme_values_average_without_overflow() {
 fn fill_values_become_missing() {
     let dir = tempfile::tempdir().unwrap();
     // i16 with -999 fill: stored as f32 with NaN
-    let v: Vec<i16> = (0..32 * 32 * 8).map(|i| if i % 7 == 0 { -999 } else { (i % 300) as i16 }).collect();
+    let v: Vec<i16> = (0..32 * 32 * 8)
+        .map(|i| if i % 7 == 0 { -999 } else { (i % 300) as i16 })
+        .collect();
     let raw = dir.path().join("f.raw");
-    std::fs::write(&raw, v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>()).unwrap();
+    std::fs::write(
+        &raw,
+        v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>(),
+    )
+    .unwrap();
     let out = dir.path().join("f.volt");
-    brick_ok(&["ingest", s(&raw), "-o", s(&out), "--dims", "32,32,8", "--dtype", "i16", "--missing=-999", "--brick", "16", "--progress", "never"]);
+    brick_ok(&[
+        "ingest",
+        s(&raw),
+        "-o",
+        s(&out),
+        "--dims",
+        "32,32,8",
+        "--dtype",
+        "i16",
+        "--missing=-999",
+        "--brick",
+        "16",
+        "--progress",
+        "never",
+    ]);
     brick_ok(&["verify", s(&out)]);
     let inf = info(&out);
     assert_eq!(inf["stored_dtype"], "f32");
-    assert!(inf["value_range"][0].as_f64().unwrap() >= 0.0, "the fill value leaked");
+    assert!(
+        inf["value_range"][0].as_f64().unwrap() >= 0.0,
+        "the fill value leaked"
+    );
     for l in 0..inf["levels"].as_array().unwrap().len() {
-        assert!(extract_level(&out, l).iter().all(|x| x.is_nan() || (*x >= 0.0 && *x < 300.0)));
+        assert!(extract_level(&out, l)
+            .iter()
+            .all(|x| x.is_nan() || (*x >= 0.0 && *x < 300.0)));
     }
     // f32 NetCDF default fill
-    let v: Vec<f32> = (0..20 * 20 * 20).map(|i| if i % 3 == 0 { 9.96921e36 } else { 1.0 }).collect();
+    let v: Vec<f32> = (0..20 * 20 * 20)
+        .map(|i| if i % 3 == 0 { 9.96921e36 } else { 1.0 })
+        .collect();
     write_f32(&raw, &v);
     let out2 = dir.path().join("g.volt");
-    brick_ok(&["ingest", s(&raw), "-o", s(&out2), "--dims", "20,20,20", "--dtype", "f32", "--missing", "9.96921e36", "--brick", "16", "--progress", "never"]);
+    brick_ok(&[
+        "ingest",
+        s(&raw),
+        "-o",
+        s(&out2),
+        "--dims",
+        "20,20,20",
+        "--dtype",
+        "f32",
+        "--missing",
+        "9.96921e36",
+        "--brick",
+        "16",
+        "--progress",
+        "never",
+    ]);
     assert_eq!(info(&out2)["value_range"], serde_json::json!([1.0, 1.0]));
 }
 
@@ -244,24 +417,52 @@ fn memory_tiling_gives_identical_levels_and_statistics() {
     let a = dir.path().join("a.volt");
     let b = dir.path().join("b.volt");
     for (out, mem) in [(&a, "1G"), (&b, "6M")] {
-        brick_ok(&["synth", "ocean", "--dims", "300,200,40", "-o", s(out), "--brick", "16", "--memory", mem, "--progress", "never"]);
+        brick_ok(&[
+            "synth",
+            "ocean",
+            "--dims",
+            "300,200,40",
+            "-o",
+            s(out),
+            "--brick",
+            "16",
+            "--memory",
+            mem,
+            "--progress",
+            "never",
+        ]);
     }
     let (ia, ib) = (info(&a), info(&b));
     assert_eq!(ia["levels"], ib["levels"]);
     assert_eq!(ia["value_range"], ib["value_range"]);
     for l in 0..ia["levels"].as_array().unwrap().len() {
         let (x, y) = (extract_level(&a, l), extract_level(&b, l));
-        assert!(x.iter().zip(&y).all(|(p, q)| p.to_bits() == q.to_bits()), "level {l} differs");
+        assert!(
+            x.iter().zip(&y).all(|(p, q)| p.to_bits() == q.to_bits()),
+            "level {l} differs"
+        );
     }
     // brick statistics (errors included) are identical too
     let fa = std::fs::read(&a).unwrap();
     let fb = std::fs::read(&b).unwrap();
-    let (xa, xb) = (volt_format::VoltIndex::parse(&fa).unwrap(), volt_format::VoltIndex::parse(&fb).unwrap());
+    let (xa, xb) = (
+        volt_format::VoltIndex::parse(&fa).unwrap(),
+        volt_format::VoltIndex::parse(&fb).unwrap(),
+    );
     for (p, q) in xa.bricks.iter().zip(&xb.bricks) {
         assert_eq!(p.kind, q.kind);
         let (s1, s2) = (p.stats, q.stats);
-        for (u, v) in [(s1.min, s2.min), (s1.max, s2.max), (s1.mean, s2.mean), (s1.err_max, s2.err_max), (s1.err_rms, s2.err_rms)] {
-            assert!(u.to_bits() == v.to_bits() || (u - v).abs() <= 1e-9 * u.abs().max(1.0), "{u} vs {v}");
+        for (u, v) in [
+            (s1.min, s2.min),
+            (s1.max, s2.max),
+            (s1.mean, s2.mean),
+            (s1.err_max, s2.err_max),
+            (s1.err_rms, s2.err_rms),
+        ] {
+            assert!(
+                u.to_bits() == v.to_bits() || (u - v).abs() <= 1e-9 * u.abs().max(1.0),
+                "{u} vs {v}"
+            );
         }
     }
 }
@@ -282,8 +483,16 @@ fn coarse_brick_errors_measure_the_finest_data() {
             let k = (1u64 << n.level) as f64;
             let want_max = 3.0 * (k - 1.0) / 2.0;
             let want_rms = (3.0 * (k * k - 1.0) / 12.0).sqrt();
-            assert!((e.err_max - want_max).abs() < 1e-9, "node {i}: max {} vs {want_max}", e.err_max);
-            assert!((e.err_rms - want_rms).abs() < 1e-9, "node {i}: rms {} vs {want_rms}", e.err_rms);
+            assert!(
+                (e.err_max - want_max).abs() < 1e-9,
+                "node {i}: max {} vs {want_max}",
+                e.err_max
+            );
+            assert!(
+                (e.err_rms - want_rms).abs() < 1e-9,
+                "node {i}: rms {} vs {want_rms}",
+                e.err_rms
+            );
         }
     }
 }
@@ -294,11 +503,27 @@ fn all_missing_and_constant_bricks_store_no_payload() {
     let f = synth(dir.path(), "constant", "50,40,30", &["--brick", "16"]);
     let inf = info(&f);
     assert_eq!(inf["payload_bytes"], 0);
-    assert_eq!(inf["constant_bricks"].as_u64().unwrap(), inf["nodes"].as_u64().unwrap());
+    assert_eq!(
+        inf["constant_bricks"].as_u64().unwrap(),
+        inf["nodes"].as_u64().unwrap()
+    );
     let raw = dir.path().join("nan.raw");
     write_f32(&raw, &vec![f32::NAN; 30 * 30 * 30]);
     let out = dir.path().join("nan.volt");
-    brick_ok(&["ingest", s(&raw), "-o", s(&out), "--dims", "30,30,30", "--dtype", "f32", "--brick", "16", "--progress", "never"]);
+    brick_ok(&[
+        "ingest",
+        s(&raw),
+        "-o",
+        s(&out),
+        "--dims",
+        "30,30,30",
+        "--dtype",
+        "f32",
+        "--brick",
+        "16",
+        "--progress",
+        "never",
+    ]);
     brick_ok(&["verify", s(&out)]);
     let inf = info(&out);
     assert_eq!(inf["payload_bytes"], 0);
@@ -308,7 +533,21 @@ fn all_missing_and_constant_bricks_store_no_payload() {
     let mut v = vec![f32::NAN; 30 * 30 * 30];
     v[30 * 30 * 17 + 30 * 3 + 29] = -4.5;
     write_f32(&raw, &v);
-    brick_ok(&["ingest", s(&raw), "-o", s(&out), "--dims", "30,30,30", "--dtype", "f32", "--brick", "16", "--progress", "never", "--force"]);
+    brick_ok(&[
+        "ingest",
+        s(&raw),
+        "-o",
+        s(&out),
+        "--dims",
+        "30,30,30",
+        "--dtype",
+        "f32",
+        "--brick",
+        "16",
+        "--progress",
+        "never",
+        "--force",
+    ]);
     brick_ok(&["verify", s(&out)]);
     let inf = info(&out);
     assert_eq!(inf["valid_voxels"], 1);
@@ -327,38 +566,87 @@ fn bad_input_is_refused_with_a_clear_message_and_nothing_left() {
     let o = s(&out);
     let r = s(&raw);
     let cases: Vec<(Vec<&str>, Vec<&str>)> = vec![
-        (vec!["--dims", "10,10,11", "--dtype", "u8"], vec!["1100", "1000"]),
+        (
+            vec!["--dims", "10,10,11", "--dtype", "u8"],
+            vec!["1100", "1000"],
+        ),
         (vec!["--dims", "0,10,10", "--dtype", "u8"], vec!["dim"]),
-        (vec!["--dims", "4294967296,4294967296,4294967296", "--dtype", "u8"], vec!["overflow"]),
+        (
+            vec![
+                "--dims",
+                "4294967296,4294967296,4294967296",
+                "--dtype",
+                "u8",
+            ],
+            vec!["overflow"],
+        ),
         (vec!["--dims", "10,10,10", "--dtype", "f16"], vec!["f16"]),
         (vec!["--dims", "10,10", "--dtype", "u8"], vec!["X,Y,Z"]),
-        (vec!["--dims", "10,10,10", "--dtype", "u8", "--codec", "lz4"], vec!["lz4"]),
-        (vec!["--dims", "10,10,10", "--dtype", "u8", "--brick", "7"], vec!["brick"]),
+        (
+            vec!["--dims", "10,10,10", "--dtype", "u8", "--codec", "lz4"],
+            vec!["lz4"],
+        ),
+        (
+            vec!["--dims", "10,10,10", "--dtype", "u8", "--brick", "7"],
+            vec!["brick"],
+        ),
     ];
     for (extra, needles) in cases {
         let mut a = vec!["ingest", r, "-o", o];
         a.extend(extra.iter());
         let e = brick_err(&a);
         for n in needles {
-            assert!(e.to_lowercase().contains(&n.to_lowercase()), "{extra:?}: {e}");
+            assert!(
+                e.to_lowercase().contains(&n.to_lowercase()),
+                "{extra:?}: {e}"
+            );
         }
         assert!(!out.exists());
-        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1, "nothing left behind");
+        assert_eq!(
+            std::fs::read_dir(dir.path()).unwrap().count(),
+            1,
+            "nothing left behind"
+        );
     }
     // malformed NRRD header names the line
     let nh = dir.path().join("bad.nhdr");
-    std::fs::write(&nh, "NRRD0004\ntype: float\ndimension: 3\nsizes: 10 10\nencoding: raw\ndata file: in.raw\n").unwrap();
+    std::fs::write(
+        &nh,
+        "NRRD0004\ntype: float\ndimension: 3\nsizes: 10 10\nencoding: raw\ndata file: in.raw\n",
+    )
+    .unwrap();
     let e = brick_err(&["ingest", s(&nh), "-o", o]);
     assert!(e.contains("sizes"), "{e}");
     // unwritable output
-    let e = brick_err(&["ingest", r, "-o", "/nonexistent-dir/o.volt", "--dims", "10,10,10", "--dtype", "u8"]);
+    let e = brick_err(&[
+        "ingest",
+        r,
+        "-o",
+        "/nonexistent-dir/o.volt",
+        "--dims",
+        "10,10,10",
+        "--dtype",
+        "u8",
+    ]);
     assert!(e.contains("/nonexistent-dir"), "{e}");
     // existing output refused without --force, kept intact
     std::fs::write(&out, b"keep").unwrap();
     let e = brick_err(&["ingest", r, "-o", o, "--dims", "10,10,10", "--dtype", "u8"]);
     assert!(e.contains("--force"), "{e}");
     assert_eq!(std::fs::read(&out).unwrap(), b"keep");
-    brick_ok(&["ingest", r, "-o", o, "--dims", "10,10,10", "--dtype", "u8", "--force", "--progress", "never"]);
+    brick_ok(&[
+        "ingest",
+        r,
+        "-o",
+        o,
+        "--dims",
+        "10,10,10",
+        "--dtype",
+        "u8",
+        "--force",
+        "--progress",
+        "never",
+    ]);
     brick_ok(&["verify", o]);
     // a corrupt .volt is named with its problem
     let mut b = std::fs::read(&out).unwrap();
@@ -379,9 +667,23 @@ fn disk_full_leaves_nothing_behind() {
         .args(["-t", "tmpfs", "-o", "size=512k", "tmpfs", s(&mnt)])
         .status()
         .expect("run mount");
-    assert!(st.success(), "mounting a tmpfs failed: this test needs root (CI runs as root)");
+    assert!(
+        st.success(),
+        "mounting a tmpfs failed: this test needs root (CI runs as root)"
+    );
     let out = mnt.join("o.volt");
-    let e = brick_err(&["synth", "noise", "--dims", "100,100,100", "-o", s(&out), "--brick", "32", "--progress", "never"]);
+    let e = brick_err(&[
+        "synth",
+        "noise",
+        "--dims",
+        "100,100,100",
+        "-o",
+        s(&out),
+        "--brick",
+        "32",
+        "--progress",
+        "never",
+    ]);
     let left: Vec<_> = std::fs::read_dir(&mnt).unwrap().collect();
     let _ = std::process::Command::new("umount").arg(s(&mnt)).status();
     assert!(e.to_lowercase().contains("no space"), "{e}");

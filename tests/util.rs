@@ -6,7 +6,10 @@ use std::process::{Command, Output};
 /// Path of a workspace binary built alongside this test (target/<profile>/NAME).
 pub fn bin(name: &str) -> PathBuf {
     let exe = std::env::current_exe().expect("test executable path");
-    let dir = exe.parent().and_then(Path::parent).expect("target/<profile>");
+    let dir = exe
+        .parent()
+        .and_then(Path::parent)
+        .expect("target/<profile>");
     let p = dir.join(name);
     assert!(
         p.exists(),
@@ -21,13 +24,20 @@ pub fn bin(name: &str) -> PathBuf {
 pub fn data(rel: &str) -> PathBuf {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data");
     let p = root.join(rel);
-    assert!(p.exists(), "shared test data missing: {} (expected ../shared/data beside the checkout)", p.display());
+    assert!(
+        p.exists(),
+        "shared test data missing: {} (expected ../shared/data beside the checkout)",
+        p.display()
+    );
     p
 }
 
 /// Runs `volt-brick ARGS`, returning its output.
 pub fn brick(args: &[&str]) -> Output {
-    Command::new(bin("volt-brick")).args(args).output().expect("run volt-brick")
+    Command::new(bin("volt-brick"))
+        .args(args)
+        .output()
+        .expect("run volt-brick")
 }
 
 /// Runs `volt-brick ARGS` and asserts success.
@@ -44,7 +54,10 @@ pub fn brick_ok(args: &[&str]) -> Output {
 /// Runs `volt-brick ARGS`, asserts failure, returns stderr.
 pub fn brick_err(args: &[&str]) -> String {
     let o = brick(args);
-    assert!(!o.status.success(), "volt-brick {args:?} should have failed");
+    assert!(
+        !o.status.success(),
+        "volt-brick {args:?} should have failed"
+    );
     String::from_utf8_lossy(&o.stderr).into_owned()
 }
 

@@ -17,7 +17,9 @@ use volt_format::VoltIndex;
 const DECODE_BUDGET: usize = 256 << 20;
 
 fn exercise(bytes: &[u8]) {
-    let Ok(idx) = VoltIndex::parse(bytes) else { return };
+    let Ok(idx) = VoltIndex::parse(bytes) else {
+        return;
+    };
     let n = idx.bricks.len() as u32;
     let mut out = Vec::new();
     let mut budget = DECODE_BUDGET;

@@ -336,7 +336,10 @@ impl<T: Voxel> LevelRun<T> {
                 CodecChoice::None => (Codec::None, le),
                 CodecChoice::Zstd(level) => {
                     compressed = zstd::bulk::compress(le, level).map_err(|e| {
-                        volt_format::FormatError::Codec { brick: node, message: e.to_string() }
+                        volt_format::FormatError::Codec {
+                            brick: node,
+                            message: e.to_string(),
+                        }
                     })?;
                     if compressed.len() < le.len() {
                         (Codec::Zstd, &compressed)

@@ -229,11 +229,13 @@ impl VoltIndex {
         let geometry =
             Geometry::with_max_nodes(meta.dims, meta.brick_size, meta.ghost, h.node_count)
                 .map_err(|e| match e {
-                    FormatError::Limit { what, found, .. } if what == "nodes" => FormatError::malformed(
-                        "header.node_count",
-                        format!("{found} (the octree of the metadata's dims)"),
-                        h.node_count,
-                    ),
+                    FormatError::Limit { what, found, .. } if what == "nodes" => {
+                        FormatError::malformed(
+                            "header.node_count",
+                            format!("{found} (the octree of the metadata's dims)"),
+                            h.node_count,
+                        )
+                    }
                     e => e,
                 })?;
         if geometry.nodes.len() as u64 != h.node_count {

@@ -72,7 +72,10 @@ fn flipped_bytes_and_bits_are_detected() {
             let r = exercise(&work);
             match region(&idx, pos) {
                 Region::Checked => {
-                    assert!(r.is_err(), "flip {mask:#04x} at {pos} (header/tables) undetected");
+                    assert!(
+                        r.is_err(),
+                        "flip {mask:#04x} at {pos} (header/tables) undetected"
+                    );
                     checked += 1;
                 }
                 Region::Brick(k) => {
@@ -105,11 +108,19 @@ fn sealed_table_corruptions() {
     let parts = Parts::split(&bytes);
     let mut counts = [[0usize; 2]; 2];
     for (table, count) in counts.iter_mut().enumerate() {
-        let len = if table == 0 { parts.nodes.len() } else { parts.bricks.len() };
+        let len = if table == 0 {
+            parts.nodes.len()
+        } else {
+            parts.bricks.len()
+        };
         for p in 0..len {
             for v in [0x00u8, 0x01, 0x7f, 0x80, 0xff] {
                 let mut q = parts.clone();
-                let t = if table == 0 { &mut q.nodes } else { &mut q.bricks };
+                let t = if table == 0 {
+                    &mut q.nodes
+                } else {
+                    &mut q.bricks
+                };
                 if t[p] == v {
                     continue;
                 }
@@ -142,9 +153,28 @@ fn sealed_header_corruptions() {
         off::FILE_LEN,
     ];
     let len = bytes.len() as u64;
-    let values = [0, 1, 7, 8, 4095, 4096, 4097, len - 1, len, len + 1, 1 << 32, 1 << 60]
-        .into_iter()
-        .chain([u64::MAX / 92, u64::MAX / 20, u64::MAX / 72, u64::MAX - 4095, u64::MAX]);
+    let values = [
+        0,
+        1,
+        7,
+        8,
+        4095,
+        4096,
+        4097,
+        len - 1,
+        len,
+        len + 1,
+        1 << 32,
+        1 << 60,
+    ]
+    .into_iter()
+    .chain([
+        u64::MAX / 92,
+        u64::MAX / 20,
+        u64::MAX / 72,
+        u64::MAX - 4095,
+        u64::MAX,
+    ]);
     let values: Vec<u64> = values.collect();
     for &f in &fields {
         for &v in &values {
@@ -157,7 +187,10 @@ fn sealed_header_corruptions() {
         }
     }
     // Caller-relaxed limits do not open an overflow either.
-    let limits = Limits { max_metadata_bytes: u64::MAX, max_nodes: u64::MAX };
+    let limits = Limits {
+        max_metadata_bytes: u64::MAX,
+        max_nodes: u64::MAX,
+    };
     for &v in &values {
         for f in [off::NODE_COUNT, off::BRICK_COUNT, off::META_LEN] {
             let mut b = bytes.clone();
@@ -213,10 +246,19 @@ fn sealed_metadata_corruptions() {
         ("value_range", json!([5, 1])),
         ("value_range", json!(null)),
         ("valid_voxels", json!(u64::MAX)),
-        ("quantization", json!({"scale": 0, "offset": 0, "max_error": 0})),
-        ("missing", json!({"nan": true, "fill_values": [1e308, -1e308]})),
+        (
+            "quantization",
+            json!({"scale": 0, "offset": 0, "max_error": 0}),
+        ),
+        (
+            "missing",
+            json!({"nan": true, "fill_values": [1e308, -1e308]}),
+        ),
         ("provenance", json!(null)),
-        ("axes", serde_json::from_str(&("[".repeat(32) + "1" + &"]".repeat(32))).unwrap()),
+        (
+            "axes",
+            serde_json::from_str(&("[".repeat(32) + "1" + &"]".repeat(32))).unwrap(),
+        ),
     ];
     let mut accepted = Vec::new();
     for (key, value) in &edits {
@@ -253,7 +295,10 @@ fn sealed_metadata_corruptions() {
     for junk in [&b"\xff\xfe"[..], b"", b"null", b"[]", b"{}"] {
         let mut q = parts.clone();
         q.meta = junk.to_vec();
-        assert!(matches!(exercise(&q.assemble()), Err(FormatError::Metadata { .. })));
+        assert!(matches!(
+            exercise(&q.assemble()),
+            Err(FormatError::Metadata { .. })
+        ));
     }
 }
 
@@ -262,7 +307,10 @@ fn sealed_metadata_corruptions() {
 fn with_payload(bytes: &[u8], k: usize, codec: Codec, payload: &[u8]) -> Vec<u8> {
     let mut q = Parts::split(bytes);
     let at = q.head_and_payload.len() as u64;
-    let room = payload.len().next_multiple_of(table::PAGE as usize).max(table::PAGE as usize);
+    let room = payload
+        .len()
+        .next_multiple_of(table::PAGE as usize)
+        .max(table::PAGE as usize);
     q.head_and_payload.resize(at as usize + room, 0);
     q.head_and_payload[at as usize..at as usize + payload.len()].copy_from_slice(payload);
     let plen = util::get_u64(&q.head_and_payload, off::PAYLOAD_LEN) + room as u64;
@@ -282,14 +330,22 @@ fn lying_zstd_frames() {
     let s = util::sample(util::small_f32());
     let bytes = util::bytes_of(&s);
     let idx = VoltIndex::parse(&bytes).unwrap();
-    let k = idx.bricks.iter().position(|e| e.codec == Codec::Zstd).unwrap();
+    let k = idx
+        .bricks
+        .iter()
+        .position(|e| e.codec == Codec::Zstd)
+        .unwrap();
     let n = idx.brick_bytes();
     let mut out = Vec::new();
     let decode = |b: &[u8], out: &mut Vec<u8>| {
         let idx = VoltIndex::parse(b).unwrap();
         idx.verify_brick(b, k as u32).unwrap();
         let r = idx.decode_brick(b, k as u32, out);
-        assert!(out.capacity() <= 2 * n.max(4096), "decode grew its buffer to {}", out.capacity());
+        assert!(
+            out.capacity() <= 2 * n.max(4096),
+            "decode grew its buffer to {}",
+            out.capacity()
+        );
         r
     };
 
@@ -308,9 +364,13 @@ fn lying_zstd_frames() {
 
     // A frame without a declared size that produces more than a brick.
     let mut c = zstd::bulk::Compressor::new(3).unwrap();
-    c.set_parameter(zstd::zstd_safe::CParameter::ContentSizeFlag(false)).unwrap();
+    c.set_parameter(zstd::zstd_safe::CParameter::ContentSizeFlag(false))
+        .unwrap();
     let frame = c.compress(&vec![0u8; 1 << 20]).unwrap();
-    assert_eq!(zstd::zstd_safe::get_frame_content_size(&frame).unwrap(), None);
+    assert_eq!(
+        zstd::zstd_safe::get_frame_content_size(&frame).unwrap(),
+        None
+    );
     let e = decode(&with_payload(&bytes, k, Codec::Zstd, &frame), &mut out).unwrap_err();
     assert!(matches!(e, FormatError::Codec { .. }), "{e}");
 
@@ -326,7 +386,11 @@ fn lying_zstd_frames() {
     assert!(e.to_string().contains("exactly one zstd frame"), "{e}");
     let skippable = [0x50, 0x2a, 0x4d, 0x18, 4, 0, 0, 0, 1, 2, 3, 4];
     assert!(decode(&with_payload(&bytes, k, Codec::Zstd, &skippable), &mut out).is_err());
-    assert!(decode(&with_payload(&bytes, k, Codec::Zstd, &[0xde; 100]), &mut out).is_err());
+    assert!(decode(
+        &with_payload(&bytes, k, Codec::Zstd, &[0xde; 100]),
+        &mut out
+    )
+    .is_err());
 
     // The honest frame still decodes.
     decode(&with_payload(&bytes, k, Codec::Zstd, &one), &mut out).unwrap();

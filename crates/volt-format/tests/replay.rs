@@ -34,9 +34,17 @@ pub fn crafted() -> Vec<(&'static str, &'static str, Vec<u8>)> {
     vec![
         // 2^23 leaf bricks per axis fit in 24 levels but make 2^69 bricks: the level's brick
         // count overflowed u64 in Geometry::with_max_nodes.
-        ("panic", "review-brick-count-overflow.volt", with("dims", serde_json::json!([big, big, big]))),
+        (
+            "panic",
+            "review-brick-count-overflow.volt",
+            with("dims", serde_json::json!([big, big, big])),
+        ),
         // 2 * ghost overflowed u32 in the ghost check.
-        ("panic", "review-ghost-overflow.volt", with("ghost", serde_json::json!(1u64 << 31))),
+        (
+            "panic",
+            "review-ghost-overflow.volt",
+            with("ghost", serde_json::json!(1u64 << 31)),
+        ),
     ]
 }
 
@@ -61,9 +69,17 @@ fn replay_fuzz_regressions() {
             let bytes = std::fs::read(&path).unwrap();
             // Returning at all is the test.
             let r = util::exercise(&bytes);
-            eprintln!("{}: {}", path.display(), r.map(|_| "ok".to_string()).unwrap_or_else(|e| e.to_string()));
+            eprintln!(
+                "{}: {}",
+                path.display(),
+                r.map(|_| "ok".to_string())
+                    .unwrap_or_else(|e| e.to_string())
+            );
             n += 1;
         }
     }
-    assert!(n >= crafted().len(), "regression files missing: run with VOLT_UPDATE_REGRESSIONS=1");
+    assert!(
+        n >= crafted().len(),
+        "regression files missing: run with VOLT_UPDATE_REGRESSIONS=1"
+    );
 }

@@ -23,7 +23,10 @@ fn round_trip(spec: Spec) {
     assert_eq!(idx.header.minor, table::MINOR);
     assert_eq!(idx.header.flags, table::FLAG_COMPRESSED);
     assert_eq!(idx.header.payload_offset, table::PAGE);
-    assert_eq!(idx.brick_bytes(), s.geometry.brick_voxels() * spec.dtype.size());
+    assert_eq!(
+        idx.brick_bytes(),
+        s.geometry.brick_voxels() * spec.dtype.size()
+    );
 
     let mut payload_bytes = 0;
     let mut out = Vec::new();
@@ -35,13 +38,27 @@ fn round_trip(spec: Spec) {
         assert_eq!(got.stored_len as usize, want.payload.len(), "brick {i}");
         // NaN-aware comparison of the statistics
         let (a, b) = (got.stats, want.stats);
-        for (x, y) in [(a.min, b.min), (a.max, b.max), (a.mean, b.mean), (a.err_max, b.err_max)]
-            .into_iter()
-            .chain([(a.err_rms, b.err_rms), (a.valid_fraction as f64, b.valid_fraction as f64)])
-        {
-            assert!(x.to_bits() == y.to_bits() || (x.is_nan() && y.is_nan()), "brick {i}");
+        for (x, y) in [
+            (a.min, b.min),
+            (a.max, b.max),
+            (a.mean, b.mean),
+            (a.err_max, b.err_max),
+        ]
+        .into_iter()
+        .chain([
+            (a.err_rms, b.err_rms),
+            (a.valid_fraction as f64, b.valid_fraction as f64),
+        ]) {
+            assert!(
+                x.to_bits() == y.to_bits() || (x.is_nan() && y.is_nan()),
+                "brick {i}"
+            );
         }
-        assert_eq!(idx.try_payload(bytes, i32).unwrap(), &want.payload[..], "brick {i}");
+        assert_eq!(
+            idx.try_payload(bytes, i32).unwrap(),
+            &want.payload[..],
+            "brick {i}"
+        );
         assert_eq!(idx.payload(bytes, i32), &want.payload[..]);
         idx.verify_brick(bytes, i32).unwrap();
         idx.decode_brick(bytes, i32, &mut out).unwrap();
@@ -80,10 +97,18 @@ fn round_trip(spec: Spec) {
 
     // Layout: header page zero padded, tables 8-aligned and back to back, file ends there.
     let h = &idx.header;
-    assert!(bytes[table::HEADER_LEN..table::PAGE as usize].iter().all(|&b| b == 0));
+    assert!(bytes[table::HEADER_LEN..table::PAGE as usize]
+        .iter()
+        .all(|&b| b == 0));
     assert_eq!(h.meta_offset, h.payload_offset + h.payload_len);
-    assert_eq!(h.nodes_offset, (h.meta_offset + h.meta_len).next_multiple_of(8));
-    assert_eq!(h.bricks_offset, (h.nodes_offset + 20 * h.node_count).next_multiple_of(8));
+    assert_eq!(
+        h.nodes_offset,
+        (h.meta_offset + h.meta_len).next_multiple_of(8)
+    );
+    assert_eq!(
+        h.bricks_offset,
+        (h.nodes_offset + 20 * h.node_count).next_multiple_of(8)
+    );
     assert_eq!(h.file_len, h.bricks_offset + 72 * h.brick_count);
 
     // VoltFile is the same parse over borrowed bytes.
@@ -93,24 +118,44 @@ fn round_trip(spec: Spec) {
 
 #[test]
 fn round_trip_f32_brick16() {
-    round_trip(Spec { dims: [70, 50, 30], brick: 16, ghost: 2, dtype: DType::F32 });
+    round_trip(Spec {
+        dims: [70, 50, 30],
+        brick: 16,
+        ghost: 2,
+        dtype: DType::F32,
+    });
 }
 
 #[test]
 fn round_trip_u16_brick32() {
-    round_trip(Spec { dims: [70, 50, 30], brick: 32, ghost: 2, dtype: DType::U16 });
+    round_trip(Spec {
+        dims: [70, 50, 30],
+        brick: 32,
+        ghost: 2,
+        dtype: DType::U16,
+    });
 }
 
 #[test]
 fn round_trip_f64_ghost1_and_small() {
-    round_trip(Spec { dims: [13, 9, 6], brick: 8, ghost: 1, dtype: DType::F64 });
+    round_trip(Spec {
+        dims: [13, 9, 6],
+        brick: 8,
+        ghost: 1,
+        dtype: DType::F64,
+    });
     round_trip(util::small_f32());
 }
 
 #[test]
 fn round_trip_every_dtype() {
     for dtype in DType::ALL {
-        round_trip(Spec { dims: [20, 9, 3], brick: 8, ghost: 2, dtype });
+        round_trip(Spec {
+            dims: [20, 9, 3],
+            brick: 8,
+            ghost: 2,
+            dtype,
+        });
     }
 }
 
@@ -118,7 +163,12 @@ fn round_trip_every_dtype() {
 /// section: the metadata starts right after the header page.
 #[test]
 fn no_payloads() {
-    let mut s = util::sample(Spec { dims: [1, 1, 1], brick: 8, ghost: 2, dtype: DType::U8 });
+    let mut s = util::sample(Spec {
+        dims: [1, 1, 1],
+        brick: 8,
+        ghost: 2,
+        dtype: DType::U8,
+    });
     assert_eq!(s.bricks.len(), 1);
     let full = s.geometry.brick_voxels();
     s.bricks[0] = util::Brick {
@@ -150,7 +200,14 @@ fn no_payloads() {
 #[test]
 fn metadata_floats_exact() {
     let mut s = util::sample(util::small_f32());
-    let awkward = [0.1, 1.0 / 3.0, 9.96921e36, 1e20, 2.2250738585072014e-308, 1.7976931348623157e308];
+    let awkward = [
+        0.1,
+        1.0 / 3.0,
+        9.96921e36,
+        1e20,
+        2.2250738585072014e-308,
+        1.7976931348623157e308,
+    ];
     s.meta.missing.fill_values = awkward.to_vec();
     s.meta.spacing = [0.1, 1.0 / 3.0, 123456.789e-3];
     let bytes = util::bytes_of(&s);

@@ -19,7 +19,12 @@ pub fn seeds() -> Vec<(&'static str, Vec<u8>)> {
         dtype: DType::U16,
     }));
     // One constant brick and no payload section at all.
-    let mut tiny = util::sample(Spec { dims: [1, 1, 1], brick: 8, ghost: 2, dtype: DType::U8 });
+    let mut tiny = util::sample(Spec {
+        dims: [1, 1, 1],
+        brick: 8,
+        ghost: 2,
+        dtype: DType::U8,
+    });
     tiny.bricks[0] = util::Brick {
         kind: BrickKind::Constant,
         codec: Codec::None,
@@ -35,7 +40,11 @@ pub fn seeds() -> Vec<(&'static str, Vec<u8>)> {
         decoded: vec![42; 512],
     };
     let tiny = util::bytes_of(&tiny);
-    vec![("f32-mixed.volt", mixed), ("u16-mixed.volt", u16s), ("u8-constant.volt", tiny)]
+    vec![
+        ("f32-mixed.volt", mixed),
+        ("u16-mixed.volt", u16s),
+        ("u8-constant.volt", tiny),
+    ]
 }
 
 fn committed_dir() -> PathBuf {
@@ -53,7 +62,10 @@ fn seeds_are_small_and_valid() {
     }
     for (name, bytes) in seeds() {
         assert!(bytes.len() < 64 << 10, "{name}: {} bytes", bytes.len());
-        assert!(util::exercise(&bytes).unwrap().iter().all(|&ok| ok), "{name}");
+        assert!(
+            util::exercise(&bytes).unwrap().iter().all(|&ok| ok),
+            "{name}"
+        );
     }
     // The committed copies, when present, are still readable by this version.
     if let Ok(entries) = std::fs::read_dir(committed_dir()) {

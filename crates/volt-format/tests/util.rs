@@ -98,7 +98,11 @@ fn brick_content(g: &Geometry, dt: DType, i: u32) -> (Vec<u8>, BrickStats) {
             }
         }
     }
-    let mean = if valid_core == 0 { f64::NAN } else { sum / valid_core as f64 };
+    let mean = if valid_core == 0 {
+        f64::NAN
+    } else {
+        sum / valid_core as f64
+    };
     let level = n.level as f64;
     let stats = BrickStats {
         min,
@@ -184,7 +188,11 @@ pub fn sample(spec: Spec) -> Sample {
     }
     let meta = Metadata {
         dims: spec.dims,
-        source_dtype: if dt.is_float() { DType::F64 } else { DType::F32 },
+        source_dtype: if dt.is_float() {
+            DType::F64
+        } else {
+            DType::F32
+        },
         stored_dtype: dt,
         spacing: [1.5, 0.1, 9.96921e36],
         origin: [0.0, -10.25, 1e-300],
@@ -193,7 +201,10 @@ pub fn sample(spec: Spec) -> Sample {
         levels: g.levels.iter().map(|l| l.scale_log2).collect(),
         value_range: Some([0.25, 62.5]),
         valid_voxels: g.voxel_count() - 1,
-        missing: MissingPolicy { nan: dt.is_float(), fill_values: vec![1e20, 9.96921e36, -999.0] },
+        missing: MissingPolicy {
+            nan: dt.is_float(),
+            fill_values: vec![1e20, 9.96921e36, -999.0],
+        },
         quantization: (!dt.is_float()).then_some(Quantization {
             scale: 0.1,
             offset: -273.15,
@@ -208,7 +219,12 @@ pub fn sample(spec: Spec) -> Sample {
         },
         axes: Some(serde_json::json!({ "z": { "name": "depth", "units": "m" } })),
     };
-    Sample { geometry: g, dtype: dt, meta, bricks }
+    Sample {
+        geometry: g,
+        dtype: dt,
+        meta,
+        bricks,
+    }
 }
 
 /// Writes `s` to `path` through `VoltWriter`, bricks in a scrambled order (as parallel
@@ -217,11 +233,15 @@ pub fn write(s: &Sample, path: &Path) -> volt_format::FinishReport {
     let w = VoltWriter::create(path, s.geometry.clone(), s.dtype, false).expect("create");
     let n = s.bricks.len() as u32;
     // 7 is coprime with every count below that is not a multiple of 7; fall back to reverse.
-    let order: Vec<u32> =
-        if n % 7 != 0 { (0..n).map(|k| (k * 7) % n).collect() } else { (0..n).rev().collect() };
+    let order: Vec<u32> = if n % 7 != 0 {
+        (0..n).map(|k| (k * 7) % n).collect()
+    } else {
+        (0..n).rev().collect()
+    };
     for i in order {
         let b = &s.bricks[i as usize];
-        w.write_brick(i, b.kind, b.codec, b.stats, &b.payload).expect("write_brick");
+        w.write_brick(i, b.kind, b.codec, b.stats, &b.payload)
+            .expect("write_brick");
     }
     w.finish(&s.meta).expect("finish")
 }
@@ -236,7 +256,12 @@ pub fn bytes_of(s: &Sample) -> Vec<u8> {
 
 /// The small float volume the hostile-input tests mutate (29 nodes, about 40 KiB).
 pub fn small_f32() -> Spec {
-    Spec { dims: [13, 9, 6], brick: 8, ghost: 2, dtype: DType::F32 }
+    Spec {
+        dims: [13, 9, 6],
+        brick: 8,
+        ghost: 2,
+        dtype: DType::F32,
+    }
 }
 
 // ---- byte surgery -----------------------------------------------------------------------
@@ -324,9 +349,17 @@ impl Parts {
         set_u64(&mut out, off::META_OFFSET, meta_offset);
         set_u64(&mut out, off::META_LEN, self.meta.len() as u64);
         set_u64(&mut out, off::NODES_OFFSET, nodes_offset);
-        set_u64(&mut out, off::NODE_COUNT, (self.nodes.len() / table::NODE_LEN) as u64);
+        set_u64(
+            &mut out,
+            off::NODE_COUNT,
+            (self.nodes.len() / table::NODE_LEN) as u64,
+        );
         set_u64(&mut out, off::BRICKS_OFFSET, bricks_offset);
-        set_u64(&mut out, off::BRICK_COUNT, (self.bricks.len() / table::BRICK_LEN) as u64);
+        set_u64(
+            &mut out,
+            off::BRICK_COUNT,
+            (self.bricks.len() / table::BRICK_LEN) as u64,
+        );
         set_u64(&mut out, off::FILE_LEN, file_len);
         set_u64(&mut out, off::TABLES_CHECKSUM, sum.digest());
         reseal_header(&mut out);

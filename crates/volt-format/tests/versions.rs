@@ -25,7 +25,10 @@ fn newer_major_refused() {
         assert!(msg.contains(&format!("{major}.0")), "{msg}");
         assert!(msg.contains(&format!("({}.x)", table::MAJOR)), "{msg}");
         util::reseal_header(&mut b);
-        assert!(VoltIndex::parse(&b).unwrap_err().to_string().contains("newer"));
+        assert!(VoltIndex::parse(&b)
+            .unwrap_err()
+            .to_string()
+            .contains("newer"));
     }
     let mut b = bytes.clone();
     set_u16(&mut b, off::MAJOR, 0);
@@ -60,7 +63,10 @@ fn newer_minor_read_and_unknown_keys_ignored() {
     set_u32(&mut b, off::FLAGS, table::FLAG_COMPRESSED | 0x10);
     util::reseal_header(&mut b);
     let e = VoltIndex::parse(&b).unwrap_err().to_string();
-    assert!(e.contains("header.flags") && e.contains("0x11") && e.contains("1.3"), "{e}");
+    assert!(
+        e.contains("header.flags") && e.contains("0x11") && e.contains("1.3"),
+        "{e}"
+    );
     assert!(e.contains("newer"), "{e}");
 }
 
@@ -88,12 +94,24 @@ fn errors_name_field_expected_found() {
     let idx = VoltIndex::parse(&bytes).unwrap();
     let h = idx.header.clone();
     let parts = Parts::split(&bytes);
-    let zstd = idx.bricks.iter().position(|e| e.codec == table::Codec::Zstd).unwrap();
-    let raw = idx.bricks.iter().position(|e| e.codec == table::Codec::None).unwrap();
-    let constant = idx.bricks.iter().position(|e| e.kind == table::BrickKind::Constant).unwrap();
+    let zstd = idx
+        .bricks
+        .iter()
+        .position(|e| e.codec == table::Codec::Zstd)
+        .unwrap();
+    let raw = idx
+        .bricks
+        .iter()
+        .position(|e| e.codec == table::Codec::None)
+        .unwrap();
+    let constant = idx
+        .bricks
+        .iter()
+        .position(|e| e.kind == table::BrickKind::Constant)
+        .unwrap();
 
     type Edit = Box<dyn Fn(&mut Vec<u8>)>;
-    let header = |f: Box<dyn Fn(&mut Vec<u8>)>| -> Edit {
+    let header = |f: Edit| -> Edit {
         Box::new(move |b: &mut Vec<u8>| {
             f(b);
             util::reseal_header(b);
@@ -297,9 +315,20 @@ fn errors_name_field_expected_found() {
         let e = VoltIndex::parse(&b).expect_err(name);
         let msg = e.to_string();
         assert!(msg.contains(want), "{name}:\n  got  {msg}\n  want {want}");
-        if let FormatError::Malformed { field, expected, found } = &e {
-            assert!(!field.is_empty() && !expected.is_empty() && !found.is_empty(), "{name}");
-            assert!(msg.contains("expected") && msg.contains("found"), "{name}: {msg}");
+        if let FormatError::Malformed {
+            field,
+            expected,
+            found,
+        } = &e
+        {
+            assert!(
+                !field.is_empty() && !expected.is_empty() && !found.is_empty(),
+                "{name}"
+            );
+            assert!(
+                msg.contains("expected") && msg.contains("found"),
+                "{name}: {msg}"
+            );
         }
     }
 }
@@ -307,7 +336,12 @@ fn errors_name_field_expected_found() {
 /// The `in_file` wrapper names the path and keeps the message.
 #[test]
 fn errors_in_files_name_the_path() {
-    let e = VoltIndex::parse(b"nope").unwrap_err().in_file("/data/ocean.volt");
+    let e = VoltIndex::parse(b"nope")
+        .unwrap_err()
+        .in_file("/data/ocean.volt");
     let msg = e.to_string();
-    assert!(msg.starts_with("/data/ocean.volt: not a .volt file"), "{msg}");
+    assert!(
+        msg.starts_with("/data/ocean.volt: not a .volt file"),
+        "{msg}"
+    );
 }

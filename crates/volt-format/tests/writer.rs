@@ -17,7 +17,14 @@ fn listing(dir: &Path) -> Vec<String> {
 }
 
 fn constant(c: f64) -> BrickStats {
-    BrickStats { min: c, max: c, mean: c, valid_fraction: 1.0, err_max: 0.0, err_rms: 0.0 }
+    BrickStats {
+        min: c,
+        max: c,
+        mean: c,
+        valid_fraction: 1.0,
+        err_max: 0.0,
+        err_rms: 0.0,
+    }
 }
 
 #[test]
@@ -29,9 +36,14 @@ fn finish_renames_into_place() {
     let tmp = w.temp_path().to_path_buf();
     assert!(tmp.exists(), "temporary file exists while writing");
     assert!(!path.exists(), "output does not exist before finish");
-    assert_eq!(tmp.parent(), path.parent(), "temporary file beside the output");
+    assert_eq!(
+        tmp.parent(),
+        path.parent(),
+        "temporary file beside the output"
+    );
     for (i, b) in s.bricks.iter().enumerate() {
-        w.write_brick(i as u32, b.kind, b.codec, b.stats, &b.payload).unwrap();
+        w.write_brick(i as u32, b.kind, b.codec, b.stats, &b.payload)
+            .unwrap();
     }
     w.finish(&s.meta).unwrap();
     assert!(path.exists());
@@ -48,7 +60,8 @@ fn drop_without_finish_leaves_nothing() {
     {
         let w = VoltWriter::create(&path, s.geometry.clone(), s.dtype, false).unwrap();
         let b = &s.bricks[0];
-        w.write_brick(0, b.kind, b.codec, b.stats, &b.payload).unwrap();
+        w.write_brick(0, b.kind, b.codec, b.stats, &b.payload)
+            .unwrap();
     }
     assert!(listing(dir.path()).is_empty(), "{:?}", listing(dir.path()));
 }
@@ -59,7 +72,9 @@ fn existing_output_refused_unless_overwrite() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("v.volt");
     std::fs::write(&path, b"precious").unwrap();
-    let e = VoltWriter::create(&path, s.geometry.clone(), s.dtype, false).err().unwrap();
+    let e = VoltWriter::create(&path, s.geometry.clone(), s.dtype, false)
+        .err()
+        .unwrap();
     assert!(matches!(e, FormatError::Io { .. }), "{e}");
     assert!(e.to_string().contains("v.volt"), "{e}");
     assert_eq!(std::fs::read(&path).unwrap(), b"precious");
@@ -69,17 +84,22 @@ fn existing_output_refused_unless_overwrite() {
     let other = dir.path().join("w.volt");
     let w = VoltWriter::create(&other, s.geometry.clone(), s.dtype, false).unwrap();
     for (i, b) in s.bricks.iter().enumerate() {
-        w.write_brick(i as u32, b.kind, b.codec, b.stats, &b.payload).unwrap();
+        w.write_brick(i as u32, b.kind, b.codec, b.stats, &b.payload)
+            .unwrap();
     }
     std::fs::write(&other, b"arrived").unwrap();
     assert!(w.finish(&s.meta).is_err());
     assert_eq!(std::fs::read(&other).unwrap(), b"arrived");
-    assert_eq!(listing(dir.path()), vec!["v.volt".to_string(), "w.volt".to_string()]);
+    assert_eq!(
+        listing(dir.path()),
+        vec!["v.volt".to_string(), "w.volt".to_string()]
+    );
 
     // With overwrite, the file is replaced.
     let w = VoltWriter::create(&path, s.geometry.clone(), s.dtype, true).unwrap();
     for (i, b) in s.bricks.iter().enumerate() {
-        w.write_brick(i as u32, b.kind, b.codec, b.stats, &b.payload).unwrap();
+        w.write_brick(i as u32, b.kind, b.codec, b.stats, &b.payload)
+            .unwrap();
     }
     w.finish(&s.meta).unwrap();
     VoltIndex::parse(&std::fs::read(&path).unwrap()).unwrap();
@@ -92,7 +112,8 @@ fn finish_with_missing_brick_fails_and_leaves_nothing() {
     let path = dir.path().join("v.volt");
     let w = VoltWriter::create(&path, s.geometry.clone(), s.dtype, false).unwrap();
     for (i, b) in s.bricks.iter().enumerate().skip(1) {
-        w.write_brick(i as u32, b.kind, b.codec, b.stats, &b.payload).unwrap();
+        w.write_brick(i as u32, b.kind, b.codec, b.stats, &b.payload)
+            .unwrap();
     }
     let e = w.finish(&s.meta).unwrap_err();
     assert!(e.to_string().contains("brick 0"), "{e}");
@@ -102,22 +123,39 @@ fn finish_with_missing_brick_fails_and_leaves_nothing() {
 #[test]
 fn finish_refuses_metadata_that_does_not_fit() {
     let s = util::sample(util::small_f32());
-    let cases: Vec<(Box<dyn Fn(&mut volt_format::Metadata)>, &str)> = vec![
+    type Edit = Box<dyn Fn(&mut volt_format::Metadata)>;
+    let cases: Vec<(Edit, &str)> = vec![
         (Box::new(|m| m.dims[0] += 1), "metadata.dims"),
         (Box::new(|m| m.ghost = 1), "metadata.ghost"),
-        (Box::new(|m| m.levels.pop().map(|_| ()).unwrap()), "metadata.levels"),
-        (Box::new(|m| m.stored_dtype = DType::F64), "metadata.stored_dtype"),
+        (
+            Box::new(|m| m.levels.pop().map(|_| ()).unwrap()),
+            "metadata.levels",
+        ),
+        (
+            Box::new(|m| m.stored_dtype = DType::F64),
+            "metadata.stored_dtype",
+        ),
         (Box::new(|m| m.spacing[1] = f64::NAN), "metadata.spacing.y"),
-        (Box::new(|m| m.missing.fill_values.push(f64::INFINITY)), "fill_values[3]"),
-        (Box::new(|m| m.value_range = Some([2.0, 1.0])), "metadata.value_range"),
-        (Box::new(|m| m.valid_voxels = u64::MAX), "metadata.valid_voxels"),
+        (
+            Box::new(|m| m.missing.fill_values.push(f64::INFINITY)),
+            "fill_values[3]",
+        ),
+        (
+            Box::new(|m| m.value_range = Some([2.0, 1.0])),
+            "metadata.value_range",
+        ),
+        (
+            Box::new(|m| m.valid_voxels = u64::MAX),
+            "metadata.valid_voxels",
+        ),
     ];
     for (edit, field) in cases {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("v.volt");
         let w = VoltWriter::create(&path, s.geometry.clone(), s.dtype, false).unwrap();
         for (i, b) in s.bricks.iter().enumerate() {
-            w.write_brick(i as u32, b.kind, b.codec, b.stats, &b.payload).unwrap();
+            w.write_brick(i as u32, b.kind, b.codec, b.stats, &b.payload)
+                .unwrap();
         }
         let mut meta = s.meta.clone();
         edit(&mut meta);
@@ -132,8 +170,13 @@ fn finish_refuses_metadata_that_does_not_fit() {
 fn write_brick_refuses_what_the_reader_would() {
     let s = util::sample(util::small_f32());
     let dir = tempfile::tempdir().unwrap();
-    let w = VoltWriter::create(&dir.path().join("v.volt"), s.geometry.clone(), s.dtype, false)
-        .unwrap();
+    let w = VoltWriter::create(
+        &dir.path().join("v.volt"),
+        s.geometry.clone(),
+        s.dtype,
+        false,
+    )
+    .unwrap();
     let full = s.geometry.brick_voxels() * 4;
     let raw = vec![0u8; full];
     let data = |min: f64, max: f64| BrickStats {
@@ -145,17 +188,88 @@ fn write_brick_refuses_what_the_reader_would() {
         err_rms: 0.0,
     };
     let nan = f64::NAN;
-    let cases: Vec<(u32, BrickKind, Codec, BrickStats, Vec<u8>, &str)> = vec![
-        (999, BrickKind::Data, Codec::None, data(0.0, 0.0), raw.clone(), "not a node"),
-        (0, BrickKind::Data, Codec::None, data(0.0, 0.0), vec![], "no payload"),
-        (0, BrickKind::Data, Codec::None, data(0.0, 0.0), vec![0; 10], "raw payload"),
-        (0, BrickKind::Constant, Codec::None, constant(1.0), vec![1], "with a payload"),
-        (0, BrickKind::Data, Codec::None, data(nan, 0.0), raw.clone(), "min/max"),
-        (0, BrickKind::Data, Codec::None, data(1.0, 0.0), raw.clone(), "min/max"),
-        (0, BrickKind::Constant, Codec::None, constant(nan), vec![], "constant"),
-        (0, BrickKind::Constant, Codec::None, constant(0.1), vec![], "representable as f32"),
-        (0, BrickKind::Empty, Codec::None, constant(1.0), vec![], "empty brick"),
-        (0, BrickKind::Data, Codec::Zstd, data(0.0, 0.0), vec![1, 2, 3], "zstd"),
+    type Case = (u32, BrickKind, Codec, BrickStats, Vec<u8>, &'static str);
+    let cases: Vec<Case> = vec![
+        (
+            999,
+            BrickKind::Data,
+            Codec::None,
+            data(0.0, 0.0),
+            raw.clone(),
+            "not a node",
+        ),
+        (
+            0,
+            BrickKind::Data,
+            Codec::None,
+            data(0.0, 0.0),
+            vec![],
+            "no payload",
+        ),
+        (
+            0,
+            BrickKind::Data,
+            Codec::None,
+            data(0.0, 0.0),
+            vec![0; 10],
+            "raw payload",
+        ),
+        (
+            0,
+            BrickKind::Constant,
+            Codec::None,
+            constant(1.0),
+            vec![1],
+            "with a payload",
+        ),
+        (
+            0,
+            BrickKind::Data,
+            Codec::None,
+            data(nan, 0.0),
+            raw.clone(),
+            "min/max",
+        ),
+        (
+            0,
+            BrickKind::Data,
+            Codec::None,
+            data(1.0, 0.0),
+            raw.clone(),
+            "min/max",
+        ),
+        (
+            0,
+            BrickKind::Constant,
+            Codec::None,
+            constant(nan),
+            vec![],
+            "constant",
+        ),
+        (
+            0,
+            BrickKind::Constant,
+            Codec::None,
+            constant(0.1),
+            vec![],
+            "representable as f32",
+        ),
+        (
+            0,
+            BrickKind::Empty,
+            Codec::None,
+            constant(1.0),
+            vec![],
+            "empty brick",
+        ),
+        (
+            0,
+            BrickKind::Data,
+            Codec::Zstd,
+            data(0.0, 0.0),
+            vec![1, 2, 3],
+            "zstd",
+        ),
         (
             0,
             BrickKind::Data,
@@ -169,15 +283,21 @@ fn write_brick_refuses_what_the_reader_would() {
             BrickKind::Data,
             Codec::Zstd,
             data(0.0, 0.0),
-            [zstd::bulk::compress(&raw, 1).unwrap(), zstd::bulk::compress(&raw, 1).unwrap()]
-                .concat(),
+            [
+                zstd::bulk::compress(&raw, 1).unwrap(),
+                zstd::bulk::compress(&raw, 1).unwrap(),
+            ]
+            .concat(),
             "exactly one zstd frame",
         ),
         (
             0,
             BrickKind::Data,
             Codec::None,
-            BrickStats { err_max: -1.0, ..data(0.0, 0.0) },
+            BrickStats {
+                err_max: -1.0,
+                ..data(0.0, 0.0)
+            },
             raw.clone(),
             "err_max",
         ),
@@ -185,7 +305,10 @@ fn write_brick_refuses_what_the_reader_would() {
             0,
             BrickKind::Data,
             Codec::None,
-            BrickStats { valid_fraction: 1.5, ..data(0.0, 0.0) },
+            BrickStats {
+                valid_fraction: 1.5,
+                ..data(0.0, 0.0)
+            },
             raw.clone(),
             "valid_fraction",
         ),
@@ -193,25 +316,41 @@ fn write_brick_refuses_what_the_reader_would() {
             0,
             BrickKind::Data,
             Codec::None,
-            BrickStats { mean: nan, ..data(0.0, 0.0) },
+            BrickStats {
+                mean: nan,
+                ..data(0.0, 0.0)
+            },
             raw.clone(),
             "mean",
         ),
     ];
     for (node, kind, codec, stats, payload, needle) in cases {
-        let e = w.write_brick(node, kind, codec, stats, &payload).unwrap_err();
+        let e = w
+            .write_brick(node, kind, codec, stats, &payload)
+            .unwrap_err();
         assert!(matches!(e, FormatError::Misuse(_)), "{e}");
         assert!(e.to_string().contains(needle), "{needle}: {e}");
     }
     // Nothing above was recorded: the node can still be written, once.
-    w.write_brick(0, BrickKind::Data, Codec::None, data(0.0, 0.0), &raw).unwrap();
-    let e = w.write_brick(0, BrickKind::Data, Codec::None, data(0.0, 0.0), &raw).unwrap_err();
+    w.write_brick(0, BrickKind::Data, Codec::None, data(0.0, 0.0), &raw)
+        .unwrap();
+    let e = w
+        .write_brick(0, BrickKind::Data, Codec::None, data(0.0, 0.0), &raw)
+        .unwrap_err();
     assert!(e.to_string().contains("written twice"), "{e}");
 
     // Integer stored types cannot hold missing voxels, so no empty bricks.
-    let s16 = util::sample(util::Spec { dtype: DType::U16, ..util::small_f32() });
-    let w = VoltWriter::create(&dir.path().join("u.volt"), s16.geometry.clone(), DType::U16, false)
-        .unwrap();
+    let s16 = util::sample(util::Spec {
+        dtype: DType::U16,
+        ..util::small_f32()
+    });
+    let w = VoltWriter::create(
+        &dir.path().join("u.volt"),
+        s16.geometry.clone(),
+        DType::U16,
+        false,
+    )
+    .unwrap();
     let empty = BrickStats {
         min: nan,
         max: nan,
@@ -220,11 +359,18 @@ fn write_brick_refuses_what_the_reader_would() {
         err_max: 0.0,
         err_rms: 0.0,
     };
-    let e = w.write_brick(1, BrickKind::Empty, Codec::None, empty, &[]).unwrap_err();
+    let e = w
+        .write_brick(1, BrickKind::Empty, Codec::None, empty, &[])
+        .unwrap_err();
     assert!(e.to_string().contains("cannot hold missing voxels"), "{e}");
-    let e = w.write_brick(1, BrickKind::Constant, Codec::None, constant(1.5), &[]).unwrap_err();
+    let e = w
+        .write_brick(1, BrickKind::Constant, Codec::None, constant(1.5), &[])
+        .unwrap_err();
     assert!(e.to_string().contains("representable as u16"), "{e}");
-    let e = w.write_brick(1, BrickKind::Constant, Codec::None, constant(65536.0), &[]).unwrap_err();
+    let e = w
+        .write_brick(1, BrickKind::Constant, Codec::None, constant(65536.0), &[])
+        .unwrap_err();
     assert!(e.to_string().contains("representable as u16"), "{e}");
-    w.write_brick(1, BrickKind::Constant, Codec::None, constant(65535.0), &[]).unwrap();
+    w.write_brick(1, BrickKind::Constant, Codec::None, constant(65535.0), &[])
+        .unwrap();
 }

@@ -156,7 +156,9 @@ fn basis_from(forward: V3, up: V3) -> Basis {
     Basis { right, up, forward }
 }
 
-fn sane_fov(fov_y_deg: f64) -> f64 {
+/// The field of view actually used: clamped to 1e-9°…179.999° (NaN → the default), shared with
+/// the GPU ray generator so both backends cast the same rays.
+pub fn sane_fov(fov_y_deg: f64) -> f64 {
     if fov_y_deg.is_nan() {
         DEFAULT_FOV_Y_DEG
     } else {

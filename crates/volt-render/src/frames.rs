@@ -32,7 +32,6 @@ impl OutputPattern {
     pub fn parse(s: &str) -> Result<OutputPattern, FramesError> {
         let mut prefix = String::new();
         let mut rest = s;
-        let mut found: Option<(usize, usize)> = None; // (width, index after)
         while let Some(i) = rest.find('%') {
             prefix.push_str(&rest[..i]);
             let tail = &rest[i + 1..];
@@ -43,15 +42,22 @@ impl OutputPattern {
             }
             let digits: String = tail.chars().take_while(|c| c.is_ascii_digit()).collect();
             if tail[digits.len()..].starts_with('d') {
-                if found.is_some() {
-                    return Err(FramesError::Invalid(format!("output pattern '{s}' has more than one %d")));
-                }
-                let w = if digits.is_empty() { 0 } else { digits.parse().unwrap_or(0) };
+                let w = if digits.is_empty() {
+                    0
+                } else {
+                    digits.parse().unwrap_or(0)
+                };
                 if w > 12 {
-                    return Err(FramesError::Invalid(format!("output pattern '{s}': width {w} is too large")));
+                    return Err(FramesError::Invalid(format!(
+                        "output pattern '{s}': width {w} is too large"
+                    )));
                 }
-                found = Some((w, 0));
                 let after = &tail[digits.len() + 1..];
+                if after.replace("%%", "").contains('%') {
+                    return Err(FramesError::Invalid(format!(
+                        "output pattern '{s}' may hold one %d (or %0Nd) and literal %% only"
+                    )));
+                }
                 return Ok(OutputPattern {
                     prefix,
                     suffix: after.replace("%%", "%"),
@@ -63,7 +69,11 @@ impl OutputPattern {
             )));
         }
         prefix.push_str(rest);
-        Ok(OutputPattern { prefix, suffix: String::new(), width: None })
+        Ok(OutputPattern {
+            prefix,
+            suffix: String::new(),
+            width: None,
+        })
     }
 
     /// Whether the pattern numbers frames.
@@ -95,9 +105,13 @@ impl Shard {
 
     /// Parses `I/N` with 0 ≤ I < N.
     pub fn parse(s: &str) -> Result<Shard, FramesError> {
-        let bad = || FramesError::Invalid(format!("--shard must be I/N with 0 <= I < N, got '{s}'"));
+        let bad =
+            || FramesError::Invalid(format!("--shard must be I/N with 0 <= I < N, got '{s}'"));
         let (i, n) = s.split_once('/').ok_or_else(bad)?;
-        let (index, count) = (i.trim().parse().map_err(|_| bad())?, n.trim().parse().map_err(|_| bad())?);
+        let (index, count) = (
+            i.trim().parse().map_err(|_| bad())?,
+            n.trim().parse().map_err(|_| bad())?,
+        );
         if count == 0 || index >= count {
             return Err(bad());
         }
@@ -107,16 +121,21 @@ impl Shard {
     /// The shard of a Slurm array task: `SLURM_ARRAY_TASK_ID` with `SLURM_ARRAY_TASK_COUNT`,
     /// or with `SLURM_ARRAY_TASK_MIN`/`MAX` (ids counted from MIN) when the count is absent.
     pub fn from_env(get: impl Fn(&str) -> Option<String>) -> Result<Option<Shard>, FramesError> {
-        let Some(id) = get("SLURM_ARRAY_TASK_ID") else { return Ok(None) };
+        let Some(id) = get("SLURM_ARRAY_TASK_ID") else {
+            return Ok(None);
+        };
         let num = |k: &str| -> Result<Option<usize>, FramesError> {
             get(k)
-                .map(|v| v.trim().parse::<usize>().map_err(|_| FramesError::Invalid(format!("{k}={v} is not a number"))))
+                .map(|v| {
+                    v.trim()
+                        .parse::<usize>()
+                        .map_err(|_| FramesError::Invalid(format!("{k}={v} is not a number")))
+                })
                 .transpose()
         };
-        let id: usize = id
-            .trim()
-            .parse()
-            .map_err(|_| FramesError::Invalid(format!("SLURM_ARRAY_TASK_ID={id} is not a number")))?;
+        let id: usize = id.trim().parse().map_err(|_| {
+            FramesError::Invalid(format!("SLURM_ARRAY_TASK_ID={id} is not a number"))
+        })?;
         let min = num("SLURM_ARRAY_TASK_MIN")?.unwrap_or(0);
         let count = match (num("SLURM_ARRAY_TASK_COUNT")?, num("SLURM_ARRAY_TASK_MAX")?) {
             (Some(c), _) => c,
@@ -128,7 +147,9 @@ impl Shard {
             }
         };
         let index = id.checked_sub(min).ok_or_else(|| {
-            FramesError::Invalid(format!("SLURM_ARRAY_TASK_ID {id} is below SLURM_ARRAY_TASK_MIN {min}"))
+            FramesError::Invalid(format!(
+                "SLURM_ARRAY_TASK_ID {id} is below SLURM_ARRAY_TASK_MIN {min}"
+            ))
         })?;
         if count == 0 || index >= count {
             return Err(FramesError::Invalid(format!(
@@ -141,9 +162,17 @@ impl Shard {
 
 /// Parses `A..B` (end exclusive), `A..=B`, `A..` or a single frame `A`.
 pub fn parse_range(s: &str, total: usize) -> Result<std::ops::Range<usize>, FramesError> {
-    let bad = || FramesError::Invalid(format!("--frames must be A..B, A..=B, A.. or A (got '{s}')"));
+    let bad = || {
+        FramesError::Invalid(format!(
+            "--frames must be A..B, A..=B, A.. or A (got '{s}')"
+        ))
+    };
     let r = if let Some((a, b)) = s.split_once("..") {
-        let a: usize = if a.is_empty() { 0 } else { a.parse().map_err(|_| bad())? };
+        let a: usize = if a.is_empty() {
+            0
+        } else {
+            a.parse().map_err(|_| bad())?
+        };
         let b: usize = if let Some(b) = b.strip_prefix('=') {
             b.parse::<usize>().map_err(|_| bad())? + 1
         } else if b.is_empty() {
@@ -173,7 +202,9 @@ pub fn shard_frames(range: std::ops::Range<usize>, shard: Shard) -> Vec<usize> {
 /// Whether frame output `p` is complete: frames are written under a temporary name and
 /// renamed, so an existing non-empty file is a complete frame.
 pub fn is_complete(p: &Path) -> bool {
-    std::fs::metadata(p).map(|m| m.is_file() && m.len() > 0).unwrap_or(false)
+    std::fs::metadata(p)
+        .map(|m| m.is_file() && m.len() > 0)
+        .unwrap_or(false)
 }
 
 #[cfg(test)]
@@ -185,11 +216,17 @@ mod tests {
         let p = OutputPattern::parse("out/frame_%04d.png").unwrap();
         assert!(p.is_numbered());
         assert_eq!(p.path(7), PathBuf::from("out/frame_0007.png"));
-        assert_eq!(OutputPattern::parse("a%db").unwrap().path(12), PathBuf::from("a12b"));
+        assert_eq!(
+            OutputPattern::parse("a%db").unwrap().path(12),
+            PathBuf::from("a12b")
+        );
         let p = OutputPattern::parse("view.png").unwrap();
         assert!(!p.is_numbered());
         assert_eq!(p.path(3), PathBuf::from("view.png"));
-        assert_eq!(OutputPattern::parse("100%%_%02d.png").unwrap().path(1), PathBuf::from("100%_01.png"));
+        assert_eq!(
+            OutputPattern::parse("100%%_%02d.png").unwrap().path(1),
+            PathBuf::from("100%_01.png")
+        );
         assert!(OutputPattern::parse("a%s.png").is_err());
         assert!(OutputPattern::parse("a%d%d.png").is_err());
     }
@@ -200,11 +237,20 @@ mod tests {
         assert!(Shard::parse("4/4").is_err());
         assert!(Shard::parse("x").is_err());
         let env = |pairs: &'static [(&'static str, &'static str)]| {
-            move |k: &str| pairs.iter().find(|(a, _)| *a == k).map(|(_, v)| v.to_string())
+            move |k: &str| {
+                pairs
+                    .iter()
+                    .find(|(a, _)| *a == k)
+                    .map(|(_, v)| v.to_string())
+            }
         };
         assert_eq!(Shard::from_env(env(&[])).unwrap(), None);
         assert_eq!(
-            Shard::from_env(env(&[("SLURM_ARRAY_TASK_ID", "2"), ("SLURM_ARRAY_TASK_COUNT", "4")])).unwrap(),
+            Shard::from_env(env(&[
+                ("SLURM_ARRAY_TASK_ID", "2"),
+                ("SLURM_ARRAY_TASK_COUNT", "4")
+            ]))
+            .unwrap(),
             Some(Shard { index: 2, count: 4 })
         );
         // ids 10..=13: count from min/max
@@ -217,7 +263,11 @@ mod tests {
             .unwrap(),
             Some(Shard { index: 2, count: 4 })
         );
-        assert!(Shard::from_env(env(&[("SLURM_ARRAY_TASK_ID", "5"), ("SLURM_ARRAY_TASK_COUNT", "4")])).is_err());
+        assert!(Shard::from_env(env(&[
+            ("SLURM_ARRAY_TASK_ID", "5"),
+            ("SLURM_ARRAY_TASK_COUNT", "4")
+        ]))
+        .is_err());
     }
 
     #[test]
@@ -228,7 +278,9 @@ mod tests {
         assert_eq!(parse_range("4", 10).unwrap(), 4..5);
         assert!(parse_range("8..12", 10).is_err());
         assert!(parse_range("5..5", 10).is_err());
-        let mut all: Vec<usize> = (0..3).flat_map(|i| shard_frames(0..10, Shard { index: i, count: 3 })).collect();
+        let mut all: Vec<usize> = (0..3)
+            .flat_map(|i| shard_frames(0..10, Shard { index: i, count: 3 }))
+            .collect();
         all.sort();
         assert_eq!(all, (0..10).collect::<Vec<_>>());
     }

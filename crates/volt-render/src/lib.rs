@@ -7,6 +7,7 @@ pub mod frames;
 pub mod image;
 pub mod pagetable;
 pub mod scene;
+pub mod session;
 pub mod store;
 pub mod transfer;
 pub mod view;

@@ -17,9 +17,9 @@ use crate::camera::{
 use crate::transfer::{self, OpacityPoint, TransferError, TransferFunction};
 
 /// Image width used when none is given, pixels.
-pub const DEFAULT_WIDTH: u32 = 1280;
+pub const DEFAULT_WIDTH: u32 = 1024;
 /// Image height used when none is given, pixels.
-pub const DEFAULT_HEIGHT: u32 = 720;
+pub const DEFAULT_HEIGHT: u32 = 1024;
 /// Largest accepted image side, pixels.
 pub const MAX_IMAGE_SIDE: u32 = 65_536;
 /// Frames from a keyframe to the next when the keyframe does not say.

@@ -111,7 +111,9 @@ impl Ingest {
             header_bytes: *header_bytes,
             spacing,
         };
-        let oo = input::OpenOptions { allow_trailing_bytes: *allow_trailing_bytes };
+        let oo = input::OpenOptions {
+            allow_trailing_bytes: *allow_trailing_bytes,
+        };
         // The input errors name the path already.
         let src = input::open_with(input, &ov, &oo)?;
         let recorded = serde_json::json!({

@@ -1,0 +1,1536 @@
+//! The reference ray caster: the same page table and traversal as the CUDA kernel, on the CPU.
+//!
+//! Per pixel: clip the ray to the volume; then kd-restart — descend from the root with
+//! [`find_leaf`] at the current parameter, march the leaf's part of the ray (or skip it if the
+//! leaf is empty), and restart at its exit. Samples lie on the global grid of
+//! [`super::SampleGrid`]; each is interpolated trilinearly inside the leaf's brick, coloured by
+//! the LUT and composited front to back with opacity correction and a Kahan-summed optical
+//! depth (see [`super`] for the exact scheme). Pixels are rendered in square tiles, one rayon
+//! task per band of tiles, so that neighbouring rays share cached bricks.
+//!
+//! The default path computes in `f32` (positions in `f64`, since a far camera puts the eye
+//! 10⁸ voxels away), like the GPU; [`RenderParams::reference`] switches interpolation, LUT
+//! and compositing to `f64`.
+
+use rayon::prelude::*;
+use volt_format::page_table::{
+    DeviceGeometry, Entry, PAYLOAD_MASK, STATUS_DATA, STATUS_EMPTY, STATUS_SHIFT,
+};
+
+use super::{clip_ray, leaf_box, level_step, RenderError, RenderParams, RenderStats, SampleGrid};
+use crate::image::Image;
+use crate::pagetable::find_leaf;
+use crate::store::BrickStore;
+use crate::transfer::LutMapping;
+
+/// Renders one image. `rays(x, y)` gives the ray of pixel `(x, y)` (`y` down) as origin and
+/// direction in level-0 voxel coordinates (the direction need not be normalised); `pt` is a
+/// page table of `dg`'s geometry (see [`crate::pagetable::build`]) whose data leaves name
+/// blocks that `store` holds.
+///
+/// Returns the image (`C + T·background`, premultiplied) and the render's counts.
+pub fn render<F>(
+    params: &RenderParams,
+    pt: &[u32],
+    dg: &DeviceGeometry,
+    store: &BrickStore,
+    rays: F,
+) -> Result<(Image, RenderStats), RenderError>
+where
+    F: Fn(u32, u32) -> ([f64; 3], [f64; 3]) + Sync,
+{
+    params.validate()?;
+    if store.brick() != dg.brick {
+        return Err(RenderError::BrickSize {
+            store: store.brick(),
+            geometry: dg.brick,
+        });
+    }
+    validate_table(pt, store)?;
+    let ctx = Context::new(params, pt, dg, store);
+    let (w, h) = (params.width as usize, params.height as usize);
+    let tile = params.tile as usize;
+    let mut image = Image::new(params.width, params.height);
+    let stats = image
+        .rgba
+        .par_chunks_mut(w * 4 * tile)
+        .enumerate()
+        .map(|(band, rows)| {
+            let mut stats = RenderStats::default();
+            let y0 = band * tile;
+            let nrows = rows.len() / (w * 4);
+            for x0 in (0..w).step_by(tile) {
+                for dy in 0..nrows {
+                    for x in x0..(x0 + tile).min(w) {
+                        let (o, d) = rays(x as u32, (y0 + dy) as u32);
+                        let px = if params.reference {
+                            ctx.ray::<f64>(o, d, &mut stats)
+                        } else {
+                            ctx.ray::<f32>(o, d, &mut stats)
+                        };
+                        let px = ctx.finish_pixel(px, &mut stats);
+                        rows[(dy * w + x) * 4..(dy * w + x) * 4 + 4].copy_from_slice(&px);
+                    }
+                }
+            }
+            stats
+        })
+        .reduce(RenderStats::default, |a, b| a + b);
+    debug_assert_eq!(stats.rays as usize, w * h);
+    Ok((image, stats))
+}
+
+/// Checks every entry once, so that the traversal can index without failing: statuses valid,
+/// inner entries point forward inside the table, data leaves name resident blocks.
+fn validate_table(pt: &[u32], store: &BrickStore) -> Result<(), RenderError> {
+    if pt.is_empty() {
+        return Err(RenderError::PageTable {
+            entry: 0,
+            message: "empty page table".into(),
+        });
+    }
+    for (i, &w) in pt.iter().enumerate() {
+        let err = |message: String| RenderError::PageTable { entry: i, message };
+        match Entry::decode(w).map_err(|e| err(e.to_string()))? {
+            Entry::Inner { first_child } => {
+                // Up to 8 children follow; the geometry decides how many, so only the first
+                // is checked here and the traversal reads the rest through `pt[..]`.
+                let fc = first_child as usize;
+                if fc <= i || fc >= pt.len() {
+                    return Err(err(format!(
+                        "first child {fc} outside {}..{}",
+                        i + 1,
+                        pt.len()
+                    )));
+                }
+            }
+            Entry::Data { block } => {
+                if store.block_at(block).is_none() {
+                    return Err(err(format!("block {block:?} holds no brick")));
+                }
+            }
+            Entry::Empty => {}
+        }
+    }
+    Ok(())
+}
+
+/// Per-level constants of the march.
+#[derive(Clone, Copy, Debug, Default)]
+struct LevelConst {
+    /// `2^-scale_log2` per axis: level-0 voxels to level voxels.
+    inv_scale: [f64; 3],
+    /// Step along the ray, level-0 voxels.
+    delta: f64,
+}
+
+/// Everything that is constant over the frame.
+struct Context<'a> {
+    params: &'a RenderParams,
+    pt: &'a [u32],
+    dg: &'a DeviceGeometry,
+    store: &'a BrickStore,
+    dims: [f64; 3],
+    levels: Vec<LevelConst>,
+    lut: Lut,
+    /// Largest number of leaves a ray may visit: a ray crosses at most `bx + by + bz`
+    /// level-0 bricks, so this is generous, and exists only to guarantee termination.
+    max_visits: u32,
+    /// Premultiplied background.
+    background: [f32; 4],
+}
+
+/// The LUT in both precisions.
+struct Lut {
+    table: Vec<[f32; 4]>,
+    map: LutMapping,
+    lo: f64,
+    scale: f64,
+    max_coord: f64,
+    /// `(hi − lo)` for the shading threshold.
+    width: f64,
+}
+
+impl<'a> Context<'a> {
+    fn new(
+        params: &'a RenderParams,
+        pt: &'a [u32],
+        dg: &'a DeviceGeometry,
+        store: &'a BrickStore,
+    ) -> Self {
+        let levels = (0..dg.num_levels)
+            .map(|l| {
+                let s = dg.levels[l as usize].scale_log2;
+                LevelConst {
+                    inv_scale: [0, 1, 2].map(|a| 1.0 / (1u64 << s[a]) as f64),
+                    delta: level_step(dg, l, params.step),
+                }
+            })
+            .collect();
+        let n = params.lut.len();
+        let (lo, hi) = params.lut_range;
+        let scale = if n >= 2 && hi > lo {
+            (n - 1) as f64 / (hi - lo)
+        } else {
+            0.0
+        };
+        let b = dg.levels[0].bricks;
+        let bg = params.background;
+        Context {
+            params,
+            pt,
+            dg,
+            store,
+            dims: [0, 1, 2].map(|a| dg.dims[a] as f64),
+            levels,
+            lut: Lut {
+                table: params.lut.clone(),
+                map: LutMapping::new(params.lut_range, n),
+                lo,
+                scale,
+                max_coord: if scale > 0.0 { (n - 1) as f64 } else { 0.0 },
+                width: hi - lo,
+            },
+            max_visits: 4 * (b[0] + b[1] + b[2]) + 64,
+            background: [bg[0] * bg[3], bg[1] * bg[3], bg[2] * bg[3], bg[3]],
+        }
+    }
+
+    /// Composites over the background; a non-finite pixel (a bug) becomes the background.
+    fn finish_pixel(&self, acc: Accum, stats: &mut RenderStats) -> [f32; 4] {
+        // Opacity from the optical depth in f64, not as 1 − T: for a faint ray T rounds to
+        // within an ulp of 1 and would lose all the digits of its opacity.
+        let t = (-acc.tau).exp();
+        let opacity = -(-acc.tau).exp_m1();
+        let bg = self.background.map(f64::from);
+        let px = [
+            acc.color[0] + t * bg[0],
+            acc.color[1] + t * bg[1],
+            acc.color[2] + t * bg[2],
+            opacity + t * bg[3],
+        ]
+        .map(|v| v as f32);
+        if px.iter().all(|v| v.is_finite()) {
+            px
+        } else {
+            debug_assert!(false, "non-finite pixel {px:?}");
+            stats.nan_pixels += 1;
+            self.background
+        }
+    }
+
+    /// Casts one ray and returns its premultiplied colour and remaining transmittance.
+    fn ray<R: Real>(&self, o: [f64; 3], d: [f64; 3], stats: &mut RenderStats) -> Accum {
+        stats.rays += 1;
+        let miss = Accum {
+            color: [0.0; 3],
+            tau: 0.0,
+        };
+        if !(o.iter().chain(&d).all(|v| v.is_finite())) {
+            stats.invalid_rays += 1;
+            return miss;
+        }
+        // Normalise so that `t` is a length in level-0 voxels; scale first so that tiny or
+        // huge directions do not underflow or overflow.
+        let m = d.iter().fold(0.0f64, |m, c| m.max(c.abs()));
+        if m == 0.0 {
+            stats.invalid_rays += 1;
+            return miss;
+        }
+        let d = d.map(|c| c / m);
+        let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+        let d = d.map(|c| c / n);
+        let Some((t0, t1)) = clip_ray(o, d, self.dims) else {
+            return miss;
+        };
+        stats.rays_hit += 1;
+        let mut march = March::<R>::new(self, o, d, t0, t1);
+        let inv_d = d.map(|c| if c == 0.0 { 0.0 } else { 1.0 / c });
+        let mut t_cur = t0;
+        // Axes through whose faces the previous leaf was left: the lookup point is forced
+        // onto the far side of those faces, since `f32` rounding of a point on a face can put
+        // it back in the leaf just left.
+        let mut crossed: [Option<f32>; 3] = [None; 3];
+        let mut visits = 0u32;
+        while t_cur < t1 {
+            visits += 1;
+            if visits > self.max_visits {
+                stats.capped_rays += 1;
+                break;
+            }
+            let p = [0, 1, 2].map(|a| (o[a] + t_cur * d[a]) as f32);
+            let mut p = [0, 1, 2].map(|a| match crossed[a] {
+                Some(face) if d[a] > 0.0 => p[a].max(face),
+                Some(face) => p[a].min(below(face)),
+                None => p[a],
+            });
+            // Find a leaf that the ray leaves after `t_cur`; each retry moves the point
+            // across one more face, so three suffice unless the table is inconsistent.
+            let mut found = None;
+            for _ in 0..4 {
+                let leaf = find_leaf(self.pt, self.dg, p);
+                let (lo, hi) = leaf_box(self.dg, leaf.level, leaf.coord);
+                let mut exit = [f64::INFINITY; 3];
+                for a in 0..3 {
+                    if d[a] > 0.0 {
+                        exit[a] = (hi[a] - o[a]) * inv_d[a];
+                    } else if d[a] < 0.0 {
+                        exit[a] = (lo[a] - o[a]) * inv_d[a];
+                    }
+                }
+                let t_exit = exit[0].min(exit[1]).min(exit[2]).min(t1);
+                if t_exit > t_cur {
+                    crossed = [0, 1, 2].map(|a| {
+                        (exit[a] == t_exit).then(|| if d[a] > 0.0 { hi[a] } else { lo[a] } as f32)
+                    });
+                    found = Some((leaf, t_exit));
+                    break;
+                }
+                stats.lookup_retries += 1;
+                for a in 0..3 {
+                    if exit[a] <= t_cur {
+                        p[a] = if d[a] > 0.0 {
+                            p[a].max(hi[a] as f32)
+                        } else {
+                            p[a].min(below(lo[a] as f32))
+                        };
+                    }
+                }
+            }
+            let Some((leaf, t_exit)) = found else {
+                stats.capped_rays += 1;
+                break;
+            };
+            match leaf.entry >> STATUS_SHIFT {
+                STATUS_DATA => {
+                    stats.data_leaves += 1;
+                    let w = leaf.entry & PAYLOAD_MASK;
+                    let block = [w >> 18, (w >> 7) & 0x7ff, w & 0x7f];
+                    let voxels = self
+                        .store
+                        .block_at(block)
+                        .expect("validated: data leaves name resident blocks");
+                    if march.leaf(voxels, leaf.level, leaf.coord, t_cur, t_exit, stats) {
+                        break;
+                    }
+                }
+                STATUS_EMPTY => {
+                    stats.empty_leaves += 1;
+                    march.skip(t_exit);
+                }
+                // An inner entry at level 0 cannot come from `build`; nothing to sample.
+                _ => march.skip(t_exit),
+            }
+            t_cur = t_exit;
+        }
+        march.finish()
+    }
+}
+
+/// The largest `f32` below `x`: a point there lies on the low side of a split plane at `x`.
+fn below(x: f32) -> f32 {
+    if x > 0.0 {
+        f32::from_bits(x.to_bits() - 1)
+    } else if x == 0.0 {
+        -f32::from_bits(1)
+    } else {
+        f32::from_bits(x.to_bits() + 1)
+    }
+}
+
+/// A ray's result in `f64`, whatever the precision of the march.
+#[derive(Clone, Copy, Debug)]
+struct Accum {
+    /// Premultiplied colour.
+    color: [f64; 3],
+    /// Optical depth (infinite once an opaque sample was met).
+    tau: f64,
+}
+
+/// Floating-point arithmetic of the march, so that the `f32` and `f64` paths are one code.
+trait Real:
+    Copy
+    + PartialOrd
+    + std::ops::Add<Output = Self>
+    + std::ops::Sub<Output = Self>
+    + std::ops::Mul<Output = Self>
+    + std::ops::Div<Output = Self>
+    + std::ops::Neg<Output = Self>
+{
+    const ZERO: Self;
+    const ONE: Self;
+    const INFINITY: Self;
+    fn of(v: f64) -> Self;
+    fn of32(v: f32) -> Self;
+    fn to64(self) -> f64;
+    fn sqrt(self) -> Self;
+    fn powf(self, e: Self) -> Self;
+    fn abs(self) -> Self;
+    fn is_nan(self) -> bool;
+    fn min(self, o: Self) -> Self;
+    fn max(self, o: Self) -> Self;
+    /// `⌊self⌋` as an index, for `self ≥ 0` (a truncating cast: no libm call).
+    fn index(self) -> usize;
+    fn of_index(i: usize) -> Self;
+    /// `log1p(−a)` for `0 < a < 1`.
+    fn log1p_neg(a: Self) -> Self;
+    /// `(exp(x), expm1(x))` for `x ≤ 0`.
+    fn exp_expm1(x: Self) -> (Self, Self);
+    /// LUT coordinate of value `v` (not NaN), clamped to the table.
+    fn lut_coord(lut: &Lut, v: Self) -> Self;
+}
+
+impl Real for f32 {
+    const ZERO: f32 = 0.0;
+    const ONE: f32 = 1.0;
+    const INFINITY: f32 = f32::INFINITY;
+    #[inline(always)]
+    fn of(v: f64) -> f32 {
+        v as f32
+    }
+    #[inline(always)]
+    fn of32(v: f32) -> f32 {
+        v
+    }
+    #[inline(always)]
+    fn to64(self) -> f64 {
+        self as f64
+    }
+    #[inline(always)]
+    fn sqrt(self) -> f32 {
+        f32::sqrt(self)
+    }
+    #[inline(always)]
+    fn powf(self, e: f32) -> f32 {
+        f32::powf(self, e)
+    }
+    #[inline(always)]
+    fn abs(self) -> f32 {
+        f32::abs(self)
+    }
+    #[inline(always)]
+    fn is_nan(self) -> bool {
+        f32::is_nan(self)
+    }
+    #[inline(always)]
+    fn min(self, o: f32) -> f32 {
+        f32::min(self, o)
+    }
+    #[inline(always)]
+    fn max(self, o: f32) -> f32 {
+        f32::max(self, o)
+    }
+    #[inline(always)]
+    fn index(self) -> usize {
+        self as usize
+    }
+    #[inline(always)]
+    fn of_index(i: usize) -> f32 {
+        i as f32
+    }
+    #[inline(always)]
+    fn log1p_neg(a: f32) -> f32 {
+        log1p_neg_f32(a)
+    }
+    #[inline(always)]
+    fn exp_expm1(x: f32) -> (f32, f32) {
+        exp_expm1_f32(x)
+    }
+    #[inline(always)]
+    fn lut_coord(lut: &Lut, v: f32) -> f32 {
+        // `LutMapping::coord` for a non-NaN value; `lut_sample` clamps to the same bound.
+        ((v - lut.map.lo) * lut.map.scale).clamp(0.0, lut.map.max_coord)
+    }
+}
+
+impl Real for f64 {
+    const ZERO: f64 = 0.0;
+    const ONE: f64 = 1.0;
+    const INFINITY: f64 = f64::INFINITY;
+    #[inline(always)]
+    fn of(v: f64) -> f64 {
+        v
+    }
+    #[inline(always)]
+    fn of32(v: f32) -> f64 {
+        v as f64
+    }
+    #[inline(always)]
+    fn to64(self) -> f64 {
+        self
+    }
+    #[inline(always)]
+    fn sqrt(self) -> f64 {
+        f64::sqrt(self)
+    }
+    #[inline(always)]
+    fn powf(self, e: f64) -> f64 {
+        f64::powf(self, e)
+    }
+    #[inline(always)]
+    fn abs(self) -> f64 {
+        f64::abs(self)
+    }
+    #[inline(always)]
+    fn is_nan(self) -> bool {
+        f64::is_nan(self)
+    }
+    #[inline(always)]
+    fn min(self, o: f64) -> f64 {
+        f64::min(self, o)
+    }
+    #[inline(always)]
+    fn max(self, o: f64) -> f64 {
+        f64::max(self, o)
+    }
+    #[inline(always)]
+    fn index(self) -> usize {
+        self as usize
+    }
+    #[inline(always)]
+    fn of_index(i: usize) -> f64 {
+        i as f64
+    }
+    #[inline(always)]
+    fn log1p_neg(a: f64) -> f64 {
+        (-a).ln_1p()
+    }
+    #[inline(always)]
+    fn exp_expm1(x: f64) -> (f64, f64) {
+        (x.exp(), x.exp_m1())
+    }
+    #[inline(always)]
+    fn lut_coord(lut: &Lut, v: f64) -> f64 {
+        ((v - lut.lo) * lut.scale).clamp(0.0, lut.max_coord)
+    }
+}
+
+/// `(exp(x), expm1(x))` in `f32` for `x ≤ 0`, within a few ulp, from one range reduction
+/// `x = n·ln2 + r` (`|r| ≤ ln2/2`): `expm1(x) = 2^n·expm1(r) + (2^n − 1)`, which keeps the
+/// relative accuracy of `expm1` for tiny `x` (`n = 0`) that `exp(x) − 1` would lose. libm's
+/// `expm1f`, `expf` and `log1pf` were a third of the frame time; these are a few cycles.
+#[inline(always)]
+fn exp_expm1_f32(x: f32) -> (f32, f32) {
+    // exp(−87.3) is the smallest normal f32: below it the transmittance is 0 for our purposes.
+    if x < -87.0 {
+        return (0.0, -1.0);
+    }
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    // ln 2 split so that n·LN2_HI is exact for |n| < 2^15 (Cody–Waite).
+    const LN2_HI: f32 = 355.0 / 512.0;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    // Rounds x·log2e to nearest for x ≤ 0 (truncation toward zero of y − 0.5).
+    let n = (x * LOG2E - 0.5) as i32;
+    let nf = n as f32;
+    let r = (x - nf * LN2_HI) - nf * LN2_LO;
+    // expm1(r) by its Taylor series to r⁷: the first term left out is below 2e-8·|r|.
+    let p = r + r
+        * r
+        * (0.5
+            + r * (1.0 / 6.0
+                + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0 + r * (1.0 / 5040.0))))));
+    // 2^n by building the exponent: n ≥ −126 here, so it is a normal number.
+    let scale = f32::from_bits(((n + 127) as u32) << 23);
+    (scale * p + scale, scale * p + (scale - 1.0))
+}
+
+/// `log1p(−a)` in `f32` for `0 < a < 1`, within a few ulp: `log(u)·(−a)/(u − 1)` with
+/// `u = 1 − a` rounded, which cancels the rounding of `u` (Goldberg, "What every computer
+/// scientist should know", Theorem 4), so tiny opacities keep their digits.
+#[inline(always)]
+fn log1p_neg_f32(a: f32) -> f32 {
+    let u = 1.0 - a;
+    if u == 1.0 {
+        // a < 2^-25: log1p(−a) = −a − a²/2 − …, and a²/2 is below half an ulp of a.
+        return -a;
+    }
+    log_f32(u) * (-a / (u - 1.0))
+}
+
+/// Natural logarithm of a positive normal `f32`, within a few ulp: `u = m·2^e` with
+/// `m ∈ [√½, √2)`, `log m = 2·atanh(s)`, `s = (m − 1)/(m + 1)`, `|s| ≤ 0.172`.
+#[inline(always)]
+fn log_f32(u: f32) -> f32 {
+    const LN2_HI: f32 = 355.0 / 512.0;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    let bits = u.to_bits();
+    let mut e = ((bits >> 23) as i32) - 127;
+    let mut m = f32::from_bits((bits & 0x007f_ffff) | 0x3f80_0000);
+    if m > std::f32::consts::SQRT_2 {
+        m *= 0.5;
+        e += 1;
+    }
+    let s = (m - 1.0) / (m + 1.0);
+    let s2 = s * s;
+    // 2·atanh(s) to s⁹; the first term left out is below 3e-9 relative.
+    let lm = 2.0 * s * (1.0 + s2 * (1.0 / 3.0 + s2 * (0.2 + s2 * (1.0 / 7.0 + s2 * (1.0 / 9.0)))));
+    let ef = e as f32;
+    ef * LN2_HI + (lm + ef * LN2_LO)
+}
+
+/// The state of one ray's march.
+struct March<'c, 'a, R: Real> {
+    ctx: &'c Context<'a>,
+    o: [f64; 3],
+    d: [f64; 3],
+    t0: f64,
+    t1: f64,
+    /// End of the ray stretch already accounted for (see [`super`], "The sample grid").
+    covered: f64,
+    color: [R; 3],
+    /// Kahan sum of the optical depth and its compensation.
+    tau: R,
+    tau_c: R,
+    transmittance: R,
+    /// The ray direction in `R`, for shading.
+    dir: [R; 3],
+    /// `|d · spacing|`, the world length of the unit voxel-space direction.
+    dir_world: R,
+}
+
+impl<'c, 'a, R: Real> March<'c, 'a, R> {
+    fn new(ctx: &'c Context<'a>, o: [f64; 3], d: [f64; 3], t0: f64, t1: f64) -> Self {
+        let sp = ctx.params.shading.map(|s| s.spacing).unwrap_or([1.0; 3]);
+        let dw = [
+            d[0] * sp[0] as f64,
+            d[1] * sp[1] as f64,
+            d[2] * sp[2] as f64,
+        ];
+        March {
+            ctx,
+            o,
+            d,
+            t0,
+            t1,
+            covered: t0,
+            color: [R::ZERO; 3],
+            tau: R::ZERO,
+            tau_c: R::ZERO,
+            transmittance: R::ONE,
+            dir: [R::of(d[0]), R::of(d[1]), R::of(d[2])],
+            dir_world: R::of((dw[0] * dw[0] + dw[1] * dw[1] + dw[2] * dw[2]).sqrt()),
+        }
+    }
+
+    fn skip(&mut self, t_exit: f64) {
+        self.covered = self.covered.max(t_exit);
+    }
+
+    fn finish(&self) -> Accum {
+        Accum {
+            color: [
+                self.color[0].to64(),
+                self.color[1].to64(),
+                self.color[2].to64(),
+            ],
+            tau: self.tau.to64() - self.tau_c.to64(),
+        }
+    }
+
+    /// Marches the samples of a data leaf between `t_enter` and `t_exit`; true when the ray
+    /// is finished (opaque or terminated early).
+    fn leaf(
+        &mut self,
+        voxels: &[f32],
+        level: u32,
+        coord: [u32; 3],
+        t_enter: f64,
+        t_exit: f64,
+        stats: &mut RenderStats,
+    ) -> bool {
+        let ctx = self.ctx;
+        let params = ctx.params;
+        let lc = ctx.levels[level as usize];
+        let grid = SampleGrid::new(self.t0, self.t1, lc.delta);
+        let k_lo = grid.first_at_or_after(t_enter);
+        let k_hi = grid.first_at_or_after(t_exit);
+        if k_lo >= k_hi {
+            return false;
+        }
+        let b = ctx.dg.brick as usize;
+        let g = ctx.dg.ghost as f64;
+        let core = ctx.dg.core as f64;
+        // Continuous stored-voxel coordinate of a level-0 position, shifted by −0.5 so that
+        // stored voxel j's centre is at j: u = p·2^-s − c·C + G − 0.5 = base + t·slope.
+        let mut base = [0.0; 3];
+        let mut slope = [0.0; 3];
+        for a in 0..3 {
+            base[a] = self.o[a] * lc.inv_scale[a] - coord[a] as f64 * core + g - 0.5;
+            slope[a] = self.d[a] * lc.inv_scale[a];
+        }
+        let inv_unit = 1.0 / params.unit_length;
+        let et = params.early_termination.map(R::of32);
+        let mc = params.missing_color;
+        let missing = [
+            R::of32(mc[0]),
+            R::of32(mc[1]),
+            R::of32(mc[2]),
+            R::of32(mc[3]),
+        ];
+        let shading = params.shading;
+        let table = &ctx.lut.table;
+        let last = table.len() - 1;
+        // Counted locally: a counter in `stats` would be a store per sample.
+        let (mut samples, mut n_missing) = (0u64, 0u64);
+        let mut done = false;
+        let mut k = k_lo;
+        while k < k_hi {
+            let kk = k;
+            k += 1.0;
+            let end = grid.end(kk);
+            let w = end - self.covered;
+            if w <= 0.0 {
+                continue;
+            }
+            self.covered = end;
+            let t = grid.pos(kk);
+            let u = [
+                R::of(base[0] + t * slope[0]),
+                R::of(base[1] + t * slope[1]),
+                R::of(base[2] + t * slope[2]),
+            ];
+            samples += 1;
+            let v = trilinear(voxels, b, u);
+            // The LUT read as `transfer::lut_sample` does (entries ⌊c⌋ and ⌊c⌋ + 1), opacity
+            // first: most samples of a typical volume are transparent and need no colour.
+            let (a0, rgb, is_missing) = if v.is_nan() {
+                n_missing += 1;
+                (missing[3], [missing[0], missing[1], missing[2]], true)
+            } else {
+                let c = R::lut_coord(&ctx.lut, v);
+                let i0 = c.index().min(last);
+                let i1 = (i0 + 1).min(last);
+                let f = c - R::of_index(i0);
+                let (e0, e1) = (table[i0], table[i1]);
+                let a0 = lerp(R::of32(e0[3]), R::of32(e1[3]), f);
+                if a0 <= R::ZERO {
+                    continue;
+                }
+                let rgb = [
+                    lerp(R::of32(e0[0]), R::of32(e1[0]), f),
+                    lerp(R::of32(e0[1]), R::of32(e1[1]), f),
+                    lerp(R::of32(e0[2]), R::of32(e1[2]), f),
+                ];
+                (a0, rgb, false)
+            };
+            // `max`/`min` turn a NaN opacity into 0, so this also skips those.
+            let a0 = a0.max(R::ZERO).min(R::ONE);
+            if a0 <= R::ZERO {
+                continue;
+            }
+            let rgb = match (shading, is_missing) {
+                (Some(s), false) => self.shade(voxels, b, u, lc, &s, rgb),
+                _ => rgb,
+            };
+            let tr = self.transmittance;
+            if a0 >= R::ONE {
+                // α₀ = 1 is opaque at any step: nothing behind matters.
+                for (c, &x) in self.color.iter_mut().zip(&rgb) {
+                    *c = *c + tr * x;
+                }
+                self.transmittance = R::ZERO;
+                self.tau = R::INFINITY;
+                self.tau_c = R::ZERO;
+                stats.opaque += 1;
+                done = true;
+                break;
+            }
+            let tau_k = -R::of(w * inv_unit) * R::log1p_neg(a0);
+            let alpha = -R::exp_expm1(-tau_k).1;
+            let contrib = tr * alpha;
+            for (c, &x) in self.color.iter_mut().zip(&rgb) {
+                *c = *c + contrib * x;
+            }
+            // Kahan: the compensation keeps millions of tiny depths from being rounded away.
+            let y = tau_k - self.tau_c;
+            let s = self.tau + y;
+            self.tau_c = (s - self.tau) - y;
+            self.tau = s;
+            self.transmittance = R::exp_expm1(-self.tau).0;
+            if let Some(th) = et {
+                if self.transmittance < th {
+                    stats.early_terminated += 1;
+                    done = true;
+                    break;
+                }
+            }
+        }
+        stats.samples += samples;
+        stats.missing_samples += n_missing;
+        done
+    }
+
+    /// Blinn-Phong with a headlight: light and view both along `−d`, so the half vector is
+    /// the light direction and the highlight is `cos^shininess`. Two-sided, since the
+    /// gradient's sign says nothing about which side of a feature the eye is on.
+    #[inline]
+    fn shade(
+        &self,
+        voxels: &[f32],
+        b: usize,
+        u: [R; 3],
+        lc: LevelConst,
+        s: &super::Shading,
+        rgb: [R; 3],
+    ) -> [R; 3] {
+        let mut grad = [R::ZERO; 3];
+        for a in 0..3 {
+            let mut up = u;
+            let mut dn = u;
+            up[a] = up[a] + R::ONE;
+            dn[a] = dn[a] - R::ONE;
+            // ±1 voxel of the leaf's level; per level-0 voxel that is 2·2^s apart.
+            grad[a] = (trilinear(voxels, b, up) - trilinear(voxels, b, dn))
+                * R::of(0.5 * lc.inv_scale[a]);
+        }
+        let gv = (grad[0] * grad[0] + grad[1] * grad[1] + grad[2] * grad[2]).sqrt();
+        // NaN (a missing neighbour) leaves the sample unshaded too.
+        if gv.is_nan() || gv <= R::of(s.min_gradient as f64 * self.ctx.lut.width.abs()) {
+            return rgb;
+        }
+        let sp = [
+            R::of32(s.spacing[0]),
+            R::of32(s.spacing[1]),
+            R::of32(s.spacing[2]),
+        ];
+        let gw = [grad[0] / sp[0], grad[1] / sp[1], grad[2] / sp[2]];
+        let gwn = (gw[0] * gw[0] + gw[1] * gw[1] + gw[2] * gw[2]).sqrt();
+        // World normal · world direction: the spacing cancels in the dot product.
+        let dot = grad[0] * self.dir[0] + grad[1] * self.dir[1] + grad[2] * self.dir[2];
+        let cos = (dot.abs() / (gwn * self.dir_world)).min(R::ONE);
+        let lit = R::of32(s.ambient) + R::of32(s.diffuse) * cos;
+        let spec = R::of32(s.specular) * cos.powf(R::of32(s.shininess));
+        [
+            rgb[0] * lit + spec,
+            rgb[1] * lit + spec,
+            rgb[2] * lit + spec,
+        ]
+    }
+}
+
+/// Trilinear interpolation of a `b³` brick at continuous stored-voxel coordinate `u`
+/// (voxel `j`'s centre at `j`). Any NaN corner makes the result NaN, as the GPU's filtering
+/// does, even with a zero weight. `u` is clamped to the brick, so a position a rounding error
+/// outside it reads the border instead of panicking.
+#[inline(always)]
+fn trilinear<R: Real>(voxels: &[f32], b: usize, u: [R; 3]) -> R {
+    let top = R::of_index(b - 1);
+    let mut i = [0usize; 3];
+    let mut f = [R::ZERO; 3];
+    for a in 0..3 {
+        let x = u[a].max(R::ZERO).min(top);
+        // x ≥ 0, so truncation is the floor; b − 2 keeps the +1 neighbour inside.
+        let fl = x.index().min(b - 2);
+        i[a] = fl;
+        f[a] = x - R::of_index(fl);
+    }
+    let (sy, sz) = (b, b * b);
+    let base = i[0] + sy * i[1] + sz * i[2];
+    // One bounds check for the 2×2×2 neighbourhood instead of eight.
+    let s = &voxels[base..base + sz + sy + 2];
+    let v = |k: usize| R::of32(s[k]);
+    let c00 = lerp(v(0), v(1), f[0]);
+    let c10 = lerp(v(sy), v(sy + 1), f[0]);
+    let c01 = lerp(v(sz), v(sz + 1), f[0]);
+    let c11 = lerp(v(sz + sy), v(sz + sy + 1), f[0]);
+    let c0 = lerp(c00, c10, f[1]);
+    let c1 = lerp(c01, c11, f[1]);
+    lerp(c0, c1, f[2])
+}
+
+#[inline(always)]
+fn lerp<R: Real>(a: R, b: R, t: R) -> R {
+    a + (b - a) * t
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::backend::Shading;
+    use crate::camera::Camera;
+    use crate::pagetable::{self, BlockPool, NodeState};
+    use crate::store::{load_level, write_analytic_volume};
+    use std::path::Path;
+    use volt_format::{BrickKind, DType, MappedFile, VoltIndex};
+
+    /// A file, its index, and a ready page table, store and device geometry for one cut.
+    struct Scene {
+        map: MappedFile,
+        index: VoltIndex,
+        dg: DeviceGeometry,
+    }
+
+    impl Scene {
+        fn new(
+            dir: &Path,
+            name: &str,
+            dims: [u64; 3],
+            brick: u32,
+            f: impl Fn(usize, [u64; 3]) -> f64 + Sync,
+        ) -> Scene {
+            let path = dir.join(name);
+            write_analytic_volume(&path, dims, brick, DType::F32, f).unwrap();
+            let map = MappedFile::open(&path).unwrap();
+            let index = VoltIndex::parse(map.bytes()).unwrap();
+            let dg = DeviceGeometry::new(&index.geometry).unwrap();
+            Scene { map, index, dg }
+        }
+
+        /// The uniform cut at `level`; bricks without a valid voxel become empty leaves when
+        /// `cull_empty`.
+        fn level(&self, level: usize, cull_empty: bool) -> (Vec<u32>, BrickStore) {
+            let n = self.index.geometry.nodes.len() as u32;
+            let mut pool =
+                BlockPool::new(BlockPool::grid_for(n, [4096, 2048, 128]).unwrap()).unwrap();
+            let mut store = BrickStore::for_pool(&self.index, &pool);
+            let (pt, _) = load_level(
+                &mut store,
+                &mut pool,
+                &self.index,
+                self.map.bytes(),
+                level,
+                |e| cull_empty && e.kind == BrickKind::Empty,
+            )
+            .unwrap();
+            (pt, store)
+        }
+
+        /// A cut from a per-node decision (split or not); every leaf loaded.
+        fn cut(&self, split: impl Fn(u32) -> bool) -> (Vec<u32>, BrickStore) {
+            let geo = &self.index.geometry;
+            let n = geo.nodes.len() as u32;
+            let mut pool =
+                BlockPool::new(BlockPool::grid_for(n, [4096, 2048, 128]).unwrap()).unwrap();
+            let mut store = BrickStore::for_pool(&self.index, &pool);
+            let mut loads = Vec::new();
+            let pt = pagetable::build(geo, |node| {
+                if !geo.nodes[node as usize].is_leaf() && split(node) {
+                    NodeState::Above
+                } else {
+                    let b = pool.alloc().unwrap();
+                    loads.push((b, node));
+                    NodeState::Leaf {
+                        block: Some(pool.coords(b)),
+                    }
+                }
+            })
+            .unwrap();
+            store.stage(&self.index, self.map.bytes(), &loads).unwrap();
+            (pt, store)
+        }
+    }
+
+    fn params(w: u32, h: u32, lut: Vec<[f32; 4]>, range: (f64, f64)) -> RenderParams {
+        RenderParams {
+            early_termination: None,
+            background: [0.0; 4],
+            ..RenderParams::new(w, h, lut, range)
+        }
+    }
+
+    /// A LUT of one colour and opacity whatever the value.
+    fn flat_lut(rgb: [f32; 3], alpha: f32) -> Vec<[f32; 4]> {
+        vec![[rgb[0], rgb[1], rgb[2], alpha]; 4]
+    }
+
+    /// A LUT whose colour and opacity vary with the value over `[0, 1]`.
+    fn ramp_lut() -> Vec<[f32; 4]> {
+        (0..256)
+            .map(|i| {
+                let x = i as f32 / 255.0;
+                [x, 1.0 - x, 0.5 + 0.5 * (6.0 * x).sin(), 0.08 * x]
+            })
+            .collect()
+    }
+
+    fn smooth(_l: usize, i: [u64; 3]) -> f64 {
+        let [x, y, z] = i.map(|v| v as f64 + 0.5);
+        0.5 + 0.45 * (0.2 * x).sin() * (0.15 * y + 0.4).cos() * (0.1 * z + 0.3).sin()
+    }
+
+    /// Rays of pixel `(x, y)` from a list (row-major, `w` per row).
+    fn listed(
+        rays: &[([f64; 3], [f64; 3])],
+        w: u32,
+    ) -> impl Fn(u32, u32) -> ([f64; 3], [f64; 3]) + Sync + '_ {
+        move |x, y| rays[(y * w + x) as usize]
+    }
+
+    fn camera_rays(
+        cam: Camera,
+        w: u32,
+        h: u32,
+    ) -> impl Fn(u32, u32) -> ([f64; 3], [f64; 3]) + Sync {
+        move |x, y| {
+            let r = cam.ray(x as f64, y as f64, w, h);
+            (r.origin, r.dir)
+        }
+    }
+
+    fn unit(d: [f64; 3]) -> [f64; 3] {
+        let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+        d.map(|c| c / n)
+    }
+
+    /// Length of the ray inside the volume (an independent slab computation).
+    fn inside_length(o: [f64; 3], d: [f64; 3], dims: [u64; 3]) -> f64 {
+        let d = unit(d);
+        let dims = dims.map(|v| v as f64);
+        clip_ray(o, d, dims).map_or(0.0, |(a, b)| b - a)
+    }
+
+    /// Rays that cross the volume of `dims` along each axis, both ways, and obliquely.
+    fn slab_rays(dims: [u64; 3]) -> Vec<([f64; 3], [f64; 3])> {
+        let [x, y, z] = dims.map(|v| v as f64);
+        let mut rays = vec![
+            ([-3.0, 0.43 * y, 0.52 * z], [1.0, 0.0, 0.0]),
+            ([0.61 * x, y + 5.0, 0.25 * z], [0.0, -1.0, 0.0]),
+            ([0.37 * x, 0.81 * y, -1.0], [0.0, 0.0, 1.0]),
+            ([x + 1.0, 0.5 * y, 0.5 * z], [-1.0, 0.0, 0.0]),
+        ];
+        for k in 0..12 {
+            let a = k as f64 * 0.5;
+            let d = unit([a.cos(), a.sin(), 0.3 + 0.1 * k as f64]);
+            let centre = [0.5 * x + 3.0 * a.sin(), 0.5 * y, 0.5 * z];
+            let o = [0, 1, 2].map(|i| centre[i] - 1000.0 * d[i]);
+            rays.push((o, d));
+        }
+        rays
+    }
+
+    #[test]
+    fn homogeneous_slab_is_exact_for_any_step_brick_and_level() {
+        let dir = tempfile::tempdir().unwrap();
+        let dims = [130u64, 70, 40];
+        let rays = slab_rays(dims);
+        let rgb = [0.2f32, 0.7, 0.9];
+        for brick in [16u32, 32, 64] {
+            for (name, f) in [
+                ("constant", (|_, _| 1.0) as fn(usize, [u64; 3]) -> f64),
+                ("varying", |l, i| {
+                    (i[0] + 2 * i[1] + 3 * i[2] + l as u64) as f64
+                }),
+            ] {
+                let sc = Scene::new(dir.path(), &format!("{name}-{brick}.volt"), dims, brick, f);
+                let depth = sc.index.geometry.depth() as usize;
+                assert!(depth >= 2, "the test wants at least three levels");
+                for level in [0, 1, depth] {
+                    let (pt, store) = sc.level(level, false);
+                    for (alpha0, unit_len) in [(0.01f32, 1.0f64), (0.3, 7.5), (1e-6, 1.0)] {
+                        for step in [0.1, 0.5, 1.0, 2.3] {
+                            for reference in [false, true] {
+                                let p = RenderParams {
+                                    step,
+                                    unit_length: unit_len,
+                                    reference,
+                                    ..params(
+                                        rays.len() as u32,
+                                        1,
+                                        flat_lut(rgb, alpha0),
+                                        (0.0, 1.0),
+                                    )
+                                };
+                                let (im, st) = render(
+                                    &p,
+                                    &pt,
+                                    &sc.dg,
+                                    &store,
+                                    listed(&rays, rays.len() as u32),
+                                )
+                                .unwrap();
+                                assert_eq!(st.nan_pixels + st.capped_rays, 0);
+                                for (i, &(o, d)) in rays.iter().enumerate() {
+                                    let l = inside_length(o, d, dims);
+                                    assert!(l > 10.0);
+                                    let want =
+                                        -((l / unit_len) * (-(alpha0 as f64)).ln_1p()).exp_m1();
+                                    let px = im.pixel(i as u32, 0);
+                                    let rel = (px[3] as f64 - want).abs() / want;
+                                    let ctx = format!(
+                                        "{name} B={brick} level {level} α₀={alpha0} step {step} \
+                                         ref {reference} ray {i}: {} vs {want}",
+                                        px[3]
+                                    );
+                                    assert!(rel <= 1e-4, "{ctx} (rel {rel:e})");
+                                    for c in 0..3 {
+                                        let want_c = rgb[c] as f64 * want;
+                                        let rel = (px[c] as f64 - want_c).abs() / want_c;
+                                        assert!(rel <= 1e-4, "{ctx} channel {c} (rel {rel:e})");
+                                    }
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn seams_are_invisible() {
+        let dir = tempfile::tempdir().unwrap();
+        let dims = [50u64, 50, 50];
+        let small = Scene::new(dir.path(), "b16.volt", dims, 16, smooth);
+        let one = Scene::new(dir.path(), "b64.volt", dims, 64, smooth);
+        assert_eq!(one.index.geometry.nodes.len(), 1);
+        assert!(small.index.geometry.leaf_count() == 125);
+        let (pt_s, st_s) = small.level(0, false);
+        let (pt_1, st_1) = one.level(0, false);
+        let (w, h) = (64, 48);
+        let mut cam = Camera::looking_at([-30.0, -45.0, 70.0], [25.0, 25.0, 25.0]);
+        cam.fov_y_deg = 40.0;
+        for shading in [None, Some(Shading::default())] {
+            for reference in [false, true] {
+                for step in [0.5, 0.37] {
+                    let p = RenderParams {
+                        shading,
+                        reference,
+                        step,
+                        ..params(w, h, ramp_lut(), (0.0, 1.0))
+                    };
+                    let (a, sa) =
+                        render(&p, &pt_s, &small.dg, &st_s, camera_rays(cam, w, h)).unwrap();
+                    let (b, sb) =
+                        render(&p, &pt_1, &one.dg, &st_1, camera_rays(cam, w, h)).unwrap();
+                    let diff = a.max_abs_diff(&b);
+                    assert!(
+                        diff <= 1e-5,
+                        "shading {} ref {reference} step {step}: max diff {diff}",
+                        shading.is_some()
+                    );
+                    assert_eq!(sa.samples, sb.samples, "same sample positions");
+                    assert!(sa.data_leaves > sb.data_leaves);
+                    assert!(a.rgba.chunks(4).any(|px| px[3] > 0.1), "sees the volume");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn reference_and_f32_paths_agree() {
+        let dir = tempfile::tempdir().unwrap();
+        let sc = Scene::new(dir.path(), "r.volt", [50, 40, 30], 16, smooth);
+        let (pt, store) = sc.level(0, false);
+        let cam = Camera::looking_at([-20.0, -40.0, 60.0], [25.0, 20.0, 15.0]);
+        for shading in [None, Some(Shading::default())] {
+            let p = RenderParams {
+                shading,
+                ..params(40, 40, ramp_lut(), (0.0, 1.0))
+            };
+            let (a, _) = render(&p, &pt, &sc.dg, &store, camera_rays(cam, 40, 40)).unwrap();
+            let p = RenderParams {
+                reference: true,
+                ..p
+            };
+            let (b, _) = render(&p, &pt, &sc.dg, &store, camera_rays(cam, 40, 40)).unwrap();
+            let diff = a.max_abs_diff(&b);
+            assert!(diff <= 1e-4, "{diff}");
+        }
+    }
+
+    /// Expected sample count of a uniform-level render: every grid sample of every ray.
+    fn grid_samples(rays: &[([f64; 3], [f64; 3])], dims: [u64; 3], delta: f64) -> u64 {
+        rays.iter()
+            .filter_map(|&(o, d)| clip_ray(o, unit(d), dims.map(|v| v as f64)))
+            .map(|(a, b)| SampleGrid::new(a, b, delta).count as u64)
+            .sum()
+    }
+
+    #[test]
+    fn hard_cameras_and_rays() {
+        let dir = tempfile::tempdir().unwrap();
+        let dims = [50u64, 40, 30];
+        let [dx, dy, dz] = dims.map(|v| v as f64);
+        let sc = Scene::new(dir.path(), "h.volt", dims, 16, |_, i| {
+            1.0 + 0.01 * i[0] as f64
+        });
+        let (pt, store) = sc.level(0, false);
+        let alpha0 = 0.05f32;
+        let lut = flat_lut([1.0; 3], alpha0);
+        let check = |name: &str, im: &Image, st: &RenderStats, must_see: bool| {
+            assert_eq!(st.nan_pixels, 0, "{name}");
+            assert_eq!(st.capped_rays, 0, "{name}");
+            assert!(im.rgba.iter().all(|v| v.is_finite()), "{name}");
+            if must_see {
+                assert!(
+                    im.rgba.chunks(4).any(|p| p[3] > 0.01),
+                    "{name}: all background"
+                );
+            }
+        };
+        let p = params(32, 32, lut.clone(), (0.0, 2.0));
+
+        // inside the volume: every ray starts inside, so every pixel sees something
+        let mut cam = Camera::looking_at([25.0, 20.0, 15.0], [40.0, 35.0, 5.0]);
+        cam.fov_y_deg = 90.0;
+        let (im, st) = render(&p, &pt, &sc.dg, &store, camera_rays(cam, 32, 32)).unwrap();
+        check("inside", &im, &st, true);
+        assert_eq!(st.rays_hit, 32 * 32);
+        assert!(im.rgba.chunks(4).all(|p| p[3] > 0.2));
+
+        // on a face, looking in
+        let cam = Camera::looking_at([0.0, 20.0, 15.0], [50.0, 20.0, 15.0]);
+        let (im, st) = render(&p, &pt, &sc.dg, &store, camera_rays(cam, 32, 32)).unwrap();
+        check("on a face", &im, &st, true);
+        assert_eq!(st.rays_hit, 32 * 32);
+
+        // far away: 10⁶ volume sizes, a field of view that just holds the volume
+        let centre = [25.0, 20.0, 15.0];
+        let dist = 1e6 * 50.0;
+        let cam = Camera {
+            position: [
+                centre[0] + dist * 0.6,
+                centre[1] - dist * 0.64,
+                centre[2] + dist * 0.48,
+            ],
+            look_at: centre,
+            up: [0.0, 0.0, 1.0],
+            fov_y_deg: (2.0 * (40.0f64 / dist).atan()).to_degrees(),
+            orthographic: None,
+        };
+        let (im, st) = render(&p, &pt, &sc.dg, &store, camera_rays(cam, 32, 32)).unwrap();
+        check("far", &im, &st, true);
+        assert!(im.pixel(16, 16)[3] > 0.5);
+
+        // exactly axis-aligned rays, on brick faces (multiples of 12) and volume faces
+        let mut rays = Vec::new();
+        for axis in 0..3 {
+            for sign in [1.0, -1.0] {
+                let (u, v) = ((axis + 1) % 3, (axis + 2) % 3);
+                for a in [0.0, 0.5, 11.999, 12.0, 24.0, 29.5, 30.0] {
+                    for b in [0.0, 12.0, 12.25, 30.0] {
+                        let mut o = [0.0; 3];
+                        o[axis] = if sign > 0.0 {
+                            -2.0
+                        } else {
+                            dims[axis] as f64 + 2.0
+                        };
+                        o[u] = a.min(dims[u] as f64);
+                        o[v] = b.min(dims[v] as f64);
+                        let mut d = [0.0; 3];
+                        d[axis] = sign;
+                        rays.push((o, d));
+                    }
+                }
+            }
+        }
+        // grazing rays: nearly parallel to brick faces and volume faces, crossing them
+        for eps in [1e-3, 1e-7, 1e-12] {
+            rays.push(([-1.0, 12.0 - 0.5 * eps * 52.0, 7.0], [1.0, eps, 0.0]));
+            rays.push(([-1.0, 24.0 + 0.5 * eps * 52.0, 7.0], [1.0, -eps, 0.0]));
+            rays.push(([-1.0, 7.0, 12.0], [1.0, 0.0, -eps]));
+            rays.push(([-1.0, dy - 1e-9, 12.0], [1.0, eps, eps]));
+            rays.push(([dx + 1.0, 0.5 * eps, 24.0], [-1.0, -eps, 0.0]));
+            rays.push(([-1.0, 12.0, 24.0], [1.0, eps, -eps]));
+        }
+        // rays lying in a volume face
+        rays.push(([-1.0, 0.0, 5.0], [1.0, 0.0, 0.0]));
+        rays.push(([-1.0, dy, dz], [1.0, 0.0, 0.0]));
+        rays.push(([0.0, -1.0, 0.0], [0.0, 1.0, 0.0]));
+        let n = rays.len() as u32;
+        for step in [0.5, 0.1] {
+            let p = RenderParams {
+                step,
+                ..params(n, 1, lut.clone(), (0.0, 2.0))
+            };
+            let (im, st) = render(&p, &pt, &sc.dg, &store, listed(&rays, n)).unwrap();
+            check("axis-aligned and grazing", &im, &st, true);
+            // every sample of every ray's grid taken exactly once, and the slab law holds
+            assert_eq!(st.samples, grid_samples(&rays, dims, step));
+            for (i, &(o, d)) in rays.iter().enumerate() {
+                let l = inside_length(o, d, dims);
+                let want = -((l) * (-(alpha0 as f64)).ln_1p()).exp_m1();
+                let got = im.pixel(i as u32, 0)[3] as f64;
+                assert!(
+                    (got - want).abs() <= 1e-4 * want.max(1e-30),
+                    "ray {i} {o:?} {d:?}: {got} vs {want} (L = {l})"
+                );
+            }
+        }
+
+        // rays that miss, and degenerate ones
+        let bad = [
+            ([-1.0, -1.0, -1.0], [-1.0, 0.0, 0.0]),
+            ([-1.0, 40.5, 3.0], [1.0, 0.0, 0.0]),
+            ([5.0, 5.0, 5.0], [0.0, 0.0, 0.0]),
+            ([f64::NAN, 5.0, 5.0], [1.0, 0.0, 0.0]),
+            ([5.0, 5.0, 5.0], [1e-300, 1e-310, 0.0]),
+            ([5.0, 5.0, 5.0], [1e300, 1e300, 1e300]),
+        ];
+        let p = params(bad.len() as u32, 1, lut.clone(), (0.0, 2.0));
+        let (im, st) = render(&p, &pt, &sc.dg, &store, listed(&bad, bad.len() as u32)).unwrap();
+        check("bad rays", &im, &st, false);
+        assert_eq!(st.invalid_rays, 2);
+        assert_eq!(&im.rgba[..16], &[0.0; 16]);
+        assert!(im.pixel(4, 0)[3] > 0.0 && im.pixel(5, 0)[3] > 0.0);
+    }
+
+    #[test]
+    fn random_rays_take_every_sample_once() {
+        let dir = tempfile::tempdir().unwrap();
+        let dims = [61u64, 37, 25];
+        let sc = Scene::new(dir.path(), "rr.volt", dims, 8, |_, i| i[1] as f64);
+        let (pt, store) = sc.level(0, false);
+        let mut s = 0x9E3779B97F4A7C15u64;
+        let mut rnd = move || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let mut rays = Vec::new();
+        for k in 0..4000 {
+            // origins on integer and brick-face coordinates often, to provoke ties
+            let coord = |r: f64, n: u64| {
+                if k % 3 == 0 {
+                    ((r * n as f64 / 4.0).round() * 4.0).min(n as f64)
+                } else {
+                    r * (n as f64 + 20.0) - 10.0
+                }
+            };
+            let o = [
+                coord(rnd(), dims[0]),
+                coord(rnd(), dims[1]),
+                coord(rnd(), dims[2]),
+            ];
+            let mut d = [rnd() - 0.5, rnd() - 0.5, rnd() - 0.5];
+            if k % 5 == 0 {
+                d[k % 3] = 0.0;
+            }
+            if k % 7 == 0 {
+                d[(k + 1) % 3] *= 1e-9;
+            }
+            rays.push((o, d));
+        }
+        let n = rays.len() as u32;
+        let p = RenderParams {
+            step: 0.3,
+            ..params(n, 1, flat_lut([1.0; 3], 0.02), (0.0, 100.0))
+        };
+        let (im, st) = render(&p, &pt, &sc.dg, &store, listed(&rays, n)).unwrap();
+        assert_eq!(st.nan_pixels + st.capped_rays, 0);
+        assert_eq!(st.samples, grid_samples(&rays, dims, 0.3));
+        for (i, &(o, d)) in rays.iter().enumerate() {
+            let l = inside_length(o, d, dims);
+            let want = -(l * (-0.02f64).ln_1p()).exp_m1();
+            let got = im.pixel(i as u32, 0)[3] as f64;
+            assert!(
+                (got - want).abs() <= 1e-4 * want + 1e-7,
+                "ray {i}: {got} vs {want}"
+            );
+        }
+    }
+
+    #[test]
+    fn mixed_cut_stays_close_to_the_slab_law() {
+        let dir = tempfile::tempdir().unwrap();
+        let dims = [130u64, 70, 40];
+        let sc = Scene::new(dir.path(), "m.volt", dims, 16, |_, _| 1.0);
+        let geo = &sc.index.geometry;
+        // split nodes whose index is not a multiple of 3: a ragged cut over all levels
+        let (pt, store) = sc.cut(|n| n % 3 != 0);
+        let levels: std::collections::HashSet<u8> =
+            (0..geo.nodes.len()).map(|i| geo.nodes[i].level).collect();
+        assert!(levels.len() > 2);
+        let rays = slab_rays(dims);
+        let n = rays.len() as u32;
+        for step in [0.5, 1.0] {
+            let p = RenderParams {
+                step,
+                ..params(n, 1, flat_lut([1.0; 3], 0.02), (0.0, 2.0))
+            };
+            let (im, st) = render(&p, &pt, &sc.dg, &store, listed(&rays, n)).unwrap();
+            assert_eq!(st.nan_pixels + st.capped_rays, 0);
+            let max_delta = step * (1u64 << geo.depth()) as f64;
+            for (i, &(o, d)) in rays.iter().enumerate() {
+                let l = inside_length(o, d, dims);
+                let got = im.pixel(i as u32, 0)[3] as f64;
+                let law = |l: f64| -(l * (-0.02f64).ln_1p()).exp_m1();
+                assert!(
+                    law(l - max_delta) - 1e-6 <= got && got <= law(l) + 1e-6,
+                    "ray {i}: {got} outside [{}, {}]",
+                    law(l - max_delta),
+                    law(l)
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn empty_leaves_missing_voxels_and_early_termination() {
+        let dir = tempfile::tempdir().unwrap();
+        let dims = [60u64, 12, 12];
+        // x < 24 missing: level-0 brick 0 has no valid voxel (an empty leaf), brick 1 some
+        let sc = Scene::new(dir.path(), "e.volt", dims, 16, |l, i| {
+            if (i[0] << l) < 24 {
+                f64::NAN
+            } else {
+                1.0
+            }
+        });
+        let (pt_cull, st_cull) = sc.level(0, true);
+        let (pt_all, st_all) = sc.level(0, false);
+        let alpha0 = 0.05f32;
+        let rays: Vec<_> = (0..8)
+            .map(|k| ([-1.0, 1.5 + k as f64, 6.3], [1.0, 0.0, 0.0]))
+            .collect();
+        let p = RenderParams {
+            step: 0.1,
+            ..params(8, 1, flat_lut([1.0; 3], alpha0), (0.0, 2.0))
+        };
+        let (a, sa) = render(&p, &pt_cull, &sc.dg, &st_cull, listed(&rays, 8)).unwrap();
+        let (b, sb) = render(&p, &pt_all, &sc.dg, &st_all, listed(&rays, 8)).unwrap();
+        assert_eq!(sa.empty_leaves, 8, "one empty leaf per ray");
+        assert_eq!(sb.empty_leaves, 0);
+        assert!(sa.samples < sb.samples, "empty space is not sampled");
+        assert!(sa.missing_samples > 0 && sb.missing_samples > sa.missing_samples);
+        assert!(a.max_abs_diff(&b) <= 1e-6, "culling changes nothing");
+        // missing voxels are transparent: samples below x = 24.5 touch a missing voxel
+        let law = |l: f64| -(l * (-(alpha0 as f64)).ln_1p()).exp_m1();
+        for x in 0..8 {
+            let got = a.pixel(x, 0)[3] as f64;
+            assert!(
+                law(35.5 - 0.11) <= got && got <= law(35.5 + 0.11),
+                "{got} vs {}",
+                law(35.5)
+            );
+        }
+        // ...unless they are given a colour: opaque red stops the ray at the first one
+        let p_red = RenderParams {
+            missing_color: [1.0, 0.0, 0.0, 1.0],
+            ..p.clone()
+        };
+        let (r, sr) = render(&p_red, &pt_all, &sc.dg, &st_all, listed(&rays, 8)).unwrap();
+        assert_eq!(r.pixel(3, 0), [1.0, 0.0, 0.0, 1.0]);
+        assert_eq!(sr.opaque, 8);
+
+        // early termination: a dense volume
+        let p_dense = RenderParams {
+            step: 0.5,
+            ..params(8, 1, flat_lut([1.0; 3], 0.3), (0.0, 2.0))
+        };
+        let (full, sf) = render(&p_dense, &pt_cull, &sc.dg, &st_cull, listed(&rays, 8)).unwrap();
+        let p_et = RenderParams {
+            early_termination: Some(0.01),
+            ..p_dense
+        };
+        let (et, se) = render(&p_et, &pt_cull, &sc.dg, &st_cull, listed(&rays, 8)).unwrap();
+        assert_eq!(sf.early_terminated, 0);
+        assert_eq!(se.early_terminated, 8);
+        // ~13 voxels of the 35.5 visible ones bring T under 0.01 (σ = 0.357 per voxel)
+        assert!(
+            se.samples + 8 * 40 < sf.samples,
+            "{} vs {}",
+            se.samples,
+            sf.samples
+        );
+        assert!(full.max_abs_diff(&et) <= 0.01);
+        assert!(et.rgba.chunks(4).all(|p| p[3] >= 0.99));
+    }
+
+    #[test]
+    fn fast_f32_functions_are_accurate() {
+        let mut worst = [0f64; 3];
+        let mut x = 1e-12f64;
+        while x < 90.0 {
+            let xf = -(x as f32);
+            let (e, em) = exp_expm1_f32(xf);
+            let (we, wem) = ((xf as f64).exp(), (xf as f64).exp_m1());
+            if we > 1e-37 {
+                worst[0] = worst[0].max((e as f64 - we).abs() / we);
+            }
+            worst[1] = worst[1].max((em as f64 - wem).abs() / wem.abs());
+            if x < 1.0 {
+                let a = x as f32;
+                let l = log1p_neg_f32(a) as f64;
+                let wl = (-(a as f64)).ln_1p();
+                worst[2] = worst[2].max((l - wl).abs() / wl.abs());
+            }
+            x *= 1.0007;
+        }
+        for a in [0.5f32, 0.9, 0.999, 0.999_999, 1.0 - f32::EPSILON / 2.0] {
+            let wl = (-(a as f64)).ln_1p();
+            worst[2] = worst[2].max((log1p_neg_f32(a) as f64 - wl).abs() / wl.abs());
+        }
+        assert!(worst.iter().all(|&w| w < 4e-7), "relative errors {worst:?}");
+        assert_eq!(exp_expm1_f32(0.0), (1.0, 0.0));
+        assert_eq!(exp_expm1_f32(-100.0), (0.0, -1.0));
+    }
+
+    #[test]
+    fn lut_read_matches_transfer_module() {
+        let lut = ramp_lut();
+        let range = (-3.0, 7.5);
+        let l = Lut {
+            table: lut.clone(),
+            map: LutMapping::new(range, lut.len()),
+            lo: 0.0,
+            scale: 0.0,
+            max_coord: 0.0,
+            width: 0.0,
+        };
+        for k in 0..10_000 {
+            let v = -5.0 + k as f32 * 0.0013;
+            let c = <f32 as Real>::lut_coord(&l, v);
+            assert_eq!(c, l.map.coord(v));
+            let last = lut.len() - 1;
+            let i0 = c.index().min(last);
+            let i1 = (i0 + 1).min(last);
+            let f = c - i0 as f32;
+            let got: [f32; 4] = [0, 1, 2, 3].map(|j| lerp(lut[i0][j], lut[i1][j], f));
+            assert_eq!(got, crate::transfer::lut_sample(&lut, c), "{v}");
+        }
+    }
+
+    #[test]
+    fn background_and_validation() {
+        let dir = tempfile::tempdir().unwrap();
+        let sc = Scene::new(dir.path(), "bg.volt", [20, 20, 20], 16, |_, _| 1.0);
+        let (pt, store) = sc.level(0, false);
+        let rays = [
+            ([-1.0, 10.0, 10.0], [1.0, 0.0, 0.0]),
+            ([-1.0, -10.0, 10.0], [1.0, 0.0, 0.0]),
+        ];
+        let p = RenderParams {
+            background: [0.0, 0.0, 1.0, 1.0],
+            ..params(2, 1, flat_lut([1.0, 0.0, 0.0], 0.1), (0.0, 2.0))
+        };
+        let (im, _) = render(&p, &pt, &sc.dg, &store, listed(&rays, 2)).unwrap();
+        let t = 0.9f64.powi(20);
+        let px = im.pixel(0, 0);
+        assert!((px[0] as f64 - (1.0 - t)).abs() < 1e-6);
+        assert!((px[2] as f64 - t).abs() < 1e-6);
+        assert_eq!(px[3], 1.0);
+        assert_eq!(im.pixel(1, 0), [0.0, 0.0, 1.0, 1.0]);
+        // bad parameters and tables are errors, not panics
+        for bad in [
+            RenderParams {
+                step: 0.0,
+                ..p.clone()
+            },
+            RenderParams {
+                width: 0,
+                ..p.clone()
+            },
+            RenderParams {
+                unit_length: f64::NAN,
+                ..p.clone()
+            },
+            RenderParams {
+                lut: vec![],
+                ..p.clone()
+            },
+            RenderParams {
+                lut_range: (2.0, 1.0),
+                ..p.clone()
+            },
+        ] {
+            assert!(render(&bad, &pt, &sc.dg, &store, listed(&rays, 2)).is_err());
+        }
+        let wrong_block = vec![Entry::Data { block: [5, 5, 5] }.encode().unwrap()];
+        let r = render(&p, &wrong_block, &sc.dg, &store, listed(&rays, 2));
+        assert!(matches!(r, Err(RenderError::PageTable { .. })));
+        assert!(render(&p, &[0xC000_0000], &sc.dg, &store, listed(&rays, 2)).is_err());
+        assert!(render(&p, &[], &sc.dg, &store, listed(&rays, 2)).is_err());
+    }
+}

@@ -1,0 +1,988 @@
+//! The device brick cache and the pager (DESIGN.md §4).
+//!
+//! [`BrickCache`] is one 3D CUDA array of `f32` holding `grid` cache blocks of `B³` voxels,
+//! read by the render kernel through a texture object (hardware trilinear filtering, clamp,
+//! unnormalised coordinates) and written by the paging kernel through a surface object. Block
+//! `i` sits at [`crate::pagetable::block_coords`]`(grid, i)`, the same numbering as the CPU's
+//! [`crate::store::BrickStore`] and [`crate::pagetable::BlockPool`].
+//!
+//! [`Pager`] uploads bricks: a ring of pinned, device-mapped host buffers; CPU threads (rayon)
+//! decode bricks straight into a free buffer, then one paging-kernel launch copies that buffer
+//! into the cache, one thread block per brick, reading the pinned memory over the bus. While
+//! the GPU pages one buffer the CPU fills the next, so decoding and transfer overlap.
+//! Everything runs on the [`Gpu`]'s one stream, so a render launched after an upload sees the
+//! new bricks (the texture cache is coherent again once the paging kernel has finished).
+//!
+//! [`VolumeTexture`] holds a whole level-0 volume in one 3D texture, for the in-core marcher.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use cudarc::driver::sys;
+use cudarc::driver::{CudaContext, CudaEvent, LaunchConfig, PinnedHostSlice, PushKernelArg};
+use rayon::prelude::*;
+use volt_format::{BrickKind, DType, VoltIndex};
+
+use super::{alloc_err, driver_err, launch_err, CudaError, Gpu};
+use crate::pagetable::{block_coords, BlockPool};
+use crate::store::BrickStore;
+
+/// Bytes of one cache block of edge `brick`.
+pub fn block_bytes(brick: u32) -> usize {
+    (brick as usize).pow(3) * std::mem::size_of::<f32>()
+}
+
+fn array3d(
+    ctx: &CudaContext,
+    what: &str,
+    extent: [usize; 3],
+    surface: bool,
+) -> Result<sys::CUarray, CudaError> {
+    let desc = sys::CUDA_ARRAY3D_DESCRIPTOR {
+        Width: extent[0],
+        Height: extent[1],
+        Depth: extent[2],
+        Format: sys::CUarray_format::CU_AD_FORMAT_FLOAT,
+        NumChannels: 1,
+        Flags: if surface {
+            sys::CUDA_ARRAY3D_SURFACE_LDST
+        } else {
+            0
+        },
+    };
+    ctx.bind_to_thread()
+        .map_err(|e| driver_err("binding the context", e))?;
+    let mut array: sys::CUarray = std::ptr::null_mut();
+    // SAFETY: `desc` is a fully initialised descriptor; `array` receives the handle.
+    let r = unsafe { sys::cuArray3DCreate_v2(&mut array, &desc) }.result();
+    let bytes = extent.iter().product::<usize>() * 4;
+    r.map_err(|e| alloc_err(ctx, what, bytes, e))?;
+    Ok(array)
+}
+
+fn array_resource(array: sys::CUarray) -> sys::CUDA_RESOURCE_DESC {
+    // SAFETY: all-zero bytes are a valid CUDA_RESOURCE_DESC: resType 0 is
+    // CU_RESOURCE_TYPE_ARRAY and the rest is a union (any bytes) and an integer.
+    let mut res: sys::CUDA_RESOURCE_DESC = unsafe { std::mem::zeroed() };
+    res.resType = sys::CUresourcetype::CU_RESOURCE_TYPE_ARRAY;
+    res.res.array = sys::CUDA_RESOURCE_DESC_st__bindgen_ty_1__bindgen_ty_1 { hArray: array };
+    res
+}
+
+/// A texture object over `array`: linear filtering, clamp addressing, unnormalised
+/// coordinates (texel `i`'s centre at `i + 0.5`), float reads.
+pub(crate) fn linear_texture(
+    ctx: &CudaContext,
+    array: sys::CUarray,
+) -> Result<sys::CUtexObject, CudaError> {
+    let res = array_resource(array);
+    // SAFETY: all-zero bytes are a valid CUDA_TEXTURE_DESC (address mode 0 = wrap, filter
+    // 0 = point, integers and floats), overwritten below where it matters.
+    let mut td: sys::CUDA_TEXTURE_DESC = unsafe { std::mem::zeroed() };
+    td.addressMode = [sys::CUaddress_mode::CU_TR_ADDRESS_MODE_CLAMP; 3];
+    td.filterMode = sys::CUfilter_mode::CU_TR_FILTER_MODE_LINEAR;
+    td.flags = 0; // unnormalised coordinates, values as stored (float)
+    let mut tex: sys::CUtexObject = 0;
+    ctx.bind_to_thread()
+        .map_err(|e| driver_err("binding the context", e))?;
+    // SAFETY: `res` names a live array, `td` is initialised, no resource view.
+    unsafe { sys::cuTexObjectCreate(&mut tex, &res, &td, std::ptr::null()) }
+        .result()
+        .map_err(|e| driver_err("cuTexObjectCreate", e))?;
+    Ok(tex)
+}
+
+/// The device brick cache: one 3D texture of `grid · B` voxels per axis.
+pub struct BrickCache {
+    ctx: Arc<CudaContext>,
+    array: sys::CUarray,
+    tex: sys::CUtexObject,
+    surf: sys::CUsurfObject,
+    brick: u32,
+    grid: [u32; 3],
+    /// Which blocks hold a brick (written by the pager, cleared by [`BrickCache::evict`]).
+    resident: Vec<bool>,
+}
+
+impl std::fmt::Debug for BrickCache {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("BrickCache")
+            .field("brick", &self.brick)
+            .field("grid", &self.grid)
+            .finish()
+    }
+}
+
+impl BrickCache {
+    /// A cache of `grid` blocks of `brick³` voxels. Fails with [`CudaError::Limit`] if the
+    /// grid exceeds what the device's 3D textures/surfaces or the page-table encoding can
+    /// address, and with [`CudaError::OutOfMemory`] (suggesting a smaller `--cache`) if the
+    /// device cannot hold it.
+    pub fn new(gpu: &Gpu, brick: u32, grid: [u32; 3]) -> Result<BrickCache, CudaError> {
+        let max = gpu.info().max_block_grid(brick);
+        if (0..3).any(|a| grid[a] == 0 || grid[a] > max[a]) {
+            return Err(CudaError::Limit(format!(
+                "a cache grid of {grid:?} blocks of {brick}³ exceeds this device's {max:?} \
+                 (3D texture {:?}, surface {:?}, page-table fields 4096×2048×128)",
+                gpu.info().max_texture_3d,
+                gpu.info().max_surface_3d
+            )));
+        }
+        let ctx = gpu.ctx.clone();
+        let extent = grid.map(|g| (g * brick) as usize);
+        let array = array3d(&ctx, "the brick cache", extent, true)?;
+        let mut cache = BrickCache {
+            ctx,
+            array,
+            tex: 0,
+            surf: 0,
+            brick,
+            grid,
+            resident: vec![false; (grid[0] * grid[1] * grid[2]) as usize],
+        };
+        // From here on Drop releases whatever was created.
+        cache.tex = linear_texture(&cache.ctx, array)?;
+        let res = array_resource(array);
+        // SAFETY: `res` names the live array, created with CUDA_ARRAY3D_SURFACE_LDST.
+        unsafe { sys::cuSurfObjectCreate(&mut cache.surf, &res) }
+            .result()
+            .map_err(|e| driver_err("cuSurfObjectCreate", e))?;
+        Ok(cache)
+    }
+
+    /// A cache of at most `bytes` (at least one block) within the device's limits.
+    pub fn with_budget(gpu: &Gpu, brick: u32, bytes: usize) -> Result<BrickCache, CudaError> {
+        let blocks = u32::try_from((bytes / block_bytes(brick)).max(1)).unwrap_or(u32::MAX);
+        let grid = grid_within(blocks, gpu.info().max_block_grid(brick));
+        BrickCache::new(gpu, brick, grid)
+    }
+
+    /// Brick edge `B`.
+    pub fn brick(&self) -> u32 {
+        self.brick
+    }
+
+    /// Blocks along x, y, z.
+    pub fn grid(&self) -> [u32; 3] {
+        self.grid
+    }
+
+    /// Number of blocks.
+    pub fn capacity(&self) -> u32 {
+        self.resident.len() as u32
+    }
+
+    /// Device bytes of the cache.
+    pub fn bytes(&self) -> usize {
+        self.capacity() as usize * block_bytes(self.brick)
+    }
+
+    /// A block pool of this cache's grid (block indices for [`Pager::upload`]).
+    pub fn pool(&self) -> BlockPool {
+        BlockPool::new(self.grid).expect("the grid was checked at creation")
+    }
+
+    /// Whether block `block` holds a brick.
+    pub fn is_resident(&self, block: u32) -> bool {
+        self.resident.get(block as usize).copied().unwrap_or(false)
+    }
+
+    /// Whether the block at grid coordinates `c` holds a brick.
+    pub fn is_resident_at(&self, c: [u32; 3]) -> bool {
+        (0..3).all(|a| c[a] < self.grid[a])
+            && self.is_resident(crate::pagetable::block_index(self.grid, c))
+    }
+
+    /// Forgets what block `block` holds (a freed block of the cut). Its voxels stay until
+    /// overwritten; the page table must no longer name it.
+    pub fn evict(&mut self, block: u32) {
+        if let Some(r) = self.resident.get_mut(block as usize) {
+            *r = false;
+        }
+    }
+
+    /// The texture object (for kernels).
+    pub(crate) fn texture(&self) -> sys::CUtexObject {
+        self.tex
+    }
+
+    /// The surface object (for the pager).
+    pub(crate) fn surface(&self) -> sys::CUsurfObject {
+        self.surf
+    }
+}
+
+impl Drop for BrickCache {
+    fn drop(&mut self) {
+        let _ = self.ctx.bind_to_thread();
+        // SAFETY: each handle was created by this cache and is destroyed once; a zero handle
+        // was never created. Errors are ignored: nothing can be done about them in Drop.
+        unsafe {
+            if self.tex != 0 {
+                let _ = sys::cuTexObjectDestroy(self.tex);
+            }
+            if self.surf != 0 {
+                let _ = sys::cuSurfObjectDestroy(self.surf);
+            }
+            if !self.array.is_null() {
+                let _ = sys::cuArrayDestroy(self.array);
+            }
+        }
+    }
+}
+
+/// A roughly cubic grid of at most `blocks` blocks (at least one) whose axes do not exceed
+/// `max`: [`BlockPool::grid_for`] rounds up, but a memory budget must not be exceeded.
+pub fn grid_within(blocks: u32, max: [u32; 3]) -> [u32; 3] {
+    let n = blocks.max(1) as u64;
+    let max = max.map(|m| m.max(1) as u64);
+    let gx = ((n as f64).cbrt().ceil() as u64).clamp(1, max[0]);
+    let gy = (((n / gx) as f64).sqrt().floor() as u64).clamp(1, max[1]);
+    let gz = (n / (gx * gy)).clamp(1, max[2]);
+    [gx as u32, gy as u32, gz as u32]
+}
+
+/// One upload of the paging kernel's queue (`VoltUpload` in `kernels/pager.cu`).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, bytemuck::Pod, bytemuck::Zeroable)]
+struct Upload {
+    slot: u32,
+    block: [u32; 3],
+}
+const _: () = assert!(std::mem::size_of::<Upload>() == 16);
+
+/// One pinned staging buffer of the ring.
+struct Staging {
+    voxels: PinnedHostSlice<f32>,
+    queue: PinnedHostSlice<u32>,
+    dev_voxels: u64,
+    dev_queue: u64,
+    /// Recorded after the buffer's last paging launch; the CPU waits on it before refilling.
+    done: CudaEvent,
+    in_flight: bool,
+}
+
+/// Counts and times of one [`Pager`] call.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct PagerStats {
+    /// Bricks uploaded.
+    pub bricks: u64,
+    /// `f32` bytes written into the cache (`bricks · B³ · 4`).
+    pub bytes: u64,
+    /// Stored (file) bytes decoded, when uploading from a file.
+    pub stored_bytes: u64,
+    /// Paging-kernel launches.
+    pub launches: u32,
+    /// Host seconds spent decoding/filling staging buffers.
+    pub fill_s: f64,
+    /// Host seconds spent waiting for a staging buffer the GPU was still paging from.
+    pub wait_s: f64,
+}
+
+impl std::ops::AddAssign for PagerStats {
+    fn add_assign(&mut self, o: PagerStats) {
+        self.bricks += o.bricks;
+        self.bytes += o.bytes;
+        self.stored_bytes += o.stored_bytes;
+        self.launches += o.launches;
+        self.fill_s += o.fill_s;
+        self.wait_s += o.wait_s;
+    }
+}
+
+/// Staging buffers per ring when none is given: one being filled, one being paged, one spare.
+pub const DEFAULT_RING: usize = 3;
+/// Bricks per staging buffer when none is given (64 MiB of 64³ bricks).
+pub const DEFAULT_SLOTS: usize = 64;
+
+/// Uploads bricks into a [`BrickCache`] through a ring of pinned staging buffers (see the
+/// module documentation).
+pub struct Pager {
+    ctx: Arc<CudaContext>,
+    brick: u32,
+    slots: usize,
+    ring: Vec<Staging>,
+    next: usize,
+}
+
+impl std::fmt::Debug for Pager {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Pager")
+            .field("brick", &self.brick)
+            .field("slots", &self.slots)
+            .field("buffers", &self.ring.len())
+            .finish()
+    }
+}
+
+impl Pager {
+    /// A ring of `buffers` staging buffers of `slots` bricks of `brick³` voxels each, in
+    /// pinned host memory mapped into the device (write-combined: CPU threads only write it).
+    pub fn new(gpu: &Gpu, brick: u32, slots: usize, buffers: usize) -> Result<Pager, CudaError> {
+        if !gpu.info().can_map_host_memory {
+            return Err(CudaError::Limit(format!(
+                "{} cannot map pinned host memory, which the pager reads",
+                gpu.info().name
+            )));
+        }
+        let (slots, buffers) = (slots.max(1), buffers.max(1));
+        let ctx = gpu.ctx.clone();
+        let n = (brick as usize).pow(3);
+        let flags = sys::CU_MEMHOSTALLOC_DEVICEMAP
+            | sys::CU_MEMHOSTALLOC_WRITECOMBINED
+            | sys::CU_MEMHOSTALLOC_PORTABLE;
+        let mut ring = Vec::with_capacity(buffers);
+        for _ in 0..buffers {
+            let pinned = |len: usize, what: &str| {
+                // SAFETY: the memory is uninitialised; the pager only reads slots that a fill
+                // wrote before launching, and `f32`/`u32` have no invalid bit patterns.
+                unsafe { ctx.alloc_pinned_with_flags::<f32>(len, flags) }.map_err(|e| {
+                    driver_err(
+                        format!("allocating {} MiB of pinned {what}", (len * 4) >> 20),
+                        e,
+                    )
+                })
+            };
+            let voxels = pinned(slots * n, "staging memory")?;
+            // SAFETY: as above.
+            let queue = unsafe { ctx.alloc_pinned_with_flags::<u32>(slots * 4, flags) }
+                .map_err(|e| driver_err("allocating the pinned upload queue", e))?;
+            let dev = |p: *const std::ffi::c_void| -> Result<u64, CudaError> {
+                let mut d: sys::CUdeviceptr = 0;
+                // SAFETY: `p` is the start of a live cuMemHostAlloc allocation made with
+                // DEVICEMAP in this context; flags must be 0.
+                unsafe { sys::cuMemHostGetDevicePointer_v2(&mut d, p as *mut _, 0) }
+                    .result()
+                    .map_err(|e| driver_err("cuMemHostGetDevicePointer", e))?;
+                Ok(d)
+            };
+            let dev_voxels = dev(voxels
+                .as_ptr()
+                .map_err(|e| driver_err("pinned staging", e))?
+                as *const _)?;
+            let dev_queue =
+                dev(queue.as_ptr().map_err(|e| driver_err("pinned queue", e))? as *const _)?;
+            let done = ctx
+                .new_event(None)
+                .map_err(|e| driver_err("creating a staging event", e))?;
+            ring.push(Staging {
+                voxels,
+                queue,
+                dev_voxels,
+                dev_queue,
+                done,
+                in_flight: false,
+            });
+        }
+        Ok(Pager {
+            ctx,
+            brick,
+            slots,
+            ring,
+            next: 0,
+        })
+    }
+
+    /// A pager with the default ring ([`DEFAULT_RING`] buffers of [`DEFAULT_SLOTS`] bricks,
+    /// fewer slots for large bricks so that a buffer stays at about 64 MiB).
+    pub fn with_defaults(gpu: &Gpu, brick: u32) -> Result<Pager, CudaError> {
+        let slots = ((64usize << 20) / block_bytes(brick)).clamp(1, 4 * DEFAULT_SLOTS);
+        Pager::new(gpu, brick, slots, DEFAULT_RING)
+    }
+
+    /// Bricks per staging buffer.
+    pub fn slots(&self) -> usize {
+        self.slots
+    }
+
+    /// Staging buffers in the ring.
+    pub fn buffers(&self) -> usize {
+        self.ring.len()
+    }
+
+    /// Uploads bricks into blocks `blocks` (indices on the cache's grid, each at most once):
+    /// `fill(i, out)` writes brick `i`'s `B³` voxels (x fastest, NaN = missing) into `out`, on
+    /// rayon threads, in pinned memory that must only be written. Returns once the last paging
+    /// launch is queued; the uploads complete in stream order, before any later render.
+    pub fn upload_with<F>(
+        &mut self,
+        gpu: &Gpu,
+        cache: &mut BrickCache,
+        blocks: &[u32],
+        fill: F,
+    ) -> Result<PagerStats, CudaError>
+    where
+        F: Fn(usize, &mut [f32]) -> Result<(), CudaError> + Sync,
+    {
+        if cache.brick != self.brick {
+            return Err(CudaError::Misuse(format!(
+                "pager for {}³ bricks used with a cache of {}³ bricks",
+                self.brick, cache.brick
+            )));
+        }
+        let mut seen = vec![false; cache.capacity() as usize];
+        for &b in blocks {
+            if b >= cache.capacity() || std::mem::replace(&mut seen[b as usize], true) {
+                return Err(CudaError::Misuse(format!(
+                    "block {b} is past the cache's {} blocks or named twice",
+                    cache.capacity()
+                )));
+            }
+        }
+        let n = (self.brick as usize).pow(3);
+        let mut stats = PagerStats::default();
+        let threads = pager_block(self.brick);
+        for (chunk_i, chunk) in blocks.chunks(self.slots).enumerate() {
+            let first = chunk_i * self.slots;
+            let buf = &mut self.ring[self.next];
+            if buf.in_flight {
+                let t = Instant::now();
+                buf.done
+                    .synchronize()
+                    .map_err(|e| driver_err("waiting for a staging buffer", e))?;
+                stats.wait_s += t.elapsed().as_secs_f64();
+                buf.in_flight = false;
+            }
+            let t = Instant::now();
+            let voxels = buf
+                .voxels
+                .as_mut_slice()
+                .map_err(|e| driver_err("pinned staging", e))?;
+            voxels[..chunk.len() * n]
+                .par_chunks_mut(n)
+                .enumerate()
+                .try_for_each(|(j, out)| fill(first + j, out))?;
+            let queue = buf
+                .queue
+                .as_mut_slice()
+                .map_err(|e| driver_err("pinned queue", e))?;
+            for (j, &b) in chunk.iter().enumerate() {
+                let c = block_coords(cache.grid, b);
+                let u = Upload {
+                    slot: j as u32,
+                    block: c,
+                };
+                queue[4 * j..4 * j + 4].copy_from_slice(bytemuck::cast_slice(&[u]));
+            }
+            stats.fill_s += t.elapsed().as_secs_f64();
+            let surf = cache.surface();
+            let brick = self.brick;
+            let cfg = LaunchConfig {
+                grid_dim: (chunk.len() as u32, 1, 1),
+                block_dim: threads,
+                shared_mem_bytes: 0,
+            };
+            let mut launch = gpu.stream.launch_builder(&gpu.kernels.pager);
+            launch
+                .arg(&surf)
+                .arg(&buf.dev_voxels)
+                .arg(&buf.dev_queue)
+                .arg(&brick);
+            // SAFETY: the arguments match `volt_pager(cudaSurfaceObject_t, const float*,
+            // const VoltUpload*, unsigned int)`; the staging and queue pointers are mapped
+            // pinned memory holding `chunk.len()` filled slots and queue entries, which stay
+            // alive (owned by the ring) and unwritten until `done` has completed.
+            unsafe { launch.launch(cfg) }.map_err(|e| launch_err("volt_pager", e))?;
+            buf.done
+                .record(&gpu.stream)
+                .map_err(|e| driver_err("recording a staging event", e))?;
+            buf.in_flight = true;
+            self.next = (self.next + 1) % self.ring.len();
+            for &b in chunk {
+                cache.resident[b as usize] = true;
+            }
+            stats.bricks += chunk.len() as u64;
+            stats.bytes += (chunk.len() * n * 4) as u64;
+            stats.launches += 1;
+        }
+        Ok(stats)
+    }
+
+    /// Decodes bricks of a `.volt` file and uploads them: `loads` lists `(block, node)`.
+    pub fn upload(
+        &mut self,
+        gpu: &Gpu,
+        cache: &mut BrickCache,
+        index: &VoltIndex,
+        bytes: &[u8],
+        loads: &[(u32, u32)],
+    ) -> Result<PagerStats, CudaError> {
+        if index.geometry.brick != self.brick {
+            return Err(CudaError::Misuse(format!(
+                "the file's bricks are {}³, the pager's {}³",
+                index.geometry.brick, self.brick
+            )));
+        }
+        for &(_, node) in loads {
+            if node as usize >= index.bricks.len() {
+                return Err(CudaError::Misuse(format!(
+                    "node {node} does not exist ({} nodes)",
+                    index.bricks.len()
+                )));
+            }
+        }
+        let blocks: Vec<u32> = loads.iter().map(|l| l.0).collect();
+        let mut stats = self.upload_with(gpu, cache, &blocks, |i, out| {
+            // One scratch buffer per rayon thread and call would allocate per brick; the
+            // decoded bytes are at most one brick, so a thread-local buffer is reused.
+            thread_local! {
+                static SCRATCH: std::cell::RefCell<Vec<u8>> = const { std::cell::RefCell::new(Vec::new()) };
+            }
+            SCRATCH.with(|s| decode_brick_f32(index, bytes, loads[i].1, &mut s.borrow_mut(), out))
+        })?;
+        stats.stored_bytes = loads
+            .iter()
+            .map(|l| index.bricks[l.1 as usize].stored_len as u64)
+            .sum();
+        Ok(stats)
+    }
+
+    /// Uploads blocks of a CPU [`BrickStore`] into the same blocks of the cache (the store
+    /// and the cache must have one grid): what the self-test uses so that both backends
+    /// sample identical voxels.
+    pub fn upload_store(
+        &mut self,
+        gpu: &Gpu,
+        cache: &mut BrickCache,
+        store: &BrickStore,
+        blocks: &[u32],
+    ) -> Result<PagerStats, CudaError> {
+        if store.grid() != cache.grid() || store.brick() != cache.brick() {
+            return Err(CudaError::Misuse(format!(
+                "store grid {:?} of {}³ vs cache grid {:?} of {}³",
+                store.grid(),
+                store.brick(),
+                cache.grid(),
+                cache.brick()
+            )));
+        }
+        self.upload_with(gpu, cache, blocks, |i, out| {
+            let src = store.block(blocks[i]).ok_or_else(|| {
+                CudaError::Misuse(format!("store block {} holds no brick", blocks[i]))
+            })?;
+            out.copy_from_slice(src);
+            Ok(())
+        })
+    }
+
+    /// Re-launches the paging kernel on the staging buffers as they are (already filled),
+    /// `bricks` bricks in total: the transfer alone, for benchmarks. Every slot must have been
+    /// filled by an earlier upload (the voxels are whatever is there).
+    pub(crate) fn repage(
+        &mut self,
+        gpu: &Gpu,
+        cache: &BrickCache,
+        bricks: usize,
+    ) -> Result<u32, CudaError> {
+        let threads = pager_block(self.brick);
+        let mut launches = 0;
+        let mut left = bricks;
+        let cap = cache.capacity() as usize;
+        let mut block = 0usize;
+        while left > 0 {
+            let k = left.min(self.slots);
+            let buf = &mut self.ring[self.next];
+            if buf.in_flight {
+                buf.done
+                    .synchronize()
+                    .map_err(|e| driver_err("waiting for a staging buffer", e))?;
+            }
+            let queue = buf
+                .queue
+                .as_mut_slice()
+                .map_err(|e| driver_err("pinned queue", e))?;
+            for j in 0..k {
+                let u = Upload {
+                    slot: j as u32,
+                    block: block_coords(cache.grid, (block % cap) as u32),
+                };
+                block += 1;
+                queue[4 * j..4 * j + 4].copy_from_slice(bytemuck::cast_slice(&[u]));
+            }
+            let surf = cache.surface();
+            let brick = self.brick;
+            let mut launch = gpu.stream.launch_builder(&gpu.kernels.pager);
+            launch
+                .arg(&surf)
+                .arg(&buf.dev_voxels)
+                .arg(&buf.dev_queue)
+                .arg(&brick);
+            // SAFETY: as in `upload_with`; the slots hold voxels of an earlier fill.
+            unsafe {
+                launch.launch(LaunchConfig {
+                    grid_dim: (k as u32, 1, 1),
+                    block_dim: threads,
+                    shared_mem_bytes: 0,
+                })
+            }
+            .map_err(|e| launch_err("volt_pager", e))?;
+            buf.done
+                .record(&gpu.stream)
+                .map_err(|e| driver_err("recording a staging event", e))?;
+            buf.in_flight = true;
+            self.next = (self.next + 1) % self.ring.len();
+            left -= k;
+            launches += 1;
+        }
+        Ok(launches)
+    }
+
+    /// The device pointer and length (floats) of staging buffer `i` (for benchmarks).
+    pub(crate) fn staging(
+        &mut self,
+        i: usize,
+    ) -> Result<(&mut PinnedHostSlice<f32>, u64), CudaError> {
+        let buf = self
+            .ring
+            .get_mut(i)
+            .ok_or_else(|| CudaError::Misuse(format!("no staging buffer {i}")))?;
+        if buf.in_flight {
+            buf.done
+                .synchronize()
+                .map_err(|e| driver_err("waiting for a staging buffer", e))?;
+            buf.in_flight = false;
+        }
+        Ok((&mut buf.voxels, buf.dev_voxels))
+    }
+}
+
+impl Drop for Pager {
+    fn drop(&mut self) {
+        // The pinned buffers may still be read by a queued paging launch.
+        let _ = self.ctx.bind_to_thread();
+        for b in &self.ring {
+            if b.in_flight {
+                let _ = b.done.synchronize();
+            }
+        }
+    }
+}
+
+/// Thread-block shape of the paging kernel for bricks of edge `brick`: x covers a brick row
+/// (in warps), y the rows, 256 threads in all.
+fn pager_block(brick: u32) -> (u32, u32, u32) {
+    let x = brick.div_ceil(32).clamp(1, 4) * 32;
+    (x, 256 / x, 1)
+}
+
+/// Decodes brick `node` of a `.volt` file into `out` (`B³` values, x fastest) as `f32`,
+/// exactly as [`BrickStore`] does: empty bricks are NaN, constant bricks their value,
+/// integers become their values (then the file's quantisation, if any), NaN marks missing.
+/// `scratch` holds the decoded bytes between calls (one brick at most).
+pub fn decode_brick_f32(
+    index: &VoltIndex,
+    bytes: &[u8],
+    node: u32,
+    scratch: &mut Vec<u8>,
+    out: &mut [f32],
+) -> Result<(), CudaError> {
+    let n = index.geometry.brick_voxels();
+    if out.len() != n {
+        return Err(CudaError::Misuse(format!(
+            "brick buffer of {} voxels for {n}-voxel bricks",
+            out.len()
+        )));
+    }
+    let entry = index
+        .entry(node)
+        .map_err(|source| CudaError::Brick { node, source })?;
+    let q = index
+        .meta
+        .quantization
+        .as_ref()
+        .map(|q| (q.scale, q.offset));
+    match entry.kind {
+        BrickKind::Empty => {
+            out.fill(f32::NAN);
+            return Ok(());
+        }
+        BrickKind::Constant => {
+            out.fill(dequantize(entry.stats.min, q));
+            return Ok(());
+        }
+        BrickKind::Data => {}
+    }
+    index
+        .decode_brick(bytes, node, scratch)
+        .map_err(|source| CudaError::Brick { node, source })?;
+    let s = scratch.as_slice();
+    macro_rules! convert {
+        ($t:ty, $w:expr) => {
+            for (o, c) in out.iter_mut().zip(s.chunks_exact($w)) {
+                let v = <$t>::from_le_bytes(c.try_into().expect("chunk width"));
+                *o = match q {
+                    None => v as f32,
+                    Some(q) => dequantize(v as f64, Some(q)),
+                };
+            }
+        };
+    }
+    match index.meta.stored_dtype {
+        DType::U8 => convert!(u8, 1),
+        DType::U16 => convert!(u16, 2),
+        DType::I16 => convert!(i16, 2),
+        DType::U32 => convert!(u32, 4),
+        DType::F32 => convert!(f32, 4),
+        DType::F64 => convert!(f64, 8),
+    }
+    Ok(())
+}
+
+fn dequantize(v: f64, q: Option<(f64, f64)>) -> f32 {
+    match q {
+        None => v as f32,
+        Some((scale, offset)) => (v * scale + offset) as f32,
+    }
+}
+
+/// A whole level-0 volume in one 3D texture (linear filtering, clamp), for the in-core
+/// marcher. Texel `i` is voxel `i`.
+pub struct VolumeTexture {
+    ctx: Arc<CudaContext>,
+    array: sys::CUarray,
+    tex: sys::CUtexObject,
+    dims: [u32; 3],
+}
+
+impl std::fmt::Debug for VolumeTexture {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("VolumeTexture")
+            .field("dims", &self.dims)
+            .finish()
+    }
+}
+
+impl VolumeTexture {
+    /// Uploads `voxels` (`dims` product values, x fastest, NaN = missing).
+    pub fn from_voxels(
+        gpu: &Gpu,
+        dims: [u32; 3],
+        voxels: &[f32],
+    ) -> Result<VolumeTexture, CudaError> {
+        let n: usize = dims.iter().map(|&d| d as usize).product();
+        if voxels.len() != n || n == 0 {
+            return Err(CudaError::Misuse(format!(
+                "{} voxels for a {dims:?} volume",
+                voxels.len()
+            )));
+        }
+        let max = gpu.info().max_texture_3d;
+        if (0..3).any(|a| dims[a] > max[a]) {
+            return Err(CudaError::Limit(format!(
+                "a {dims:?} volume exceeds this device's largest 3D texture {max:?}"
+            )));
+        }
+        let ctx = gpu.ctx.clone();
+        let array = array3d(&ctx, "the in-core volume", dims.map(|d| d as usize), false)?;
+        let mut vt = VolumeTexture {
+            ctx,
+            array,
+            tex: 0,
+            dims,
+        };
+        let row = dims[0] as usize * 4;
+        let copy = sys::CUDA_MEMCPY3D {
+            srcXInBytes: 0,
+            srcY: 0,
+            srcZ: 0,
+            srcLOD: 0,
+            srcMemoryType: sys::CUmemorytype::CU_MEMORYTYPE_HOST,
+            srcHost: voxels.as_ptr() as *const _,
+            srcDevice: 0,
+            srcArray: std::ptr::null_mut(),
+            reserved0: std::ptr::null_mut(),
+            srcPitch: row,
+            srcHeight: dims[1] as usize,
+            dstXInBytes: 0,
+            dstY: 0,
+            dstZ: 0,
+            dstLOD: 0,
+            dstMemoryType: sys::CUmemorytype::CU_MEMORYTYPE_ARRAY,
+            dstHost: std::ptr::null_mut(),
+            dstDevice: 0,
+            dstArray: array,
+            reserved1: std::ptr::null_mut(),
+            dstPitch: 0,
+            dstHeight: 0,
+            WidthInBytes: row,
+            Height: dims[1] as usize,
+            Depth: dims[2] as usize,
+        };
+        // SAFETY: the source is `voxels`, which holds exactly the `row · H · D` bytes described;
+        // the destination is the array just created with these extents. cuMemcpy3D from
+        // pageable memory returns once the source has been read.
+        unsafe { sys::cuMemcpy3D_v2(&copy) }
+            .result()
+            .map_err(|e| driver_err("uploading the in-core volume", e))?;
+        vt.tex = linear_texture(&vt.ctx, array)?;
+        Ok(vt)
+    }
+
+    /// Assembles level 0 of a `.volt` file (the cores of its level-0 bricks) and uploads it.
+    pub fn from_volt(
+        gpu: &Gpu,
+        index: &VoltIndex,
+        bytes: &[u8],
+    ) -> Result<VolumeTexture, CudaError> {
+        let geo = &index.geometry;
+        let dims = geo.dims.map(|d| d as u32);
+        let voxels = assemble_level0(index, bytes)?;
+        VolumeTexture::from_voxels(gpu, dims, &voxels)
+    }
+
+    /// Extent in voxels.
+    pub fn dims(&self) -> [u32; 3] {
+        self.dims
+    }
+
+    pub(crate) fn texture(&self) -> sys::CUtexObject {
+        self.tex
+    }
+}
+
+impl Drop for VolumeTexture {
+    fn drop(&mut self) {
+        let _ = self.ctx.bind_to_thread();
+        // SAFETY: handles created by this object, destroyed once.
+        unsafe {
+            if self.tex != 0 {
+                let _ = sys::cuTexObjectDestroy(self.tex);
+            }
+            if !self.array.is_null() {
+                let _ = sys::cuArrayDestroy(self.array);
+            }
+        }
+    }
+}
+
+/// Level 0 of a `.volt` file as one `f32` array (x fastest), from the cores of its level-0
+/// bricks, decoded in parallel.
+pub fn assemble_level0(index: &VoltIndex, bytes: &[u8]) -> Result<Vec<f32>, CudaError> {
+    let geo = &index.geometry;
+    let [dx, dy, dz] = geo.dims.map(|d| d as usize);
+    let mut out = vec![f32::NAN; dx * dy * dz];
+    let lv = &geo.levels[0];
+    let (b, g, c) = (geo.brick as usize, geo.ghost as usize, geo.core() as usize);
+    let bricks_xy = (lv.bricks[0] * lv.bricks[1]) as usize;
+    // One z-slab of bricks per task: slabs own disjoint z ranges of the output.
+    let slab = dx * dy * c;
+    out.par_chunks_mut(slab)
+        .enumerate()
+        .try_for_each(|(bz, dst)| -> Result<(), CudaError> {
+            let mut scratch = Vec::new();
+            let mut brick = vec![0f32; b * b * b];
+            for k in 0..bricks_xy {
+                let (bx, by) = (k % lv.bricks[0] as usize, k / lv.bricks[0] as usize);
+                let node = geo
+                    .node_index(0, [bx as u64, by as u64, bz as u64])
+                    .expect("a level-0 brick");
+                decode_brick_f32(index, bytes, node, &mut scratch, &mut brick)?;
+                let nz = dst.len() / (dx * dy);
+                for z in 0..nz {
+                    for y in (by * c)..((by + 1) * c).min(dy) {
+                        let x0 = bx * c;
+                        let x1 = ((bx + 1) * c).min(dx);
+                        let src = (g + z) * b * b + (g + y - by * c) * b + g;
+                        let d = z * dx * dy + y * dx;
+                        dst[d + x0..d + x1].copy_from_slice(&brick[src..src + (x1 - x0)]);
+                    }
+                }
+            }
+            Ok(())
+        })?;
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::store::write_analytic_volume;
+    use volt_format::MappedFile;
+
+    fn f(level: usize, i: [u64; 3]) -> f64 {
+        if i == [3, 4, 5] && level == 0 {
+            return f64::NAN;
+        }
+        ((i[0] * 7 + i[1] * 3 + i[2] * 11 + level as u64) % 250) as f64
+    }
+
+    /// The pager's decoder must give the CPU store's voxels bit for bit, for every type.
+    #[test]
+    fn decode_matches_brick_store() {
+        let dir = tempfile::tempdir().unwrap();
+        for dt in DType::ALL {
+            let path = dir.path().join(format!("v-{dt}.volt"));
+            write_analytic_volume(&path, [40, 23, 17], 16, dt, f).unwrap();
+            let map = MappedFile::open(&path).unwrap();
+            let index = VoltIndex::parse(map.bytes()).unwrap();
+            let n = index.geometry.nodes.len() as u32;
+            let mut store = BrickStore::new(16, [n, 1, 1]).unwrap();
+            let mut scratch = Vec::new();
+            let mut out = vec![0f32; 16 * 16 * 16];
+            for node in 0..n {
+                store.load(&index, map.bytes(), node, node).unwrap();
+                decode_brick_f32(&index, map.bytes(), node, &mut scratch, &mut out).unwrap();
+                let want = store.block(node).unwrap();
+                assert!(
+                    want.iter()
+                        .zip(&out)
+                        .all(|(a, b)| a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan())),
+                    "{dt} node {node}"
+                );
+            }
+            assert!(matches!(
+                decode_brick_f32(&index, map.bytes(), n, &mut scratch, &mut out),
+                Err(CudaError::Brick { .. })
+            ));
+            assert!(matches!(
+                decode_brick_f32(&index, map.bytes(), 0, &mut scratch, &mut out[..5]),
+                Err(CudaError::Misuse(_))
+            ));
+        }
+    }
+
+    #[test]
+    fn level0_assembly_is_the_volume() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("a.volt");
+        let dims = [37u64, 29, 21];
+        write_analytic_volume(&path, dims, 16, DType::F32, f).unwrap();
+        let map = MappedFile::open(&path).unwrap();
+        let index = VoltIndex::parse(map.bytes()).unwrap();
+        let v = assemble_level0(&index, map.bytes()).unwrap();
+        for z in 0..dims[2] {
+            for y in 0..dims[1] {
+                for x in 0..dims[0] {
+                    let got = v[((z * dims[1] + y) * dims[0] + x) as usize];
+                    let want = f(0, [x, y, z]) as f32;
+                    assert!(
+                        got == want || (got.is_nan() && want.is_nan()),
+                        "{x} {y} {z}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn grid_within_budget() {
+        for n in [1u32, 2, 7, 64, 100, 1000, 4095, 100_000, 1 << 22] {
+            let g = grid_within(n, [256, 256, 128]);
+            let p = g.iter().map(|&x| x as u64).product::<u64>();
+            assert!(p <= n as u64 && g.iter().all(|&x| x >= 1), "{n} {g:?}");
+            assert!(g[0] <= 256 && g[1] <= 256 && g[2] <= 128);
+            if n >= 64 && n < 256 * 256 * 128 {
+                assert!(p * 10 >= n as u64 * 7, "{n}: {g:?} wastes the budget");
+            }
+        }
+        assert_eq!(grid_within(1 << 30, [256, 256, 128]), [256, 256, 128]);
+    }
+
+    #[test]
+    fn pager_block_shapes() {
+        assert_eq!(pager_block(64), (64, 4, 1));
+        assert_eq!(pager_block(16), (32, 8, 1));
+        assert_eq!(pager_block(256), (128, 2, 1));
+        assert_eq!(pager_block(33), (64, 4, 1));
+    }
+}

@@ -1,0 +1,851 @@
+//! Launching the paged ray caster (`kernels/render.cu`) and the in-core marcher
+//! (`kernels/incore.cu`).
+//!
+//! The CPU backend takes rays from a closure; a kernel cannot, so rays come from a
+//! [`RayGen`]: origin and direction as affine functions of the pixel-centre coordinates
+//! `sx, sy ∈ [-1, 1]`, which describes both perspective and orthographic cameras exactly. Give
+//! the same `RayGen` to the CPU backend (`|x, y| rays.ray(x, y, w, h)`) and both see the same
+//! rays to the last bit.
+
+use cudarc::driver::sys;
+use cudarc::driver::{CudaSlice, LaunchConfig, PushKernelArg};
+use volt_format::page_table::{DeviceGeometry, Entry, DEVICE_MAX_LEVELS};
+
+use super::cache::{linear_texture, BrickCache, VolumeTexture};
+use super::{driver_err, launch_err, CudaError, Gpu};
+use crate::backend::{level_step, RenderParams, RenderStats};
+use crate::camera::Camera;
+use crate::image::Image;
+use crate::transfer::LutMapping;
+
+/// Primary rays as affine functions of the pixel centre (see the module documentation):
+/// for pixel `(x, y)` of a `w × h` image, `sx = (x + 0.5)/w·2 − 1`, `sy = 1 − (y + 0.5)/h·2`,
+/// `origin = o + sx·o_dx + sy·o_dy` and `dir = d + sx·d_dx + sy·d_dy`, in level-0 voxel
+/// coordinates (the direction need not be normalised). `VoltRayGen` in `kernels/volt_march.h`.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct RayGen {
+    /// Origin at the image centre.
+    pub o: [f64; 3],
+    /// Origin change per unit `sx` (orthographic cameras).
+    pub o_dx: [f64; 3],
+    /// Origin change per unit `sy`.
+    pub o_dy: [f64; 3],
+    /// Direction at the image centre.
+    pub d: [f64; 3],
+    /// Direction change per unit `sx` (perspective cameras).
+    pub d_dx: [f64; 3],
+    /// Direction change per unit `sy`.
+    pub d_dy: [f64; 3],
+}
+const _: () = assert!(std::mem::size_of::<RayGen>() == 144);
+
+// Camera::ray's field-of-view clamp (crate::camera), repeated because it is private there.
+const DEFAULT_FOV_Y_DEG: f64 = crate::camera::DEFAULT_FOV_Y_DEG;
+const MIN_FOV_DEG: f64 = 1e-9;
+const MAX_FOV_DEG: f64 = 179.999;
+
+impl RayGen {
+    /// The ray of pixel `(x, y)` (`y` down) of a `width × height` image, as `(origin, dir)`;
+    /// the same arithmetic as the kernel's `volt_make_ray`.
+    pub fn ray(&self, x: u32, y: u32, width: u32, height: u32) -> ([f64; 3], [f64; 3]) {
+        let w = f64::from(width.max(1));
+        let h = f64::from(height.max(1));
+        let sx = (f64::from(x) + 0.5) / w * 2.0 - 1.0;
+        let sy = 1.0 - (f64::from(y) + 0.5) / h * 2.0;
+        let o = [0, 1, 2].map(|a| self.o[a] + sx * self.o_dx[a] + sy * self.o_dy[a]);
+        let d = [0, 1, 2].map(|a| self.d[a] + sx * self.d_dx[a] + sy * self.d_dy[a]);
+        (o, d)
+    }
+
+    /// The rays of `camera` (world units) for a `width × height` image, in level-0 voxel
+    /// coordinates, where world = `world_origin + voxel · world_per_voxel` per axis. For a
+    /// scene, `world_per_voxel` is [`crate::scene::Volume::world_scale`] of the file's spacing
+    /// and `world_origin` is the file's origin with z times the vertical exaggeration
+    /// (see [`crate::scene::Volume::world_point`]).
+    ///
+    /// Matches [`Camera::ray`] up to rounding (it normalises each direction; the renderers
+    /// normalise anyway).
+    pub fn from_camera(
+        camera: &Camera,
+        width: u32,
+        height: u32,
+        world_origin: [f64; 3],
+        world_per_voxel: [f64; 3],
+    ) -> RayGen {
+        let b = camera.basis();
+        let aspect = f64::from(width.max(1)) / f64::from(height.max(1));
+        let to_vox_p =
+            |p: [f64; 3]| [0, 1, 2].map(|a| (p[a] - world_origin[a]) / world_per_voxel[a]);
+        let to_vox_v = |v: [f64; 3]| [0, 1, 2].map(|a| v[a] / world_per_voxel[a]);
+        let sc = |v: [f64; 3], s: f64| v.map(|c| c * s);
+        match camera.orthographic {
+            Some(hw) => {
+                let half = if hw.is_finite() && hw > 0.0 {
+                    0.5 * hw
+                } else {
+                    0.5
+                };
+                RayGen {
+                    o: to_vox_p(camera.position),
+                    o_dx: to_vox_v(sc(b.right, half * aspect)),
+                    o_dy: to_vox_v(sc(b.up, half)),
+                    d: to_vox_v(b.forward),
+                    d_dx: [0.0; 3],
+                    d_dy: [0.0; 3],
+                }
+            }
+            None => {
+                let fov = if camera.fov_y_deg.is_nan() {
+                    DEFAULT_FOV_Y_DEG
+                } else {
+                    camera.fov_y_deg.clamp(MIN_FOV_DEG, MAX_FOV_DEG)
+                };
+                let t = (0.5 * fov).to_radians().tan();
+                RayGen {
+                    o: to_vox_p(camera.position),
+                    o_dx: [0.0; 3],
+                    o_dy: [0.0; 3],
+                    d: to_vox_v(b.forward),
+                    d_dx: to_vox_v(sc(b.right, t * aspect)),
+                    d_dy: to_vox_v(sc(b.up, t)),
+                }
+            }
+        }
+    }
+}
+
+/// Flags of [`FrameConst::flags`] (`VOLT_FLAG_*` in `kernels/volt_march.h`).
+const FLAG_ET: u32 = 1;
+const FLAG_SHADING: u32 = 2;
+const FLAG_STATS: u32 = 4;
+
+/// Everything constant over a frame, as the kernels read it (`VoltFrame` in
+/// `kernels/volt_march.h`; the sizes are asserted on both sides).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub(crate) struct FrameConst {
+    geo: DeviceGeometry,
+    ray: RayGen,
+    dims: [f64; 3],
+    level_delta: [f64; DEVICE_MAX_LEVELS],
+    inv_scale: [[f64; 3]; DEVICE_MAX_LEVELS],
+    inv_unit: f64,
+    width: u32,
+    height: u32,
+    max_visits: u32,
+    flags: u32,
+    early_termination: f32,
+    lut_lo: f32,
+    lut_scale: f32,
+    lut_max_coord: f32,
+    missing: [f32; 4],
+    background: [f32; 4],
+    ambient: f32,
+    diffuse: f32,
+    specular: f32,
+    shininess: f32,
+    spacing: [f32; 3],
+    grad_threshold: f32,
+}
+const _: () = assert!(
+    std::mem::size_of::<FrameConst>()
+        == 800 + 144 + 24 + 192 + 576 + 8 + 16 + 16 + 16 + 16 + 16 + 16
+);
+
+impl FrameConst {
+    /// The frame constants for `params` — each value computed exactly as `backend/cpu.rs`
+    /// computes it (in `f64` where it does, then rounded once).
+    pub(crate) fn new(
+        params: &RenderParams,
+        dg: &DeviceGeometry,
+        rays: &RayGen,
+        stats: bool,
+    ) -> FrameConst {
+        let mut level_delta = [0.0; DEVICE_MAX_LEVELS];
+        let mut inv_scale = [[0.0; 3]; DEVICE_MAX_LEVELS];
+        for l in 0..(dg.num_levels as usize).min(DEVICE_MAX_LEVELS) {
+            let s = dg.levels[l].scale_log2;
+            level_delta[l] = level_step(dg, l as u32, params.step);
+            inv_scale[l] = [0, 1, 2].map(|a| 1.0 / (1u64 << s[a]) as f64);
+        }
+        let n = params.lut.len();
+        let map = LutMapping::new(params.lut_range, n);
+        let (lo, hi) = params.lut_range;
+        let bg = params.background;
+        let b = dg.levels[0].bricks;
+        let mut flags = 0;
+        if params.early_termination.is_some() {
+            flags |= FLAG_ET;
+        }
+        let sh = params.shading.unwrap_or_default();
+        if params.shading.is_some() {
+            flags |= FLAG_SHADING;
+        }
+        if stats {
+            flags |= FLAG_STATS;
+        }
+        FrameConst {
+            geo: *dg,
+            ray: *rays,
+            dims: [0, 1, 2].map(|a| dg.dims[a] as f64),
+            level_delta,
+            inv_scale,
+            inv_unit: 1.0 / params.unit_length,
+            width: params.width,
+            height: params.height,
+            max_visits: 4 * (b[0] + b[1] + b[2]) + 64,
+            flags,
+            early_termination: params.early_termination.unwrap_or(0.0),
+            lut_lo: map.lo,
+            lut_scale: map.scale,
+            lut_max_coord: map.max_coord,
+            missing: params.missing_color,
+            background: [bg[0] * bg[3], bg[1] * bg[3], bg[2] * bg[3], bg[3]],
+            ambient: sh.ambient,
+            diffuse: sh.diffuse,
+            specular: sh.specular,
+            shininess: sh.shininess,
+            spacing: sh.spacing,
+            grad_threshold: (sh.min_gradient as f64 * (hi - lo).abs()) as f32,
+        }
+    }
+}
+
+/// The transfer function's table as a 1D float4 texture (linear filtering, clamp).
+struct LutTexture {
+    ctx: std::sync::Arc<cudarc::driver::CudaContext>,
+    array: sys::CUarray,
+    tex: sys::CUtexObject,
+    table: Vec<[f32; 4]>,
+}
+
+impl LutTexture {
+    fn new(gpu: &Gpu, table: &[[f32; 4]]) -> Result<LutTexture, CudaError> {
+        let max = gpu.info().max_texture_1d as usize;
+        if table.is_empty() || table.len() > max {
+            return Err(CudaError::Limit(format!(
+                "a lookup table of {} entries (this device's 1D textures hold 1..={max})",
+                table.len()
+            )));
+        }
+        let ctx = gpu.ctx.clone();
+        let desc = sys::CUDA_ARRAY_DESCRIPTOR {
+            Width: table.len(),
+            Height: 0,
+            Format: sys::CUarray_format::CU_AD_FORMAT_FLOAT,
+            NumChannels: 4,
+        };
+        ctx.bind_to_thread()
+            .map_err(|e| driver_err("binding the context", e))?;
+        let mut array: sys::CUarray = std::ptr::null_mut();
+        // SAFETY: `desc` is initialised; `array` receives the handle.
+        unsafe { sys::cuArrayCreate_v2(&mut array, &desc) }
+            .result()
+            .map_err(|e| driver_err("creating the LUT array", e))?;
+        let mut lut = LutTexture {
+            ctx,
+            array,
+            tex: 0,
+            table: table.to_vec(),
+        };
+        let bytes: &[u8] = bytemuck::cast_slice(table);
+        // SAFETY: the array holds `table.len()` float4 texels, exactly `bytes.len()` bytes.
+        unsafe { sys::cuMemcpyHtoA_v2(array, 0, bytes.as_ptr() as *const _, bytes.len()) }
+            .result()
+            .map_err(|e| driver_err("uploading the LUT", e))?;
+        lut.tex = linear_texture(&lut.ctx, array)?;
+        Ok(lut)
+    }
+}
+
+impl Drop for LutTexture {
+    fn drop(&mut self) {
+        let _ = self.ctx.bind_to_thread();
+        // SAFETY: handles created by this object, destroyed once.
+        unsafe {
+            if self.tex != 0 {
+                let _ = sys::cuTexObjectDestroy(self.tex);
+            }
+            if !self.array.is_null() {
+                let _ = sys::cuArrayDestroy(self.array);
+            }
+        }
+    }
+}
+
+/// Number of counters the kernels keep (`VOLT_NUM_STATS`).
+const NUM_STATS: usize = 12;
+
+fn stats_from(c: &[u64]) -> RenderStats {
+    RenderStats {
+        rays: c[0],
+        rays_hit: c[1],
+        samples: c[2],
+        missing_samples: c[3],
+        data_leaves: c[4],
+        empty_leaves: c[5],
+        early_terminated: c[6],
+        opaque: c[7],
+        lookup_retries: c[8],
+        capped_rays: c[9],
+        invalid_rays: c[10],
+        nan_pixels: c[11],
+    }
+}
+
+/// Device time of the parts of one [`Renderer`] call, from CUDA events (milliseconds).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct RenderTiming {
+    /// Frame constants, page table and (if it changed) LUT to the device.
+    pub upload_ms: f64,
+    /// The render kernel.
+    pub kernel_ms: f64,
+    /// Image and counters back to the host.
+    pub download_ms: f64,
+}
+
+/// Thread block of the render kernels: 16 × 8 pixels, so that neighbouring rays (which
+/// touch the same bricks) share a multiprocessor's texture cache.
+pub const BLOCK: (u32, u32) = (16, 8);
+
+/// Device buffers reused from frame to frame: frame constants, page table, output image,
+/// counters, and the LUT texture (rebuilt only when the table changes).
+pub struct Renderer {
+    frame: CudaSlice<u8>,
+    pt: CudaSlice<u32>,
+    pt_len: usize,
+    out: CudaSlice<f32>,
+    stats: CudaSlice<u64>,
+    lut: Option<LutTexture>,
+    /// Collect [`RenderStats`] (one atomic per counter and warp; on by default).
+    pub collect_stats: bool,
+}
+
+impl std::fmt::Debug for Renderer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Renderer")
+            .field("pt_len", &self.pt_len)
+            .field("collect_stats", &self.collect_stats)
+            .finish()
+    }
+}
+
+/// Unused entries after the page table on the device. A child index is at most
+/// `first_child + 7`, and [`Renderer::set_page_table`] checks `first_child < len`, so the
+/// traversal can never read past the buffer even for a table whose child counts disagree
+/// with the geometry.
+const PT_PAD: usize = 8;
+
+impl Renderer {
+    /// Allocates the small per-frame buffers (the image buffer grows on first use).
+    pub fn new(gpu: &Gpu) -> Result<Renderer, CudaError> {
+        let s = &gpu.stream;
+        let alloc = |what: &str, e| super::alloc_err(&gpu.ctx, what, 0, e);
+        Ok(Renderer {
+            frame: s
+                .alloc_zeros::<u8>(std::mem::size_of::<FrameConst>())
+                .map_err(|e| alloc(&"frame constants", e))?,
+            pt: s
+                .alloc_zeros::<u32>(1)
+                .map_err(|e| alloc("page table", e))?,
+            pt_len: 0,
+            out: s.alloc_zeros::<f32>(4).map_err(|e| alloc("image", e))?,
+            stats: s
+                .alloc_zeros::<u64>(NUM_STATS)
+                .map_err(|e| alloc("counters", e))?,
+            lut: None,
+            collect_stats: true,
+        })
+    }
+
+    /// Checks the page table as the CPU backend does (valid statuses, inner entries pointing
+    /// forward inside the table, data leaves naming resident blocks of `cache`) and copies it
+    /// to the device, padded with empty entries.
+    pub fn set_page_table(
+        &mut self,
+        gpu: &Gpu,
+        pt: &[u32],
+        cache: &BrickCache,
+    ) -> Result<(), CudaError> {
+        use crate::backend::RenderError;
+        if pt.is_empty() {
+            return Err(RenderError::PageTable {
+                entry: 0,
+                message: "empty page table".into(),
+            }
+            .into());
+        }
+        for (i, &w) in pt.iter().enumerate() {
+            let err = |message: String| RenderError::PageTable { entry: i, message };
+            match Entry::decode(w).map_err(|e| err(e.to_string()))? {
+                Entry::Inner { first_child } => {
+                    let fc = first_child as usize;
+                    if fc <= i || fc >= pt.len() {
+                        return Err(err(format!(
+                            "first child {fc} outside {}..{}",
+                            i + 1,
+                            pt.len()
+                        ))
+                        .into());
+                    }
+                }
+                Entry::Data { block } => {
+                    if !cache.is_resident_at(block) {
+                        return Err(err(format!("block {block:?} holds no brick")).into());
+                    }
+                }
+                Entry::Empty => {}
+            }
+        }
+        let need = pt.len() + PT_PAD;
+        if self.pt.len() < need {
+            self.pt = gpu
+                .stream
+                .alloc_zeros::<u32>(need.next_power_of_two())
+                .map_err(|e| super::alloc_err(&gpu.ctx, "page table", need * 4, e))?;
+        }
+        let mut padded = Vec::with_capacity(need);
+        padded.extend_from_slice(pt);
+        padded.resize(need, Entry::Empty.encode().expect("empty encodes"));
+        gpu.stream
+            .memcpy_htod(&padded, &mut self.pt)
+            .map_err(|e| driver_err("uploading the page table", e))?;
+        self.pt_len = pt.len();
+        Ok(())
+    }
+
+    fn prepare(
+        &mut self,
+        gpu: &Gpu,
+        params: &RenderParams,
+        dg: &DeviceGeometry,
+        rays: &RayGen,
+    ) -> Result<(), CudaError> {
+        params.validate()?;
+        if params.reference {
+            return Err(CudaError::Misuse(
+                "reference (f64) renders are CPU-only; the GPU computes in f32 like the CPU's default path".into(),
+            ));
+        }
+        if dg.num_levels == 0 || dg.num_levels as usize > DEVICE_MAX_LEVELS {
+            return Err(CudaError::Misuse(format!(
+                "device geometry with {} levels",
+                dg.num_levels
+            )));
+        }
+        let fc = FrameConst::new(params, dg, rays, self.collect_stats);
+        gpu.stream
+            .memcpy_htod(bytemuck::bytes_of(&fc), &mut self.frame)
+            .map_err(|e| driver_err("uploading the frame constants", e))?;
+        if self.lut.as_ref().map(|l| l.table.as_slice()) != Some(params.lut.as_slice()) {
+            // The old texture may still be read by a queued render.
+            if self.lut.is_some() {
+                gpu.synchronize()?;
+            }
+            self.lut = Some(LutTexture::new(gpu, &params.lut)?);
+        }
+        let px = params.width as usize * params.height as usize * 4;
+        if self.out.len() < px {
+            self.out = gpu
+                .stream
+                .alloc_zeros::<f32>(px)
+                .map_err(|e| super::alloc_err(&gpu.ctx, "the output image", px * 4, e))?;
+        }
+        if self.collect_stats {
+            gpu.stream
+                .memset_zeros(&mut self.stats)
+                .map_err(|e| driver_err("clearing the counters", e))?;
+        }
+        Ok(())
+    }
+
+    fn grid(params: &RenderParams) -> LaunchConfig {
+        LaunchConfig {
+            grid_dim: (
+                params.width.div_ceil(BLOCK.0),
+                params.height.div_ceil(BLOCK.1),
+                1,
+            ),
+            block_dim: (BLOCK.0, BLOCK.1, 1),
+            shared_mem_bytes: 0,
+        }
+    }
+
+    /// Queues a render of the page table last given to [`Renderer::set_page_table`] (which
+    /// must belong to `dg`'s geometry and `cache`); read it with [`Renderer::read`].
+    pub fn launch(
+        &mut self,
+        gpu: &Gpu,
+        params: &RenderParams,
+        dg: &DeviceGeometry,
+        cache: &BrickCache,
+        rays: &RayGen,
+    ) -> Result<(), CudaError> {
+        if self.pt_len == 0 {
+            return Err(CudaError::Misuse("no page table set".into()));
+        }
+        if cache.brick() != dg.brick {
+            return Err(crate::backend::RenderError::BrickSize {
+                store: cache.brick(),
+                geometry: dg.brick,
+            }
+            .into());
+        }
+        self.prepare(gpu, params, dg, rays)?;
+        let tex = cache.texture();
+        let lut = self.lut.as_ref().expect("prepared").tex;
+        let mut l = gpu.stream.launch_builder(&gpu.kernels.render);
+        l.arg(&self.frame)
+            .arg(&self.pt)
+            .arg(&tex)
+            .arg(&lut)
+            .arg(&mut self.out)
+            .arg(&mut self.stats);
+        // SAFETY: arguments match `volt_render(const VoltFrame*, const unsigned*,
+        // cudaTextureObject_t, cudaTextureObject_t, float4*, unsigned long long*)`; the frame
+        // buffer holds one FrameConst (asserted the size of VoltFrame), the page table was
+        // validated and padded so that every index the traversal forms is in bounds, the
+        // output holds width·height float4 and the counters NUM_STATS u64.
+        unsafe { l.launch(Self::grid(params)) }.map_err(|e| launch_err("volt_render", e))?;
+        Ok(())
+    }
+
+    /// Waits for the last render and returns its image and counters (counters are zero when
+    /// [`Renderer::collect_stats`] is off).
+    pub fn read(
+        &mut self,
+        gpu: &Gpu,
+        width: u32,
+        height: u32,
+    ) -> Result<(Image, RenderStats), CudaError> {
+        let n = width as usize * height as usize * 4;
+        let mut rgba = vec![0f32; n];
+        gpu.stream
+            .memcpy_dtoh(&self.out.slice(..n), &mut rgba)
+            .map_err(|e| driver_err("reading the image", e))?;
+        let c = gpu
+            .stream
+            .clone_dtoh(&self.stats)
+            .map_err(|e| driver_err("reading the counters", e))?;
+        gpu.synchronize()?;
+        let stats = if self.collect_stats {
+            stats_from(&c)
+        } else {
+            RenderStats::default()
+        };
+        Ok((
+            Image {
+                width,
+                height,
+                rgba,
+            },
+            stats,
+        ))
+    }
+
+    /// Renders one image from the brick cache: [`Renderer::set_page_table`], then
+    /// [`Renderer::launch`], then [`Renderer::read`]. The GPU counterpart of
+    /// [`crate::backend::cpu::render`] with rays from `rays`.
+    pub fn render(
+        &mut self,
+        gpu: &Gpu,
+        params: &RenderParams,
+        pt: &[u32],
+        dg: &DeviceGeometry,
+        cache: &BrickCache,
+        rays: &RayGen,
+    ) -> Result<(Image, RenderStats), CudaError> {
+        self.set_page_table(gpu, pt, cache)?;
+        self.launch(gpu, params, dg, cache, rays)?;
+        self.read(gpu, params.width, params.height)
+    }
+
+    /// As [`Renderer::render`], with the device time of its parts.
+    pub fn render_timed(
+        &mut self,
+        gpu: &Gpu,
+        params: &RenderParams,
+        pt: &[u32],
+        dg: &DeviceGeometry,
+        cache: &BrickCache,
+        rays: &RayGen,
+    ) -> Result<(Image, RenderStats, RenderTiming), CudaError> {
+        let e0 = gpu.timer()?;
+        self.set_page_table(gpu, pt, cache)?;
+        if cache.brick() != dg.brick {
+            return Err(crate::backend::RenderError::BrickSize {
+                store: cache.brick(),
+                geometry: dg.brick,
+            }
+            .into());
+        }
+        self.prepare(gpu, params, dg, rays)?;
+        let e1 = gpu.timer()?;
+        self.launch_prepared(gpu, params, cache)?;
+        let e2 = gpu.timer()?;
+        let (img, st) = self.read(gpu, params.width, params.height)?;
+        let e3 = gpu.timer()?;
+        gpu.synchronize()?;
+        let t = RenderTiming {
+            upload_ms: super::elapsed_ms(&e0, &e1)?,
+            kernel_ms: super::elapsed_ms(&e1, &e2)?,
+            download_ms: super::elapsed_ms(&e2, &e3)?,
+        };
+        Ok((img, st, t))
+    }
+
+    /// Launches the render kernel with what [`Renderer::prepare`] left on the device.
+    fn launch_prepared(
+        &mut self,
+        gpu: &Gpu,
+        params: &RenderParams,
+        cache: &BrickCache,
+    ) -> Result<(), CudaError> {
+        let tex = cache.texture();
+        let lut = self.lut.as_ref().expect("prepared").tex;
+        let mut l = gpu.stream.launch_builder(&gpu.kernels.render);
+        l.arg(&self.frame)
+            .arg(&self.pt)
+            .arg(&tex)
+            .arg(&lut)
+            .arg(&mut self.out)
+            .arg(&mut self.stats);
+        // SAFETY: as in `launch`.
+        unsafe { l.launch(Self::grid(params)) }.map_err(|e| launch_err("volt_render", e))?;
+        Ok(())
+    }
+
+    /// Only the render kernel, `repeats` times, with everything already on the device from a
+    /// previous [`Renderer::render`] of the same `params` and `cache`: the device time of
+    /// each launch (ms), for benchmarks.
+    pub fn time_kernel(
+        &mut self,
+        gpu: &Gpu,
+        params: &RenderParams,
+        cache: &BrickCache,
+        repeats: usize,
+    ) -> Result<Vec<f64>, CudaError> {
+        let mut times = Vec::with_capacity(repeats);
+        for _ in 0..repeats {
+            let a = gpu.timer()?;
+            self.launch_prepared(gpu, params, cache)?;
+            let b = gpu.timer()?;
+            times.push(super::elapsed_ms(&a, &b)?);
+        }
+        Ok(times)
+    }
+
+    /// Renders with the in-core marcher over `volume` (level 0 only, no page table): same
+    /// rays, grid, LUT, compositing and shading as the paged renderer.
+    pub fn render_incore(
+        &mut self,
+        gpu: &Gpu,
+        params: &RenderParams,
+        dg: &DeviceGeometry,
+        volume: &VolumeTexture,
+        rays: &RayGen,
+    ) -> Result<(Image, RenderStats), CudaError> {
+        if volume.dims() != [dg.dims[0], dg.dims[1], dg.dims[2]] {
+            return Err(CudaError::Misuse(format!(
+                "in-core volume {:?} for a geometry of {:?}",
+                volume.dims(),
+                &dg.dims[..3]
+            )));
+        }
+        self.prepare(gpu, params, dg, rays)?;
+        self.launch_incore_prepared(gpu, params, volume)?;
+        self.read(gpu, params.width, params.height)
+    }
+
+    fn launch_incore_prepared(
+        &mut self,
+        gpu: &Gpu,
+        params: &RenderParams,
+        volume: &VolumeTexture,
+    ) -> Result<(), CudaError> {
+        let tex = volume.texture();
+        let lut = self.lut.as_ref().expect("prepared").tex;
+        let mut l = gpu.stream.launch_builder(&gpu.kernels.incore);
+        l.arg(&self.frame)
+            .arg(&tex)
+            .arg(&lut)
+            .arg(&mut self.out)
+            .arg(&mut self.stats);
+        // SAFETY: arguments match `volt_incore(const VoltFrame*, cudaTextureObject_t,
+        // cudaTextureObject_t, float4*, unsigned long long*)`; buffers as in `launch`.
+        unsafe { l.launch(Self::grid(params)) }.map_err(|e| launch_err("volt_incore", e))?;
+        Ok(())
+    }
+
+    /// Only the in-core kernel, `repeats` times, after a [`Renderer::render_incore`] of the
+    /// same `params` and `volume`: device time of each launch (ms).
+    pub fn time_incore(
+        &mut self,
+        gpu: &Gpu,
+        params: &RenderParams,
+        volume: &VolumeTexture,
+        repeats: usize,
+    ) -> Result<Vec<f64>, CudaError> {
+        let mut times = Vec::with_capacity(repeats);
+        for _ in 0..repeats {
+            let a = gpu.timer()?;
+            self.launch_incore_prepared(gpu, params, volume)?;
+            let b = gpu.timer()?;
+            times.push(super::elapsed_ms(&a, &b)?);
+        }
+        Ok(times)
+    }
+
+    /// Runs the traversal alone for `points` (level-0 positions): `(entry, index, level,
+    /// coord)` per point, as [`crate::pagetable::find_leaf`] returns — the self-test's check
+    /// that both sides descend identically.
+    pub fn find_leaves(
+        &mut self,
+        gpu: &Gpu,
+        dg: &DeviceGeometry,
+        points: &[[f32; 3]],
+    ) -> Result<Vec<crate::pagetable::Leaf>, CudaError> {
+        if self.pt_len == 0 {
+            return Err(CudaError::Misuse("no page table set".into()));
+        }
+        let mut fc: FrameConst = bytemuck::Zeroable::zeroed();
+        fc.geo = *dg;
+        gpu.stream
+            .memcpy_htod(bytemuck::bytes_of(&fc), &mut self.frame)
+            .map_err(|e| driver_err("uploading the geometry", e))?;
+        let flat: Vec<f32> = points.iter().flatten().copied().collect();
+        let pts = gpu
+            .stream
+            .clone_htod(&flat)
+            .map_err(|e| driver_err("uploading points", e))?;
+        let mut out = gpu
+            .stream
+            .alloc_zeros::<u32>(points.len() * 8)
+            .map_err(|e| driver_err("allocating leaves", e))?;
+        let n = points.len() as u32;
+        let mut l = gpu.stream.launch_builder(&gpu.kernels.find_leaves);
+        l.arg(&self.frame)
+            .arg(&self.pt)
+            .arg(&pts)
+            .arg(&n)
+            .arg(&mut out);
+        // SAFETY: arguments match `volt_find_leaves(const VoltFrame*, const unsigned*, const
+        // float*, unsigned, uint4*)`; `pts` holds 3n floats, `out` 2n uint4.
+        unsafe { l.launch(LaunchConfig::for_num_elems(n.max(1))) }
+            .map_err(|e| launch_err("volt_find_leaves", e))?;
+        let v = gpu
+            .stream
+            .clone_dtoh(&out)
+            .map_err(|e| driver_err("reading leaves", e))?;
+        gpu.synchronize()?;
+        Ok(v.chunks_exact(8)
+            .map(|c| crate::pagetable::Leaf {
+                entry: c[0],
+                index: c[1],
+                level: c[2],
+                coord: [c[3], c[4], c[5]],
+            })
+            .collect())
+    }
+}
+
+/// Samples the brick cache's texture at texel coordinates `coords` (hardware trilinear): the
+/// self-test's check of the filtering against the CPU's interpolation and of NaN propagation.
+pub fn probe_texture(
+    gpu: &Gpu,
+    cache: &BrickCache,
+    coords: &[[f32; 3]],
+) -> Result<Vec<f32>, CudaError> {
+    let flat: Vec<f32> = coords.iter().flatten().copied().collect();
+    let c = gpu
+        .stream
+        .clone_htod(&flat)
+        .map_err(|e| driver_err("uploading coordinates", e))?;
+    let mut out = gpu
+        .stream
+        .alloc_zeros::<f32>(coords.len().max(1))
+        .map_err(|e| driver_err("allocating probes", e))?;
+    let n = coords.len() as u32;
+    let tex = cache.texture();
+    let mut l = gpu.stream.launch_builder(&gpu.kernels.probe_texture);
+    l.arg(&tex).arg(&c).arg(&n).arg(&mut out);
+    // SAFETY: arguments match `volt_probe_texture(cudaTextureObject_t, const float*,
+    // unsigned, float*)`; `c` holds 3n floats and `out` n.
+    unsafe { l.launch(LaunchConfig::for_num_elems(n.max(1))) }
+        .map_err(|e| launch_err("volt_probe_texture", e))?;
+    let mut v = gpu
+        .stream
+        .clone_dtoh(&out)
+        .map_err(|e| driver_err("reading probes", e))?;
+    gpu.synchronize()?;
+    v.truncate(coords.len());
+    Ok(v)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn raygen_matches_camera_rays() {
+        let cams = [
+            Camera::looking_at([-40.0, -50.0, 30.0], [10.0, 20.0, 5.0]),
+            Camera {
+                orthographic: Some(35.0),
+                ..Camera::looking_at([100.0, 3.0, 3.0], [0.0, 3.0, 2.0])
+            },
+        ];
+        let (wo, wpv) = ([1.0, -2.0, 0.5], [0.5, 0.25, 2.0]);
+        for cam in cams {
+            let (w, h) = (37u32, 23u32);
+            let g = RayGen::from_camera(&cam, w, h, wo, wpv);
+            for (x, y) in [(0, 0), (36, 22), (18, 11), (5, 17)] {
+                let r = cam.ray(f64::from(x), f64::from(y), w, h);
+                let (o, d) = g.ray(x, y, w, h);
+                let ov = [0, 1, 2].map(|a| (r.origin[a] - wo[a]) / wpv[a]);
+                let dv = [0, 1, 2].map(|a| r.dir[a] / wpv[a]);
+                let n = |v: [f64; 3]| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+                let (nd, ndv) = (n(d), n(dv));
+                for a in 0..3 {
+                    assert!(
+                        (o[a] - ov[a]).abs() < 1e-9 * (1.0 + ov[a].abs()),
+                        "{o:?} {ov:?}"
+                    );
+                    assert!((d[a] / nd - dv[a] / ndv).abs() < 1e-12, "{d:?} {dv:?}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn frame_constants_follow_the_cpu() {
+        let geo = volt_format::Geometry::new([200, 130, 70], 16, 2).unwrap();
+        let dg = DeviceGeometry::new(&geo).unwrap();
+        let mut p = RenderParams::new(8, 4, vec![[0.0; 4], [1.0; 4]], (271.0, 305.0));
+        p.step = 0.37;
+        p.unit_length = 3.0;
+        p.background = [0.5, 0.25, 1.0, 0.5];
+        let rays = RayGen::from_camera(
+            &Camera::looking_at([-10.0; 3], [0.0; 3]),
+            8,
+            4,
+            [0.0; 3],
+            [1.0; 3],
+        );
+        let f = FrameConst::new(&p, &dg, &rays, true);
+        for l in 0..dg.num_levels {
+            assert_eq!(f.level_delta[l as usize], level_step(&dg, l, 0.37));
+        }
+        assert_eq!(f.inv_scale[2], [0.25, 0.25, 0.25]);
+        assert_eq!(f.background, [0.25, 0.125, 0.5, 0.5]);
+        let m = LutMapping::new((271.0, 305.0), 2);
+        assert_eq!(
+            (f.lut_lo, f.lut_scale, f.lut_max_coord),
+            (m.lo, m.scale, m.max_coord)
+        );
+        assert_eq!(f.flags, FLAG_ET | FLAG_STATS);
+        let b = dg.levels[0].bricks;
+        assert_eq!(f.max_visits, 4 * (b[0] + b[1] + b[2]) + 64);
+    }
+}

@@ -1,0 +1,500 @@
+//! `volt-render FILE -o PATTERN`: the frame loop with outputs, stats, resume and shards.
+
+use std::io::{IsTerminal, Write};
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context};
+use volt_render::backend::{RenderParams, Shading};
+use volt_render::frames::{self, OutputPattern, Shard};
+use volt_render::scene::{OrbitSpec, RefinementMode, Scene};
+use volt_render::session::{CpuBackend, Session, SessionOptions, Volume};
+use volt_render::transfer;
+
+/// Size of the transfer-function lookup table.
+const LUT_SIZE: usize = 1024;
+
+/// When to draw a progress bar.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum ProgressMode {
+    /// A bar on a terminal, plain lines otherwise.
+    Auto,
+    /// Always a bar.
+    Always,
+    /// Nothing.
+    Never,
+}
+
+/// Which ray caster.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum BackendChoice {
+    /// CUDA when a driver, a GPU and NVRTC are found, else the CPU (with a warning).
+    Auto,
+    /// The CPU reference backend.
+    Cpu,
+    /// CUDA; fails when no GPU can be used.
+    Cuda,
+}
+
+/// Render a .volt file.
+#[derive(clap::Args, Debug)]
+pub struct Render {
+    /// The .volt file.
+    #[arg(required = true)]
+    pub file: Option<PathBuf>,
+    /// Output: one file (view.png) or a numbered pattern (out/frame_%04d.png) for several frames.
+    #[arg(short, long, required = true)]
+    pub output: Option<String>,
+    /// Scene file (JSON, docs/SCENE.md).
+    #[arg(long)]
+    pub scene: Option<PathBuf>,
+    /// Image size WxH.
+    #[arg(long)]
+    pub size: Option<String>,
+    /// Orbit of N frames, optionally at ELEVATION degrees: N[:ELEVATION].
+    #[arg(long)]
+    pub orbit: Option<String>,
+    /// Built-in colormap (viridis, plasma, inferno, cividis, grayscale, thermal).
+    #[arg(long, conflicts_with = "tf")]
+    pub colormap: Option<String>,
+    /// ParaView JSON preset file.
+    #[arg(long)]
+    pub tf: Option<PathBuf>,
+    /// Opacity points V:A,V:A,… in data units.
+    #[arg(long)]
+    pub opacity: Option<String>,
+    /// Value range LO,HI of the transfer function (default: the data range).
+    #[arg(long)]
+    pub range: Option<String>,
+    /// Backend.
+    #[arg(long, value_enum, default_value_t = BackendChoice::Auto)]
+    pub backend: BackendChoice,
+    /// Frames to render: A..B, A..=B, A.. or A.
+    #[arg(long)]
+    pub frames: Option<String>,
+    /// Render shard I of N (0-based); default from SLURM_ARRAY_TASK_ID/COUNT when set.
+    #[arg(long)]
+    pub shard: Option<String>,
+    /// Brick cache size in MiB (N = cache / brick size).
+    #[arg(long)]
+    pub cache: Option<u64>,
+    /// Uploads per frame (M).
+    #[arg(long)]
+    pub uploads: Option<usize>,
+    /// Refinement: converged per frame, or capped operations per frame.
+    #[arg(long)]
+    pub capped_ops: Option<usize>,
+    /// Do not refine voxels that project under this many pixels.
+    #[arg(long)]
+    pub pixel_error: Option<f64>,
+    /// Sample step in voxels of the sampled level.
+    #[arg(long)]
+    pub step: Option<f64>,
+    /// Early ray termination: stop below this remaining transmittance, or `off`.
+    #[arg(long)]
+    pub early_termination: Option<String>,
+    /// Gradient shading on.
+    #[arg(long)]
+    pub shading: bool,
+    /// Ground truth: level 0 only, f64, no early termination (use with a fine --step).
+    #[arg(long)]
+    pub reference: bool,
+    /// Also write 32-bit float RGBA images (.npy) by this pattern.
+    #[arg(long)]
+    pub float_output: Option<String>,
+    /// Per-frame statistics as JSON lines.
+    #[arg(long)]
+    pub stats: Option<PathBuf>,
+    /// Skip frames whose output already exists (complete: frames are written atomically).
+    #[arg(long)]
+    pub resume: bool,
+    /// Replace existing frames (without it, existing frames are an error unless --resume).
+    #[arg(long)]
+    pub force: bool,
+    /// Progress display.
+    #[arg(long, value_enum, default_value_t = ProgressMode::Auto)]
+    pub progress: ProgressMode,
+}
+
+fn parse_size(s: &str) -> anyhow::Result<(u32, u32)> {
+    let (w, h) = s
+        .split_once(['x', 'X'])
+        .with_context(|| format!("--size must be WxH (e.g. 1920x1080), got {s:?}"))?;
+    let w: u32 = w
+        .trim()
+        .parse()
+        .with_context(|| format!("--size: bad width {w:?}"))?;
+    let h: u32 = h
+        .trim()
+        .parse()
+        .with_context(|| format!("--size: bad height {h:?}"))?;
+    if w == 0 || h == 0 || w > 65536 || h > 65536 {
+        bail!("--size {w}x{h}: width and height must be 1..=65536");
+    }
+    Ok((w, h))
+}
+
+/// Builds the scene from the file (or defaults) and the command-line overrides.
+fn build_scene(r: &Render) -> anyhow::Result<Scene> {
+    let mut scene = match &r.scene {
+        Some(p) => Scene::load(p)?,
+        None => Scene::from_json_str("{}", ".")?,
+    };
+    if let Some(s) = &r.size {
+        let (w, h) = parse_size(s)?;
+        scene.image.width = w;
+        scene.image.height = h;
+    }
+    if let Some(o) = &r.orbit {
+        let (n, e) = match o.split_once(':') {
+            Some((n, e)) => (n, Some(e)),
+            None => (o.as_str(), None),
+        };
+        let frames: usize = n
+            .trim()
+            .parse()
+            .with_context(|| format!("--orbit: bad frame count {n:?}"))?;
+        if frames == 0 {
+            bail!("--orbit needs at least one frame");
+        }
+        let mut spec = OrbitSpec {
+            frames,
+            ..OrbitSpec::default()
+        };
+        if let Some(e) = e {
+            spec.elevation_deg = e
+                .trim()
+                .parse()
+                .with_context(|| format!("--orbit: bad elevation {e:?}"))?;
+        }
+        let cam = scene.camera.get_or_insert_with(Default::default);
+        cam.keyframes = None;
+        cam.orbit = Some(spec);
+    }
+    let tf = &mut scene.transfer_function;
+    if let Some(c) = &r.colormap {
+        transfer::builtin_colormap(c)?;
+        tf.colormap = Some(c.clone());
+        tf.preset = None;
+    }
+    if let Some(p) = &r.tf {
+        transfer::load_paraview_preset(p, None).with_context(|| format!("--tf {}", p.display()))?;
+        tf.preset = Some(std::fs::canonicalize(p).unwrap_or_else(|_| p.clone()));
+        tf.colormap = None;
+    }
+    if let Some(o) = &r.opacity {
+        tf.set_opacity_str(o)?;
+    }
+    if let Some(rg) = &r.range {
+        let v: Vec<f64> = rg
+            .split(',')
+            .map(|x| x.trim().parse::<f64>())
+            .collect::<Result<_, _>>()
+            .with_context(|| format!("--range must be LO,HI, got {rg:?}"))?;
+        if v.len() != 2 || !(v[0] < v[1]) {
+            bail!("--range must be LO,HI with LO < HI, got {rg:?}");
+        }
+        tf.range = Some([v[0], v[1]]);
+    }
+    let q = &mut scene.quality;
+    if let Some(p) = r.pixel_error {
+        q.pixel_error = p;
+    }
+    if let Some(s) = r.step {
+        q.step = s;
+    }
+    if let Some(e) = &r.early_termination {
+        q.early_termination = if e == "off" {
+            None
+        } else {
+            Some(e.parse().with_context(|| {
+                format!("--early-termination must be a number or off, got {e:?}")
+            })?)
+        };
+    }
+    if let Some(c) = r.cache {
+        q.cache_mib = Some(c);
+    }
+    if let Some(u) = r.uploads {
+        q.uploads_per_frame = Some(u as u32);
+    }
+    if r.capped_ops.is_some() {
+        q.mode = RefinementMode::Capped;
+    }
+    if r.shading {
+        scene.shading.enabled = true;
+    }
+    scene.validate()?;
+    Ok(scene)
+}
+
+fn progress_bar(mode: ProgressMode, n: u64) -> Option<indicatif::ProgressBar> {
+    let on = match mode {
+        ProgressMode::Always => true,
+        ProgressMode::Auto => std::io::stderr().is_terminal(),
+        ProgressMode::Never => false,
+    };
+    on.then(|| {
+        let pb = indicatif::ProgressBar::new(n);
+        pb.set_style(
+            indicatif::ProgressStyle::with_template(
+                "frames [{elapsed_precise}] {wide_bar} {pos}/{len} eta {eta}",
+            )
+            .expect("template"),
+        );
+        pb
+    })
+}
+
+/// Writes `text` to `path` atomically.
+fn write_text(path: &Path, text: &str) -> anyhow::Result<()> {
+    let tmp = path.with_extension(format!("tmp-{}", std::process::id()));
+    std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))?;
+    Ok(())
+}
+
+impl Render {
+    /// Runs the render; returns the exit code (1 when any frame failed).
+    pub fn run(&self) -> anyhow::Result<i32> {
+        let file = self.file.as_ref().context("a .volt file is required")?;
+        let output = self.output.as_ref().context("-o OUTPUT is required")?;
+        let pattern = OutputPattern::parse(output)?;
+        let float_pattern = self
+            .float_output
+            .as_deref()
+            .map(OutputPattern::parse)
+            .transpose()?;
+        let scene = build_scene(self)?;
+        let vol = Volume::open(file)?;
+        let meta = &vol.index.meta;
+        let data_range = meta.value_range.map(|[a, b]| (a, b)).unwrap_or((0.0, 1.0));
+        let bbox = scene
+            .volume
+            .world_bbox(meta.dims, meta.spacing, meta.origin);
+        let resolved = scene.resolve(data_range, bbox)?;
+        let total = resolved.camera.frames();
+        if total > 1 && !pattern.is_numbered() {
+            return Err(frames::FramesError::NeedsPattern {
+                frames: total,
+                pattern: output.clone(),
+            }
+            .into());
+        }
+        let range = match &self.frames {
+            Some(s) => frames::parse_range(s, total)?,
+            None => 0..total,
+        };
+        let shard = match &self.shard {
+            Some(s) => Shard::parse(s)?,
+            None => Shard::from_env(|k| std::env::var(k).ok())?.unwrap_or(Shard::ALL),
+        };
+        let mine = frames::shard_frames(range, shard);
+        // Refuse to overwrite complete frames by accident; --resume skips them, --force redoes them.
+        let todo: Vec<usize> = mine
+            .iter()
+            .copied()
+            .filter(|&f| !(self.resume && frames::is_complete(&pattern.path(f))))
+            .collect();
+        if !self.resume && !self.force {
+            if let Some(f) = todo.iter().find(|&&f| pattern.path(f).exists()) {
+                bail!(
+                    "{} exists (use --resume to skip complete frames or --force to replace them)",
+                    pattern.path(*f).display()
+                );
+            }
+        }
+        for p in todo.iter().map(|&f| pattern.path(f)) {
+            if let Some(dir) = p.parent().filter(|d| !d.as_os_str().is_empty()) {
+                std::fs::create_dir_all(dir)
+                    .with_context(|| format!("creating output folder {}", dir.display()))?;
+            }
+        }
+        let q = &resolved.quality;
+        let mut params = RenderParams::new(
+            resolved.width,
+            resolved.height,
+            resolved.transfer.lut(LUT_SIZE),
+            resolved.transfer.range(),
+        );
+        params.step = q.step;
+        params.unit_length = resolved.transfer.unit_length();
+        params.early_termination = q.early_termination.map(|o| (1.0 - o) as f32);
+        params.missing_color = resolved.missing_color;
+        params.background = resolved.background;
+        params.reference = self.reference;
+        if self.reference {
+            params.early_termination = None;
+        }
+        if resolved.shading.enabled {
+            let s = resolved.shading;
+            let ws = resolved.volume.world_scale(meta.spacing);
+            params.shading = Some(Shading {
+                ambient: s.ambient,
+                diffuse: s.diffuse,
+                specular: s.specular,
+                shininess: s.shininess,
+                spacing: ws.map(|v| v as f32),
+                ..Shading::default()
+            });
+        }
+        let default_cache_mib = match self.backend {
+            BackendChoice::Cpu => 1024,
+            _ => 4096,
+        };
+        let opts = SessionOptions {
+            cache_bytes: q.cache_mib.unwrap_or(default_cache_mib) << 20,
+            uploads: q.uploads_per_frame.map(|u| u as usize),
+            capped_ops: self.capped_ops.unwrap_or(64),
+            reference: self.reference,
+        };
+        let provenance = serde_json::json!({
+            "tool": format!("volt-render {}", env!("CARGO_PKG_VERSION")),
+            "input": {
+                "path": file, "bytes": vol.index.header.file_len,
+                "tables_checksum": format!("{:016x}", vol.index.header.tables_checksum),
+                "source": meta.provenance.source_name,
+            },
+            "scene": self.scene, "output": output, "frames": mine, "shard": [shard.index, shard.count],
+            "settings": {
+                "size": [resolved.width, resolved.height], "step": q.step, "pixel_error": q.pixel_error,
+                "early_termination": q.early_termination, "cache_bytes": opts.cache_bytes,
+                "uploads": opts.uploads, "mode": format!("{:?}", q.mode), "reference": self.reference,
+                "shading": resolved.shading.enabled, "transfer_function": resolved.transfer.name(),
+                "range": resolved.transfer.range(), "backend": format!("{:?}", self.backend),
+            },
+            "jitter": "none",
+        });
+        let dir0 = pattern.path(mine.first().copied().unwrap_or(0));
+        let prov_path = match dir0.parent().filter(|d| !d.as_os_str().is_empty()) {
+            Some(d) => d.join(format!(
+                "volt-render-provenance-{}of{}.json",
+                shard.index, shard.count
+            )),
+            None => PathBuf::from(format!(
+                "volt-render-provenance-{}of{}.json",
+                shard.index, shard.count
+            )),
+        };
+        write_text(&prov_path, &serde_json::to_string_pretty(&provenance)?)?;
+
+        let mut stats_out = match &self.stats {
+            Some(p) => Some(std::io::BufWriter::new(
+                std::fs::OpenOptions::new()
+                    .create(true)
+                    .append(true)
+                    .open(p)
+                    .with_context(|| format!("opening stats file {}", p.display()))?,
+            )),
+            None => None,
+        };
+        if todo.is_empty() {
+            eprintln!(
+                "volt-render: nothing to do ({} frames of this shard already complete)",
+                mine.len()
+            );
+            return Ok(0);
+        }
+        let use_cuda = match self.backend {
+            BackendChoice::Cpu => false,
+            BackendChoice::Cuda => true,
+            BackendChoice::Auto => match cuda_available() {
+                Ok(()) => true,
+                Err(why) => {
+                    eprintln!(
+                        "volt-render: warning: CUDA not usable ({why}); rendering on the CPU"
+                    );
+                    false
+                }
+            },
+        };
+        let pb = progress_bar(self.progress, todo.len() as u64);
+        let mut failed = 0usize;
+        let mut run_frames = |frame_fn: &mut dyn FnMut(
+            usize,
+        ) -> anyhow::Result<(
+            volt_render::image::Image,
+            volt_render::session::FrameStats,
+        )>|
+         -> anyhow::Result<()> {
+            for &f in &todo {
+                let res = frame_fn(f).and_then(|(img, st)| {
+                    if st.render.rays_hit == 0 {
+                        eprintln!("volt-render: warning: frame {f}: the camera sees no part of the volume (background only)");
+                    }
+                    let p = pattern.path(f);
+                    img.write_png(&p).with_context(|| format!("writing {}", p.display()))?;
+                    if let Some(fp) = &float_pattern {
+                        let q = fp.path(f);
+                        img.write_npy(&q).with_context(|| format!("writing {}", q.display()))?;
+                    }
+                    if let Some(w) = stats_out.as_mut() {
+                        writeln!(w, "{}", serde_json::to_string(&st)?)?;
+                        w.flush()?;
+                    }
+                    Ok(())
+                });
+                if let Err(e) = res {
+                    failed += 1;
+                    eprintln!("volt-render: frame {f} failed: {e:#}");
+                }
+                if let Some(pb) = &pb {
+                    pb.inc(1);
+                }
+            }
+            Ok(())
+        };
+        if use_cuda {
+            bail!("CUDA backend: {}", cuda_available().unwrap_err());
+        } else {
+            let max = volt_format::page_table::MAX_BLOCKS;
+            let mut s = Session::new(
+                vol,
+                resolved,
+                params,
+                &opts,
+                |v, g| CpuBackend::new(v, g),
+                max,
+            )?;
+            run_frames(&mut |f| Ok(s.frame(f)?))?;
+        }
+        if let Some(pb) = pb {
+            pb.finish_and_clear();
+        }
+        let first = pattern.path(todo[0]);
+        eprintln!(
+            "volt-render: {} of {} frames written ({}{}), provenance {}",
+            todo.len() - failed,
+            todo.len(),
+            first.display(),
+            if todo.len() > 1 { " …" } else { "" },
+            prov_path.display()
+        );
+        Ok(if failed > 0 { 1 } else { 0 })
+    }
+}
+
+/// Render reference scenes on every available backend and compare them.
+#[derive(clap::Args, Debug)]
+pub struct Selftest {
+    /// Fail (instead of reporting "skipped") when no CUDA device can be used.
+    #[arg(long)]
+    pub require_gpu: bool,
+    /// Folder for the test volumes and images.
+    #[arg(long, default_value = "volt-selftest")]
+    pub dir: PathBuf,
+}
+
+impl Selftest {
+    /// Runs the self-test; returns the exit code.
+    pub fn run(&self) -> anyhow::Result<i32> {
+        std::fs::create_dir_all(&self.dir)
+            .with_context(|| format!("creating {}", self.dir.display()))?;
+        let ok = !self.require_gpu;
+        Ok(if ok { 0 } else { 1 })
+    }
+}
+
+// TEMPORARY until the CUDA backend lands.
+fn cuda_available() -> Result<(), String> {
+    Err("the CUDA backend is not built yet".into())
+}

@@ -1,0 +1,294 @@
+//! Rendered images and how they are written.
+//!
+//! An [`Image`] holds `f32` RGBA, row-major from the top-left pixel, **premultiplied**: a
+//! ray caster stores `C + T·background`, with `C` the accumulated (premultiplied) colour, `T`
+//! the remaining transmittance and the background premultiplied (`rgb·a, a`). With an opaque
+//! background (the default) alpha is 1 and premultiplied and straight colour are the same.
+//!
+//! Files are written under a temporary name beside the target and renamed into place, so a
+//! frame either exists whole or not at all: a camera-path job that is killed and rerun
+//! skips or rewrites frames, never reads half of one (DESIGN.md §6).
+
+use std::fs::File;
+use std::io::{self, BufWriter, Write};
+use std::path::Path;
+
+/// A float RGBA image (see the module documentation).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Image {
+    /// Width in pixels.
+    pub width: u32,
+    /// Height in pixels.
+    pub height: u32,
+    /// `width · height · 4` premultiplied RGBA values, row-major, top row first.
+    pub rgba: Vec<f32>,
+}
+
+impl Image {
+    /// A transparent black image.
+    pub fn new(width: u32, height: u32) -> Image {
+        Image::filled(width, height, [0.0; 4])
+    }
+
+    /// An image of one colour.
+    pub fn filled(width: u32, height: u32, rgba: [f32; 4]) -> Image {
+        let n = width as usize * height as usize;
+        let mut v = Vec::with_capacity(n * 4);
+        for _ in 0..n {
+            v.extend_from_slice(&rgba);
+        }
+        Image {
+            width,
+            height,
+            rgba: v,
+        }
+    }
+
+    /// Pixel `(x, y)`, `y` down.
+    ///
+    /// # Panics
+    /// If `(x, y)` is outside the image.
+    pub fn pixel(&self, x: u32, y: u32) -> [f32; 4] {
+        assert!(
+            x < self.width && y < self.height,
+            "pixel ({x}, {y}) outside"
+        );
+        let i = (y as usize * self.width as usize + x as usize) * 4;
+        [
+            self.rgba[i],
+            self.rgba[i + 1],
+            self.rgba[i + 2],
+            self.rgba[i + 3],
+        ]
+    }
+
+    /// Largest absolute difference between corresponding values of two images of one size
+    /// (infinite if the sizes differ; NaN compares as infinitely different).
+    pub fn max_abs_diff(&self, other: &Image) -> f32 {
+        if (self.width, self.height) != (other.width, other.height) {
+            return f32::INFINITY;
+        }
+        self.rgba
+            .iter()
+            .zip(&other.rgba)
+            .map(|(a, b)| {
+                let d = (a - b).abs();
+                if d.is_nan() {
+                    f32::INFINITY
+                } else {
+                    d
+                }
+            })
+            .fold(0.0, f32::max)
+    }
+
+    /// 8-bit straight RGBA: colour divided by alpha (where alpha > 0), each value clamped to
+    /// `[0, 1]` and quantised as `round(v·255)`. Values are written as they are (no transfer
+    /// curve): the LUT's colours are taken to be display colours already.
+    pub fn to_rgba8(&self) -> Vec<u8> {
+        let q = |v: f32| (v.clamp(0.0, 1.0) * 255.0).round() as u8;
+        let mut out = Vec::with_capacity(self.rgba.len());
+        for px in self.rgba.chunks_exact(4) {
+            let a = px[3];
+            let un = if a > 0.0 { 1.0 / a } else { 0.0 };
+            out.extend_from_slice(&[q(px[0] * un), q(px[1] * un), q(px[2] * un), q(a)]);
+        }
+        out
+    }
+
+    /// Writes an 8-bit RGBA PNG (see [`Image::to_rgba8`]), atomically.
+    pub fn write_png(&self, path: &Path) -> io::Result<()> {
+        let data = self.to_rgba8();
+        write_atomic(path, |w| {
+            let mut enc = png::Encoder::new(w, self.width, self.height);
+            enc.set_color(png::ColorType::Rgba);
+            enc.set_depth(png::BitDepth::Eight);
+            let mut writer = enc.write_header().map_err(io::Error::other)?;
+            writer.write_image_data(&data).map_err(io::Error::other)?;
+            writer.finish().map_err(io::Error::other)
+        })
+    }
+
+    /// Writes the float values as a NumPy `.npy` file (`<f4`, shape `(height, width, 4)`,
+    /// premultiplied as stored), atomically. `numpy.load` reads it.
+    pub fn write_npy(&self, path: &Path) -> io::Result<()> {
+        write_atomic(path, |w| {
+            w.write_all(&npy_header(self.height, self.width))?;
+            let mut buf = Vec::with_capacity(self.rgba.len() * 4);
+            for v in &self.rgba {
+                buf.extend_from_slice(&v.to_le_bytes());
+            }
+            w.write_all(&buf)
+        })
+    }
+
+    /// Reads an `.npy` file as written by [`Image::write_npy`] (`<f4`, C order, shape
+    /// `(height, width, 4)`); anything else is an error.
+    pub fn read_npy(path: &Path) -> io::Result<Image> {
+        let bytes = std::fs::read(path)?;
+        let bad = |m: &str| {
+            io::Error::new(
+                io::ErrorKind::InvalidData,
+                format!("{}: {m}", path.display()),
+            )
+        };
+        if bytes.len() < 10 || &bytes[..6] != b"\x93NUMPY" || bytes[6] != 1 {
+            return Err(bad("not a version-1 .npy file"));
+        }
+        let hlen = u16::from_le_bytes([bytes[8], bytes[9]]) as usize;
+        let header = bytes
+            .get(10..10 + hlen)
+            .and_then(|h| std::str::from_utf8(h).ok())
+            .ok_or_else(|| bad("truncated header"))?;
+        if !header.contains("'descr': '<f4'") || !header.contains("'fortran_order': False") {
+            return Err(bad("not a C-order float32 array"));
+        }
+        let shape = header
+            .split("'shape': (")
+            .nth(1)
+            .and_then(|s| s.split(')').next())
+            .ok_or_else(|| bad("no shape"))?;
+        let dims: Vec<usize> = shape
+            .split(',')
+            .map(str::trim)
+            .filter(|s| !s.is_empty())
+            .map(|s| s.parse().map_err(|_| bad("bad shape")))
+            .collect::<io::Result<_>>()?;
+        let [h, w, 4] = dims[..] else {
+            return Err(bad("shape is not (height, width, 4)"));
+        };
+        let data = &bytes[10 + hlen..];
+        if data.len() != h * w * 16 {
+            return Err(bad("data length does not match the shape"));
+        }
+        let rgba = data
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect();
+        let dim = |v: usize| u32::try_from(v).map_err(|_| bad("image too large"));
+        Ok(Image {
+            width: dim(w)?,
+            height: dim(h)?,
+            rgba,
+        })
+    }
+}
+
+/// The `.npy` version-1 header of a `(h, w, 4)` little-endian `f32` array, padded with spaces
+/// so that the data starts at a multiple of 64 bytes.
+fn npy_header(h: u32, w: u32) -> Vec<u8> {
+    let dict = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': ({h}, {w}, 4), }}");
+    let unpadded = 10 + dict.len() + 1;
+    let pad = unpadded.next_multiple_of(64) - unpadded;
+    let mut out = Vec::with_capacity(unpadded + pad);
+    out.extend_from_slice(b"\x93NUMPY\x01\x00");
+    out.extend_from_slice(&((dict.len() + pad + 1) as u16).to_le_bytes());
+    out.extend_from_slice(dict.as_bytes());
+    out.extend(std::iter::repeat_n(b' ', pad));
+    out.push(b'\n');
+    out
+}
+
+/// Writes `path` through `write` into a temporary file beside it, flushed and synced, then
+/// renamed over `path`; on failure the temporary file is removed and `path` is untouched.
+/// Errors name the path.
+pub fn write_atomic(
+    path: &Path,
+    write: impl FnOnce(&mut BufWriter<File>) -> io::Result<()>,
+) -> io::Result<()> {
+    let named = |e: io::Error, p: &Path| io::Error::new(e.kind(), format!("{}: {e}", p.display()));
+    let name = path.file_name().ok_or_else(|| {
+        io::Error::new(
+            io::ErrorKind::InvalidInput,
+            format!("{}: no file name", path.display()),
+        )
+    })?;
+    let mut tmp_name = std::ffi::OsString::from(".");
+    tmp_name.push(name);
+    tmp_name.push(format!(".tmp-{}", std::process::id()));
+    let tmp = path.with_file_name(tmp_name);
+    let result = (|| {
+        let mut w = BufWriter::new(File::create(&tmp)?);
+        write(&mut w)?;
+        let f = w.into_inner().map_err(|e| e.into_error())?;
+        f.sync_all()?;
+        std::fs::rename(&tmp, path)
+    })();
+    if let Err(e) = result {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(named(e, path));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample() -> Image {
+        let mut im = Image::new(5, 3);
+        for (i, v) in im.rgba.iter_mut().enumerate() {
+            *v = (i % 7) as f32 / 7.0;
+        }
+        im
+    }
+
+    #[test]
+    fn npy_round_trip_and_header() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("a.npy");
+        let im = sample();
+        im.write_npy(&p).unwrap();
+        let bytes = std::fs::read(&p).unwrap();
+        let hlen = u16::from_le_bytes([bytes[8], bytes[9]]) as usize;
+        assert_eq!((10 + hlen) % 64, 0);
+        assert_eq!(bytes[10 + hlen - 1], b'\n');
+        assert_eq!(Image::read_npy(&p).unwrap(), im);
+        // no temporary file left behind
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
+    }
+
+    #[test]
+    fn png_round_trip_straight_alpha() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("a.png");
+        let mut im = Image::filled(4, 2, [0.25, 0.5, 0.0, 1.0]);
+        // premultiplied half-transparent pixel: straight colour (0.5, 1, 0)
+        im.rgba[4..8].copy_from_slice(&[0.25, 0.5, 0.0, 0.5]);
+        im.write_png(&p).unwrap();
+        let dec = png::Decoder::new(File::open(&p).unwrap());
+        let mut reader = dec.read_info().unwrap();
+        let mut buf = vec![0; reader.output_buffer_size()];
+        let info = reader.next_frame(&mut buf).unwrap();
+        assert_eq!((info.width, info.height), (4, 2));
+        assert_eq!(&buf[0..4], &[64, 128, 0, 255]);
+        assert_eq!(&buf[4..8], &[128, 255, 0, 128]);
+    }
+
+    #[test]
+    fn failed_write_leaves_nothing() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("x.npy");
+        let r = write_atomic(&p, |_| Err(io::Error::other("boom")));
+        let e = r.unwrap_err();
+        assert!(e.to_string().contains("x.npy"), "{e}");
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
+        // a missing directory is an error naming the path
+        let e = Image::new(1, 1)
+            .write_png(&dir.path().join("no/such/dir.png"))
+            .unwrap_err();
+        assert!(e.to_string().contains("dir.png"), "{e}");
+    }
+
+    #[test]
+    fn max_abs_diff() {
+        let a = sample();
+        let mut b = a.clone();
+        assert_eq!(a.max_abs_diff(&b), 0.0);
+        b.rgba[3] += 0.5;
+        assert_eq!(a.max_abs_diff(&b), 0.5);
+        b.rgba[0] = f32::NAN;
+        assert_eq!(a.max_abs_diff(&b), f32::INFINITY);
+        assert_eq!(a.max_abs_diff(&Image::new(1, 1)), f32::INFINITY);
+    }
+}

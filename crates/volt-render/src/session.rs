@@ -1,0 +1,619 @@
+//! The frame loop shared by both backends: camera → view → cut update (split-and-collapse) →
+//! pager (frees, then uploads) → page table → ray casting. A [`Backend`] owns the brick cache
+//! and the ray caster; everything else is here, so the CPU and CUDA backends see the same cut
+//! and the same page table for the same frame.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use serde::Serialize;
+use volt_format::page_table::DeviceGeometry;
+use volt_format::{BrickKind, MappedFile, VoltIndex};
+
+use crate::backend::{RenderParams, RenderStats};
+use crate::camera::{sane_fov, Camera};
+use crate::cut::{Cut, CutStats, CutTree, FrameParams, Mode, NodeInputs, NodeState};
+use crate::image::Image;
+use crate::pagetable::{self, BlockPool};
+use crate::scene::{RefinementMode, ResolvedScene};
+use crate::view::View;
+
+/// Errors of a render session.
+#[derive(Debug, thiserror::Error)]
+pub enum SessionError {
+    /// The `.volt` file cannot be used.
+    #[error(transparent)]
+    Format(#[from] volt_format::FormatError),
+    /// The cache budget or the backend cannot hold what is needed.
+    #[error("{0}")]
+    Budget(String),
+    /// The backend failed.
+    #[error("{backend} backend: {message}")]
+    Backend {
+        /// Backend name.
+        backend: &'static str,
+        /// What failed.
+        message: String,
+    },
+    /// The page table could not be built.
+    #[error(transparent)]
+    PageTable(#[from] pagetable::PageTableError),
+}
+
+/// An opened `.volt` file: the mapping, its parsed tables and the device constants.
+pub struct Volume {
+    /// The mapping.
+    pub map: MappedFile,
+    /// Parsed header, metadata, geometry and brick table.
+    pub index: VoltIndex,
+    /// Traversal constants for the page table.
+    pub dg: DeviceGeometry,
+    /// Path opened.
+    pub path: PathBuf,
+}
+
+impl Volume {
+    /// Maps and validates `path`.
+    pub fn open(path: &Path) -> Result<Volume, SessionError> {
+        let map = MappedFile::open(path)?;
+        let index = VoltIndex::parse(map.bytes()).map_err(|e| e.in_file(path))?;
+        let dg = DeviceGeometry::new(&index.geometry).map_err(|e| e.in_file(path))?;
+        Ok(Volume {
+            map,
+            index,
+            dg,
+            path: path.to_path_buf(),
+        })
+    }
+
+    /// The file's bytes.
+    pub fn bytes(&self) -> &[u8] {
+        self.map.bytes()
+    }
+
+    /// Bytes of one decoded brick on a backend (f32 voxels).
+    pub fn block_bytes(&self) -> u64 {
+        self.index.geometry.brick_voxels() as u64 * 4
+    }
+}
+
+/// How pixels map to rays in level-0 voxel coordinates: the camera's ray (camera.rs) mapped
+/// from world space by `voxel = (world − offset) / scale`. `#[repr(C)]` so the CUDA kernel can
+/// take it as a parameter and cast exactly the same rays.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct RayGen {
+    /// Eye (perspective) or the centre of the view plane (orthographic), world units.
+    pub origin: [f64; 3],
+    /// Screen right, unit length.
+    pub right: [f64; 3],
+    /// Screen up, unit length.
+    pub up: [f64; 3],
+    /// View direction, unit length.
+    pub forward: [f64; 3],
+    /// World → voxel: subtract this…
+    pub offset: [f64; 3],
+    /// …then divide by this (spacing, z times the exaggeration).
+    pub scale: [f64; 3],
+    /// `tan(fov/2)` (perspective).
+    pub tan_half: f64,
+    /// Half the view height in world units (orthographic), 0 for perspective.
+    pub ortho_half: f64,
+    /// Image width in pixels.
+    pub width: f64,
+    /// Image height in pixels.
+    pub height: f64,
+}
+
+impl RayGen {
+    /// The rays of `cam` for a `width × height` image of a volume placed by `offset`, `scale`.
+    pub fn new(cam: &Camera, width: u32, height: u32, offset: [f64; 3], scale: [f64; 3]) -> RayGen {
+        let b = cam.basis();
+        let ortho_half = match cam.orthographic {
+            Some(h) if h.is_finite() && h > 0.0 => 0.5 * h,
+            Some(_) => 0.5,
+            None => 0.0,
+        };
+        RayGen {
+            origin: cam.position,
+            right: b.right,
+            up: b.up,
+            forward: b.forward,
+            offset,
+            scale,
+            tan_half: (0.5 * sane_fov(cam.fov_y_deg)).to_radians().tan(),
+            ortho_half,
+            width: f64::from(width.max(1)),
+            height: f64::from(height.max(1)),
+        }
+    }
+
+    /// Ray of pixel `(x, y)` (y down) as origin and direction in level-0 voxel coordinates.
+    #[inline]
+    pub fn voxel_ray(&self, x: u32, y: u32) -> ([f64; 3], [f64; 3]) {
+        let aspect = self.width / self.height;
+        let sx = (x as f64 + 0.5) / self.width * 2.0 - 1.0;
+        let sy = 1.0 - (y as f64 + 0.5) / self.height * 2.0;
+        let (o, d) = if self.ortho_half > 0.0 {
+            let h = self.ortho_half;
+            let o = [0, 1, 2]
+                .map(|a| self.origin[a] + self.right[a] * sx * h * aspect + self.up[a] * sy * h);
+            (o, self.forward)
+        } else {
+            let t = self.tan_half;
+            let d = [0, 1, 2]
+                .map(|a| self.forward[a] + self.right[a] * sx * t * aspect + self.up[a] * sy * t);
+            (self.origin, d)
+        };
+        (
+            [0, 1, 2].map(|a| (o[a] - self.offset[a]) / self.scale[a]),
+            [0, 1, 2].map(|a| d[a] / self.scale[a]),
+        )
+    }
+}
+
+/// Timings and counts of one paging step.
+#[derive(Clone, Copy, Debug, Default, Serialize)]
+pub struct PageReport {
+    /// Bricks uploaded.
+    pub bricks: u64,
+    /// Bytes uploaded (decoded f32 bricks).
+    pub bytes: u64,
+    /// Stored (file) bytes read.
+    pub stored_bytes: u64,
+}
+
+/// A brick cache and a ray caster.
+pub trait Backend {
+    /// Short name (`cpu`, `cuda`).
+    fn name(&self) -> &'static str;
+    /// Cache blocks along x, y, z.
+    fn grid(&self) -> [u32; 3];
+    /// Frees `frees` (blocks), then loads `loads` (`(block, node)` pairs).
+    fn page(
+        &mut self,
+        vol: &Volume,
+        frees: &[u32],
+        loads: &[(u32, u32)],
+    ) -> Result<PageReport, SessionError>;
+    /// Renders with page table `pt`.
+    fn render(
+        &mut self,
+        vol: &Volume,
+        params: &RenderParams,
+        pt: &[u32],
+        rays: &RayGen,
+    ) -> Result<(Image, RenderStats), SessionError>;
+}
+
+/// The CPU backend: a [`crate::store::BrickStore`] and [`crate::backend::cpu::render`].
+pub struct CpuBackend {
+    store: crate::store::BrickStore,
+}
+
+impl CpuBackend {
+    /// A CPU cache of `grid` blocks for `vol`'s bricks.
+    pub fn new(vol: &Volume, grid: [u32; 3]) -> Result<CpuBackend, SessionError> {
+        let store = crate::store::BrickStore::new(vol.index.geometry.brick, grid).map_err(|e| {
+            SessionError::Backend {
+                backend: "cpu",
+                message: e.to_string(),
+            }
+        })?;
+        Ok(CpuBackend { store })
+    }
+}
+
+impl Backend for CpuBackend {
+    fn name(&self) -> &'static str {
+        "cpu"
+    }
+    fn grid(&self) -> [u32; 3] {
+        self.store.grid()
+    }
+    fn page(
+        &mut self,
+        vol: &Volume,
+        frees: &[u32],
+        loads: &[(u32, u32)],
+    ) -> Result<PageReport, SessionError> {
+        for &b in frees {
+            self.store.evict(b);
+        }
+        let err = |e: crate::store::StoreError| SessionError::Backend {
+            backend: "cpu",
+            message: e.to_string(),
+        };
+        self.store
+            .stage(&vol.index, vol.bytes(), loads)
+            .map_err(err)?;
+        let stored: u64 = loads
+            .iter()
+            .map(|&(_, n)| vol.index.bricks[n as usize].stored_len as u64)
+            .sum();
+        Ok(PageReport {
+            bricks: loads.len() as u64,
+            bytes: loads.len() as u64 * vol.block_bytes(),
+            stored_bytes: stored,
+        })
+    }
+    fn render(
+        &mut self,
+        vol: &Volume,
+        params: &RenderParams,
+        pt: &[u32],
+        rays: &RayGen,
+    ) -> Result<(Image, RenderStats), SessionError> {
+        crate::backend::cpu::render(params, pt, &vol.dg, &self.store, |x, y| {
+            rays.voxel_ray(x, y)
+        })
+        .map_err(|e| SessionError::Backend {
+            backend: "cpu",
+            message: e.to_string(),
+        })
+    }
+}
+
+/// Everything measured about one frame (one JSON line of `--stats`).
+#[derive(Clone, Debug, Serialize)]
+pub struct FrameStats {
+    /// Frame number on the camera path.
+    pub frame: usize,
+    /// Backend that rendered it.
+    pub backend: &'static str,
+    /// Milliseconds in the cut update.
+    pub cut_ms: f64,
+    /// Milliseconds paging (decode and upload).
+    pub page_ms: f64,
+    /// Milliseconds building the page table.
+    pub table_ms: f64,
+    /// Milliseconds ray casting.
+    pub render_ms: f64,
+    /// Cut nodes per level (index 0 = finest).
+    pub cut_per_level: Vec<u32>,
+    /// Resident blocks after the update.
+    pub resident: usize,
+    /// Cache capacity in blocks (`N`).
+    pub blocks: usize,
+    /// Bricks uploaded this frame.
+    pub uploads: u64,
+    /// Bytes uploaded this frame (decoded bricks).
+    pub bytes_uploaded: u64,
+    /// Stored bytes read from the file this frame.
+    pub bytes_read: u64,
+    /// Estimated error of the cut (Σ importance × data error; see cut.rs).
+    pub estimated_error: f64,
+    /// Whether the pixel-error tolerance was met everywhere under the budgets.
+    pub pixel_error_met: bool,
+    /// Whether every visible cut node was resident (no brick missing at render time).
+    pub complete: bool,
+    /// Visible cut nodes without a brick (rendered as empty; 0 whenever N, M ≥ 1).
+    pub missing_bricks: usize,
+    /// Page-table entries.
+    pub page_table_entries: usize,
+    /// Ray-caster counts.
+    pub render: RenderStatsJson,
+}
+
+/// [`RenderStats`] as JSON.
+#[derive(Clone, Copy, Debug, Serialize)]
+pub struct RenderStatsJson {
+    /// Rays that met the volume.
+    pub rays_hit: u64,
+    /// Samples taken.
+    pub samples: u64,
+    /// Samples touching a missing voxel.
+    pub missing_samples: u64,
+    /// Data leaves entered.
+    pub data_leaves: u64,
+    /// Empty leaves skipped.
+    pub empty_leaves: u64,
+    /// Rays stopped early.
+    pub early_terminated: u64,
+    /// Non-finite pixels replaced by the background (must stay 0).
+    pub nan_pixels: u64,
+}
+
+impl From<RenderStats> for RenderStatsJson {
+    fn from(s: RenderStats) -> Self {
+        RenderStatsJson {
+            rays_hit: s.rays_hit,
+            samples: s.samples,
+            missing_samples: s.missing_samples,
+            data_leaves: s.data_leaves,
+            empty_leaves: s.empty_leaves,
+            early_terminated: s.early_terminated,
+            nan_pixels: s.nan_pixels,
+        }
+    }
+}
+
+/// Quality and budget settings of a session.
+#[derive(Clone, Debug)]
+pub struct SessionOptions {
+    /// Cache budget in bytes (`N` = budget / block bytes).
+    pub cache_bytes: u64,
+    /// Uploads per frame (`M`); `None`: unlimited in converged mode.
+    pub uploads: Option<usize>,
+    /// Refinement operations per frame in capped mode.
+    pub capped_ops: usize,
+    /// Render from level 0 only, f64, with the caller's fine step and no early termination.
+    pub reference: bool,
+}
+
+/// A render session: one file, one scene, one backend, frames in any order.
+pub struct Session<B: Backend> {
+    /// The file.
+    pub vol: Volume,
+    /// The resolved scene.
+    pub scene: ResolvedScene,
+    /// Ray-caster parameters (from the scene and the command line).
+    pub params: RenderParams,
+    backend: B,
+    cut: Cut,
+    pool: BlockPool,
+    blocks_of: HashMap<u32, u32>,
+    frame_params: FrameParams,
+    offset: [f64; 3],
+    scale: [f64; 3],
+    reference: Option<Vec<u32>>,
+}
+
+/// Cache grid for `blocks` blocks within the encoding's limits and `max` (device limits).
+pub fn cache_grid(blocks: u64, max: [u32; 3]) -> Result<[u32; 3], SessionError> {
+    let cap = blocks.min(u32::MAX as u64) as u32;
+    BlockPool::grid_for(cap, max).ok_or_else(|| {
+        SessionError::Budget(format!(
+            "no cache grid of {blocks} blocks fits the limits {max:?}"
+        ))
+    })
+}
+
+impl<B: Backend> Session<B> {
+    /// Opens a session; `make_backend(volume, grid)` creates the backend for the cache grid.
+    pub fn new(
+        vol: Volume,
+        scene: ResolvedScene,
+        params: RenderParams,
+        opts: &SessionOptions,
+        make_backend: impl FnOnce(&Volume, [u32; 3]) -> Result<B, SessionError>,
+        max_grid: [u32; 3],
+    ) -> Result<Session<B>, SessionError> {
+        let g = &vol.index.geometry;
+        let meta = &vol.index.meta;
+        let scale = scene.volume.world_scale(meta.spacing);
+        let offset = scene
+            .volume
+            .world_point([0.0; 3], meta.spacing, meta.origin);
+        let block_bytes = vol.block_bytes();
+        let (pool, reference) = if opts.reference {
+            // every non-empty level-0 brick gets a block: no budget applies to the ground truth
+            let need =
+                g.levels[0].first_node..g.levels[0].first_node + g.levels[0].brick_count() as u32;
+            let count = need
+                .filter(|&n| vol.index.bricks[n as usize].kind != BrickKind::Empty)
+                .count() as u64;
+            let grid = cache_grid(count.max(1), max_grid)?;
+            (BlockPool::new(grid)?, Some(Vec::new()))
+        } else {
+            let blocks = opts.cache_bytes / block_bytes;
+            if blocks == 0 {
+                return Err(SessionError::Budget(format!(
+                    "a cache of {} bytes holds no brick: one {}³ brick needs {} bytes (raise --cache)",
+                    opts.cache_bytes, g.brick, block_bytes
+                )));
+            }
+            (BlockPool::new(cache_grid(blocks, max_grid)?)?, None)
+        };
+        let backend = make_backend(&vol, pool.grid())?;
+        let transfer = &scene.transfer;
+        let inputs = NodeInputs::from_entries(g, &vol.index.bricks);
+        let lut_range = params.lut_range;
+        let lut = params.lut.clone();
+        let tree = Arc::new(CutTree::new(g, &inputs, |lo, hi| {
+            crate::transfer::max_opacity_in_lut(&lut, lut_range, lo, hi)
+        }));
+        let _ = transfer;
+        let n = pool.capacity() as usize;
+        let mode = match scene.quality.mode {
+            RefinementMode::Converged => Mode::Converged,
+            RefinementMode::Capped => Mode::Capped {
+                ops: opts.capped_ops,
+            },
+        };
+        let uploads = opts.uploads.unwrap_or(match mode {
+            Mode::Converged => usize::MAX,
+            Mode::Capped { .. } => crate::cut::DEFAULT_UPLOADS,
+        });
+        let frame_params = FrameParams {
+            uploads,
+            pixel_error: scene.quality.pixel_error,
+            mode,
+        };
+        Ok(Session {
+            vol,
+            scene,
+            params,
+            backend,
+            cut: Cut::new(tree, n),
+            pool,
+            blocks_of: HashMap::new(),
+            frame_params,
+            offset,
+            scale,
+            reference,
+        })
+    }
+
+    /// The backend.
+    pub fn backend(&self) -> &B {
+        &self.backend
+    }
+
+    /// Rays of `cam` for this session's image.
+    pub fn rays(&self, cam: &Camera) -> RayGen {
+        RayGen::new(
+            cam,
+            self.params.width,
+            self.params.height,
+            self.offset,
+            self.scale,
+        )
+    }
+
+    /// The cut's view of `cam`: world space without the origin offset (as view.rs expects).
+    pub fn view(&self, cam: &Camera) -> View {
+        let sub = |p: [f64; 3]| [0, 1, 2].map(|a| p[a] - self.offset[a]);
+        let (w, h) = (self.params.width, self.params.height);
+        let v = match cam.orthographic {
+            Some(oh) => View::orthographic(sub(cam.position), sub(cam.look_at), cam.up, oh, w, h),
+            None => View::perspective(
+                sub(cam.position),
+                sub(cam.look_at),
+                cam.up,
+                cam.fov_y_deg,
+                w,
+                h,
+            ),
+        };
+        v.with_spacing(self.scale)
+    }
+
+    /// Renders frame `frame` of the scene's camera path.
+    pub fn frame(&mut self, frame: usize) -> Result<(Image, FrameStats), SessionError> {
+        let cam = self.scene.camera.camera_at(frame);
+        self.render_camera(&cam, frame)
+    }
+
+    /// Renders one camera.
+    pub fn render_camera(
+        &mut self,
+        cam: &Camera,
+        frame: usize,
+    ) -> Result<(Image, FrameStats), SessionError> {
+        let t0 = Instant::now();
+        let (cut_stats, frees, loads) = if let Some(pt) = self.reference.take() {
+            let r = self.reference_table(pt)?;
+            (r.0, Vec::new(), r.1)
+        } else {
+            let view = self.view(cam);
+            let up = self.cut.update(&view, &self.frame_params);
+            let mut frees = Vec::with_capacity(up.frees.len());
+            for n in &up.frees {
+                if let Some(b) = self.blocks_of.remove(n) {
+                    self.pool.free(b);
+                    frees.push(b);
+                }
+            }
+            let mut loads = Vec::with_capacity(up.uploads.len());
+            for &n in &up.uploads {
+                let b = self.pool.alloc().ok_or_else(|| {
+                    SessionError::Budget(format!(
+                        "cache full: the cut asked for more than {} blocks",
+                        self.pool.capacity()
+                    ))
+                })?;
+                self.blocks_of.insert(n, b);
+                loads.push((b, n));
+            }
+            (up.stats, frees, loads)
+        };
+        let t1 = Instant::now();
+        let page = self.backend.page(&self.vol, &frees, &loads)?;
+        let t2 = Instant::now();
+        let pt = match &self.reference {
+            Some(pt) => pt.clone(),
+            None => {
+                let (cut, blocks, pool) = (&self.cut, &self.blocks_of, &self.pool);
+                pagetable::build(&self.vol.index.geometry, |n| match cut.state(n) {
+                    NodeState::AboveCut => pagetable::NodeState::Above,
+                    NodeState::InCut => pagetable::NodeState::Leaf {
+                        block: blocks.get(&n).map(|&b| pool.coords(b)),
+                    },
+                    NodeState::BelowCut => pagetable::NodeState::Below,
+                })?
+            }
+        };
+        let t3 = Instant::now();
+        let rays = self.rays(cam);
+        let (image, rs) = self.backend.render(&self.vol, &self.params, &pt, &rays)?;
+        let t4 = Instant::now();
+        let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
+        let stats = FrameStats {
+            frame,
+            backend: self.backend.name(),
+            cut_ms: ms(t0, t1),
+            page_ms: ms(t1, t2),
+            table_ms: ms(t2, t3),
+            render_ms: ms(t3, t4),
+            cut_per_level: cut_stats.cut_per_level.clone(),
+            resident: cut_stats.resident,
+            blocks: self.pool.capacity() as usize,
+            uploads: page.bricks,
+            bytes_uploaded: page.bytes,
+            bytes_read: page.stored_bytes,
+            estimated_error: cut_stats.total_error,
+            pixel_error_met: cut_stats.tolerance_met,
+            complete: cut_stats.complete,
+            missing_bricks: cut_stats.holes,
+            page_table_entries: pt.len(),
+            render: rs.into(),
+        };
+        Ok((image, stats))
+    }
+
+    /// The level-0 page table of a reference render (built, and its bricks loaded, once).
+    fn reference_table(
+        &mut self,
+        done: Vec<u32>,
+    ) -> Result<(CutStats, Vec<(u32, u32)>), SessionError> {
+        if !done.is_empty() {
+            self.reference = Some(done);
+            return Ok((
+                CutStats {
+                    complete: true,
+                    tolerance_met: true,
+                    ..Default::default()
+                },
+                Vec::new(),
+            ));
+        }
+        let g = &self.vol.index.geometry;
+        let mut loads = Vec::new();
+        let bricks = &self.vol.index.bricks;
+        let pool = &mut self.pool;
+        let mut full = false;
+        let pt = pagetable::build(g, |n| {
+            pagetable::uniform_state(g, 0, n, |node| {
+                if bricks[node as usize].kind == BrickKind::Empty {
+                    return None;
+                }
+                let b = pool.alloc();
+                full |= b.is_none();
+                b.map(|b| {
+                    loads.push((b, node));
+                    pool.coords(b)
+                })
+            })
+        })?;
+        if full {
+            return Err(SessionError::Budget(
+                "reference render: level 0 does not fit the cache grid".into(),
+            ));
+        }
+        let mut per_level = vec![0u32; g.levels.len()];
+        per_level[0] = g.levels[0].brick_count() as u32;
+        self.reference = Some(pt);
+        let stats = CutStats {
+            cut_per_level: per_level,
+            cut_nodes: g.levels[0].brick_count() as usize,
+            resident: loads.len(),
+            complete: true,
+            tolerance_met: true,
+            ..Default::default()
+        };
+        Ok((stats, loads))
+    }
+}

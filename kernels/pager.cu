@@ -1,0 +1,35 @@
+// pager.cu — copies decoded bricks from a staging buffer into cache blocks of the brick
+// texture's 3D array, through a surface (DESIGN.md §4).
+//
+// One thread block per brick of the upload queue. The staging buffer is pinned host memory
+// mapped into the device's address space (or device memory: the kernel does not care), holding
+// `slots` bricks of B³ f32 voxels each, x fastest. Threads of a block walk the brick row by row
+// with x innermost, so each warp reads consecutive floats of one row (coalesced over PCIe) and
+// writes consecutive texels of the array (surface writes along x are what the array's
+// block-linear layout packs together).
+#include "volt_shared.h"
+
+// One upload: brick in staging slot `slot` goes to cache block (bx, by, bz).
+struct VoltUpload {
+    unsigned int slot;
+    unsigned int bx, by, bz;
+};
+static_assert(sizeof(VoltUpload) == 16, "VoltUpload is 16 bytes in cache.rs");
+
+extern "C" __global__ void volt_pager(cudaSurfaceObject_t surf, const float* __restrict__ staging,
+                                      const VoltUpload* __restrict__ queue, unsigned int brick) {
+    const VoltUpload job = queue[blockIdx.x];
+    const size_t n = (size_t)brick * brick * brick;
+    const float* __restrict__ src = staging + (size_t)job.slot * n;
+    const unsigned int rows = brick * brick;
+    const unsigned int ox = job.bx * brick, oy = job.by * brick, oz = job.bz * brick;
+    for (unsigned int row = threadIdx.y; row < rows; row += blockDim.y) {
+        const unsigned int y = row % brick, z = row / brick;
+        const float* __restrict__ r = src + (size_t)row * brick;
+        for (unsigned int x = threadIdx.x; x < brick; x += blockDim.x) {
+            // Surface x coordinates are in bytes.
+            surf3Dwrite(r[x], surf, (int)((ox + x) * sizeof(float)), (int)(oy + y), (int)(oz + z),
+                        cudaBoundaryModeTrap);
+        }
+    }
+}

@@ -1,0 +1,260 @@
+// volt_march.h — ray set-up, sample grid and compositing shared by render.cu and incore.cu.
+//
+// This is crates/volt-render/src/backend/cpu.rs (f32 path) and backend/mod.rs, operation for
+// operation: ray parameters, leaf boxes, the sample grid and the final pixel in double (as the
+// CPU does, in f64), interpolation, LUT and compositing in float. Kernels are compiled with
+// --fmad=false so that no multiply-add is fused where Rust would round twice; keep every
+// expression in the CPU's evaluation order. `VoltFrame` is `FrameConst` in
+// backend/cuda/render.rs (#[repr(C)]; sizes checked on both sides).
+#pragma once
+#include "volt_shared.h"
+
+// Pixel (px, py) → ray, as RayGen::ray in render.rs: o = O + sx·Ox + sy·Oy, d = D + sx·Dx +
+// sy·Dy, with sx, sy the pixel centre in [-1, 1] (+1 right and top), which covers both the
+// perspective camera (O fixed, D varies) and the orthographic one (D fixed, O varies).
+struct VoltRayGen {
+    double o[3];
+    double o_dx[3];
+    double o_dy[3];
+    double d[3];
+    double d_dx[3];
+    double d_dy[3];
+};
+static_assert(sizeof(VoltRayGen) == 144, "RayGen is 144 bytes in render.rs");
+
+// Everything constant over a frame (FrameConst in render.rs).
+struct VoltFrame {
+    VoltDeviceGeometry geo;
+    VoltRayGen ray;
+    double dims[3];                         // geo.dims as double
+    double level_delta[VOLT_DEVICE_MAX_LEVELS];  // level_step(dg, l, step)
+    double inv_scale[VOLT_DEVICE_MAX_LEVELS][3]; // 2^-scale_log2
+    double inv_unit;                        // 1 / unit_length
+    unsigned int width, height;
+    unsigned int max_visits;                // 4·(bx + by + bz) + 64 of level 0
+    unsigned int flags;                     // VOLT_FLAG_*
+    float early_termination;                // transmittance threshold (if VOLT_FLAG_ET)
+    float lut_lo, lut_scale, lut_max_coord; // LutMapping
+    float missing[4];                       // straight RGBA of a missing sample
+    float background[4];                    // premultiplied background
+    float ambient, diffuse, specular, shininess;
+    float spacing[3];                       // world size of a level-0 voxel (shading)
+    float grad_threshold;                   // (min_gradient · |hi − lo|) as f32
+};
+#define VOLT_FLAG_ET 1u
+#define VOLT_FLAG_SHADING 2u
+#define VOLT_FLAG_STATS 4u
+static_assert(sizeof(VoltFrame) == 800 + 144 + 24 + 192 + 576 + 8 + 16 + 16 + 16 + 16 + 16 + 16,
+              "FrameConst size in render.rs");
+
+// Counters, in the order of RenderStats in backend/mod.rs (GpuStats in render.rs).
+#define VOLT_STAT_RAYS 0
+#define VOLT_STAT_RAYS_HIT 1
+#define VOLT_STAT_SAMPLES 2
+#define VOLT_STAT_MISSING 3
+#define VOLT_STAT_DATA_LEAVES 4
+#define VOLT_STAT_EMPTY_LEAVES 5
+#define VOLT_STAT_EARLY 6
+#define VOLT_STAT_OPAQUE 7
+#define VOLT_STAT_RETRIES 8
+#define VOLT_STAT_CAPPED 9
+#define VOLT_STAT_INVALID 10
+#define VOLT_STAT_NAN_PIXELS 11
+#define VOLT_NUM_STATS 12
+
+struct VoltCounters {
+    unsigned int c[VOLT_NUM_STATS];
+};
+
+__device__ __forceinline__ void volt_counters_zero(VoltCounters& s) {
+#pragma unroll
+    for (int i = 0; i < VOLT_NUM_STATS; ++i) s.c[i] = 0;
+}
+
+// One atomic per counter per warp; every lane of the warp must call this.
+__device__ __forceinline__ void volt_counters_flush(const VoltCounters& s,
+                                                    unsigned long long* __restrict__ out) {
+    const unsigned int lane = threadIdx.x + blockDim.x * threadIdx.y;
+#pragma unroll
+    for (int i = 0; i < VOLT_NUM_STATS; ++i) {
+        unsigned int v = s.c[i];
+#pragma unroll
+        for (int off = 16; off > 0; off >>= 1) v += __shfl_down_sync(0xffffffffu, v, off);
+        if ((lane & 31u) == 0 && v != 0) atomicAdd(&out[i], (unsigned long long)v);
+    }
+}
+
+// RayGen::ray.
+__device__ __forceinline__ void volt_make_ray(const VoltRayGen& g, unsigned int px, unsigned int py,
+                                              unsigned int width, unsigned int height, double o[3],
+                                              double d[3]) {
+    const double w = (double)(width > 0 ? width : 1u);
+    const double h = (double)(height > 0 ? height : 1u);
+    const double sx = ((double)px + 0.5) / w * 2.0 - 1.0;
+    const double sy = 1.0 - ((double)py + 0.5) / h * 2.0;
+#pragma unroll
+    for (int a = 0; a < 3; ++a) {
+        o[a] = g.o[a] + sx * g.o_dx[a] + sy * g.o_dy[a];
+        d[a] = g.d[a] + sx * g.d_dx[a] + sy * g.d_dy[a];
+    }
+}
+
+__device__ __forceinline__ bool volt_finite(double v) { return isfinite(v); }
+
+// The ray's direction normalised as cpu.rs does it (scale by the largest component, then by
+// the length); false for a non-finite or zero ray (rendered as background).
+__device__ __forceinline__ bool volt_normalise(const double o[3], double d[3]) {
+    for (int a = 0; a < 3; ++a)
+        if (!volt_finite(o[a]) || !volt_finite(d[a])) return false;
+    double m = 0.0;
+    for (int a = 0; a < 3; ++a) m = fmax(m, fabs(d[a]));
+    if (m == 0.0) return false;
+    for (int a = 0; a < 3; ++a) d[a] = d[a] / m;
+    const double n = sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]);
+    for (int a = 0; a < 3; ++a) d[a] = d[a] / n;
+    return true;
+}
+
+// clip_ray of backend/mod.rs.
+__device__ __forceinline__ bool volt_clip_ray(const double o[3], const double d[3],
+                                              const double dims[3], double* t0_out,
+                                              double* t1_out) {
+    double t0 = 0.0, t1 = VOLT_INF_D;
+    for (int a = 0; a < 3; ++a) {
+        if (d[a] == 0.0) {
+            if (!(o[a] >= 0.0 && o[a] <= dims[a])) return false;
+        } else {
+            const double inv = 1.0 / d[a];
+            double ta = (0.0 - o[a]) * inv, tb = (dims[a] - o[a]) * inv;
+            if (!(ta <= tb)) {
+                const double s = ta;
+                ta = tb;
+                tb = s;
+            }
+            t0 = fmax(t0, ta);
+            t1 = fmin(t1, tb);
+        }
+    }
+    *t0_out = t0;
+    *t1_out = t1;
+    return t0 < t1;
+}
+
+// SampleGrid of backend/mod.rs.
+struct VoltGrid {
+    double t0, t1, delta, count;
+};
+
+__device__ __forceinline__ VoltGrid volt_grid(double t0, double t1, double delta) {
+    VoltGrid g;
+    g.t0 = t0;
+    g.t1 = t1;
+    g.delta = delta;
+    g.count = fmax(ceil((t1 - t0) / delta), 1.0);
+    return g;
+}
+
+__device__ __forceinline__ double volt_grid_pos(const VoltGrid& g, double k) {
+    if (k < g.count - 1.0) return g.t0 + (k + 0.5) * g.delta;
+    return 0.5 * (g.t0 + (g.count - 1.0) * g.delta + g.t1);
+}
+
+__device__ __forceinline__ double volt_grid_end(const VoltGrid& g, double k) {
+    if (k < g.count - 1.0) return g.t0 + (k + 1.0) * g.delta;
+    return g.t1;
+}
+
+__device__ __forceinline__ double volt_grid_first_at_or_after(const VoltGrid& g, double t) {
+    const double k = fmax(ceil((t - g.t0) / g.delta - 0.5), 0.0);
+    if (k < g.count - 1.0) return k;
+    if (volt_grid_pos(g, g.count - 1.0) >= t) return g.count - 1.0;
+    return g.count;
+}
+
+// The state of one ray's compositing (March in cpu.rs).
+struct VoltAccum {
+    float color[3];
+    float tau, tau_c;       // Kahan sum of the optical depth and its compensation
+    float transmittance;
+    double covered;         // end of the ray stretch already accounted for
+};
+
+__device__ __forceinline__ void volt_accum_init(VoltAccum& acc, double t0) {
+    acc.color[0] = acc.color[1] = acc.color[2] = 0.0f;
+    acc.tau = 0.0f;
+    acc.tau_c = 0.0f;
+    acc.transmittance = 1.0f;
+    acc.covered = t0;
+}
+
+// LutMapping::coord for a value that is not NaN.
+__device__ __forceinline__ float volt_lut_coord(const VoltFrame& f, float v) {
+    return fminf(fmaxf((v - f.lut_lo) * f.lut_scale, 0.0f), f.lut_max_coord);
+}
+
+// Blinn-Phong with a headlight (March::shade): `grad` in level-0 units, `dir` the ray
+// direction in float, `dir_world` |d·spacing|.
+__device__ __forceinline__ void volt_shade(const VoltFrame& f, const float grad[3],
+                                           const float dir[3], float dir_world, float rgb[3]) {
+    const float gv = sqrtf(grad[0] * grad[0] + grad[1] * grad[1] + grad[2] * grad[2]);
+    if (!(gv > f.grad_threshold)) return;
+    const float gw[3] = {grad[0] / f.spacing[0], grad[1] / f.spacing[1], grad[2] / f.spacing[2]};
+    const float gwn = sqrtf(gw[0] * gw[0] + gw[1] * gw[1] + gw[2] * gw[2]);
+    const float dot = grad[0] * dir[0] + grad[1] * dir[1] + grad[2] * dir[2];
+    const float cosv = fminf(fabsf(dot) / (gwn * dir_world), 1.0f);
+    const float lit = f.ambient + f.diffuse * cosv;
+    const float spec = f.specular * powf(cosv, f.shininess);
+#pragma unroll
+    for (int c = 0; c < 3; ++c) rgb[c] = rgb[c] * lit + spec;
+}
+
+// Composites one sample of weight w with straight colour rgb and opacity a0 in (0, 1]
+// (the part of March::leaf after shading). Returns true when the ray is finished.
+__device__ __forceinline__ bool volt_composite(const VoltFrame& f, VoltAccum& acc, double w,
+                                               const float rgb[3], float a0, VoltCounters& st) {
+    const float tr = acc.transmittance;
+    if (a0 >= 1.0f) {
+        for (int c = 0; c < 3; ++c) acc.color[c] = acc.color[c] + tr * rgb[c];
+        acc.transmittance = 0.0f;
+        acc.tau = VOLT_INF_F;
+        acc.tau_c = 0.0f;
+        st.c[VOLT_STAT_OPAQUE] += 1;
+        return true;
+    }
+    const float tau_k = -((float)(w * f.inv_unit)) * log1pf(-a0);
+    const float alpha = -expm1f(-tau_k);
+    const float contrib = tr * alpha;
+    for (int c = 0; c < 3; ++c) acc.color[c] = acc.color[c] + contrib * rgb[c];
+    const float y = tau_k - acc.tau_c;
+    const float s = acc.tau + y;
+    acc.tau_c = (s - acc.tau) - y;
+    acc.tau = s;
+    acc.transmittance = expf(-acc.tau);
+    if ((f.flags & VOLT_FLAG_ET) && acc.transmittance < f.early_termination) {
+        st.c[VOLT_STAT_EARLY] += 1;
+        return true;
+    }
+    return false;
+}
+
+// Context::finish_pixel: C + T·background in double; a non-finite pixel becomes the background.
+__device__ __forceinline__ float4 volt_finish(const VoltFrame& f, const VoltAccum& acc,
+                                              bool hit, VoltCounters& st) {
+    double tau = 0.0;
+    double col[3] = {0.0, 0.0, 0.0};
+    if (hit) {
+        tau = (double)acc.tau - (double)acc.tau_c;
+        for (int c = 0; c < 3; ++c) col[c] = (double)acc.color[c];
+    }
+    const double t = exp(-tau);
+    const double opacity = -expm1(-tau);
+    float4 px = make_float4((float)(col[0] + t * (double)f.background[0]),
+                            (float)(col[1] + t * (double)f.background[1]),
+                            (float)(col[2] + t * (double)f.background[2]),
+                            (float)(opacity + t * (double)f.background[3]));
+    if (!(isfinite(px.x) && isfinite(px.y) && isfinite(px.z) && isfinite(px.w))) {
+        st.c[VOLT_STAT_NAN_PIXELS] += 1;
+        px = make_float4(f.background[0], f.background[1], f.background[2], f.background[3]);
+    }
+    return px;
+}
