@@ -4,6 +4,7 @@ mod hostile;
 mod replay;
 mod roundtrip;
 mod seeds;
+mod spec;
 mod util;
 mod versions;
 mod writer;
