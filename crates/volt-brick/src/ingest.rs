@@ -208,6 +208,7 @@ pub fn ingest(
             max: f64::NEG_INFINITY,
             ..Totals::default()
         }),
+        jobs: Mutex::new(None),
     };
     let mut conv = Convert {
         src,

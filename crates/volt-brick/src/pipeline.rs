@@ -15,6 +15,7 @@
 
 use std::collections::{BTreeMap, VecDeque};
 use std::ops::Range;
+use std::sync::mpsc::SyncSender;
 use std::sync::{Arc, Mutex};
 
 use rayon::prelude::*;
@@ -112,7 +113,31 @@ pub struct Sink<'a> {
     pub codec: CodecChoice,
     /// Totals.
     pub totals: Mutex<Totals>,
+    /// Bricks on their way to the writer thread (set while [`run`] runs).
+    pub jobs: Mutex<Option<SyncSender<Job>>>,
 }
+
+/// One brick for the writer thread. Writes go through one thread because parallel `pwrite`s
+/// to one file serialise on the inode lock anyway, and spinning on it costs the workers CPU.
+pub struct Job {
+    node: u32,
+    kind: BrickKind,
+    codec: Codec,
+    stats: BrickStats,
+    bytes: Box<dyn AsRef<[u8]> + Send>,
+}
+
+/// Voxels viewed as their little-endian bytes (on a little-endian host, as they lie).
+struct LeVoxels<T>(Vec<T>);
+impl<T: Voxel> AsRef<[u8]> for LeVoxels<T> {
+    fn as_ref(&self) -> &[u8] {
+        bytemuck::cast_slice(&self.0)
+    }
+}
+
+/// Recycled level-0 layer buffers: fresh multi-megabyte allocations are page-faulted and
+/// zeroed by the kernel every time, which costs more than the averaging itself.
+type LayerPool<T> = Arc<Mutex<Vec<Vec<T>>>>;
 
 /// A level-`t` layer handed from a column to the collector.
 struct Layer<T> {
@@ -132,6 +157,7 @@ struct LevelRun<T> {
     window: VecDeque<Layer<T>>,
     next_row: u64,
     err: BTreeMap<u64, Vec<ErrAcc>>,
+    pool: Option<LayerPool<T>>,
 }
 
 impl<T: Voxel> LevelRun<T> {
@@ -199,7 +225,10 @@ impl<T: Voxel> LevelRun<T> {
             self.next_row += 1;
             let keep_from = ((k + 1) * core).saturating_sub(g);
             while self.window.front().is_some_and(|l| l.z < keep_from) {
-                self.window.pop_front();
+                let old = self.window.pop_front().expect("front exists");
+                if let (Some(pool), Ok(v)) = (&self.pool, Arc::try_unwrap(old.vals)) {
+                    pool.lock().expect("layer pool").push(v);
+                }
             }
         }
         Ok(())
@@ -243,7 +272,7 @@ impl<T: Voxel> LevelRun<T> {
             let e = err.map(|v| {
                 v[(by - self.own_by.start) as usize * nbx + (bx - self.own_bx.start) as usize]
             });
-            self.write_brick(sink, [bx, by, k], &vox, e)
+            self.write_brick(sink, [bx, by, k], vox, e)
         })
     }
 
@@ -251,7 +280,7 @@ impl<T: Voxel> LevelRun<T> {
         &self,
         sink: &Sink<'_>,
         coord: [u64; 3],
-        vox: &[T],
+        vox: Vec<T>,
         err: Option<ErrAcc>,
     ) -> Result<(), volt_format::FormatError> {
         let geo = sink.geo;
@@ -262,7 +291,7 @@ impl<T: Voxel> LevelRun<T> {
         let mut any_missing = false;
         let first = vox[0];
         let mut all_equal = true;
-        for &v in vox {
+        for &v in &vox {
             if v.is_missing() {
                 any_missing = true;
             } else {
@@ -319,46 +348,49 @@ impl<T: Voxel> LevelRun<T> {
             volt_format::FormatError::Misuse(format!("no node at level {} {coord:?}", self.l))
         })?;
         let mut raw_len = 0;
-        // Little-endian hosts write the voxels as they lie in memory; others convert.
-        let converted: Vec<u8>;
-        let le: &[u8] = if cfg!(target_endian = "little") {
-            bytemuck::cast_slice(vox)
+        let full = vox.len() * std::mem::size_of::<T>();
+        let (codec, bytes): (Codec, Box<dyn AsRef<[u8]> + Send>) = if kind != BrickKind::Data {
+            (Codec::None, Box::new(Vec::<u8>::new()))
         } else {
-            let mut b = Vec::new();
-            T::extend_le(vox, &mut b);
-            converted = b;
-            &converted
-        };
-        let compressed: Vec<u8>;
-        let (codec, payload): (Codec, &[u8]) = if kind == BrickKind::Data {
-            raw_len = le.len() as u64;
+            raw_len = full as u64;
+            // Little-endian hosts write the voxels as they lie in memory; others convert.
+            let le: Box<dyn AsRef<[u8]> + Send> = if cfg!(target_endian = "little") {
+                Box::new(LeVoxels(vox))
+            } else {
+                let mut b = Vec::new();
+                T::extend_le(&vox, &mut b);
+                Box::new(b)
+            };
             match sink.codec {
                 CodecChoice::None => (Codec::None, le),
                 CodecChoice::Zstd(level) => {
-                    compressed = zstd::bulk::compress(le, level).map_err(|e| {
-                        volt_format::FormatError::Codec {
-                            brick: node,
-                            message: e.to_string(),
-                        }
+                    let c = zstd::bulk::compress((*le).as_ref(), level).map_err(|e| {
+                        volt_format::FormatError::Codec { brick: node, message: e.to_string() }
                     })?;
-                    if compressed.len() < le.len() {
-                        (Codec::Zstd, &compressed)
+                    if c.len() < full {
+                        (Codec::Zstd, Box::new(c))
                     } else {
                         (Codec::None, le)
                     }
                 }
             }
-        } else {
-            (Codec::None, &[])
         };
-        sink.writer.write_brick(node, kind, codec, stats, payload)?;
+        let stored = (*bytes).as_ref().len() as u64;
+        let job = Job { node, kind, codec, stats, bytes };
+        let tx = sink.jobs.lock().expect("job queue").clone();
+        match tx {
+            Some(tx) => tx.send(job).map_err(|_| {
+                volt_format::FormatError::Misuse("the writer thread stopped".into())
+            })?,
+            None => sink.writer.write_brick(node, kind, codec, stats, (*job.bytes).as_ref())?,
+        }
         let mut t = sink.totals.lock().expect("totals");
         t.kinds[kind as usize] += 1;
         if t.per_level.len() <= self.l {
             t.per_level.resize(self.l + 1, 0);
         }
         t.per_level[self.l] += 1;
-        t.stored_bytes += payload.len() as u64;
+        t.stored_bytes += stored;
         t.raw_bytes += raw_len;
         if self.l == 0 && valid > 0 {
             t.valid += valid;
@@ -402,6 +434,8 @@ struct Pyramid<'s, 'a, T> {
     sink: &'s Sink<'a>,
     levels: Vec<LevelRun<T>>,
     pending: Vec<Option<Pending<T>>>,
+    /// Per level, statistics buffers to reuse (see [`LayerPool`]).
+    stats_pool: Vec<Vec<Vec<FineStats>>>,
     /// Owned x, y ranges (level-`top` voxels) to copy into the collector.
     collect: Option<(&'s mut Collector<T>, Range<u64>, Range<u64>)>,
 }
@@ -443,6 +477,7 @@ impl<'s, 'a, T: Voxel> Pyramid<'s, 'a, T> {
                 window: VecDeque::new(),
                 next_row: 0,
                 err: BTreeMap::new(),
+                pool: None,
             });
         }
         let collect = collect.map(|c| {
@@ -453,10 +488,14 @@ impl<'s, 'a, T: Voxel> Pyramid<'s, 'a, T> {
             (c, ox, oy)
         });
         let n = levels.len();
+        for lv in &mut levels {
+            lv.pool = Some(Arc::new(Mutex::new(Vec::new())));
+        }
         Pyramid {
             sink,
             levels,
             pending: (0..n).map(|_| None).collect(),
+            stats_pool: vec![Vec::new(); n],
             collect,
         }
     }
@@ -534,58 +573,89 @@ impl<'s, 'a, T: Voxel> Pyramid<'s, 'a, T> {
         let (cnx, crx, cry) = (c.nx(), c.rx.clone(), c.ry.clone());
         let (prx0, pry0) = (p.rx.start, p.ry.start);
         let srcs: Vec<&Pending<T>> = a.iter().chain(std::iter::once(&b)).collect();
-        let mut pv = vec![T::missing(); pnx * pny];
-        let mut ps = vec![FineStats::default(); pnx * pny];
+        let n = pnx * pny;
+        let reuse_v = p.pool.as_ref().and_then(|q| q.lock().expect("layer pool").pop());
+        let mut pv = match reuse_v {
+            Some(mut v) if v.len() == n => {
+                v.par_iter_mut().for_each(|x| *x = T::missing());
+                v
+            }
+            _ => vec![T::missing(); n],
+        };
+        let mut ps = match self.stats_pool[i + 1].pop() {
+            Some(mut v) if v.len() == n => {
+                v.par_iter_mut().for_each(|x| *x = FineStats::default());
+                v
+            }
+            _ => vec![FineStats::default(); n],
+        };
+        let nx_two = |px: u64| hx && 2 * px + 1 < crx.end;
         pv.par_chunks_mut(pnx)
             .zip(ps.par_chunks_mut(pnx))
             .enumerate()
             .for_each(|(j, (vrow, srow))| {
                 let py = pry0 + j as u64;
-                let ys: &[u64] = &if hy {
-                    [2 * py, 2 * py + 1]
-                } else {
-                    [py, u64::MAX]
-                };
+                // The parent region is the child region halved, so the first child of every
+                // parent voxel exists; only the second can fall past the region's end.
+                let y0 = if hy { 2 * py } else { py };
+                let rows = [
+                    Some((y0 - cry.start) as usize * cnx),
+                    (hy && y0 + 1 < cry.end).then(|| (y0 + 1 - cry.start) as usize * cnx),
+                ];
                 for (ii, (vo, so)) in vrow.iter_mut().zip(srow.iter_mut()).enumerate() {
                     let px = prx0 + ii as u64;
-                    let xs = if hx {
-                        [2 * px, 2 * px + 1]
-                    } else {
-                        [px, u64::MAX]
-                    };
-                    let (mut sum, mut cnt) = (0.0f64, 0u32);
-                    let mut st = FineStats::default();
-                    for src in &srcs {
-                        for &y in ys {
-                            if y == u64::MAX || !cry.contains(&y) {
-                                continue;
-                            }
-                            let row = (y - cry.start) as usize * cnx;
-                            for &x in &xs {
-                                if x == u64::MAX || !crx.contains(&x) {
-                                    continue;
-                                }
-                                let k = row + (x - crx.start) as usize;
+                    let x0 = (if hx { 2 * px } else { px } - crx.start) as usize;
+                    let nxk = 1 + nx_two(px) as usize;
+                    // children in z, y, x order (verify sums in the same order)
+                    let mut vals = [0.0f64; 8];
+                    let mut at = [(0usize, 0usize); 8];
+                    let mut cnt = 0usize;
+                    for (si, src) in srcs.iter().enumerate() {
+                        for r in rows.iter().flatten() {
+                            for k in r + x0..r + x0 + nxk {
                                 let v = src.vals[k];
-                                if v.is_missing() {
-                                    continue;
-                                }
-                                let f = v.to_f64();
-                                sum += f;
-                                cnt += 1;
-                                match &src.stats {
-                                    Some(s) => st.merge(&s[k]),
-                                    None => st.merge(&FineStats::of(f)),
+                                if !v.is_missing() {
+                                    vals[cnt] = v.to_f64();
+                                    at[cnt] = (si, k);
+                                    cnt += 1;
                                 }
                             }
                         }
                     }
-                    if cnt > 0 {
-                        *vo = T::from_f64(sum / cnt as f64);
-                        *so = st;
+                    if cnt == 0 {
+                        continue;
                     }
+                    let vals = &vals[..cnt];
+                    let sum: f64 = vals.iter().sum();
+                    *vo = T::from_f64(sum / cnt as f64);
+                    *so = if srcs.iter().all(|s| s.stats.is_none()) {
+                        // children are level-0 voxels: their statistics directly
+                        let mean = sum / cnt as f64;
+                        let (mut m2, mut lo, mut hi) = (0.0, f64::INFINITY, f64::NEG_INFINITY);
+                        for &v in vals {
+                            m2 += (v - mean) * (v - mean);
+                            lo = lo.min(v);
+                            hi = hi.max(v);
+                        }
+                        FineStats { n: cnt as f64, mean, m2, min: lo, max: hi }
+                    } else {
+                        let mut st = FineStats::default();
+                        for (c, &(si, k)) in at[..cnt].iter().enumerate() {
+                            match &srcs[si].stats {
+                                Some(s) => st.merge(&s[k]),
+                                None => st.merge(&FineStats::of(vals[c])),
+                            }
+                        }
+                        st
+                    };
                 }
             });
+        drop(srcs);
+        for used in a.into_iter().chain(std::iter::once(b)) {
+            if let Some(Ok(v)) = used.stats.map(Arc::try_unwrap) {
+                self.stats_pool[i].push(v);
+            }
+        }
         self.push(i + 1, pz, Arc::new(pv), Some(Arc::new(ps)))
     }
 
@@ -748,7 +818,33 @@ pub fn run<T: Voxel>(
     source: &mut dyn LayerSource<T>,
     progress: &(dyn Fn(u64) + Sync),
 ) -> Result<(), PipelineError> {
+    let (tx, rx) = std::sync::mpsc::sync_channel::<Job>(2 * rayon::current_num_threads() + 2);
+    *sink.jobs.lock().expect("job queue") = Some(tx);
+    std::thread::scope(|s| {
+        let writer = s.spawn(|| -> Result<(), volt_format::FormatError> {
+            for j in rx {
+                sink.writer.write_brick(j.node, j.kind, j.codec, j.stats, (*j.bytes).as_ref())?;
+            }
+            Ok(())
+        });
+        let r = run_columns(sink, plan, source, progress);
+        // closing the queue ends the writer once it has written what is queued
+        sink.jobs.lock().expect("job queue").take();
+        let w = writer.join().expect("writer thread");
+        // the writer's error (a full disk, say) is the cause of any send failure: report it
+        w?;
+        r
+    })
+}
+
+fn run_columns<T: Voxel>(
+    sink: &Sink<'_>,
+    plan: &Plan,
+    source: &mut dyn LayerSource<T>,
+    progress: &(dyn Fn(u64) + Sync),
+) -> Result<(), PipelineError> {
     let geo = sink.geo;
+    let pool: LayerPool<T> = Arc::new(Mutex::new(Vec::new()));
     let top_all = geo.levels.len() - 1;
     let core = geo.core() as u64;
     let whole = plan.top == top_all;
@@ -782,6 +878,8 @@ pub fn run<T: Voxel>(
             true,
             collector.as_mut(),
         );
+        // level-0 buffers are shared with the reader thread, across columns
+        pyr.levels[0].pool = Some(pool.clone());
         let (nx, ny) = (
             region[0].end - region[0].start,
             region[1].end - region[1].start,
@@ -794,6 +892,7 @@ pub fn run<T: Voxel>(
         let res: Result<(), PipelineError> = std::thread::scope(|s| {
             let reg = region.clone();
             let src = &mut *source;
+            let pool = pool.clone();
             s.spawn(move || {
                 let mut z = 0;
                 while z < dims_z {
@@ -801,7 +900,11 @@ pub fn run<T: Voxel>(
                     let mut layers = Vec::with_capacity(n as usize);
                     let mut r = Ok(());
                     for k in 0..n {
-                        let mut buf = vec![T::default(); area];
+                        let reused = pool.lock().expect("layer pool").pop();
+                        let mut buf = match reused {
+                            Some(b) if b.len() == area => b,
+                            _ => vec![T::default(); area],
+                        };
                         r = src.read(z + k..z + k + 1, reg[1].clone(), reg[0].clone(), &mut buf);
                         if r.is_err() {
                             break;

@@ -1,11 +1,15 @@
 //! Cost of one split-and-collapse cut update against volume size, at fixed budgets.
 //!
-//! For cubic volumes of 512³, 2048³ and 8192³ voxels (64³ bricks, geometry only: the brick
+//! For cubic volumes of 512³, 2048³ and 8192³ voxels (64³ bricks; geometry only: the brick
 //! statistics are fabricated from an analytic field, a distance-from-centre shell under a
 //! transfer function that hides the core), a camera orbits the volume and the cut is updated
 //! once per frame with `N = 4096` blocks and `M = 256` uploads. After a warm-up that fills the
 //! cache, the per-frame update time is measured. The claim under test (DESIGN.md §3): the cost
 //! depends on N and M, not on the volume size.
+//!
+//! The 512³ volume of 64³ bricks has fewer nodes (890) than N, so its whole tree fits and its
+//! cut never fills the cache; a 512³ volume of 32³ bricks (about 8,000 nodes) is added as a
+//! small volume whose cut is memory-bound like the large ones.
 //!
 //! Run with `cargo run --release -p volt-render --example cut_bench [frames]`.
 
@@ -73,6 +77,7 @@ fn orbit(size: f64, frame: usize) -> View {
 
 struct Row {
     edge: u64,
+    brick: u32,
     nodes: usize,
     mode: &'static str,
     cut: f64,
@@ -86,7 +91,7 @@ struct Row {
 }
 
 fn run(
-    edge: u64,
+    (edge, brick): (u64, u32),
     tree: &Arc<CutTree>,
     mode: &'static str,
     params: FrameParams,
@@ -127,6 +132,7 @@ fn run(
     let k = frames as f64;
     Row {
         edge,
+        brick,
         nodes: tree.node_count(),
         mode,
         cut: cut_n as f64 / k,
@@ -146,33 +152,30 @@ fn main() {
         .and_then(|s| s.parse().ok())
         .unwrap_or(300);
     println!(
-        "cut update cost: N = {BLOCKS} blocks, M = {UPLOADS} uploads/frame, 64³ bricks, \
-         1920×1080, orbit 1°/frame, {WARMUP} warm-up + {frames} timed frames"
+        "cut update cost: N = {BLOCKS} blocks, M = {UPLOADS} uploads/frame, 1920×1080, \
+         orbit 1°/frame, {WARMUP} warm-up + {frames} timed frames"
     );
     let mut rows = Vec::new();
-    for edge in [512u64, 2048, 8192] {
+    for (edge, brick) in [(512u64, 32u32), (512, 64), (2048, 64), (8192, 64)] {
         let t = Instant::now();
-        let g = Geometry::new([edge; 3], 64, 2).expect("geometry");
+        let g = Geometry::new([edge; 3], brick, 2).expect("geometry");
         let stats = fabricate(&g);
         let inputs = NodeInputs::from_stats(&g, &stats);
         drop(stats);
         let tree = Arc::new(CutTree::new(&g, &inputs, shell_tf));
         drop(inputs);
         println!(
-            "built {edge}³: {} nodes, {} levels, in {:.2} s (once per file + transfer function)",
+            "built {edge}³ of {brick}³ bricks: {} nodes, {} levels, in {:.2} s \
+             (once per file + transfer function)",
             tree.node_count(),
             tree.level_count(),
             t.elapsed().as_secs_f64()
         );
+        let c = (edge, brick);
+        let converged = FrameParams::converged(UPLOADS);
+        rows.push(run(c, &tree, "converged", converged, frames));
         rows.push(run(
-            edge,
-            &tree,
-            "converged",
-            FrameParams::converged(UPLOADS),
-            frames,
-        ));
-        rows.push(run(
-            edge,
+            c,
             &tree,
             "capped64",
             FrameParams::capped(UPLOADS, 64),
@@ -181,13 +184,14 @@ fn main() {
     }
     println!();
     println!(
-        "{:>6} {:>9} {:>9} {:>7} {:>8} {:>8} {:>9} {:>9} {:>9} {:>7} {:>9} {:>8}",
+        "{:>6} {:>5} {:>8} {:>9} {:>6} {:>8} {:>6} {:>8} {:>8} {:>8} {:>6} {:>8} {:>8}",
         "volume",
+        "brick",
         "nodes",
         "mode",
         "cut",
         "resident",
-        "up/frm",
+        "up/fr",
         "mean µs",
         "p50 µs",
         "p99 µs",
@@ -195,15 +199,17 @@ fn main() {
         "still µs",
         "clone µs"
     );
+    // ratio: against the smallest volume whose cut is memory-bound (512³ of 32³ bricks)
     for r in &rows {
         let base = rows
             .iter()
-            .find(|b| b.edge == 512 && b.mode == r.mode)
-            .expect("512³ row")
+            .find(|b| b.edge == 512 && b.brick == 32 && b.mode == r.mode)
+            .expect("base row")
             .mean_us;
         println!(
-            "{:>5}³ {:>9} {:>9} {:>7.0} {:>8.0} {:>8.1} {:>9.0} {:>9.0} {:>9.0} {:>7.2} {:>9.0} {:>8.0}",
+            "{:>5}³ {:>4}³ {:>8} {:>9} {:>6.0} {:>8.0} {:>6.1} {:>8.0} {:>8.0} {:>8.0} {:>6.2} {:>8.0} {:>8.0}",
             r.edge,
+            r.brick,
             r.nodes,
             r.mode,
             r.cut,
@@ -217,14 +223,25 @@ fn main() {
             r.clone_us
         );
     }
+    println!(
+        "(ratio: mean µs/update against 512³ of 32³ bricks, the smallest volume whose cut fills N)"
+    );
     for mode in ["converged", "capped64"] {
+        // rows of one mode, in order: 512³/32³, 512³/64³, 2048³, 8192³
         let m: Vec<&Row> = rows.iter().filter(|r| r.mode == mode).collect();
+        let ratio = |a: usize, b: usize| {
+            format!(
+                "{:.2} (nodes × {:.0})",
+                m[a].mean_us / m[b].mean_us,
+                m[a].nodes as f64 / m[b].nodes as f64
+            )
+        };
         println!(
-            "{mode}: mean µs/update 8192³ / 2048³ = {:.2}, 8192³ / 512³ = {:.2} (node count × {:.0} and × {:.0})",
-            m[2].mean_us / m[1].mean_us,
-            m[2].mean_us / m[0].mean_us,
-            m[2].nodes as f64 / m[1].nodes as f64,
-            m[2].nodes as f64 / m[0].nodes as f64
+            "{mode}: mean µs/update 8192³ / 2048³ = {}; 8192³ / 512³(32³ bricks) = {}; \
+             8192³ / 512³(64³ bricks, whole tree < N) = {}",
+            ratio(3, 2),
+            ratio(3, 0),
+            ratio(3, 1)
         );
     }
 }

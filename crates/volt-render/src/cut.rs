@@ -582,8 +582,8 @@ pub struct CutStats {
 /// [`uploads`](CutUpdate::uploads).
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct CutUpdate {
-    /// Nodes that became resident (most important first within each operation); each needs a
-    /// block and an upload. At most `M`.
+    /// Nodes that became resident, in the order the cut decided them (holes most important
+    /// first, then refinement in gain order); each needs a block and an upload. At most `M`.
     pub uploads: Vec<u32>,
     /// Nodes whose blocks were released (ascending).
     pub frees: Vec<u32>,
@@ -1213,7 +1213,9 @@ impl Cut {
                 s.in_cut && !s.resident && s.stamp == c.stamp && cut.needs_block(c.node, s)
             })
         };
-        while count > 0 {
+        // Without an upload or a block nothing can be filled, and coarsening would only throw
+        // resident data away.
+        while count > 0 && fr.uploads_left > 0 && self.blocks > 0 {
             let over_up = count > fr.uploads_left;
             let over_blocks = self.resident + count > self.blocks;
             if !over_up && !over_blocks {
@@ -1679,6 +1681,35 @@ mod tests {
                     let up = cut.update(&view, &params);
                     check_frame(&cut, &up, &view, &params, &mut pager);
                 }
+            }
+        }
+    }
+
+    #[test]
+    fn zero_budgets_are_safe() {
+        let f = small();
+        let t = tree(&f, shell_tf);
+        // no blocks at all: nothing resident, holes reported
+        let mut cut = Cut::new(Arc::clone(&t), 0);
+        let up = cut.update(&orbit(&f, 0.0, 1.0, 45.0), &FrameParams::default());
+        assert!(up.uploads.is_empty() && !up.stats.complete && up.stats.holes == 1);
+        // uploads stop now and then: what is resident stays, holes wait for the next upload
+        let mut cut = Cut::new(Arc::clone(&t), 120);
+        let mut pager = HashSet::new();
+        for (k, view) in camera_path(&f).iter().enumerate() {
+            let params = FrameParams::converged(if k % 3 == 2 { 0 } else { 12 });
+            let before = cut.resident_count();
+            let up = cut.update(view, &params);
+            if params.uploads == 0 {
+                assert!(up.uploads.is_empty());
+                assert_eq!(up.stats.coarsenings, 0);
+                assert_eq!(cut.resident_count() + up.frees.len(), before);
+                for n in &up.frees {
+                    assert!(pager.remove(n));
+                }
+                check_structure(&cut);
+            } else {
+                check_frame(&cut, &up, view, &params, &mut pager);
             }
         }
     }
