@@ -2,4 +2,5 @@
 //! volumes, in temporary directories. One test binary, so that it links once.
 
 mod brick;
+mod render;
 mod util;

@@ -32,7 +32,7 @@ pub struct Ingest {
     #[arg(long)]
     pub spacing: Option<String>,
     /// Missing values: `nan` and/or fill values, comma separated (e.g. `-999` or `nan,1e20`).
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true)]
     pub missing: Option<String>,
     /// Accept a raw data file longer than header + voxels (e.g. a trailing newline).
     #[arg(long)]

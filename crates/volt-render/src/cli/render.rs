@@ -60,10 +60,10 @@ pub struct Render {
     #[arg(long)]
     pub tf: Option<PathBuf>,
     /// Opacity points V:A,V:A,… in data units.
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true)]
     pub opacity: Option<String>,
     /// Value range LO,HI of the transfer function (default: the data range).
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true)]
     pub range: Option<String>,
     /// Backend.
     #[arg(long, value_enum, default_value_t = BackendChoice::Auto)]

@@ -1,0 +1,232 @@
+//! `volt-render` end to end on the CPU backend: outputs, resume, shards, bad input, goldens.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use crate::util::*;
+
+fn render(args: &[&str]) -> Output {
+    Command::new(bin("volt-render")).args(args).output().expect("run volt-render")
+}
+
+fn render_ok(args: &[&str]) -> Output {
+    let o = render(args);
+    assert!(o.status.success(), "volt-render {args:?} failed:\n{}", String::from_utf8_lossy(&o.stderr));
+    o
+}
+
+fn render_err(args: &[&str]) -> String {
+    let o = render(args);
+    assert!(!o.status.success(), "volt-render {args:?} should have failed");
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+fn small_volume(dir: &Path) -> PathBuf {
+    let f = dir.join("s.volt");
+    brick_ok(&["synth", "spheres", "--dims", "64,48,40", "-o", s(&f), "--brick", "16", "--progress", "never"]);
+    f
+}
+
+fn png_rgba(p: &Path) -> (u32, u32, Vec<u8>) {
+    let dec = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(p).expect("open png")));
+    let mut r = dec.read_info().expect("png header");
+    let mut buf = vec![0; r.output_buffer_size()];
+    let info = r.next_frame(&mut buf).expect("png data");
+    buf.truncate(info.buffer_size());
+    (info.width, info.height, buf)
+}
+
+#[test]
+fn single_frame_and_sequences() {
+    let dir = tempfile::tempdir().unwrap();
+    let v = small_volume(dir.path());
+    let one = dir.path().join("view.png");
+    render_ok(&[s(&v), "-o", s(&one), "--size", "64x48", "--backend", "cpu", "--progress", "never"]);
+    let (w, h, px) = png_rgba(&one);
+    assert_eq!((w, h), (64, 48));
+    assert!(px.chunks(4).any(|p| p[0] > 0 || p[1] > 0 || p[2] > 0), "the default view shows something");
+    // several frames need a pattern, and the message says so
+    let e = render_err(&[s(&v), "-o", s(&one), "--orbit", "3", "--backend", "cpu", "--force"]);
+    assert!(e.contains("%04d"), "{e}");
+    let pat = dir.path().join("seq/f_%03d.png");
+    let stats = dir.path().join("stats.jsonl");
+    render_ok(&[s(&v), "-o", s(&pat), "--orbit", "3:20", "--size", "40x30", "--backend", "cpu", "--stats", s(&stats), "--progress", "never"]);
+    for i in 0..3 {
+        assert!(dir.path().join(format!("seq/f_{i:03}.png")).exists());
+    }
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(&stats)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 3);
+    for l in &lines {
+        assert_eq!(l["render"]["nan_pixels"], 0);
+        assert_eq!(l["complete"], true);
+        assert!(l["resident"].as_u64().unwrap() <= l["blocks"].as_u64().unwrap());
+    }
+    assert!(dir.path().join("seq/volt-render-provenance-0of1.json").exists());
+    // existing frames are not overwritten by accident
+    let e = render_err(&[s(&v), "-o", s(&pat), "--orbit", "3:20", "--size", "40x30", "--backend", "cpu"]);
+    assert!(e.contains("--resume"), "{e}");
+}
+
+#[test]
+fn resume_skips_complete_frames_and_shards_split_the_work() {
+    let dir = tempfile::tempdir().unwrap();
+    let v = small_volume(dir.path());
+    let pat = dir.path().join("r/f_%02d.png");
+    let args = |extra: &[&str]| {
+        let mut a = vec![s(&v).to_string(), "-o".into(), s(&pat).to_string(), "--orbit".into(), "6".into(), "--size".into(), "32x32".into(), "--backend".into(), "cpu".into(), "--progress".into(), "never".into()];
+        a.extend(extra.iter().map(|x| x.to_string()));
+        a
+    };
+    let run = |extra: &[&str], env: &[(&str, &str)]| {
+        let mut c = Command::new(bin("volt-render"));
+        c.args(args(extra));
+        for (k, val) in env {
+            c.env(k, val);
+        }
+        let o = c.output().unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    };
+    // shard 1 of 3 from Slurm's variables renders frames 1 and 4 only
+    run(&[], &[("SLURM_ARRAY_TASK_ID", "1"), ("SLURM_ARRAY_TASK_COUNT", "3")]);
+    let present: Vec<bool> = (0..6).map(|i| dir.path().join(format!("r/f_{i:02}.png")).exists()).collect();
+    assert_eq!(present, [false, true, false, false, true, false]);
+    let before = std::fs::metadata(dir.path().join("r/f_01.png")).unwrap().modified().unwrap();
+    std::thread::sleep(std::time::Duration::from_millis(20));
+    run(&["--resume"], &[]);
+    assert!((0..6).all(|i| dir.path().join(format!("r/f_{i:02}.png")).exists()));
+    let after = std::fs::metadata(dir.path().join("r/f_01.png")).unwrap().modified().unwrap();
+    assert_eq!(before, after, "a complete frame was rendered again");
+    // the same frames rendered in one process are byte-identical to the sharded ones
+    let single = dir.path().join("one/f_%02d.png");
+    render_ok(&[s(&v), "-o", s(&single), "--orbit", "6", "--size", "32x32", "--backend", "cpu", "--shard", "0/1", "--progress", "never"]);
+    for i in 0..6 {
+        let a = std::fs::read(dir.path().join(format!("r/f_{i:02}.png"))).unwrap();
+        let b = std::fs::read(dir.path().join(format!("one/f_{i:02}.png"))).unwrap();
+        assert_eq!(a, b, "frame {i}");
+    }
+}
+
+#[test]
+fn bad_input_is_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let v = small_volume(dir.path());
+    let out = dir.path().join("o.png");
+    let o = s(&out);
+    // unknown colormap lists the known ones
+    let e = render_err(&[s(&v), "-o", o, "--colormap", "rainbowish", "--backend", "cpu"]);
+    assert!(e.contains("rainbowish") && e.contains("viridis") && e.contains("thermal"), "{e}");
+    // a transfer-function file that is not a ParaView preset
+    let tf = dir.path().join("tf.json");
+    std::fs::write(&tf, r#"{"hello": [1, 2, 3]}"#).unwrap();
+    let e = render_err(&[s(&v), "-o", o, "--tf", s(&tf), "--backend", "cpu"]);
+    assert!(e.contains("tf.json") && e.contains("RGBPoints"), "{e}");
+    // malformed scene: line and column
+    let sc = dir.path().join("scene.json");
+    std::fs::write(&sc, "{\n  \"image\": { \"width\": 10,\n    \"height\": }\n}\n").unwrap();
+    let e = render_err(&[s(&v), "-o", o, "--scene", s(&sc), "--backend", "cpu"]);
+    assert!(e.contains("scene.json") && e.contains(":3:"), "{e}");
+    // contradictory scene
+    std::fs::write(&sc, r#"{"camera": {"orbit": {"frames": 4}, "keyframes": [{"position": [0,0,0]}]}}"#).unwrap();
+    let e = render_err(&[s(&v), "-o", o, "--scene", s(&sc), "--backend", "cpu"]);
+    assert!(e.contains("orbit") && e.contains("keyframes"), "{e}");
+    // corrupt, truncated and newer-version files
+    let bytes = std::fs::read(&v).unwrap();
+    let bad = dir.path().join("bad.volt");
+    std::fs::write(&bad, &bytes[..bytes.len() / 2]).unwrap();
+    let e = render_err(&[s(&bad), "-o", o, "--backend", "cpu"]);
+    assert!(e.contains("bad.volt") && e.contains("truncated"), "{e}");
+    let mut newer = bytes.clone();
+    newer[8] = 9;
+    std::fs::write(&bad, &newer).unwrap();
+    let e = render_err(&[s(&bad), "-o", o, "--backend", "cpu"]);
+    assert!(e.contains("newer"), "{e}");
+    std::fs::write(&bad, b"not a volt file at all").unwrap();
+    let e = render_err(&[s(&bad), "-o", o, "--backend", "cpu"]);
+    assert!(e.contains("not a .volt file"), "{e}");
+    // an output folder that cannot be written
+    let e = render_err(&[s(&v), "-o", "/proc/volt-no/x.png", "--backend", "cpu"]);
+    assert!(e.contains("/proc/volt-no"), "{e}");
+    // a cache smaller than one brick (a 128³ f32 brick is 8 MiB)
+    let big = dir.path().join("big.volt");
+    brick_ok(&["synth", "noise", "--dims", "40,40,40", "-o", s(&big), "--brick", "128", "--progress", "never"]);
+    let e = render_err(&[s(&big), "-o", o, "--cache", "4", "--backend", "cpu"]);
+    assert!(e.contains("--cache") && e.contains("holds no brick"), "{e}");
+    assert!(!out.exists(), "no partial frame");
+    // --backend cuda without a GPU fails clearly (CI has none)
+    if std::env::var_os("VOLT_EXPECT_GPU").is_none() {
+        let e = render_err(&[s(&v), "-o", o, "--backend", "cuda"]);
+        assert!(e.to_lowercase().contains("cuda"), "{e}");
+        // auto falls back to the CPU with one warning
+        let r = render_ok(&[s(&v), "-o", o, "--backend", "auto", "--size", "16x16", "--force"]);
+        let err = String::from_utf8_lossy(&r.stderr);
+        assert_eq!(err.matches("warning").count(), 1, "{err}");
+    }
+}
+
+#[test]
+fn camera_that_sees_nothing_renders_the_background_and_warns() {
+    let dir = tempfile::tempdir().unwrap();
+    let v = small_volume(dir.path());
+    let sc = dir.path().join("away.json");
+    std::fs::write(
+        &sc,
+        r#"{"image": {"width": 24, "height": 16, "background": [0.2, 0.4, 0.6, 1]},
+            "camera": {"position": [32, 24, 500], "look_at": [32, 24, 900], "up": [0, 1, 0]}}"#,
+    )
+    .unwrap();
+    let out = dir.path().join("away.png");
+    let r = render_ok(&[s(&v), "-o", s(&out), "--scene", s(&sc), "--backend", "cpu"]);
+    assert!(String::from_utf8_lossy(&r.stderr).contains("sees no part"));
+    let (_, _, px) = png_rgba(&out);
+    for p in px.chunks(4) {
+        assert_eq!(p, [51, 102, 153, 255]);
+    }
+}
+
+/// Golden images of shared-data volumes on the CPU backend; `UPDATE_GOLDEN=1` rewrites them.
+#[test]
+fn golden_images_of_shared_volumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let gold = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/golden");
+    let update = std::env::var_os("UPDATE_GOLDEN").is_some();
+    let cases: &[(&str, &[&str], &[&str])] = &[
+        ("nucleon", &["scivis/nucleon/nucleon_41x41x41_uint8.raw"], &["--dims", "41,41,41", "--dtype", "u8"]),
+        ("bucky", &["scivis/bucky/Bucky.raw"], &["--dims", "32,32,32", "--dtype", "u8"]),
+        ("headmr", &["vtk_headmr/HeadMRVolume.mhd"], &[]),
+        ("mitgcm", &["mitgcm_global_ocean/lev_t.bin"], &["--dims", "90,40,15", "--dtype", "f32", "--endian", "big", "--missing", "0", "--header-bytes", "0", "--allow-trailing-bytes"]),
+    ];
+    let mut failures = Vec::new();
+    for (name, input, extra) in cases {
+        let v = dir.path().join(format!("{name}.volt"));
+        let mut a = vec!["ingest", input[0], "-o", s(&v), "--brick", "16", "--progress", "never"];
+        let inp = data(input[0]);
+        a[1] = s(&inp);
+        a.extend_from_slice(extra);
+        brick_ok(&a);
+        let out = dir.path().join(format!("{name}.png"));
+        let mut r = vec![s(&v), "-o", s(&out), "--size", "96x96", "--backend", "cpu", "--progress", "never"];
+        if *name == "mitgcm" {
+            r.extend_from_slice(&["--colormap", "thermal", "--opacity", "-2:0,0:0.05,30:0.3"]);
+        }
+        render_ok(&r);
+        let g = gold.join(format!("{name}.png"));
+        if update {
+            std::fs::create_dir_all(&gold).unwrap();
+            std::fs::copy(&out, &g).unwrap();
+            continue;
+        }
+        assert!(g.exists(), "golden {} missing: run with UPDATE_GOLDEN=1", g.display());
+        let (a, b) = (png_rgba(&out).2, png_rgba(&g).2);
+        let worst = a.iter().zip(&b).map(|(x, y)| x.abs_diff(*y)).max().unwrap_or(255);
+        if a.len() != b.len() || worst > 2 {
+            let actual = gold.join(format!("{name}-actual.png"));
+            std::fs::copy(&out, &actual).unwrap();
+            failures.push(format!("{name}: max channel difference {worst} > 2 (wrote {})", actual.display()));
+        }
+    }
+    assert!(failures.is_empty(), "{failures:#?}");
+}
