@@ -20,7 +20,7 @@ extern "C" __global__ void volt_incore(const VoltFrame* __restrict__ frame,
     if (px < f.width && py < f.height) {
         st.c[VOLT_STAT_RAYS] += 1;
         double o[3], d[3];
-        volt_make_ray(f.ray, px, py, f.width, f.height, o, d);
+        volt_make_ray(f.ray, px, py, o, d);
         VoltAccum acc;
         volt_accum_init(acc, 0.0);
         bool hit = false;

@@ -6,7 +6,11 @@
 // the shared pieces are in volt_march.h. Differences that remain by design:
 // - trilinear filtering and the LUT's linear filtering are the texture unit's, whose weights
 //   have 8 fractional bits, where the CPU interpolates in f32;
-// - expf/log1pf/expm1f/powf are CUDA's (≤ 2 ulp) rather than the host libm's.
+// - no macro-cell skipping (RenderParams::cell_skipping): the CPU steps over cells that the
+//   LUT makes transparent, which changes no pixel, only the sample counts;
+// - powf (shading) and the final pixel's double exp/expm1 are CUDA's rather than the host
+//   libm's (within an ulp or two); exp/expm1/log1p of the compositing are cpu.rs's own
+//   float approximations, copied in volt_march.h.
 #include "volt_march.h"
 
 // Brick-cache texel coordinate of stored-voxel coordinate u (voxel j's centre at j) of the
@@ -209,7 +213,7 @@ extern "C" __global__ void volt_render(const VoltFrame* __restrict__ frame,
     if (px < f.width && py < f.height) {
         st.c[VOLT_STAT_RAYS] += 1;
         double o[3], d[3];
-        volt_make_ray(f.ray, px, py, f.width, f.height, o, d);
+        volt_make_ray(f.ray, px, py, o, d);
         VoltAccum acc;
         volt_accum_init(acc, 0.0);
         const bool hit = volt_cast(f, pt, bricks, lut, o, d, acc, st);

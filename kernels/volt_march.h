@@ -9,18 +9,21 @@
 #pragma once
 #include "volt_shared.h"
 
-// Pixel (px, py) → ray, as RayGen::ray in render.rs: o = O + sx·Ox + sy·Oy, d = D + sx·Dx +
-// sy·Dy, with sx, sy the pixel centre in [-1, 1] (+1 right and top), which covers both the
-// perspective camera (O fixed, D varies) and the orthographic one (D fixed, O varies).
+// Pixel → ray: `RayGen` of crates/volt-render/src/session.rs (#[repr(C)], 176 bytes), the
+// camera in world units plus the world → level-0 voxel map `voxel = (world − offset) / scale`.
 struct VoltRayGen {
-    double o[3];
-    double o_dx[3];
-    double o_dy[3];
-    double d[3];
-    double d_dx[3];
-    double d_dy[3];
+    double origin[3];   // eye (perspective) or centre of the view plane (orthographic)
+    double right[3];
+    double up[3];
+    double forward[3];
+    double offset[3];
+    double scale[3];
+    double tan_half;    // tan(fov/2), perspective
+    double ortho_half;  // half the view height in world units; 0 for perspective
+    double width;       // image size the rays are made for
+    double height;
 };
-static_assert(sizeof(VoltRayGen) == 144, "RayGen is 144 bytes in render.rs");
+static_assert(sizeof(VoltRayGen) == 176, "session::RayGen is 176 bytes");
 
 // Everything constant over a frame (FrameConst in render.rs).
 struct VoltFrame {
@@ -44,7 +47,7 @@ struct VoltFrame {
 #define VOLT_FLAG_ET 1u
 #define VOLT_FLAG_SHADING 2u
 #define VOLT_FLAG_STATS 4u
-static_assert(sizeof(VoltFrame) == 800 + 144 + 24 + 192 + 576 + 8 + 16 + 16 + 16 + 16 + 16 + 16,
+static_assert(sizeof(VoltFrame) == 800 + 176 + 24 + 192 + 576 + 8 + 16 + 16 + 16 + 16 + 16 + 16,
               "FrameConst size in render.rs");
 
 // Counters, in the order of RenderStats in backend/mod.rs (GpuStats in render.rs).
@@ -74,6 +77,10 @@ __device__ __forceinline__ void volt_counters_zero(VoltCounters& s) {
 // One atomic per counter per warp; every lane of the warp must call this.
 __device__ __forceinline__ void volt_counters_flush(const VoltCounters& s,
                                                     unsigned long long* __restrict__ out) {
+#ifdef VOLT_HOST_EMULATION
+    // host_emu.h runs one thread at a time: no warp to reduce over.
+    for (int i = 0; i < VOLT_NUM_STATS; ++i) out[i] += s.c[i];
+#else
     const unsigned int lane = threadIdx.x + blockDim.x * threadIdx.y;
 #pragma unroll
     for (int i = 0; i < VOLT_NUM_STATS; ++i) {
@@ -82,20 +89,35 @@ __device__ __forceinline__ void volt_counters_flush(const VoltCounters& s,
         for (int off = 16; off > 0; off >>= 1) v += __shfl_down_sync(0xffffffffu, v, off);
         if ((lane & 31u) == 0 && v != 0) atomicAdd(&out[i], (unsigned long long)v);
     }
+#endif
 }
 
-// RayGen::ray.
+// RayGen::voxel_ray (session.rs), operation for operation.
 __device__ __forceinline__ void volt_make_ray(const VoltRayGen& g, unsigned int px, unsigned int py,
-                                              unsigned int width, unsigned int height, double o[3],
-                                              double d[3]) {
-    const double w = (double)(width > 0 ? width : 1u);
-    const double h = (double)(height > 0 ? height : 1u);
-    const double sx = ((double)px + 0.5) / w * 2.0 - 1.0;
-    const double sy = 1.0 - ((double)py + 0.5) / h * 2.0;
+                                              double o[3], double d[3]) {
+    const double aspect = g.width / g.height;
+    const double sx = ((double)px + 0.5) / g.width * 2.0 - 1.0;
+    const double sy = 1.0 - ((double)py + 0.5) / g.height * 2.0;
+    double ow[3], dw[3];
+    if (g.ortho_half > 0.0) {
+        const double h = g.ortho_half;
+#pragma unroll
+        for (int a = 0; a < 3; ++a) {
+            ow[a] = g.origin[a] + g.right[a] * sx * h * aspect + g.up[a] * sy * h;
+            dw[a] = g.forward[a];
+        }
+    } else {
+        const double t = g.tan_half;
+#pragma unroll
+        for (int a = 0; a < 3; ++a) {
+            dw[a] = g.forward[a] + g.right[a] * sx * t * aspect + g.up[a] * sy * t;
+            ow[a] = g.origin[a];
+        }
+    }
 #pragma unroll
     for (int a = 0; a < 3; ++a) {
-        o[a] = g.o[a] + sx * g.o_dx[a] + sy * g.o_dy[a];
-        d[a] = g.d[a] + sx * g.d_dx[a] + sy * g.d_dy[a];
+        o[a] = (ow[a] - g.offset[a]) / g.scale[a];
+        d[a] = dw[a] / g.scale[a];
     }
 }
 
@@ -175,14 +197,21 @@ __device__ __forceinline__ double volt_grid_first_at_or_after(const VoltGrid& g,
 struct VoltAccum {
     float color[3];
     float tau, tau_c;       // Kahan sum of the optical depth and its compensation
-    float transmittance;
+    float tau_part;         // depth of the samples since the last flush into the Kahan sum
+    unsigned int pending;   // and their number
+    float transmittance;    // exp(−tau) at a flush, carried as T·exp(−τ_k) in between
     double covered;         // end of the ray stretch already accounted for
 };
+
+// Visible samples between flushes of the depth into the Kahan sum (cpu.rs `FLUSH` of f32).
+#define VOLT_FLUSH 16u
 
 __device__ __forceinline__ void volt_accum_init(VoltAccum& acc, double t0) {
     acc.color[0] = acc.color[1] = acc.color[2] = 0.0f;
     acc.tau = 0.0f;
     acc.tau_c = 0.0f;
+    acc.tau_part = 0.0f;
+    acc.pending = 0;
     acc.transmittance = 1.0f;
     acc.covered = t0;
 }
@@ -208,6 +237,73 @@ __device__ __forceinline__ void volt_shade(const VoltFrame& f, const float grad[
     for (int c = 0; c < 3; ++c) rgb[c] = rgb[c] * lit + spec;
 }
 
+// exp_expm1_f32 of cpu.rs: (exp(x), expm1(x)) for x ≤ 0 from one Cody–Waite range reduction
+// and a degree-7 series, operation for operation (so both backends round alike; CUDA's
+// expf/expm1f differ from it by an ulp or two and cost more).
+__device__ __forceinline__ void volt_exp_expm1(float x, float* e, float* em1) {
+    if (x < -87.0f) {
+        *e = 0.0f;
+        *em1 = -1.0f;
+        return;
+    }
+    const float LOG2E = 1.44269504088896340736f;
+    const float LN2_HI = 355.0f / 512.0f;
+    const float LN2_LO = -2.1219444e-4f;
+    const int n = (int)(x * LOG2E - 0.5f);
+    const float nf = (float)n;
+    const float r = (x - nf * LN2_HI) - nf * LN2_LO;
+    const float p =
+        r + r * r *
+                (0.5f +
+                 r * (1.0f / 6.0f +
+                      r * (1.0f / 24.0f +
+                           r * (1.0f / 120.0f + r * (1.0f / 720.0f + r * (1.0f / 5040.0f))))));
+    const float scale = __uint_as_float((unsigned int)(n + 127) << 23);
+    *e = scale * p + scale;
+    *em1 = scale * p + (scale - 1.0f);
+}
+
+// log_f32 of cpu.rs: natural log of a positive normal float via 2·atanh((m − 1)/(m + 1)).
+__device__ __forceinline__ float volt_log_f32(float u) {
+    const float LN2_HI = 355.0f / 512.0f;
+    const float LN2_LO = -2.1219444e-4f;
+    const unsigned int bits = __float_as_uint(u);
+    int e = (int)(bits >> 23) - 127;
+    float m = __uint_as_float((bits & 0x007fffffu) | 0x3f800000u);
+    if (m > 1.41421356237309504880f) {
+        m *= 0.5f;
+        e += 1;
+    }
+    const float s = (m - 1.0f) / (m + 1.0f);
+    const float s2 = s * s;
+    const float lm =
+        2.0f * s *
+        (1.0f + s2 * (1.0f / 3.0f + s2 * (0.2f + s2 * (1.0f / 7.0f + s2 * (1.0f / 9.0f)))));
+    const float ef = (float)e;
+    return ef * LN2_HI + (lm + ef * LN2_LO);
+}
+
+// log1p_neg_f32 of cpu.rs: log1p(−a) for 0 < a < 1, cancelling the rounding of 1 − a.
+__device__ __forceinline__ float volt_log1p_neg(float a) {
+    const float u = 1.0f - a;
+    if (u == 1.0f) return -a;
+    return volt_log_f32(u) * (-a / (u - 1.0f));
+}
+
+// March::flush: adds the pending depth to the Kahan sum and re-derives the transmittance.
+__device__ __forceinline__ void volt_flush(VoltAccum& acc) {
+    if (acc.pending == 0) return;
+    const float y = acc.tau_part - acc.tau_c;
+    const float s = acc.tau + y;
+    acc.tau_c = (s - acc.tau) - y;
+    acc.tau = s;
+    acc.tau_part = 0.0f;
+    acc.pending = 0;
+    float e, em1;
+    volt_exp_expm1(-acc.tau, &e, &em1);
+    acc.transmittance = e;
+}
+
 // Composites one sample of weight w with straight colour rgb and opacity a0 in (0, 1]
 // (the part of March::leaf after shading). Returns true when the ray is finished.
 __device__ __forceinline__ bool volt_composite(const VoltFrame& f, VoltAccum& acc, double w,
@@ -218,18 +314,24 @@ __device__ __forceinline__ bool volt_composite(const VoltFrame& f, VoltAccum& ac
         acc.transmittance = 0.0f;
         acc.tau = VOLT_INF_F;
         acc.tau_c = 0.0f;
+        acc.tau_part = 0.0f;
+        acc.pending = 0;
         st.c[VOLT_STAT_OPAQUE] += 1;
         return true;
     }
-    const float tau_k = -((float)(w * f.inv_unit)) * log1pf(-a0);
-    const float alpha = -expm1f(-tau_k);
-    const float contrib = tr * alpha;
+    const float tau_k = -((float)(w * f.inv_unit)) * volt_log1p_neg(a0);
+    float keep, em;
+    volt_exp_expm1(-tau_k, &keep, &em);
+    const float contrib = tr * -em;
     for (int c = 0; c < 3; ++c) acc.color[c] = acc.color[c] + contrib * rgb[c];
-    const float y = tau_k - acc.tau_c;
-    const float s = acc.tau + y;
-    acc.tau_c = (s - acc.tau) - y;
-    acc.tau = s;
-    acc.transmittance = expf(-acc.tau);
+    // Between flushes T is carried as T·exp(−τ_k): one multiply instead of an exp.
+    acc.tau_part = acc.tau_part + tau_k;
+    acc.pending += 1;
+    if (acc.pending >= VOLT_FLUSH) {
+        volt_flush(acc);
+    } else {
+        acc.transmittance = tr * keep;
+    }
     if ((f.flags & VOLT_FLAG_ET) && acc.transmittance < f.early_termination) {
         st.c[VOLT_STAT_EARLY] += 1;
         return true;
@@ -238,11 +340,12 @@ __device__ __forceinline__ bool volt_composite(const VoltFrame& f, VoltAccum& ac
 }
 
 // Context::finish_pixel: C + T·background in double; a non-finite pixel becomes the background.
-__device__ __forceinline__ float4 volt_finish(const VoltFrame& f, const VoltAccum& acc,
-                                              bool hit, VoltCounters& st) {
+__device__ __forceinline__ float4 volt_finish(const VoltFrame& f, VoltAccum& acc, bool hit,
+                                              VoltCounters& st) {
     double tau = 0.0;
     double col[3] = {0.0, 0.0, 0.0};
     if (hit) {
+        volt_flush(acc);
         tau = (double)acc.tau - (double)acc.tau_c;
         for (int c = 0; c < 3; ++c) col[c] = (double)acc.color[c];
     }

@@ -74,10 +74,13 @@ fn single_frame_and_sequences() {
 #[test]
 fn resume_skips_complete_frames_and_shards_split_the_work() {
     let dir = tempfile::tempdir().unwrap();
-    let v = small_volume(dir.path());
+    // big enough for a cut of several levels: a frame must not depend on the frames the
+    // process rendered before it
+    let v = dir.path().join("o.volt");
+    brick_ok(&["synth", "ocean", "--dims", "400,300,40", "-o", s(&v), "--brick", "32", "--progress", "never"]);
     let pat = dir.path().join("r/f_%02d.png");
     let args = |extra: &[&str]| {
-        let mut a = vec![s(&v).to_string(), "-o".into(), s(&pat).to_string(), "--orbit".into(), "6".into(), "--size".into(), "32x32".into(), "--backend".into(), "cpu".into(), "--progress".into(), "never".into()];
+        let mut a = vec![s(&v).to_string(), "-o".into(), s(&pat).to_string(), "--orbit".into(), "6".into(), "--size".into(), "96x72".into(), "--backend".into(), "cpu".into(), "--progress".into(), "never".into()];
         a.extend(extra.iter().map(|x| x.to_string()));
         a
     };
@@ -102,7 +105,7 @@ fn resume_skips_complete_frames_and_shards_split_the_work() {
     assert_eq!(before, after, "a complete frame was rendered again");
     // the same frames rendered in one process are byte-identical to the sharded ones
     let single = dir.path().join("one/f_%02d.png");
-    render_ok(&[s(&v), "-o", s(&single), "--orbit", "6", "--size", "32x32", "--backend", "cpu", "--shard", "0/1", "--progress", "never"]);
+    render_ok(&[s(&v), "-o", s(&single), "--orbit", "6", "--size", "96x72", "--backend", "cpu", "--shard", "0/1", "--progress", "never"]);
     for i in 0..6 {
         let a = std::fs::read(dir.path().join(format!("r/f_{i:02}.png"))).unwrap();
         let b = std::fs::read(dir.path().join(format!("one/f_{i:02}.png"))).unwrap();

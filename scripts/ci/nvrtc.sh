@@ -7,6 +7,9 @@
 # driver 580) with pip into target/nvrtc (kept between runs, ignored by git) and prepends its
 # lib folder to LD_LIBRARY_PATH. Only NVRTC is installed: no driver, no toolkit.
 #
+# Also makes sure a C++ compiler is there for the kernels' host-emulation test
+# (backend/cuda/emulation.rs, which skips without one).
+#
 # Override the version with VOLT_NVRTC_VERSION, the folder with VOLT_NVRTC_DIR.
 # Works sourced (exports into the caller) or run (then only checks the install).
 
@@ -27,7 +30,11 @@ if [ ! -f "$volt_nvrtc_lib/libnvrtc.so.13" ]; then
 fi
 if [ ! -f "$volt_nvrtc_lib/libnvrtc.so.13" ]; then
   echo "nvrtc.sh: $volt_nvrtc_lib/libnvrtc.so.13 missing after install" >&2
+  # shellcheck disable=SC2317 # exit only when run rather than sourced
   return 1 2>/dev/null || exit 1
+fi
+if ! command -v c++ >/dev/null 2>&1 && command -v apt-get >/dev/null 2>&1; then
+  apt-get update -qq && apt-get install -y -qq g++ >/dev/null || echo "nvrtc.sh: no g++; the emulation test will skip" >&2
 fi
 # libnvrtc dlopens libnvrtc-builtins.so.13.0 from the same search path.
 export LD_LIBRARY_PATH="$volt_nvrtc_lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"

@@ -118,12 +118,12 @@ impl Shard {
         Ok(Shard { index, count })
     }
 
-    /// The shard of a Slurm array task: `SLURM_ARRAY_TASK_ID` with `SLURM_ARRAY_TASK_COUNT`,
-    /// or with `SLURM_ARRAY_TASK_MIN`/`MAX` (ids counted from MIN) when the count is absent.
+    /// The shard of a Slurm array task. With `SLURM_ARRAY_TASK_MIN`, `MAX` (and `STEP`, 1 if
+    /// absent) the task ids form `min, min+step, …, max`: shard `(id − min)/step` of
+    /// `(max − min)/step + 1`. Without them, `SLURM_ARRAY_TASK_COUNT` with ids from 0. Ids that
+    /// are not such a range (`--array=1,4,9`) are refused: their shards cannot be known.
     pub fn from_env(get: impl Fn(&str) -> Option<String>) -> Result<Option<Shard>, FramesError> {
-        let Some(id) = get("SLURM_ARRAY_TASK_ID") else {
-            return Ok(None);
-        };
+        let Some(id) = get("SLURM_ARRAY_TASK_ID") else { return Ok(None) };
         let num = |k: &str| -> Result<Option<usize>, FramesError> {
             get(k)
                 .map(|v| {
@@ -133,27 +133,42 @@ impl Shard {
                 })
                 .transpose()
         };
-        let id: usize = id.trim().parse().map_err(|_| {
-            FramesError::Invalid(format!("SLURM_ARRAY_TASK_ID={id} is not a number"))
-        })?;
-        let min = num("SLURM_ARRAY_TASK_MIN")?.unwrap_or(0);
-        let count = match (num("SLURM_ARRAY_TASK_COUNT")?, num("SLURM_ARRAY_TASK_MAX")?) {
-            (Some(c), _) => c,
-            (None, Some(max)) => max + 1 - min,
-            (None, None) => {
-                return Err(FramesError::Invalid(
-                    "SLURM_ARRAY_TASK_ID is set but neither SLURM_ARRAY_TASK_COUNT nor SLURM_ARRAY_TASK_MAX".into(),
-                ))
+        let id: usize = id
+            .trim()
+            .parse()
+            .map_err(|_| FramesError::Invalid(format!("SLURM_ARRAY_TASK_ID={id} is not a number")))?;
+        let step = num("SLURM_ARRAY_TASK_STEP")?.unwrap_or(1).max(1);
+        let count_env = num("SLURM_ARRAY_TASK_COUNT")?;
+        let (min, count) = match (num("SLURM_ARRAY_TASK_MIN")?, num("SLURM_ARRAY_TASK_MAX")?) {
+            (Some(min), Some(max)) if max >= min => (min, (max - min) / step + 1),
+            (Some(min), Some(max)) => {
+                return Err(FramesError::Invalid(format!(
+                    "SLURM_ARRAY_TASK_MAX {max} is below SLURM_ARRAY_TASK_MIN {min}"
+                )))
             }
+            _ => match count_env {
+                Some(c) => (0, c),
+                None => {
+                    return Err(FramesError::Invalid(
+                        "SLURM_ARRAY_TASK_ID is set but neither SLURM_ARRAY_TASK_MIN/MAX nor SLURM_ARRAY_TASK_COUNT".into(),
+                    ))
+                }
+            },
         };
-        let index = id.checked_sub(min).ok_or_else(|| {
-            FramesError::Invalid(format!(
-                "SLURM_ARRAY_TASK_ID {id} is below SLURM_ARRAY_TASK_MIN {min}"
-            ))
+        if let Some(c) = count_env {
+            if c != count {
+                return Err(FramesError::Invalid(format!(
+                    "array task ids are not a regular range (min {min}, step {step}, {count} ids, but SLURM_ARRAY_TASK_COUNT={c}): use --shard I/N"
+                )));
+            }
+        }
+        let off = id.checked_sub(min).filter(|o| o % step == 0).ok_or_else(|| {
+            FramesError::Invalid(format!("array task {id} is not in the range {min}..=max step {step}"))
         })?;
+        let index = off / step;
         if count == 0 || index >= count {
             return Err(FramesError::Invalid(format!(
-                "array task {id} is outside the array (min {min}, count {count})"
+                "array task {id} is outside the array (min {min}, step {step}, count {count})"
             )));
         }
         Ok(Some(Shard { index, count }))

@@ -423,10 +423,12 @@ impl<B: Backend> Session<B> {
                 ops: opts.capped_ops,
             },
         };
-        let uploads = opts.uploads.unwrap_or(match mode {
+        // Converged frames start from the root, so they may upload what they need; the
+        // per-frame upload budget M applies to capped (interactive-style) refinement.
+        let uploads = match mode {
             Mode::Converged => usize::MAX,
-            Mode::Capped { .. } => crate::cut::DEFAULT_UPLOADS,
-        });
+            Mode::Capped { .. } => opts.uploads.unwrap_or(crate::cut::DEFAULT_UPLOADS),
+        };
         let frame_params = FrameParams {
             uploads,
             pixel_error: scene.quality.pixel_error,
@@ -499,16 +501,35 @@ impl<B: Backend> Session<B> {
             (r.0, Vec::new(), r.1)
         } else {
             let view = self.view(cam);
-            let up = self.cut.update(&view, &self.frame_params);
-            let mut frees = Vec::with_capacity(up.frees.len());
-            for n in &up.frees {
+            let (stats, free_nodes, upload_nodes) = if self.frame_params.mode == Mode::Converged {
+                // Batch frames are converged from the root, so that a frame does not depend
+                // on the frames this process happened to render before it (shards and resumed
+                // runs give byte-identical frames); bricks already resident stay where they are.
+                let mut fresh = Cut::new(self.cut.tree().clone(), self.pool.capacity() as usize);
+                let up = fresh.update(&view, &self.frame_params);
+                let want: std::collections::HashSet<u32> =
+                    fresh.nodes().filter(|&n| fresh.is_resident(n)).collect();
+                let mut frees: Vec<u32> =
+                    self.blocks_of.keys().copied().filter(|n| !want.contains(n)).collect();
+                frees.sort_unstable();
+                let mut uploads: Vec<u32> =
+                    want.iter().copied().filter(|n| !self.blocks_of.contains_key(n)).collect();
+                uploads.sort_unstable();
+                self.cut = fresh;
+                (up.stats, frees, uploads)
+            } else {
+                let up = self.cut.update(&view, &self.frame_params);
+                (up.stats, up.frees, up.uploads)
+            };
+            let mut frees = Vec::with_capacity(free_nodes.len());
+            for n in &free_nodes {
                 if let Some(b) = self.blocks_of.remove(n) {
                     self.pool.free(b);
                     frees.push(b);
                 }
             }
-            let mut loads = Vec::with_capacity(up.uploads.len());
-            for &n in &up.uploads {
+            let mut loads = Vec::with_capacity(upload_nodes.len());
+            for &n in &upload_nodes {
                 let b = self.pool.alloc().ok_or_else(|| {
                     SessionError::Budget(format!(
                         "cache full: the cut asked for more than {} blocks",
@@ -518,7 +539,7 @@ impl<B: Backend> Session<B> {
                 self.blocks_of.insert(n, b);
                 loads.push((b, n));
             }
-            (up.stats, frees, loads)
+            (stats, frees, loads)
         };
         let t1 = Instant::now();
         let page = self.backend.page(&self.vol, &frees, &loads)?;

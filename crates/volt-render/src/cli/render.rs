@@ -4,7 +4,7 @@ use std::io::{IsTerminal, Write};
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context};
-use volt_render::backend::{RenderParams, Shading};
+use volt_render::backend::{cuda, RenderParams, Shading};
 use volt_render::frames::{self, OutputPattern, Shard};
 use volt_render::scene::{OrbitSpec, RefinementMode, Scene};
 use volt_render::session::{CpuBackend, Session, SessionOptions, Volume};
@@ -89,7 +89,8 @@ pub struct Render {
     /// Sample step in voxels of the sampled level.
     #[arg(long)]
     pub step: Option<f64>,
-    /// Early ray termination: stop below this remaining transmittance, or `off`.
+    /// Early ray termination: stop a ray once its opacity exceeds this (default 0.99, i.e. 1 %
+    /// transmittance left), or `off`.
     #[arg(long)]
     pub early_termination: Option<String>,
     /// Gradient shading on.
@@ -101,7 +102,7 @@ pub struct Render {
     /// Also write 32-bit float RGBA images (.npy) by this pattern.
     #[arg(long)]
     pub float_output: Option<String>,
-    /// Per-frame statistics as JSON lines.
+    /// Per-frame statistics as JSON lines (appended with --resume, else the file is replaced).
     #[arg(long)]
     pub stats: Option<PathBuf>,
     /// Skip frames whose output already exists (complete: frames are written atomically).
@@ -337,10 +338,21 @@ impl Render {
                 ..Shading::default()
             });
         }
-        let default_cache_mib = match self.backend {
-            BackendChoice::Cpu => 1024,
-            _ => 4096,
+        let use_cuda = match self.backend {
+            BackendChoice::Cpu => false,
+            BackendChoice::Cuda => true,
+            BackendChoice::Auto => match cuda::available() {
+                Ok(_) => true,
+                Err(why) => {
+                    eprintln!(
+                        "volt-render: warning: CUDA not usable ({why}); rendering on the CPU"
+                    );
+                    false
+                }
+            },
         };
+        // Defaults: 4 GiB of GPU memory, or 1 GiB of host memory for the CPU backend.
+        let default_cache_mib = if use_cuda { 4096 } else { 1024 };
         let opts = SessionOptions {
             cache_bytes: q.cache_mib.unwrap_or(default_cache_mib) << 20,
             uploads: q.uploads_per_frame.map(|u| u as usize),
@@ -381,7 +393,9 @@ impl Render {
             Some(p) => Some(std::io::BufWriter::new(
                 std::fs::OpenOptions::new()
                     .create(true)
-                    .append(true)
+                    .write(true)
+                    .append(self.resume)
+                    .truncate(!self.resume)
                     .open(p)
                     .with_context(|| format!("opening stats file {}", p.display()))?,
             )),
@@ -394,19 +408,7 @@ impl Render {
             );
             return Ok(0);
         }
-        let use_cuda = match self.backend {
-            BackendChoice::Cpu => false,
-            BackendChoice::Cuda => true,
-            BackendChoice::Auto => match cuda_available() {
-                Ok(()) => true,
-                Err(why) => {
-                    eprintln!(
-                        "volt-render: warning: CUDA not usable ({why}); rendering on the CPU"
-                    );
-                    false
-                }
-            },
-        };
+        guard_frames(&todo.iter().map(|&f| pattern.path(f)).collect::<Vec<_>>());
         let pb = progress_bar(self.progress, todo.len() as u64);
         let mut failed = 0usize;
         let mut run_frames = |frame_fn: &mut dyn FnMut(
@@ -444,7 +446,21 @@ impl Render {
             Ok(())
         };
         if use_cuda {
-            bail!("CUDA backend: {}", cuda_available().unwrap_err());
+            // CUDA_VISIBLE_DEVICES (honoured by the driver) chooses the GPU; ordinal 0 is the
+            // first visible one, which is what a Slurm task with one GPU gets.
+            let gpu = cuda::Gpu::open(0).map_err(|e| {
+                anyhow::anyhow!("--backend cuda: {e} (use --backend cpu, or auto to fall back)")
+            })?;
+            let max = gpu.info().max_block_grid(vol.index.geometry.brick);
+            let mut s = Session::new(vol, resolved, params, &opts, |v, g| cuda::CudaBackend::new(gpu, v, g), max)
+                .map_err(|e| {
+                    if self.backend == BackendChoice::Auto {
+                        anyhow::anyhow!("{e} (a smaller --cache may fit the GPU)")
+                    } else {
+                        e.into()
+                    }
+                })?;
+            run_frames(&mut |f| Ok(s.frame(f)?))?;
         } else {
             let max = volt_format::page_table::MAX_BLOCKS;
             let mut s = Session::new(
@@ -489,12 +505,51 @@ impl Selftest {
     pub fn run(&self) -> anyhow::Result<i32> {
         std::fs::create_dir_all(&self.dir)
             .with_context(|| format!("creating {}", self.dir.display()))?;
-        let ok = !self.require_gpu;
+        let opts = cuda::SelftestOptions {
+            out_dir: Some(self.dir.clone()),
+            work_dir: Some(self.dir.join("work")),
+            ..Default::default()
+        };
+        let ok = match cuda::selftest(&opts) {
+            Ok(report) => {
+                print!("{}", report.to_text());
+                std::fs::write(self.dir.join("selftest.json"), serde_json::to_string_pretty(&report)?)?;
+                report.passed()
+            }
+            Err(e @ (cuda::CudaError::NoDriver | cuda::CudaError::NoNvrtc | cuda::CudaError::NoDevice { .. })) => {
+                println!("selftest: skipped: no CUDA device ({e})");
+                !self.require_gpu
+            }
+            Err(e) => return Err(e.into()),
+        };
         Ok(if ok { 0 } else { 1 })
     }
 }
 
-// TEMPORARY until the CUDA backend lands.
-fn cuda_available() -> Result<(), String> {
-    Err("the CUDA backend is not built yet".into())
+
+/// On SIGINT or SIGTERM (Slurm's `scancel` and time limit), removes this process's temporary
+/// frame files (`*.tmp-<pid>` beside the frames) so that nothing half-written is left, and
+/// exits: complete frames stay, and `--resume` carries on from them.
+fn guard_frames(paths: &[PathBuf]) {
+    let mut dirs: Vec<PathBuf> = paths
+        .iter()
+        .map(|p| match p.parent() {
+            Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
+            _ => PathBuf::from("."),
+        })
+        .collect();
+    dirs.sort();
+    dirs.dedup();
+    let suffix = format!(".tmp-{}", std::process::id());
+    let _ = ctrlc::set_handler(move || {
+        for d in &dirs {
+            for e in std::fs::read_dir(d).into_iter().flatten().flatten() {
+                if e.file_name().to_string_lossy().ends_with(&suffix) {
+                    let _ = std::fs::remove_file(e.path());
+                }
+            }
+        }
+        eprintln!("volt-render: interrupted; complete frames are kept (rerun with --resume)");
+        std::process::exit(130);
+    });
 }

@@ -390,6 +390,11 @@ impl Pager {
         Pager::new(gpu, brick, slots, DEFAULT_RING)
     }
 
+    /// Brick edge of the staging slots.
+    pub fn brick(&self) -> u32 {
+        self.brick
+    }
+
     /// Bricks per staging buffer.
     pub fn slots(&self) -> usize {
         self.slots
@@ -625,24 +630,6 @@ impl Pager {
             launches += 1;
         }
         Ok(launches)
-    }
-
-    /// The device pointer and length (floats) of staging buffer `i` (for benchmarks).
-    pub(crate) fn staging(
-        &mut self,
-        i: usize,
-    ) -> Result<(&mut PinnedHostSlice<f32>, u64), CudaError> {
-        let buf = self
-            .ring
-            .get_mut(i)
-            .ok_or_else(|| CudaError::Misuse(format!("no staging buffer {i}")))?;
-        if buf.in_flight {
-            buf.done
-                .synchronize()
-                .map_err(|e| driver_err("waiting for a staging buffer", e))?;
-            buf.in_flight = false;
-        }
-        Ok((&mut buf.voxels, buf.dev_voxels))
     }
 }
 
@@ -971,7 +958,7 @@ mod tests {
             let p = g.iter().map(|&x| x as u64).product::<u64>();
             assert!(p <= n as u64 && g.iter().all(|&x| x >= 1), "{n} {g:?}");
             assert!(g[0] <= 256 && g[1] <= 256 && g[2] <= 128);
-            if n >= 64 && n < 256 * 256 * 128 {
+            if (64..256 * 256 * 128).contains(&n) {
                 assert!(p * 10 >= n as u64 * 7, "{n}: {g:?} wastes the budget");
             }
         }

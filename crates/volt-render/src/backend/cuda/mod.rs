@@ -13,8 +13,13 @@
 //!   ring filled by CPU threads, paging kernel), [`VolumeTexture`] for the in-core marcher.
 //! - [`render`]: [`RayGen`], [`Renderer`] (frame constants, page-table upload, LUT texture,
 //!   launch, read-back).
+//! - [`session`]: [`CudaBackend`], the session's `Backend` on the GPU.
 //! - [`selftest`]: CPU-vs-GPU parity and analytic checks, run on the device machine.
 //! - [`bench`]: paging, in-core vs paged, and per-frame timing.
+//! - `emulation` (tests only): the kernels compiled as host C++ (`kernels/host_emu.h`)
+//!   against the CPU backend, on machines without a GPU.
+//! - `gpu_tests` (tests only): the self-test and benchmarks as `#[ignore]`d tests, so that
+//!   the library's test binary runs them on the GPU machine (`scripts/gpu/run_all.sh`).
 //!
 //! # Use
 //! ```no_run
@@ -33,9 +38,12 @@
 
 pub mod bench;
 pub mod cache;
+mod emulation;
+mod gpu_tests;
 pub mod nvrtc;
 pub mod render;
 pub mod selftest;
+pub mod session;
 
 use std::sync::Arc;
 
@@ -45,6 +53,8 @@ use volt_format::page_table::MAX_BLOCKS;
 
 pub use cache::{decode_brick_f32, BrickCache, Pager, PagerStats, VolumeTexture};
 pub use render::{RayGen, Renderer};
+pub use selftest::{selftest, SelftestOptions, SelftestReport};
+pub use session::CudaBackend;
 
 /// Errors of the CUDA backend. Each says what failed and, where there is one, what to do.
 #[derive(Debug, thiserror::Error)]

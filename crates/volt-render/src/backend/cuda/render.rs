@@ -1,11 +1,10 @@
 //! Launching the paged ray caster (`kernels/render.cu`) and the in-core marcher
 //! (`kernels/incore.cu`).
 //!
-//! The CPU backend takes rays from a closure; a kernel cannot, so rays come from a
-//! [`RayGen`]: origin and direction as affine functions of the pixel-centre coordinates
-//! `sx, sy ∈ [-1, 1]`, which describes both perspective and orthographic cameras exactly. Give
-//! the same `RayGen` to the CPU backend (`|x, y| rays.ray(x, y, w, h)`) and both see the same
-//! rays to the last bit.
+//! The CPU backend takes rays from a closure; a kernel cannot, so rays come from the
+//! session's [`RayGen`] (camera basis plus the world → voxel map), which the kernel evaluates
+//! with the same operations as [`RayGen::voxel_ray`]: give the CPU backend
+//! `|x, y| rays.voxel_ray(x, y)` and both cast the same rays to the last bit.
 
 use cudarc::driver::sys;
 use cudarc::driver::{CudaSlice, LaunchConfig, PushKernelArg};
@@ -14,106 +13,13 @@ use volt_format::page_table::{DeviceGeometry, Entry, DEVICE_MAX_LEVELS};
 use super::cache::{linear_texture, BrickCache, VolumeTexture};
 use super::{driver_err, launch_err, CudaError, Gpu};
 use crate::backend::{level_step, RenderParams, RenderStats};
-use crate::camera::Camera;
 use crate::image::Image;
+pub use crate::session::RayGen;
 use crate::transfer::LutMapping;
 
-/// Primary rays as affine functions of the pixel centre (see the module documentation):
-/// for pixel `(x, y)` of a `w × h` image, `sx = (x + 0.5)/w·2 − 1`, `sy = 1 − (y + 0.5)/h·2`,
-/// `origin = o + sx·o_dx + sy·o_dy` and `dir = d + sx·d_dx + sy·d_dy`, in level-0 voxel
-/// coordinates (the direction need not be normalised). `VoltRayGen` in `kernels/volt_march.h`.
-#[repr(C)]
-#[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
-pub struct RayGen {
-    /// Origin at the image centre.
-    pub o: [f64; 3],
-    /// Origin change per unit `sx` (orthographic cameras).
-    pub o_dx: [f64; 3],
-    /// Origin change per unit `sy`.
-    pub o_dy: [f64; 3],
-    /// Direction at the image centre.
-    pub d: [f64; 3],
-    /// Direction change per unit `sx` (perspective cameras).
-    pub d_dx: [f64; 3],
-    /// Direction change per unit `sy`.
-    pub d_dy: [f64; 3],
-}
-const _: () = assert!(std::mem::size_of::<RayGen>() == 144);
-
-// Camera::ray's field-of-view clamp (crate::camera), repeated because it is private there.
-const DEFAULT_FOV_Y_DEG: f64 = crate::camera::DEFAULT_FOV_Y_DEG;
-const MIN_FOV_DEG: f64 = 1e-9;
-const MAX_FOV_DEG: f64 = 179.999;
-
-impl RayGen {
-    /// The ray of pixel `(x, y)` (`y` down) of a `width × height` image, as `(origin, dir)`;
-    /// the same arithmetic as the kernel's `volt_make_ray`.
-    pub fn ray(&self, x: u32, y: u32, width: u32, height: u32) -> ([f64; 3], [f64; 3]) {
-        let w = f64::from(width.max(1));
-        let h = f64::from(height.max(1));
-        let sx = (f64::from(x) + 0.5) / w * 2.0 - 1.0;
-        let sy = 1.0 - (f64::from(y) + 0.5) / h * 2.0;
-        let o = [0, 1, 2].map(|a| self.o[a] + sx * self.o_dx[a] + sy * self.o_dy[a]);
-        let d = [0, 1, 2].map(|a| self.d[a] + sx * self.d_dx[a] + sy * self.d_dy[a]);
-        (o, d)
-    }
-
-    /// The rays of `camera` (world units) for a `width × height` image, in level-0 voxel
-    /// coordinates, where world = `world_origin + voxel · world_per_voxel` per axis. For a
-    /// scene, `world_per_voxel` is [`crate::scene::Volume::world_scale`] of the file's spacing
-    /// and `world_origin` is the file's origin with z times the vertical exaggeration
-    /// (see [`crate::scene::Volume::world_point`]).
-    ///
-    /// Matches [`Camera::ray`] up to rounding (it normalises each direction; the renderers
-    /// normalise anyway).
-    pub fn from_camera(
-        camera: &Camera,
-        width: u32,
-        height: u32,
-        world_origin: [f64; 3],
-        world_per_voxel: [f64; 3],
-    ) -> RayGen {
-        let b = camera.basis();
-        let aspect = f64::from(width.max(1)) / f64::from(height.max(1));
-        let to_vox_p =
-            |p: [f64; 3]| [0, 1, 2].map(|a| (p[a] - world_origin[a]) / world_per_voxel[a]);
-        let to_vox_v = |v: [f64; 3]| [0, 1, 2].map(|a| v[a] / world_per_voxel[a]);
-        let sc = |v: [f64; 3], s: f64| v.map(|c| c * s);
-        match camera.orthographic {
-            Some(hw) => {
-                let half = if hw.is_finite() && hw > 0.0 {
-                    0.5 * hw
-                } else {
-                    0.5
-                };
-                RayGen {
-                    o: to_vox_p(camera.position),
-                    o_dx: to_vox_v(sc(b.right, half * aspect)),
-                    o_dy: to_vox_v(sc(b.up, half)),
-                    d: to_vox_v(b.forward),
-                    d_dx: [0.0; 3],
-                    d_dy: [0.0; 3],
-                }
-            }
-            None => {
-                let fov = if camera.fov_y_deg.is_nan() {
-                    DEFAULT_FOV_Y_DEG
-                } else {
-                    camera.fov_y_deg.clamp(MIN_FOV_DEG, MAX_FOV_DEG)
-                };
-                let t = (0.5 * fov).to_radians().tan();
-                RayGen {
-                    o: to_vox_p(camera.position),
-                    o_dx: [0.0; 3],
-                    o_dy: [0.0; 3],
-                    d: to_vox_v(b.forward),
-                    d_dx: to_vox_v(sc(b.right, t * aspect)),
-                    d_dy: to_vox_v(sc(b.up, t)),
-                }
-            }
-        }
-    }
-}
+// The kernels read `RayGen` as `VoltRayGen` (kernels/volt_march.h); a layout change there
+// must show up here.
+const _: () = assert!(std::mem::size_of::<RayGen>() == 176);
 
 /// Flags of [`FrameConst::flags`] (`VOLT_FLAG_*` in `kernels/volt_march.h`).
 const FLAG_ET: u32 = 1;
@@ -150,7 +56,7 @@ pub(crate) struct FrameConst {
 }
 const _: () = assert!(
     std::mem::size_of::<FrameConst>()
-        == 800 + 144 + 24 + 192 + 576 + 8 + 16 + 16 + 16 + 16 + 16 + 16
+        == 800 + 176 + 24 + 192 + 576 + 8 + 16 + 16 + 16 + 16 + 16 + 16
 );
 
 impl FrameConst {
@@ -345,7 +251,7 @@ impl Renderer {
         Ok(Renderer {
             frame: s
                 .alloc_zeros::<u8>(std::mem::size_of::<FrameConst>())
-                .map_err(|e| alloc(&"frame constants", e))?,
+                .map_err(|e| alloc("frame constants", e))?,
             pt: s
                 .alloc_zeros::<u32>(1)
                 .map_err(|e| alloc("page table", e))?,
@@ -493,21 +399,7 @@ impl Renderer {
             .into());
         }
         self.prepare(gpu, params, dg, rays)?;
-        let tex = cache.texture();
-        let lut = self.lut.as_ref().expect("prepared").tex;
-        let mut l = gpu.stream.launch_builder(&gpu.kernels.render);
-        l.arg(&self.frame)
-            .arg(&self.pt)
-            .arg(&tex)
-            .arg(&lut)
-            .arg(&mut self.out)
-            .arg(&mut self.stats);
-        // SAFETY: arguments match `volt_render(const VoltFrame*, const unsigned*,
-        // cudaTextureObject_t, cudaTextureObject_t, float4*, unsigned long long*)`; the frame
-        // buffer holds one FrameConst (asserted the size of VoltFrame), the page table was
-        // validated and padded so that every index the traversal forms is in bounds, the
-        // output holds width·height float4 and the counters NUM_STATS u64.
-        unsafe { l.launch(Self::grid(params)) }.map_err(|e| launch_err("volt_render", e))?;
+        self.launch_prepared(gpu, params, cache)?;
         Ok(())
     }
 
@@ -788,37 +680,6 @@ mod tests {
     use super::*;
 
     #[test]
-    fn raygen_matches_camera_rays() {
-        let cams = [
-            Camera::looking_at([-40.0, -50.0, 30.0], [10.0, 20.0, 5.0]),
-            Camera {
-                orthographic: Some(35.0),
-                ..Camera::looking_at([100.0, 3.0, 3.0], [0.0, 3.0, 2.0])
-            },
-        ];
-        let (wo, wpv) = ([1.0, -2.0, 0.5], [0.5, 0.25, 2.0]);
-        for cam in cams {
-            let (w, h) = (37u32, 23u32);
-            let g = RayGen::from_camera(&cam, w, h, wo, wpv);
-            for (x, y) in [(0, 0), (36, 22), (18, 11), (5, 17)] {
-                let r = cam.ray(f64::from(x), f64::from(y), w, h);
-                let (o, d) = g.ray(x, y, w, h);
-                let ov = [0, 1, 2].map(|a| (r.origin[a] - wo[a]) / wpv[a]);
-                let dv = [0, 1, 2].map(|a| r.dir[a] / wpv[a]);
-                let n = |v: [f64; 3]| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
-                let (nd, ndv) = (n(d), n(dv));
-                for a in 0..3 {
-                    assert!(
-                        (o[a] - ov[a]).abs() < 1e-9 * (1.0 + ov[a].abs()),
-                        "{o:?} {ov:?}"
-                    );
-                    assert!((d[a] / nd - dv[a] / ndv).abs() < 1e-12, "{d:?} {dv:?}");
-                }
-            }
-        }
-    }
-
-    #[test]
     fn frame_constants_follow_the_cpu() {
         let geo = volt_format::Geometry::new([200, 130, 70], 16, 2).unwrap();
         let dg = DeviceGeometry::new(&geo).unwrap();
@@ -826,8 +687,8 @@ mod tests {
         p.step = 0.37;
         p.unit_length = 3.0;
         p.background = [0.5, 0.25, 1.0, 0.5];
-        let rays = RayGen::from_camera(
-            &Camera::looking_at([-10.0; 3], [0.0; 3]),
+        let rays = RayGen::new(
+            &crate::camera::Camera::looking_at([-10.0; 3], [0.0; 3]),
             8,
             4,
             [0.0; 3],

@@ -1,0 +1,468 @@
+//! Host emulation of the kernels (tests only): `kernels/host_harness.cpp` compiles
+//! `render.cu`, `incore.cu` and `pager.cu` as plain C++ with `kernels/host_emu.h` standing in
+//! for CUDA (textures filtered as the CUDA guide specifies, one thread at a time), and these
+//! tests compare what it computes with the CPU backend on the self-test's own scenes.
+//!
+//! This checks the kernels' logic (structure layouts, traversal, sample grid, compositing,
+//! shading, pager indexing) on a machine without a GPU, and with the texture unit's 8-bit
+//! filter weights emulated it predicts the GPU parity margins. It does not replace the GPU
+//! self-test: NVRTC's code, the real texture unit and CUDA's math library only run there.
+//! The tests print "skipped: no C++ compiler" where `c++` (or `$CXX`) is missing.
+
+#[cfg(test)]
+mod tests {
+    use std::path::{Path, PathBuf};
+    use std::process::Command;
+    use std::sync::OnceLock;
+
+    use volt_format::page_table::Entry;
+
+    use super::super::render::FrameConst;
+    use super::super::selftest::{
+        flat_scenes, psnr, smooth_field, smooth_scenes, Table, Volume, FLAT_DIMS, SMOOTH_DIMS,
+    };
+    use crate::backend::{clip_ray, cpu, RenderParams, RenderStats};
+    use crate::camera::Camera;
+    use crate::image::Image;
+    use crate::session::RayGen;
+    use volt_format::page_table::MAX_BLOCKS;
+
+    const KERNELS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../kernels");
+
+    /// Compiles the harness once per test process; `None` without a C++ compiler.
+    fn harness() -> Option<&'static Path> {
+        static H: OnceLock<Option<PathBuf>> = OnceLock::new();
+        H.get_or_init(|| {
+            let cxx = std::env::var("CXX").unwrap_or_else(|_| "c++".into());
+            let dir = std::env::temp_dir().join(format!("volt-emu-{}", std::process::id()));
+            std::fs::create_dir_all(&dir).ok()?;
+            let exe = dir.join("host_harness");
+            let out = Command::new(&cxx)
+                .args(["-std=c++17", "-O2", "-ffp-contract=off", "-fno-fast-math"])
+                .arg("-I")
+                .arg(KERNELS)
+                .arg(Path::new(KERNELS).join("host_harness.cpp"))
+                .arg("-o")
+                .arg(&exe)
+                .output()
+                .ok()?;
+            assert!(
+                out.status.success(),
+                "{cxx} failed on kernels/host_harness.cpp:\n{}",
+                String::from_utf8_lossy(&out.stderr)
+            );
+            Some(exe)
+        })
+        .as_deref()
+    }
+
+    macro_rules! need_harness {
+        () => {
+            match harness() {
+                Some(h) => h,
+                None => {
+                    eprintln!("skipped: no C++ compiler");
+                    return;
+                }
+            }
+        };
+    }
+
+    fn f32s(b: &[u8]) -> Vec<f32> {
+        b.chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+            .collect()
+    }
+
+    fn write(dir: &Path, name: &str, bytes: &[u8]) {
+        std::fs::write(dir.join(name), bytes).unwrap();
+    }
+
+    fn run(exe: &Path, dir: &Path) {
+        let out = Command::new(exe).arg(dir).output().unwrap();
+        assert!(
+            out.status.success(),
+            "host_harness failed ({}): {}",
+            out.status,
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+
+    /// The brick cache's 3D array as the GPU holds it: block (bx, by, bz) of the store's grid
+    /// at `(b·B, …)`, x fastest.
+    fn cache_array(vol: &Volume) -> (Vec<f32>, [u32; 3]) {
+        let b = vol.dg.brick as usize;
+        let g = vol.pool_grid;
+        let ext = g.map(|v| v * b as u32);
+        let (ax, ay) = (ext[0] as usize, ext[1] as usize);
+        let mut a = vec![f32::NAN; ax * ay * ext[2] as usize];
+        for blk in 0..vol.store.capacity() {
+            let Some(v) = vol.store.block(blk) else {
+                continue;
+            };
+            let c = crate::pagetable::block_coords(g, blk).map(|x| x as usize * b);
+            for z in 0..b {
+                for y in 0..b {
+                    let d = ((c[2] + z) * ay + c[1] + y) * ax + c[0];
+                    a[d..d + b].copy_from_slice(&v[(z * b + y) * b..(z * b + y) * b + b]);
+                }
+            }
+        }
+        (a, ext)
+    }
+
+    /// Runs `kind` (`render` or `incore`) in the harness.
+    #[allow(clippy::too_many_arguments)]
+    fn emulate(
+        exe: &Path,
+        kind: &str,
+        params: &RenderParams,
+        vol: &Volume,
+        volume: &[f32],
+        ext: [u32; 3],
+        pt: Option<&[u32]>,
+        rays: &RayGen,
+        eight_bit: bool,
+    ) -> (Image, RenderStats) {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        let fc = FrameConst::new(params, &vol.dg, rays, true);
+        write(d, "frame.bin", bytemuck::bytes_of(&fc));
+        write(d, "volume.bin", bytemuck::cast_slice(volume));
+        write(d, "lut.bin", bytemuck::cast_slice(&params.lut));
+        if let Some(pt) = pt {
+            let mut padded = pt.to_vec();
+            padded.resize(pt.len() + 8, Entry::Empty.encode().unwrap());
+            write(d, "pt.bin", bytemuck::cast_slice(&padded));
+        }
+        std::fs::write(
+            d.join("params.txt"),
+            format!(
+                "{kind} {} {} {} {} {}\n",
+                ext[0],
+                ext[1],
+                ext[2],
+                params.lut.len(),
+                eight_bit as u32
+            ),
+        )
+        .unwrap();
+        run(exe, d);
+        let px = f32s(&std::fs::read(d.join("image.bin")).unwrap());
+        let st: Vec<u64> = std::fs::read(d.join("stats.bin"))
+            .unwrap()
+            .chunks_exact(8)
+            .map(|c| u64::from_le_bytes(c.try_into().unwrap()))
+            .collect();
+        let stats = RenderStats {
+            rays: st[0],
+            rays_hit: st[1],
+            samples: st[2],
+            missing_samples: st[3],
+            data_leaves: st[4],
+            empty_leaves: st[5],
+            early_terminated: st[6],
+            opaque: st[7],
+            lookup_retries: st[8],
+            capped_rays: st[9],
+            invalid_rays: st[10],
+            nan_pixels: st[11],
+        };
+        (
+            Image {
+                width: params.width,
+                height: params.height,
+                rgba: px,
+            },
+            stats,
+        )
+    }
+
+    const MAX_GRID: [u32; 3] = [256, 256, MAX_BLOCKS[2]];
+
+    /// Every parity scene of the self-test: exact filter weights must match the CPU to float
+    /// rounding; 8-bit weights (what the texture unit does) must stay inside the self-test's
+    /// parity thresholds.
+    #[test]
+    fn emulated_render_matches_cpu_on_selftest_scenes() {
+        let exe = need_harness!();
+        let dir = tempfile::tempdir().unwrap();
+        let (w, h) = (128, 96);
+        let smooth = Volume::create(
+            dir.path(),
+            "smooth",
+            SMOOTH_DIMS,
+            16,
+            smooth_field(SMOOTH_DIMS),
+            MAX_GRID,
+        )
+        .unwrap();
+        let flat = Volume::create(
+            dir.path(),
+            "flat",
+            FLAT_DIMS,
+            16,
+            smooth_field(FLAT_DIMS),
+            MAX_GRID,
+        )
+        .unwrap();
+        let mut failures = Vec::new();
+        for (vol, scenes) in [
+            (&smooth, smooth_scenes(SMOOTH_DIMS, w, h)),
+            (&flat, flat_scenes(FLAT_DIMS, w, h)),
+        ] {
+            let (array, ext) = cache_array(vol);
+            for sc in scenes {
+                let pt = vol.table(sc.table).unwrap();
+                let rays = sc.rays;
+                let (cpu_img, _) = cpu::render(&sc.params, &pt, &vol.dg, &vol.store, |x, y| {
+                    rays.voxel_ray(x, y)
+                })
+                .unwrap();
+                // The kernels do not skip transparent macro cells (the CPU's cell skipping
+                // changes no pixel, only the work), so counts compare against a CPU render
+                // without it.
+                let no_skip = RenderParams {
+                    cell_skipping: false,
+                    ..sc.params.clone()
+                };
+                let (no_skip_img, cpu_st) =
+                    cpu::render(&no_skip, &pt, &vol.dg, &vol.store, |x, y| {
+                        rays.voxel_ray(x, y)
+                    })
+                    .unwrap();
+                assert_eq!(
+                    cpu_img, no_skip_img,
+                    "{}: cell skipping changed pixels",
+                    sc.name
+                );
+                for eight in [false, true] {
+                    let (img, st) = emulate(
+                        exe,
+                        "render",
+                        &sc.params,
+                        vol,
+                        &array,
+                        ext,
+                        Some(&pt),
+                        &rays,
+                        eight,
+                    );
+                    let p = psnr(&cpu_img, &img);
+                    let m = cpu_img.max_abs_diff(&img);
+                    eprintln!(
+                        "{} ({} weights): PSNR {} dB, max |Δ| {:.2e} ({:.3}/255); samples {} vs {}, missing {} vs {}, retries {} vs {}",
+                        sc.name,
+                        if eight { "8-bit" } else { "exact" },
+                        p.map_or("∞".into(), |p| format!("{p:.1}")),
+                        m,
+                        m * 255.0,
+                        cpu_st.samples,
+                        st.samples,
+                        cpu_st.missing_samples,
+                        st.missing_samples,
+                        cpu_st.lookup_retries,
+                        st.lookup_retries
+                    );
+                    assert_eq!(st.rays, cpu_st.rays, "{}", sc.name);
+                    assert_eq!(st.rays_hit, cpu_st.rays_hit, "{}", sc.name);
+                    assert_eq!(st.nan_pixels, 0, "{}", sc.name);
+                    // The traversal and sample grid are exact copies: same samples taken.
+                    // With early termination on, a transmittance within rounding of the
+                    // threshold may stop a ray one sample apart.
+                    let slack = if sc.params.early_termination.is_some() {
+                        cpu_st.rays_hit / 100
+                    } else {
+                        0
+                    };
+                    assert!(
+                        st.samples.abs_diff(cpu_st.samples) <= slack,
+                        "{}: {} vs {} samples",
+                        sc.name,
+                        st.samples,
+                        cpu_st.samples
+                    );
+                    if !eight && slack == 0 {
+                        assert_eq!(st.data_leaves, cpu_st.data_leaves, "{}", sc.name);
+                        assert_eq!(st.empty_leaves, cpu_st.empty_leaves, "{}", sc.name);
+                    }
+                    let (min_psnr, max_abs) = if eight {
+                        (
+                            super::super::selftest::PARITY_PSNR_DB,
+                            super::super::selftest::PARITY_MAX_ABS,
+                        )
+                    } else {
+                        (100.0, 1e-3)
+                    };
+                    if p.is_some_and(|p| p < min_psnr) || m > max_abs {
+                        failures.push(format!("{} eight_bit={eight}: PSNR {p:?} max {m}", sc.name));
+                    }
+                }
+            }
+        }
+        assert!(failures.is_empty(), "{failures:#?}");
+    }
+
+    /// The homogeneous slab through the emulated kernel: `1 − e^(−σL)` within 1e-4.
+    #[test]
+    fn emulated_slab_is_exact() {
+        let exe = need_harness!();
+        let dir = tempfile::tempdir().unwrap();
+        let sdims = [24u64, 20, 50];
+        let vol = Volume::create(dir.path(), "slab", sdims, 16, |_| 0.5, MAX_GRID).unwrap();
+        let (array, ext) = cache_array(&vol);
+        let alpha0 = 0.05f32;
+        let (sw, sh) = (24u32, 20u32);
+        let d = sdims.map(|v| v as f64);
+        let sigma = -(1.0 - f64::from(alpha0)).ln();
+        for level in 0..3 {
+            for step in [0.5, 0.37, 2.3] {
+                let mut p =
+                    RenderParams::new(sw, sh, vec![[0.8, 0.6, 0.2, alpha0]; 16], (0.0, 1.0));
+                p.step = step;
+                p.early_termination = None;
+                p.background = [0.0; 4];
+                let cam = Camera {
+                    fov_y_deg: 20.0,
+                    ..Camera::looking_at(
+                        [0.5 * d[0] + 7.0, 0.5 * d[1] - 5.0, -60.0],
+                        [0.5 * d[0], 0.5 * d[1], 0.5 * d[2]],
+                    )
+                };
+                let rays = RayGen::new(&cam, sw, sh, [0.0; 3], [1.0; 3]);
+                let pt = vol.table(Table::Uniform(level)).unwrap();
+                for eight in [false, true] {
+                    let (img, _) = emulate(
+                        exe,
+                        "render",
+                        &p,
+                        &vol,
+                        &array,
+                        ext,
+                        Some(&pt),
+                        &rays,
+                        eight,
+                    );
+                    let mut worst = 0.0f64;
+                    for y in 0..sh {
+                        for x in 0..sw {
+                            let (o, dir) = rays.voxel_ray(x, y);
+                            let n = (dir[0] * dir[0] + dir[1] * dir[1] + dir[2] * dir[2]).sqrt();
+                            let want = clip_ray(o, dir.map(|v| v / n), d)
+                                .map_or(0.0, |(t0, t1)| 1.0 - (-sigma * (t1 - t0)).exp());
+                            worst = worst.max((f64::from(img.pixel(x, y)[3]) - want).abs());
+                        }
+                    }
+                    assert!(
+                        worst <= 1e-4,
+                        "level {level} step {step} 8-bit {eight}: {worst:e}"
+                    );
+                }
+            }
+        }
+    }
+
+    /// The in-core kernel over the assembled level 0 agrees with the paged kernel's level-0
+    /// cut (they differ only in how texel coordinates round).
+    #[test]
+    fn emulated_incore_matches_paged() {
+        let exe = need_harness!();
+        let dir = tempfile::tempdir().unwrap();
+        let vol = Volume::create(
+            dir.path(),
+            "smooth",
+            SMOOTH_DIMS,
+            16,
+            smooth_field(SMOOTH_DIMS),
+            MAX_GRID,
+        )
+        .unwrap();
+        let (array, ext) = cache_array(&vol);
+        let map = volt_format::MappedFile::open(&dir.path().join("smooth.volt")).unwrap();
+        let level0 = super::super::cache::assemble_level0(&vol.index, map.bytes()).unwrap();
+        let dims = SMOOTH_DIMS.map(|d| d as u32);
+        for sc in smooth_scenes(SMOOTH_DIMS, 96, 64)
+            .into_iter()
+            .filter(|s| s.table == Table::Uniform(0))
+        {
+            let pt = vol.table(sc.table).unwrap();
+            let (paged, ps) = emulate(
+                exe,
+                "render",
+                &sc.params,
+                &vol,
+                &array,
+                ext,
+                Some(&pt),
+                &sc.rays,
+                false,
+            );
+            let (incore, is) = emulate(
+                exe, "incore", &sc.params, &vol, &level0, dims, None, &sc.rays, false,
+            );
+            let p = psnr(&paged, &incore);
+            let m = paged.max_abs_diff(&incore);
+            eprintln!(
+                "{}: in-core vs paged PSNR {} dB, max {m:.2e}; samples {} vs {}",
+                sc.name,
+                p.map_or("∞".into(), |p| format!("{p:.1}")),
+                is.samples,
+                ps.samples
+            );
+            assert!(p.is_none_or(|p| p > 60.0) && m < 2e-3, "{}", sc.name);
+        }
+    }
+
+    /// The paging kernel puts every voxel of every queued brick where the texture reads it.
+    #[test]
+    fn emulated_pager_places_bricks() {
+        let exe = need_harness!();
+        for brick in [16u32, 33, 64] {
+            let dir = tempfile::tempdir().unwrap();
+            let d = dir.path();
+            let b = brick as usize;
+            let grid = [3u32, 2, 2];
+            let ext = grid.map(|g| g * brick);
+            let jobs: Vec<(u32, [u32; 3])> = vec![(0, [2, 1, 0]), (1, [0, 0, 1]), (2, [1, 1, 1])];
+            let staging: Vec<f32> = (0..jobs.len() * b * b * b)
+                .map(|i| i as f32 + 0.25)
+                .collect();
+            let queue: Vec<u32> = jobs
+                .iter()
+                .flat_map(|(s, c)| [*s, c[0], c[1], c[2]])
+                .collect();
+            write(d, "staging.bin", bytemuck::cast_slice(&staging));
+            write(d, "queue.bin", bytemuck::cast_slice(&queue));
+            std::fs::write(
+                d.join("params.txt"),
+                format!(
+                    "pager {} {} {} {brick} {}\n",
+                    ext[0],
+                    ext[1],
+                    ext[2],
+                    jobs.len()
+                ),
+            )
+            .unwrap();
+            run(exe, d);
+            let a = f32s(&std::fs::read(d.join("array.bin")).unwrap());
+            let (ax, ay) = (ext[0] as usize, ext[1] as usize);
+            let mut written = 0;
+            for (slot, c) in &jobs {
+                for z in 0..b {
+                    for y in 0..b {
+                        for x in 0..b {
+                            let want = staging[*slot as usize * b * b * b + (z * b + y) * b + x];
+                            let at = ((c[2] as usize * b + z) * ay + c[1] as usize * b + y) * ax
+                                + c[0] as usize * b
+                                + x;
+                            assert_eq!(a[at], want, "brick {brick} slot {slot} voxel {x},{y},{z}");
+                            written += 1;
+                        }
+                    }
+                }
+            }
+            assert_eq!(a.iter().filter(|&&v| v != 0.0).count(), written);
+        }
+    }
+}

@@ -1,0 +1,198 @@
+//! Entry points for the GPU machine inside the library's test binary, so that one binary
+//! built here (`scripts/gpu/build.sh`) runs the self-test and the benchmarks there without
+//! depending on the command line. Both are `#[ignore]`d: a plain `cargo test` never needs a
+//! GPU. `scripts/gpu/run_all.sh` runs them with `--ignored --exact`.
+//!
+//! Environment:
+//! - `VOLT_GPU_OUT`: folder for reports (`selftest.json`, `bench-$VOLT_BENCH_TAG.json`,
+//!   images of failed parity checks); default `target/gpu-out`.
+//! - `VOLT_GPU_WORK`: scratch folder for generated volumes; default the system temp dir.
+//! - `VOLT_BENCH_VOLT`: a `.volt` file to benchmark instead of the generated one.
+//! - `VOLT_BENCH_DIMS` (`512,512,512`), `VOLT_BENCH_BRICK` (64), `VOLT_BENCH_CACHE_MIB`
+//!   (256, the out-of-core frame loop's cache), `VOLT_BENCH_FRAMES` (48),
+//!   `VOLT_BENCH_SIZE` (`1280,720`), `VOLT_BENCH_REPEATS` (15).
+
+#[cfg(test)]
+mod tests {
+    use std::path::PathBuf;
+
+    use super::super::bench::{self, BenchOptions};
+    use super::super::selftest::{selftest, SelftestOptions};
+    use super::super::{available, Gpu};
+    use crate::store::write_analytic_volume;
+    use volt_format::DType;
+
+    fn env_path(k: &str) -> Option<PathBuf> {
+        std::env::var_os(k)
+            .filter(|v| !v.is_empty())
+            .map(PathBuf::from)
+    }
+
+    fn env_num<T: std::str::FromStr>(k: &str, default: T) -> T {
+        std::env::var(k)
+            .ok()
+            .and_then(|v| v.trim().parse().ok())
+            .unwrap_or(default)
+    }
+
+    fn env_list(k: &str, default: &[u64]) -> Vec<u64> {
+        std::env::var(k)
+            .ok()
+            .map(|v| v.split(',').filter_map(|x| x.trim().parse().ok()).collect())
+            .filter(|v: &Vec<u64>| v.len() == default.len())
+            .unwrap_or_else(|| default.to_vec())
+    }
+
+    fn out_dir() -> PathBuf {
+        let d = env_path("VOLT_GPU_OUT").unwrap_or_else(|| PathBuf::from("target/gpu-out"));
+        std::fs::create_dir_all(&d).expect("creating the output folder");
+        d
+    }
+
+    /// The full self-test; fails if any check fails (or there is no GPU).
+    #[test]
+    #[ignore = "needs a CUDA GPU: run by scripts/gpu/run_all.sh"]
+    fn gpu_selftest() {
+        let out = out_dir();
+        let opts = SelftestOptions {
+            out_dir: Some(out.join("selftest-images")),
+            write_all: std::env::var("VOLT_SELFTEST_WRITE_ALL").is_ok_and(|v| v == "1"),
+            work_dir: env_path("VOLT_GPU_WORK").map(|d| d.join("selftest")),
+            ..SelftestOptions::default()
+        };
+        let report = selftest(&opts).unwrap_or_else(|e| panic!("self-test could not run: {e}"));
+        println!("{}", report.to_text());
+        std::fs::write(
+            out.join("selftest.json"),
+            serde_json::to_string_pretty(&report).expect("serialisable"),
+        )
+        .expect("writing selftest.json");
+        assert!(report.passed(), "self-test failed (see above)");
+    }
+
+    /// Paging, in-core vs paged, and the frame loop; writes `bench-$VOLT_BENCH_TAG.json`.
+    #[test]
+    #[ignore = "needs a CUDA GPU: run by scripts/gpu/run_all.sh"]
+    fn gpu_bench() {
+        let info = available().unwrap_or_else(|e| panic!("no GPU: {e}"));
+        println!("device: {}", info.summary());
+        let out = out_dir();
+        let gpu = Gpu::open(0).unwrap_or_else(|e| panic!("{e}"));
+        let opts = BenchOptions {
+            warmup: 3,
+            repeats: env_num("VOLT_BENCH_REPEATS", 15usize),
+        };
+        let brick: u32 = env_num("VOLT_BENCH_BRICK", 64u32);
+        let volt = match env_path("VOLT_BENCH_VOLT") {
+            Some(p) => p,
+            None => {
+                let d = env_list("VOLT_BENCH_DIMS", &[512, 512, 512]);
+                let work = env_path("VOLT_GPU_WORK").unwrap_or_else(std::env::temp_dir);
+                std::fs::create_dir_all(&work).expect("work folder");
+                let p = work.join(format!("bench-{}x{}x{}-b{brick}.volt", d[0], d[1], d[2]));
+                if !p.exists() {
+                    let t = std::time::Instant::now();
+                    let (dx, dy, dz) = (d[0] as f64, d[1] as f64, d[2] as f64);
+                    // Smooth structure with a NaN island, evaluated at voxel centres of each
+                    // level (level voxel indices scaled back to level 0).
+                    let geo = volt_format::Geometry::new([d[0], d[1], d[2]], brick, 2).unwrap();
+                    let scales: Vec<[u32; 3]> = geo.levels.iter().map(|l| l.scale_log2).collect();
+                    write_analytic_volume(&p, [d[0], d[1], d[2]], brick, DType::F32, |l, i| {
+                        let s = scales[l];
+                        let q = [0, 1, 2].map(|a| (i[a] as f64 + 0.5) * (1u64 << s[a]) as f64);
+                        let r2 = (q[0] - 0.5 * dx).powi(2) + (q[1] - 0.45 * dy).powi(2);
+                        if r2 < (0.15 * dx).powi(2) && q[2] < 0.3 * dz {
+                            return f64::NAN;
+                        }
+                        0.5 + 0.3 * (q[0] / 23.0).sin() * (q[1] / 17.0).cos()
+                            + 0.2 * (q[2] / dz - 0.5)
+                    })
+                    .expect("writing the benchmark volume");
+                    println!(
+                        "generated {} in {:.1} s",
+                        p.display(),
+                        t.elapsed().as_secs_f64()
+                    );
+                }
+                p
+            }
+        };
+        let size = env_list("VOLT_BENCH_SIZE", &[1280, 720]);
+        let (w, h) = (size[0] as u32, size[1] as u32);
+
+        let paging = bench::bench_paging(&gpu, brick, 1024, Some(&volt), &opts)
+            .unwrap_or_else(|e| panic!("paging benchmark: {e}"));
+        println!(
+            "paging ({} bricks of {}³, {} MiB/pass, ring {}×{}): pager kernel {:.2} GB/s | CPU fill + page {:.2} GB/s | pinned cuMemcpy H2D {:.2} GB/s | D2D {:.1} GB/s (r+w)",
+            paging.bricks,
+            paging.brick,
+            paging.bytes >> 20,
+            paging.ring.0,
+            paging.ring.1,
+            paging.pager_gbps.median,
+            paging.end_to_end_gbps.median,
+            paging.memcpy_gbps.median,
+            paging.d2d_gbps.median
+        );
+        if let Some(d) = &paging.decode {
+            println!(
+                "paging from {} ({} bricks): {:.2} GB/s stored, {:.2} GB/s voxels",
+                volt.display(),
+                d.bricks,
+                d.stored_gbps.median,
+                d.voxel_gbps.median
+            );
+        }
+
+        let step = 0.5;
+        let incore = bench::bench_incore_vs_paged(&gpu, &volt, w, h, step, &opts)
+            .unwrap_or_else(|e| panic!("in-core benchmark: {e}"));
+        for r in &incore {
+            println!(
+                "{}×{} step {} ET {}: paged {:.3} ms ({:.2} Gsamples/s) vs in-core {:.3} ms ({:.2} Gsamples/s): ×{:.2}; images differ by PSNR {} dB, max {:.4}",
+                r.image.0,
+                r.image.1,
+                r.step,
+                if r.early_termination { "on" } else { "off" },
+                r.paged_ms.median,
+                r.paged_gsamples_per_s,
+                r.incore_ms.median,
+                r.incore_gsamples_per_s,
+                r.slowdown,
+                r.psnr_db.map_or("∞".into(), |p| format!("{p:.1}")),
+                r.max_abs
+            );
+        }
+
+        let cache_mib: usize = env_num("VOLT_BENCH_CACHE_MIB", 256usize);
+        let frames: usize = env_num("VOLT_BENCH_FRAMES", 48usize);
+        let fb = bench::bench_frames(&gpu, &volt, cache_mib, 512, frames, w, h)
+            .unwrap_or_else(|e| panic!("frame benchmark: {e}"));
+        println!(
+            "frames ({} frames, cache {} blocks, ≤{} uploads/frame): median cut {:.2} ms | table {:.2} ms | paging {:.2} ms | render {:.2} ms | frame {:.2} ms; {:.2} Gsamples/s",
+            fb.frames.len(),
+            fb.cache_blocks,
+            fb.uploads_per_frame,
+            fb.cut_ms.median,
+            fb.table_ms.median,
+            fb.paging_ms.median,
+            fb.render_ms.median,
+            fb.total_ms.median,
+            fb.gsamples_per_s
+        );
+        let all = serde_json::json!({
+            "device": info.summary(),
+            "volume": volt.display().to_string(),
+            "options": opts,
+            "paging": paging,
+            "incore_vs_paged": incore,
+            "frames": fb,
+        });
+        let tag = std::env::var("VOLT_BENCH_TAG").unwrap_or_else(|_| "run".into());
+        std::fs::write(
+            out.join(format!("bench-{tag}.json")),
+            serde_json::to_string_pretty(&all).expect("serialisable"),
+        )
+        .expect("writing the benchmark report");
+    }
+}

@@ -1,0 +1,116 @@
+//! [`CudaBackend`]: the session's [`Backend`] on the GPU (brick cache, pager, renderer), so
+//! that `crate::session::Session` drives the CUDA backend exactly as it drives the CPU one.
+//!
+//! ```no_run
+//! # fn run(vol: volt_render::session::Volume, scene: volt_render::scene::ResolvedScene,
+//! #        params: volt_render::backend::RenderParams,
+//! #        opts: volt_render::session::SessionOptions) -> anyhow::Result<()> {
+//! use volt_render::backend::cuda::{CudaBackend, Gpu};
+//! use volt_render::session::Session;
+//! let gpu = Gpu::open(0)?;
+//! let max = gpu.info().max_block_grid(vol.index.geometry.brick);
+//! let mut s = Session::new(vol, scene, params, &opts, |v, g| CudaBackend::new(gpu, v, g), max)?;
+//! let (image, stats) = s.frame(0)?;
+//! # Ok(()) }
+//! ```
+
+use super::{BrickCache, CudaError, Gpu, Pager, Renderer};
+use crate::backend::{RenderParams, RenderStats};
+use crate::image::Image;
+use crate::session::{Backend, PageReport, RayGen, SessionError, Volume};
+
+fn err(e: CudaError) -> SessionError {
+    SessionError::Backend {
+        backend: "cuda",
+        message: e.to_string(),
+    }
+}
+
+/// The GPU's brick cache, pager and ray caster behind the session's [`Backend`] trait.
+pub struct CudaBackend {
+    gpu: Gpu,
+    cache: BrickCache,
+    pager: Pager,
+    renderer: Renderer,
+}
+
+impl std::fmt::Debug for CudaBackend {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("CudaBackend")
+            .field("device", &self.gpu.info().name)
+            .field("grid", &self.cache.grid())
+            .finish()
+    }
+}
+
+impl CudaBackend {
+    /// A cache of `grid` blocks for `vol`'s bricks on `gpu` (fails with an out-of-memory error
+    /// that suggests a smaller `--cache` if the device cannot hold it).
+    pub fn new(gpu: Gpu, vol: &Volume, grid: [u32; 3]) -> Result<CudaBackend, SessionError> {
+        let brick = vol.index.geometry.brick;
+        let cache = BrickCache::new(&gpu, brick, grid).map_err(err)?;
+        let pager = Pager::with_defaults(&gpu, brick).map_err(err)?;
+        let renderer = Renderer::new(&gpu).map_err(err)?;
+        Ok(CudaBackend {
+            gpu,
+            cache,
+            pager,
+            renderer,
+        })
+    }
+
+    /// The device.
+    pub fn gpu(&self) -> &Gpu {
+        &self.gpu
+    }
+
+    /// The brick cache.
+    pub fn cache(&self) -> &BrickCache {
+        &self.cache
+    }
+}
+
+impl Backend for CudaBackend {
+    fn name(&self) -> &'static str {
+        "cuda"
+    }
+
+    fn grid(&self) -> [u32; 3] {
+        self.cache.grid()
+    }
+
+    /// Frees, uploads, and waits for the uploads to land, so that the session's paging time
+    /// includes the transfer rather than hiding it in the render that follows.
+    fn page(
+        &mut self,
+        vol: &Volume,
+        frees: &[u32],
+        loads: &[(u32, u32)],
+    ) -> Result<PageReport, SessionError> {
+        for &b in frees {
+            self.cache.evict(b);
+        }
+        let s = self
+            .pager
+            .upload(&self.gpu, &mut self.cache, &vol.index, vol.bytes(), loads)
+            .map_err(err)?;
+        self.gpu.synchronize().map_err(err)?;
+        Ok(PageReport {
+            bricks: s.bricks,
+            bytes: s.bytes,
+            stored_bytes: s.stored_bytes,
+        })
+    }
+
+    fn render(
+        &mut self,
+        vol: &Volume,
+        params: &RenderParams,
+        pt: &[u32],
+        rays: &RayGen,
+    ) -> Result<(Image, RenderStats), SessionError> {
+        self.renderer
+            .render(&self.gpu, params, pt, &vol.dg, &self.cache, rays)
+            .map_err(err)
+    }
+}

@@ -1,0 +1,114 @@
+// host_harness.cpp — runs the kernels on the host through host_emu.h, for the emulation test
+// (crates/volt-render/src/backend/cuda/emulation.rs). Not part of any GPU build.
+//
+//   host_harness DIR
+//
+// DIR/params.txt: `render|incore ax ay az lut_n eight_bit` or `pager ax ay az brick n`.
+// render/incore read frame.bin (one VoltFrame), volume.bin (ax·ay·az floats: the brick cache
+// array or the in-core volume), lut.bin (lut_n float4) and, for render, pt.bin; they write
+// image.bin (width·height float4) and stats.bin (VOLT_NUM_STATS u64). pager reads
+// staging.bin and queue.bin and writes array.bin (the ax·ay·az array after paging into zeros).
+#include "host_emu.h"
+
+#include "incore.cu"
+#include "pager.cu"
+#include "render.cu"
+
+#include <cstdio>
+#include <fstream>
+#include <iterator>
+#include <string>
+
+static std::vector<char> slurp(const std::string& p) {
+    std::ifstream f(p, std::ios::binary);
+    if (!f) {
+        std::fprintf(stderr, "host_harness: cannot read %s\n", p.c_str());
+        std::exit(3);
+    }
+    return std::vector<char>(std::istreambuf_iterator<char>(f), {});
+}
+
+template <class T> static std::vector<T> load(const std::string& p) {
+    std::vector<char> b = slurp(p);
+    std::vector<T> v(b.size() / sizeof(T));
+    std::memcpy(v.data(), b.data(), v.size() * sizeof(T));
+    return v;
+}
+
+static void dump(const std::string& p, const void* d, size_t n) {
+    std::ofstream f(p, std::ios::binary);
+    f.write((const char*)d, (std::streamsize)n);
+    if (!f) {
+        std::fprintf(stderr, "host_harness: cannot write %s\n", p.c_str());
+        std::exit(3);
+    }
+}
+
+int main(int argc, char** argv) {
+    if (argc != 2) {
+        std::fprintf(stderr, "usage: host_harness DIR\n");
+        return 2;
+    }
+    const std::string dir = argv[1];
+    FILE* pf = std::fopen((dir + "/params.txt").c_str(), "r");
+    if (!pf) return 3;
+    char kind[32] = {0};
+    unsigned ax = 0, ay = 0, az = 0, a4 = 0, a5 = 0;
+    if (std::fscanf(pf, "%31s %u %u %u %u %u", kind, &ax, &ay, &az, &a4, &a5) != 6) return 4;
+    std::fclose(pf);
+    const std::string k = kind;
+    if (k == "pager") {
+        const unsigned brick = a4, n = a5;
+        std::vector<float> staging = load<float>(dir + "/staging.bin");
+        std::vector<VoltUpload> queue = load<VoltUpload>(dir + "/queue.bin");
+        std::vector<float> array((size_t)ax * ay * az, 0.0f);
+        const cudaSurfaceObject_t surf = emu_register(array.data(), ax, ay, az, 1);
+        const unsigned tx = (brick + 31) / 32 > 4 ? 128 : ((brick + 31) / 32) * 32;
+        blockDim = {tx, 256 / tx, 1};
+        for (unsigned b = 0; b < n; ++b) {
+            blockIdx = {b, 0, 0};
+            for (unsigned y = 0; y < blockDim.y; ++y)
+                for (unsigned x = 0; x < blockDim.x; ++x) {
+                    threadIdx = {x, y, 0};
+                    volt_pager(surf, staging.data(), queue.data(), brick);
+                }
+        }
+        dump(dir + "/array.bin", array.data(), array.size() * 4);
+        return 0;
+    }
+    emu_eight_bit() = a5 != 0;
+    std::vector<char> fb = slurp(dir + "/frame.bin");
+    if (fb.size() != sizeof(VoltFrame)) {
+        std::fprintf(stderr, "host_harness: frame.bin has %zu bytes, VoltFrame %zu\n", fb.size(),
+                     sizeof(VoltFrame));
+        return 5;
+    }
+    VoltFrame frame;
+    std::memcpy(&frame, fb.data(), sizeof frame);
+    std::vector<float> volume = load<float>(dir + "/volume.bin");
+    if (volume.size() != (size_t)ax * ay * az) return 6;
+    std::vector<float> lut = load<float>(dir + "/lut.bin");
+    if (lut.size() != 4 * (size_t)a4) return 7;
+    const cudaTextureObject_t vtex = emu_register(volume.data(), ax, ay, az, 1);
+    const cudaTextureObject_t ltex = emu_register(lut.data(), a4, 1, 1, 4);
+    std::vector<unsigned> pt;
+    if (k == "render") pt = load<unsigned>(dir + "/pt.bin");
+    std::vector<float4> out((size_t)frame.width * frame.height);
+    unsigned long long stats[VOLT_NUM_STATS] = {0};
+    blockDim = {16, 8, 1};
+    for (unsigned by = 0; by < (frame.height + 7) / 8; ++by)
+        for (unsigned bx = 0; bx < (frame.width + 15) / 16; ++bx) {
+            blockIdx = {bx, by, 0};
+            for (unsigned y = 0; y < 8; ++y)
+                for (unsigned x = 0; x < 16; ++x) {
+                    threadIdx = {x, y, 0};
+                    if (k == "render")
+                        volt_render(&frame, pt.data(), vtex, ltex, out.data(), stats);
+                    else
+                        volt_incore(&frame, vtex, ltex, out.data(), stats);
+                }
+        }
+    dump(dir + "/image.bin", out.data(), out.size() * sizeof(float4));
+    dump(dir + "/stats.bin", stats, sizeof stats);
+    return 0;
+}

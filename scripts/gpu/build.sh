@@ -1,0 +1,30 @@
+#!/usr/bin/env bash
+# Builds, on this (GPU-less) machine, what scripts/gpu/run_all.sh runs on the GPU machine, into
+# .dev/bin/ (ignored by git; carry it with the run):
+#   volt-render-lib-tests   the volt-render library's test binary: the GPU self-test and the
+#                           GPU benchmarks are #[ignore]d tests in it (backend/cuda/gpu_tests.rs)
+#   volt-render, volt-brick release binaries, when they build (the CLI's own `selftest`)
+# Nothing CUDA is needed here: kernels are compiled by NVRTC on the GPU machine at start-up.
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+mkdir -p .dev/bin
+json=$(cargo test --release -p volt-render --lib --no-run --message-format=json)
+exe=$(printf '%s\n' "$json" | grep '"reason":"compiler-artifact"' | grep '"test":true' |
+  grep -o '"executable":"[^"]*"' | tail -n1 | cut -d'"' -f4)
+if [ -z "$exe" ] || [ ! -x "$exe" ]; then
+  echo "build.sh: could not find the volt-render library test binary" >&2
+  exit 1
+fi
+cp -f "$exe" .dev/bin/volt-render-lib-tests
+if cargo build --release -p volt-render -p volt-brick 2>.dev/bin/cargo-build.log; then
+  cp -f target/release/volt-render target/release/volt-brick .dev/bin/
+else
+  echo "build.sh: release binaries did not build (see .dev/bin/cargo-build.log); run_all.sh runs without them" >&2
+  rm -f .dev/bin/volt-render .dev/bin/volt-brick
+fi
+# Smaller to carry; the binaries keep their symbols' names for panics.
+for f in .dev/bin/volt-render-lib-tests .dev/bin/volt-render .dev/bin/volt-brick; do
+  if [ -f "$f" ]; then strip --strip-debug "$f" 2>/dev/null || true; fi
+done
+du -sh .dev/bin/* >&2
+echo "build.sh: done; run on the GPU machine with carry [\".dev/bin\"]: scripts/gpu/run_all.sh" >&2

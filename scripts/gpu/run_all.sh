@@ -1,0 +1,110 @@
+#!/usr/bin/env bash
+# The one script to run on the GPU machine. Needs the binaries that scripts/gpu/build.sh puts in
+# .dev/bin/ (carry ".dev/bin"); builds nothing and installs nothing.
+#
+#   scripts/gpu/run_all.sh
+#
+# 1. the device (nvidia-smi) and where NVRTC was found;
+# 2. the GPU self-test: CPU-vs-GPU parity (PSNR, max |Δ|), homogeneous slabs (1 − e^(−σL)),
+#    traversal and texture-unit probes (backend/cuda/selftest.rs);
+# 3. the CLI's own `volt-render selftest --require-gpu`, when that binary is there;
+# 4. the benchmarks (backend/cuda/bench.rs): paging vs pinned cuMemcpy, paged vs in-core, the
+#    per-frame split; on a generated 512³ volume, and on `volt-brick synth ocean` when
+#    volt-brick is there.
+# Writes under $OUT (default target/gpu-out): run_all.log, selftest.json, bench-*.json,
+# images.tar.gz (images of failed parity checks, if any). Numbers are measured, never written
+# in here. Exit status: 0 only if the self-test passed.
+set -uo pipefail
+cd "$(dirname "$0")/../.." || exit 2
+OUT=${OUT:-$PWD/target/gpu-out}
+mkdir -p "$OUT"
+exec > >(tee -a "$OUT/run_all.log") 2>&1
+bin=$PWD/.dev/bin
+work=${VOLT_GPU_WORK:-/tmp/volt-gpu-work}
+mkdir -p "$work"
+export VOLT_GPU_OUT=$OUT VOLT_GPU_WORK=$work VOLT_KERNEL_CACHE=$work/kernel-cache
+export RUST_BACKTRACE=1
+
+echo "== run_all.sh $(date -u +%Y-%m-%dT%H:%M:%SZ) on $(hostname)"
+nvidia-smi --query-gpu=name,driver_version,memory.total,memory.used,temperature.gpu,clocks.sm,clocks.max.sm,power.draw \
+  --format=csv 2>&1 || echo "nvidia-smi failed"
+nproc 2>/dev/null | sed 's/^/cpus: /'
+if [ ! -x "$bin/volt-render-lib-tests" ]; then
+  echo "run_all.sh: $bin/volt-render-lib-tests missing: run scripts/gpu/build.sh here first and carry .dev/bin" >&2
+  exit 2
+fi
+
+# NVRTC (libnvrtc.so.13): the toolkit's, else a pip wheel's (PyTorch brings nvidia-cuda-nvrtc).
+nvrtc_dir=""
+for d in /usr/local/cuda/lib64 /usr/local/cuda/targets/x86_64-linux/lib /usr/local/cuda-13*/lib64; do
+  if [ -e "$d/libnvrtc.so.13" ]; then nvrtc_dir=$d; break; fi
+done
+if [ -z "$nvrtc_dir" ]; then
+  for py in python3 python; do
+    d=$("$py" -c 'import nvidia, os; print(os.path.dirname(list(nvidia.__path__)[0]))' 2>/dev/null) || continue
+    f=$(find "$d" -name 'libnvrtc.so.13*' 2>/dev/null | head -n1)
+    if [ -n "$f" ]; then nvrtc_dir=$(dirname "$f"); break; fi
+  done
+fi
+if [ -z "$nvrtc_dir" ]; then
+  f=$(ldconfig -p 2>/dev/null | grep -o '/[^ ]*libnvrtc.so.13[^ ]*' | head -n1)
+  [ -n "$f" ] && nvrtc_dir=$(dirname "$f")
+fi
+if [ -n "$nvrtc_dir" ]; then
+  echo "NVRTC: $nvrtc_dir"
+  export LD_LIBRARY_PATH="$nvrtc_dir${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
+else
+  echo "NVRTC: libnvrtc.so.13 not found; the kernels cannot be compiled (the self-test will say so)"
+fi
+ldd "$bin/volt-render-lib-tests" | grep -i "not found" && echo "run_all.sh: missing shared libraries (above)"
+
+run() { # name timeout command...
+  local name=$1 t=$2
+  shift 2
+  echo
+  echo "== $name: $*"
+  local s=$SECONDS
+  timeout "$t" "$@"
+  local rc=$?
+  echo "== $name: exit $rc after $((SECONDS - s)) s"
+  return $rc
+}
+
+tests=$bin/volt-render-lib-tests
+run selftest 300 "$tests" --ignored --exact backend::cuda::gpu_tests::tests::gpu_selftest \
+  --nocapture --test-threads 1
+selftest_rc=$?
+
+if [ -x "$bin/volt-render" ] && "$bin/volt-render" --help 2>/dev/null | grep -q selftest; then
+  run cli-selftest 300 "$bin/volt-render" selftest --require-gpu --dir "$work/cli-selftest"
+fi
+
+# Benchmarks: the generated volume (512³ f32, 64³ bricks, smooth field with a NaN island).
+VOLT_BENCH_TAG=generated run bench-generated 420 "$tests" --ignored --exact \
+  backend::cuda::gpu_tests::tests::gpu_bench --nocapture --test-threads 1
+# The ocean-like file (flat, NaN land) when volt-brick is there and time is left in a
+# 10-minute call (synth takes ~15 s on 16 cores, the benchmarks about a minute).
+if [ -x "$bin/volt-brick" ] && [ "$SECONDS" -lt "${VOLT_OCEAN_DEADLINE_S:-330}" ]; then
+  ocean=$work/ocean-1801x1197x80.volt
+  if [ ! -f "$ocean" ]; then
+    run synth-ocean 300 "$bin/volt-brick" synth ocean --dims 1801,1197,80 -o "$ocean" --progress never
+  fi
+  if [ -f "$ocean" ]; then
+    VOLT_BENCH_TAG=ocean VOLT_BENCH_VOLT=$ocean run bench-ocean 420 "$tests" --ignored --exact \
+      backend::cuda::gpu_tests::tests::gpu_bench --nocapture --test-threads 1
+  fi
+fi
+
+if [ -d "$OUT/selftest-images" ] && [ -n "$(ls -A "$OUT/selftest-images" 2>/dev/null)" ]; then
+  tar -czf "$OUT/images.tar.gz" -C "$OUT" selftest-images && rm -rf "$OUT/selftest-images"
+fi
+rm -rf "$OUT/selftest-images"
+
+echo
+echo "== summary"
+echo "self-test exit status: $selftest_rc (0 = every check passed)"
+grep -E '^FAIL ' "$OUT/run_all.log" || echo "no failed checks listed"
+grep -E '^(PASSED|FAILED): ' "$OUT/run_all.log" || true
+grep -E '^(paging|frames|[0-9]+×[0-9]+ step)' "$OUT/run_all.log" || true
+ls -la "$OUT"
+exit $selftest_rc
