@@ -13,8 +13,8 @@ bin=$here/target/release
 "$bin/volt-brick" verify "$out/ocean.volt"
 "$bin/volt-brick" info "$out/ocean.volt"
 if [ -x "$bin/volt-render" ]; then
-  "$bin/volt-render" "$out/ocean.volt" -o "$out/frames/frame_%04d.png" --orbit 24:30 \
-    --size 640x480 --colormap thermal --stats "$out/stats.jsonl" --force
+  "$bin/volt-render" "$out/ocean.volt" -o "$out/frames/frame_%04d.png" \
+    --scene "$here/scripts/demo-ocean.json" --stats "$out/stats.jsonl" --force
   echo "frames: $out/frames/ (24 PNG files), per-frame stats: $out/stats.jsonl"
 fi
 echo "volume: $out/ocean.volt"

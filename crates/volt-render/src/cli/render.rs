@@ -274,17 +274,18 @@ impl Render {
             .world_bbox(meta.dims, meta.spacing, meta.origin);
         let resolved = scene.resolve(data_range, bbox)?;
         let total = resolved.camera.frames();
-        if total > 1 && !pattern.is_numbered() {
-            return Err(frames::FramesError::NeedsPattern {
-                frames: total,
-                pattern: output.clone(),
-            }
-            .into());
-        }
         let range = match &self.frames {
             Some(s) => frames::parse_range(s, total)?,
             None => 0..total,
         };
+        // One selected frame may go to a plain file name; several need a number in the name.
+        if range.len() > 1 && !pattern.is_numbered() {
+            return Err(frames::FramesError::NeedsPattern {
+                frames: range.len(),
+                pattern: output.clone(),
+            }
+            .into());
+        }
         let shard = match &self.shard {
             Some(s) => Shard::parse(s)?,
             None => Shard::from_env(|k| std::env::var(k).ok())?.unwrap_or(Shard::ALL),
