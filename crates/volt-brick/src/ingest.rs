@@ -30,6 +30,8 @@ pub struct IngestOptions {
     pub spacing: Option<[f64; 3]>,
     /// Options to record in the provenance.
     pub recorded: serde_json::Value,
+    /// Store as 8- or 16-bit codes (`--quantize`, see [`crate::quantize`]).
+    pub quantize: Option<crate::quantize::QuantizeOptions>,
 }
 
 impl Default for IngestOptions {
@@ -43,6 +45,7 @@ impl Default for IngestOptions {
             fill_values: Vec::new(),
             spacing: None,
             recorded: serde_json::Value::Null,
+            quantize: None,
         }
     }
 }
@@ -179,6 +182,9 @@ pub fn ingest(
     opts: &IngestOptions,
     progress: &(dyn Fn(u64, u64) + Sync),
 ) -> Result<IngestReport, IngestError> {
+    if let Some(q) = &opts.quantize {
+        return crate::quantize::ingest_quantized(src, out, opts, q, progress);
+    }
     let start = Instant::now();
     let desc = src.desc().clone();
     let geo = Geometry::new(desc.dims, opts.brick, opts.ghost)?;

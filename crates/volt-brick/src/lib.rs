@@ -12,6 +12,7 @@ pub mod extract;
 pub mod ingest;
 pub mod input;
 pub mod pipeline;
+pub mod quantize;
 pub mod synth;
 pub mod units;
 pub mod verify;

@@ -21,7 +21,7 @@ use std::sync::{Arc, Mutex};
 use rayon::prelude::*;
 use volt_format::{BrickKind, BrickStats, Codec, Geometry, VoltWriter};
 
-use crate::voxel::Voxel;
+use crate::voxel::{RunStats, Voxel};
 
 /// Statistics of the level-0 voxels inside one coarse voxel.
 #[derive(Clone, Copy, Debug, Default)]
@@ -287,38 +287,24 @@ impl<T: Voxel> LevelRun<T> {
         let b = geo.brick as usize;
         let g = geo.ghost as usize;
         let core = geo.core() as u64;
-        let (mut min, mut max) = (f64::INFINITY, f64::NEG_INFINITY);
-        let mut any_missing = false;
-        let first = vox[0];
-        let mut all_equal = true;
-        for &v in &vox {
-            if v.is_missing() {
-                any_missing = true;
-            } else {
-                let f = v.to_f64();
-                min = min.min(f);
-                max = max.max(f);
-            }
-            all_equal &= v == first;
+        let mut whole = RunStats::EMPTY;
+        for row in vox.chunks_exact(b) {
+            whole.add(T::run_stats(row));
         }
+        let (min, max) = (whole.min, whole.max);
+        let any_missing = whole.valid < vox.len() as u64;
+        // every voxel valid and min = max: constant
+        let all_equal = min == max;
         // core statistics, over the voxels inside the level's extent
         let ext = [0, 1, 2].map(|a| (self.dims[a] - coord[a] * core).min(core) as usize);
-        let (mut valid, mut sum, mut cmin, mut cmax) =
-            (0u64, 0.0f64, f64::INFINITY, f64::NEG_INFINITY);
+        let mut cs = RunStats::EMPTY;
         for kz in 0..ext[2] {
             for jy in 0..ext[1] {
                 let o = ((kz + g) * b + jy + g) * b + g;
-                for &v in &vox[o..o + ext[0]] {
-                    if !v.is_missing() {
-                        let f = v.to_f64();
-                        valid += 1;
-                        sum += f;
-                        cmin = cmin.min(f);
-                        cmax = cmax.max(f);
-                    }
-                }
+                cs.add(T::run_stats(&vox[o..o + ext[0]]));
             }
         }
+        let (valid, sum, cmin, cmax) = (cs.valid, cs.sum, cs.min, cs.max);
         let core_voxels = (ext[0] * ext[1] * ext[2]) as f64;
         let all_missing = min > max;
         let kind = if all_missing {

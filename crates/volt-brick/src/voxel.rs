@@ -22,6 +22,35 @@ pub trait Voxel:
     fn extend_le(vals: &[Self], out: &mut Vec<u8>);
     /// Reads native-endian values from `bytes` of this type.
     fn from_ne_bytes(bytes: &[u8], out: &mut [Self]);
+    /// Valid count, sum, min and max of a run of voxels (min > max when none is valid).
+    /// Specialised per type so that the per-brick statistics vectorise.
+    fn run_stats(vals: &[Self]) -> RunStats;
+}
+
+/// Statistics of a run of voxels.
+#[derive(Clone, Copy, Debug)]
+pub struct RunStats {
+    /// Valid voxels.
+    pub valid: u64,
+    /// Sum of the valid voxels.
+    pub sum: f64,
+    /// Smallest valid voxel (+∞ when none).
+    pub min: f64,
+    /// Largest valid voxel (−∞ when none).
+    pub max: f64,
+}
+
+impl RunStats {
+    /// Nothing seen.
+    pub const EMPTY: RunStats =
+        RunStats { valid: 0, sum: 0.0, min: f64::INFINITY, max: f64::NEG_INFINITY };
+    /// Adds another run.
+    pub fn add(&mut self, o: RunStats) {
+        self.valid += o.valid;
+        self.sum += o.sum;
+        self.min = self.min.min(o.min);
+        self.max = self.max.max(o.max);
+    }
 }
 
 macro_rules! int_voxel {
@@ -55,6 +84,18 @@ macro_rules! int_voxel {
                 for (o, c) in out.iter_mut().zip(bytes.chunks_exact(S)) {
                     *o = <$t>::from_ne_bytes(c.try_into().expect("chunk"));
                 }
+            }
+            fn run_stats(vals: &[Self]) -> RunStats {
+                if vals.is_empty() {
+                    return RunStats::EMPTY;
+                }
+                let (mut lo, mut hi, mut sum) = (<$t>::MAX, <$t>::MIN, 0u64);
+                for &v in vals {
+                    lo = lo.min(v);
+                    hi = hi.max(v);
+                    sum += v as u64;
+                }
+                RunStats { valid: vals.len() as u64, sum: sum as f64, min: lo as f64, max: hi as f64 }
             }
         }
     };
@@ -94,6 +135,18 @@ macro_rules! float_voxel {
                 for (o, c) in out.iter_mut().zip(bytes.chunks_exact(S)) {
                     *o = <$t>::from_ne_bytes(c.try_into().expect("chunk"));
                 }
+            }
+            fn run_stats(vals: &[Self]) -> RunStats {
+                // min/max ignore NaN; the sum and count skip it explicitly
+                let (mut lo, mut hi, mut sum, mut n) = (<$t>::INFINITY, <$t>::NEG_INFINITY, 0.0f64, 0u64);
+                for &v in vals {
+                    lo = lo.min(v);
+                    hi = hi.max(v);
+                    let ok = !v.is_nan();
+                    n += ok as u64;
+                    sum += if ok { v as f64 } else { 0.0 };
+                }
+                RunStats { valid: n, sum, min: lo as f64, max: hi as f64 }
             }
         }
     };

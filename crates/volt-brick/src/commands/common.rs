@@ -9,6 +9,7 @@ use anyhow::{bail, Context};
 use volt_brick::ingest::{IngestOptions, IngestReport};
 use volt_brick::input::VolumeSource;
 use volt_brick::pipeline::CodecChoice;
+use volt_brick::quantize::QuantizeOptions;
 use volt_brick::units::{format_bytes, parse_bytes};
 
 /// When to draw a progress bar.
@@ -43,6 +44,12 @@ pub struct BrickArgs {
     /// Replace an existing output file.
     #[arg(long)]
     pub force: bool,
+    /// Store 16- or 8-bit codes with a scale and offset (u16, u8; docs/ACCURACY.md).
+    #[arg(long)]
+    pub quantize: Option<String>,
+    /// Value range LO,HI mapped onto the codes (default: a first pass finds the data range).
+    #[arg(long, allow_hyphen_values = true, requires = "quantize")]
+    pub quantize_range: Option<String>,
 }
 
 /// Parses `none`, `zstd`, `zstd:LEVEL`.
@@ -187,6 +194,10 @@ pub fn run_ingest(
         fill_values,
         spacing,
         recorded,
+        quantize: (args.quantize.as_deref())
+            .map(|q| QuantizeOptions::parse(q, args.quantize_range.as_deref()))
+            .transpose()
+            .map_err(anyhow::Error::msg)?,
     };
     if !args.force && out.exists() {
         bail!(

@@ -3,15 +3,15 @@
 use std::path::PathBuf;
 
 use anyhow::{bail, Context};
-use volt_brick::input::{self, Endian, Overrides};
+use volt_brick::input::{self, Endian, NetcdfOptions, Overrides, Positive};
 use volt_format::DType;
 
 use super::common::{parse_triple, run_ingest, BrickArgs};
 
-/// Brick a raw, NRRD or MetaImage volume into a .volt file.
+/// Brick a raw, NRRD, MetaImage or NetCDF volume into a .volt file.
 #[derive(clap::Args, Debug)]
 pub struct Ingest {
-    /// Input volume: raw (describe it with --dims/--dtype), .nrrd, .nhdr or .mhd.
+    /// Input volume: raw (describe it with --dims/--dtype), .nrrd, .nhdr, .mhd or .nc (NetCDF).
     pub input: PathBuf,
     /// Output .volt file.
     #[arg(short, long)]
@@ -37,8 +37,85 @@ pub struct Ingest {
     /// Accept a raw data file longer than header + voxels (e.g. a trailing newline).
     #[arg(long)]
     pub allow_trailing_bytes: bool,
+    /// NetCDF: the variable to ingest (default: the only data variable of 2 or more dimensions).
+    #[arg(long)]
+    pub var: Option<String>,
+    /// NetCDF: index along the time dimension.
+    #[arg(long)]
+    pub time: Option<u64>,
+    /// NetCDF: fix other dimensions at an index, DIM=INDEX (comma-separated or repeated).
+    #[arg(long, value_delimiter = ',')]
+    pub select: Vec<String>,
+    /// NetCDF: the dimension to use as z (depth or level), when the automatic choice is wrong.
+    #[arg(long)]
+    pub level_axis: Option<String>,
+    /// NetCDF: which way the z coordinate increases, up or down (replaces the file's `positive`).
+    #[arg(long)]
+    pub positive: Option<String>,
+    /// NetCDF: keep the file's order along every axis (no flip to up-is-up, no longitude roll).
+    #[arg(long)]
+    pub keep_order: bool,
+    /// Mask volume: voxels where it is 0 (or NaN) become missing. Raw unless .nrrd/.nhdr/.mhd.
+    #[arg(long)]
+    pub mask: Option<PathBuf>,
+    /// Mask dimensions X,Y (applied to every z layer) or X,Y,Z.
+    #[arg(long)]
+    pub mask_dims: Option<String>,
+    /// Mask voxel type: u8, u16, i16, u32, f32, f64.
+    #[arg(long)]
+    pub mask_dtype: Option<String>,
+    /// Byte order of the mask: little (default for raw) or big.
+    #[arg(long)]
+    pub mask_endian: Option<String>,
     #[command(flatten)]
     pub brick: BrickArgs,
+}
+
+fn parse_dtype(d: &str, flag: &str) -> anyhow::Result<DType> {
+    DType::parse(d).with_context(|| {
+        format!("unknown {flag} {d:?} (expected one of u8, u16, i16, u32, f32, f64)")
+    })
+}
+
+fn parse_endian(e: Option<&str>, flag: &str) -> anyhow::Result<Option<Endian>> {
+    Ok(match e {
+        None => None,
+        Some("little") => Some(Endian::Little),
+        Some("big") => Some(Endian::Big),
+        Some(e) => bail!("unknown {flag} {e:?} (expected little or big)"),
+    })
+}
+
+/// Parses `--select DIM=INDEX` entries.
+fn parse_select(v: &[String]) -> anyhow::Result<Vec<(String, u64)>> {
+    v.iter()
+        .map(|s| s.trim())
+        .filter(|s| !s.is_empty())
+        .map(|s| {
+            let (d, i) = s
+                .split_once('=')
+                .with_context(|| format!("--select: {s:?} is not DIM=INDEX"))?;
+            let i: u64 = i.trim().parse().with_context(|| {
+                format!("--select: index {i:?} of {d:?} is not a non-negative integer")
+            })?;
+            Ok((d.trim().to_string(), i))
+        })
+        .collect()
+}
+
+/// Parses `--mask-dims X,Y` or `X,Y,Z` (a 2-D mask is X×Y×1).
+fn parse_mask_dims(s: &str) -> anyhow::Result<[u64; 3]> {
+    let parts: Vec<&str> = s.split(',').map(str::trim).collect();
+    let v: Vec<u64> = parts
+        .iter()
+        .map(|p| p.parse::<u64>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| anyhow::anyhow!("--mask-dims must be X,Y or X,Y,Z (integers), got {s:?}"))?;
+    match v.as_slice() {
+        [x, y] => Ok([*x, *y, 1]),
+        [x, y, z] => Ok([*x, *y, *z]),
+        _ => bail!("--mask-dims must be X,Y or X,Y,Z, got {s:?}"),
+    }
 }
 
 /// Parses `--missing`: NaN is always missing for floats; numbers become fill values.
@@ -74,6 +151,16 @@ impl Ingest {
             spacing,
             missing,
             allow_trailing_bytes,
+            var,
+            time,
+            select,
+            level_axis,
+            positive,
+            keep_order,
+            mask,
+            mask_dims,
+            mask_dtype,
+            mask_endian,
             brick,
         } = self;
         let dims = dims
@@ -82,18 +169,9 @@ impl Ingest {
             .transpose()?;
         let dtype = dtype
             .as_deref()
-            .map(|d| {
-                DType::parse(d).with_context(|| {
-                    format!("unknown --dtype {d:?} (expected one of u8, u16, i16, u32, f32, f64)")
-                })
-            })
+            .map(|d| parse_dtype(d, "--dtype"))
             .transpose()?;
-        let endian = match endian.as_deref() {
-            None => None,
-            Some("little") => Some(Endian::Little),
-            Some("big") => Some(Endian::Big),
-            Some(e) => bail!("unknown --endian {e:?} (expected little or big)"),
-        };
+        let endian = parse_endian(endian.as_deref(), "--endian")?;
         let spacing = spacing
             .as_deref()
             .map(|s| parse_triple::<f64>(s, "--spacing"))
@@ -114,9 +192,95 @@ impl Ingest {
         let oo = input::OpenOptions {
             allow_trailing_bytes: *allow_trailing_bytes,
         };
+        let select = parse_select(select)?;
+        let positive = match positive.as_deref() {
+            None => None,
+            Some("up") => Some(Positive::Up),
+            Some("down") => Some(Positive::Down),
+            Some(p) => bail!("unknown --positive {p:?} (expected up or down)"),
+        };
+        let nco = NetcdfOptions {
+            var: var.clone(),
+            time: *time,
+            select: select.clone(),
+            level_axis: level_axis.clone(),
+            positive,
+            keep_order: *keep_order,
+        };
         // The input errors name the path already.
-        let src = input::open_with(input, &ov, &oo)?;
-        let recorded = serde_json::json!({
+        let src = if input::is_netcdf(input) {
+            input::open_netcdf(input, &ov, &nco)?
+        } else {
+            let mut nc_flags = Vec::new();
+            for (flag, set) in [
+                ("--var", var.is_some()),
+                ("--time", time.is_some()),
+                ("--select", !select.is_empty()),
+                ("--level-axis", level_axis.is_some()),
+                ("--positive", positive.is_some()),
+                ("--keep-order", *keep_order),
+            ] {
+                if set {
+                    nc_flags.push(flag);
+                }
+            }
+            if !nc_flags.is_empty() {
+                bail!(
+                    "{}: {} apply only to NetCDF input (.nc)",
+                    input.display(),
+                    nc_flags.join(", ")
+                );
+            }
+            input::open_with(input, &ov, &oo)?
+        };
+        if let Some(z) = src.axes().and_then(|a| a.pointer("/z/positive_from")) {
+            if z.as_str().is_some_and(|s| s.starts_with("assumed")) {
+                let dim = src.axes().and_then(|a| a.pointer("/z/dim")).cloned();
+                eprintln!(
+                    "volt-brick: note: z dimension {} has no positive attribute: assumed up \
+                     (values increase upwards); give --positive down if it is a depth",
+                    dim.unwrap_or_default()
+                );
+            }
+        }
+        let src = match mask {
+            None => {
+                if mask_dims.is_some() || mask_dtype.is_some() || mask_endian.is_some() {
+                    bail!("--mask-dims, --mask-dtype and --mask-endian need --mask FILE");
+                }
+                src
+            }
+            Some(m) => {
+                let mdims = mask_dims.as_deref().map(parse_mask_dims).transpose()?;
+                let mdtype = mask_dtype
+                    .as_deref()
+                    .map(|d| parse_dtype(d, "--mask-dtype"))
+                    .transpose()?;
+                let header = matches!(
+                    m.extension()
+                        .and_then(|e| e.to_str())
+                        .map(str::to_ascii_lowercase)
+                        .as_deref(),
+                    Some("nrrd" | "nhdr" | "mhd" | "mha")
+                );
+                if !header && (mdims.is_none() || mdtype.is_none()) {
+                    bail!(
+                        "--mask {}: a raw mask needs --mask-dims X,Y[,Z] and --mask-dtype \
+                         (and --mask-endian big if it is big-endian)",
+                        m.display()
+                    );
+                }
+                let mov = Overrides {
+                    dims: mdims,
+                    dtype: mdtype,
+                    endian: parse_endian(mask_endian.as_deref(), "--mask-endian")?,
+                    ..Overrides::default()
+                };
+                let mask_src = input::open(m, &mov).context("--mask")?;
+                input::apply_mask(src, mask_src)?
+            }
+        };
+        let mut recorded = serde_json::json!({
             "command": "ingest",
             "brick": brick.brick,
             "codec": brick.codec,
@@ -125,6 +289,28 @@ impl Ingest {
             "dims": dims, "dtype": dtype.map(|d| d.name()), "endian": self.endian,
             "header_bytes": header_bytes, "spacing": spacing,
         });
+        if let Some(o) = recorded.as_object_mut() {
+            if input::is_netcdf(input) {
+                o.insert(
+                    "netcdf".into(),
+                    serde_json::json!({
+                        "var": var, "time": time,
+                        "select": select.iter().map(|(d, i)| format!("{d}={i}")).collect::<Vec<_>>(),
+                        "level_axis": level_axis, "positive": positive.map(|p| p.name()),
+                        "keep_order": keep_order,
+                    }),
+                );
+            }
+            if let Some(m) = mask {
+                o.insert(
+                    "mask".into(),
+                    serde_json::json!({
+                        "file": m.display().to_string(), "dims": mask_dims,
+                        "dtype": mask_dtype, "endian": mask_endian,
+                    }),
+                );
+            }
+        }
         run_ingest(src, output, brick, fills, spacing, recorded)?;
         Ok(())
     }

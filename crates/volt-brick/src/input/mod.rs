@@ -12,6 +12,8 @@
 //!   encodings raw, gzip, bzip2 and text (ascii); `line skip`, `byte skip` (including -1);
 //! * `.mhd` / `.mha` MetaImage: `ElementDataFile` a file, `LOCAL`, `LIST` or a numbered
 //!   pattern; `CompressedData` (zlib, or gzip by magic); `HeaderSize` (including -1);
+//! * `.nc` / `.nc4` / `.cdf`, or a file with a NetCDF-3 or HDF5 signature: NetCDF, see
+//!   [`netcdf`](self::netcdf) (options in [`NetcdfOptions`], through [`open_netcdf`]);
 //! * anything else is headerless raw, described entirely by [`Overrides`] (`--dims` and
 //!   `--dtype` required, little-endian and no header unless the flags say otherwise).
 //!
@@ -34,7 +36,9 @@
 //!   writers get it wrong.
 
 mod layout;
+mod mask;
 mod metaimage;
+pub mod netcdf;
 mod nrrd;
 mod raw;
 mod stream;
@@ -45,6 +49,8 @@ use std::io;
 use std::ops::Range;
 use std::path::{Path, PathBuf};
 
+pub use self::mask::{apply_mask, masked_dtype, MaskedSource};
+pub use self::netcdf::{is_netcdf, open as open_netcdf, NetcdfOptions, Positive};
 pub use volt_format::DType;
 
 /// Byte order of multi-byte voxels in a file.
@@ -296,6 +302,12 @@ pub trait VolumeSource: Send {
         x: Range<u64>,
         out: &mut [u8],
     ) -> Result<(), InputError>;
+
+    /// Axis descriptions (names, units, coordinate values, orientation choices) for
+    /// `Metadata::axes`, from self-describing sources (NetCDF); `None` for the others.
+    fn axes(&self) -> Option<&serde_json::Value> {
+        None
+    }
 }
 
 /// Opens a volume file; see the [module documentation](self) for the formats.
@@ -313,6 +325,7 @@ pub fn open_with(
         Format::Nrrd => nrrd::parse(path, ov)?,
         Format::MetaImage => metaimage::parse(path, ov)?,
         Format::Raw => raw::parse(path, ov)?,
+        Format::Netcdf => return netcdf::open(path, ov, &NetcdfOptions::default()),
     };
     layout::build(layout, opts)
 }
@@ -322,6 +335,7 @@ enum Format {
     Raw,
     Nrrd,
     MetaImage,
+    Netcdf,
 }
 
 fn detect(path: &Path) -> Format {
@@ -333,6 +347,9 @@ fn detect(path: &Path) -> Format {
         Some("nrrd" | "nhdr") => return Format::Nrrd,
         Some("mhd" | "mha") => return Format::MetaImage,
         _ => {}
+    }
+    if netcdf::is_netcdf(path) {
+        return Format::Netcdf;
     }
     // NRRD files are often renamed; the magic is unambiguous. Failing to read the magic is not
     // an error here: the raw reader will report the file problem itself.
