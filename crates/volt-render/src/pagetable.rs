@@ -12,7 +12,8 @@
 //! [`find_leaf`] is the descent. The CUDA kernel mirrors it line by line: keep it explicit.
 
 use volt_format::page_table::{
-    child_containing, DeviceGeometry, Entry, MAX_BLOCKS, PAYLOAD_MASK, STATUS_INNER, STATUS_SHIFT,
+    child_containing, DeviceGeometry, Entry, BLOCK_X_BITS, BLOCK_X_SHIFT, BLOCK_Y_BITS,
+    BLOCK_Y_SHIFT, BLOCK_Z_BITS, MAX_BLOCKS, PAYLOAD_MASK, STATUS_INNER, STATUS_SHIFT,
 };
 use volt_format::Geometry;
 
@@ -139,6 +140,17 @@ pub struct Leaf {
     pub level: u32,
     /// Its brick coordinate within that level.
     pub coord: [u32; 3],
+}
+
+/// The cache block coordinates of a data-leaf entry (the payload of status `01`).
+#[inline]
+pub fn data_block(entry: u32) -> [u32; 3] {
+    let p = entry & PAYLOAD_MASK;
+    [
+        (p >> BLOCK_X_SHIFT) & ((1 << BLOCK_X_BITS) - 1),
+        (p >> BLOCK_Y_SHIFT) & ((1 << BLOCK_Y_BITS) - 1),
+        p & ((1 << BLOCK_Z_BITS) - 1),
+    ]
 }
 
 /// Stackless descent from the root to the leaf of the cut containing level-0 position `p`.
@@ -420,6 +432,13 @@ mod tests {
                     assert!(matches!(states[node as usize], NodeState::Leaf { .. }));
                 }
             }
+        }
+    }
+
+    #[test]
+    fn data_block_decodes() {
+        for b in [[0, 0, 0], [4095, 2047, 127], [17, 1000, 3]] {
+            assert_eq!(data_block(Entry::Data { block: b }.encode().unwrap()), b);
         }
     }
 

@@ -62,9 +62,9 @@ pub struct Scene {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Image {
-    /// Width in pixels (default 1280).
+    /// Width in pixels (default 1024).
     pub width: u32,
-    /// Height in pixels (default 720).
+    /// Height in pixels (default 1024).
     pub height: u32,
     /// Straight RGBA composited behind the volume (default opaque black `[0, 0, 0, 1]`).
     pub background: [f32; 4],
@@ -1319,7 +1319,7 @@ mod tests {
             }
         );
         let r = s.resolve((-2.0, 30.0), BBOX).unwrap();
-        assert_eq!((r.width, r.height), (1280, 720));
+        assert_eq!((r.width, r.height), (1024, 1024));
         assert_eq!(r.background, [0.0, 0.0, 0.0, 1.0]);
         assert_eq!(r.camera.frames(), 1);
         let c = r.camera.camera_at(0);

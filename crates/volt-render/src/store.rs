@@ -11,6 +11,10 @@
 //!
 //! [`BrickStore::stage`] decodes many bricks at once with rayon: the CPU's pre-paging, done
 //! before the frame so that rendering never waits on I/O or decompression.
+//!
+//! With each brick the store keeps the value range of every macro cell of [`CELL`]³ stored
+//! voxels ([`CellRange`]), so that the ray caster can step over the parts of a brick that the
+//! transfer function makes transparent without changing a single sample that matters.
 
 use std::path::Path;
 
@@ -70,14 +74,64 @@ pub struct StageReport {
     pub decoded_bytes: u64,
 }
 
+/// Edge, in stored voxels, of the macro cells whose value ranges [`BrickStore`] keeps.
+pub const CELL: u32 = 8;
+
+/// Value range that trilinear samples inside one macro cell can read: cell `m` (per axis)
+/// holds the sample coordinates `u ∈ [m·CELL, (m+1)·CELL)` (stored voxel `j` centred at `j`),
+/// and its range covers stored voxels `m·CELL − 1 ..= (m+1)·CELL + 1`, one more on each side
+/// than interpolation needs, so that a position rounded across the cell face is covered too.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct CellRange {
+    /// Smallest valid value (`+∞` when none).
+    pub min: f32,
+    /// Largest valid value (`−∞` when none).
+    pub max: f32,
+    /// Whether a voxel of the range is missing (NaN).
+    pub missing: bool,
+}
+
+impl CellRange {
+    const EMPTY: CellRange = CellRange {
+        min: f32::INFINITY,
+        max: f32::NEG_INFINITY,
+        missing: false,
+    };
+
+    #[inline]
+    fn add(&mut self, v: f32) {
+        if v.is_nan() {
+            self.missing = true;
+        } else {
+            self.min = self.min.min(v);
+            self.max = self.max.max(v);
+        }
+    }
+
+    #[inline]
+    fn merge(&mut self, o: &CellRange) {
+        self.min = self.min.min(o.min);
+        self.max = self.max.max(o.max);
+        self.missing |= o.missing;
+    }
+}
+
+/// One cache block's contents.
+#[derive(Clone, Debug, Default)]
+struct Block {
+    /// `B³` voxels; empty for a block never loaded. Kept when a block is evicted or
+    /// reloaded, so a steady-state pager does not allocate.
+    voxels: Vec<f32>,
+    /// Macro-cell ranges, x fastest.
+    cells: Vec<CellRange>,
+}
+
 /// Decoded bricks, one per cache block (see the module documentation).
 #[derive(Clone, Debug)]
 pub struct BrickStore {
     brick: u32,
     grid: [u32; 3],
-    /// Voxels per block; an empty `Vec` is a block never loaded. Allocations are kept when a
-    /// block is evicted or reloaded, so a steady-state pager does not allocate.
-    blocks: Vec<Vec<f32>>,
+    blocks: Vec<Block>,
     /// Node whose brick each block holds.
     resident: Vec<Option<u32>>,
 }
@@ -97,7 +151,7 @@ impl BrickStore {
         Ok(BrickStore {
             brick,
             grid,
-            blocks: vec![Vec::new(); n],
+            blocks: vec![Block::default(); n],
             resident: vec![None; n],
         })
     }
@@ -136,7 +190,22 @@ impl BrickStore {
     pub fn block(&self, block: u32) -> Option<&[f32]> {
         let b = block as usize;
         match self.resident.get(b) {
-            Some(Some(_)) => Some(&self.blocks[b]),
+            Some(Some(_)) => Some(&self.blocks[b].voxels),
+            _ => None,
+        }
+    }
+
+    /// Macro cells per axis of a block: `ceil(B / CELL)`.
+    pub fn cells_per_axis(&self) -> u32 {
+        self.brick.div_ceil(CELL)
+    }
+
+    /// The macro-cell ranges of block `block` (x fastest, [`BrickStore::cells_per_axis`]
+    /// along each axis), if it holds a brick.
+    pub fn cell_ranges(&self, block: u32) -> Option<&[CellRange]> {
+        let b = block as usize;
+        match self.resident.get(b) {
+            Some(Some(_)) => Some(&self.blocks[b].cells),
             _ => None,
         }
     }
@@ -245,14 +314,38 @@ impl BrickStore {
     }
 }
 
-/// Decodes brick `node` into `out` as `f32` (see the module documentation).
+/// Decodes brick `node` into `block` as `f32` and computes its macro-cell ranges.
 fn decode_into(
     index: &VoltIndex,
     bytes: &[u8],
     node: u32,
     scratch: &mut Vec<u8>,
-    out: &mut Vec<f32>,
+    block: &mut Block,
 ) -> Result<(), StoreError> {
+    let b = index.geometry.brick as usize;
+    let nc = b.div_ceil(CELL as usize);
+    let uniform = decode_voxels(index, bytes, node, scratch, &mut block.voxels)?;
+    match uniform {
+        Some(v) => {
+            let mut c = CellRange::EMPTY;
+            c.add(v);
+            block.cells.clear();
+            block.cells.resize(nc * nc * nc, c);
+        }
+        None => cell_ranges(&block.voxels, b, &mut block.cells),
+    }
+    Ok(())
+}
+
+/// Decodes brick `node` into `out` as `f32`; returns the value of a brick that stores none
+/// (empty: NaN, constant: its value), whose voxels all hold it.
+fn decode_voxels(
+    index: &VoltIndex,
+    bytes: &[u8],
+    node: u32,
+    scratch: &mut Vec<u8>,
+    out: &mut Vec<f32>,
+) -> Result<Option<f32>, StoreError> {
     let n = index.geometry.brick_voxels();
     out.resize(n, 0.0);
     let entry = index
@@ -267,11 +360,12 @@ fn decode_into(
     match entry.kind {
         BrickKind::Empty => {
             out.fill(f32::NAN);
-            return Ok(());
+            return Ok(Some(f32::NAN));
         }
         BrickKind::Constant => {
-            out.fill(dequantize(entry.stats.min, q));
-            return Ok(());
+            let v = dequantize(entry.stats.min, q);
+            out.fill(v);
+            return Ok(Some(v));
         }
         BrickKind::Data => {}
     }
@@ -299,7 +393,46 @@ fn decode_into(
         DType::F32 => convert!(f32, 4),
         DType::F64 => convert!(f64, 8),
     }
-    Ok(())
+    Ok(None)
+}
+
+/// The [`CellRange`] of every macro cell of a `b³` brick, separably: ranges of x runs per
+/// row, merged over y runs, then over z runs (each voxel read once, not once per cell).
+fn cell_ranges(v: &[f32], b: usize, out: &mut Vec<CellRange>) {
+    let s = CELL as usize;
+    let n = b.div_ceil(s);
+    // Stored voxels a cell's samples can read, with one voxel of margin on each side.
+    let span = |m: usize| (m * s).saturating_sub(1)..=((m + 1) * s + 1).min(b - 1);
+    let mut rows = vec![CellRange::EMPTY; b * b * n];
+    for (row, r) in v.chunks_exact(b).enumerate() {
+        for mx in 0..n {
+            let c = &mut rows[row * n + mx];
+            for &x in &r[span(mx)] {
+                c.add(x);
+            }
+        }
+    }
+    let mut planes = vec![CellRange::EMPTY; b * n * n];
+    for z in 0..b {
+        for my in 0..n {
+            for y in span(my) {
+                for mx in 0..n {
+                    let src = rows[(z * b + y) * n + mx];
+                    planes[(z * n + my) * n + mx].merge(&src);
+                }
+            }
+        }
+    }
+    out.clear();
+    out.resize(n * n * n, CellRange::EMPTY);
+    for mz in 0..n {
+        for z in span(mz) {
+            for k in 0..n * n {
+                let src = planes[z * n * n + k];
+                out[mz * n * n + k].merge(&src);
+            }
+        }
+    }
 }
 
 fn dequantize(v: f64, q: Option<(f64, f64)>) -> f32 {
@@ -605,6 +738,44 @@ mod tests {
         assert!(store.block(0).is_none());
         assert!(store.block_at([1, 0, 0]).is_some());
         assert!(store.block_at([2, 0, 0]).is_none());
+    }
+
+    #[test]
+    fn cell_ranges_cover_what_samples_read() {
+        let b = 16usize;
+        let v: Vec<f32> = (0..b * b * b)
+            .map(|k| {
+                if k % 97 == 5 {
+                    f32::NAN
+                } else {
+                    ((k * 7919) % 1000) as f32
+                }
+            })
+            .collect();
+        let mut cells = Vec::new();
+        cell_ranges(&v, b, &mut cells);
+        let n = b.div_ceil(CELL as usize);
+        assert_eq!(cells.len(), n * n * n);
+        let s = CELL as i64;
+        for mz in 0..n {
+            for my in 0..n {
+                for mx in 0..n {
+                    let m = [mx, my, mz];
+                    let mut want = CellRange::EMPTY;
+                    let r = |a: usize| {
+                        (m[a] as i64 * s - 1).max(0)..=((m[a] as i64 + 1) * s + 1).min(b as i64 - 1)
+                    };
+                    for z in r(2) {
+                        for y in r(1) {
+                            for x in r(0) {
+                                want.add(v[(x + b as i64 * (y + b as i64 * z)) as usize]);
+                            }
+                        }
+                    }
+                    assert_eq!(cells[mx + n * (my + n * mz)], want, "{m:?}");
+                }
+            }
+        }
     }
 
     #[test]

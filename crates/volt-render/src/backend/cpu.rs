@@ -10,17 +10,33 @@
 //!
 //! The default path computes in `f32` (positions in `f64`, since a far camera puts the eye
 //! 10⁸ voxels away), like the GPU; [`RenderParams::reference`] switches interpolation, LUT
-//! and compositing to `f64`.
+//! and compositing to `f64`. The `f32` path evaluates `log1p`, `expm1` and `exp` with short
+//! polynomials (relative error below 2e-7; libm's were a third of the frame time).
+//!
+//! # Leaf lookup at faces
+//! The point at a leaf's exit lies on its face, and `f32` rounding can put it back into the
+//! leaf just left. So the lookup point is forced across the faces through which the previous
+//! leaf was left (`p = face` going up, the `f32` just below the face going down; the split
+//! test is `p ≥ split`), and if the leaf found still ends at or before the current parameter,
+//! across that leaf's offending faces too (at most a few retries, counted in
+//! [`RenderStats::lookup_retries`]). Rays crossing faces at grazing angles, lying in faces, or
+//! starting on them all make progress this way; an iteration cap guarantees termination.
+//!
+//! # Skipping transparent space inside bricks
+//! Beyond empty leaves, the CPU caster steps over runs of macro cells ([`crate::store::CELL`]³
+//! stored voxels) whose value range the LUT maps to zero opacity (and that hold no missing
+//! voxel, unless missing samples are transparent too), found by a 3D DDA along the ray. It
+//! is exact: the samples stepped over would have added nothing, and their stretch of the ray
+//! is accounted for as if they had been taken, so every pixel is bit for bit what it is
+//! without skipping ([`RenderParams::cell_skipping`]); only [`RenderStats::samples`] drops.
 
 use rayon::prelude::*;
-use volt_format::page_table::{
-    DeviceGeometry, Entry, PAYLOAD_MASK, STATUS_DATA, STATUS_EMPTY, STATUS_SHIFT,
-};
+use volt_format::page_table::{DeviceGeometry, Entry, STATUS_DATA, STATUS_EMPTY, STATUS_SHIFT};
 
 use super::{clip_ray, leaf_box, level_step, RenderError, RenderParams, RenderStats, SampleGrid};
 use crate::image::Image;
-use crate::pagetable::find_leaf;
-use crate::store::BrickStore;
+use crate::pagetable::{data_block, find_leaf};
+use crate::store::{BrickStore, CELL};
 use crate::transfer::LutMapping;
 
 /// Renders one image. `rays(x, y)` gives the ray of pixel `(x, y)` (`y` down) as origin and
@@ -46,7 +62,7 @@ where
             geometry: dg.brick,
         });
     }
-    validate_table(pt, store)?;
+    validate_table(pt, dg, store)?;
     let ctx = Context::new(params, pt, dg, store);
     let (w, h) = (params.width as usize, params.height as usize);
     let tile = params.tile as usize;
@@ -80,28 +96,64 @@ where
     Ok((image, stats))
 }
 
-/// Checks every entry once, so that the traversal can index without failing: statuses valid,
-/// inner entries point forward inside the table, data leaves name resident blocks.
-fn validate_table(pt: &[u32], store: &BrickStore) -> Result<(), RenderError> {
+/// Checks the table once, so that the traversal can index without failing: every entry
+/// reachable from the root is reached once, has a valid status, and, if inner, is above
+/// level 0 and has all its octree children (as many as the geometry gives the node) inside
+/// the table; data leaves name resident blocks.
+fn validate_table(pt: &[u32], dg: &DeviceGeometry, store: &BrickStore) -> Result<(), RenderError> {
     if pt.is_empty() {
         return Err(RenderError::PageTable {
             entry: 0,
             message: "empty page table".into(),
         });
     }
-    for (i, &w) in pt.iter().enumerate() {
+    let mut seen = vec![false; pt.len()];
+    // (entry, level, brick coordinate), root first.
+    let mut queue = std::collections::VecDeque::from([(0usize, dg.num_levels - 1, [0u32; 3])]);
+    while let Some((i, level, coord)) = queue.pop_front() {
         let err = |message: String| RenderError::PageTable { entry: i, message };
-        match Entry::decode(w).map_err(|e| err(e.to_string()))? {
+        if std::mem::replace(&mut seen[i], true) {
+            return Err(err("reached twice (children ranges overlap)".into()));
+        }
+        match Entry::decode(pt[i]).map_err(|e| err(e.to_string()))? {
             Entry::Inner { first_child } => {
-                // Up to 8 children follow; the geometry decides how many, so only the first
-                // is checked here and the traversal reads the rest through `pt[..]`.
+                if level == 0 {
+                    return Err(err("inner entry at level 0".into()));
+                }
+                // The children in `child_containing`'s rank order: x fastest over the axes
+                // that split between the two levels, each axis low then (if it exists) high.
+                let parent = &dg.levels[level as usize];
+                let child = &dg.levels[level as usize - 1];
+                let mut options = [[0u32; 2]; 3];
+                let mut counts = [1usize; 3];
+                for a in 0..3 {
+                    if child.scale_log2[a] < parent.scale_log2[a] {
+                        let lo = 2 * coord[a];
+                        options[a] = [lo, lo + 1];
+                        counts[a] = if lo + 1 < child.bricks[a] { 2 } else { 1 };
+                    } else {
+                        options[a] = [coord[a]; 2];
+                    }
+                }
+                let n = counts[0] * counts[1] * counts[2];
                 let fc = first_child as usize;
-                if fc <= i || fc >= pt.len() {
+                if fc <= i || fc + n > pt.len() {
                     return Err(err(format!(
-                        "first child {fc} outside {}..{}",
+                        "children {fc}..{} outside {}..{}",
+                        fc + n,
                         i + 1,
                         pt.len()
                     )));
+                }
+                let mut rank = fc;
+                for z in 0..counts[2] {
+                    for y in 0..counts[1] {
+                        for x in 0..counts[0] {
+                            let c = [options[0][x], options[1][y], options[2][z]];
+                            queue.push_back((rank, level - 1, c));
+                            rank += 1;
+                        }
+                    }
                 }
             }
             Entry::Data { block } => {
@@ -138,6 +190,11 @@ struct Context<'a> {
     max_visits: u32,
     /// Premultiplied background.
     background: [f32; 4],
+    /// Per store block (empty where not computed): bit `i` set when macro cell `i` is
+    /// transparent under the LUT, so its samples can be stepped over.
+    transparent: Vec<Vec<u64>>,
+    /// Macro cells per axis of a block.
+    cells: usize,
 }
 
 /// The LUT in both precisions.
@@ -176,7 +233,7 @@ impl<'a> Context<'a> {
         };
         let b = dg.levels[0].bricks;
         let bg = params.background;
-        Context {
+        let mut ctx = Context {
             params,
             pt,
             dg,
@@ -193,7 +250,13 @@ impl<'a> Context<'a> {
             },
             max_visits: 4 * (b[0] + b[1] + b[2]) + 64,
             background: [bg[0] * bg[3], bg[1] * bg[3], bg[2] * bg[3], bg[3]],
+            transparent: Vec::new(),
+            cells: store.cells_per_axis() as usize,
+        };
+        if params.cell_skipping {
+            ctx.transparent = transparent_cells(params, &ctx.lut, pt, store);
         }
+        ctx
     }
 
     /// Composites over the background; a non-finite pixel (a bug) becomes the background.
@@ -304,13 +367,17 @@ impl<'a> Context<'a> {
             match leaf.entry >> STATUS_SHIFT {
                 STATUS_DATA => {
                     stats.data_leaves += 1;
-                    let w = leaf.entry & PAYLOAD_MASK;
-                    let block = [w >> 18, (w >> 7) & 0x7ff, w & 0x7f];
+                    let block = self.store.block_index(data_block(leaf.entry));
                     let voxels = self
                         .store
-                        .block_at(block)
+                        .block(block)
                         .expect("validated: data leaves name resident blocks");
-                    if march.leaf(voxels, leaf.level, leaf.coord, t_cur, t_exit, stats) {
+                    let mask = self
+                        .transparent
+                        .get(block as usize)
+                        .map(|m| m.as_slice())
+                        .filter(|m| !m.is_empty());
+                    if march.leaf(voxels, mask, leaf.level, leaf.coord, t_cur, t_exit, stats) {
                         break;
                     }
                 }
@@ -325,6 +392,76 @@ impl<'a> Context<'a> {
         }
         march.finish()
     }
+}
+
+/// For every block that a data leaf of `pt` names, which of its macro cells no sample can
+/// see: every LUT entry that a sample value there can read has zero opacity, and the cell
+/// holds no missing voxel unless missing samples are transparent too.
+///
+/// A cell whose voxels are all one value is read exactly (interpolating equal values gives
+/// that value, in either precision), which keeps the common case of a transparent background
+/// exact. Otherwise interpolation may round a little outside the voxels' range and the two
+/// precisions map values to slightly different coordinates, so the value range is widened by
+/// 2^-20 relative and the coordinate range by 10^-3 entries.
+fn transparent_cells(
+    params: &RenderParams,
+    lut: &Lut,
+    pt: &[u32],
+    store: &BrickStore,
+) -> Vec<Vec<u64>> {
+    let table = &lut.table;
+    // visible[i]: entries before i with non-zero opacity, for O(1) range queries
+    let mut visible = vec![0u32; table.len() + 1];
+    for (i, e) in table.iter().enumerate() {
+        visible[i + 1] = visible[i] + (e[3] > 0.0) as u32;
+    }
+    let last = table.len() - 1;
+    let entries = |lo: f32, hi: f32| -> (usize, usize) {
+        let exact = lo == hi;
+        let (lo, hi) = if exact {
+            (lo, hi)
+        } else {
+            let e = lo.abs().max(hi.abs()) * (1.0 / (1u32 << 20) as f32);
+            (lo - e, hi + e)
+        };
+        let d = if exact { 0.0 } else { 1e-3 };
+        let c_lo = (lut.map.coord(lo) as f64).min(<f64 as Real>::lut_coord(lut, lo as f64)) - d;
+        let c_hi = (lut.map.coord(hi) as f64).max(<f64 as Real>::lut_coord(lut, hi as f64)) + d;
+        (
+            c_lo.max(0.0).floor() as usize,
+            (c_hi.max(0.0).ceil() as usize).min(last),
+        )
+    };
+    let missing_seen = params.missing_color[3] > 0.0;
+    let mut out: Vec<Vec<u64>> = vec![Vec::new(); store.capacity() as usize];
+    for &w in pt {
+        if w >> STATUS_SHIFT != STATUS_DATA {
+            continue;
+        }
+        let block = store.block_index(data_block(w));
+        let Some(cells) = store.cell_ranges(block) else {
+            continue;
+        };
+        if !out[block as usize].is_empty() {
+            continue;
+        }
+        let mut bits = vec![0u64; cells.len().div_ceil(64)];
+        for (i, c) in cells.iter().enumerate() {
+            let clear = if c.missing && missing_seen {
+                false
+            } else if c.min > c.max {
+                true
+            } else {
+                let (lo, hi) = entries(c.min, c.max);
+                visible[hi + 1] == visible[lo]
+            };
+            if clear {
+                bits[i / 64] |= 1 << (i % 64);
+            }
+        }
+        out[block as usize] = bits;
+    }
+    out
 }
 
 /// The largest `f32` below `x`: a point there lies on the low side of a split plane at `x`.
@@ -360,6 +497,8 @@ trait Real:
     const ZERO: Self;
     const ONE: Self;
     const INFINITY: Self;
+    /// Visible samples between flushes of the optical depth into its Kahan sum.
+    const FLUSH: u32;
     fn of(v: f64) -> Self;
     fn of32(v: f32) -> Self;
     fn to64(self) -> f64;
@@ -368,7 +507,6 @@ trait Real:
     fn abs(self) -> Self;
     fn is_nan(self) -> bool;
     fn min(self, o: Self) -> Self;
-    fn max(self, o: Self) -> Self;
     /// `⌊self⌋` as an index, for `self ≥ 0` (a truncating cast: no libm call).
     fn index(self) -> usize;
     fn of_index(i: usize) -> Self;
@@ -384,6 +522,7 @@ impl Real for f32 {
     const ZERO: f32 = 0.0;
     const ONE: f32 = 1.0;
     const INFINITY: f32 = f32::INFINITY;
+    const FLUSH: u32 = 16;
     #[inline(always)]
     fn of(v: f64) -> f32 {
         v as f32
@@ -402,6 +541,15 @@ impl Real for f32 {
     }
     #[inline(always)]
     fn powf(self, e: f32) -> f32 {
+        // The specular term `cos^shininess`, once per shaded sample: exp(e·ln x) with the
+        // polynomial exp and log instead of libm's powf, where that is valid (x > 0 normal,
+        // result ≤ 1).
+        if self >= f32::MIN_POSITIVE && e >= 0.0 {
+            let x = e * log_f32(self);
+            if x <= 0.0 {
+                return exp_expm1_f32(x).0;
+            }
+        }
         f32::powf(self, e)
     }
     #[inline(always)]
@@ -417,16 +565,14 @@ impl Real for f32 {
         f32::min(self, o)
     }
     #[inline(always)]
-    fn max(self, o: f32) -> f32 {
-        f32::max(self, o)
-    }
-    #[inline(always)]
     fn index(self) -> usize {
-        self as usize
+        // Through i32: one truncating conversion instead of the longer saturating one to a
+        // 64-bit unsigned; every index here is far below 2^31.
+        self as i32 as usize
     }
     #[inline(always)]
     fn of_index(i: usize) -> f32 {
-        i as f32
+        i as i32 as f32
     }
     #[inline(always)]
     fn log1p_neg(a: f32) -> f32 {
@@ -447,6 +593,8 @@ impl Real for f64 {
     const ZERO: f64 = 0.0;
     const ONE: f64 = 1.0;
     const INFINITY: f64 = f64::INFINITY;
+    // Every sample: the reference pays for exactness.
+    const FLUSH: u32 = 1;
     #[inline(always)]
     fn of(v: f64) -> f64 {
         v
@@ -480,16 +628,12 @@ impl Real for f64 {
         f64::min(self, o)
     }
     #[inline(always)]
-    fn max(self, o: f64) -> f64 {
-        f64::max(self, o)
-    }
-    #[inline(always)]
     fn index(self) -> usize {
-        self as usize
+        self as i32 as usize
     }
     #[inline(always)]
     fn of_index(i: usize) -> f64 {
-        i as f64
+        i as i32 as f64
     }
     #[inline(always)]
     fn log1p_neg(a: f64) -> f64 {
@@ -519,19 +663,29 @@ fn exp_expm1_f32(x: f32) -> (f32, f32) {
     // ln 2 split so that n·LN2_HI is exact for |n| < 2^15 (Cody–Waite).
     const LN2_HI: f32 = 355.0 / 512.0;
     const LN2_LO: f32 = -2.121_944_4e-4;
-    // Rounds x·log2e to nearest for x ≤ 0 (truncation toward zero of y − 0.5).
+    // Rounds x·log2e to nearest for x ≤ 0 (truncation toward zero of y − 0.5); n = 0, the
+    // common case of one sample's depth, skips the reduction (the result is the same).
+    if x > -0.5 * std::f32::consts::LN_2 {
+        let p = expm1_poly(x);
+        return (p + 1.0, p);
+    }
     let n = (x * LOG2E - 0.5) as i32;
     let nf = n as f32;
     let r = (x - nf * LN2_HI) - nf * LN2_LO;
-    // expm1(r) by its Taylor series to r⁷: the first term left out is below 2e-8·|r|.
-    let p = r + r
-        * r
-        * (0.5
-            + r * (1.0 / 6.0
-                + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0 + r * (1.0 / 5040.0))))));
+    let p = expm1_poly(r);
     // 2^n by building the exponent: n ≥ −126 here, so it is a normal number.
     let scale = f32::from_bits(((n + 127) as u32) << 23);
     (scale * p + scale, scale * p + (scale - 1.0))
+}
+
+/// `expm1(r)` for `|r| ≤ ln2/2` as `r·h(r)`, `h` the degree-5 polynomial through the
+/// Chebyshev nodes of `expm1(r)/r` on that interval (relative error 1.2e-8, 1.7e-7 in `f32`),
+/// in Estrin's form: the short dependency chain lets consecutive samples overlap.
+#[inline(always)]
+fn expm1_poly(r: f32) -> f32 {
+    let r2 = r * r;
+    r * ((1.0 + 0.5 * r)
+        + r2 * ((0.166_665_05 + 0.041_666_467 * r) + r2 * (0.008_369_149 + 0.001_393_364_2 * r)))
 }
 
 /// `log1p(−a)` in `f32` for `0 < a < 1`, within a few ulp: `log(u)·(−a)/(u − 1)` with
@@ -539,6 +693,15 @@ fn exp_expm1_f32(x: f32) -> (f32, f32) {
 /// scientist should know", Theorem 4), so tiny opacities keep their digits.
 #[inline(always)]
 fn log1p_neg_f32(a: f32) -> f32 {
+    if a <= 0.125 {
+        // The common case of per-voxel opacities, without a division: `a·g(a)`, `g` the
+        // degree-4 polynomial through the Chebyshev nodes of `−log1p(−a)/a` on [0, 1/8]
+        // (relative error 1.4e-8, 1.8e-7 in `f32`), in Estrin's form.
+        let a2 = a * a;
+        return -a
+            * ((1.0 + 0.499_994_76 * a)
+                + a2 * ((0.333_665_43 + 0.242_745_64 * a) + a2 * 0.262_693_08));
+    }
     let u = 1.0 - a;
     if u == 1.0 {
         // a < 2^-25: log1p(−a) = −a − a²/2 − …, and a²/2 is below half an ulp of a.
@@ -581,6 +744,11 @@ struct March<'c, 'a, R: Real> {
     /// Kahan sum of the optical depth and its compensation.
     tau: R,
     tau_c: R,
+    /// Depth of the samples since the last flush into the Kahan sum, and their number.
+    tau_part: R,
+    pending: u32,
+    /// Transmittance before the next sample: `exp(−tau)` at a flush, carried as
+    /// `T·exp(−τ_k)` between flushes.
     transmittance: R,
     /// The ray direction in `R`, for shading.
     dir: [R; 3],
@@ -606,6 +774,8 @@ impl<'c, 'a, R: Real> March<'c, 'a, R> {
             color: [R::ZERO; 3],
             tau: R::ZERO,
             tau_c: R::ZERO,
+            tau_part: R::ZERO,
+            pending: 0,
             transmittance: R::ONE,
             dir: [R::of(d[0]), R::of(d[1]), R::of(d[2])],
             dir_world: R::of((dw[0] * dw[0] + dw[1] * dw[1] + dw[2] * dw[2]).sqrt()),
@@ -616,7 +786,24 @@ impl<'c, 'a, R: Real> March<'c, 'a, R> {
         self.covered = self.covered.max(t_exit);
     }
 
-    fn finish(&self) -> Accum {
+    /// Adds the pending depth to the Kahan sum and re-derives the transmittance from it.
+    #[inline]
+    fn flush(&mut self) {
+        if self.pending == 0 {
+            return;
+        }
+        // Kahan: the compensation keeps millions of tiny depths from being rounded away.
+        let y = self.tau_part - self.tau_c;
+        let s = self.tau + y;
+        self.tau_c = (s - self.tau) - y;
+        self.tau = s;
+        self.tau_part = R::ZERO;
+        self.pending = 0;
+        self.transmittance = R::exp_expm1(-self.tau).0;
+    }
+
+    fn finish(&mut self) -> Accum {
+        self.flush();
         Accum {
             color: [
                 self.color[0].to64(),
@@ -629,9 +816,11 @@ impl<'c, 'a, R: Real> March<'c, 'a, R> {
 
     /// Marches the samples of a data leaf between `t_enter` and `t_exit`; true when the ray
     /// is finished (opaque or terminated early).
+    #[allow(clippy::too_many_arguments)]
     fn leaf(
         &mut self,
         voxels: &[f32],
+        transparent: Option<&[u64]>,
         level: u32,
         coord: [u32; 3],
         t_enter: f64,
@@ -670,88 +859,167 @@ impl<'c, 'a, R: Real> March<'c, 'a, R> {
         let shading = params.shading;
         let table = &ctx.lut.table;
         let last = table.len() - 1;
+        // Runs of macro cells along the ray, by a 3D DDA in stored-voxel space (cells are
+        // boxes [m·CELL, (m+1)·CELL) of u): consecutive cells of one kind make one run.
+        let cell = CELL as f64;
+        let nc = ctx.cells as i64;
+        let mut dda = transparent.map(|mask| {
+            let t = grid.pos(k_lo);
+            let mut m = [0i64; 3];
+            let mut next = [f64::INFINITY; 3];
+            let mut dt = [f64::INFINITY; 3];
+            let mut step = [0i64; 3];
+            for a in 0..3 {
+                let u = base[a] + t * slope[a];
+                m[a] = ((u.max(0.0) / cell) as i64).min(nc - 1);
+                if slope[a] != 0.0 {
+                    let inv = 1.0 / slope[a];
+                    let face = if slope[a] > 0.0 { m[a] + 1 } else { m[a] } as f64 * cell;
+                    next[a] = (face - base[a]) * inv;
+                    dt[a] = cell * inv.abs();
+                    step[a] = if slope[a] > 0.0 { 1 } else { -1 };
+                }
+            }
+            let clear = move |m: [i64; 3]| {
+                let i = (m[0] + nc * (m[1] + nc * m[2])) as usize;
+                (mask[i / 64] >> (i % 64)) & 1 == 1
+            };
+            (m, next, dt, step, clear)
+        });
         // Counted locally: a counter in `stats` would be a store per sample.
         let (mut samples, mut n_missing) = (0u64, 0u64);
         let mut done = false;
         let mut k = k_lo;
-        while k < k_hi {
-            let kk = k;
-            k += 1.0;
-            let end = grid.end(kk);
-            let w = end - self.covered;
-            if w <= 0.0 {
-                continue;
+        'cells: while k < k_hi {
+            let mut k_end = k_hi;
+            if let Some((m, next, dt, step, clear)) = dda.as_mut() {
+                // Extend the run while the next cell is of the same kind; `t_out` is where it
+                // ends (∞: at the end of the leaf).
+                let run_clear = clear(*m);
+                let mut t_out = f64::INFINITY;
+                loop {
+                    let a = if next[0] <= next[1] && next[0] <= next[2] {
+                        0
+                    } else if next[1] <= next[2] {
+                        1
+                    } else {
+                        2
+                    };
+                    if next[a] >= t_exit {
+                        break;
+                    }
+                    let t_face = next[a];
+                    m[a] += step[a];
+                    next[a] += dt[a];
+                    if m[a] < 0 || m[a] >= nc {
+                        // Out of the brick: no sample of the leaf lies there.
+                        break;
+                    }
+                    if clear(*m) != run_clear {
+                        t_out = t_face;
+                        break;
+                    }
+                }
+                if t_out < f64::INFINITY {
+                    // A run may hold no sample at all (shorter than a step): then k stays.
+                    k_end = grid.first_at_or_after(t_out).min(k_hi);
+                }
+                if k_end <= k {
+                    continue;
+                }
+                if run_clear {
+                    // Every sample here has opacity 0: account for its stretch of the ray as
+                    // marching it would, and take none.
+                    self.covered = self.covered.max(grid.end(k_end - 1.0));
+                    k = k_end;
+                    continue;
+                }
             }
-            self.covered = end;
-            let t = grid.pos(kk);
-            let u = [
-                R::of(base[0] + t * slope[0]),
-                R::of(base[1] + t * slope[1]),
-                R::of(base[2] + t * slope[2]),
-            ];
-            samples += 1;
-            let v = trilinear(voxels, b, u);
-            // The LUT read as `transfer::lut_sample` does (entries ⌊c⌋ and ⌊c⌋ + 1), opacity
-            // first: most samples of a typical volume are transparent and need no colour.
-            let (a0, rgb, is_missing) = if v.is_nan() {
-                n_missing += 1;
-                (missing[3], [missing[0], missing[1], missing[2]], true)
-            } else {
-                let c = R::lut_coord(&ctx.lut, v);
-                let i0 = c.index().min(last);
-                let i1 = (i0 + 1).min(last);
-                let f = c - R::of_index(i0);
-                let (e0, e1) = (table[i0], table[i1]);
-                let a0 = lerp(R::of32(e0[3]), R::of32(e1[3]), f);
+            while k < k_end {
+                let kk = k;
+                k += 1.0;
+                let end = grid.end(kk);
+                let w = end - self.covered;
+                if w <= 0.0 {
+                    continue;
+                }
+                self.covered = end;
+                let t = grid.pos(kk);
+                let u = [
+                    R::of(base[0] + t * slope[0]),
+                    R::of(base[1] + t * slope[1]),
+                    R::of(base[2] + t * slope[2]),
+                ];
+                samples += 1;
+                let v = trilinear(voxels, b, u);
+                // The LUT read as `transfer::lut_sample` does (entries ⌊c⌋ and ⌊c⌋ + 1), opacity
+                // first: most samples of a typical volume are transparent and need no colour.
+                let (a0, rgb, is_missing) = if v.is_nan() {
+                    n_missing += 1;
+                    (missing[3], [missing[0], missing[1], missing[2]], true)
+                } else {
+                    let c = R::lut_coord(&ctx.lut, v);
+                    let i0 = c.index().min(last);
+                    let i1 = (i0 + 1).min(last);
+                    let f = c - R::of_index(i0);
+                    let (e0, e1) = (table[i0], table[i1]);
+                    let a0 = lerp(R::of32(e0[3]), R::of32(e1[3]), f);
+                    if a0 <= R::ZERO {
+                        continue;
+                    }
+                    let rgb = [
+                        lerp(R::of32(e0[0]), R::of32(e1[0]), f),
+                        lerp(R::of32(e0[1]), R::of32(e1[1]), f),
+                        lerp(R::of32(e0[2]), R::of32(e1[2]), f),
+                    ];
+                    (a0, rgb, false)
+                };
+                // LUT entries and the missing colour are finite (validated): no NaN here.
+                let a0 = if a0 > R::ONE { R::ONE } else { a0 };
                 if a0 <= R::ZERO {
                     continue;
                 }
-                let rgb = [
-                    lerp(R::of32(e0[0]), R::of32(e1[0]), f),
-                    lerp(R::of32(e0[1]), R::of32(e1[1]), f),
-                    lerp(R::of32(e0[2]), R::of32(e1[2]), f),
-                ];
-                (a0, rgb, false)
-            };
-            // `max`/`min` turn a NaN opacity into 0, so this also skips those.
-            let a0 = a0.max(R::ZERO).min(R::ONE);
-            if a0 <= R::ZERO {
-                continue;
-            }
-            let rgb = match (shading, is_missing) {
-                (Some(s), false) => self.shade(voxels, b, u, lc, &s, rgb),
-                _ => rgb,
-            };
-            let tr = self.transmittance;
-            if a0 >= R::ONE {
-                // α₀ = 1 is opaque at any step: nothing behind matters.
-                for (c, &x) in self.color.iter_mut().zip(&rgb) {
-                    *c = *c + tr * x;
-                }
-                self.transmittance = R::ZERO;
-                self.tau = R::INFINITY;
-                self.tau_c = R::ZERO;
-                stats.opaque += 1;
-                done = true;
-                break;
-            }
-            let tau_k = -R::of(w * inv_unit) * R::log1p_neg(a0);
-            let alpha = -R::exp_expm1(-tau_k).1;
-            let contrib = tr * alpha;
-            for (c, &x) in self.color.iter_mut().zip(&rgb) {
-                *c = *c + contrib * x;
-            }
-            // Kahan: the compensation keeps millions of tiny depths from being rounded away.
-            let y = tau_k - self.tau_c;
-            let s = self.tau + y;
-            self.tau_c = (s - self.tau) - y;
-            self.tau = s;
-            self.transmittance = R::exp_expm1(-self.tau).0;
-            if let Some(th) = et {
-                if self.transmittance < th {
-                    stats.early_terminated += 1;
+                let rgb = match (shading, is_missing) {
+                    (Some(s), false) => self.shade(voxels, b, u, lc, &s, rgb),
+                    _ => rgb,
+                };
+                let tr = self.transmittance;
+                if a0 >= R::ONE {
+                    // α₀ = 1 is opaque at any step: nothing behind matters.
+                    for (c, &x) in self.color.iter_mut().zip(&rgb) {
+                        *c = *c + tr * x;
+                    }
+                    self.transmittance = R::ZERO;
+                    self.tau = R::INFINITY;
+                    self.tau_c = R::ZERO;
+                    self.tau_part = R::ZERO;
+                    self.pending = 0;
+                    stats.opaque += 1;
                     done = true;
-                    break;
+                    break 'cells;
+                }
+                let tau_k = -R::of(w * inv_unit) * R::log1p_neg(a0);
+                let (keep, em) = R::exp_expm1(-tau_k);
+                let contrib = tr * -em;
+                for (c, &x) in self.color.iter_mut().zip(&rgb) {
+                    *c = *c + contrib * x;
+                }
+                // Between flushes T is carried as T·exp(−τ_k): one multiply instead of an
+                // exp on the loop-carried path; the flush every `R::FLUSH` visible samples
+                // bounds the drift to that many roundings (the depth itself stays exact).
+                self.tau_part = self.tau_part + tau_k;
+                self.pending += 1;
+                if self.pending >= R::FLUSH {
+                    self.flush();
+                } else {
+                    self.transmittance = tr * keep;
+                }
+                if let Some(th) = et {
+                    if self.transmittance < th {
+                        stats.early_terminated += 1;
+                        done = true;
+                        break 'cells;
+                    }
                 }
             }
         }
@@ -818,7 +1086,15 @@ fn trilinear<R: Real>(voxels: &[f32], b: usize, u: [R; 3]) -> R {
     let mut i = [0usize; 3];
     let mut f = [R::ZERO; 3];
     for a in 0..3 {
-        let x = u[a].max(R::ZERO).min(top);
+        // Plain comparisons, not `max`/`min` (whose NaN rules cost several instructions):
+        // positions are never NaN.
+        let x = if u[a] < R::ZERO {
+            R::ZERO
+        } else if u[a] > top {
+            top
+        } else {
+            u[a]
+        };
         // x ≥ 0, so truncation is the floor; b − 2 keeps the +1 neighbour inside.
         let fl = x.index().min(b - 2);
         i[a] = fl;
@@ -1378,13 +1654,27 @@ mod tests {
             step: 0.1,
             ..params(8, 1, flat_lut([1.0; 3], alpha0), (0.0, 2.0))
         };
-        let (a, sa) = render(&p, &pt_cull, &sc.dg, &st_cull, listed(&rays, 8)).unwrap();
-        let (b, sb) = render(&p, &pt_all, &sc.dg, &st_all, listed(&rays, 8)).unwrap();
+        // without cell skipping, to count what the leaves alone save
+        let p_plain = RenderParams {
+            cell_skipping: false,
+            ..p.clone()
+        };
+        let (a, sa) = render(&p_plain, &pt_cull, &sc.dg, &st_cull, listed(&rays, 8)).unwrap();
+        let (b, sb) = render(&p_plain, &pt_all, &sc.dg, &st_all, listed(&rays, 8)).unwrap();
         assert_eq!(sa.empty_leaves, 8, "one empty leaf per ray");
         assert_eq!(sb.empty_leaves, 0);
-        assert!(sa.samples < sb.samples, "empty space is not sampled");
+        assert!(sa.samples < sb.samples, "empty leaves are not sampled");
         assert!(sa.missing_samples > 0 && sb.missing_samples > sa.missing_samples);
         assert!(a.max_abs_diff(&b) <= 1e-6, "culling changes nothing");
+        // cell skipping steps over the missing (transparent) cells: same image, less work
+        let (c, sc_) = render(&p, &pt_all, &sc.dg, &st_all, listed(&rays, 8)).unwrap();
+        assert_eq!(c, b);
+        assert!(
+            sc_.samples < sa.samples,
+            "{} vs {}",
+            sc_.samples,
+            sa.samples
+        );
         // missing voxels are transparent: samples below x = 24.5 touch a missing voxel
         let law = |l: f64| -(l * (-(alpha0 as f64)).ln_1p()).exp_m1();
         for x in 0..8 {
@@ -1458,6 +1748,24 @@ mod tests {
     }
 
     #[test]
+    fn fast_powf_is_accurate() {
+        let mut worst = 0f64;
+        for i in 1..=2000 {
+            let c = i as f32 / 2000.0;
+            for e in [0.0f32, 1.0, 8.0, 32.0, 100.0] {
+                let got = <f32 as Real>::powf(c, e) as f64;
+                let want = (c as f64).powf(e as f64);
+                if want > 1e-30 {
+                    worst = worst.max((got - want).abs() / want);
+                }
+            }
+        }
+        assert!(worst < 2e-5, "{worst}");
+        assert_eq!(<f32 as Real>::powf(0.0, 32.0), 0.0);
+        assert_eq!(<f32 as Real>::powf(1.0, 32.0), 1.0);
+    }
+
+    #[test]
     fn lut_read_matches_transfer_module() {
         let lut = ramp_lut();
         let range = (-3.0, 7.5);
@@ -1479,6 +1787,50 @@ mod tests {
             let f = c - i0 as f32;
             let got: [f32; 4] = [0, 1, 2, 3].map(|j| lerp(lut[i0][j], lut[i1][j], f));
             assert_eq!(got, crate::transfer::lut_sample(&lut, c), "{v}");
+        }
+    }
+
+    #[test]
+    fn cell_skipping_is_exact() {
+        let dir = tempfile::tempdir().unwrap();
+        let sc = Scene::new(dir.path(), "cs.volt", [50, 50, 50], 32, smooth);
+        let (pt, store) = sc.level(0, false);
+        // opaque only above 0.6: most of the volume is transparent
+        let lut: Vec<[f32; 4]> = ramp_lut()
+            .into_iter()
+            .enumerate()
+            .map(|(i, mut e)| {
+                e[3] = if i < 153 {
+                    0.0
+                } else {
+                    0.3 * (i - 153) as f32 / 102.0
+                };
+                e
+            })
+            .collect();
+        let cam = Camera::looking_at([-30.0, -45.0, 70.0], [25.0, 25.0, 25.0]);
+        for shading in [None, Some(Shading::default())] {
+            for reference in [false, true] {
+                let on = RenderParams {
+                    shading,
+                    reference,
+                    ..params(48, 48, lut.clone(), (0.0, 1.0))
+                };
+                let off = RenderParams {
+                    cell_skipping: false,
+                    ..on.clone()
+                };
+                let (a, sa) = render(&on, &pt, &sc.dg, &store, camera_rays(cam, 48, 48)).unwrap();
+                let (b, sb) = render(&off, &pt, &sc.dg, &store, camera_rays(cam, 48, 48)).unwrap();
+                assert_eq!(a, b, "bit for bit");
+                assert!(a.rgba.chunks(4).any(|p| p[3] > 0.05));
+                assert!(
+                    sa.samples * 10 < sb.samples * 9,
+                    "{} vs {}",
+                    sa.samples,
+                    sb.samples
+                );
+            }
         }
     }
 
@@ -1532,5 +1884,32 @@ mod tests {
         assert!(matches!(r, Err(RenderError::PageTable { .. })));
         assert!(render(&p, &[0xC000_0000], &sc.dg, &store, listed(&rays, 2)).is_err());
         assert!(render(&p, &[], &sc.dg, &store, listed(&rays, 2)).is_err());
+        // a 20³ volume at B=16 has 2×2×2 leaves under the root
+        let inner = |fc: u32| Entry::Inner { first_child: fc }.encode().unwrap();
+        let empty = Entry::Empty.encode().unwrap();
+        let short = vec![inner(1), empty, empty, empty];
+        let r = render(&p, &short, &sc.dg, &store, listed(&rays, 2));
+        assert!(
+            matches!(r, Err(RenderError::PageTable { entry: 0, .. })),
+            "{r:?}"
+        );
+        let deep = vec![
+            inner(1),
+            inner(2),
+            empty,
+            empty,
+            empty,
+            empty,
+            empty,
+            empty,
+            empty,
+        ];
+        let r = render(&p, &deep, &sc.dg, &store, listed(&rays, 2));
+        assert!(
+            matches!(r, Err(RenderError::PageTable { entry: 1, .. })),
+            "{r:?}"
+        );
+        let ok = [vec![inner(1)], vec![empty; 8]].concat();
+        assert!(render(&p, &ok, &sc.dg, &store, listed(&rays, 2)).is_ok());
     }
 }

@@ -26,11 +26,23 @@
 //! counted twice and a gap left between two grids goes to the next sample. An empty leaf
 //! covers its part of the ray with nothing.
 //!
+//! # Sampling
+//! A sample interpolates its leaf's brick trilinearly at the stored-voxel coordinate
+//! `u = p·2^-s − c·C + G − 0.5` (stored voxel `j` centred at `j`); if any of its 8 voxels is
+//! missing (NaN) the sample is missing and takes `missing_color`, as hardware filtering, which
+//! returns NaN then, makes the GPU do. Otherwise the LUT is read at the value as
+//! [`crate::transfer::lut_sample`] reads it.
+//!
 //! # Compositing
 //! Front to back, straight LUT colours: `C += T·α·rgb`, where `α = −expm1((w/unit)·log1p(−α₀))`
 //! for a sample of weight `w` whose LUT opacity is `α₀` (DESIGN.md §5), and `T = exp(−τ)` with
-//! the optical depth `τ = Σ −log1p(−α)` summed with Kahan compensation. The output pixel is
-//! `C + T·background` (see [`crate::image::Image`]).
+//! the optical depth `τ = Σ −(w/unit)·log1p(−α₀)` summed with Kahan compensation. `α₀ = 1`
+//! ends the ray (opaque). The pixel's opacity is `−expm1(−τ)`, computed from `τ` in `f64` at
+//! the end so that faint rays keep their digits, and the output pixel is `C + T·background`
+//! (see [`crate::image::Image`]). The CPU caster's `f32` path carries `T` between flushes of
+//! the depth into its Kahan sum as `T·exp(−τ_k)` and re-derives it as `exp(−τ)` every 16
+//! visible samples (the reference path: every sample), which bounds the drift of `T` to 16
+//! roundings while keeping the exponential off the loop-carried path.
 
 pub mod cpu;
 pub mod cuda;
@@ -102,6 +114,10 @@ pub struct RenderParams {
     pub reference: bool,
     /// Edge of the square pixel tiles rendered in parallel. Default 16.
     pub tile: u32,
+    /// Step over macro cells of a brick that the LUT makes transparent (see
+    /// [`crate::store::CellRange`]). Exact: it changes no pixel, only the work. Default on;
+    /// off to measure what it saves.
+    pub cell_skipping: bool,
 }
 
 impl RenderParams {
@@ -120,6 +136,7 @@ impl RenderParams {
             background: [0.0, 0.0, 0.0, 1.0],
             reference: false,
             tile: 16,
+            cell_skipping: true,
         }
     }
 
@@ -195,7 +212,8 @@ pub struct RenderStats {
     pub rays: u64,
     /// Rays that met the volume.
     pub rays_hit: u64,
-    /// Samples taken (interpolated positions).
+    /// Samples taken (interpolated positions). The CPU caster does not count the samples it
+    /// steps over in transparent macro cells (see [`RenderParams::cell_skipping`]).
     pub samples: u64,
     /// Samples with a missing voxel among their 8.
     pub missing_samples: u64,
@@ -338,7 +356,7 @@ impl SampleGrid {
             t0,
             t1,
             delta,
-            count: ((t1 - t0) / delta).ceil().max(1.0),
+            count: ceil((t1 - t0) / delta).max(1.0),
         }
     }
 
@@ -367,7 +385,7 @@ impl SampleGrid {
     /// share a boundary share no sample and miss none.
     #[inline]
     pub fn first_at_or_after(&self, t: f64) -> f64 {
-        let k = ((t - self.t0) / self.delta - 0.5).ceil().max(0.0);
+        let k = ceil((t - self.t0) / self.delta - 0.5).max(0.0);
         if k < self.count - 1.0 {
             k
         } else if self.pos(self.count - 1.0) >= t {
@@ -378,9 +396,53 @@ impl SampleGrid {
     }
 }
 
+/// `x.ceil()`, exactly, without the libm call that `f64::ceil` is on x86-64 without SSE4.1
+/// (a few per leaf and macro cell add up over a frame).
+#[inline(always)]
+fn ceil(x: f64) -> f64 {
+    // Past 2^52 every f64 is an integer (and NaN or ±∞ are returned as they are).
+    if x.is_nan() || x.abs() >= 4_503_599_627_370_496.0 {
+        return x;
+    }
+    // Truncation is the ceiling for negative x and the floor for positive x.
+    let t = x as i64 as f64;
+    if t < x {
+        t + 1.0
+    } else {
+        t
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn ceil_matches_std() {
+        for x in [
+            0.0,
+            -0.0,
+            0.5,
+            -0.5,
+            1.0,
+            -1.0,
+            1.5,
+            -1.5,
+            2.999_999,
+            1e15 + 0.5,
+            -1e15 - 0.5,
+            4.6e15,
+            1e300,
+            -1e300,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            1e-300,
+            -1e-300,
+        ] {
+            assert_eq!(ceil(x), x.ceil(), "{x}");
+        }
+        assert!(ceil(f64::NAN).is_nan());
+    }
 
     #[test]
     fn clip_handles_axis_aligned_and_inside() {
