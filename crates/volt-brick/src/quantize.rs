@@ -76,8 +76,8 @@ impl QuantizeOptions {
                     [lo, hi] if lo.is_finite() && hi.is_finite() && lo < hi => Some([lo, hi]),
                     _ => {
                         return Err(format!(
-                            "--quantize-range must be two finite numbers LO,HI with LO < HI, got {r:?}"
-                        ))
+                        "--quantize-range must be two finite numbers LO,HI with LO < HI, got {r:?}"
+                    ))
                     }
                 }
             }
@@ -422,7 +422,10 @@ mod tests {
             for k in 0..1000 {
                 let v = -5.59 + 35.86 * k as f64 / 999.0;
                 let back = m.value(m.code(v));
-                assert!((back - v).abs() <= 0.5 * m.scale * (1.0 + 1e-9), "{dt} {v} {back}");
+                assert!(
+                    (back - v).abs() <= 0.5 * m.scale * (1.0 + 1e-9),
+                    "{dt} {v} {back}"
+                );
             }
             // clamped
             assert_eq!(m.code(-100.0), 0.0);

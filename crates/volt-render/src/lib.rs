@@ -1,5 +1,6 @@
 //! `volt-render`: scenes, camera paths, the split-and-collapse working set and the ray casters.
 
+pub mod accuracy;
 pub mod backend;
 pub mod camera;
 pub mod cut;

@@ -408,14 +408,22 @@ impl<B: Backend> Session<B> {
             (BlockPool::new(cache_grid(blocks, max_grid)?)?, None)
         };
         let backend = make_backend(&vol, pool.grid())?;
-        let transfer = &scene.transfer;
         let inputs = NodeInputs::from_entries(g, &vol.index.bricks);
         let lut_range = params.lut_range;
         let lut = params.lut.clone();
+        // Brick statistics are in stored units; a quantised file's transfer function is in
+        // source units (value = code·scale + offset).
+        let qz = meta.quantization.as_ref().map(|q| (q.scale, q.offset));
         let tree = Arc::new(CutTree::new(g, &inputs, |lo, hi| {
+            let (lo, hi) = match qz {
+                Some((s, o)) => {
+                    let (a, b) = (lo * s + o, hi * s + o);
+                    (a.min(b), a.max(b))
+                }
+                None => (lo, hi),
+            };
             crate::transfer::max_opacity_in_lut(&lut, lut_range, lo, hi)
         }));
-        let _ = transfer;
         let n = pool.capacity() as usize;
         let mode = match scene.quality.mode {
             RefinementMode::Converged => Mode::Converged,

@@ -129,6 +129,20 @@ impl Info {
             Some([lo, hi]) => writeln!(out, "  range       {lo} .. {hi}")?,
             None => writeln!(out, "  range       (no valid voxel)")?,
         }
+        if let Some(q) = &m.quantization {
+            let o = &m.provenance.options["quantize"];
+            writeln!(
+                out,
+                "  quantised   {}: value = code·{} + {}; max error {:.3e}, RMS {:.3e}, missing code {}, {} clamped",
+                m.stored_dtype,
+                q.scale,
+                q.offset,
+                q.max_error,
+                o["rms_error"].as_f64().unwrap_or(f64::NAN),
+                o["missing_code"],
+                o["clamped_voxels"]
+            )?;
+        }
         writeln!(
             out,
             "  missing     {:.4} % (NaN: {}, fill values: {:?})",

@@ -1,6 +1,7 @@
 //! The command line: `volt-render FILE -o PATTERN [options]`, or `volt-render selftest`.
 
 mod render;
+mod trade;
 
 use clap::{Parser, Subcommand};
 
@@ -24,6 +25,8 @@ pub struct Cli {
 enum Command {
     /// Render built-in reference scenes on every available backend and compare them.
     Selftest(render::Selftest),
+    /// Measure the speed/accuracy trade against a reference render (docs/ACCURACY.md).
+    Trade(Box<trade::Trade>),
 }
 
 impl Cli {
@@ -31,6 +34,7 @@ impl Cli {
     pub fn run(&self) -> anyhow::Result<i32> {
         match &self.command {
             Some(Command::Selftest(s)) => s.run(),
+            Some(Command::Trade(t)) => t.run(),
             None => self.render.run(),
         }
     }
