@@ -289,7 +289,7 @@ fn constant_under_random_nan_mask_stays_constant() {
             "level {l} leaked a value"
         );
         if l > 0 {
-            assert!(lv.iter().any(|x| *x == 7.25), "level {l} lost every value");
+            assert!(lv.contains(&7.25), "level {l} lost every value");
         }
     }
 }

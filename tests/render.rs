@@ -6,29 +6,52 @@ use std::process::{Command, Output};
 use crate::util::*;
 
 fn render(args: &[&str]) -> Output {
-    Command::new(bin("volt-render")).args(args).output().expect("run volt-render")
+    Command::new(bin("volt-render"))
+        .args(args)
+        .output()
+        .expect("run volt-render")
 }
 
 fn render_ok(args: &[&str]) -> Output {
     let o = render(args);
-    assert!(o.status.success(), "volt-render {args:?} failed:\n{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        o.status.success(),
+        "volt-render {args:?} failed:\n{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     o
 }
 
 fn render_err(args: &[&str]) -> String {
     let o = render(args);
-    assert!(!o.status.success(), "volt-render {args:?} should have failed");
+    assert!(
+        !o.status.success(),
+        "volt-render {args:?} should have failed"
+    );
     String::from_utf8_lossy(&o.stderr).into_owned()
 }
 
 fn small_volume(dir: &Path) -> PathBuf {
     let f = dir.join("s.volt");
-    brick_ok(&["synth", "spheres", "--dims", "64,48,40", "-o", s(&f), "--brick", "16", "--progress", "never"]);
+    brick_ok(&[
+        "synth",
+        "spheres",
+        "--dims",
+        "64,48,40",
+        "-o",
+        s(&f),
+        "--brick",
+        "16",
+        "--progress",
+        "never",
+    ]);
     f
 }
 
 fn png_rgba(p: &Path) -> (u32, u32, Vec<u8>) {
-    let dec = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(p).expect("open png")));
+    let dec = png::Decoder::new(std::io::BufReader::new(
+        std::fs::File::open(p).expect("open png"),
+    ));
     let mut r = dec.read_info().expect("png header");
     let mut buf = vec![0; r.output_buffer_size()];
     let info = r.next_frame(&mut buf).expect("png data");
@@ -41,16 +64,52 @@ fn single_frame_and_sequences() {
     let dir = tempfile::tempdir().unwrap();
     let v = small_volume(dir.path());
     let one = dir.path().join("view.png");
-    render_ok(&[s(&v), "-o", s(&one), "--size", "64x48", "--backend", "cpu", "--progress", "never"]);
+    render_ok(&[
+        s(&v),
+        "-o",
+        s(&one),
+        "--size",
+        "64x48",
+        "--backend",
+        "cpu",
+        "--progress",
+        "never",
+    ]);
     let (w, h, px) = png_rgba(&one);
     assert_eq!((w, h), (64, 48));
-    assert!(px.chunks(4).any(|p| p[0] > 0 || p[1] > 0 || p[2] > 0), "the default view shows something");
+    assert!(
+        px.chunks(4).any(|p| p[0] > 0 || p[1] > 0 || p[2] > 0),
+        "the default view shows something"
+    );
     // several frames need a pattern, and the message says so
-    let e = render_err(&[s(&v), "-o", s(&one), "--orbit", "3", "--backend", "cpu", "--force"]);
+    let e = render_err(&[
+        s(&v),
+        "-o",
+        s(&one),
+        "--orbit",
+        "3",
+        "--backend",
+        "cpu",
+        "--force",
+    ]);
     assert!(e.contains("%04d"), "{e}");
     let pat = dir.path().join("seq/f_%03d.png");
     let stats = dir.path().join("stats.jsonl");
-    render_ok(&[s(&v), "-o", s(&pat), "--orbit", "3:20", "--size", "40x30", "--backend", "cpu", "--stats", s(&stats), "--progress", "never"]);
+    render_ok(&[
+        s(&v),
+        "-o",
+        s(&pat),
+        "--orbit",
+        "3:20",
+        "--size",
+        "40x30",
+        "--backend",
+        "cpu",
+        "--stats",
+        s(&stats),
+        "--progress",
+        "never",
+    ]);
     for i in 0..3 {
         assert!(dir.path().join(format!("seq/f_{i:03}.png")).exists());
     }
@@ -65,9 +124,22 @@ fn single_frame_and_sequences() {
         assert_eq!(l["complete"], true);
         assert!(l["resident"].as_u64().unwrap() <= l["blocks"].as_u64().unwrap());
     }
-    assert!(dir.path().join("seq/volt-render-provenance-0of1.json").exists());
+    assert!(dir
+        .path()
+        .join("seq/volt-render-provenance-0of1.json")
+        .exists());
     // existing frames are not overwritten by accident
-    let e = render_err(&[s(&v), "-o", s(&pat), "--orbit", "3:20", "--size", "40x30", "--backend", "cpu"]);
+    let e = render_err(&[
+        s(&v),
+        "-o",
+        s(&pat),
+        "--orbit",
+        "3:20",
+        "--size",
+        "40x30",
+        "--backend",
+        "cpu",
+    ]);
     assert!(e.contains("--resume"), "{e}");
 }
 
@@ -77,10 +149,33 @@ fn resume_skips_complete_frames_and_shards_split_the_work() {
     // big enough for a cut of several levels: a frame must not depend on the frames the
     // process rendered before it
     let v = dir.path().join("o.volt");
-    brick_ok(&["synth", "ocean", "--dims", "400,300,40", "-o", s(&v), "--brick", "32", "--progress", "never"]);
+    brick_ok(&[
+        "synth",
+        "ocean",
+        "--dims",
+        "400,300,40",
+        "-o",
+        s(&v),
+        "--brick",
+        "32",
+        "--progress",
+        "never",
+    ]);
     let pat = dir.path().join("r/f_%02d.png");
     let args = |extra: &[&str]| {
-        let mut a = vec![s(&v).to_string(), "-o".into(), s(&pat).to_string(), "--orbit".into(), "6".into(), "--size".into(), "96x72".into(), "--backend".into(), "cpu".into(), "--progress".into(), "never".into()];
+        let mut a = vec![
+            s(&v).to_string(),
+            "-o".into(),
+            s(&pat).to_string(),
+            "--orbit".into(),
+            "6".into(),
+            "--size".into(),
+            "96x72".into(),
+            "--backend".into(),
+            "cpu".into(),
+            "--progress".into(),
+            "never".into(),
+        ];
         a.extend(extra.iter().map(|x| x.to_string()));
         a
     };
@@ -94,18 +189,46 @@ fn resume_skips_complete_frames_and_shards_split_the_work() {
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     };
     // shard 1 of 3 from Slurm's variables renders frames 1 and 4 only
-    run(&[], &[("SLURM_ARRAY_TASK_ID", "1"), ("SLURM_ARRAY_TASK_COUNT", "3")]);
-    let present: Vec<bool> = (0..6).map(|i| dir.path().join(format!("r/f_{i:02}.png")).exists()).collect();
+    run(
+        &[],
+        &[
+            ("SLURM_ARRAY_TASK_ID", "1"),
+            ("SLURM_ARRAY_TASK_COUNT", "3"),
+        ],
+    );
+    let present: Vec<bool> = (0..6)
+        .map(|i| dir.path().join(format!("r/f_{i:02}.png")).exists())
+        .collect();
     assert_eq!(present, [false, true, false, false, true, false]);
-    let before = std::fs::metadata(dir.path().join("r/f_01.png")).unwrap().modified().unwrap();
+    let before = std::fs::metadata(dir.path().join("r/f_01.png"))
+        .unwrap()
+        .modified()
+        .unwrap();
     std::thread::sleep(std::time::Duration::from_millis(20));
     run(&["--resume"], &[]);
     assert!((0..6).all(|i| dir.path().join(format!("r/f_{i:02}.png")).exists()));
-    let after = std::fs::metadata(dir.path().join("r/f_01.png")).unwrap().modified().unwrap();
+    let after = std::fs::metadata(dir.path().join("r/f_01.png"))
+        .unwrap()
+        .modified()
+        .unwrap();
     assert_eq!(before, after, "a complete frame was rendered again");
     // the same frames rendered in one process are byte-identical to the sharded ones
     let single = dir.path().join("one/f_%02d.png");
-    render_ok(&[s(&v), "-o", s(&single), "--orbit", "6", "--size", "96x72", "--backend", "cpu", "--shard", "0/1", "--progress", "never"]);
+    render_ok(&[
+        s(&v),
+        "-o",
+        s(&single),
+        "--orbit",
+        "6",
+        "--size",
+        "96x72",
+        "--backend",
+        "cpu",
+        "--shard",
+        "0/1",
+        "--progress",
+        "never",
+    ]);
     for i in 0..6 {
         let a = std::fs::read(dir.path().join(format!("r/f_{i:02}.png"))).unwrap();
         let b = std::fs::read(dir.path().join(format!("one/f_{i:02}.png"))).unwrap();
@@ -120,8 +243,19 @@ fn bad_input_is_named() {
     let out = dir.path().join("o.png");
     let o = s(&out);
     // unknown colormap lists the known ones
-    let e = render_err(&[s(&v), "-o", o, "--colormap", "rainbowish", "--backend", "cpu"]);
-    assert!(e.contains("rainbowish") && e.contains("viridis") && e.contains("thermal"), "{e}");
+    let e = render_err(&[
+        s(&v),
+        "-o",
+        o,
+        "--colormap",
+        "rainbowish",
+        "--backend",
+        "cpu",
+    ]);
+    assert!(
+        e.contains("rainbowish") && e.contains("viridis") && e.contains("thermal"),
+        "{e}"
+    );
     // a transfer-function file that is not a ParaView preset
     let tf = dir.path().join("tf.json");
     std::fs::write(&tf, r#"{"hello": [1, 2, 3]}"#).unwrap();
@@ -129,11 +263,19 @@ fn bad_input_is_named() {
     assert!(e.contains("tf.json") && e.contains("RGBPoints"), "{e}");
     // malformed scene: line and column
     let sc = dir.path().join("scene.json");
-    std::fs::write(&sc, "{\n  \"image\": { \"width\": 10,\n    \"height\": }\n}\n").unwrap();
+    std::fs::write(
+        &sc,
+        "{\n  \"image\": { \"width\": 10,\n    \"height\": }\n}\n",
+    )
+    .unwrap();
     let e = render_err(&[s(&v), "-o", o, "--scene", s(&sc), "--backend", "cpu"]);
     assert!(e.contains("scene.json") && e.contains(":3:"), "{e}");
     // contradictory scene
-    std::fs::write(&sc, r#"{"camera": {"orbit": {"frames": 4}, "keyframes": [{"position": [0,0,0]}]}}"#).unwrap();
+    std::fs::write(
+        &sc,
+        r#"{"camera": {"orbit": {"frames": 4}, "keyframes": [{"position": [0,0,0]}]}}"#,
+    )
+    .unwrap();
     let e = render_err(&[s(&v), "-o", o, "--scene", s(&sc), "--backend", "cpu"]);
     assert!(e.contains("orbit") && e.contains("keyframes"), "{e}");
     // corrupt, truncated and newer-version files
@@ -155,7 +297,18 @@ fn bad_input_is_named() {
     assert!(e.contains("/proc/volt-no"), "{e}");
     // a cache smaller than one brick (a 128³ f32 brick is 8 MiB)
     let big = dir.path().join("big.volt");
-    brick_ok(&["synth", "noise", "--dims", "40,40,40", "-o", s(&big), "--brick", "128", "--progress", "never"]);
+    brick_ok(&[
+        "synth",
+        "noise",
+        "--dims",
+        "40,40,40",
+        "-o",
+        s(&big),
+        "--brick",
+        "128",
+        "--progress",
+        "never",
+    ]);
     let e = render_err(&[s(&big), "-o", o, "--cache", "4", "--backend", "cpu"]);
     assert!(e.contains("--cache") && e.contains("holds no brick"), "{e}");
     assert!(!out.exists(), "no partial frame");
@@ -164,7 +317,16 @@ fn bad_input_is_named() {
         let e = render_err(&[s(&v), "-o", o, "--backend", "cuda"]);
         assert!(e.to_lowercase().contains("cuda"), "{e}");
         // auto falls back to the CPU with one warning
-        let r = render_ok(&[s(&v), "-o", o, "--backend", "auto", "--size", "16x16", "--force"]);
+        let r = render_ok(&[
+            s(&v),
+            "-o",
+            o,
+            "--backend",
+            "auto",
+            "--size",
+            "16x16",
+            "--force",
+        ]);
         let err = String::from_utf8_lossy(&r.stderr);
         assert_eq!(err.matches("warning").count(), 1, "{err}");
     }
@@ -197,21 +359,64 @@ fn golden_images_of_shared_volumes() {
     let gold = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/golden");
     let update = std::env::var_os("UPDATE_GOLDEN").is_some();
     let cases: &[(&str, &[&str], &[&str])] = &[
-        ("nucleon", &["scivis/nucleon/nucleon_41x41x41_uint8.raw"], &["--dims", "41,41,41", "--dtype", "u8"]),
-        ("bucky", &["scivis/bucky/Bucky.raw"], &["--dims", "32,32,32", "--dtype", "u8"]),
+        (
+            "nucleon",
+            &["scivis/nucleon/nucleon_41x41x41_uint8.raw"],
+            &["--dims", "41,41,41", "--dtype", "u8"],
+        ),
+        (
+            "bucky",
+            &["scivis/bucky/Bucky.raw"],
+            &["--dims", "32,32,32", "--dtype", "u8"],
+        ),
         ("headmr", &["vtk_headmr/HeadMRVolume.mhd"], &[]),
-        ("mitgcm", &["mitgcm_global_ocean/lev_t.bin"], &["--dims", "90,40,15", "--dtype", "f32", "--endian", "big", "--missing", "0", "--header-bytes", "0", "--allow-trailing-bytes"]),
+        (
+            "mitgcm",
+            &["mitgcm_global_ocean/lev_t.bin"],
+            &[
+                "--dims",
+                "90,40,15",
+                "--dtype",
+                "f32",
+                "--endian",
+                "big",
+                "--missing",
+                "0",
+                "--header-bytes",
+                "0",
+                "--allow-trailing-bytes",
+            ],
+        ),
     ];
     let mut failures = Vec::new();
     for (name, input, extra) in cases {
         let v = dir.path().join(format!("{name}.volt"));
-        let mut a = vec!["ingest", input[0], "-o", s(&v), "--brick", "16", "--progress", "never"];
+        let mut a = vec![
+            "ingest",
+            input[0],
+            "-o",
+            s(&v),
+            "--brick",
+            "16",
+            "--progress",
+            "never",
+        ];
         let inp = data(input[0]);
         a[1] = s(&inp);
         a.extend_from_slice(extra);
         brick_ok(&a);
         let out = dir.path().join(format!("{name}.png"));
-        let mut r = vec![s(&v), "-o", s(&out), "--size", "96x96", "--backend", "cpu", "--progress", "never"];
+        let mut r = vec![
+            s(&v),
+            "-o",
+            s(&out),
+            "--size",
+            "96x96",
+            "--backend",
+            "cpu",
+            "--progress",
+            "never",
+        ];
         if *name == "mitgcm" {
             r.extend_from_slice(&["--colormap", "thermal", "--opacity", "-2:0,0:0.05,30:0.3"]);
         }
@@ -222,13 +427,25 @@ fn golden_images_of_shared_volumes() {
             std::fs::copy(&out, &g).unwrap();
             continue;
         }
-        assert!(g.exists(), "golden {} missing: run with UPDATE_GOLDEN=1", g.display());
+        assert!(
+            g.exists(),
+            "golden {} missing: run with UPDATE_GOLDEN=1",
+            g.display()
+        );
         let (a, b) = (png_rgba(&out).2, png_rgba(&g).2);
-        let worst = a.iter().zip(&b).map(|(x, y)| x.abs_diff(*y)).max().unwrap_or(255);
+        let worst = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| x.abs_diff(*y))
+            .max()
+            .unwrap_or(255);
         if a.len() != b.len() || worst > 2 {
             let actual = gold.join(format!("{name}-actual.png"));
             std::fs::copy(&out, &actual).unwrap();
-            failures.push(format!("{name}: max channel difference {worst} > 2 (wrote {})", actual.display()));
+            failures.push(format!(
+                "{name}: max channel difference {worst} > 2 (wrote {})",
+                actual.display()
+            ));
         }
     }
     assert!(failures.is_empty(), "{failures:#?}");

@@ -351,7 +351,10 @@ impl<T: Voxel> LevelRun<T> {
                 CodecChoice::None => (Codec::None, le),
                 CodecChoice::Zstd(level) => {
                     let c = zstd::bulk::compress((*le).as_ref(), level).map_err(|e| {
-                        volt_format::FormatError::Codec { brick: node, message: e.to_string() }
+                        volt_format::FormatError::Codec {
+                            brick: node,
+                            message: e.to_string(),
+                        }
                     })?;
                     if c.len() < full {
                         (Codec::Zstd, Box::new(c))
@@ -362,13 +365,21 @@ impl<T: Voxel> LevelRun<T> {
             }
         };
         let stored = (*bytes).as_ref().len() as u64;
-        let job = Job { node, kind, codec, stats, bytes };
+        let job = Job {
+            node,
+            kind,
+            codec,
+            stats,
+            bytes,
+        };
         let tx = sink.jobs.lock().expect("job queue").clone();
         match tx {
             Some(tx) => tx.send(job).map_err(|_| {
                 volt_format::FormatError::Misuse("the writer thread stopped".into())
             })?,
-            None => sink.writer.write_brick(node, kind, codec, stats, (*job.bytes).as_ref())?,
+            None => sink
+                .writer
+                .write_brick(node, kind, codec, stats, (*job.bytes).as_ref())?,
         }
         let mut t = sink.totals.lock().expect("totals");
         t.kinds[kind as usize] += 1;
@@ -560,7 +571,10 @@ impl<'s, 'a, T: Voxel> Pyramid<'s, 'a, T> {
         let (prx0, pry0) = (p.rx.start, p.ry.start);
         let srcs: Vec<&Pending<T>> = a.iter().chain(std::iter::once(&b)).collect();
         let n = pnx * pny;
-        let reuse_v = p.pool.as_ref().and_then(|q| q.lock().expect("layer pool").pop());
+        let reuse_v = p
+            .pool
+            .as_ref()
+            .and_then(|q| q.lock().expect("layer pool").pop());
         let mut pv = match reuse_v {
             Some(mut v) if v.len() == n => {
                 v.par_iter_mut().for_each(|x| *x = T::missing());
@@ -623,7 +637,13 @@ impl<'s, 'a, T: Voxel> Pyramid<'s, 'a, T> {
                             lo = lo.min(v);
                             hi = hi.max(v);
                         }
-                        FineStats { n: cnt as f64, mean, m2, min: lo, max: hi }
+                        FineStats {
+                            n: cnt as f64,
+                            mean,
+                            m2,
+                            min: lo,
+                            max: hi,
+                        }
                     } else {
                         let mut st = FineStats::default();
                         for (c, &(si, k)) in at[..cnt].iter().enumerate() {
@@ -809,7 +829,8 @@ pub fn run<T: Voxel>(
     std::thread::scope(|s| {
         let writer = s.spawn(|| -> Result<(), volt_format::FormatError> {
             for j in rx {
-                sink.writer.write_brick(j.node, j.kind, j.codec, j.stats, (*j.bytes).as_ref())?;
+                sink.writer
+                    .write_brick(j.node, j.kind, j.codec, j.stats, (*j.bytes).as_ref())?;
             }
             Ok(())
         });

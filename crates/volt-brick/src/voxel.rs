@@ -42,8 +42,12 @@ pub struct RunStats {
 
 impl RunStats {
     /// Nothing seen.
-    pub const EMPTY: RunStats =
-        RunStats { valid: 0, sum: 0.0, min: f64::INFINITY, max: f64::NEG_INFINITY };
+    pub const EMPTY: RunStats = RunStats {
+        valid: 0,
+        sum: 0.0,
+        min: f64::INFINITY,
+        max: f64::NEG_INFINITY,
+    };
     /// Adds another run.
     pub fn add(&mut self, o: RunStats) {
         self.valid += o.valid;
@@ -95,7 +99,12 @@ macro_rules! int_voxel {
                     hi = hi.max(v);
                     sum += v as u64;
                 }
-                RunStats { valid: vals.len() as u64, sum: sum as f64, min: lo as f64, max: hi as f64 }
+                RunStats {
+                    valid: vals.len() as u64,
+                    sum: sum as f64,
+                    min: lo as f64,
+                    max: hi as f64,
+                }
             }
         }
     };
@@ -138,7 +147,8 @@ macro_rules! float_voxel {
             }
             fn run_stats(vals: &[Self]) -> RunStats {
                 // min/max ignore NaN; the sum and count skip it explicitly
-                let (mut lo, mut hi, mut sum, mut n) = (<$t>::INFINITY, <$t>::NEG_INFINITY, 0.0f64, 0u64);
+                let (mut lo, mut hi, mut sum, mut n) =
+                    (<$t>::INFINITY, <$t>::NEG_INFINITY, 0.0f64, 0u64);
                 for &v in vals {
                     lo = lo.min(v);
                     hi = hi.max(v);
@@ -146,7 +156,12 @@ macro_rules! float_voxel {
                     n += ok as u64;
                     sum += if ok { v as f64 } else { 0.0 };
                 }
-                RunStats { valid: n, sum, min: lo as f64, max: hi as f64 }
+                RunStats {
+                    valid: n,
+                    sum,
+                    min: lo as f64,
+                    max: hi as f64,
+                }
             }
         }
     };

@@ -123,7 +123,9 @@ impl Shard {
     /// `(max − min)/step + 1`. Without them, `SLURM_ARRAY_TASK_COUNT` with ids from 0. Ids that
     /// are not such a range (`--array=1,4,9`) are refused: their shards cannot be known.
     pub fn from_env(get: impl Fn(&str) -> Option<String>) -> Result<Option<Shard>, FramesError> {
-        let Some(id) = get("SLURM_ARRAY_TASK_ID") else { return Ok(None) };
+        let Some(id) = get("SLURM_ARRAY_TASK_ID") else {
+            return Ok(None);
+        };
         let num = |k: &str| -> Result<Option<usize>, FramesError> {
             get(k)
                 .map(|v| {
@@ -133,10 +135,9 @@ impl Shard {
                 })
                 .transpose()
         };
-        let id: usize = id
-            .trim()
-            .parse()
-            .map_err(|_| FramesError::Invalid(format!("SLURM_ARRAY_TASK_ID={id} is not a number")))?;
+        let id: usize = id.trim().parse().map_err(|_| {
+            FramesError::Invalid(format!("SLURM_ARRAY_TASK_ID={id} is not a number"))
+        })?;
         let step = num("SLURM_ARRAY_TASK_STEP")?.unwrap_or(1).max(1);
         let count_env = num("SLURM_ARRAY_TASK_COUNT")?;
         let (min, count) = match (num("SLURM_ARRAY_TASK_MIN")?, num("SLURM_ARRAY_TASK_MAX")?) {
@@ -162,9 +163,14 @@ impl Shard {
                 )));
             }
         }
-        let off = id.checked_sub(min).filter(|o| o % step == 0).ok_or_else(|| {
-            FramesError::Invalid(format!("array task {id} is not in the range {min}..=max step {step}"))
-        })?;
+        let off = id
+            .checked_sub(min)
+            .filter(|o| o % step == 0)
+            .ok_or_else(|| {
+                FramesError::Invalid(format!(
+                    "array task {id} is not in the range {min}..=max step {step}"
+                ))
+            })?;
         let index = off / step;
         if count == 0 || index >= count {
             return Err(FramesError::Invalid(format!(

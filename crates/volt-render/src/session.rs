@@ -517,11 +517,18 @@ impl<B: Backend> Session<B> {
                 let up = fresh.update(&view, &self.frame_params);
                 let want: std::collections::HashSet<u32> =
                     fresh.nodes().filter(|&n| fresh.is_resident(n)).collect();
-                let mut frees: Vec<u32> =
-                    self.blocks_of.keys().copied().filter(|n| !want.contains(n)).collect();
+                let mut frees: Vec<u32> = self
+                    .blocks_of
+                    .keys()
+                    .copied()
+                    .filter(|n| !want.contains(n))
+                    .collect();
                 frees.sort_unstable();
-                let mut uploads: Vec<u32> =
-                    want.iter().copied().filter(|n| !self.blocks_of.contains_key(n)).collect();
+                let mut uploads: Vec<u32> = want
+                    .iter()
+                    .copied()
+                    .filter(|n| !self.blocks_of.contains_key(n))
+                    .collect();
                 uploads.sort_unstable();
                 self.cut = fresh;
                 (up.stats, frees, uploads)

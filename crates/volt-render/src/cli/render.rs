@@ -191,7 +191,7 @@ fn build_scene(r: &Render) -> anyhow::Result<Scene> {
             .map(|x| x.trim().parse::<f64>())
             .collect::<Result<_, _>>()
             .with_context(|| format!("--range must be LO,HI, got {rg:?}"))?;
-        if v.len() != 2 || !(v[0] < v[1]) {
+        if v.len() != 2 || v[0].partial_cmp(&v[1]) != Some(std::cmp::Ordering::Less) {
             bail!("--range must be LO,HI with LO < HI, got {rg:?}");
         }
         tf.range = Some([v[0], v[1]]);
@@ -453,14 +453,21 @@ impl Render {
                 anyhow::anyhow!("--backend cuda: {e} (use --backend cpu, or auto to fall back)")
             })?;
             let max = gpu.info().max_block_grid(vol.index.geometry.brick);
-            let mut s = Session::new(vol, resolved, params, &opts, |v, g| cuda::CudaBackend::new(gpu, v, g), max)
-                .map_err(|e| {
-                    if self.backend == BackendChoice::Auto {
-                        anyhow::anyhow!("{e} (a smaller --cache may fit the GPU)")
-                    } else {
-                        e.into()
-                    }
-                })?;
+            let mut s = Session::new(
+                vol,
+                resolved,
+                params,
+                &opts,
+                |v, g| cuda::CudaBackend::new(gpu, v, g),
+                max,
+            )
+            .map_err(|e| {
+                if self.backend == BackendChoice::Auto {
+                    anyhow::anyhow!("{e} (a smaller --cache may fit the GPU)")
+                } else {
+                    e.into()
+                }
+            })?;
             run_frames(&mut |f| Ok(s.frame(f)?))?;
         } else {
             let max = volt_format::page_table::MAX_BLOCKS;
@@ -469,7 +476,7 @@ impl Render {
                 resolved,
                 params,
                 &opts,
-                |v, g| CpuBackend::new(v, g),
+                CpuBackend::new,
                 max,
             )?;
             run_frames(&mut |f| Ok(s.frame(f)?))?;
@@ -514,10 +521,17 @@ impl Selftest {
         let ok = match cuda::selftest(&opts) {
             Ok(report) => {
                 print!("{}", report.to_text());
-                std::fs::write(self.dir.join("selftest.json"), serde_json::to_string_pretty(&report)?)?;
+                std::fs::write(
+                    self.dir.join("selftest.json"),
+                    serde_json::to_string_pretty(&report)?,
+                )?;
                 report.passed()
             }
-            Err(e @ (cuda::CudaError::NoDriver | cuda::CudaError::NoNvrtc | cuda::CudaError::NoDevice { .. })) => {
+            Err(
+                e @ (cuda::CudaError::NoDriver
+                | cuda::CudaError::NoNvrtc
+                | cuda::CudaError::NoDevice { .. }),
+            ) => {
                 println!("selftest: skipped: no CUDA device ({e})");
                 !self.require_gpu
             }
@@ -526,7 +540,6 @@ impl Selftest {
         Ok(if ok { 0 } else { 1 })
     }
 }
-
 
 /// On SIGINT or SIGTERM (Slurm's `scancel` and time limit), removes this process's temporary
 /// frame files (`*.tmp-<pid>` beside the frames) so that nothing half-written is left, and
