@@ -7,14 +7,13 @@ set -euo pipefail
 here=$(cd "$(dirname "$0")/.." && pwd)
 out=${1:-$here/out/demo}
 mkdir -p "$out"
+bash "$here/scripts/setup.sh"
 cargo build --release --quiet --manifest-path "$here/Cargo.toml" -p volt-brick -p volt-render
 bin=$here/target/release
 "$bin/volt-brick" synth ocean --dims 480,320,48 --seed 7 -o "$out/ocean.volt" --codec zstd --force
 "$bin/volt-brick" verify "$out/ocean.volt"
 "$bin/volt-brick" info "$out/ocean.volt"
-if [ -x "$bin/volt-render" ]; then
-  "$bin/volt-render" "$out/ocean.volt" -o "$out/frames/frame_%04d.png" \
-    --scene "$here/scripts/demo-ocean.json" --stats "$out/stats.jsonl" --force
-  echo "frames: $out/frames/ (24 PNG files), per-frame stats: $out/stats.jsonl"
-fi
+"$bin/volt-render" "$out/ocean.volt" -o "$out/frames/frame_%04d.png" \
+  --scene "$here/scripts/demo-ocean.json" --stats "$out/stats.jsonl" --force
+echo "frames: $out/frames/ (24 PNG files), per-frame stats: $out/stats.jsonl"
 echo "volume: $out/ocean.volt"
