@@ -471,14 +471,7 @@ impl Render {
             run_frames(&mut |f| Ok(s.frame(f)?))?;
         } else {
             let max = volt_format::page_table::MAX_BLOCKS;
-            let mut s = Session::new(
-                vol,
-                resolved,
-                params,
-                &opts,
-                CpuBackend::new,
-                max,
-            )?;
+            let mut s = Session::new(vol, resolved, params, &opts, CpuBackend::new, max)?;
             run_frames(&mut |f| Ok(s.frame(f)?))?;
         }
         if let Some(pb) = pb {
