@@ -255,7 +255,7 @@ pub fn ingest(
             tool: format!("volt-brick {}", env!("CARGO_PKG_VERSION")),
             options: opts.recorded.clone(),
         },
-        axes: None,
+        axes: conv.src.axes().cloned(),
     };
     let rep = writer.finish(&meta)?;
     Ok(IngestReport {

@@ -396,7 +396,7 @@ pub fn ingest_quantized(
             tool: format!("volt-brick {}", env!("CARGO_PKG_VERSION")),
             options: recorded,
         },
-        axes: None,
+        axes: qs.src.axes().cloned(),
     };
     let rep = writer.finish(&meta)?;
     Ok(IngestReport {

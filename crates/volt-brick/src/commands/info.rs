@@ -53,7 +53,7 @@ pub fn describe(idx: &VoltIndex) -> serde_json::Value {
         "compression_ratio": if stored > 0 { raw_data as f64 / stored as f64 } else { 1.0 },
         "value_range": m.value_range, "valid_voxels": m.valid_voxels,
         "missing_fraction": 1.0 - m.valid_voxels as f64 / voxels as f64,
-        "missing": m.missing, "quantization": m.quantization, "provenance": m.provenance,
+        "missing": m.missing, "quantization": m.quantization, "provenance": m.provenance, "axes": m.axes,
         "format_version": format!("{}.{}", idx.header.major, idx.header.minor),
     })
 }

@@ -37,24 +37,42 @@ pub struct Ingest {
     /// Accept a raw data file longer than header + voxels (e.g. a trailing newline).
     #[arg(long)]
     pub allow_trailing_bytes: bool,
-    /// NetCDF: the variable to ingest (default: the only data variable of 2 or more dimensions).
+    #[command(flatten)]
+    pub brick: BrickArgs,
+    #[command(flatten)]
+    pub netcdf: Box<NetcdfArgs>,
+    #[command(flatten)]
+    pub mask: Box<MaskArgs>,
+}
+
+/// NetCDF flags of `ingest` (docs/NETCDF.md).
+#[derive(clap::Args, Debug)]
+#[command(next_help_heading = "NetCDF input")]
+pub struct NetcdfArgs {
+    /// The variable to ingest (default: the only data variable of 2 or more dimensions).
     #[arg(long)]
     pub var: Option<String>,
-    /// NetCDF: index along the time dimension.
+    /// Index along the time dimension.
     #[arg(long)]
     pub time: Option<u64>,
-    /// NetCDF: fix other dimensions at an index, DIM=INDEX (comma-separated or repeated).
+    /// Fix other dimensions at an index, DIM=INDEX (comma-separated or repeated).
     #[arg(long, value_delimiter = ',')]
     pub select: Vec<String>,
-    /// NetCDF: the dimension to use as z (depth or level), when the automatic choice is wrong.
+    /// The dimension to use as z (depth or level), when the automatic choice is wrong.
     #[arg(long)]
     pub level_axis: Option<String>,
-    /// NetCDF: which way the z coordinate increases, up or down (replaces the file's `positive`).
+    /// Which way the z coordinate increases, up or down (replaces the file's `positive`).
     #[arg(long)]
     pub positive: Option<String>,
-    /// NetCDF: keep the file's order along every axis (no flip to up-is-up, no longitude roll).
+    /// Keep the file's order along every axis (no flip to up-is-up, no longitude roll).
     #[arg(long)]
     pub keep_order: bool,
+}
+
+/// `--mask` flags of `ingest`.
+#[derive(clap::Args, Debug)]
+#[command(next_help_heading = "Mask")]
+pub struct MaskArgs {
     /// Mask volume: voxels where it is 0 (or NaN) become missing. Raw unless .nrrd/.nhdr/.mhd.
     #[arg(long)]
     pub mask: Option<PathBuf>,
@@ -67,8 +85,6 @@ pub struct Ingest {
     /// Byte order of the mask: little (default for raw) or big.
     #[arg(long)]
     pub mask_endian: Option<String>,
-    #[command(flatten)]
-    pub brick: BrickArgs,
 }
 
 fn parse_dtype(d: &str, flag: &str) -> anyhow::Result<DType> {
@@ -151,18 +167,24 @@ impl Ingest {
             spacing,
             missing,
             allow_trailing_bytes,
+            netcdf,
+            mask,
+            brick,
+        } = self;
+        let NetcdfArgs {
             var,
             time,
             select,
             level_axis,
             positive,
             keep_order,
+        } = &**netcdf;
+        let MaskArgs {
             mask,
             mask_dims,
             mask_dtype,
             mask_endian,
-            brick,
-        } = self;
+        } = &**mask;
         let dims = dims
             .as_deref()
             .map(|d| parse_triple::<u64>(d, "--dims"))

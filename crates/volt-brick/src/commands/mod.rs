@@ -19,7 +19,7 @@ pub struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Command {
-    /// Brick a raw, NRRD or MetaImage volume into a .volt file.
+    /// Brick a raw, NRRD, MetaImage or NetCDF volume into a .volt file.
     Ingest(ingest::Ingest),
     /// Describe a .volt file.
     Info(info::Info),

@@ -148,7 +148,7 @@ mod tests {
     }
 
     impl Mem {
-        fn new(dims: [u64; 3], dtype: DType, data: Vec<u8>) -> Box<dyn VolumeSource> {
+        fn boxed(dims: [u64; 3], dtype: DType, data: Vec<u8>) -> Box<dyn VolumeSource> {
             Box::new(Mem {
                 desc: VolumeDesc {
                     dims,
@@ -201,9 +201,9 @@ mod tests {
     #[test]
     fn two_d_mask_applies_to_every_layer_and_widens_integers() {
         let vol: Vec<u8> = (0..24u16).flat_map(|v| v.to_ne_bytes()).collect();
-        let src = Mem::new([3, 2, 4], DType::U16, vol);
+        let src = Mem::boxed([3, 2, 4], DType::U16, vol);
         let m: Vec<u8> = [1u8, 0, 2, 0, 5, 1].to_vec();
-        let mask = Mem::new([3, 2, 1], DType::U8, m);
+        let mask = Mem::boxed([3, 2, 1], DType::U8, m);
         let mut s = apply_mask(src, mask).unwrap();
         assert_eq!(s.desc().dtype, DType::F32);
         let mut out = vec![0u8; 24 * 4];
@@ -233,8 +233,8 @@ mod tests {
             .flat_map(|v| v.to_ne_bytes())
             .collect();
         let mut s = apply_mask(
-            Mem::new([2, 2, 2], DType::F32, vol.clone()),
-            Mem::new([2, 2, 2], DType::F32, m),
+            Mem::boxed([2, 2, 2], DType::F32, vol.clone()),
+            Mem::boxed([2, 2, 2], DType::F32, m),
         )
         .unwrap();
         let mut out = vec![0u8; 32];
@@ -243,8 +243,8 @@ mod tests {
         let missing: Vec<usize> = (0..8).filter(|&i| v[i].is_nan()).collect();
         assert_eq!(missing, vec![1, 2, 6]);
         let e = apply_mask(
-            Mem::new([2, 2, 2], DType::F32, vol),
-            Mem::new([2, 3, 1], DType::U8, vec![1; 6]),
+            Mem::boxed([2, 2, 2], DType::F32, vol),
+            Mem::boxed([2, 3, 1], DType::U8, vec![1; 6]),
         )
         .err()
         .unwrap()

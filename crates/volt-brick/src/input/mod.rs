@@ -13,7 +13,7 @@
 //! * `.mhd` / `.mha` MetaImage: `ElementDataFile` a file, `LOCAL`, `LIST` or a numbered
 //!   pattern; `CompressedData` (zlib, or gzip by magic); `HeaderSize` (including -1);
 //! * `.nc` / `.nc4` / `.cdf`, or a file with a NetCDF-3 or HDF5 signature: NetCDF, see
-//!   [`netcdf`](self::netcdf) (options in [`NetcdfOptions`], through [`open_netcdf`]);
+//!   [`netcdf`] (options in [`NetcdfOptions`], through [`open_netcdf`]);
 //! * anything else is headerless raw, described entirely by [`Overrides`] (`--dims` and
 //!   `--dtype` required, little-endian and no header unless the flags say otherwise).
 //!

@@ -344,7 +344,7 @@ impl Raw {
             Raw::U32 => 4294967295.0,
             Raw::I64 => -9223372036854775806.0,
             Raw::U64 => 18446744073709551614.0,
-            Raw::F32 => 9.969_209_968_386_869e36_f32 as f64,
+            Raw::F32 => 9.969_21e36_f32 as f64,
             Raw::F64 => 9.969_209_968_386_869e36,
         }
     }
@@ -483,7 +483,7 @@ fn representable(raw: Raw, unsigned: bool, v: f64) -> Result<f64, String> {
         }
         _ => {
             if !v.is_finite() || v.fract() != 0.0 {
-                return Err(format!("{} cannot occur in an integer variable", num(v)));
+                return Err(format!("{v} cannot occur in an integer variable"));
             }
             // A signed attribute value on an _Unsigned variable names the same bit pattern.
             let v = if unsigned && v < 0.0 {
@@ -585,7 +585,7 @@ fn read_cf(var: &nc::Variable, raw: Raw, path: &Path) -> Result<(Cf, Value), Inp
     for (n, v) in [("scale_factor", scale), ("add_offset", offset)] {
         if let Some(v) = v {
             if !v.is_finite() {
-                return Err(bad(format!("{n} = {} is not a finite number", num(v))));
+                return Err(bad(format!("{n} = {v} is not a finite number")));
             }
             info.insert(n.into(), num(v));
         }
@@ -776,9 +776,11 @@ fn coord_values(var: &nc::Variable, path: &Path) -> Result<Option<(Vec<f64>, boo
             path: path.to_path_buf(),
             message: format!("cannot read coordinate variable {}: {e}", var.name()),
         })?;
-    let (cf, _) = read_cf(var, raw, path)?;
-    for v in &mut vals {
-        *v = cf.apply(*v);
+    // Coordinates are only described, never refused: unusable CF attributes are ignored.
+    if let Ok((cf, _)) = read_cf(var, raw, path) {
+        for v in &mut vals {
+            *v = cf.apply(*v);
+        }
     }
     Ok(Some((vals, raw == Raw::F32 || raw.bits() < 32)))
 }
@@ -1451,6 +1453,12 @@ fn analyse(file: &nc::File, path: &Path, opts: &NetcdfOptions) -> Result<Analysi
         let idx = match fixed[i] {
             Some(k) => k,
             None if d.len == 1 => 0,
+            None if d.len == 0 => {
+                return Err(invalid(format!(
+                    "variable {name}: dimension {} is empty (no records)",
+                    d.name
+                )))
+            }
             None => {
                 let is_time = d.role.as_ref().is_some_and(|r| r.0 == Role::T);
                 let hint = if is_time {

@@ -430,25 +430,41 @@ fn nc3_header_length_matches_the_real_files() {
 // ----------------------------------------------------------------------------------------
 // Synthetic files.
 
-/// Writes a file with `f`, in NetCDF-4 if `nc4`, else classic.
-fn write(path: &Path, nc4: bool, f: impl FnOnce(&mut nc::FileMut)) {
+/// Writes a file: `define` adds dimensions, variables and attributes, then (out of define mode,
+/// which classic files need) `data` writes the values. NetCDF-4 if `nc4`, else classic.
+fn write(
+    path: &Path,
+    nc4: bool,
+    define: impl FnOnce(&mut nc::FileMut),
+    data: impl FnOnce(&mut nc::FileMut),
+) {
     let o = if nc4 {
         nc::Options::NETCDF4
     } else {
         nc::Options::empty()
     };
     let mut file = nc::create_with(path, o).unwrap();
-    f(&mut file);
+    define(&mut file);
+    file.enddef().unwrap();
+    data(&mut file);
     file.close().unwrap();
 }
 
-fn coord(file: &mut nc::FileMut, name: &str, vals: &[f64], attrs: &[(&str, &str)]) {
-    file.add_dimension(name, vals.len()).unwrap();
+/// Defines a dimension and its f64 coordinate variable.
+fn coord(file: &mut nc::FileMut, name: &str, n: usize, attrs: &[(&str, &str)]) {
+    file.add_dimension(name, n).unwrap();
     let mut v = file.add_variable::<f64>(name, &[name]).unwrap();
     for (k, a) in attrs {
         v.put_attribute(k, *a).unwrap();
     }
-    v.put_values(vals, ..).unwrap();
+}
+
+/// Writes all values of a variable.
+fn put<T: nc::NcTypeDescriptor>(file: &mut nc::FileMut, name: &str, vals: &[T]) {
+    file.variable_mut(name)
+        .unwrap()
+        .put_values(vals, ..)
+        .unwrap();
 }
 
 #[test]
@@ -460,32 +476,31 @@ fn packed_int16_with_negative_scale_fill_missing_and_valid_range() {
         0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, // depth 0
         -32767, 100, 200, 300, 999, -5, 32000, 7, 8, 9, -1000, 11, // depth 1
     ];
-    write(&p, false, |f| {
-        coord(
-            f,
-            "depth",
-            &[10.0, 20.0],
-            &[("positive", "down"), ("units", "m")],
-        );
-        coord(f, "lat", &[10.0, 0.0, -10.0], &[("units", "degrees_north")]);
-        coord(
-            f,
-            "lon",
-            &[0.0, 90.0, 180.0, 270.0],
-            &[("units", "degrees_east")],
-        );
-        let mut v = f
-            .add_variable::<i16>("p", &["depth", "lat", "lon"])
-            .unwrap();
-        v.put_attribute("scale_factor", -0.5f64).unwrap();
-        v.put_attribute("add_offset", 100.0f64).unwrap();
-        v.put_attribute("_FillValue", -32767i16).unwrap();
-        v.put_attribute("missing_value", vec![999i16, 7]).unwrap();
-        v.put_attribute("valid_range", vec![-100i16, 31000])
-            .unwrap();
-        v.put_attribute("units", "K").unwrap();
-        v.put_values(&raw, ..).unwrap();
-    });
+    write(
+        &p,
+        false,
+        |f| {
+            coord(f, "depth", 2, &[("positive", "down"), ("units", "m")]);
+            coord(f, "lat", 3, &[("units", "degrees_north")]);
+            coord(f, "lon", 4, &[("units", "degrees_east")]);
+            let mut v = f
+                .add_variable::<i16>("p", &["depth", "lat", "lon"])
+                .unwrap();
+            v.put_attribute("scale_factor", -0.5f64).unwrap();
+            v.put_attribute("add_offset", 100.0f64).unwrap();
+            v.put_attribute("_FillValue", -32767i16).unwrap();
+            v.put_attribute("missing_value", vec![999i16, 7]).unwrap();
+            v.put_attribute("valid_range", vec![-100i16, 31000])
+                .unwrap();
+            v.put_attribute("units", "K").unwrap();
+        },
+        |f| {
+            put(f, "depth", &[10.0f64, 20.0]);
+            put(f, "lat", &[10.0f64, 0.0, -10.0]);
+            put(f, "lon", &[0.0f64, 90.0, 180.0, 270.0]);
+            put(f, "p", &raw);
+        },
+    );
     let mut s = open_ok(&p, &opts("p"));
     assert_eq!(s.desc().dims, [4, 3, 2]);
     assert_eq!(s.desc().dtype, DType::F32);
@@ -526,19 +541,25 @@ fn fills_the_type_cannot_hold_are_ignored_and_unsigned_bytes_read() {
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join("bytes.nc");
     let raw: Vec<i8> = vec![-1, 0, 1, 2, -128, 127, -56, 3];
-    write(&p, true, |f| {
-        f.add_dimension("y", 2).unwrap();
-        f.add_dimension("x", 4).unwrap();
-        let mut v = f.add_variable::<i8>("u", &["y", "x"]).unwrap();
-        v.put_attribute("_Unsigned", "true").unwrap();
-        v.put_attribute("missing_value", vec![1000i32, -56, 2])
-            .unwrap();
-        v.put_values(&raw, ..).unwrap();
-        let mut w = f.add_variable::<i16>("w", &["y", "x"]).unwrap();
-        w.put_attribute("missing_value", vec![f64::NAN, 1.5, 3.0])
-            .unwrap();
-        w.put_values(&[1i16, 2, 3, 4, 5, 6, -32767, 8], ..).unwrap();
-    });
+    write(
+        &p,
+        true,
+        |f| {
+            f.add_dimension("y", 2).unwrap();
+            f.add_dimension("x", 4).unwrap();
+            let mut v = f.add_variable::<i8>("u", &["y", "x"]).unwrap();
+            v.put_attribute("_Unsigned", "true").unwrap();
+            v.put_attribute("missing_value", vec![1000i32, -56, 2])
+                .unwrap();
+            let mut w = f.add_variable::<i16>("w", &["y", "x"]).unwrap();
+            w.put_attribute("missing_value", vec![f64::NAN, 1.5, 3.0])
+                .unwrap();
+        },
+        |f| {
+            put(f, "u", &raw);
+            put(f, "w", &[1i16, 2, 3, 4, 5, 6, -32767, 8]);
+        },
+    );
     let mut s = open_ok(&p, &opts("u"));
     assert_eq!(s.desc().dims, [4, 2, 1]);
     let v = read_all(&mut *s);
@@ -568,26 +589,25 @@ fn transposed_dims_time_selection_and_double_output() {
     // var(time 3, lon 3, lat 2, lev 2): lon is the slowest spatial dimension; lev is heights.
     let n = 3 * 3 * 2 * 2;
     let vals: Vec<f64> = (0..n).map(|i| i as f64 * 1.25).collect();
-    write(&p, false, |f| {
-        coord(
-            f,
-            "time",
-            &[0.0, 1.0, 2.0],
-            &[("units", "days since 2000-01-01")],
-        );
-        coord(
-            f,
-            "lon",
-            &[350.0, 360.0, 370.0],
-            &[("units", "degrees_east")],
-        );
-        coord(f, "lat", &[-5.0, 5.0], &[("units", "degrees_north")]);
-        coord(f, "lev", &[100.0, 300.0], &[("positive", "up")]);
-        let mut v = f
-            .add_variable::<f64>("d", &["time", "lon", "lat", "lev"])
-            .unwrap();
-        v.put_values(&vals, ..).unwrap();
-    });
+    write(
+        &p,
+        false,
+        |f| {
+            coord(f, "time", 3, &[("units", "days since 2000-01-01")]);
+            coord(f, "lon", 3, &[("units", "degrees_east")]);
+            coord(f, "lat", 2, &[("units", "degrees_north")]);
+            coord(f, "lev", 2, &[("positive", "up")]);
+            f.add_variable::<f64>("d", &["time", "lon", "lat", "lev"])
+                .unwrap();
+        },
+        |f| {
+            put(f, "time", &[0.0f64, 1.0, 2.0]);
+            put(f, "lon", &[350.0f64, 360.0, 370.0]);
+            put(f, "lat", &[-5.0f64, 5.0]);
+            put(f, "lev", &[100.0f64, 300.0]);
+            put(f, "d", &vals);
+        },
+    );
     let e = open_err(&p, &opts("d"));
     assert!(e.contains("--time INDEX (0..2)"), "{e}");
     let mut s = open_ok(
@@ -628,17 +648,22 @@ fn transposed_dims_time_selection_and_double_output() {
 fn ambiguous_levels_need_level_axis_and_unknown_dims_need_select() {
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join("amb.nc");
-    write(&p, true, |f| {
-        for (d, n) in [("ens", 2), ("depth", 3), ("lev", 2), ("lat", 2), ("lon", 2)] {
-            f.add_dimension(d, n).unwrap();
-        }
-        let mut v = f
-            .add_variable::<f32>("a", &["ens", "depth", "lev", "lat", "lon"])
-            .unwrap();
-        v.put_values(&vec![1.0f32; 48], ..).unwrap();
-        let mut c = f.add_variable::<f32>("c", &["ens", "lat", "lon"]).unwrap();
-        c.put_values(&[1.0f32; 8], ..).unwrap();
-    });
+    write(
+        &p,
+        true,
+        |f| {
+            for (d, n) in [("ens", 2), ("depth", 3), ("lev", 2), ("lat", 2), ("lon", 2)] {
+                f.add_dimension(d, n).unwrap();
+            }
+            f.add_variable::<f32>("a", &["ens", "depth", "lev", "lat", "lon"])
+                .unwrap();
+            f.add_variable::<f32>("c", &["ens", "lat", "lon"]).unwrap();
+        },
+        |f| {
+            put(f, "a", &[1.0f32; 48]);
+            put(f, "c", &[1.0f32; 8]);
+        },
+    );
     let e = open_err(&p, &opts("a"));
     assert!(
         e.contains("depth and lev") && e.contains("--level-axis"),
@@ -676,13 +701,18 @@ fn ambiguous_levels_need_level_axis_and_unknown_dims_need_select() {
 fn unsupported_types_are_refused() {
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join("str.nc");
-    write(&p, true, |f| {
-        f.add_dimension("y", 2).unwrap();
-        f.add_dimension("x", 3).unwrap();
-        f.add_string_variable("names", &["y", "x"]).unwrap();
-        f.add_variable_with_type("chars", &["y", "x"], &NcVariableType::Char)
-            .unwrap();
-    });
+    write(
+        &p,
+        true,
+        |f| {
+            f.add_dimension("y", 2).unwrap();
+            f.add_dimension("x", 3).unwrap();
+            f.add_string_variable("names", &["y", "x"]).unwrap();
+            f.add_variable_with_type("chars", &["y", "x"], &NcVariableType::Char)
+                .unwrap();
+        },
+        |_| {},
+    );
     for (var, ty) in [("names", "string"), ("chars", "char")] {
         let e = open_err(&p, &opts(var));
         assert!(
@@ -713,17 +743,21 @@ fn nc3_default_fill_and_compressed_nc4_agree() {
     let mut out = Vec::new();
     for nc4 in [false, true] {
         let p = dir.path().join(format!("f{nc4}.nc"));
-        write(&p, nc4, |f| {
-            f.add_dimension("z", nz).unwrap();
-            f.add_dimension("y", ny).unwrap();
-            f.add_dimension("x", nx).unwrap();
-            let mut v = f.add_variable::<f32>("v", &["z", "y", "x"]).unwrap();
-            if nc4 {
-                v.set_chunking(&[2, 8, 16]).unwrap();
-                v.set_compression(6, true).unwrap();
-            }
-            v.put_values(&vals, ..).unwrap();
-        });
+        write(
+            &p,
+            nc4,
+            |f| {
+                f.add_dimension("z", nz).unwrap();
+                f.add_dimension("y", ny).unwrap();
+                f.add_dimension("x", nx).unwrap();
+                let mut v = f.add_variable::<f32>("v", &["z", "y", "x"]).unwrap();
+                if nc4 {
+                    v.set_chunking(&[2, 8, 16]).unwrap();
+                    v.set_compression(6, true).unwrap();
+                }
+            },
+            |f| put(f, "v", &vals),
+        );
         let mut s = open_ok(&p, &opts("v"));
         let v = read_all(&mut *s);
         assert_eq!(
@@ -740,16 +774,47 @@ fn nc3_default_fill_and_compressed_nc4_agree() {
 fn detection_by_extension_and_magic() {
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join("noext");
-    write(&p, false, |f| {
-        f.add_dimension("y", 2).unwrap();
-        f.add_dimension("x", 2).unwrap();
-        let mut v = f.add_variable::<f32>("v", &["y", "x"]).unwrap();
-        v.put_values(&[1.0f32, 2.0, 3.0, 4.0], ..).unwrap();
-    });
+    write(
+        &p,
+        false,
+        |f| {
+            f.add_dimension("y", 2).unwrap();
+            f.add_dimension("x", 2).unwrap();
+            f.add_variable::<f32>("v", &["y", "x"]).unwrap();
+        },
+        |f| put(f, "v", &[1.0f32, 2.0, 3.0, 4.0]),
+    );
     assert!(is_netcdf(&p));
     assert!(is_netcdf(Path::new("/nonexistent/x.nc")));
     assert!(!is_netcdf(&data("scivis/bucky/Bucky.raw")));
     // Through the generic open (no NetCDF options: the only data variable).
     let mut s = crate::input::open(&p, &Overrides::default()).unwrap();
     assert_eq!(read_all(&mut *s), vec![1.0, 2.0, 3.0, 4.0]);
+}
+
+#[test]
+fn empty_record_dimension_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("empty.nc");
+    write(
+        &p,
+        false,
+        |f| {
+            f.add_unlimited_dimension("time").unwrap();
+            f.add_dimension("lat", 2).unwrap();
+            f.add_dimension("lon", 3).unwrap();
+            f.add_variable::<f32>("v", &["time", "lat", "lon"]).unwrap();
+        },
+        |_| {},
+    );
+    let e = open_err(&p, &opts("v"));
+    assert!(e.contains("time is empty"), "{e}");
+    let e = open_err(
+        &p,
+        &NetcdfOptions {
+            time: Some(0),
+            ..opts("v")
+        },
+    );
+    assert!(e.contains("out of range"), "{e}");
 }
