@@ -1,6 +1,7 @@
 //! The command line: `volt-render FILE -o PATTERN [options]`, or `volt-render selftest`.
 
 mod render;
+mod scene_args;
 mod trade;
 
 use clap::{Parser, Subcommand};

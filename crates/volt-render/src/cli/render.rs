@@ -6,9 +6,10 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context};
 use volt_render::backend::{cuda, RenderParams, Shading};
 use volt_render::frames::{self, OutputPattern, Shard};
-use volt_render::scene::{OrbitSpec, RefinementMode, Scene};
+
+use super::scene_args::SceneArgs;
+use volt_render::scene::{RefinementMode, Scene};
 use volt_render::session::{CpuBackend, Session, SessionOptions, Volume};
-use volt_render::transfer;
 
 /// Size of the transfer-function lookup table.
 const LUT_SIZE: usize = 1024;
@@ -44,27 +45,9 @@ pub struct Render {
     /// Output: one file (view.png) or a numbered pattern (out/frame_%04d.png) for several frames.
     #[arg(short, long, required = true)]
     pub output: Option<String>,
-    /// Scene file (JSON, docs/SCENE.md).
-    #[arg(long)]
-    pub scene: Option<PathBuf>,
-    /// Image size WxH.
-    #[arg(long)]
-    pub size: Option<String>,
-    /// Orbit of N frames, optionally at ELEVATION degrees: N[:ELEVATION].
-    #[arg(long)]
-    pub orbit: Option<String>,
-    /// Built-in colormap (viridis, plasma, inferno, cividis, grayscale, thermal).
-    #[arg(long, conflicts_with = "tf")]
-    pub colormap: Option<String>,
-    /// ParaView JSON preset file.
-    #[arg(long)]
-    pub tf: Option<PathBuf>,
-    /// Opacity points V:A,V:A,… in data units.
-    #[arg(long, allow_hyphen_values = true)]
-    pub opacity: Option<String>,
-    /// Value range LO,HI of the transfer function (default: the data range).
-    #[arg(long, allow_hyphen_values = true)]
-    pub range: Option<String>,
+    /// Scene file and overrides.
+    #[command(flatten)]
+    pub scene: SceneArgs,
     /// Backend.
     #[arg(long, value_enum, default_value_t = BackendChoice::Auto)]
     pub backend: BackendChoice,
@@ -93,9 +76,6 @@ pub struct Render {
     /// transmittance left), or `off`.
     #[arg(long)]
     pub early_termination: Option<String>,
-    /// Gradient shading on.
-    #[arg(long)]
-    pub shading: bool,
     /// Ground truth: level 0 only, f64, no early termination (use with a fine --step).
     #[arg(long)]
     pub reference: bool,
@@ -116,86 +96,9 @@ pub struct Render {
     pub progress: ProgressMode,
 }
 
-fn parse_size(s: &str) -> anyhow::Result<(u32, u32)> {
-    let (w, h) = s
-        .split_once(['x', 'X'])
-        .with_context(|| format!("--size must be WxH (e.g. 1920x1080), got {s:?}"))?;
-    let w: u32 = w
-        .trim()
-        .parse()
-        .with_context(|| format!("--size: bad width {w:?}"))?;
-    let h: u32 = h
-        .trim()
-        .parse()
-        .with_context(|| format!("--size: bad height {h:?}"))?;
-    if w == 0 || h == 0 || w > 65536 || h > 65536 {
-        bail!("--size {w}x{h}: width and height must be 1..=65536");
-    }
-    Ok((w, h))
-}
-
 /// Builds the scene from the file (or defaults) and the command-line overrides.
 fn build_scene(r: &Render) -> anyhow::Result<Scene> {
-    let mut scene = match &r.scene {
-        Some(p) => Scene::load(p)?,
-        None => Scene::from_json_str("{}", ".")?,
-    };
-    if let Some(s) = &r.size {
-        let (w, h) = parse_size(s)?;
-        scene.image.width = w;
-        scene.image.height = h;
-    }
-    if let Some(o) = &r.orbit {
-        let (n, e) = match o.split_once(':') {
-            Some((n, e)) => (n, Some(e)),
-            None => (o.as_str(), None),
-        };
-        let frames: usize = n
-            .trim()
-            .parse()
-            .with_context(|| format!("--orbit: bad frame count {n:?}"))?;
-        if frames == 0 {
-            bail!("--orbit needs at least one frame");
-        }
-        let mut spec = OrbitSpec {
-            frames,
-            ..OrbitSpec::default()
-        };
-        if let Some(e) = e {
-            spec.elevation_deg = e
-                .trim()
-                .parse()
-                .with_context(|| format!("--orbit: bad elevation {e:?}"))?;
-        }
-        let cam = scene.camera.get_or_insert_with(Default::default);
-        cam.keyframes = None;
-        cam.orbit = Some(spec);
-    }
-    let tf = &mut scene.transfer_function;
-    if let Some(c) = &r.colormap {
-        transfer::builtin_colormap(c)?;
-        tf.colormap = Some(c.clone());
-        tf.preset = None;
-    }
-    if let Some(p) = &r.tf {
-        transfer::load_paraview_preset(p, None).with_context(|| format!("--tf {}", p.display()))?;
-        tf.preset = Some(std::fs::canonicalize(p).unwrap_or_else(|_| p.clone()));
-        tf.colormap = None;
-    }
-    if let Some(o) = &r.opacity {
-        tf.set_opacity_str(o)?;
-    }
-    if let Some(rg) = &r.range {
-        let v: Vec<f64> = rg
-            .split(',')
-            .map(|x| x.trim().parse::<f64>())
-            .collect::<Result<_, _>>()
-            .with_context(|| format!("--range must be LO,HI, got {rg:?}"))?;
-        if v.len() != 2 || v[0].partial_cmp(&v[1]) != Some(std::cmp::Ordering::Less) {
-            bail!("--range must be LO,HI with LO < HI, got {rg:?}");
-        }
-        tf.range = Some([v[0], v[1]]);
-    }
+    let mut scene = r.scene.scene()?;
     let q = &mut scene.quality;
     if let Some(p) = r.pixel_error {
         q.pixel_error = p;
@@ -220,9 +123,6 @@ fn build_scene(r: &Render) -> anyhow::Result<Scene> {
     }
     if r.capped_ops.is_some() {
         q.mode = RefinementMode::Capped;
-    }
-    if r.shading {
-        scene.shading.enabled = true;
     }
     scene.validate()?;
     Ok(scene)
@@ -367,7 +267,7 @@ impl Render {
                 "tables_checksum": format!("{:016x}", vol.index.header.tables_checksum),
                 "source": meta.provenance.source_name,
             },
-            "scene": self.scene, "output": output, "frames": mine, "shard": [shard.index, shard.count],
+            "scene": self.scene.scene, "output": output, "frames": mine, "shard": [shard.index, shard.count],
             "settings": {
                 "size": [resolved.width, resolved.height], "step": q.step, "pixel_error": q.pixel_error,
                 "early_termination": q.early_termination, "cache_bytes": opts.cache_bytes,

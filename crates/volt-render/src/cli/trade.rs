@@ -4,11 +4,11 @@
 
 use std::path::PathBuf;
 
-use anyhow::{bail, Context};
+use anyhow::Context;
 use volt_render::accuracy::{self, KnobSweep, TradeConfig};
 use volt_render::frames;
-use volt_render::scene::{OrbitSpec, Scene};
-use volt_render::transfer;
+
+use super::scene_args::SceneArgs;
 
 /// Measure the speed/accuracy trade: render each setting and compare it with a reference.
 #[derive(clap::Args, Debug)]
@@ -18,30 +18,12 @@ pub struct Trade {
     /// Output folder: trade.json, trade.md, error_vs_time.svg, estimate_vs_measured.svg.
     #[arg(long)]
     pub out: PathBuf,
-    /// Scene file (JSON, docs/SCENE.md); its quality settings are the defaults.
-    #[arg(long)]
-    pub scene: Option<PathBuf>,
-    /// Image size WxH (default: the scene's).
-    #[arg(long)]
-    pub size: Option<String>,
-    /// Orbit of N frames, optionally at ELEVATION degrees: N[:ELEVATION].
-    #[arg(long)]
-    pub orbit: Option<String>,
+    /// Scene file (its quality settings are the defaults) and overrides.
+    #[command(flatten)]
+    pub scene: SceneArgs,
     /// Frames to render: A..B, A..=B, A.. or A (default: all of the camera path).
     #[arg(long)]
     pub frames: Option<String>,
-    /// Built-in colormap.
-    #[arg(long)]
-    pub colormap: Option<String>,
-    /// Opacity points V:A,V:A,… in data units.
-    #[arg(long, allow_hyphen_values = true)]
-    pub opacity: Option<String>,
-    /// Value range LO,HI of the transfer function.
-    #[arg(long, allow_hyphen_values = true)]
-    pub range: Option<String>,
-    /// Gradient shading on.
-    #[arg(long)]
-    pub shading: bool,
     /// A knob and its values, NAME=V1,V2,… (pixel-error, step, early-termination with `off`,
     /// cache in MiB); repeat for several. Default: pixel-error=0.5,1,2,4
     /// step=0.25,0.5,1,2 early-termination=off,0.999,0.99,0.95.
@@ -69,24 +51,6 @@ pub const DEFAULT_KNOBS: [&str; 3] = [
     "early-termination=off,0.999,0.99,0.95",
 ];
 
-fn parse_size(s: &str) -> anyhow::Result<(u32, u32)> {
-    let (w, h) = s
-        .split_once(['x', 'X'])
-        .with_context(|| format!("--size must be WxH (e.g. 256x256), got {s:?}"))?;
-    let w: u32 = w
-        .trim()
-        .parse()
-        .with_context(|| format!("--size: bad width {w:?}"))?;
-    let h: u32 = h
-        .trim()
-        .parse()
-        .with_context(|| format!("--size: bad height {h:?}"))?;
-    if w == 0 || h == 0 || w > 65536 || h > 65536 {
-        bail!("--size {w}x{h}: width and height must be 1..=65536");
-    }
-    Ok((w, h))
-}
-
 impl Trade {
     /// Runs the measurement; returns the exit code (1 when any render had non-finite pixels).
     pub fn run(&self) -> anyhow::Result<i32> {
@@ -94,77 +58,14 @@ impl Trade {
             file,
             out,
             scene,
-            size,
-            orbit,
             frames: frame_range,
-            colormap,
-            opacity,
-            range,
-            shading,
             knobs,
             variants,
             repeat,
             reference_step,
             images,
         } = self;
-        let mut sc = match scene {
-            Some(p) => Scene::load(p)?,
-            None => Scene::from_json_str("{}", ".")?,
-        };
-        if let Some(s) = size {
-            let (w, h) = parse_size(s)?;
-            sc.image.width = w;
-            sc.image.height = h;
-        }
-        if let Some(o) = orbit {
-            let (n, e) = match o.split_once(':') {
-                Some((n, e)) => (n, Some(e)),
-                None => (o.as_str(), None),
-            };
-            let frames: usize = n
-                .trim()
-                .parse()
-                .with_context(|| format!("--orbit: bad frame count {n:?}"))?;
-            if frames == 0 {
-                bail!("--orbit needs at least one frame");
-            }
-            let mut spec = OrbitSpec {
-                frames,
-                ..OrbitSpec::default()
-            };
-            if let Some(e) = e {
-                spec.elevation_deg = e
-                    .trim()
-                    .parse()
-                    .with_context(|| format!("--orbit: bad elevation {e:?}"))?;
-            }
-            let cam = sc.camera.get_or_insert_with(Default::default);
-            cam.keyframes = None;
-            cam.orbit = Some(spec);
-        }
-        let tf = &mut sc.transfer_function;
-        if let Some(c) = colormap {
-            transfer::builtin_colormap(c)?;
-            tf.colormap = Some(c.clone());
-            tf.preset = None;
-        }
-        if let Some(o) = opacity {
-            tf.set_opacity_str(o)?;
-        }
-        if let Some(rg) = range {
-            let v: Vec<f64> = rg
-                .split(',')
-                .map(|x| x.trim().parse::<f64>())
-                .collect::<Result<_, _>>()
-                .with_context(|| format!("--range must be LO,HI, got {rg:?}"))?;
-            if v.len() != 2 || v[0].partial_cmp(&v[1]) != Some(std::cmp::Ordering::Less) {
-                bail!("--range must be LO,HI with LO < HI, got {rg:?}");
-            }
-            tf.range = Some([v[0], v[1]]);
-        }
-        if *shading {
-            sc.shading.enabled = true;
-        }
+        let sc = scene.scene()?;
         sc.validate()?;
         let knob_texts: Vec<&str> = if knobs.is_empty() {
             DEFAULT_KNOBS.to_vec()
