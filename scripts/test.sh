@@ -8,4 +8,7 @@ bash scripts/setup.sh --tests
 # shellcheck source=/dev/null
 . scripts/ci/nvrtc.sh
 export VOLT_REQUIRE_NVRTC=1
+# the end-to-end tests (tests/) run the real binaries: build them first (cargo builds a
+# package's binaries for its own integration tests only)
+cargo build --workspace --bins
 cargo test --workspace "$@"

@@ -13,7 +13,7 @@ pub fn bin(name: &str) -> PathBuf {
     let p = dir.join(name);
     assert!(
         p.exists(),
-        "{} not found: build the workspace first (cargo test --workspace builds it)",
+        "{} not found: build the binaries first (`cargo build --workspace --bins`; scripts/test.sh does)",
         p.display()
     );
     p
