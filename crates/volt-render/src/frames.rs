@@ -220,6 +220,63 @@ pub fn shard_frames(range: std::ops::Range<usize>, shard: Shard) -> Vec<usize> {
     range.filter(|f| f % shard.count == shard.index).collect()
 }
 
+/// Frames handed out one at a time to whichever worker (GPU) asks first, so that a slow frame
+/// holds up only the worker rendering it.
+#[derive(Debug)]
+pub struct FrameQueue {
+    frames: Vec<usize>,
+    next: std::sync::atomic::AtomicUsize,
+}
+
+impl FrameQueue {
+    /// A queue of `frames`, in order.
+    pub fn new(frames: Vec<usize>) -> FrameQueue {
+        FrameQueue {
+            frames,
+            next: std::sync::atomic::AtomicUsize::new(0),
+        }
+    }
+
+    /// The next frame to render, or `None` when all have been handed out.
+    pub fn next(&self) -> Option<usize> {
+        let i = self.next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        self.frames.get(i).copied()
+    }
+}
+
+/// Parses `--devices`: `all` (every visible device) or a list `0,1,…` of ordinals, each of
+/// which must be below `visible`.
+pub fn parse_devices(s: &str, visible: usize) -> Result<Vec<usize>, FramesError> {
+    if s.trim() == "all" {
+        if visible == 0 {
+            return Err(FramesError::Invalid(
+                "--devices all: no CUDA device is visible".into(),
+            ));
+        }
+        return Ok((0..visible).collect());
+    }
+    let mut out = Vec::new();
+    for p in s.split(',').map(str::trim) {
+        let d: usize = p.parse().map_err(|_| {
+            FramesError::Invalid(format!(
+                "--devices must be `all` or ordinals 0,1,…, got {s:?}"
+            ))
+        })?;
+        if d >= visible {
+            return Err(FramesError::Invalid(format!(
+                "--devices: device {d} is absent ({visible} visible: 0..{visible}; CUDA_VISIBLE_DEVICES applies)"
+            )));
+        }
+        if out.contains(&d) {
+            return Err(FramesError::Invalid(format!(
+                "--devices: device {d} listed twice"
+            )));
+        }
+        out.push(d);
+    }
+    Ok(out)
+}
+
 /// Whether frame output `p` is complete: frames are written under a temporary name and
 /// renamed, so an existing non-empty file is a complete frame.
 pub fn is_complete(p: &Path) -> bool {
@@ -289,6 +346,46 @@ mod tests {
             ("SLURM_ARRAY_TASK_COUNT", "4")
         ]))
         .is_err());
+    }
+
+    #[test]
+    fn the_queue_hands_each_frame_to_one_worker_and_fast_workers_take_more() {
+        let q = FrameQueue::new((0..40).collect());
+        let done = std::sync::Mutex::new(Vec::new());
+        std::thread::scope(|s| {
+            for (w, ms) in [(0usize, 1u64), (1, 4), (2, 12)] {
+                let (q, done) = (&q, &done);
+                s.spawn(move || {
+                    while let Some(f) = q.next() {
+                        std::thread::sleep(std::time::Duration::from_millis(ms));
+                        done.lock().unwrap().push((w, f));
+                    }
+                });
+            }
+        });
+        let done = done.into_inner().unwrap();
+        let mut frames: Vec<usize> = done.iter().map(|&(_, f)| f).collect();
+        frames.sort();
+        assert_eq!(frames, (0..40).collect::<Vec<_>>());
+        let count = |w| done.iter().filter(|&&(x, _)| x == w).count();
+        assert!(
+            count(0) > count(2),
+            "dynamic hand-out: {} vs {}",
+            count(0),
+            count(2)
+        );
+        assert_eq!(q.next(), None);
+    }
+
+    #[test]
+    fn devices() {
+        assert_eq!(parse_devices("all", 3).unwrap(), vec![0, 1, 2]);
+        assert_eq!(parse_devices("1, 0", 2).unwrap(), vec![1, 0]);
+        let e = parse_devices("0,2", 2).unwrap_err().to_string();
+        assert!(e.contains("device 2 is absent"), "{e}");
+        assert!(parse_devices("0,0", 2).is_err());
+        assert!(parse_devices("all", 0).is_err());
+        assert!(parse_devices("x", 2).is_err());
     }
 
     #[test]

@@ -263,6 +263,8 @@ pub struct FrameStats {
     pub frame: usize,
     /// Backend that rendered it.
     pub backend: &'static str,
+    /// CUDA device ordinal (with `--devices`), or none.
+    pub device: Option<usize>,
     /// Milliseconds in the cut update.
     pub cut_ms: f64,
     /// Milliseconds paging (decode and upload).
@@ -580,6 +582,7 @@ impl<B: Backend> Session<B> {
         let stats = FrameStats {
             frame,
             backend: self.backend.name(),
+            device: None,
             cut_ms: ms(t0, t1),
             page_ms: ms(t1, t2),
             table_ms: ms(t2, t3),

@@ -51,6 +51,10 @@ pub struct Render {
     /// Backend.
     #[arg(long, value_enum, default_value_t = BackendChoice::Auto)]
     pub backend: BackendChoice,
+    /// GPUs to render on: `all` or ordinals `0,1,…` (after CUDA_VISIBLE_DEVICES); frames go to
+    /// whichever GPU is free, each with its own brick cache.
+    #[arg(long)]
+    pub devices: Option<String>,
     /// Frames to render: A..B, A..=B, A.. or A.
     #[arg(long)]
     pub frames: Option<String>,
@@ -311,69 +315,111 @@ impl Render {
         }
         guard_frames(&todo.iter().map(|&f| pattern.path(f)).collect::<Vec<_>>());
         let pb = progress_bar(self.progress, todo.len() as u64);
-        let mut failed = 0usize;
-        let mut run_frames = |frame_fn: &mut dyn FnMut(
-            usize,
-        ) -> anyhow::Result<(
+        let failed = std::sync::atomic::AtomicUsize::new(0);
+        let stats_out = std::sync::Mutex::new(stats_out.take());
+        // Writes one frame's outputs (workers of several GPUs call this concurrently).
+        let emit = |f: usize,
+                    device: Option<usize>,
+                    res: anyhow::Result<(
             volt_render::image::Image,
             volt_render::session::FrameStats,
-        )>|
-         -> anyhow::Result<()> {
-            for &f in &todo {
-                let res = frame_fn(f).and_then(|(img, st)| {
-                    if st.render.rays_hit == 0 {
-                        eprintln!("volt-render: warning: frame {f}: the camera sees no part of the volume (background only)");
-                    }
-                    let p = pattern.path(f);
-                    img.write_png(&p).with_context(|| format!("writing {}", p.display()))?;
-                    if let Some(fp) = &float_pattern {
-                        let q = fp.path(f);
-                        img.write_npy(&q).with_context(|| format!("writing {}", q.display()))?;
-                    }
-                    if let Some(w) = stats_out.as_mut() {
-                        writeln!(w, "{}", serde_json::to_string(&st)?)?;
-                        w.flush()?;
-                    }
-                    Ok(())
-                });
-                if let Err(e) = res {
-                    failed += 1;
-                    eprintln!("volt-render: frame {f} failed: {e:#}");
+        )>| {
+            let res = res.and_then(|(img, mut st)| {
+                st.device = device;
+                if st.render.rays_hit == 0 {
+                    eprintln!("volt-render: warning: frame {f}: the camera sees no part of the volume (background only)");
                 }
-                if let Some(pb) = &pb {
-                    pb.inc(1);
+                let p = pattern.path(f);
+                img.write_png(&p).with_context(|| format!("writing {}", p.display()))?;
+                if let Some(fp) = &float_pattern {
+                    let q = fp.path(f);
+                    img.write_npy(&q).with_context(|| format!("writing {}", q.display()))?;
                 }
+                if let Some(w) = stats_out.lock().expect("stats lock").as_mut() {
+                    writeln!(w, "{}", serde_json::to_string(&st)?)?;
+                    w.flush()?;
+                }
+                Ok(())
+            });
+            if let Err(e) = res {
+                failed.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                eprintln!("volt-render: frame {f} failed: {e:#}");
             }
-            Ok(())
+            if let Some(pb) = &pb {
+                pb.inc(1);
+            }
+        };
+        let devices = match &self.devices {
+            Some(d) if use_cuda => {
+                let visible = cuda::available().map(|i| i.device_count).unwrap_or(0);
+                frames::parse_devices(d, visible)?
+            }
+            Some(_) => {
+                bail!("--devices needs the CUDA backend (--backend cuda or auto with a GPU)")
+            }
+            None => vec![0],
         };
         if use_cuda {
-            // CUDA_VISIBLE_DEVICES (honoured by the driver) chooses the GPU; ordinal 0 is the
-            // first visible one, which is what a Slurm task with one GPU gets.
-            let gpu = cuda::Gpu::open(0).map_err(|e| {
-                anyhow::anyhow!("--backend cuda: {e} (use --backend cpu, or auto to fall back)")
-            })?;
-            let max = gpu.info().max_block_grid(vol.index.geometry.brick);
-            let mut s = Session::new(
-                vol,
-                resolved,
-                params,
-                &opts,
-                |v, g| cuda::CudaBackend::new(gpu, v, g),
-                max,
-            )
-            .map_err(|e| {
-                if self.backend == BackendChoice::Auto {
-                    anyhow::anyhow!("{e} (a smaller --cache may fit the GPU)")
-                } else {
-                    e.into()
+            // CUDA_VISIBLE_DEVICES (honoured by the driver) chooses the GPUs; ordinal 0 is the
+            // first visible one, which is what a Slurm task with one GPU gets. With several
+            // devices, each has its own cache and session, and frames go to whichever is free:
+            // converged frames do not depend on what a session rendered before, so the output
+            // is byte-identical to a one-GPU run.
+            let queue = frames::FrameQueue::new(todo.clone());
+            let one = |d: usize, vol: Volume| -> anyhow::Result<()> {
+                let gpu = cuda::Gpu::open(d).map_err(|e| {
+                    anyhow::anyhow!(
+                        "--backend cuda: device {d}: {e} (use --backend cpu, or auto to fall back)"
+                    )
+                })?;
+                let max = gpu.info().max_block_grid(vol.index.geometry.brick);
+                let mut s = Session::new(
+                    vol,
+                    resolved.clone(),
+                    params.clone(),
+                    &opts,
+                    |v, g| cuda::CudaBackend::new(gpu, v, g),
+                    max,
+                )
+                .map_err(|e| {
+                    anyhow::anyhow!("device {d}: {e} (a smaller --cache may fit the GPU)")
+                })?;
+                while let Some(f) = queue.next() {
+                    emit(
+                        f,
+                        self.devices.as_ref().map(|_| d),
+                        s.frame(f).map_err(Into::into),
+                    );
                 }
-            })?;
-            run_frames(&mut |f| Ok(s.frame(f)?))?;
+                Ok(())
+            };
+            if devices.len() == 1 {
+                one(devices[0], vol)?;
+            } else {
+                drop(vol);
+                std::thread::scope(|sc| -> anyhow::Result<()> {
+                    let handles: Vec<_> = devices
+                        .iter()
+                        .map(|&d| {
+                            let one = &one;
+                            sc.spawn(move || one(d, Volume::open(file)?))
+                        })
+                        .collect();
+                    for h in handles {
+                        h.join()
+                            .map_err(|_| anyhow::anyhow!("a device worker panicked"))??;
+                    }
+                    Ok(())
+                })?;
+            }
         } else {
             let max = volt_format::page_table::MAX_BLOCKS;
             let mut s = Session::new(vol, resolved, params, &opts, CpuBackend::new, max)?;
-            run_frames(&mut |f| Ok(s.frame(f)?))?;
+            for &f in &todo {
+                emit(f, None, s.frame(f).map_err(Into::into));
+            }
         }
+        let failed = failed.into_inner();
         if let Some(pb) = pb {
             pb.finish_and_clear();
         }
