@@ -9,7 +9,7 @@
 #   2. render.sbatch as a 4-task array renders a 12-frame orbit at 96x64 on the CPU: every
 #      frame is there and byte-identical to a single-process render (--shard 0/1), each task
 #      wrote its provenance and its stats, and finish.sbatch finds every frame.
-#   3. A slower run (48 frames at 512x384): once some of their frames exist, the renderer of
+#   3. A slower run (192 frames at 640x480): once some of their frames exist, the renderer of
 #      task 1 is killed (SIGKILL: a crash) and task 2 is cancelled (scancel: what a time limit
 #      or preemption does); finish.sbatch then reports the missing frames; the resubmitted array
 #      completes, every frame is identical to the reference, the frames that existed before
@@ -310,8 +310,8 @@ else
 fi
 
 # --- 3. kill one task mid-run, resubmit, resume ---------------------------------------------
-N=48
-SZ=512x384
+N=192
+SZ=640x480
 "$VOLT_RENDER" "$work/small.volt" -o "$work/ref2/frame_%04d.png" --orbit $N:20 --size $SZ \
   "${common[@]}" --shard 0/1 --progress never 2>"$work/logs/ref2.err" &
 ref_pid=$!
