@@ -4,26 +4,8 @@
 //! tests in `crates/volt-render/src/accuracy.rs`.)
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
 
 use crate::util::*;
-
-fn render(args: &[&str]) -> Output {
-    Command::new(bin("volt-render"))
-        .args(args)
-        .output()
-        .expect("run volt-render")
-}
-
-fn render_ok(args: &[&str]) -> Output {
-    let o = render(args);
-    assert!(
-        o.status.success(),
-        "volt-render {args:?} failed:\n{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
-    o
-}
 
 fn json(p: &Path) -> serde_json::Value {
     serde_json::from_slice(&std::fs::read(p).expect("read json")).expect("parse json")

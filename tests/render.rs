@@ -1,35 +1,9 @@
 //! `volt-render` end to end on the CPU backend: outputs, resume, shards, bad input, goldens.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Command;
 
 use crate::util::*;
-
-fn render(args: &[&str]) -> Output {
-    Command::new(bin("volt-render"))
-        .args(args)
-        .output()
-        .expect("run volt-render")
-}
-
-fn render_ok(args: &[&str]) -> Output {
-    let o = render(args);
-    assert!(
-        o.status.success(),
-        "volt-render {args:?} failed:\n{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
-    o
-}
-
-fn render_err(args: &[&str]) -> String {
-    let o = render(args);
-    assert!(
-        !o.status.success(),
-        "volt-render {args:?} should have failed"
-    );
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
 
 fn small_volume(dir: &Path) -> PathBuf {
     let f = dir.join("s.volt");

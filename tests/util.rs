@@ -98,3 +98,32 @@ impl Rng {
         (self.0 >> 11) as f64 / (1u64 << 53) as f64
     }
 }
+
+/// Runs `volt-render ARGS`, returning its output.
+pub fn render(args: &[&str]) -> Output {
+    Command::new(bin("volt-render"))
+        .args(args)
+        .output()
+        .expect("run volt-render")
+}
+
+/// Runs `volt-render ARGS` and asserts success.
+pub fn render_ok(args: &[&str]) -> Output {
+    let o = render(args);
+    assert!(
+        o.status.success(),
+        "volt-render {args:?} failed:\n{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    o
+}
+
+/// Runs `volt-render ARGS`, asserts failure, returns stderr.
+pub fn render_err(args: &[&str]) -> String {
+    let o = render(args);
+    assert!(
+        !o.status.success(),
+        "volt-render {args:?} should have failed"
+    );
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}

@@ -1,7 +1,6 @@
 //! `ingest`: from an opened [`VolumeSource`] to a finished `.volt` file.
 
 use std::path::Path;
-use std::sync::Mutex;
 use std::time::Instant;
 
 use rayon::prelude::*;
@@ -190,32 +189,9 @@ pub fn ingest(
     let geo = Geometry::new(desc.dims, opts.brick, opts.ghost)?;
     let fills = normalise_fills(desc.dtype, &opts.fill_values);
     let stored = stored_dtype(desc.dtype, !fills.is_empty());
-    let plan = pipeline::plan(
-        &geo,
-        opts.memory,
-        stored.size() as u64,
-        desc.dtype.size() as u64,
-    );
-    if plan.estimate > opts.memory {
-        return Err(IngestError::Options(format!(
-            "memory budget {} is too small for this volume and brick size: it needs about {} \
-             (raise --memory or lower --brick)",
-            crate::units::format_bytes(opts.memory),
-            crate::units::format_bytes(plan.estimate)
-        )));
-    }
+    let plan = checked_plan(&geo, opts, stored, desc.dtype)?;
     let writer = VoltWriter::create(out, geo.clone(), stored, opts.overwrite)?;
-    let sink = Sink {
-        geo: &geo,
-        writer: &writer,
-        codec: opts.codec,
-        totals: Mutex::new(Totals {
-            min: f64::INFINITY,
-            max: f64::NEG_INFINITY,
-            ..Totals::default()
-        }),
-        jobs: Mutex::new(None),
-    };
+    let sink = Sink::new(&geo, &writer, opts.codec);
     let mut conv = Convert {
         src,
         fills: fills.clone(),
@@ -265,6 +241,25 @@ pub fn ingest(
         file_len: rep.file_len,
         seconds: start.elapsed().as_secs_f64(),
     })
+}
+
+/// The tiling for `opts.memory`, or an error naming the memory the volume needs.
+pub(crate) fn checked_plan(
+    geo: &Geometry,
+    opts: &IngestOptions,
+    stored: DType,
+    source: DType,
+) -> Result<Plan, IngestError> {
+    let plan = pipeline::plan(geo, opts.memory, stored.size() as u64, source.size() as u64);
+    if plan.estimate > opts.memory {
+        return Err(IngestError::Options(format!(
+            "memory budget {} is too small for this volume and brick size: it needs about {} \
+             (raise --memory or lower --brick)",
+            crate::units::format_bytes(opts.memory),
+            crate::units::format_bytes(plan.estimate)
+        )));
+    }
+    Ok(plan)
 }
 
 /// Level-0 voxels the plan reads (margins included).

@@ -117,6 +117,23 @@ pub struct Sink<'a> {
     pub jobs: Mutex<Option<SyncSender<Job>>>,
 }
 
+impl<'a> Sink<'a> {
+    /// A sink writing `geo`'s bricks to `writer` with `codec`, totals empty.
+    pub fn new(geo: &'a Geometry, writer: &'a VoltWriter, codec: CodecChoice) -> Sink<'a> {
+        Sink {
+            geo,
+            writer,
+            codec,
+            totals: Mutex::new(Totals {
+                min: f64::INFINITY,
+                max: f64::NEG_INFINITY,
+                ..Totals::default()
+            }),
+            jobs: Mutex::new(None),
+        }
+    }
+}
+
 /// One brick for the writer thread. Writes go through one thread because parallel `pwrite`s
 /// to one file serialise on the inode lock anyway, and spinning on it costs the workers CPU.
 pub struct Job {

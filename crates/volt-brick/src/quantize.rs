@@ -40,7 +40,7 @@ use volt_format::{DType, Geometry, Metadata, MissingPolicy, Provenance, Quantiza
 
 use crate::ingest::{normalise_fills, IngestError, IngestOptions, IngestReport};
 use crate::input::VolumeSource;
-use crate::pipeline::{self, LayerSource, Plan, Sink, Totals};
+use crate::pipeline::{self, LayerSource, Plan, Sink};
 use crate::voxel::Voxel;
 
 /// What `--quantize` asks for.
@@ -298,32 +298,9 @@ pub fn ingest_quantized(
         }
     };
     let map = Map::new(lo, hi, stored);
-    let plan: Plan = pipeline::plan(
-        &geo,
-        opts.memory,
-        stored.size() as u64,
-        desc.dtype.size() as u64,
-    );
-    if plan.estimate > opts.memory {
-        return Err(IngestError::Options(format!(
-            "memory budget {} is too small for this volume and brick size: it needs about {} \
-             (raise --memory or lower --brick)",
-            crate::units::format_bytes(opts.memory),
-            crate::units::format_bytes(plan.estimate)
-        )));
-    }
+    let plan: Plan = crate::ingest::checked_plan(&geo, opts, stored, desc.dtype)?;
     let writer = VoltWriter::create(out, geo.clone(), stored, opts.overwrite)?;
-    let sink = Sink {
-        geo: &geo,
-        writer: &writer,
-        codec: opts.codec,
-        totals: Mutex::new(Totals {
-            min: f64::INFINITY,
-            max: f64::NEG_INFINITY,
-            ..Totals::default()
-        }),
-        jobs: Mutex::new(None),
-    };
+    let sink = Sink::new(&geo, &writer, opts.codec);
     let mut qs = QuantSource {
         src,
         fills: fills.clone(),
