@@ -18,7 +18,7 @@ extern "C" __global__ void volt_incore(const VoltFrame* __restrict__ frame,
     VoltCounters st;
     volt_counters_zero(st);
     if (px < f.width && py < f.height) {
-        st.c[VOLT_STAT_RAYS] += 1;
+        volt_count(st, VOLT_STAT_RAYS);
         double o[3], d[3];
         volt_make_ray(f.ray, px, py, o, d);
         VoltAccum acc;
@@ -26,10 +26,10 @@ extern "C" __global__ void volt_incore(const VoltFrame* __restrict__ frame,
         bool hit = false;
         double t0, t1;
         if (!volt_normalise(o, d)) {
-            st.c[VOLT_STAT_INVALID] += 1;
+            volt_count(st, VOLT_STAT_INVALID);
         } else if (volt_clip_ray(o, d, f.dims, &t0, &t1)) {
             hit = true;
-            st.c[VOLT_STAT_RAYS_HIT] += 1;
+            volt_count(st, VOLT_STAT_RAYS_HIT);
             volt_accum_init(acc, t0);
             const bool shading = (f.flags & VOLT_FLAG_SHADING) != 0;
             const float dir[3] = {(float)d[0], (float)d[1], (float)d[2]};
@@ -47,13 +47,13 @@ extern "C" __global__ void volt_incore(const VoltFrame* __restrict__ frame,
                 const float x = (float)(o[0] + t * d[0]);
                 const float y = (float)(o[1] + t * d[1]);
                 const float z = (float)(o[2] + t * d[2]);
-                st.c[VOLT_STAT_SAMPLES] += 1;
+                volt_count(st, VOLT_STAT_SAMPLES);
                 const float v = tex3D<float>(volume, x, y, z);
                 float rgb[3];
                 float a;
                 const bool missing = isnan(v);
                 if (missing) {
-                    st.c[VOLT_STAT_MISSING] += 1;
+                    volt_count(st, VOLT_STAT_MISSING);
                     rgb[0] = f.missing[0];
                     rgb[1] = f.missing[1];
                     rgb[2] = f.missing[2];

@@ -59,179 +59,295 @@ __device__ __forceinline__ float volt_sample(const VoltFrame& f, cudaTextureObje
     return isnan(tex3D<float>(bricks, p[0], p[1], p[2])) ? __int_as_float(0x7fc00000) : v;
 }
 
-// Marches the samples of a data leaf between t_enter and t_exit (March::leaf). Returns true
-// when the ray is finished.
-__device__ bool volt_march_leaf(const VoltFrame& f, cudaTextureObject_t bricks,
-                                cudaTextureObject_t lut, const double o[3], const double d[3],
-                                const float dir[3], float dir_world, double t0, double t1,
-                                unsigned int entry, unsigned int level, uint3 coord,
-                                double t_enter, double t_exit, VoltAccum& acc,
-                                VoltCounters& st) {
-    const VoltGrid grid = volt_grid(t0, t1, f.level_delta[level]);
-    const double k_lo = volt_grid_first_at_or_after(grid, t_enter);
-    const double k_hi = volt_grid_first_at_or_after(grid, t_exit);
-    if (k_lo >= k_hi) return false;
-    const uint3 blk = volt_block_of(entry);
-    const unsigned int brick = f.geo.brick;
+// One data leaf's samples k .. k_hi − 1 and the map from the ray parameter to the brick
+// cache's texel coordinates (March::leaf's set-up).
+struct VoltLeafMarch {
+    VoltGrid grid;
+    double k, k_hi;
+    double base[3], slope[3];
+    unsigned int bb[3];  // the cache block
+    unsigned int level;
+};
+
+__device__ __forceinline__ void volt_leaf_setup(const VoltFrame& f, const double o[3],
+                                                const double d[3], double t0, double t1,
+                                                const VoltLeaf& leaf, double t_enter,
+                                                double t_exit, VoltLeafMarch& m) {
+    const unsigned int level = leaf.level;
+    m.grid = volt_grid(t0, t1, f.level_delta[level]);
+    m.k = volt_grid_first_at_or_after(m.grid, t_enter);
+    m.k_hi = volt_grid_first_at_or_after(m.grid, t_exit);
+    m.level = level;
+    const uint3 blk = volt_block_of(leaf.entry);
+    m.bb[0] = blk.x;
+    m.bb[1] = blk.y;
+    m.bb[2] = blk.z;
     const double g = (double)f.geo.ghost;
     const double core = (double)f.geo.core;
-    const unsigned int cc[3] = {coord.x, coord.y, coord.z};
-    const unsigned int bb[3] = {blk.x, blk.y, blk.z};
-    double base[3], slope[3];
+    const unsigned int cc[3] = {leaf.coord.x, leaf.coord.y, leaf.coord.z};
 #pragma unroll
     for (int a = 0; a < 3; ++a) {
-        base[a] = o[a] * f.inv_scale[level][a] - (double)cc[a] * core + g - 0.5;
-        slope[a] = d[a] * f.inv_scale[level][a];
+        m.base[a] = o[a] * f.inv_scale[level][a] - (double)cc[a] * core + g - 0.5;
+        m.slope[a] = d[a] * f.inv_scale[level][a];
     }
-    const bool shading = (f.flags & VOLT_FLAG_SHADING) != 0;
-    double k = k_lo;
-    while (k < k_hi) {
-        const double kk = k;
-        k += 1.0;
-        const double end = volt_grid_end(grid, kk);
-        const double w = end - acc.covered;
-        if (w <= 0.0) continue;
-        acc.covered = end;
-        const double t = volt_grid_pos(grid, kk);
-        float x[3];
+}
+
+// Sample kk of leaf m (one step of March::leaf). Returns true when the ray is finished.
+__device__ __forceinline__ bool volt_leaf_sample(const VoltFrame& f, cudaTextureObject_t bricks,
+                                                 cudaTextureObject_t lut, const float dir[3],
+                                                 float dir_world, const VoltLeafMarch& m,
+                                                 double kk, VoltAccum& acc, VoltCounters& st) {
+    const double end = volt_grid_end(m.grid, kk);
+    const double w = end - acc.covered;
+    if (w <= 0.0) return false;
+    acc.covered = end;
+    const double t = volt_grid_pos(m.grid, kk);
+    const unsigned int brick = f.geo.brick;
+    float x[3];
 #pragma unroll
-        for (int a = 0; a < 3; ++a) x[a] = volt_tex_coord(base[a] + t * slope[a], bb[a], brick);
-        st.c[VOLT_STAT_SAMPLES] += 1;
-        const float v = volt_sample(f, bricks, x[0], x[1], x[2]);
-        float rgba[4];
-        bool is_missing;
-        if (isnan(v)) {
-            st.c[VOLT_STAT_MISSING] += 1;
-            rgba[0] = f.missing[0];
-            rgba[1] = f.missing[1];
-            rgba[2] = f.missing[2];
-            rgba[3] = f.missing[3];
-            is_missing = true;
-        } else {
-            const float4 e = tex1D<float4>(lut, volt_lut_coord(f, v) + 0.5f);
-            rgba[0] = e.x;
-            rgba[1] = e.y;
-            rgba[2] = e.z;
-            rgba[3] = e.w;
-            is_missing = false;
-        }
-        const float a0 = fminf(fmaxf(rgba[3], 0.0f), 1.0f);
-        if (!(a0 > 0.0f)) continue;
-        float rgb[3] = {rgba[0], rgba[1], rgba[2]};
-        if (shading && !is_missing) {
-            // ±1 voxel of the leaf's level; per level-0 voxel that is 2·2^s apart.
-            const float gx = (volt_sample(f, bricks, x[0] + 1.0f, x[1], x[2]) -
-                              volt_sample(f, bricks, x[0] - 1.0f, x[1], x[2])) *
-                             (float)(0.5 * f.inv_scale[level][0]);
-            const float gy = (volt_sample(f, bricks, x[0], x[1] + 1.0f, x[2]) -
-                              volt_sample(f, bricks, x[0], x[1] - 1.0f, x[2])) *
-                             (float)(0.5 * f.inv_scale[level][1]);
-            const float gz = (volt_sample(f, bricks, x[0], x[1], x[2] + 1.0f) -
-                              volt_sample(f, bricks, x[0], x[1], x[2] - 1.0f)) *
-                             (float)(0.5 * f.inv_scale[level][2]);
-            const float grad[3] = {gx, gy, gz};
-            volt_shade(f, grad, dir, dir_world, rgb);
-        }
-        if (volt_composite(f, acc, w, rgb, a0, st)) return true;
+    for (int a = 0; a < 3; ++a) x[a] = volt_tex_coord(m.base[a] + t * m.slope[a], m.bb[a], brick);
+    volt_count(st, VOLT_STAT_SAMPLES);
+    const float v = volt_sample(f, bricks, x[0], x[1], x[2]);
+    float rgba[4];
+    bool is_missing;
+    if (isnan(v)) {
+        volt_count(st, VOLT_STAT_MISSING);
+        rgba[0] = f.missing[0];
+        rgba[1] = f.missing[1];
+        rgba[2] = f.missing[2];
+        rgba[3] = f.missing[3];
+        is_missing = true;
+    } else {
+        const float4 e = tex1D<float4>(lut, volt_lut_coord(f, v) + 0.5f);
+        rgba[0] = e.x;
+        rgba[1] = e.y;
+        rgba[2] = e.z;
+        rgba[3] = e.w;
+        is_missing = false;
     }
+    const float a0 = fminf(fmaxf(rgba[3], 0.0f), 1.0f);
+    if (!(a0 > 0.0f)) return false;
+    float rgb[3] = {rgba[0], rgba[1], rgba[2]};
+    if ((f.flags & VOLT_FLAG_SHADING) && !is_missing) {
+        // ±1 voxel of the leaf's level; per level-0 voxel that is 2·2^s apart.
+        const unsigned int level = m.level;
+        const float gx = (volt_sample(f, bricks, x[0] + 1.0f, x[1], x[2]) -
+                          volt_sample(f, bricks, x[0] - 1.0f, x[1], x[2])) *
+                         (float)(0.5 * f.inv_scale[level][0]);
+        const float gy = (volt_sample(f, bricks, x[0], x[1] + 1.0f, x[2]) -
+                          volt_sample(f, bricks, x[0], x[1] - 1.0f, x[2])) *
+                         (float)(0.5 * f.inv_scale[level][1]);
+        const float gz = (volt_sample(f, bricks, x[0], x[1], x[2] + 1.0f) -
+                          volt_sample(f, bricks, x[0], x[1], x[2] - 1.0f)) *
+                         (float)(0.5 * f.inv_scale[level][2]);
+        const float grad[3] = {gx, gy, gz};
+        volt_shade(f, grad, dir, dir_world, rgb);
+    }
+    return volt_composite(f, acc, w, rgb, a0, st);
+}
+
+// Where the traversal stands between leaves (Context::ray's loop state).
+struct VoltWalk {
+    double t_cur;
+    bool has_face[3];  // faces through which the previous leaf was left (cpu.rs `crossed`)
+    float face[3];
+    unsigned int visits;
+};
+
+__device__ __forceinline__ void volt_walk_init(VoltWalk& w, double t0) {
+    w.t_cur = t0;
+    for (int a = 0; a < 3; ++a) {
+        w.has_face[a] = false;
+        w.face[a] = 0.0f;
+    }
+    w.visits = 0;
+}
+
+// The leaf at w.t_cur and the parameter where the ray leaves it (Context::ray's kd-restart
+// step). False when the traversal must stop (visit cap, or no leaf found in 4 attempts).
+__device__ __forceinline__ bool volt_locate(const VoltFrame& f, const unsigned int* __restrict__ pt,
+                                            const double o[3], const double d[3],
+                                            const double inv_d[3], double t1, VoltWalk& w,
+                                            VoltLeaf& leaf, double& t_exit, VoltCounters& st) {
+    w.visits += 1;
+    if (w.visits > f.max_visits) {
+        volt_count(st, VOLT_STAT_CAPPED);
+        return false;
+    }
+    float p[3];
+    for (int a = 0; a < 3; ++a) {
+        p[a] = (float)(o[a] + w.t_cur * d[a]);
+        if (w.has_face[a])
+            p[a] = d[a] > 0.0 ? fmaxf(p[a], w.face[a]) : fminf(p[a], volt_below(w.face[a]));
+    }
+    for (int attempt = 0; attempt < 4; ++attempt) {
+        leaf = volt_find_leaf(pt, f.geo, make_float3(p[0], p[1], p[2]));
+        const unsigned int lc[3] = {leaf.coord.x, leaf.coord.y, leaf.coord.z};
+        double lo[3], hi[3], ex[3];
+        for (int a = 0; a < 3; ++a) {
+            const double span = (double)f.geo.core *
+                                (double)(1ull << f.geo.levels[leaf.level].scale_log2[a]);
+            lo[a] = (double)lc[a] * span;
+            hi[a] = fmin(lo[a] + span, f.dims[a]);
+            ex[a] = VOLT_INF_D;
+            if (d[a] > 0.0)
+                ex[a] = (hi[a] - o[a]) * inv_d[a];
+            else if (d[a] < 0.0)
+                ex[a] = (lo[a] - o[a]) * inv_d[a];
+        }
+        const double te = fmin(fmin(fmin(ex[0], ex[1]), ex[2]), t1);
+        if (te > w.t_cur) {
+            for (int a = 0; a < 3; ++a) {
+                w.has_face[a] = ex[a] == te;
+                w.face[a] = (float)(d[a] > 0.0 ? hi[a] : lo[a]);
+            }
+            t_exit = te;
+            return true;
+        }
+        volt_count(st, VOLT_STAT_RETRIES);
+        for (int a = 0; a < 3; ++a) {
+            if (ex[a] <= w.t_cur)
+                p[a] = d[a] > 0.0 ? fmaxf(p[a], (float)hi[a]) : fminf(p[a], volt_below((float)lo[a]));
+        }
+    }
+    volt_count(st, VOLT_STAT_CAPPED);
     return false;
 }
 
-// One ray (Context::ray); returns whether it met the volume.
-__device__ bool volt_cast(const VoltFrame& f, const unsigned int* __restrict__ pt,
-                          cudaTextureObject_t bricks, cudaTextureObject_t lut, double o[3],
-                          double d[3], VoltAccum& acc, VoltCounters& st) {
+// What both loop structures do before the first leaf: normalise and clip the ray; false when
+// it misses the volume (or is invalid).
+struct VoltRay {
+    double t0, t1;
+    double inv_d[3];
+    float dir[3];
+    float dir_world;
+};
+
+__device__ __forceinline__ bool volt_ray_setup(const VoltFrame& f, double o[3], double d[3],
+                                               VoltRay& r, VoltAccum& acc, VoltCounters& st) {
     if (!volt_normalise(o, d)) {
-        st.c[VOLT_STAT_INVALID] += 1;
+        volt_count(st, VOLT_STAT_INVALID);
         return false;
     }
-    double t0, t1;
-    if (!volt_clip_ray(o, d, f.dims, &t0, &t1)) return false;
-    st.c[VOLT_STAT_RAYS_HIT] += 1;
-    volt_accum_init(acc, t0);
-    const float dir[3] = {(float)d[0], (float)d[1], (float)d[2]};
-    float dir_world;
+    if (!volt_clip_ray(o, d, f.dims, &r.t0, &r.t1)) return false;
+    volt_count(st, VOLT_STAT_RAYS_HIT);
+    volt_accum_init(acc, r.t0);
+    for (int a = 0; a < 3; ++a) r.dir[a] = (float)d[a];
     {
         const float* sp = f.spacing;
         const bool sh = (f.flags & VOLT_FLAG_SHADING) != 0;
         const double dw[3] = {d[0] * (double)(sh ? sp[0] : 1.0f), d[1] * (double)(sh ? sp[1] : 1.0f),
                               d[2] * (double)(sh ? sp[2] : 1.0f)};
-        dir_world = (float)sqrt(dw[0] * dw[0] + dw[1] * dw[1] + dw[2] * dw[2]);
+        r.dir_world = (float)sqrt(dw[0] * dw[0] + dw[1] * dw[1] + dw[2] * dw[2]);
     }
-    double inv_d[3];
-    for (int a = 0; a < 3; ++a) inv_d[a] = d[a] == 0.0 ? 0.0 : 1.0 / d[a];
-    double t_cur = t0;
-    // Faces through which the previous leaf was left (cpu.rs `crossed`).
-    bool has_face[3] = {false, false, false};
-    float face[3] = {0.0f, 0.0f, 0.0f};
-    unsigned int visits = 0;
-    while (t_cur < t1) {
-        visits += 1;
-        if (visits > f.max_visits) {
-            st.c[VOLT_STAT_CAPPED] += 1;
-            break;
-        }
-        float p[3];
-        for (int a = 0; a < 3; ++a) {
-            p[a] = (float)(o[a] + t_cur * d[a]);
-            if (has_face[a]) p[a] = d[a] > 0.0 ? fmaxf(p[a], face[a]) : fminf(p[a], volt_below(face[a]));
-        }
-        bool found = false;
+    for (int a = 0; a < 3; ++a) r.inv_d[a] = d[a] == 0.0 ? 0.0 : 1.0 / d[a];
+    return true;
+}
+
+// One ray (Context::ray), loops nested as on the CPU: find a leaf, march all its samples,
+// find the next. A warp's lanes wait at each leaf for the lane with the most samples left in
+// its own leaf. Returns whether the ray met the volume.
+__device__ bool volt_cast(const VoltFrame& f, const unsigned int* __restrict__ pt,
+                          cudaTextureObject_t bricks, cudaTextureObject_t lut, double o[3],
+                          double d[3], VoltAccum& acc, VoltCounters& st) {
+    VoltRay r;
+    if (!volt_ray_setup(f, o, d, r, acc, st)) return false;
+    VoltWalk w;
+    volt_walk_init(w, r.t0);
+    while (w.t_cur < r.t1) {
         VoltLeaf leaf;
-        double t_exit = 0.0;
-        for (int attempt = 0; attempt < 4; ++attempt) {
-            leaf = volt_find_leaf(pt, f.geo, make_float3(p[0], p[1], p[2]));
-            const unsigned int lc[3] = {leaf.coord.x, leaf.coord.y, leaf.coord.z};
-            double lo[3], hi[3], ex[3];
-            for (int a = 0; a < 3; ++a) {
-                const double span = (double)f.geo.core *
-                                    (double)(1ull << f.geo.levels[leaf.level].scale_log2[a]);
-                lo[a] = (double)lc[a] * span;
-                hi[a] = fmin(lo[a] + span, f.dims[a]);
-                ex[a] = VOLT_INF_D;
-                if (d[a] > 0.0)
-                    ex[a] = (hi[a] - o[a]) * inv_d[a];
-                else if (d[a] < 0.0)
-                    ex[a] = (lo[a] - o[a]) * inv_d[a];
-            }
-            const double te = fmin(fmin(fmin(ex[0], ex[1]), ex[2]), t1);
-            if (te > t_cur) {
-                for (int a = 0; a < 3; ++a) {
-                    has_face[a] = ex[a] == te;
-                    face[a] = (float)(d[a] > 0.0 ? hi[a] : lo[a]);
-                }
-                t_exit = te;
-                found = true;
-                break;
-            }
-            st.c[VOLT_STAT_RETRIES] += 1;
-            for (int a = 0; a < 3; ++a) {
-                if (ex[a] <= t_cur)
-                    p[a] = d[a] > 0.0 ? fmaxf(p[a], (float)hi[a]) : fminf(p[a], volt_below((float)lo[a]));
-            }
-        }
-        if (!found) {
-            st.c[VOLT_STAT_CAPPED] += 1;
-            break;
-        }
+        double t_exit;
+        if (!volt_locate(f, pt, o, d, r.inv_d, r.t1, w, leaf, t_exit, st)) break;
         const unsigned int status = volt_status(leaf.entry);
         if (status == VOLT_STATUS_DATA) {
-            st.c[VOLT_STAT_DATA_LEAVES] += 1;
-            if (volt_march_leaf(f, bricks, lut, o, d, dir, dir_world, t0, t1, leaf.entry,
-                                leaf.level, leaf.coord, t_cur, t_exit, acc, st))
-                break;
+            volt_count(st, VOLT_STAT_DATA_LEAVES);
+            VoltLeafMarch m;
+            volt_leaf_setup(f, o, d, r.t0, r.t1, leaf, w.t_cur, t_exit, m);
+            bool done = false;
+            while (m.k < m.k_hi) {
+                const double kk = m.k;
+                m.k += 1.0;
+                if (volt_leaf_sample(f, bricks, lut, r.dir, r.dir_world, m, kk, acc, st)) {
+                    done = true;
+                    break;
+                }
+            }
+            if (done) break;
         } else {
-            if (status == VOLT_STATUS_EMPTY) st.c[VOLT_STAT_EMPTY_LEAVES] += 1;
+            if (status == VOLT_STATUS_EMPTY) volt_count(st, VOLT_STAT_EMPTY_LEAVES);
             acc.covered = fmax(acc.covered, t_exit);
         }
-        t_cur = t_exit;
+        w.t_cur = t_exit;
     }
     return true;
 }
 
-// One thread per pixel; blocks of (16, 8) threads (any 2D block whose size is a multiple of 32
-// works: the counters are reduced per warp). `out` is width·height float4, row-major, top row
-// first, premultiplied (crate::image::Image). `stats` may be null when VOLT_FLAG_STATS is off.
+// The same ray, the same operations in the same order, as one flat loop: each iteration a
+// lane either takes its next sample or, when its leaf is used up, finds its next leaf and
+// takes that leaf's first sample. Lanes no longer wait for each other at leaf ends (the
+// nested loops keep a warp's lanes idle until the lane with the most samples left in its leaf
+// is done), only while some lane finds a leaf. With VOTE, a lane whose leaf is used up waits
+// until at least half of the warp's active lanes are there too, so that leaves are found by
+// many lanes at once (a leaf lookup costs several samples, and the warp pays for it each time
+// any lane does one). Identical results either way.
+template <bool VOTE>
+__device__ bool volt_cast_flat(const VoltFrame& f, const unsigned int* __restrict__ pt,
+                               cudaTextureObject_t bricks, cudaTextureObject_t lut, double o[3],
+                               double d[3], VoltAccum& acc, VoltCounters& st) {
+    VoltRay r;
+    if (!volt_ray_setup(f, o, d, r, acc, st)) return false;
+    VoltWalk w;
+    volt_walk_init(w, r.t0);
+    VoltLeafMarch m;
+    m.k = 0.0;
+    m.k_hi = 0.0;  // no leaf yet
+    double t_exit_m = r.t0;
+    while (true) {
+        const bool used_up = !(m.k < m.k_hi);
+#ifndef VOLT_HOST_EMULATION
+        if (VOTE) {
+            // Every lane still in the loop votes; a lane whose leaf is used up waits (skips
+            // this iteration) while fewer than half of them are done with their leaves.
+            const unsigned int active = __activemask();
+            const unsigned int done = __ballot_sync(active, used_up);
+            if (used_up && 2 * __popc(done) < __popc(active)) continue;
+        }
+#endif
+        if (used_up) {
+            // The current leaf (if any) is used up: on to the next one.
+            if (!(w.t_cur < r.t1)) break;
+            VoltLeaf leaf;
+            double t_exit;
+            if (!volt_locate(f, pt, o, d, r.inv_d, r.t1, w, leaf, t_exit, st)) break;
+            const unsigned int status = volt_status(leaf.entry);
+            if (status != VOLT_STATUS_DATA) {
+                if (status == VOLT_STATUS_EMPTY) volt_count(st, VOLT_STAT_EMPTY_LEAVES);
+                acc.covered = fmax(acc.covered, t_exit);
+                w.t_cur = t_exit;
+                continue;
+            }
+            volt_count(st, VOLT_STAT_DATA_LEAVES);
+            volt_leaf_setup(f, o, d, r.t0, r.t1, leaf, w.t_cur, t_exit, m);
+            t_exit_m = t_exit;
+            if (!(m.k < m.k_hi)) {
+                w.t_cur = t_exit;
+                continue;
+            }
+        }
+        const double kk = m.k;
+        m.k += 1.0;
+        if (volt_leaf_sample(f, bricks, lut, r.dir, r.dir_world, m, kk, acc, st)) break;
+        if (!(m.k < m.k_hi)) w.t_cur = t_exit_m;
+    }
+    return true;
+}
+
+// One thread per pixel, in 2D blocks of at most 128 threads whose size is a multiple of 32 (the
+// counters are reduced per warp); LOOP picks volt_cast (0), volt_cast_flat (1) or
+// volt_cast_flat with votes (2). `out` is
+// width·height float4, row-major, top row first, premultiplied (crate::image::Image). `stats`
+// may be null when VOLT_FLAG_STATS is off.
+template <int LOOP>
 __device__ __forceinline__ void volt_render_body(const VoltFrame* __restrict__ frame,
                                                  const unsigned int* __restrict__ pt,
                                                  cudaTextureObject_t bricks,
@@ -244,33 +360,54 @@ __device__ __forceinline__ void volt_render_body(const VoltFrame* __restrict__ f
     VoltCounters st;
     volt_counters_zero(st);
     if (px < f.width && py < f.height) {
-        st.c[VOLT_STAT_RAYS] += 1;
+        volt_count(st, VOLT_STAT_RAYS);
         double o[3], d[3];
         volt_make_ray(f.ray, px, py, o, d);
         VoltAccum acc;
         volt_accum_init(acc, 0.0);
-        const bool hit = volt_cast(f, pt, bricks, lut, o, d, acc, st);
+        const bool hit = LOOP == 0   ? volt_cast(f, pt, bricks, lut, o, d, acc, st)
+                         : LOOP == 1 ? volt_cast_flat<false>(f, pt, bricks, lut, o, d, acc, st)
+                                     : volt_cast_flat<true>(f, pt, bricks, lut, o, d, acc, st);
         out[(size_t)py * f.width + px] = volt_finish(f, acc, hit, st);
     }
     if (f.flags & VOLT_FLAG_STATS) volt_counters_flush(st, stats);
 }
 
-// The render kernel, one thread per pixel, in blocks of 16×8 (render.rs BLOCK). Three
-// register budgets of the same code (render.rs RenderKernel): the compiler's choice, and at
-// most 80 or 64 registers per thread (6 or 8 blocks per SM), which trade spills for the
-// occupancy that hides texture latency; benchmarks pick.
+// The render kernels (render.rs RenderKernel), one thread per pixel: the nested loops of the
+// CPU (volt_cast) or the flat loop (volt_cast_flat, without and with votes), each with the compiler's register
+// choice or at most 96 or 80 registers (5 or 6 blocks of 128 threads per SM), and the nested
+// loops at most 64 (8 blocks): fewer registers trade spills for the occupancy that hides
+// texture latency; benchmarks pick.
 #define VOLT_RENDER_ARGS                                                                      \
     const VoltFrame *__restrict__ frame, const unsigned int *__restrict__ pt,                  \
         cudaTextureObject_t bricks, cudaTextureObject_t lut, float4 *__restrict__ out,         \
         unsigned long long *__restrict__ stats
 extern "C" __global__ void volt_render(VOLT_RENDER_ARGS) {
-    volt_render_body(frame, pt, bricks, lut, out, stats);
+    volt_render_body<0>(frame, pt, bricks, lut, out, stats);
 }
 extern "C" __global__ void __launch_bounds__(128, 6) volt_render_r80(VOLT_RENDER_ARGS) {
-    volt_render_body(frame, pt, bricks, lut, out, stats);
+    volt_render_body<0>(frame, pt, bricks, lut, out, stats);
+}
+extern "C" __global__ void __launch_bounds__(128, 5) volt_render_r96(VOLT_RENDER_ARGS) {
+    volt_render_body<0>(frame, pt, bricks, lut, out, stats);
 }
 extern "C" __global__ void __launch_bounds__(128, 8) volt_render_r64(VOLT_RENDER_ARGS) {
-    volt_render_body(frame, pt, bricks, lut, out, stats);
+    volt_render_body<0>(frame, pt, bricks, lut, out, stats);
+}
+extern "C" __global__ void volt_render_flat(VOLT_RENDER_ARGS) {
+    volt_render_body<1>(frame, pt, bricks, lut, out, stats);
+}
+extern "C" __global__ void __launch_bounds__(128, 5) volt_render_flat_r96(VOLT_RENDER_ARGS) {
+    volt_render_body<1>(frame, pt, bricks, lut, out, stats);
+}
+extern "C" __global__ void __launch_bounds__(128, 6) volt_render_flat_r80(VOLT_RENDER_ARGS) {
+    volt_render_body<1>(frame, pt, bricks, lut, out, stats);
+}
+extern "C" __global__ void volt_render_vote(VOLT_RENDER_ARGS) {
+    volt_render_body<2>(frame, pt, bricks, lut, out, stats);
+}
+extern "C" __global__ void __launch_bounds__(128, 5) volt_render_vote_r96(VOLT_RENDER_ARGS) {
+    volt_render_body<2>(frame, pt, bricks, lut, out, stats);
 }
 
 // Self-test probe of the traversal: find_leaf for n points (x, y, z), writing per point

@@ -66,13 +66,54 @@ static_assert(sizeof(VoltFrame) == 800 + 176 + 24 + 192 + 576 + 8 + 16 + 16 + 16
 #define VOLT_STAT_NAN_PIXELS 11
 #define VOLT_NUM_STATS 12
 
+// Per thread, in six registers rather than twelve (registers limit the warps per SM that hide
+// texture latency): the counts that can exceed one per ray, and one bit per ray for the rest
+// (a ray is counted at most once as a ray, a hit, early-terminated, opaque, capped, invalid or
+// a NaN pixel).
 struct VoltCounters {
-    unsigned int c[VOLT_NUM_STATS];
+    unsigned int samples, missing, data_leaves, empty_leaves, retries;
+    unsigned int flags;  // bit i: counter i of the once-per-ray ones below
 };
 
+__device__ __forceinline__ int volt_flag_bit(int stat) {
+    switch (stat) {
+        case VOLT_STAT_RAYS: return 0;
+        case VOLT_STAT_RAYS_HIT: return 1;
+        case VOLT_STAT_EARLY: return 2;
+        case VOLT_STAT_OPAQUE: return 3;
+        case VOLT_STAT_CAPPED: return 4;
+        case VOLT_STAT_INVALID: return 5;
+        case VOLT_STAT_NAN_PIXELS: return 6;
+        default: return -1;
+    }
+}
+
 __device__ __forceinline__ void volt_counters_zero(VoltCounters& s) {
-#pragma unroll
-    for (int i = 0; i < VOLT_NUM_STATS; ++i) s.c[i] = 0;
+    s.samples = s.missing = s.data_leaves = s.empty_leaves = s.retries = s.flags = 0;
+}
+
+// Counts one event `stat` (a VOLT_STAT_* constant, so that this folds to one instruction).
+__device__ __forceinline__ void volt_count(VoltCounters& s, int stat) {
+    switch (stat) {
+        case VOLT_STAT_SAMPLES: s.samples += 1; break;
+        case VOLT_STAT_MISSING: s.missing += 1; break;
+        case VOLT_STAT_DATA_LEAVES: s.data_leaves += 1; break;
+        case VOLT_STAT_EMPTY_LEAVES: s.empty_leaves += 1; break;
+        case VOLT_STAT_RETRIES: s.retries += 1; break;
+        default: s.flags |= 1u << volt_flag_bit(stat); break;
+    }
+}
+
+// Counter `stat` of this thread.
+__device__ __forceinline__ unsigned int volt_counter(const VoltCounters& s, int stat) {
+    switch (stat) {
+        case VOLT_STAT_SAMPLES: return s.samples;
+        case VOLT_STAT_MISSING: return s.missing;
+        case VOLT_STAT_DATA_LEAVES: return s.data_leaves;
+        case VOLT_STAT_EMPTY_LEAVES: return s.empty_leaves;
+        case VOLT_STAT_RETRIES: return s.retries;
+        default: return (s.flags >> volt_flag_bit(stat)) & 1u;
+    }
 }
 
 // One atomic per counter per warp; every lane of the warp must call this.
@@ -80,12 +121,12 @@ __device__ __forceinline__ void volt_counters_flush(const VoltCounters& s,
                                                     unsigned long long* __restrict__ out) {
 #ifdef VOLT_HOST_EMULATION
     // host_emu.h runs one thread at a time: no warp to reduce over.
-    for (int i = 0; i < VOLT_NUM_STATS; ++i) out[i] += s.c[i];
+    for (int i = 0; i < VOLT_NUM_STATS; ++i) out[i] += volt_counter(s, i);
 #else
     const unsigned int lane = threadIdx.x + blockDim.x * threadIdx.y;
 #pragma unroll
     for (int i = 0; i < VOLT_NUM_STATS; ++i) {
-        unsigned int v = s.c[i];
+        unsigned int v = volt_counter(s, i);
 #pragma unroll
         for (int off = 16; off > 0; off >>= 1) v += __shfl_down_sync(0xffffffffu, v, off);
         if ((lane & 31u) == 0 && v != 0) atomicAdd(&out[i], (unsigned long long)v);
@@ -317,7 +358,7 @@ __device__ __forceinline__ bool volt_composite(const VoltFrame& f, VoltAccum& ac
         acc.tau_c = 0.0f;
         acc.tau_part = 0.0f;
         acc.pending = 0;
-        st.c[VOLT_STAT_OPAQUE] += 1;
+        volt_count(st, VOLT_STAT_OPAQUE);
         return true;
     }
     const float tau_k = -((float)(w * f.inv_unit)) * volt_log1p_neg(a0);
@@ -334,7 +375,7 @@ __device__ __forceinline__ bool volt_composite(const VoltFrame& f, VoltAccum& ac
         acc.transmittance = tr * keep;
     }
     if ((f.flags & VOLT_FLAG_ET) && acc.transmittance < f.early_termination) {
-        st.c[VOLT_STAT_EARLY] += 1;
+        volt_count(st, VOLT_STAT_EARLY);
         return true;
     }
     return false;
@@ -357,7 +398,7 @@ __device__ __forceinline__ float4 volt_finish(const VoltFrame& f, VoltAccum& acc
                             (float)(col[2] + t * (double)f.background[2]),
                             (float)(opacity + t * (double)f.background[3]));
     if (!(isfinite(px.x) && isfinite(px.y) && isfinite(px.z) && isfinite(px.w))) {
-        st.c[VOLT_STAT_NAN_PIXELS] += 1;
+        volt_count(st, VOLT_STAT_NAN_PIXELS);
         px = make_float4(f.background[0], f.background[1], f.background[2], f.background[3]);
     }
     return px;

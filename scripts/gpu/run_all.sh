@@ -74,9 +74,9 @@ tests=$bin/volt-render-lib-tests
 run selftest 300 "$tests" --ignored --exact backend::cuda::gpu_tests::tests::gpu_selftest \
   --nocapture --test-threads 1
 selftest_rc=$?
-# The same checks with the render kernel's other register budgets (RenderKernel), so that the
+# The same checks with the render kernel's other variants (RenderKernel), so that the
 # benchmark's fastest variant is known to be correct too.
-for k in r80 r64; do
+for k in r96 r80 r64 flat flat-r96 flat-r80 vote vote-r96; do
   VOLT_RENDER_KERNEL=$k run selftest-$k 120 "$tests" --ignored --exact \
     backend::cuda::gpu_tests::tests::gpu_selftest --nocapture --test-threads 1 |
     grep -E '^(FAIL|PASSED|FAILED)' | sed "s/^/[$k] /"

@@ -22,6 +22,7 @@ use volt_format::{BrickKind, MappedFile, VoltIndex};
 
 use super::{
     driver_err, BrickCache, CudaError, Gpu, Pager, RayGen, RenderKernel, Renderer, VolumeTexture,
+    BLOCK_SHAPES,
 };
 use crate::backend::RenderParams;
 use crate::camera::fit_view;
@@ -355,14 +356,32 @@ pub struct IncoreBench {
     pub psnr_db: Option<f64>,
     /// Largest absolute difference of the two images.
     pub max_abs: f32,
-    /// Paged render kernel time per register budget ([`RenderKernel`]: name, ms), the
-    /// renderer's default being `paged_ms`; `missing_check` whether `volt_sample`'s check ran.
+    /// Paged render kernel time per variant ([`RenderKernel`]: name, ms), the renderer's
+    /// default being `paged_ms`; `missing_check` whether `volt_sample`'s check ran.
     pub kernels: Vec<(String, Summary)>,
+    /// Variants whose image differs from the default variant's (should be none).
+    pub kernels_differing: Vec<String>,
+    /// Per thread-block shape ([`BLOCK_SHAPES`], `WxH`): the nested and the flat paged
+    /// kernel and the in-core kernel, ms.
+    pub blocks: Vec<BlockTiming>,
     /// Whether the volume has missing voxels (`volt_sample` checks samples near texel planes).
     pub missing_check: bool,
     /// The default variant, without the missing-voxel check (what a volume without missing
     /// voxels costs), ms.
     pub paged_no_check_ms: Summary,
+}
+
+/// The render kernels with one thread-block shape.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct BlockTiming {
+    /// `WxH` threads.
+    pub block: String,
+    /// [`RenderKernel::Compiler`] (nested loops), ms.
+    pub nested_ms: Summary,
+    /// [`RenderKernel::Flat`], ms.
+    pub flat_ms: Summary,
+    /// The in-core kernel, ms.
+    pub incore_ms: Summary,
 }
 
 /// Paged (level-0 cut, everything resident) against in-core rendering of `volt`, same rays,
@@ -437,14 +456,46 @@ pub fn bench_incore_vs_paged(
             p.early_termination = None;
         }
         let default_kernel = renderer.kernel;
+        let (reference, _) = renderer.render(gpu, &p, &pt, &o.dg, &cache, &rays)?;
         let mut kernels = Vec::new();
+        let mut kernels_differing = Vec::new();
         for k in RenderKernel::ALL {
             renderer.kernel = k;
-            renderer.render(gpu, &p, &pt, &o.dg, &cache, &rays)?;
+            let (img, _) = renderer.render(gpu, &p, &pt, &o.dg, &cache, &rays)?;
+            if img != reference {
+                kernels_differing.push(k.name().to_string());
+            }
             renderer.time_kernel(gpu, &p, &cache, opts.warmup)?;
             let t = renderer.time_kernel(gpu, &p, &cache, opts.repeats)?;
             kernels.push((k.name().to_string(), Summary::of(&t)));
         }
+        let default_block = renderer.block;
+        let mut blocks = Vec::new();
+        for shape in BLOCK_SHAPES {
+            renderer.block = shape;
+            let mut t = Vec::new();
+            for k in [RenderKernel::Compiler, RenderKernel::Flat] {
+                renderer.kernel = k;
+                renderer.render(gpu, &p, &pt, &o.dg, &cache, &rays)?;
+                renderer.time_kernel(gpu, &p, &cache, opts.warmup)?;
+                t.push(Summary::of(&renderer.time_kernel(
+                    gpu,
+                    &p,
+                    &cache,
+                    opts.repeats,
+                )?));
+            }
+            renderer.render_incore(gpu, &p, &o.dg, &volume, &rays)?;
+            renderer.time_incore(gpu, &p, &volume, opts.warmup)?;
+            let incore = Summary::of(&renderer.time_incore(gpu, &p, &volume, opts.repeats)?);
+            blocks.push(BlockTiming {
+                block: format!("{}x{}", shape.0, shape.1),
+                nested_ms: t[0],
+                flat_ms: t[1],
+                incore_ms: incore,
+            });
+        }
+        renderer.block = default_block;
         renderer.kernel = default_kernel;
         renderer.missing_voxels = false;
         renderer.render(gpu, &p, &pt, &o.dg, &cache, &rays)?;
@@ -474,6 +525,8 @@ pub fn bench_incore_vs_paged(
             psnr_db: super::selftest::psnr(&incore_img, &paged_img),
             max_abs: incore_img.max_abs_diff(&paged_img),
             kernels,
+            kernels_differing,
+            blocks,
             missing_check: missing,
             paged_no_check_ms: Summary::of(&no_check),
         });

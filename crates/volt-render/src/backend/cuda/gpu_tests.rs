@@ -176,10 +176,26 @@ mod tests {
                 .map(|(n, t)| format!("{n} {:.3} ms", t.median))
                 .collect();
             println!(
-                "  render kernel per register budget: {}; missing-voxel check {} (without it {:.3} ms)",
+                "  render kernel per variant: {}; missing-voxel check {} (without it {:.3} ms)",
                 ks.join(", "),
                 if r.missing_check { "on" } else { "off" },
                 r.paged_no_check_ms.median
+            );
+            let bs: Vec<String> = r
+                .blocks
+                .iter()
+                .map(|b| {
+                    format!(
+                        "{} nested {:.3} / flat {:.3} / in-core {:.3} ms",
+                        b.block, b.nested_ms.median, b.flat_ms.median, b.incore_ms.median
+                    )
+                })
+                .collect();
+            println!("  per block shape: {}", bs.join("; "));
+            assert!(
+                r.kernels_differing.is_empty(),
+                "render kernel variants {:?} give another image than the default",
+                r.kernels_differing
             );
         }
 

@@ -52,7 +52,7 @@ use cudarc::driver::{CudaContext, CudaFunction, CudaModule, CudaStream, DriverEr
 use volt_format::page_table::MAX_BLOCKS;
 
 pub use cache::{decode_brick_f32, BrickCache, Pager, PagerStats, VolumeTexture};
-pub use render::{RayGen, RenderKernel, Renderer};
+pub use render::{RayGen, RenderKernel, Renderer, BLOCK, BLOCK_SHAPES};
 pub use selftest::{selftest, SelftestOptions, SelftestReport};
 pub use session::CudaBackend;
 
@@ -381,9 +381,8 @@ pub fn device_info(ordinal: usize) -> Result<DeviceInfo, CudaError> {
 /// The loaded kernels.
 #[derive(Debug)]
 pub(crate) struct Kernels {
-    pub(crate) render: CudaFunction,
-    pub(crate) render_r80: CudaFunction,
-    pub(crate) render_r64: CudaFunction,
+    /// The render kernels, in the order of [`RenderKernel::ALL`].
+    pub(crate) render: Vec<CudaFunction>,
     pub(crate) find_leaves: CudaFunction,
     pub(crate) probe_texture: CudaFunction,
     pub(crate) pager: CudaFunction,
@@ -477,9 +476,10 @@ impl Gpu {
                 .map_err(|e| driver_err(format!("loading kernel {name}"), e))
         };
         let kernels = Kernels {
-            render: f(&render_m, "volt_render")?,
-            render_r80: f(&render_m, "volt_render_r80")?,
-            render_r64: f(&render_m, "volt_render_r64")?,
+            render: RenderKernel::ALL
+                .iter()
+                .map(|k| f(&render_m, k.function()))
+                .collect::<Result<_, _>>()?,
             find_leaves: f(&render_m, "volt_find_leaves")?,
             probe_texture: f(&render_m, "volt_probe_texture")?,
             pager: f(&pager_m, "volt_pager")?,
@@ -524,23 +524,19 @@ impl Gpu {
     /// a render kernel with local memory has spilled, which costs time.
     pub fn kernel_resources(&self) -> Vec<(String, i32, i32, i32)> {
         let k = &self.kernels;
-        [
-            ("volt_render", &k.render),
-            ("volt_render_r80", &k.render_r80),
-            ("volt_render_r64", &k.render_r64),
-            ("volt_pager", &k.pager),
-            ("volt_incore", &k.incore),
-        ]
-        .into_iter()
-        .map(|(n, f)| {
-            (
-                n.to_string(),
-                f.num_regs().unwrap_or(-1),
-                f.local_size_bytes().unwrap_or(-1),
-                f.shared_size_bytes().unwrap_or(-1),
-            )
-        })
-        .collect()
+        RenderKernel::ALL
+            .iter()
+            .map(|r| (r.function(), &k.render[r.index()]))
+            .chain([("volt_pager", &k.pager), ("volt_incore", &k.incore)])
+            .map(|(n, f)| {
+                (
+                    n.to_string(),
+                    f.num_regs().unwrap_or(-1),
+                    f.local_size_bytes().unwrap_or(-1),
+                    f.shared_size_bytes().unwrap_or(-1),
+                )
+            })
+            .collect()
     }
 
     /// A timing event on the stream (for benchmarks).

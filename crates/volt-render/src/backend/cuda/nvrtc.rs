@@ -43,7 +43,13 @@ pub const RENDER: KernelSource = KernelSource {
     kernels: &[
         "volt_render",
         "volt_render_r80",
+        "volt_render_r96",
         "volt_render_r64",
+        "volt_render_flat",
+        "volt_render_flat_r96",
+        "volt_render_flat_r80",
+        "volt_render_vote",
+        "volt_render_vote_r96",
         "volt_find_leaves",
         "volt_probe_texture",
     ],

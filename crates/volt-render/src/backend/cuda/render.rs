@@ -218,9 +218,30 @@ pub struct RenderTiming {
     pub download_ms: f64,
 }
 
-/// Thread block of the render kernels: 16 × 8 pixels, so that neighbouring rays (which
-/// touch the same bricks) share a multiprocessor's texture cache.
+/// Thread block of the render kernels by default: 16 × 8 pixels, so that neighbouring rays
+/// (which touch the same bricks) share a multiprocessor's texture cache. A warp is 16 × 2 of
+/// them; [`Renderer::block`] (`VOLT_RENDER_BLOCK=WxH`) tries other shapes.
 pub const BLOCK: (u32, u32) = (16, 8);
+
+/// Block shapes the benchmarks compare (all of 128 threads, the kernels' launch bounds):
+/// warps of 16 × 2, 8 × 4 and 4 × 8 pixels.
+pub const BLOCK_SHAPES: [(u32, u32); 3] = [(16, 8), (8, 16), (4, 32)];
+
+/// `VOLT_RENDER_BLOCK=WxH` when it is a 2D block of at most 128 threads whose size is a
+/// multiple of 32 (the counters are reduced per warp), else [`BLOCK`].
+pub fn block_from_env() -> (u32, u32) {
+    std::env::var("VOLT_RENDER_BLOCK")
+        .ok()
+        .and_then(|v| parse_block(&v))
+        .unwrap_or(BLOCK)
+}
+
+fn parse_block(v: &str) -> Option<(u32, u32)> {
+    let (w, h) = v.split_once('x')?;
+    let (w, h): (u32, u32) = (w.trim().parse().ok()?, h.trim().parse().ok()?);
+    let n = w.checked_mul(h)?;
+    (w > 0 && h > 0 && n <= 128 && n % 32 == 0).then_some((w, h))
+}
 
 /// Device buffers reused from frame to frame: frame constants, page table, output image,
 /// counters, and the LUT texture (rebuilt only when the table changes).
@@ -237,8 +258,10 @@ pub struct Renderer {
     /// checked for a NaN corner of zero texture weight (`volt_sample` in kernels/render.cu).
     /// Off only for volumes without one, where the check cannot change a pixel.
     pub missing_voxels: bool,
-    /// Register budget of the render kernel (same code; see [`RenderKernel`]).
+    /// Loop structure and register budget of the render kernel (see [`RenderKernel`]).
     pub kernel: RenderKernel,
+    /// Thread block (pixels along x, y): [`block_from_env`].
+    pub block: (u32, u32),
 }
 
 /// Whether `index`'s volume has missing voxels, i.e. [`Renderer::missing_voxels`] must be on:
@@ -247,42 +270,95 @@ pub(crate) fn has_missing_voxels(index: &volt_format::VoltIndex) -> bool {
     index.bricks.iter().any(|b| b.stats.valid_fraction < 1.0)
 }
 
-/// The render kernel's register budget: one source, compiled three ways (kernels/render.cu).
-/// Fewer registers give more warps per SM to hide texture latency, at the price of spills.
+/// The render kernel: one source (kernels/render.cu), two loop structures and register
+/// budgets. Fewer registers give more warps per SM to hide texture latency, at the price of
+/// spills; the flat loop keeps a warp's lanes sampling when some of them reach the end of
+/// their leaf, where the nested loops make them wait. Every variant computes the same pixels.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum RenderKernel {
-    /// The compiler's choice (`volt_render`).
+    /// Nested loops as on the CPU, the compiler's register choice (`volt_render`).
     Compiler,
-    /// At most 80 registers (`volt_render_r80`, 6 blocks of 128 per SM).
+    /// Nested loops, at most 96 registers (`volt_render_r96`, 5 blocks of 128 per SM).
+    Regs96,
+    /// Nested loops, at most 80 registers (`volt_render_r80`, 6 blocks of 128 per SM).
     Regs80,
-    /// At most 64 registers (`volt_render_r64`, 8 blocks of 128 per SM).
+    /// Nested loops, at most 64 registers (`volt_render_r64`, 8 blocks of 128 per SM).
     Regs64,
+    /// The flat loop, the compiler's register choice (`volt_render_flat`).
+    Flat,
+    /// The flat loop, at most 96 registers (`volt_render_flat_r96`).
+    FlatRegs96,
+    /// The flat loop, at most 80 registers (`volt_render_flat_r80`).
+    FlatRegs80,
+    /// The flat loop with votes, the compiler's register choice (`volt_render_vote`).
+    Vote,
+    /// The flat loop with votes, at most 96 registers (`volt_render_vote_r96`).
+    VoteRegs96,
 }
 
 impl RenderKernel {
     /// Every variant, for benchmarks.
-    pub const ALL: [RenderKernel; 3] = [
+    pub const ALL: [RenderKernel; 9] = [
         RenderKernel::Compiler,
+        RenderKernel::Regs96,
         RenderKernel::Regs80,
         RenderKernel::Regs64,
+        RenderKernel::Flat,
+        RenderKernel::FlatRegs96,
+        RenderKernel::FlatRegs80,
+        RenderKernel::Vote,
+        RenderKernel::VoteRegs96,
     ];
 
-    /// Short name: `compiler`, `r80`, `r64` (what `VOLT_RENDER_KERNEL` takes).
+    /// The variant used unless `VOLT_RENDER_KERNEL` names another.
+    pub const DEFAULT: RenderKernel = RenderKernel::Compiler;
+
+    /// Short name: `compiler`, `r96`, `r80`, `r64`, `flat`, `flat-r96`, `flat-r80`, `vote`,
+    /// `vote-r96` (what `VOLT_RENDER_KERNEL` takes).
     pub fn name(self) -> &'static str {
         match self {
             RenderKernel::Compiler => "compiler",
+            RenderKernel::Regs96 => "r96",
             RenderKernel::Regs80 => "r80",
             RenderKernel::Regs64 => "r64",
+            RenderKernel::Flat => "flat",
+            RenderKernel::FlatRegs96 => "flat-r96",
+            RenderKernel::FlatRegs80 => "flat-r80",
+            RenderKernel::Vote => "vote",
+            RenderKernel::VoteRegs96 => "vote-r96",
         }
     }
 
-    /// The default: `VOLT_RENDER_KERNEL` when it names a variant, else [`RenderKernel::Compiler`].
+    /// The kernel's name in kernels/render.cu.
+    pub fn function(self) -> &'static str {
+        match self {
+            RenderKernel::Compiler => "volt_render",
+            RenderKernel::Regs96 => "volt_render_r96",
+            RenderKernel::Regs80 => "volt_render_r80",
+            RenderKernel::Regs64 => "volt_render_r64",
+            RenderKernel::Flat => "volt_render_flat",
+            RenderKernel::FlatRegs96 => "volt_render_flat_r96",
+            RenderKernel::FlatRegs80 => "volt_render_flat_r80",
+            RenderKernel::Vote => "volt_render_vote",
+            RenderKernel::VoteRegs96 => "volt_render_vote_r96",
+        }
+    }
+
+    /// Position in [`RenderKernel::ALL`].
+    pub(crate) fn index(self) -> usize {
+        RenderKernel::ALL
+            .iter()
+            .position(|&k| k == self)
+            .expect("in ALL")
+    }
+
+    /// `VOLT_RENDER_KERNEL` when it names a variant, else [`RenderKernel::DEFAULT`].
     pub fn from_env() -> RenderKernel {
         let v = std::env::var("VOLT_RENDER_KERNEL").unwrap_or_default();
         RenderKernel::ALL
             .into_iter()
             .find(|k| k.name() == v)
-            .unwrap_or(RenderKernel::Compiler)
+            .unwrap_or(RenderKernel::DEFAULT)
     }
 }
 
@@ -322,6 +398,7 @@ impl Renderer {
             collect_stats: true,
             missing_voxels: true,
             kernel: RenderKernel::from_env(),
+            block: block_from_env(),
         })
     }
 
@@ -426,14 +503,11 @@ impl Renderer {
         Ok(())
     }
 
-    fn grid(params: &RenderParams) -> LaunchConfig {
+    fn grid(block: (u32, u32), params: &RenderParams) -> LaunchConfig {
+        let (bw, bh) = block;
         LaunchConfig {
-            grid_dim: (
-                params.width.div_ceil(BLOCK.0),
-                params.height.div_ceil(BLOCK.1),
-                1,
-            ),
-            block_dim: (BLOCK.0, BLOCK.1, 1),
+            grid_dim: (params.width.div_ceil(bw), params.height.div_ceil(bh), 1),
+            block_dim: (bw, bh, 1),
             shared_mem_bytes: 0,
         }
     }
@@ -556,13 +630,11 @@ impl Renderer {
     ) -> Result<(), CudaError> {
         let tex = cache.texture();
         let lut = self.lut.as_ref().expect("prepared").tex;
-        let k = &gpu.kernels;
-        let (name, func) = match self.kernel {
-            RenderKernel::Compiler => ("volt_render", &k.render),
-            RenderKernel::Regs80 => ("volt_render_r80", &k.render_r80),
-            RenderKernel::Regs64 => ("volt_render_r64", &k.render_r64),
-        };
-        let mut l = gpu.stream.launch_builder(func);
+        let name = self.kernel.function();
+        let cfg = Self::grid(self.block, params);
+        let mut l = gpu
+            .stream
+            .launch_builder(&gpu.kernels.render[self.kernel.index()]);
         l.arg(&self.frame)
             .arg(&self.pt)
             .arg(&tex)
@@ -570,7 +642,7 @@ impl Renderer {
             .arg(&mut self.out)
             .arg(&mut self.stats);
         // SAFETY: as in `launch`.
-        unsafe { l.launch(Self::grid(params)) }.map_err(|e| launch_err(name, e))?;
+        unsafe { l.launch(cfg) }.map_err(|e| launch_err(name, e))?;
         Ok(())
     }
 
@@ -624,6 +696,7 @@ impl Renderer {
     ) -> Result<(), CudaError> {
         let tex = volume.texture();
         let lut = self.lut.as_ref().expect("prepared").tex;
+        let cfg = Self::grid(self.block, params);
         let mut l = gpu.stream.launch_builder(&gpu.kernels.incore);
         l.arg(&self.frame)
             .arg(&tex)
@@ -632,7 +705,7 @@ impl Renderer {
             .arg(&mut self.stats);
         // SAFETY: arguments match `volt_incore(const VoltFrame*, cudaTextureObject_t,
         // cudaTextureObject_t, float4*, unsigned long long*)`; buffers as in `launch`.
-        unsafe { l.launch(Self::grid(params)) }.map_err(|e| launch_err("volt_incore", e))?;
+        unsafe { l.launch(cfg) }.map_err(|e| launch_err("volt_incore", e))?;
         Ok(())
     }
 
@@ -746,6 +819,27 @@ pub fn probe_texture(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn block_shapes_parse_and_fit_the_launch_bounds() {
+        assert_eq!(parse_block("8x16"), Some((8, 16)));
+        assert_eq!(parse_block(" 32 x 4 "), Some((32, 4)));
+        // more than the kernels' 128-thread launch bounds, not whole warps, zero
+        for bad in ["16x16", "4x4", "0x32", "8", "ax4", "8x-4"] {
+            assert_eq!(parse_block(bad), None, "{bad}");
+        }
+        for s in BLOCK_SHAPES.into_iter().chain([BLOCK]) {
+            assert_eq!(parse_block(&format!("{}x{}", s.0, s.1)), Some(s));
+        }
+    }
+
+    #[test]
+    fn kernel_variants_name_their_functions() {
+        for k in RenderKernel::ALL {
+            assert_eq!(RenderKernel::ALL[k.index()], k);
+            assert!(super::super::nvrtc::RENDER.kernels.contains(&k.function()));
+        }
+    }
 
     #[test]
     fn frame_constants_follow_the_cpu() {
