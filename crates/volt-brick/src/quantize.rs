@@ -365,6 +365,7 @@ pub fn ingest_quantized(
             scale: map.scale,
             offset: map.offset,
             max_error: e.max,
+            missing_code: None,
         }),
         provenance: Provenance {
             source_name: desc.source_name.clone(),

@@ -26,6 +26,13 @@ pub struct Quantization {
     pub offset: f64,
     /// Largest absolute error introduced, in source units.
     pub max_error: f64,
+    /// The stored code that marks a missing voxel (format 1.1, `docs/FORMAT.md` §4, §7):
+    /// present only when the volume has missing voxels. An integer of the stored type's range,
+    /// never the code of a valid voxel. Files with it set header flag
+    /// [`crate::table::FLAG_MISSING_CODE`], so that 1.0 readers refuse them rather than read
+    /// the code as a value.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub missing_code: Option<i64>,
 }
 
 /// Where the volume came from and how it was bricked.
@@ -88,11 +95,39 @@ fn finite(field: &str, v: f64) -> Result<()> {
     }
 }
 
+/// Fails unless `code` can be the missing code of stored type `dt`: `dt` is an integer type
+/// and `code` lies in its range (`docs/FORMAT.md` §4, `quantization.missing_code`).
+pub fn check_missing_code(dt: DType, code: i64) -> Result<()> {
+    let field = "metadata.quantization.missing_code";
+    if dt.is_float() {
+        return Err(FormatError::malformed(
+            field,
+            format!("absent for stored dtype {dt} (NaN marks missing float voxels)"),
+            code,
+        ));
+    }
+    let (lo, hi) = dt.limits();
+    if !(lo..=hi).contains(&(code as f64)) {
+        return Err(FormatError::malformed(
+            field,
+            format!("a code of stored dtype {dt} ({lo}..={hi}; volt writes {hi})"),
+            code,
+        ));
+    }
+    Ok(())
+}
+
 impl Metadata {
+    /// The stored code of missing voxels (`quantization.missing_code`), if the file has one.
+    pub fn missing_code(&self) -> Option<i64> {
+        self.quantization.as_ref().and_then(|q| q.missing_code)
+    }
+
     /// Checks the values a reader relies on: spacing finite and positive, origin, value range,
-    /// fill values and quantisation finite, `valid_voxels` at most the voxel count. (JSON cannot
-    /// hold NaN or infinity, but a `Metadata` built in memory can, and serde_json would write
-    /// them as `null`, which no reader accepts.) The writer applies it before writing.
+    /// fill values and quantisation finite, a missing code only for an integer stored type and
+    /// within its range, `valid_voxels` at most the voxel count. (JSON cannot hold NaN or
+    /// infinity, but a `Metadata` built in memory can, and serde_json would write them as
+    /// `null`, which no reader accepts.) The writer applies it before writing.
     pub fn validate(&self) -> Result<()> {
         for (axis, (&spacing, &origin)) in ["x", "y", "z"]
             .iter()
@@ -134,6 +169,9 @@ impl Metadata {
                     "finite and >= 0",
                     q.max_error,
                 ));
+            }
+            if let Some(code) = q.missing_code {
+                check_missing_code(self.stored_dtype, code)?;
             }
         }
         let total = self

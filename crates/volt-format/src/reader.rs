@@ -271,7 +271,7 @@ impl VoltIndex {
         let mut any_zstd = false;
         for (i, raw) in bb.chunks_exact(table::BRICK_LEN).enumerate() {
             let e = table::brick_from_bytes(raw).map_err(|e| prefix("brick", i, e))?;
-            e.validate(full, meta.stored_dtype)
+            e.validate(full, meta.stored_dtype, meta.missing_code())
                 .map_err(|e| prefix("brick", i, e))?;
             if e.kind == BrickKind::Data {
                 check_payload_offset(&e, &payload_r).map_err(|e| prefix("brick", i, e))?;
@@ -284,6 +284,17 @@ impl VoltIndex {
                 "header.flags bit 0 (compressed)",
                 format!("{} (whether any brick is zstd)", any_zstd as u8),
                 (h.flags & table::FLAG_COMPRESSED != 0) as u8,
+            ));
+        }
+        let coded = meta.missing_code().is_some();
+        if coded != (h.flags & table::FLAG_MISSING_CODE != 0) {
+            return Err(FormatError::malformed(
+                "header.flags bit 1 (missing code)",
+                format!(
+                    "{} (whether the metadata has quantization.missing_code)",
+                    coded as u8
+                ),
+                (h.flags & table::FLAG_MISSING_CODE != 0) as u8,
             ));
         }
         Ok(VoltIndex {
@@ -358,7 +369,8 @@ impl VoltIndex {
     }
 
     /// Decodes brick `i` into `out` (resized to [`VoltIndex::brick_bytes`]): payloads are
-    /// decompressed, constant bricks filled with their value, empty bricks with NaN.
+    /// decompressed, constant bricks filled with their value, empty bricks with NaN (with the
+    /// missing code, in a file of an integer type that has one: `quantization.missing_code`).
     /// Never panics, and allocates nothing beyond `out` and zstd's decoding context, whatever
     /// the payload holds: a zstd frame that declares or produces a different size is an error.
     /// It does not verify the checksum (see [`VoltIndex::verify_brick`]).
@@ -395,7 +407,12 @@ impl VoltIndex {
             }
             (BrickKind::Empty, _) => {
                 out.resize(n, 0);
-                fill(out, dt, f64::NAN)
+                // The reader admits empty bricks of an integer type only with a missing code.
+                let missing = match self.meta.missing_code() {
+                    Some(code) if !dt.is_float() => code as f64,
+                    _ => f64::NAN,
+                };
+                fill(out, dt, missing)
             }
             (BrickKind::Constant, _) => {
                 out.resize(n, 0);

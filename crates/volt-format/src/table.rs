@@ -12,9 +12,11 @@ use crate::geometry::Node;
 pub const MAGIC: [u8; 8] = *b"VOLT\r\n\x1a\n";
 /// Major version written; readers refuse a larger one.
 pub const MAJOR: u16 = 1;
-/// Minor version written. Readers accept any minor of their major: a newer minor may only add
-/// metadata keys, which older readers ignore (`docs/FORMAT.md`, "Versioning").
-pub const MINOR: u16 = 0;
+/// Newest minor version this build writes (`docs/FORMAT.md`, "Versioning"). Readers accept
+/// any minor of their major: a newer minor adds metadata keys, which older readers ignore, and
+/// what they cannot ignore takes a flag bit, which they refuse. The writer writes the oldest
+/// minor that describes the file ([`minor_for`]): 1.0 unless it uses a 1.1 feature.
+pub const MINOR: u16 = 1;
 /// Size of the header record.
 pub const HEADER_LEN: usize = 128;
 /// Payload alignment of uncompressed bricks (and of the payload section).
@@ -27,8 +29,22 @@ pub const NODE_LEN: usize = 20;
 pub const BRICK_LEN: usize = 72;
 /// Header flag: at least one brick is zstd-compressed.
 pub const FLAG_COMPRESSED: u32 = 1;
+/// Header flag (format 1.1): the metadata has `quantization.missing_code`, so voxels holding
+/// that code are missing (and integer-typed bricks may be empty). Set exactly when the key is
+/// present; a 1.0 reader refuses the file instead of reading the code as a value.
+pub const FLAG_MISSING_CODE: u32 = 2;
 /// All flags this version defines.
-pub const KNOWN_FLAGS: u32 = FLAG_COMPRESSED;
+pub const KNOWN_FLAGS: u32 = FLAG_COMPRESSED | FLAG_MISSING_CODE;
+
+/// The minor version a file with header `flags` is written as: 1 if it uses the 1.1 feature
+/// ([`FLAG_MISSING_CODE`]), else 0, so that 1.0 readers read every file they can.
+pub const fn minor_for(flags: u32) -> u16 {
+    if flags & FLAG_MISSING_CODE != 0 {
+        1
+    } else {
+        0
+    }
+}
 /// Byte offset of the header checksum (the checksum covers bytes `0..HEADER_CHECKSUM_AT`).
 pub const HEADER_CHECKSUM_AT: usize = 120;
 /// Alignment of the node table and of the brick table.
@@ -391,7 +407,9 @@ impl BrickEntry {
     /// "Brick statistics"). `brick_bytes` is `B³ · stored dtype size`. The reader and the
     /// writer both apply it, so the writer cannot produce an entry the reader refuses.
     /// The offset is not checked, except that a brick storing nothing must have offset 0.
-    pub fn validate(&self, brick_bytes: u64, dt: DType) -> Result<()> {
+    /// `missing_code` is the file's `quantization.missing_code`: with it, bricks of an
+    /// integer type may be empty, and no statistic may be that code (it is not a value).
+    pub fn validate(&self, brick_bytes: u64, dt: DType, missing_code: Option<i64>) -> Result<()> {
         let s = &self.stats;
         let vf = s.valid_fraction;
         if !(0.0..=1.0).contains(&vf) {
@@ -410,6 +428,16 @@ impl BrickEntry {
                         "finite with min <= max (a data brick holds a valid voxel)",
                         format!("{}/{}", s.min, s.max),
                     ));
+                }
+                if let Some(code) = missing_code {
+                    let c = code as f64;
+                    if s.min == c || s.max == c {
+                        return Err(FormatError::malformed(
+                            "min/max",
+                            format!("valid codes, not the missing code {code}"),
+                            format!("{}/{}", s.min, s.max),
+                        ));
+                    }
                 }
                 if s.mean.is_infinite() || s.mean.is_nan() != (vf == 0.0) {
                     return Err(FormatError::malformed(
@@ -456,10 +484,13 @@ impl BrickEntry {
                     ));
                 }
                 if self.kind == BrickKind::Empty {
-                    if !dt.is_float() {
+                    if !dt.is_float() && missing_code.is_none() {
                         return Err(FormatError::malformed(
                             "brick kind",
-                            format!("data or constant ({dt} cannot hold missing voxels)"),
+                            format!(
+                                "data or constant ({dt} cannot hold missing voxels without \
+                                 quantization.missing_code)"
+                            ),
                             "empty",
                         ));
                     }
@@ -471,10 +502,18 @@ impl BrickEntry {
                         ));
                     }
                 } else {
-                    if !(representable(dt, s.min) && s.min == s.max) {
+                    if !(representable(dt, s.min) && s.min == s.max)
+                        || missing_code.is_some_and(|c| c as f64 == s.min)
+                    {
                         return Err(FormatError::malformed(
                             "min/max of a constant brick",
-                            format!("equal, finite and exactly representable as {dt}"),
+                            match missing_code {
+                                None => format!("equal, finite and exactly representable as {dt}"),
+                                Some(c) => format!(
+                                    "equal, finite and exactly representable as {dt}, not the \
+                                     missing code {c}"
+                                ),
+                            },
                             format!("{}/{}", s.min, s.max),
                         ));
                     }

@@ -36,6 +36,7 @@ pub struct VoltWriter {
     overwrite: bool,
     geometry: Geometry,
     stored: DType,
+    missing_code: Option<i64>,
     state: Mutex<State>,
     done: bool,
 }
@@ -86,6 +87,7 @@ impl VoltWriter {
             overwrite,
             geometry,
             stored,
+            missing_code: None,
             state: Mutex::new(State {
                 next: table::PAGE,
                 entries: vec![None; n],
@@ -93,6 +95,18 @@ impl VoltWriter {
             }),
             done: false,
         })
+    }
+
+    /// Declares that the file's metadata may hold `quantization.missing_code = code`
+    /// (format 1.1): from now on bricks of an integer type may be empty, and statistics are
+    /// checked not to be that code. [`VoltWriter::finish`] checks every brick again against
+    /// the metadata it is given, so a file whose metadata has no missing code after all must
+    /// have no empty brick of an integer type. Fails (naming the field) unless the stored type
+    /// is an integer type whose range holds `code`.
+    pub fn with_missing_code(mut self, code: i64) -> Result<Self> {
+        crate::meta::check_missing_code(self.stored, code)?;
+        self.missing_code = Some(code);
+        Ok(self)
     }
 
     /// The geometry being written.
@@ -164,7 +178,9 @@ impl VoltWriter {
             stats,
         };
         let misuse = |e: FormatError| FormatError::Misuse(format!("brick {node}: {e}"));
-        entry.validate(full, self.stored).map_err(misuse)?;
+        entry
+            .validate(full, self.stored, self.missing_code)
+            .map_err(misuse)?;
         if kind == BrickKind::Data && codec == Codec::Zstd {
             table::check_zstd_frame(payload, full)
                 .map_err(|m| FormatError::Misuse(format!("brick {node}: {m}")))?;
@@ -226,6 +242,19 @@ impl VoltWriter {
                 st.entries.len()
             )));
         }
+        // The bricks were checked against the missing code declared when they were written;
+        // the reader checks them against the metadata's, so that is the one that counts.
+        let code = meta.missing_code();
+        if code != self.missing_code {
+            let full = (self.geometry.brick_voxels() * self.stored.size()) as u64;
+            for (i, e) in st.entries.iter().flatten().enumerate() {
+                e.validate(full, self.stored, code).map_err(|e| {
+                    FormatError::Misuse(format!(
+                        "brick {i} does not fit the metadata's missing code {code:?}: {e}"
+                    ))
+                })?;
+            }
+        }
         let compressed = st
             .entries
             .iter()
@@ -250,14 +279,19 @@ impl VoltWriter {
         h.update(&meta_bytes);
         h.update(&nodes);
         h.update(&bricks);
+        let flags = if compressed {
+            table::FLAG_COMPRESSED
+        } else {
+            0
+        } | if code.is_some() {
+            table::FLAG_MISSING_CODE
+        } else {
+            0
+        };
         let header = Header {
             major: table::MAJOR,
-            minor: table::MINOR,
-            flags: if compressed {
-                table::FLAG_COMPRESSED
-            } else {
-                0
-            },
+            minor: table::minor_for(flags),
+            flags,
             meta_offset,
             meta_len: meta_bytes.len() as u64,
             nodes_offset,

@@ -20,7 +20,8 @@ fn round_trip(spec: Spec) {
     assert_eq!(idx.geometry, s.geometry);
     assert_eq!(idx.bricks.len(), s.bricks.len());
     assert_eq!(idx.header.major, table::MAJOR);
-    assert_eq!(idx.header.minor, table::MINOR);
+    // No 1.1 feature (missing code) in these files: written as 1.0, readable by 1.0 readers.
+    assert_eq!(idx.header.minor, 0);
     assert_eq!(idx.header.flags, table::FLAG_COMPRESSED);
     assert_eq!(idx.header.payload_offset, table::PAGE);
     assert_eq!(

@@ -209,6 +209,7 @@ pub fn sample(spec: Spec) -> Sample {
             scale: 0.1,
             offset: -273.15,
             max_error: 0.05,
+            missing_code: None,
         }),
         provenance: Provenance {
             source_name: "sample.raw".into(),

@@ -2241,6 +2241,7 @@ mod tests {
             scale: 0.5,
             offset: -3.0,
             max_error: 0.25,
+            missing_code: None,
         });
         w.finish(&meta).unwrap();
         let twin = dir.path().join("twin.volt");
