@@ -112,8 +112,9 @@ fn trade_writes_tables_plots_and_checks_lossless_variants() {
 /// Expected: `--quantize u16|u8` stores codes with scale and offset from the data range,
 /// reports `max_error <= scale/2` (u8 coarser than u16) in `info`, passes `verify`, and the
 /// rendered error (through `trade --variant`) grows from u16 to u8. `--quantize-range`
-/// clamps and says how many voxels it clamped; a volume with missing voxels is refused with
-/// the reason.
+/// clamps and says how many voxels it clamped. A volume without missing voxels stays format
+/// 1.0 with no missing code; one missing voxel makes it 1.1 with `quantization.missing_code`
+/// (see `quantize_keeps_the_land_mask` for the rest).
 #[test]
 fn quantize_records_scale_offset_and_error() {
     let dir = tempfile::tempdir().unwrap();
@@ -169,6 +170,9 @@ fn quantize_records_scale_offset_and_error() {
         assert!(max > 0.0 && max <= 0.5 * scale * (1.0 + 1e-9), "{qz}");
         let opts = &i["provenance"]["options"]["quantize"];
         assert_eq!(opts["missing_code"], if q == "u8" { 255 } else { 65535 });
+        // no missing voxel: no missing code in the format, still a 1.0 file
+        assert!(qz.get("missing_code").is_none(), "{qz}");
+        assert_eq!(i["format_version"], "1.0");
         assert!(opts["rms_error"].as_f64().unwrap() <= max);
         errs.push((max, f));
     }
@@ -188,31 +192,38 @@ fn quantize_records_scale_offset_and_error() {
             > 0
     );
     assert!(i["quantization"]["max_error"].as_f64().unwrap() > 0.05);
-    // missing voxels: refused, with the reason, and no output left
+    // one missing voxel: quantised, marked with the missing code (format 1.1)
     let m = dir.path().join("m.volt");
     let mut vals = read_f32(&raw);
     vals[17] = f32::NAN;
     let rawn = dir.path().join("nan.raw");
     write_f32(&rawn, &vals);
-    let e = brick_err(&[
-        "ingest",
-        s(&rawn),
-        "--dims",
-        "40,30,20",
-        "--dtype",
-        "f32",
-        "-o",
-        s(&m),
-        "--quantize",
-        "u16",
-        "--progress",
-        "never",
-    ]);
-    assert!(
-        e.contains("1 missing voxel") && e.contains("FORMAT.md"),
-        "{e}"
-    );
-    assert!(!m.exists());
+    for range in [None, Some("0,1")] {
+        let mut a = vec![
+            "ingest",
+            s(&rawn),
+            "--dims",
+            "40,30,20",
+            "--dtype",
+            "f32",
+            "-o",
+            s(&m),
+            "--quantize",
+            "u16",
+            "--progress",
+            "never",
+            "--force",
+        ];
+        if let Some(r) = range {
+            a.extend_from_slice(&["--quantize-range", r]);
+        }
+        brick_ok(&a);
+        brick_ok(&["verify", s(&m)]);
+        let i = info(&m);
+        assert_eq!(i["quantization"]["missing_code"], 65535, "{range:?}");
+        assert_eq!(i["format_version"], "1.1");
+        assert_eq!(i["valid_voxels"], 40 * 30 * 20 - 1);
+    }
     // the rendered error follows the stored precision
     let out = dir.path().join("t");
     render_ok(&[

@@ -19,7 +19,8 @@ pub fn round_to(dt: DType, v: f64) -> f64 {
     }
 }
 
-/// Decoded bricks as f64 values (NaN = missing), cached by node.
+/// Decoded bricks as f64 values (NaN = missing: NaN in float files, the missing code in
+/// integer files that have one), cached by node.
 pub struct BrickCache<'a> {
     bytes: &'a [u8],
     idx: &'a VoltIndex,
@@ -49,7 +50,18 @@ impl<'a> BrickCache<'a> {
             self.idx.decode_brick(self.bytes, node, &mut self.scratch)?;
             let dt = self.idx.meta.stored_dtype;
             let n = self.idx.geometry.brick_voxels();
-            let v: Vec<f64> = (0..n).map(|i| dt.read_f64(&self.scratch, i)).collect();
+            // The file's missing code (quantised files with missing voxels) is missing.
+            let code = self.idx.meta.missing_code().map(|c| c as f64);
+            let v: Vec<f64> = (0..n)
+                .map(|i| {
+                    let v = dt.read_f64(&self.scratch, i);
+                    if Some(v) == code {
+                        f64::NAN
+                    } else {
+                        v
+                    }
+                })
+                .collect();
             self.map.insert(node, v);
         }
         Ok(&self.map[&node])

@@ -9,7 +9,9 @@ use volt_format::{FormatError, VoltIndex};
 
 /// Writes `region` (level voxels, `[lo, hi)` per axis) of level `level` to `out` as raw
 /// little-endian voxels of the stored type, x fastest; written under a temporary name and
-/// renamed when complete.
+/// renamed when complete. Values are as stored: quantised files give their codes (not
+/// dequantised), missing voxels as NaN in float files and as `quantization.missing_code`
+/// in integer files (empty bricks included, see `VoltIndex::decode_brick`).
 pub fn extract(
     bytes: &[u8],
     idx: &VoltIndex,

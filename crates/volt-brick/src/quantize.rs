@@ -11,24 +11,36 @@
 //! 2. **Codes.** Valid codes are `0 ..= 2ⁿ − 2`: `lo` is code 0, `hi` is code `2ⁿ − 2`,
 //!    `scale = (hi − lo) / (2ⁿ − 2)`, `offset = lo`, and a value becomes
 //!    `round((clamp(v, lo, hi) − lo) / scale)`. The top code `2ⁿ − 1` is reserved for missing
-//!    voxels ([`missing_code`]), so that files keep their scale once the format can mark
-//!    missing codes (see "Limits").
-//! 3. **Pyramid.** The codes are level 0; the ordinary pipeline builds the coarser levels by
+//!    voxels ([`missing_code`]): no valid value is ever stored as it.
+//! 3. **Missing voxels.** A missing source voxel (NaN, ±Inf, a `--missing` fill value, a
+//!    masked voxel) becomes the missing code, and the file records it as
+//!    `quantization.missing_code` (format 1.1, docs/FORMAT.md §7; header flag `MISSING_CODE`,
+//!    which 1.0 readers refuse). The pipeline then runs over [`Coded8`]/[`Coded16`], for which
+//!    the code is missing exactly where a float voxel is NaN: coarser voxels are the mean of
+//!    their valid children and the missing code only where all children are missing; brick
+//!    statistics, the valid fraction, the data errors and the value range leave it out;
+//!    bricks with no valid voxel are empty (no payload); ghosts replicate it like any voxel.
+//!    A volume without missing voxels gets no missing code and stays a 1.0 file (with
+//!    `--quantize-range`, which skips the first pass, that is decided once the volume has been
+//!    read: the code is reserved all the same).
+//! 4. **Pyramid.** The codes are level 0; the ordinary pipeline builds the coarser levels by
 //!    averaging codes (rounded to nearest, ties to even), exactly as for any integer volume,
-//!    so `volt-brick verify` checks quantised files like any other, and brick statistics
-//!    (min, max, mean, errors) are in code units, like every stored value.
-//! 4. **Error.** While converting, the largest `|dequantised − source|` over the level-0 voxels
-//!    is kept and recorded as `quantization.max_error` (source units; at most `scale / 2`
-//!    without clamping); the RMS error, the number of clamped voxels and the reserved code go
-//!    into `provenance.options.quantize`. `volt-brick info` shows all of them.
+//!    so `volt-brick verify` checks quantised files like any other (with the missing code as
+//!    missing), and brick statistics (min, max, mean, errors) are in code units, like every
+//!    stored value.
+//! 5. **Error.** While converting, the largest `|dequantised − source|` over the valid
+//!    level-0 voxels is kept and recorded as `quantization.max_error` (source units; at most
+//!    `scale / 2` without clamping); the RMS error (valid voxels too), the number of clamped
+//!    voxels and the reserved code go into `provenance.options.quantize`. `volt-brick info`
+//!    shows all of them.
 //!
 //! # Limits
-//! Integer stored types cannot represent missing voxels in format 1.0 (docs/FORMAT.md §7:
-//! "an ingest with missing data stores floats"; the writer refuses empty bricks of integer
-//! type). So a volume with missing voxels (NaN, ±Inf or `--missing` fill values) is refused
-//! with an error that says so: quantising the ocean's land mask needs the format extension
-//! described in docs/ACCURACY.md ("Stored precision"), after which [`missing_code`] marks
-//! missing voxels.
+//! - The missing code is always the top code, so a volume gets `2ⁿ − 1` valid codes whether
+//!   or not it has missing voxels (scale `(hi − lo) / (2ⁿ − 2)`).
+//! - A file with missing voxels is format 1.1: readers of format 1.0 refuse it (they would
+//!   read the code as the value `hi + scale`). Renderers of this version decode the missing
+//!   code to NaN, so that it is drawn exactly like a missing float voxel.
+//! - `volt-brick extract` writes the codes as stored, missing voxels as the missing code.
 
 use std::ops::Range;
 use std::path::Path;
@@ -41,7 +53,7 @@ use volt_format::{DType, Geometry, Metadata, MissingPolicy, Provenance, Quantiza
 use crate::ingest::{normalise_fills, IngestError, IngestOptions, IngestReport};
 use crate::input::VolumeSource;
 use crate::pipeline::{self, LayerSource, Plan, Sink};
-use crate::voxel::Voxel;
+use crate::voxel::{Coded16, Coded8, Voxel};
 
 /// What `--quantize` asks for.
 #[derive(Clone, Debug, PartialEq)]
@@ -133,16 +145,6 @@ impl Map {
     }
 }
 
-/// The error for a volume with missing voxels (`count` of them, when known).
-fn refuse_missing(count: Option<u64>) -> IngestError {
-    let n = count.map(|c| format!("{c} ")).unwrap_or_default();
-    IngestError::Options(format!(
-        "--quantize: the volume has {n}missing voxel(s) (NaN, ±Inf or --missing fill \
-         values), and quantised (integer) files cannot mark missing voxels in format 1.0 \
-         (docs/FORMAT.md §7); ingest without --quantize to store floats"
-    ))
-}
-
 /// Reads `z` layers of full rows from `src` as f64 (NaN for missing), calling `f` per value.
 fn scan(
     src: &mut dyn VolumeSource,
@@ -223,9 +225,10 @@ impl<T: Voxel> LayerSource<T> for QuantSource {
         for (i, o) in out.iter_mut().enumerate() {
             let v = source_value(dt, &self.scratch, i, &self.fills);
             if v.is_nan() {
-                // The run is refused at the end (see `refuse_missing`) and never kept.
+                // The missing code for [`Coded8`]/[`Coded16`]; a run over plain codes, which
+                // the first pass found to have no missing voxel, is refused at the end.
                 self.saw_missing.store(true, Ordering::Relaxed);
-                *o = T::from_f64(missing_code(T::DTYPE) as f64);
+                *o = T::missing();
                 continue;
             }
             let c = m.code(v);
@@ -274,8 +277,9 @@ pub fn ingest_quantized(
     let geo = Geometry::new(desc.dims, opts.brick, opts.ghost)?;
     let fills = normalise_fills(desc.dtype, &opts.fill_values);
     let stored = q.dtype;
-    let (lo, hi) = match q.range {
-        Some([lo, hi]) => (lo, hi),
+    // missing voxels found by the first pass (none without one)
+    let (lo, hi, first_pass_missing) = match q.range {
+        Some([lo, hi]) => (lo, hi, None),
         None => {
             let (mut lo, mut hi, mut missing) = (f64::INFINITY, f64::NEG_INFINITY, 0u64);
             scan(&mut *src, &fills, |v| {
@@ -286,20 +290,26 @@ pub fn ingest_quantized(
                     hi = hi.max(v);
                 }
             })?;
-            if missing > 0 {
-                return Err(refuse_missing(Some(missing)));
-            }
             if lo > hi {
-                // No voxel at all cannot happen (dims >= 1) without missing ones.
-                (0.0, 0.0)
+                // Every voxel missing: any map will do, no code but the missing one is used.
+                (0.0, 0.0, Some(missing))
             } else {
-                (lo, hi)
+                (lo, hi, Some(missing))
             }
         }
     };
+    // Codes that can be missing unless the first pass found no missing voxel: then the plain
+    // integer pipeline (and a 1.0 file, exactly as before the missing code existed).
+    let coded = first_pass_missing != Some(0);
+    let code = missing_code(stored) as i64;
     let map = Map::new(lo, hi, stored);
     let plan: Plan = crate::ingest::checked_plan(&geo, opts, stored, desc.dtype)?;
     let writer = VoltWriter::create(out, geo.clone(), stored, opts.overwrite)?;
+    let writer = if coded {
+        writer.with_missing_code(code)?
+    } else {
+        writer
+    };
     let sink = Sink::new(&geo, &writer, opts.codec);
     let mut qs = QuantSource {
         src,
@@ -311,21 +321,27 @@ pub fn ingest_quantized(
     };
     let total = geo.voxel_count();
     let prog = |done: u64| progress(done, total);
-    let run = match stored {
-        DType::U8 => pipeline::run::<u8>(&sink, &plan, &mut qs, &prog),
-        DType::U16 => pipeline::run::<u16>(&sink, &plan, &mut qs, &prog),
-        other => {
+    let run = match (stored, coded) {
+        (DType::U8, false) => pipeline::run::<u8>(&sink, &plan, &mut qs, &prog),
+        (DType::U16, false) => pipeline::run::<u16>(&sink, &plan, &mut qs, &prog),
+        (DType::U8, true) => pipeline::run::<Coded8>(&sink, &plan, &mut qs, &prog),
+        (DType::U16, true) => pipeline::run::<Coded16>(&sink, &plan, &mut qs, &prog),
+        (other, _) => {
             return Err(IngestError::Options(format!(
                 "--quantize to {other} is not supported (u16 or u8)"
             )))
         }
     };
-    // Missing voxels found only now (with --quantize-range there is no first pass): the
-    // writer is dropped unfinished, which removes its temporary file.
-    if qs.saw_missing.load(Ordering::Relaxed) {
-        return Err(refuse_missing(None));
-    }
     run?;
+    let saw_missing = qs.saw_missing.load(Ordering::Relaxed);
+    if saw_missing && !coded {
+        // The writer is dropped unfinished, which removes its temporary file.
+        return Err(IngestError::Pipeline(
+            "--quantize: the source changed between the two passes (the first found no \
+             missing voxel, the second did); give --quantize-range to read it once"
+                .into(),
+        ));
+    }
     let totals = sink.totals.into_inner().expect("totals");
     let e = qs.err.into_inner().expect("error totals");
     let rms = if e.n > 0 {
@@ -365,7 +381,8 @@ pub fn ingest_quantized(
             scale: map.scale,
             offset: map.offset,
             max_error: e.max,
-            missing_code: None,
+            // Only a volume with missing voxels needs it (and so format 1.1).
+            missing_code: saw_missing.then_some(code),
         }),
         provenance: Provenance {
             source_name: desc.source_name.clone(),
@@ -423,11 +440,5 @@ mod tests {
         assert!(QuantizeOptions::parse("u16", Some("3,3")).is_err());
         assert!(QuantizeOptions::parse("u16", Some("nan,3")).is_err());
         assert!(QuantizeOptions::parse("u16", Some("1")).is_err());
-    }
-
-    #[test]
-    fn missing_is_refused_with_a_reason() {
-        let e = refuse_missing(Some(7)).to_string();
-        assert!(e.contains("7 missing") && e.contains("FORMAT.md"), "{e}");
     }
 }

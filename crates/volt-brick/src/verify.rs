@@ -6,6 +6,10 @@
 //!    same level it replicates: the neighbour's core voxel, or the clamped edge voxel;
 //! 4. every voxel of a coarser level is the mask-aware mean of its children, rounded as the
 //!    stored type rounds.
+//!
+//! Missing voxels are NaN in float files and `quantization.missing_code` in integer files that
+//! have one ([`BrickCache`] reads both as NaN): a coarse voxel must be missing exactly when all
+//! its children are, and the stored min/max must be those of the valid voxels.
 
 use rayon::prelude::*;
 use volt_format::{FormatError, VoltIndex};

@@ -125,6 +125,99 @@ int_voxel!(u16, DType::U16, u32, u64, 1 << 15, true);
 int_voxel!(i16, DType::I16, i32, i64, 1 << 15, true);
 int_voxel!(u32, DType::U32, u64, u64, 1 << 16, false);
 
+macro_rules! coded_voxel {
+    ($name:ident, $t:ty, $d:expr, $doc:expr) => {
+        #[doc = $doc]
+        ///
+        /// A quantisation code whose top value (`2ⁿ − 1`, [`crate::quantize::missing_code`])
+        /// marks a missing voxel, as `quantization.missing_code` says in the file
+        /// (docs/FORMAT.md §7): missing wherever a float voxel would be NaN (widened to NaN,
+        /// left out of averages and statistics), stored as the raw code.
+        #[derive(Clone, Copy, Debug, Default, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+        #[repr(transparent)]
+        pub struct $name(pub $t);
+
+        impl $name {
+            /// The code of missing voxels.
+            pub const MISSING: $t = <$t>::MAX;
+        }
+
+        impl Voxel for $name {
+            const DTYPE: DType = $d;
+            // can be missing
+            const EXACT_SQUARES: bool = false;
+            #[inline]
+            fn to_f64(self) -> f64 {
+                if self.0 == Self::MISSING {
+                    f64::NAN
+                } else {
+                    self.0 as f64
+                }
+            }
+            /// As the plain integer (rounded to nearest, ties to even), clamped to the valid
+            /// codes `0 ..= 2ⁿ − 2`; NaN is missing.
+            #[inline]
+            fn from_f64(v: f64) -> Self {
+                if v.is_nan() {
+                    return $name(Self::MISSING);
+                }
+                $name(v.round_ties_even().clamp(0.0, (Self::MISSING - 1) as f64) as $t)
+            }
+            #[inline]
+            fn is_missing(self) -> bool {
+                self.0 == Self::MISSING
+            }
+            fn missing() -> Self {
+                $name(Self::MISSING)
+            }
+            fn extend_le(vals: &[Self], out: &mut Vec<u8>) {
+                <$t as Voxel>::extend_le(bytemuck::cast_slice(vals), out)
+            }
+            fn from_ne_bytes(bytes: &[u8], out: &mut [Self]) {
+                <$t as Voxel>::from_ne_bytes(bytes, bytemuck::cast_slice_mut(out))
+            }
+            fn run_stats(vals: &[Self]) -> RunStats {
+                let (mut lo, mut hi, mut sum, mut n) = (Self::MISSING, 0 as $t, 0u64, 0u64);
+                // Branch-free, so that it vectorises: a missing code adds nothing to the
+                // sum and count and stands in for neither extreme.
+                for c in vals.chunks(1 << 15) {
+                    let (mut part, mut cnt) = (0u32, 0u32);
+                    for &$name(v) in c {
+                        let ok = v != Self::MISSING;
+                        cnt += ok as u32;
+                        part += if ok { v as u32 } else { 0 };
+                        lo = lo.min(v);
+                        hi = hi.max(if ok { v } else { 0 });
+                    }
+                    sum += part as u64;
+                    n += cnt as u64;
+                }
+                if n == 0 {
+                    return RunStats::EMPTY;
+                }
+                RunStats {
+                    valid: n,
+                    sum: sum as f64,
+                    min: lo as f64,
+                    max: hi as f64,
+                }
+            }
+        }
+    };
+}
+coded_voxel!(
+    Coded8,
+    u8,
+    DType::U8,
+    "A `u8` quantisation code (`--quantize u8`)."
+);
+coded_voxel!(
+    Coded16,
+    u16,
+    DType::U16,
+    "A `u16` quantisation code (`--quantize u16`)."
+);
+
 macro_rules! float_voxel {
     ($t:ty, $d:expr) => {
         impl Voxel for $t {
@@ -236,6 +329,34 @@ mod tests {
         let r = f32::run_stats(&[f32::NAN; 11]);
         assert_eq!(r.valid, 0);
         assert!(r.min > r.max);
+    }
+
+    #[test]
+    fn missing_codes_are_missing() {
+        let m = Coded16(u16::MAX);
+        assert!(m.is_missing() && m.to_f64().is_nan());
+        assert_eq!(Coded16::missing(), m);
+        assert_eq!(Coded16::from_f64(f64::NAN), m);
+        // averages never become the missing code
+        assert_eq!(Coded16::from_f64(65534.6), Coded16(65534));
+        assert_eq!(Coded8::from_f64(254.9), Coded8(254));
+        assert_eq!(Coded8::from_f64(2.5), Coded8(2));
+        assert_eq!(Coded8(7).to_f64(), 7.0);
+        // more than one chunk, missing codes everywhere, min and max ignore them
+        let mut v: Vec<Coded8> = (0..70_000).map(|i| Coded8((i % 200) as u8 + 3)).collect();
+        let want_sum: f64 = v.iter().map(|c| c.0 as f64).sum::<f64>() - 3.0 - 202.0;
+        v[0] = Coded8(255); // was 3
+        v[199] = Coded8(255); // was 202
+        let r = Coded8::run_stats(&v);
+        assert_eq!(
+            (r.valid, r.sum, r.min, r.max),
+            (69_998, want_sum, 3.0, 202.0)
+        );
+        let r = Coded16::run_stats(&[Coded16(u16::MAX); 9]);
+        assert_eq!(r.valid, 0);
+        assert!(r.min > r.max);
+        let r = Coded16::run_stats(&[Coded16(u16::MAX), Coded16(0), Coded16(u16::MAX)]);
+        assert_eq!((r.valid, r.sum, r.min, r.max), (1, 0.0, 0.0, 0.0));
     }
 
     #[test]

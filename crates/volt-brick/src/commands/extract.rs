@@ -5,7 +5,8 @@ use std::path::PathBuf;
 use anyhow::bail;
 use volt_format::{MappedFile, VoltIndex};
 
-/// Write one level's voxels (cores only) as raw in the stored type; missing is NaN.
+/// Write one level's voxels (cores only) as raw in the stored type; missing is NaN (in a
+/// quantised file: the stored codes, missing voxels as its `quantization.missing_code`).
 #[derive(clap::Args, Debug)]
 pub struct Extract {
     /// The .volt file.

@@ -131,15 +131,23 @@ impl Info {
         }
         if let Some(q) = &m.quantization {
             let o = &m.provenance.options["quantize"];
+            // The format's missing code (1.1) if the file has one; otherwise the code the
+            // ingest reserved, which no voxel holds.
+            let code = match q.missing_code {
+                Some(c) => format!("missing code {c} (marks missing voxels)"),
+                None => format!(
+                    "missing code none (reserved: {}, unused)",
+                    o["missing_code"]
+                ),
+            };
             writeln!(
                 out,
-                "  quantised   {}: value = code·{} + {}; max error {:.3e}, RMS {:.3e}, missing code {}, {} clamped",
+                "  quantised   {}: value = code·{} + {}; max error {:.3e}, RMS {:.3e}, {code}, {} clamped",
                 m.stored_dtype,
                 q.scale,
                 q.offset,
                 q.max_error,
                 o["rms_error"].as_f64().unwrap_or(f64::NAN),
-                o["missing_code"],
                 o["clamped_voxels"]
             )?;
         }
