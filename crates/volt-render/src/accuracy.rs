@@ -1150,9 +1150,9 @@ pub fn run_trade(
 // The dequantised twin
 
 /// Writes `dst`: an `f32` copy of the quantised file `src` holding exactly what the CPU store
-/// decodes from it (`(code · scale + offset) as f32`; the reserved missing code, if the
-/// provenance records one, as NaN), with brick statistics in value units. A file that is not
-/// quantised is an error.
+/// decodes from it (`(code · scale + offset) as f32`; the file's `quantization.missing_code`,
+/// if it has one, as NaN), with brick statistics in value units. A file that is not quantised
+/// is an error.
 pub fn dequantized_twin(src: &Path, dst: &Path) -> Result<(), AccuracyError> {
     let map = MappedFile::open(src)?;
     let index = VoltIndex::parse(map.bytes()).map_err(|e| e.in_file(src))?;
@@ -1161,7 +1161,7 @@ pub fn dequantized_twin(src: &Path, dst: &Path) -> Result<(), AccuracyError> {
         .quantization
         .clone()
         .ok_or_else(|| AccuracyError::Options(format!("{} is not quantised", src.display())))?;
-    let missing = index.meta.provenance.options["quantize"]["missing_code"].as_f64();
+    let missing = index.meta.missing_code().map(|c| c as f64);
     let geo = index.geometry.clone();
     let writer = VoltWriter::create(dst, geo.clone(), DType::F32, true)?;
     let deq = |c: f64| -> f32 {

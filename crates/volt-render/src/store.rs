@@ -7,7 +7,8 @@
 //! converted to `f32` (NaN = missing). Integer stored types become their values as `f32`
 //! (`200u8` is `200.0`, not normalised), then the file's quantisation, if it declares one
 //! (`value = stored · scale + offset`), so that values are in the units of the transfer
-//! function.
+//! function. A quantised file's missing code (`quantization.missing_code`, format 1.1)
+//! becomes NaN, so that the ray caster treats it exactly as a missing float voxel.
 //!
 //! [`BrickStore::stage`] decodes many bricks at once with rayon: the CPU's pre-paging, done
 //! before the frame so that rendering never waits on I/O or decompression.
@@ -452,16 +453,35 @@ fn decode_voxels(
         .map_err(|source| StoreError::Format { node, source })?;
     let dt = index.meta.stored_dtype;
     let s = scratch.as_slice();
+    // The missing code of a quantised file with missing voxels (format 1.1) is missing, as
+    // NaN is in a float file: never dequantised.
+    let code = index.meta.missing_code().map(|c| c as f64);
     macro_rules! convert {
-        ($t:ty, $w:expr) => {
-            for (o, c) in out.iter_mut().zip(s.chunks_exact($w)) {
-                let v = <$t>::from_le_bytes(c.try_into().expect("chunk width"));
-                *o = match q {
-                    None => v as f32,
-                    Some(q) => dequantize(v as f64, Some(q)),
-                };
+        ($t:ty, $w:expr) => {{
+            let voxels = out.iter_mut().zip(s.chunks_exact($w));
+            let value = |c: &[u8]| <$t>::from_le_bytes(c.try_into().expect("chunk width"));
+            match code {
+                None => {
+                    for (o, c) in voxels {
+                        let v = value(c);
+                        *o = match q {
+                            None => v as f32,
+                            Some(q) => dequantize(v as f64, Some(q)),
+                        };
+                    }
+                }
+                Some(code) => {
+                    for (o, c) in voxels {
+                        let v = value(c) as f64;
+                        *o = if v == code {
+                            f32::NAN
+                        } else {
+                            dequantize(v, q)
+                        };
+                    }
+                }
             }
-        };
+        }};
     }
     match dt {
         DType::U8 => convert!(u8, 1),
@@ -766,6 +786,77 @@ fn store_value(dt: DType, v: f64, out: &mut [u8]) -> f64 {
     }
 }
 
+/// Test helper: writes `dst`, the float file `src` quantised into codes of `dt` (`u8` or
+/// `u16`) as `volt-brick ingest --quantize` stores them (format 1.1): `value = code · scale +
+/// offset`, missing voxels (NaN) as the top code, which the metadata declares as
+/// `quantization.missing_code`; empty bricks stay empty. Returns the scale.
+#[cfg(test)]
+pub(crate) fn write_coded_copy(src: &Path, dst: &Path, dt: DType, lo: f64, hi: f64) -> f64 {
+    let map = volt_format::MappedFile::open(src).unwrap();
+    let index = VoltIndex::parse(map.bytes()).unwrap();
+    let code = dt.limits().1;
+    let scale = (hi - lo) / (code - 1.0);
+    let to_code = |v: f64| ((v - lo) / scale).round().clamp(0.0, code - 1.0);
+    let geo = index.geometry.clone();
+    let w = VoltWriter::create(dst, geo.clone(), dt, true)
+        .unwrap()
+        .with_missing_code(code as i64)
+        .unwrap();
+    let sdt = index.meta.stored_dtype;
+    let mut scratch = Vec::new();
+    for node in 0..geo.nodes.len() as u32 {
+        let e = index.bricks[node as usize];
+        let s = e.stats;
+        let coded = |v: f64| if v.is_nan() { f64::NAN } else { to_code(v) };
+        let stats = BrickStats {
+            min: coded(s.min),
+            max: coded(s.max),
+            mean: if s.mean.is_nan() {
+                f64::NAN
+            } else {
+                (s.mean - lo) / scale
+            },
+            err_max: s.err_max / scale,
+            err_rms: s.err_rms / scale,
+            ..s
+        };
+        if e.kind != BrickKind::Data {
+            w.write_brick(node, e.kind, Codec::None, stats, &[])
+                .unwrap();
+            continue;
+        }
+        index.decode_brick(map.bytes(), node, &mut scratch).unwrap();
+        let mut raw = vec![0u8; geo.brick_voxels() * dt.size()];
+        let (mut cmin, mut cmax) = (f64::INFINITY, f64::NEG_INFINITY);
+        for i in 0..geo.brick_voxels() {
+            let v = sdt.read_f64(&scratch, i);
+            let c = if v.is_nan() { code } else { to_code(v) };
+            if c != code {
+                cmin = cmin.min(c);
+                cmax = cmax.max(c);
+            }
+            store_value(dt, c, &mut raw[i * dt.size()..(i + 1) * dt.size()]);
+        }
+        let stats = BrickStats {
+            min: cmin,
+            max: cmax,
+            ..stats
+        };
+        w.write_brick(node, BrickKind::Data, Codec::None, stats, &raw)
+            .unwrap();
+    }
+    let mut meta = index.meta.clone();
+    meta.stored_dtype = dt;
+    meta.quantization = Some(volt_format::Quantization {
+        scale,
+        offset: lo,
+        max_error: scale / 2.0,
+        missing_code: Some(code as i64),
+    });
+    w.finish(&meta).unwrap();
+    scale
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -849,6 +940,58 @@ mod tests {
         assert!(store.block(0).is_none());
         assert!(store.block_at([1, 0, 0]).is_some());
         assert!(store.block_at([2, 0, 0]).is_none());
+    }
+
+    /// A quantised file's missing code decodes to NaN (missing), in data bricks and empty
+    /// ones, and every other code to its value: the float file's voxels within scale / 2.
+    #[test]
+    fn missing_codes_decode_to_nan() {
+        let dir = tempfile::tempdir().unwrap();
+        let src = dir.path().join("f.volt");
+        // x < 20: all missing (empty level-0 bricks), a scattered land mask, a ramp
+        let fun = |l: usize, i: [u64; 3]| {
+            if (i[0] << l) < 20 || (i[0] * 3 + i[1] * 5 + i[2]) % 11 == 0 {
+                f64::NAN
+            } else {
+                -1.5 + 0.25 * (i[0] + 2 * i[1] + 3 * i[2]) as f64
+            }
+        };
+        write_analytic_volume(&src, [60, 20, 14], 16, DType::F32, fun).unwrap();
+        let (fmap, findex) = open(&src);
+        let n = findex.geometry.nodes.len() as u32;
+        let mut fstore = BrickStore::new(16, [n, 1, 1]).unwrap();
+        for node in 0..n {
+            fstore.load(&findex, fmap.bytes(), node, node).unwrap();
+        }
+        for dt in [DType::U8, DType::U16] {
+            let dst = dir.path().join(format!("q-{dt}.volt"));
+            let scale = write_coded_copy(&src, &dst, dt, -1.5, 40.0);
+            let (map, index) = open(&dst);
+            assert_eq!(index.header.minor, 1);
+            let empty = (0..n)
+                .filter(|&i| index.bricks[i as usize].kind == BrickKind::Empty)
+                .count();
+            assert!(empty > 0, "the test wants empty bricks");
+            let mut store = BrickStore::new(16, [n, 1, 1]).unwrap();
+            let mut nan = 0;
+            for node in 0..n {
+                store.load(&index, map.bytes(), node, node).unwrap();
+                let (got, want) = (store.block(node).unwrap(), fstore.block(node).unwrap());
+                for (k, (&g, &w)) in got.iter().zip(want).enumerate() {
+                    assert_eq!(
+                        g.is_nan(),
+                        w.is_nan(),
+                        "{dt} node {node} voxel {k}: {g} vs {w}"
+                    );
+                    nan += g.is_nan() as usize;
+                    assert!(
+                        g.is_nan() || ((g - w).abs() as f64) <= scale / 2.0 + 1e-5,
+                        "{dt} node {node} voxel {k}: {g} vs {w}"
+                    );
+                }
+            }
+            assert!(nan > 0);
+        }
     }
 
     #[test]

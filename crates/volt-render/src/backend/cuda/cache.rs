@@ -684,7 +684,9 @@ fn pager_split(brick: u32, block: (u32, u32, u32)) -> u32 {
 
 /// Decodes brick `node` of a `.volt` file into `out` (`B³` values, x fastest) as `f32`,
 /// exactly as [`BrickStore`] does: empty bricks are NaN, constant bricks their value,
-/// integers become their values (then the file's quantisation, if any), NaN marks missing.
+/// integers become their values (then the file's quantisation, if any), NaN marks missing
+/// (the file's `quantization.missing_code` becomes NaN too: the device texture holds `f32`
+/// values, so the kernels see a missing quantised voxel exactly as a missing float voxel).
 /// `scratch` holds the decoded bytes between calls (one brick at most).
 pub fn decode_brick_f32(
     index: &VoltIndex,
@@ -723,16 +725,35 @@ pub fn decode_brick_f32(
         .decode_brick(bytes, node, scratch)
         .map_err(|source| CudaError::Brick { node, source })?;
     let s = scratch.as_slice();
+    // The missing code of a quantised file with missing voxels (format 1.1) is missing, as
+    // NaN is in a float file: never dequantised.
+    let code = index.meta.missing_code().map(|c| c as f64);
     macro_rules! convert {
-        ($t:ty, $w:expr) => {
-            for (o, c) in out.iter_mut().zip(s.chunks_exact($w)) {
-                let v = <$t>::from_le_bytes(c.try_into().expect("chunk width"));
-                *o = match q {
-                    None => v as f32,
-                    Some(q) => dequantize(v as f64, Some(q)),
-                };
+        ($t:ty, $w:expr) => {{
+            let voxels = out.iter_mut().zip(s.chunks_exact($w));
+            let value = |c: &[u8]| <$t>::from_le_bytes(c.try_into().expect("chunk width"));
+            match code {
+                None => {
+                    for (o, c) in voxels {
+                        let v = value(c);
+                        *o = match q {
+                            None => v as f32,
+                            Some(q) => dequantize(v as f64, Some(q)),
+                        };
+                    }
+                }
+                Some(code) => {
+                    for (o, c) in voxels {
+                        let v = value(c) as f64;
+                        *o = if v == code {
+                            f32::NAN
+                        } else {
+                            dequantize(v, q)
+                        };
+                    }
+                }
             }
-        };
+        }};
     }
     match index.meta.stored_dtype {
         DType::U8 => convert!(u8, 1),
@@ -955,6 +976,51 @@ mod tests {
                 decode_brick_f32(&index, map.bytes(), 0, &mut scratch, &mut out[..5]),
                 Err(CudaError::Misuse(_))
             ));
+        }
+    }
+
+    /// The same for a quantised file with a missing code: the pager's texels are NaN where
+    /// the CPU store's are, so the kernels see missing quantised voxels as missing floats.
+    #[test]
+    fn decode_matches_brick_store_with_a_missing_code() {
+        let dir = tempfile::tempdir().unwrap();
+        let src = dir.path().join("f.volt");
+        write_analytic_volume(&src, [40, 23, 17], 16, DType::F32, |l, i| {
+            if i[0] < 13 || f(l, i).is_nan() {
+                f64::NAN
+            } else {
+                f(l, i)
+            }
+        })
+        .unwrap();
+        for dt in [DType::U8, DType::U16] {
+            let path = dir.path().join(format!("q-{dt}.volt"));
+            crate::store::write_coded_copy(&src, &path, dt, 0.0, 250.0);
+            let map = MappedFile::open(&path).unwrap();
+            let index = VoltIndex::parse(map.bytes()).unwrap();
+            let n = index.geometry.nodes.len() as u32;
+            let mut store = BrickStore::new(16, [n, 1, 1]).unwrap();
+            let mut scratch = Vec::new();
+            let mut out = vec![0f32; 16 * 16 * 16];
+            let mut nan = 0;
+            for node in 0..n {
+                store.load(&index, map.bytes(), node, node).unwrap();
+                decode_brick_f32(&index, map.bytes(), node, &mut scratch, &mut out).unwrap();
+                let want = store.block(node).unwrap();
+                assert!(
+                    want.iter()
+                        .zip(&out)
+                        .all(|(a, b)| a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan())),
+                    "{dt} node {node}"
+                );
+                nan += out.iter().filter(|v| v.is_nan()).count();
+                // a code decoded as a value would be 250 + scale or more
+                assert!(
+                    out.iter().all(|&v| v.is_nan() || v <= 250.0),
+                    "{dt} node {node}"
+                );
+            }
+            assert!(nan > 0);
         }
     }
 
