@@ -5,17 +5,6 @@ use std::process::Command;
 
 use crate::util::*;
 
-fn png_rgba(p: &Path) -> (u32, u32, Vec<u8>) {
-    let dec = png::Decoder::new(std::io::BufReader::new(
-        std::fs::File::open(p).expect("open png"),
-    ));
-    let mut r = dec.read_info().expect("png header");
-    let mut buf = vec![0; r.output_buffer_size()];
-    let info = r.next_frame(&mut buf).expect("png data");
-    buf.truncate(info.buffer_size());
-    (info.width, info.height, buf)
-}
-
 #[test]
 fn single_frame_and_sequences() {
     let dir = tempfile::tempdir().unwrap();

@@ -4,5 +4,6 @@
 mod accuracy;
 mod brick;
 mod netcdf;
+mod quantize;
 mod render;
 mod util;

@@ -148,3 +148,15 @@ pub fn small_spheres(dir: &Path, name: &str, extra: &[&str]) -> PathBuf {
     brick_ok(&args);
     f
 }
+
+/// Width, height and RGBA8 pixels of a PNG.
+pub fn png_rgba(p: &Path) -> (u32, u32, Vec<u8>) {
+    let dec = png::Decoder::new(std::io::BufReader::new(
+        std::fs::File::open(p).expect("open png"),
+    ));
+    let mut r = dec.read_info().expect("png header");
+    let mut buf = vec![0; r.output_buffer_size()];
+    let info = r.next_frame(&mut buf).expect("png data");
+    buf.truncate(info.buffer_size());
+    (info.width, info.height, buf)
+}
