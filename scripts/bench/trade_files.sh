@@ -8,8 +8,8 @@
 # uncompressed) and once per file-level knob:
 #   brick size   --brick 16, 32, 128                      (vs 64)
 #   codec        --codec zstd:1, zstd:3, zstd:9, zstd:19   (lossless: time and size only)
-#   precision    --quantize u16, u8                        (refused for volumes with missing
-#                                                          voxels: see docs/ACCURACY.md)
+#   precision    --quantize u16, u8                        (missing voxels as the missing
+#                                                          code, format 1.1: docs/FORMAT.md §7)
 # timing each ingest (OUTDIR/NAME/ingest.md), then runs
 #   volt-render trade MAIN --scene docs/accuracy/scenes/NAME.json --knob … --variant FILE…
 # which renders a level-0 f64 reference per frame, every render-time knob value one at a time

@@ -44,7 +44,8 @@ pub struct BrickArgs {
     /// Replace an existing output file.
     #[arg(long)]
     pub force: bool,
-    /// Store 16- or 8-bit codes with a scale and offset (u16, u8; docs/ACCURACY.md).
+    /// Store 16- or 8-bit codes with a scale and offset (u16, u8; docs/ACCURACY.md). Missing
+    /// voxels become the top code (255, 65535), which the file marks as missing (format 1.1).
     #[arg(long)]
     pub quantize: Option<String>,
     /// Value range LO,HI mapped onto the codes (default: a first pass finds the data range).
