@@ -5,9 +5,10 @@
 #
 # For each size N: `volt-brick synth spheres --dims N,N,N --dtype u8` straight into a .volt
 # file (64³ bricks), then `volt-render --backend cuda` at 1920×1080 with a low-opacity
-# transfer function and a 4 GiB cache along a 24-frame orbit, with per-frame stats. Prints,
-# per size: median render ms (frames 4..23, after the cut has filled the cache), median
-# cut/page ms, frames per second of rendering alone and of whole frames, and the cut's bricks
+# transfer function and a 4 GiB cache along a 24-frame orbit, with per-frame stats, once
+# with --overlap off and once on (next frame's cut and uploads while the GPU renders). Prints,
+# per size and mode: median render ms (frames 4..23, after the cut has filled the cache),
+# median cut/page ms, median whole-frame wall time (the stats' wall_ms), and the cut's bricks
 # per level (which show the work bounded by the screen, not the volume). Needs .dev/bin
 # (scripts/gpu/build.sh). Deletes each volume after use (the machine's disk is 64 GB).
 set -uo pipefail
@@ -25,23 +26,35 @@ for n in $sizes; do
   "$bin/volt-brick" synth spheres --dims $n,$n,$n --dtype u8 -o "$v" --memory 16G --progress never --force \
     || { echo "synth $n failed"; continue; }
   echo "synth+ingest $n³: $((SECONDS - s)) s, $(du -h "$v" | cut -f1)"
-  st=$OUT/scale-$n.jsonl
-  rm -f "$st"
-  "$bin/volt-render" "$v" -o "$work/frames_$n/f_%03d.png" --backend cuda --size 1920x1080 \
-    --cache 4096 --orbit 24:25 --opacity 0:0,40:0,128:0.01,255:0.04 --stats "$st" --force --progress never \
-    || echo "render $n failed"
-  python3 - "$st" "$n" <<'PY'
+  # Twice: the next frame's cut and uploads after this frame's render (--overlap off), and
+  # while the GPU renders it (--overlap on, the default); the frames must be byte-identical.
+  for ov in off on; do
+    st=$OUT/scale-$n-overlap-$ov.jsonl
+    rm -f "$st"
+    "$bin/volt-render" "$v" -o "$work/frames_$n-$ov/f_%03d.png" --backend cuda --size 1920x1080 \
+      --cache 4096 --orbit 24:25 --opacity 0:0,40:0,128:0.01,255:0.04 --stats "$st" --force \
+      --progress never --overlap $ov || echo "render $n (overlap $ov) failed"
+    python3 - "$st" "$n" "$ov" <<'PY'
 import json, statistics, sys
 rows = [json.loads(l) for l in open(sys.argv[1])]
-n = sys.argv[2]
+n, ov = sys.argv[2], sys.argv[3]
 tail = rows[4:] or rows
 med = lambda k: statistics.median(r[k] for r in tail)
-r, c, p, t = med("render_ms"), med("cut_ms"), med("page_ms"), med("table_ms")
+r, c, p, t, w = med("render_ms"), med("cut_ms"), med("page_ms"), med("table_ms"), med("wall_ms")
 up = statistics.median(r["uploads"] for r in tail)
+ahead = sum(r["paged_ahead"] for r in tail)
 lvl = tail[-1]["cut_per_level"]
-print(f"size {n}³: render {r:.2f} ms ({1000/r:.0f} fps), cut {c:.2f} ms, page {p:.2f} ms, table {t:.2f} ms, "
-      f"whole frame {r+c+p+t:.2f} ms ({1000/(r+c+p+t):.0f} fps), uploads/frame {up:.0f}, "
+walls = [r["wall_ms"] for r in tail]
+print(f"size {n}³ overlap {ov}: render {r:.2f} ms, cut {c:.2f} ms, page {p:.2f} ms, table {t:.2f} ms, "
+      f"whole frame (wall) {w:.2f} ms ({1000/w:.0f} fps; min {min(walls):.2f}, max {max(walls):.2f}), "
+      f"paged ahead {ahead}/{len(tail)}, uploads/frame {up:.0f}, "
       f"resident {tail[-1]['resident']}/{tail[-1]['blocks']}, samples {tail[-1]['render']['samples']}, cut per level {lvl}")
 PY
-  rm -rf "$v" "$work/frames_$n"
+  done
+  if cmp -s <(cat "$work/frames_$n-off"/*.png) <(cat "$work/frames_$n-on"/*.png); then
+    echo "size $n³: frames with and without overlap identical"
+  else
+    echo "size $n³: FRAMES DIFFER with overlap"
+  fi
+  rm -rf "$v" "$work/frames_$n-off" "$work/frames_$n-on"
 done

@@ -199,6 +199,25 @@ pub trait Backend {
         pt: &[u32],
         rays: &RayGen,
     ) -> Result<(Image, RenderStats), SessionError>;
+    /// Starts [`Backend::render`]: a backend that renders asynchronously returns `None` at
+    /// once, and [`Backend::render_finish`] returns the image; until then the caller may
+    /// page (the uploads must not disturb the render in flight). The default renders.
+    fn render_start(
+        &mut self,
+        vol: &Volume,
+        params: &RenderParams,
+        pt: &[u32],
+        rays: &RayGen,
+    ) -> Result<Option<(Image, RenderStats)>, SessionError> {
+        self.render(vol, params, pt, rays).map(Some)
+    }
+    /// The image of the render [`Backend::render_start`] started.
+    fn render_finish(&mut self) -> Result<(Image, RenderStats), SessionError> {
+        Err(SessionError::Backend {
+            backend: self.name(),
+            message: "render_finish without a render in flight".into(),
+        })
+    }
 }
 
 /// The CPU backend: a [`crate::store::BrickStore`] and [`crate::backend::cpu::render`].
@@ -295,8 +314,15 @@ pub struct FrameStats {
     pub page_ms: f64,
     /// Milliseconds building the page table.
     pub table_ms: f64,
-    /// Milliseconds ray casting.
+    /// Milliseconds ray casting (with an asynchronous backend, from the launch to the image,
+    /// which includes paging the next frame ahead where that took longer).
     pub render_ms: f64,
+    /// Milliseconds from the call to the image: what the frame cost the caller (without the
+    /// cut and paging done ahead, when `paged_ahead`).
+    pub wall_ms: f64,
+    /// Whether the cut update and paging were done while the previous frame rendered
+    /// ([`Session::frame_then`]); `cut_ms` and `page_ms` are then that earlier work.
+    pub paged_ahead: bool,
     /// Cut nodes per level (index 0 = finest).
     pub cut_per_level: Vec<u32>,
     /// Resident blocks after the update.
@@ -391,6 +417,20 @@ pub struct Session<B: Backend> {
     scale: [f64; 3],
     reference: Option<Vec<u32>>,
     prefetch: Option<Prefetcher>,
+    /// A frame paged while the previous one rendered ([`Session::frame_then`]), or the error
+    /// that paging it gave.
+    ahead: Option<Result<Prepared, SessionError>>,
+}
+
+/// A frame's cut update and paging, done ([`Session::frame_then`] may do it ahead).
+struct Prepared {
+    frame: usize,
+    cut_stats: CutStats,
+    page: PageReport,
+    prefetched: u64,
+    wait_ms: f64,
+    cut_ms: f64,
+    page_ms: f64,
 }
 
 /// Decodes, on a background thread, the bricks that the next frames of a batch will upload,
@@ -662,6 +702,7 @@ impl<B: Backend> Session<B> {
             scale,
             reference,
             prefetch: None,
+            ahead: None,
         })
     }
 
@@ -726,8 +767,24 @@ impl<B: Backend> Session<B> {
 
     /// Renders frame `frame` of the scene's camera path.
     pub fn frame(&mut self, frame: usize) -> Result<(Image, FrameStats), SessionError> {
+        self.frame_then(frame, None)
+    }
+
+    /// Renders frame `frame` and, while the backend renders it, pages frame `next` (the frame
+    /// the caller renders next): the backend must render asynchronously (the CUDA backend:
+    /// the CPU updates the next cut and fills the staging buffers while the GPU ray-casts,
+    /// and the uploads follow the render in stream order) and frames must be converged (a
+    /// frame's cut depends only on its camera), otherwise `next` is ignored. Frames are
+    /// byte-identical either way; the next frame's stats report the paging it had done ahead
+    /// (`paged_ahead`), which its `wall_ms` no longer contains.
+    pub fn frame_then(
+        &mut self,
+        frame: usize,
+        next: Option<usize>,
+    ) -> Result<(Image, FrameStats), SessionError> {
         let cam = self.scene.camera.camera_at(frame);
-        self.render_camera(&cam, frame)
+        let next = next.map(|f| (f, self.scene.camera.camera_at(f)));
+        self.render_camera_then(&cam, frame, next)
     }
 
     /// Renders one camera.
@@ -736,6 +793,17 @@ impl<B: Backend> Session<B> {
         cam: &Camera,
         frame: usize,
     ) -> Result<(Image, FrameStats), SessionError> {
+        self.render_camera_then(cam, frame, None)
+    }
+
+    /// Whether frames of this session may be paged while the previous one renders.
+    fn can_page_ahead(&self) -> bool {
+        self.reference.is_none() && self.frame_params.mode == Mode::Converged
+    }
+
+    /// The cut update and paging of a frame with camera `cam` (and the prefetch requests of
+    /// the frames after it).
+    fn prepare(&mut self, cam: &Camera, frame: usize) -> Result<Prepared, SessionError> {
         let t0 = Instant::now();
         let (cut_stats, frees, loads) = if let Some(pt) = self.reference.take() {
             let r = self.reference_table(pt)?;
@@ -802,7 +870,7 @@ impl<B: Backend> Session<B> {
             }
             None => (self.backend.page(&self.vol, &frees, &loads)?, 0, 0.0),
         };
-        let mut t2 = Instant::now();
+        let t2 = Instant::now();
         // The next frames' cuts, after this frame's paging (what it made resident need not be
         // fetched) and before its rendering (which the thread's decoding overlaps). Their
         // time counts as cut time.
@@ -817,10 +885,32 @@ impl<B: Backend> Session<B> {
             if let Some(p) = self.prefetch.as_mut() {
                 p.request(wanted, resident);
             }
-            let t = Instant::now();
-            ahead_ms = (t - t2).as_secs_f64() * 1e3;
-            t2 = t;
+            ahead_ms = t2.elapsed().as_secs_f64() * 1e3;
         }
+        let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
+        Ok(Prepared {
+            frame,
+            cut_stats,
+            page,
+            prefetched,
+            wait_ms,
+            cut_ms: ms(t0, t1) + ahead_ms,
+            page_ms: ms(t1, t2),
+        })
+    }
+
+    fn render_camera_then(
+        &mut self,
+        cam: &Camera,
+        frame: usize,
+        next: Option<(usize, Camera)>,
+    ) -> Result<(Image, FrameStats), SessionError> {
+        let t_start = Instant::now();
+        let (prep, paged_ahead) = match self.ahead.take() {
+            Some(p) if p.as_ref().map_or(true, |p| p.frame == frame) => (p?, true),
+            _ => (self.prepare(cam, frame)?, false),
+        };
+        let t2 = Instant::now();
         let pt = match &self.reference {
             Some(pt) => pt.clone(),
             None => {
@@ -836,17 +926,41 @@ impl<B: Backend> Session<B> {
         };
         let t3 = Instant::now();
         let rays = self.rays(cam);
-        let (image, rs) = self.backend.render(&self.vol, &self.params, &pt, &rays)?;
+        let (image, rs) = match self
+            .backend
+            .render_start(&self.vol, &self.params, &pt, &rays)?
+        {
+            Some(done) => done,
+            None => {
+                // The backend renders; meanwhile the next frame's cut and uploads (queued
+                // behind this render). An error there is the next frame's.
+                if let Some((f, next_cam)) = next.filter(|_| self.can_page_ahead()) {
+                    self.ahead = Some(self.prepare(&next_cam, f));
+                }
+                self.backend.render_finish()?
+            }
+        };
         let t4 = Instant::now();
         let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
+        let Prepared {
+            cut_stats,
+            page,
+            prefetched,
+            wait_ms,
+            cut_ms,
+            page_ms,
+            ..
+        } = prep;
         let stats = FrameStats {
             frame,
             backend: self.backend.name(),
             device: None,
-            cut_ms: ms(t0, t1) + ahead_ms,
-            page_ms: ms(t1, t2),
+            cut_ms,
+            page_ms,
             table_ms: ms(t2, t3),
             render_ms: ms(t3, t4),
+            wall_ms: ms(t_start, t4),
+            paged_ahead,
             cut_per_level: cut_stats.cut_per_level.clone(),
             resident: cut_stats.resident,
             blocks: self.pool.capacity() as usize,

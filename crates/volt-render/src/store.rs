@@ -353,6 +353,12 @@ impl Decoded {
     pub fn node(&self) -> u32 {
         self.node
     }
+
+    /// Its `B³` decoded voxels (x fastest, NaN = missing): what the CUDA pager copies into its
+    /// staging buffers.
+    pub fn voxels(&self) -> &[f32] {
+        &self.block.voxels
+    }
 }
 
 impl BrickStore {

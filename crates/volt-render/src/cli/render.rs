@@ -95,11 +95,24 @@ pub struct Render {
     /// Progress display.
     #[arg(long, value_enum, default_value_t = ProgressMode::Auto)]
     pub progress: ProgressMode,
-    /// CPU backend, converged (batch) frames: decode the bricks of the next N frames on a
-    /// background thread while the current one renders, or `off`. Frames are byte-identical
-    /// either way.
+    /// Converged (batch) frames: decode the bricks of the next N frames on a background thread
+    /// while the current one renders, or `off`. Frames are byte-identical either way.
     #[arg(long, default_value = "off")]
     pub prefetch: String,
+    /// CUDA backend, converged frames: update the next frame's cut and queue its uploads
+    /// while the GPU renders the current one (`off`: one after the other). Frames are
+    /// byte-identical either way.
+    #[arg(long, value_enum, default_value_t = Toggle::On)]
+    pub overlap: Toggle,
+}
+
+/// `on` or `off`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Toggle {
+    /// Enabled.
+    On,
+    /// Disabled.
+    Off,
 }
 
 /// `--prefetch N|off` as a depth (0 = off).
@@ -244,10 +257,10 @@ impl Render {
         // Defaults: 4 GiB of GPU memory, or 1 GiB of host memory for the CPU backend.
         let default_cache_mib = if use_cuda { 4096 } else { 1024 };
         let prefetch = prefetch_depth(&self.prefetch)?;
-        if prefetch > 0 && (use_cuda || q.mode == RefinementMode::Capped || self.reference) {
+        if prefetch > 0 && (q.mode == RefinementMode::Capped || self.reference) {
             eprintln!(
-                "volt-render: warning: --prefetch works with the CPU backend's converged frames \
-                 only; ignored here"
+                "volt-render: warning: --prefetch works with converged frames only (not with \
+                 capped refinement or --reference); ignored here"
             );
         }
         let opts = SessionOptions {
@@ -271,6 +284,7 @@ impl Render {
                 "shading": resolved.shading.enabled, "transfer_function": resolved.transfer.name(),
                 "range": resolved.transfer.range(), "backend": format!("{:?}", self.backend),
                 "prefetch": prefetch,
+                "overlap": self.overlap == Toggle::On,
             },
             "jitter": "none",
         });
@@ -377,11 +391,17 @@ impl Render {
                 .map_err(|e| {
                     anyhow::anyhow!("device {d}: {e} (a smaller --cache may fit the GPU)")
                 })?;
-                while let Some(f) = queue.next() {
+                s.set_prefetch(prefetch, todo.clone())?;
+                // Each frame's successor is claimed before it renders, so that its cut and
+                // uploads can be prepared while the GPU renders (Session::frame_then).
+                let mut next = queue.next();
+                while let Some(f) = next {
+                    next = queue.next();
+                    let ahead = next.filter(|_| self.overlap == Toggle::On);
                     emit(
                         f,
                         self.devices.as_ref().map(|_| d),
-                        s.frame(f).map_err(Into::into),
+                        s.frame_then(f, ahead).map_err(Into::into),
                     );
                 }
                 Ok(())

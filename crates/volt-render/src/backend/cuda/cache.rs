@@ -524,6 +524,58 @@ impl Pager {
         Ok(stats)
     }
 
+    /// [`Pager::upload`], taking the bricks found in `ready` (decoded ahead by the session's
+    /// prefetcher; taken out of it) instead of decoding them: the same voxels either way
+    /// ([`crate::store::Decoded`] decodes as [`decode_brick_f32`] does). Returns the stats and
+    /// how many bricks came from `ready`.
+    pub fn upload_ready(
+        &mut self,
+        gpu: &Gpu,
+        cache: &mut BrickCache,
+        index: &VoltIndex,
+        bytes: &[u8],
+        loads: &[(u32, u32)],
+        ready: &mut std::collections::HashMap<u32, crate::store::Decoded>,
+    ) -> Result<(PagerStats, u64), CudaError> {
+        let n = index.geometry.brick_voxels();
+        let taken: Vec<Option<crate::store::Decoded>> = loads
+            .iter()
+            .map(|&(_, node)| ready.remove(&node).filter(|d| d.voxels().len() == n))
+            .collect();
+        let from_ready = taken.iter().filter(|d| d.is_some()).count() as u64;
+        if from_ready == 0 {
+            return Ok((self.upload(gpu, cache, index, bytes, loads)?, 0));
+        }
+        for &(_, node) in loads {
+            if node as usize >= index.bricks.len() {
+                return Err(CudaError::Misuse(format!(
+                    "node {node} does not exist ({} nodes)",
+                    index.bricks.len()
+                )));
+            }
+        }
+        let blocks: Vec<u32> = loads.iter().map(|l| l.0).collect();
+        let mut stats = self.upload_with(gpu, cache, &blocks, |i, out| match &taken[i] {
+            Some(d) => {
+                out.copy_from_slice(d.voxels());
+                Ok(())
+            }
+            None => {
+                thread_local! {
+                    static SCRATCH: std::cell::RefCell<Vec<u8>> = const { std::cell::RefCell::new(Vec::new()) };
+                }
+                SCRATCH.with(|s| {
+                    decode_brick_f32(index, bytes, loads[i].1, &mut s.borrow_mut(), out)
+                })
+            }
+        })?;
+        stats.stored_bytes = loads
+            .iter()
+            .map(|l| index.bricks[l.1 as usize].stored_len as u64)
+            .sum();
+        Ok((stats, from_ready))
+    }
+
     /// Uploads blocks of a CPU [`BrickStore`] into the same blocks of the cache (the store
     /// and the cache must have one grid): what the self-test uses so that both backends
     /// sample identical voxels.

@@ -32,6 +32,8 @@ pub struct CudaBackend {
     cache: BrickCache,
     pager: Pager,
     renderer: Renderer,
+    /// Image size of the render started by `render_start` and not yet read.
+    in_flight: Option<(u32, u32)>,
 }
 
 impl std::fmt::Debug for CudaBackend {
@@ -57,6 +59,7 @@ impl CudaBackend {
             cache,
             pager,
             renderer,
+            in_flight: None,
         })
     }
 
@@ -81,7 +84,11 @@ impl Backend for CudaBackend {
     }
 
     /// Frees, uploads, and waits for the uploads to land, so that the session's paging time
-    /// includes the transfer rather than hiding it in the render that follows.
+    /// includes the transfer rather than hiding it in the render that follows. While a render
+    /// is in flight (the session pages the next frame ahead) it does not wait: the uploads are
+    /// queued behind the render on the stream, so the blocks they overwrite (freed by the next
+    /// cut, possibly still sampled by this render) change only once it is done, and the
+    /// image's read-back waits for them.
     fn page(
         &mut self,
         vol: &Volume,
@@ -95,12 +102,50 @@ impl Backend for CudaBackend {
             .pager
             .upload(&self.gpu, &mut self.cache, &vol.index, vol.bytes(), loads)
             .map_err(err)?;
-        self.gpu.synchronize().map_err(err)?;
+        if self.in_flight.is_none() {
+            self.gpu.synchronize().map_err(err)?;
+        }
         Ok(PageReport {
             bricks: s.bricks,
             bytes: s.bytes,
             stored_bytes: s.stored_bytes,
         })
+    }
+
+    /// [`Backend::page`] with the bricks the prefetcher decoded ahead copied instead of
+    /// decoded.
+    fn page_ready(
+        &mut self,
+        vol: &Volume,
+        frees: &[u32],
+        loads: &[(u32, u32)],
+        ready: &mut std::collections::HashMap<u32, crate::store::Decoded>,
+    ) -> Result<(PageReport, u64), SessionError> {
+        for &b in frees {
+            self.cache.evict(b);
+        }
+        let (s, taken) = self
+            .pager
+            .upload_ready(
+                &self.gpu,
+                &mut self.cache,
+                &vol.index,
+                vol.bytes(),
+                loads,
+                ready,
+            )
+            .map_err(err)?;
+        if self.in_flight.is_none() {
+            self.gpu.synchronize().map_err(err)?;
+        }
+        Ok((
+            PageReport {
+                bricks: s.bricks,
+                bytes: s.bytes,
+                stored_bytes: s.stored_bytes,
+            },
+            taken,
+        ))
     }
 
     fn render(
@@ -113,5 +158,38 @@ impl Backend for CudaBackend {
         self.renderer
             .render(&self.gpu, params, pt, &vol.dg, &self.cache, rays)
             .map_err(err)
+    }
+
+    /// Uploads the page table and launches the render kernel; the GPU renders while the
+    /// session pages the next frame.
+    fn render_start(
+        &mut self,
+        vol: &Volume,
+        params: &RenderParams,
+        pt: &[u32],
+        rays: &RayGen,
+    ) -> Result<Option<(Image, RenderStats)>, SessionError> {
+        if self.in_flight.is_some() {
+            return Err(err(CudaError::Misuse(
+                "render_start with a render in flight".into(),
+            )));
+        }
+        self.renderer
+            .set_page_table(&self.gpu, pt, &self.cache)
+            .map_err(err)?;
+        self.renderer
+            .launch(&self.gpu, params, &vol.dg, &self.cache, rays)
+            .map_err(err)?;
+        self.in_flight = Some((params.width, params.height));
+        Ok(None)
+    }
+
+    fn render_finish(&mut self) -> Result<(Image, RenderStats), SessionError> {
+        let (w, h) = self.in_flight.take().ok_or_else(|| {
+            err(CudaError::Misuse(
+                "render_finish without a render in flight".into(),
+            ))
+        })?;
+        self.renderer.read(&self.gpu, w, h).map_err(err)
     }
 }

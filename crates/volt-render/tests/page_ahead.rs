@@ -1,0 +1,212 @@
+//! `Session::frame_then`: paging the next frame while the backend renders the current one
+//! (what the CUDA backend does with `--overlap on`) must not change a byte of any frame, must
+//! report which frames were paged ahead, and must cope with a caller that renders another
+//! frame than the one it announced.
+//!
+//! The CPU backend renders synchronously, so the session never pages ahead with it; `Deferred`
+//! below is the CPU backend with its render handed back through `render_finish`, as an
+//! asynchronous backend does, which exercises the session's side of the pipeline (the real
+//! overlap with a GPU render is measured on the GPU machine, scripts/gpu/scale.sh).
+
+use std::collections::HashMap;
+
+use volt_format::DType;
+use volt_render::backend::{RenderParams, RenderStats};
+use volt_render::image::Image;
+use volt_render::scene::Scene;
+use volt_render::session::{
+    Backend, CpuBackend, PageReport, RayGen, Session, SessionError, SessionOptions, Volume,
+};
+use volt_render::store::{write_analytic_volume_refinable, Decoded};
+
+/// The CPU backend, returning each image from `render_finish` rather than `render_start`.
+struct Deferred {
+    cpu: CpuBackend,
+    done: Option<(Image, RenderStats)>,
+    /// Pages while a render was "in flight".
+    pages_in_flight: usize,
+}
+
+impl Backend for Deferred {
+    fn name(&self) -> &'static str {
+        "deferred-cpu"
+    }
+    fn grid(&self) -> [u32; 3] {
+        self.cpu.grid()
+    }
+    fn page(
+        &mut self,
+        vol: &Volume,
+        frees: &[u32],
+        loads: &[(u32, u32)],
+    ) -> Result<PageReport, SessionError> {
+        self.pages_in_flight += self.done.is_some() as usize;
+        self.cpu.page(vol, frees, loads)
+    }
+    fn page_ready(
+        &mut self,
+        vol: &Volume,
+        frees: &[u32],
+        loads: &[(u32, u32)],
+        ready: &mut HashMap<u32, Decoded>,
+    ) -> Result<(PageReport, u64), SessionError> {
+        self.pages_in_flight += self.done.is_some() as usize;
+        self.cpu.page_ready(vol, frees, loads, ready)
+    }
+    fn render(
+        &mut self,
+        vol: &Volume,
+        params: &RenderParams,
+        pt: &[u32],
+        rays: &RayGen,
+    ) -> Result<(Image, RenderStats), SessionError> {
+        self.cpu.render(vol, params, pt, rays)
+    }
+    fn render_start(
+        &mut self,
+        vol: &Volume,
+        params: &RenderParams,
+        pt: &[u32],
+        rays: &RayGen,
+    ) -> Result<Option<(Image, RenderStats)>, SessionError> {
+        assert!(self.done.is_none(), "render_start twice");
+        self.done = Some(self.cpu.render(vol, params, pt, rays)?);
+        Ok(None)
+    }
+    fn render_finish(&mut self) -> Result<(Image, RenderStats), SessionError> {
+        Ok(self.done.take().expect("render_finish after render_start"))
+    }
+}
+
+/// A fly-through with a cache too small for the whole volume: frames keep uploading.
+const SCENE: &str = r#"{
+  "image": { "width": 96, "height": 96, "background": [0, 0, 0, 1] },
+  "camera": {
+    "interpolation": "linear",
+    "keyframes": [
+      { "position": [-60, 30, 40], "look_at": [40, 34, 30], "up": [0, 0, 1], "fov_y_deg": 40, "frames": 8 },
+      { "position": [70, 40, 30], "look_at": [200, 40, 30], "up": [0, 0, 1], "fov_y_deg": 40, "frames": 1 }
+    ]
+  },
+  "transfer_function": { "colormap": "viridis", "range": [0, 1], "opacity": [[0, 0], [0.3, 0], [1, 0.2]] },
+  "quality": { "step": 0.5, "early_termination": 0.99, "pixel_error": 0.25 }
+}"#;
+
+fn session<B: Backend>(
+    path: &std::path::Path,
+    make: impl FnOnce(&Volume, [u32; 3]) -> Result<B, SessionError>,
+) -> Session<B> {
+    let vol = Volume::open(path).unwrap();
+    let meta = &vol.index.meta;
+    let scene = Scene::from_json_str(SCENE, ".").unwrap();
+    let bbox = scene
+        .volume
+        .world_bbox(meta.dims, meta.spacing, meta.origin);
+    let resolved = scene.resolve((0.0, 1.0), bbox).unwrap();
+    let mut params = RenderParams::new(
+        resolved.width,
+        resolved.height,
+        resolved.transfer.lut(256),
+        resolved.transfer.range(),
+    );
+    params.early_termination = Some(0.01);
+    let opts = SessionOptions {
+        cache_bytes: 40 << 14,
+        uploads: None,
+        capped_ops: 64,
+        reference: false,
+    };
+    let max = volt_format::page_table::MAX_BLOCKS;
+    Session::new(vol, resolved, params, &opts, make, max).unwrap()
+}
+
+fn deferred(v: &Volume, g: [u32; 3]) -> Result<Deferred, SessionError> {
+    Ok(Deferred {
+        cpu: CpuBackend::new(v, g)?,
+        done: None,
+        pages_in_flight: 0,
+    })
+}
+
+fn bits(img: &Image) -> Vec<u32> {
+    img.rgba.iter().map(|v| v.to_bits()).collect()
+}
+
+fn volume(dir: &std::path::Path) -> std::path::PathBuf {
+    let path = dir.join("waves.volt");
+    write_analytic_volume_refinable(&path, [96, 64, 64], 16, DType::U8, |_, i| {
+        let [x, y, z] = i.map(|v| v as f64);
+        (127.5 + 127.0 * (0.21 * x).sin() * (0.17 * y + 0.3).cos() * (0.13 * z).sin()).round()
+    })
+    .unwrap();
+    path
+}
+
+#[test]
+fn frames_paged_ahead_are_byte_identical() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = volume(dir.path());
+    let mut plain = session(&path, CpuBackend::new);
+    let n = plain.scene.camera.frames();
+    // Not 0, 1, 2, …: the announced next frame is what the caller renders next.
+    let order: Vec<usize> = (0..n).rev().collect();
+    let mut reference = Vec::new();
+    let mut uploads = 0;
+    for &f in &order {
+        let (img, st) = plain.frame_then(f, None).unwrap();
+        assert!(!st.paged_ahead);
+        uploads += st.uploads;
+        reference.push(bits(&img));
+    }
+    assert!(uploads > 0);
+    for prefetch in [0, 2] {
+        let mut s = session(&path, deferred);
+        s.set_prefetch(prefetch, order.clone()).unwrap();
+        let mut up = 0;
+        for (i, &f) in order.iter().enumerate() {
+            let next = order.get(i + 1).copied();
+            let (img, st) = s.frame_then(f, next).unwrap();
+            assert_eq!(
+                bits(&img),
+                reference[i],
+                "prefetch {prefetch}: frame {f} differs"
+            );
+            // Every frame but the first was paged while the one before it rendered.
+            assert_eq!(st.paged_ahead, i > 0, "frame {f}");
+            assert!(st.wall_ms >= st.render_ms && st.render_ms >= 0.0);
+            up += st.uploads;
+        }
+        assert_eq!(up, uploads, "prefetch {prefetch}: other cuts");
+        assert_eq!(s.backend().pages_in_flight, order.len() - 1);
+    }
+}
+
+#[test]
+fn another_frame_than_announced_is_rendered_right() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = volume(dir.path());
+    let mut plain = session(&path, CpuBackend::new);
+    let want: Vec<Vec<u32>> = [0, 5, 8]
+        .iter()
+        .map(|&f| bits(&plain.frame(f).unwrap().0))
+        .collect();
+    let mut s = session(&path, deferred);
+    // announces 3, renders 5: the frame paged ahead is dropped and 5 is paged then
+    assert_eq!(bits(&s.frame_then(0, Some(3)).unwrap().0), want[0]);
+    let (img, st) = s.frame_then(5, Some(8)).unwrap();
+    assert_eq!(bits(&img), want[1]);
+    assert!(!st.paged_ahead);
+    let (img, st) = s.frame(8).unwrap();
+    assert_eq!(bits(&img), want[2]);
+    assert!(st.paged_ahead);
+}
+
+#[test]
+fn the_cpu_backend_never_pages_ahead() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = volume(dir.path());
+    let mut s = session(&path, CpuBackend::new);
+    s.frame_then(0, Some(1)).unwrap();
+    let (_, st) = s.frame_then(1, Some(2)).unwrap();
+    assert!(!st.paged_ahead, "a synchronous backend cannot overlap");
+}
