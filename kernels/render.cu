@@ -60,23 +60,40 @@ __device__ __forceinline__ float volt_sample(const VoltFrame& f, cudaTextureObje
 }
 
 // One data leaf's samples k .. k_hi − 1 and the map from the ray parameter to the brick
-// cache's texel coordinates (March::leaf's set-up).
+// cache's texel coordinates (March::leaf's set-up). Kept from leaf to leaf: the next leaf of
+// the same level reuses the grid and, when it starts where this one ended, its first sample
+// (the same values the divisions would give again).
 struct VoltLeafMarch {
     VoltGrid grid;
     double k, k_hi;
+    double t_exit;  // where the ray leaves the leaf
     double base[3], slope[3];
     unsigned int bb[3];  // the cache block
-    unsigned int level;
+    unsigned int level;  // ~0u before the first leaf
 };
+
+__device__ __forceinline__ void volt_march_init(VoltLeafMarch& m) {
+    m.k = 0.0;
+    m.k_hi = 0.0;
+    m.t_exit = 0.0;
+    m.level = ~0u;
+}
 
 __device__ __forceinline__ void volt_leaf_setup(const VoltFrame& f, const double o[3],
                                                 const double d[3], double t0, double t1,
                                                 const VoltLeaf& leaf, double t_enter,
                                                 double t_exit, VoltLeafMarch& m) {
     const unsigned int level = leaf.level;
-    m.grid = volt_grid(t0, t1, f.level_delta[level]);
-    m.k = volt_grid_first_at_or_after(m.grid, t_enter);
+    if (level != m.level) {
+        m.grid = volt_grid(t0, t1, f.level_delta[level]);
+        m.k = volt_grid_first_at_or_after(m.grid, t_enter);
+    } else if (t_enter == m.t_exit) {
+        m.k = m.k_hi;  // volt_grid_first_at_or_after(m.grid, t_enter), computed last leaf
+    } else {
+        m.k = volt_grid_first_at_or_after(m.grid, t_enter);
+    }
     m.k_hi = volt_grid_first_at_or_after(m.grid, t_exit);
+    m.t_exit = t_exit;
     m.level = level;
     const uint3 blk = volt_block_of(leaf.entry);
     m.bb[0] = blk.x;
@@ -254,6 +271,8 @@ __device__ bool volt_cast(const VoltFrame& f, const unsigned int* __restrict__ p
     if (!volt_ray_setup(f, o, d, r, acc, st)) return false;
     VoltWalk w;
     volt_walk_init(w, r.t0);
+    VoltLeafMarch m;
+    volt_march_init(m);
     while (w.t_cur < r.t1) {
         VoltLeaf leaf;
         double t_exit;
@@ -261,7 +280,6 @@ __device__ bool volt_cast(const VoltFrame& f, const unsigned int* __restrict__ p
         const unsigned int status = volt_status(leaf.entry);
         if (status == VOLT_STATUS_DATA) {
             volt_count(st, VOLT_STAT_DATA_LEAVES);
-            VoltLeafMarch m;
             volt_leaf_setup(f, o, d, r.t0, r.t1, leaf, w.t_cur, t_exit, m);
             bool done = false;
             while (m.k < m.k_hi) {
@@ -299,9 +317,7 @@ __device__ bool volt_cast_flat(const VoltFrame& f, const unsigned int* __restric
     VoltWalk w;
     volt_walk_init(w, r.t0);
     VoltLeafMarch m;
-    m.k = 0.0;
-    m.k_hi = 0.0;  // no leaf yet
-    double t_exit_m = r.t0;
+    volt_march_init(m);  // no leaf yet: m.k = m.k_hi
     while (true) {
         const bool used_up = !(m.k < m.k_hi);
 #ifndef VOLT_HOST_EMULATION
@@ -328,7 +344,6 @@ __device__ bool volt_cast_flat(const VoltFrame& f, const unsigned int* __restric
             }
             volt_count(st, VOLT_STAT_DATA_LEAVES);
             volt_leaf_setup(f, o, d, r.t0, r.t1, leaf, w.t_cur, t_exit, m);
-            t_exit_m = t_exit;
             if (!(m.k < m.k_hi)) {
                 w.t_cur = t_exit;
                 continue;
@@ -337,7 +352,7 @@ __device__ bool volt_cast_flat(const VoltFrame& f, const unsigned int* __restric
         const double kk = m.k;
         m.k += 1.0;
         if (volt_leaf_sample(f, bricks, lut, r.dir, r.dir_world, m, kk, acc, st)) break;
-        if (!(m.k < m.k_hi)) w.t_cur = t_exit_m;
+        if (!(m.k < m.k_hi)) w.t_cur = m.t_exit;
     }
     return true;
 }
