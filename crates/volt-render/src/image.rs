@@ -86,7 +86,14 @@ impl Image {
     /// `[0, 1]` and quantised as `round(v·255)`. Values are written as they are (no transfer
     /// curve): the LUT's colours are taken to be display colours already.
     pub fn to_rgba8(&self) -> Vec<u8> {
-        let q = |v: f32| (v.clamp(0.0, 1.0) * 255.0).round() as u8;
+        // `round` is a libm call per channel on x86-64 (4 M a 1024² frame); for x in
+        // [0, 255] the truncation plus a comparison of the exact fraction rounds the same
+        // (half away from zero; checked for every f32 in [0, 1]), and NaN still gives 0.
+        let q = |v: f32| {
+            let x = v.clamp(0.0, 1.0) * 255.0;
+            let t = x as u32;
+            (t + (x - t as f32 >= 0.5) as u32) as u8
+        };
         let mut out = Vec::with_capacity(self.rgba.len());
         for px in self.rgba.chunks_exact(4) {
             let a = px[3];
@@ -231,6 +238,36 @@ mod tests {
             *v = (i % 7) as f32 / 7.0;
         }
         im
+    }
+
+    /// The quantisation rounds as `(v·255).round()` does: every f32 near each half-way point
+    /// and a sweep over [0, 1], plus values outside it and NaN.
+    #[test]
+    fn rgba8_rounds_like_round() {
+        let mut vals = vec![
+            -1.0,
+            2.0,
+            f32::NAN,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            0.0,
+            1.0,
+        ];
+        for k in 0..=255u32 {
+            let mid = (k as f32 + 0.5) / 255.0;
+            let b = mid.to_bits();
+            vals.extend((b.saturating_sub(64)..b + 64).map(f32::from_bits));
+        }
+        vals.extend((0..=1_000_000).map(|i| i as f32 / 1e6));
+        for v in vals {
+            let img = Image {
+                width: 1,
+                height: 1,
+                rgba: vec![v, v, v, 1.0],
+            };
+            let want = (v.clamp(0.0, 1.0) * 255.0).round() as u8;
+            assert_eq!(img.to_rgba8()[0], want, "{v:e}");
+        }
     }
 
     #[test]
