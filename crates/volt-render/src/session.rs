@@ -840,13 +840,22 @@ impl<B: Backend> Session<B> {
             let mut frees = Vec::with_capacity(free_nodes.len());
             for n in &free_nodes {
                 if let Some(b) = self.blocks_of.remove(n) {
-                    self.pool.free(b);
                     frees.push(b);
                 }
             }
+            // Loads take blocks that were free before this update while there are any, and
+            // the blocks freed now only after: with a render in flight (frame_then), the
+            // blocks it samples are then not written, and the backend may upload beside it.
+            let mut released = false;
             let mut loads = Vec::with_capacity(upload_nodes.len());
             for &n in &upload_nodes {
-                let b = self.pool.alloc().ok_or_else(|| {
+                let mut b = self.pool.alloc();
+                if b.is_none() && !released {
+                    frees.iter().for_each(|&f| self.pool.free(f));
+                    released = true;
+                    b = self.pool.alloc();
+                }
+                let b = b.ok_or_else(|| {
                     SessionError::Budget(format!(
                         "cache full: the cut asked for more than {} blocks",
                         self.pool.capacity()
@@ -854,6 +863,9 @@ impl<B: Backend> Session<B> {
                 })?;
                 self.blocks_of.insert(n, b);
                 loads.push((b, n));
+            }
+            if !released {
+                frees.iter().for_each(|&f| self.pool.free(f));
             }
             (stats, frees, loads)
         };

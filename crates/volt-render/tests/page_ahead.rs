@@ -25,6 +25,27 @@ struct Deferred {
     done: Option<(Image, RenderStats)>,
     /// Pages while a render was "in flight".
     pages_in_flight: usize,
+    /// Blocks holding a brick (what a render started now may sample).
+    resident: std::collections::HashSet<u32>,
+    /// Of those, the ones the render in flight may sample.
+    sampled: std::collections::HashSet<u32>,
+    /// Loads, while a render was in flight, into a block it may sample.
+    loads_into_sampled: usize,
+}
+
+impl Deferred {
+    fn track(&mut self, frees: &[u32], loads: &[(u32, u32)]) {
+        self.pages_in_flight += self.done.is_some() as usize;
+        for b in frees {
+            self.resident.remove(b);
+        }
+        for (b, _) in loads {
+            if self.done.is_some() && self.sampled.contains(b) {
+                self.loads_into_sampled += 1;
+            }
+            self.resident.insert(*b);
+        }
+    }
 }
 
 impl Backend for Deferred {
@@ -40,7 +61,7 @@ impl Backend for Deferred {
         frees: &[u32],
         loads: &[(u32, u32)],
     ) -> Result<PageReport, SessionError> {
-        self.pages_in_flight += self.done.is_some() as usize;
+        self.track(frees, loads);
         self.cpu.page(vol, frees, loads)
     }
     fn page_ready(
@@ -50,7 +71,7 @@ impl Backend for Deferred {
         loads: &[(u32, u32)],
         ready: &mut HashMap<u32, Decoded>,
     ) -> Result<(PageReport, u64), SessionError> {
-        self.pages_in_flight += self.done.is_some() as usize;
+        self.track(frees, loads);
         self.cpu.page_ready(vol, frees, loads, ready)
     }
     fn render(
@@ -70,6 +91,7 @@ impl Backend for Deferred {
         rays: &RayGen,
     ) -> Result<Option<(Image, RenderStats)>, SessionError> {
         assert!(self.done.is_none(), "render_start twice");
+        self.sampled = self.resident.clone();
         self.done = Some(self.cpu.render(vol, params, pt, rays)?);
         Ok(None)
     }
@@ -96,9 +118,42 @@ fn session<B: Backend>(
     path: &std::path::Path,
     make: impl FnOnce(&Volume, [u32; 3]) -> Result<B, SessionError>,
 ) -> Session<B> {
+    session_with_cache(path, make, 40 << 14)
+}
+
+/// A narrow view panning across the volume from outside: each frame sees a part of it, so
+/// frames load bricks that came into view and free those that left it, with room to spare in
+/// a large cache.
+const PAN: &str = r#"{
+  "image": { "width": 96, "height": 96, "background": [0, 0, 0, 1] },
+  "camera": {
+    "interpolation": "linear",
+    "keyframes": [
+      { "position": [48, 32, -90], "look_at": [0, 32, 32], "up": [0, 1, 0], "fov_y_deg": 12, "frames": 8 },
+      { "position": [48, 32, -90], "look_at": [96, 32, 32], "up": [0, 1, 0], "fov_y_deg": 12, "frames": 1 }
+    ]
+  },
+  "transfer_function": { "colormap": "viridis", "range": [0, 1], "opacity": [[0, 0], [0.3, 0], [1, 0.2]] },
+  "quality": { "step": 0.5, "early_termination": 0.99, "pixel_error": 0.25 }
+}"#;
+
+fn session_with_cache<B: Backend>(
+    path: &std::path::Path,
+    make: impl FnOnce(&Volume, [u32; 3]) -> Result<B, SessionError>,
+    cache_bytes: u64,
+) -> Session<B> {
+    session_of(SCENE, path, make, cache_bytes)
+}
+
+fn session_of<B: Backend>(
+    scene: &str,
+    path: &std::path::Path,
+    make: impl FnOnce(&Volume, [u32; 3]) -> Result<B, SessionError>,
+    cache_bytes: u64,
+) -> Session<B> {
     let vol = Volume::open(path).unwrap();
     let meta = &vol.index.meta;
-    let scene = Scene::from_json_str(SCENE, ".").unwrap();
+    let scene = Scene::from_json_str(scene, ".").unwrap();
     let bbox = scene
         .volume
         .world_bbox(meta.dims, meta.spacing, meta.origin);
@@ -111,7 +166,7 @@ fn session<B: Backend>(
     );
     params.early_termination = Some(0.01);
     let opts = SessionOptions {
-        cache_bytes: 40 << 14,
+        cache_bytes,
         uploads: None,
         capped_ops: 64,
         reference: false,
@@ -125,6 +180,9 @@ fn deferred(v: &Volume, g: [u32; 3]) -> Result<Deferred, SessionError> {
         cpu: CpuBackend::new(v, g)?,
         done: None,
         pages_in_flight: 0,
+        resident: Default::default(),
+        sampled: Default::default(),
+        loads_into_sampled: 0,
     })
 }
 
@@ -209,4 +267,37 @@ fn the_cpu_backend_never_pages_ahead() {
     s.frame_then(0, Some(1)).unwrap();
     let (_, st) = s.frame_then(1, Some(2)).unwrap();
     assert!(!st.paged_ahead, "a synchronous backend cannot overlap");
+}
+
+#[test]
+fn loads_ahead_avoid_the_blocks_the_render_samples() {
+    // With room in the cache, a frame paged ahead loads only into blocks the frame in flight
+    // does not sample, so the CUDA pager may write them while it renders.
+    let dir = tempfile::tempdir().unwrap();
+    let path = volume(dir.path());
+    let mut s = session_of(PAN, &path, deferred, 16 << 20);
+    let n = s.scene.camera.frames();
+    let mut uploads_ahead = 0;
+    for f in 0..n {
+        let (_, st) = s.frame_then(f, (f + 1 < n).then_some(f + 1)).unwrap();
+        if st.paged_ahead {
+            uploads_ahead += st.uploads;
+        }
+    }
+    assert!(
+        uploads_ahead > 0,
+        "the pan uploads bricks in frames paged ahead"
+    );
+    assert_eq!(s.backend().loads_into_sampled, 0);
+    // A cache with no room to spare must reuse blocks freed by the same update: the session
+    // still renders right (frames_paged_ahead_are_byte_identical), and the backend is told
+    // by the frees it gets (the CUDA backend then waits for the render).
+    let mut tight = session(&path, deferred);
+    for f in 0..n {
+        tight.frame_then(f, (f + 1 < n).then_some(f + 1)).unwrap();
+    }
+    eprintln!(
+        "tight cache: {} loads ahead into blocks the render in flight samples",
+        tight.backend().loads_into_sampled
+    );
 }

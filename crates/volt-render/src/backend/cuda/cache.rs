@@ -20,7 +20,7 @@ use std::time::Instant;
 
 use cudarc::driver::sys;
 use cudarc::driver::{
-    CudaContext, CudaEvent, CudaSlice, LaunchConfig, PinnedHostSlice, PushKernelArg,
+    CudaContext, CudaEvent, CudaSlice, CudaStream, LaunchConfig, PinnedHostSlice, PushKernelArg,
 };
 use rayon::prelude::*;
 use volt_format::{BrickKind, DType, VoltIndex};
@@ -302,10 +302,28 @@ pub const DEFAULT_SLOTS: usize = 64;
 /// module documentation).
 pub struct Pager {
     ctx: Arc<CudaContext>,
+    /// The pager's own stream: copies and paging kernels. By default every upload waits for
+    /// the work queued on the device's stream before it and that stream waits for the upload
+    /// ([`Pager::overlap`] relaxes both), so callers see one order of operations.
+    stream: Arc<CudaStream>,
     brick: u32,
     slots: usize,
     ring: Vec<Staging>,
     next: usize,
+    overlap: Overlap,
+    /// Recorded after the last deferred upload; the device's stream has not waited for it yet.
+    pending: Option<CudaEvent>,
+}
+
+/// How the next upload is ordered against the device's stream (see [`Pager::overlap`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Overlap {
+    /// Start without waiting for the work queued on the device's stream (a render in
+    /// flight): only for uploads into blocks that work does not read.
+    pub concurrent: bool,
+    /// Do not make the device's stream wait for the upload now; [`Pager::join_into`] does it
+    /// later (so that reading an image rendered before the upload does not wait for it).
+    pub deferred: bool,
 }
 
 impl std::fmt::Debug for Pager {
@@ -378,13 +396,64 @@ impl Pager {
                 in_flight: false,
             });
         }
+        let stream = gpu
+            .stream
+            .fork()
+            .map_err(|e| driver_err("creating the pager's stream", e))?;
         Ok(Pager {
             ctx,
+            stream,
             brick,
             slots,
             ring,
             next: 0,
+            overlap: Overlap::default(),
+            pending: None,
         })
+    }
+
+    /// Sets how the next uploads are ordered against the device's stream.
+    pub fn overlap(&mut self, o: Overlap) {
+        self.overlap = o;
+    }
+
+    /// Makes the device's stream wait for every upload so far (a deferred one included):
+    /// what must precede a render that samples the uploaded blocks.
+    pub fn join_into(&mut self, gpu: &Gpu) -> Result<(), CudaError> {
+        if let Some(e) = self.pending.take() {
+            gpu.stream
+                .wait(&e)
+                .map_err(|e| driver_err("ordering the render after the uploads", e))?;
+        }
+        Ok(())
+    }
+
+    /// Before an upload: unless concurrent, the pager's stream waits for the device's.
+    fn begin(&mut self, gpu: &Gpu) -> Result<(), CudaError> {
+        if !self.overlap.concurrent {
+            self.stream
+                .join(&gpu.stream)
+                .map_err(|e| driver_err("ordering the uploads after earlier work", e))?;
+        }
+        Ok(())
+    }
+
+    /// After an upload: the device's stream waits for it now, or at the next
+    /// [`Pager::join_into`] when deferred.
+    fn end(&mut self, gpu: &Gpu) -> Result<(), CudaError> {
+        let e = self
+            .stream
+            .record_event(None)
+            .map_err(|e| driver_err("recording the uploads' event", e))?;
+        if self.overlap.deferred {
+            self.pending = Some(e);
+            Ok(())
+        } else {
+            self.pending = None;
+            gpu.stream
+                .wait(&e)
+                .map_err(|e| driver_err("ordering work after the uploads", e))
+        }
     }
 
     /// A pager with the default ring ([`DEFAULT_RING`] buffers of [`DEFAULT_SLOTS`] bricks,
@@ -440,6 +509,7 @@ impl Pager {
         }
         let n = (self.brick as usize).pow(3);
         let mut stats = PagerStats::default();
+        self.begin(gpu)?;
         for (chunk_i, chunk) in blocks.chunks(self.slots).enumerate() {
             let first = chunk_i * self.slots;
             let buf = &mut self.ring[self.next];
@@ -473,7 +543,12 @@ impl Pager {
                 queue[4 * j..4 * j + 4].copy_from_slice(bytemuck::cast_slice(&[u]));
             }
             stats.fill_s += t.elapsed().as_secs_f64();
-            launch_chunk(gpu, buf, cache, self.brick, chunk.len())?;
+            let launched = launch_chunk(gpu, &self.stream, buf, cache, self.brick, chunk.len());
+            if let Err(e) = launched {
+                // What was queued still runs; later work on the device's stream follows it.
+                let _ = self.end(gpu);
+                return Err(e);
+            }
             self.next = (self.next + 1) % self.ring.len();
             for &b in chunk {
                 cache.resident[b as usize] = true;
@@ -482,6 +557,7 @@ impl Pager {
             stats.bytes += (chunk.len() * n * 4) as u64;
             stats.launches += 1;
         }
+        self.end(gpu)?;
         Ok(stats)
     }
 
@@ -617,6 +693,7 @@ impl Pager {
         let mut left = bricks;
         let cap = cache.capacity() as usize;
         let mut block = 0usize;
+        self.begin(gpu)?;
         while left > 0 {
             let k = left.min(self.slots);
             let buf = &mut self.ring[self.next];
@@ -637,11 +714,15 @@ impl Pager {
                 block += 1;
                 queue[4 * j..4 * j + 4].copy_from_slice(bytemuck::cast_slice(&[u]));
             }
-            launch_chunk(gpu, buf, cache, self.brick, k)?;
+            if let Err(e) = launch_chunk(gpu, &self.stream, buf, cache, self.brick, k) {
+                let _ = self.end(gpu);
+                return Err(e);
+            }
             self.next = (self.next + 1) % self.ring.len();
             left -= k;
             launches += 1;
         }
+        self.end(gpu)?;
         Ok(launches)
     }
 }
@@ -656,6 +737,7 @@ impl Pager {
 /// measured on a GPU).
 fn launch_chunk(
     gpu: &Gpu,
+    stream: &Arc<CudaStream>,
     buf: &mut Staging,
     cache: &BrickCache,
     brick: u32,
@@ -669,13 +751,13 @@ fn launch_chunk(
             .map_err(|e| driver_err("pinned staging", e))?;
         // Asynchronous: the pinned slots are not written again before `done` (recorded
         // below, after the copy in stream order) has completed.
-        gpu.stream
+        stream
             .memcpy_htod(&host[..len], &mut buf.dev_stage.slice_mut(..len))
             .map_err(|e| driver_err("copying staging to the device", e))?;
     }
     let surf = cache.surface();
     let block = pager_block(brick);
-    let mut launch = gpu.stream.launch_builder(&gpu.kernels.pager);
+    let mut launch = stream.launch_builder(&gpu.kernels.pager);
     launch
         .arg(&surf)
         .arg(&buf.dev_stage)
@@ -695,11 +777,11 @@ fn launch_chunk(
     }
     .map(|_| ())
     .map_err(|e| launch_err("volt_pager", e));
-    match buf.done.record(&gpu.stream) {
+    match buf.done.record(stream) {
         Ok(()) => buf.in_flight = true,
         Err(e) => {
             // Without the event, nothing may refill the buffer before the stream is idle.
-            let _ = gpu.stream.synchronize();
+            let _ = stream.synchronize();
             buf.in_flight = false;
             launched?;
             return Err(driver_err("recording a staging event", e));
@@ -717,6 +799,7 @@ impl Drop for Pager {
                 let _ = b.done.synchronize();
             }
         }
+        let _ = self.stream.synchronize();
     }
 }
 

@@ -51,7 +51,7 @@ use cudarc::driver::sys::{self, CUdevice_attribute as Attr};
 use cudarc::driver::{CudaContext, CudaFunction, CudaModule, CudaStream, DriverError};
 use volt_format::page_table::MAX_BLOCKS;
 
-pub use cache::{decode_brick_f32, BrickCache, Pager, PagerStats, VolumeTexture};
+pub use cache::{decode_brick_f32, BrickCache, Overlap, Pager, PagerStats, VolumeTexture};
 pub use render::{RayGen, RenderKernel, Renderer, BLOCK, BLOCK_SHAPES};
 pub use selftest::{selftest, SelftestOptions, SelftestReport};
 pub use session::CudaBackend;
@@ -403,11 +403,13 @@ pub struct StartupReport {
     pub warnings: Vec<(String, String)>,
 }
 
-/// An open device: context, the one stream every operation is ordered on, loaded kernels.
+/// An open device: context, the stream renders and read-backs are ordered on, loaded kernels.
 ///
-/// One stream on purpose: the pager's writes through the surface become visible to the
-/// texture only after the paging kernel has finished (DESIGN.md §4), and stream order gives
-/// exactly that without events.
+/// The pager has a stream of its own, ordered against this one by events (`Pager::overlap`):
+/// by default each upload waits for the work queued here and this stream waits for the upload,
+/// so the pager's writes through the surface are visible to the texture of any later render
+/// (DESIGN.md §4); with a render in flight, uploads into blocks it does not sample run beside
+/// it.
 pub struct Gpu {
     pub(crate) ctx: Arc<CudaContext>,
     pub(crate) stream: Arc<CudaStream>,
@@ -441,8 +443,10 @@ impl Gpu {
             )));
         }
         let ctx = CudaContext::new(ordinal).map_err(|e| driver_err("creating the context", e))?;
-        // SAFETY: every operation of this backend runs on the one stream below, in order, so
-        // cudarc's per-buffer events (for cross-stream hazards) are not needed.
+        // SAFETY: cudarc's per-buffer events (for cross-stream hazards) are not needed: buffers
+        // are used on one stream each (the pager's staging on the pager's stream, everything
+        // else on the stream below), and the two streams are ordered by explicit events where
+        // they meet (the brick cache; see cache.rs `Pager::overlap`).
         unsafe { ctx.disable_event_tracking() };
         let stream = ctx
             .new_stream()

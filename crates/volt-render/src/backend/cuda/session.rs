@@ -14,7 +14,7 @@
 //! # Ok(()) }
 //! ```
 
-use super::{BrickCache, CudaError, Gpu, Pager, Renderer};
+use super::{BrickCache, CudaError, Gpu, Overlap, Pager, Renderer};
 use crate::backend::{RenderParams, RenderStats};
 use crate::image::Image;
 use crate::session::{Backend, PageReport, RayGen, SessionError, Volume};
@@ -63,6 +63,20 @@ impl CudaBackend {
         })
     }
 
+    /// Evicts `frees` and orders the coming uploads (see [`Backend::page`] here).
+    fn begin_page(&mut self, frees: &[u32], loads: &[(u32, u32)]) {
+        for &b in frees {
+            self.cache.evict(b);
+        }
+        let ahead = self.in_flight.is_some();
+        let freed: std::collections::HashSet<u32> = frees.iter().copied().collect();
+        let reuses_freed = loads.iter().any(|(b, _)| freed.contains(b));
+        self.pager.overlap(Overlap {
+            concurrent: ahead && !reuses_freed,
+            deferred: ahead,
+        });
+    }
+
     /// The device.
     pub fn gpu(&self) -> &Gpu {
         &self.gpu
@@ -85,23 +99,24 @@ impl Backend for CudaBackend {
 
     /// Frees, uploads, and waits for the uploads to land, so that the session's paging time
     /// includes the transfer rather than hiding it in the render that follows. While a render
-    /// is in flight (the session pages the next frame ahead) it does not wait: the uploads are
-    /// queued behind the render on the stream, so the blocks they overwrite (freed by the next
-    /// cut, possibly still sampled by this render) change only once it is done, and the
-    /// image's read-back waits for them.
+    /// is in flight (the session pages the next frame ahead) it does not wait, and the uploads
+    /// run on the pager's stream beside the render: the session puts loads into blocks that
+    /// were free before this update where it can, which the render in flight does not sample;
+    /// if any load reuses a block freed now (one the render may still sample), the uploads
+    /// wait for the render first. The image's read-back does not wait for them; the next
+    /// render does ([`Pager::join_into`]).
     fn page(
         &mut self,
         vol: &Volume,
         frees: &[u32],
         loads: &[(u32, u32)],
     ) -> Result<PageReport, SessionError> {
-        for &b in frees {
-            self.cache.evict(b);
-        }
+        self.begin_page(frees, loads);
         let s = self
             .pager
-            .upload(&self.gpu, &mut self.cache, &vol.index, vol.bytes(), loads)
-            .map_err(err)?;
+            .upload(&self.gpu, &mut self.cache, &vol.index, vol.bytes(), loads);
+        self.pager.overlap(Overlap::default());
+        let s = s.map_err(err)?;
         if self.in_flight.is_none() {
             self.gpu.synchronize().map_err(err)?;
         }
@@ -121,20 +136,17 @@ impl Backend for CudaBackend {
         loads: &[(u32, u32)],
         ready: &mut std::collections::HashMap<u32, crate::store::Decoded>,
     ) -> Result<(PageReport, u64), SessionError> {
-        for &b in frees {
-            self.cache.evict(b);
-        }
-        let (s, taken) = self
-            .pager
-            .upload_ready(
-                &self.gpu,
-                &mut self.cache,
-                &vol.index,
-                vol.bytes(),
-                loads,
-                ready,
-            )
-            .map_err(err)?;
+        self.begin_page(frees, loads);
+        let r = self.pager.upload_ready(
+            &self.gpu,
+            &mut self.cache,
+            &vol.index,
+            vol.bytes(),
+            loads,
+            ready,
+        );
+        self.pager.overlap(Overlap::default());
+        let (s, taken) = r.map_err(err)?;
         if self.in_flight.is_none() {
             self.gpu.synchronize().map_err(err)?;
         }
@@ -155,6 +167,7 @@ impl Backend for CudaBackend {
         pt: &[u32],
         rays: &RayGen,
     ) -> Result<(Image, RenderStats), SessionError> {
+        self.pager.join_into(&self.gpu).map_err(err)?;
         self.renderer
             .render(&self.gpu, params, pt, &vol.dg, &self.cache, rays)
             .map_err(err)
@@ -174,6 +187,7 @@ impl Backend for CudaBackend {
                 "render_start with a render in flight".into(),
             )));
         }
+        self.pager.join_into(&self.gpu).map_err(err)?;
         self.renderer
             .set_page_table(&self.gpu, pt, &self.cache)
             .map_err(err)?;
