@@ -7,7 +7,9 @@
 # 1. the device (nvidia-smi) and where NVRTC was found;
 # 2. the GPU self-test: CPU-vs-GPU parity (PSNR, max |Δ|), homogeneous slabs (1 − e^(−σL)),
 #    traversal and texture-unit probes (backend/cuda/selftest.rs);
-# 3. the CLI's own `volt-render selftest --require-gpu`, when that binary is there;
+# 3. frames paged ahead (`--overlap`, the session's frame_then) byte-identical to frames one
+#    after the other, with a roomy and a tight cache and with prefetch (gpu_tests.rs);
+#    the CLI's own `volt-render selftest --require-gpu`, when that binary is there;
 # 4. the benchmarks (backend/cuda/bench.rs): paging vs pinned cuMemcpy, paged vs in-core, the
 #    per-frame split; on a generated 512³ volume, and on `volt-brick synth ocean` when
 #    volt-brick is there.
@@ -81,6 +83,10 @@ for k in r96 r80 r64 flat flat-r96 flat-r80 vote vote-r96; do
     backend::cuda::gpu_tests::tests::gpu_selftest --nocapture --test-threads 1 |
     grep -E '^(FAIL|PASSED|FAILED)' | sed "s/^/[$k] /"
 done
+
+# Frames paged ahead (--overlap) against frames one after the other, byte for byte.
+run overlap 120 "$tests" --ignored --exact backend::cuda::gpu_tests::tests::gpu_overlap_frames_identical \
+  --nocapture --test-threads 1
 
 if [ -x "$bin/volt-render" ] && "$bin/volt-render" --help 2>/dev/null | grep -q selftest; then
   run cli-selftest 300 "$bin/volt-render" selftest --require-gpu --dir "$work/cli-selftest"

@@ -318,7 +318,8 @@ pub struct FrameStats {
     /// which includes paging the next frame ahead where that took longer).
     pub render_ms: f64,
     /// Milliseconds from the call to the image: what the frame cost the caller (without the
-    /// cut and paging done ahead, when `paged_ahead`).
+    /// cut and paging done ahead, when `paged_ahead`; with the next frame's, where paging it
+    /// ahead took longer than this render).
     pub wall_ms: f64,
     /// Whether the cut update and paging were done while the previous frame rendered
     /// ([`Session::frame_then`]); `cut_ms` and `page_ms` are then that earlier work.
@@ -417,14 +418,13 @@ pub struct Session<B: Backend> {
     scale: [f64; 3],
     reference: Option<Vec<u32>>,
     prefetch: Option<Prefetcher>,
-    /// A frame paged while the previous one rendered ([`Session::frame_then`]), or the error
-    /// that paging it gave.
-    ahead: Option<Result<Prepared, SessionError>>,
+    /// A frame paged while the previous one rendered ([`Session::frame_then`]): its number
+    /// and the result (or the error that paging it gave, which is that frame's).
+    ahead: Option<(usize, Result<Prepared, SessionError>)>,
 }
 
 /// A frame's cut update and paging, done ([`Session::frame_then`] may do it ahead).
 struct Prepared {
-    frame: usize,
     cut_stats: CutStats,
     page: PageReport,
     prefetched: u64,
@@ -736,6 +736,11 @@ impl<B: Backend> Session<B> {
         &self.backend
     }
 
+    /// The backend, mutably (settings such as a CUDA renderer's kernel variant).
+    pub fn backend_mut(&mut self) -> &mut B {
+        &mut self.backend
+    }
+
     /// Rays of `cam` for this session's image.
     pub fn rays(&self, cam: &Camera) -> RayGen {
         RayGen::new(
@@ -773,7 +778,8 @@ impl<B: Backend> Session<B> {
     /// Renders frame `frame` and, while the backend renders it, pages frame `next` (the frame
     /// the caller renders next): the backend must render asynchronously (the CUDA backend:
     /// the CPU updates the next cut and fills the staging buffers while the GPU ray-casts,
-    /// and the uploads follow the render in stream order) and frames must be converged (a
+    /// and the uploads run beside the render or after it, see its `page`) and frames must be
+    /// converged (a
     /// frame's cut depends only on its camera), otherwise `next` is ignored. Frames are
     /// byte-identical either way; the next frame's stats report the paging it had done ahead
     /// (`paged_ahead`), which its `wall_ms` no longer contains.
@@ -787,12 +793,14 @@ impl<B: Backend> Session<B> {
         self.render_camera_then(&cam, frame, next)
     }
 
-    /// Renders one camera.
+    /// Renders one camera (any camera: what was paged ahead for a frame of the path is
+    /// dropped).
     pub fn render_camera(
         &mut self,
         cam: &Camera,
         frame: usize,
     ) -> Result<(Image, FrameStats), SessionError> {
+        self.ahead = None;
         self.render_camera_then(cam, frame, None)
     }
 
@@ -870,17 +878,31 @@ impl<B: Backend> Session<B> {
             (stats, frees, loads)
         };
         let t1 = Instant::now();
-        let (page, prefetched, wait_ms) = match self.prefetch.as_mut() {
+        let paged = match self.prefetch.as_mut() {
             Some(p) => {
                 let tw = Instant::now();
                 p.collect(&loads);
                 let wait_ms = tw.elapsed().as_secs_f64() * 1e3;
-                let (page, taken) =
-                    self.backend
-                        .page_ready(&self.vol, &frees, &loads, &mut p.ready)?;
-                (page, taken, wait_ms)
+                self.backend
+                    .page_ready(&self.vol, &frees, &loads, &mut p.ready)
+                    .map(|(page, taken)| (page, taken, wait_ms))
             }
-            None => (self.backend.page(&self.vol, &frees, &loads)?, 0, 0.0),
+            None => self
+                .backend
+                .page(&self.vol, &frees, &loads)
+                .map(|page| (page, 0, 0.0)),
+        };
+        let (page, prefetched, wait_ms) = match paged {
+            Ok(p) => p,
+            Err(e) => {
+                // None of this update's loads counts as resident (some may have landed): a
+                // later frame loads them again instead of sampling blocks that hold no brick.
+                for &(b, n) in &loads {
+                    self.blocks_of.remove(&n);
+                    self.pool.free(b);
+                }
+                return Err(e);
+            }
         };
         let t2 = Instant::now();
         // The next frames' cuts, after this frame's paging (what it made resident need not be
@@ -901,7 +923,6 @@ impl<B: Backend> Session<B> {
         }
         let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
         Ok(Prepared {
-            frame,
             cut_stats,
             page,
             prefetched,
@@ -919,7 +940,9 @@ impl<B: Backend> Session<B> {
     ) -> Result<(Image, FrameStats), SessionError> {
         let t_start = Instant::now();
         let (prep, paged_ahead) = match self.ahead.take() {
-            Some(p) if p.as_ref().map_or(true, |p| p.frame == frame) => (p?, true),
+            Some((f, p)) if f == frame => (p?, true),
+            // Another frame than announced: converged cuts depend only on their camera, so
+            // this one is paged now as if nothing had been done ahead.
             _ => (self.prepare(cam, frame)?, false),
         };
         let t2 = Instant::now();
@@ -944,10 +967,10 @@ impl<B: Backend> Session<B> {
         {
             Some(done) => done,
             None => {
-                // The backend renders; meanwhile the next frame's cut and uploads (queued
-                // behind this render). An error there is the next frame's.
+                // The backend renders; meanwhile the next frame's cut and uploads. An error
+                // there is the next frame's.
                 if let Some((f, next_cam)) = next.filter(|_| self.can_page_ahead()) {
-                    self.ahead = Some(self.prepare(&next_cam, f));
+                    self.ahead = Some((f, self.prepare(&next_cam, f)));
                 }
                 self.backend.render_finish()?
             }

@@ -31,10 +31,21 @@ struct Deferred {
     sampled: std::collections::HashSet<u32>,
     /// Loads, while a render was in flight, into a block it may sample.
     loads_into_sampled: usize,
+    /// Of those, loads into a block the same update did not free (a block the next frame
+    /// still needs: the session would have lost a brick).
+    loads_into_kept: usize,
+    /// Fail the next page while a render is in flight (once).
+    fail_ahead: bool,
 }
 
 impl Deferred {
-    fn track(&mut self, frees: &[u32], loads: &[(u32, u32)]) {
+    fn track(&mut self, frees: &[u32], loads: &[(u32, u32)]) -> Result<(), SessionError> {
+        if self.done.is_some() && std::mem::take(&mut self.fail_ahead) {
+            return Err(SessionError::Backend {
+                backend: "deferred-cpu",
+                message: "injected paging failure".into(),
+            });
+        }
         self.pages_in_flight += self.done.is_some() as usize;
         for b in frees {
             self.resident.remove(b);
@@ -42,9 +53,13 @@ impl Deferred {
         for (b, _) in loads {
             if self.done.is_some() && self.sampled.contains(b) {
                 self.loads_into_sampled += 1;
+                if !frees.contains(b) {
+                    self.loads_into_kept += 1;
+                }
             }
             self.resident.insert(*b);
         }
+        Ok(())
     }
 }
 
@@ -61,7 +76,7 @@ impl Backend for Deferred {
         frees: &[u32],
         loads: &[(u32, u32)],
     ) -> Result<PageReport, SessionError> {
-        self.track(frees, loads);
+        self.track(frees, loads)?;
         self.cpu.page(vol, frees, loads)
     }
     fn page_ready(
@@ -71,7 +86,7 @@ impl Backend for Deferred {
         loads: &[(u32, u32)],
         ready: &mut HashMap<u32, Decoded>,
     ) -> Result<(PageReport, u64), SessionError> {
-        self.track(frees, loads);
+        self.track(frees, loads)?;
         self.cpu.page_ready(vol, frees, loads, ready)
     }
     fn render(
@@ -183,6 +198,8 @@ fn deferred(v: &Volume, g: [u32; 3]) -> Result<Deferred, SessionError> {
         resident: Default::default(),
         sampled: Default::default(),
         loads_into_sampled: 0,
+        loads_into_kept: 0,
+        fail_ahead: false,
     })
 }
 
@@ -296,8 +313,47 @@ fn loads_ahead_avoid_the_blocks_the_render_samples() {
     for f in 0..n {
         tight.frame_then(f, (f + 1 < n).then_some(f + 1)).unwrap();
     }
+    let b = tight.backend();
     eprintln!(
         "tight cache: {} loads ahead into blocks the render in flight samples",
-        tight.backend().loads_into_sampled
+        b.loads_into_sampled
     );
+    assert!(
+        b.loads_into_sampled > 0,
+        "the tight cache should force reuse"
+    );
+    assert_eq!(
+        b.loads_into_kept, 0,
+        "a load overwrote a block the next frame keeps"
+    );
+}
+
+#[test]
+fn a_failed_page_ahead_fails_its_frame_only() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = volume(dir.path());
+    // The pan loads bricks in every frame, so a lost upload would show.
+    let mut plain = session_of(PAN, &path, CpuBackend::new, 16 << 20);
+    let want: Vec<Vec<u32>> = (0..3).map(|f| bits(&plain.frame(f).unwrap().0)).collect();
+    let mut s = session_of(PAN, &path, deferred, 16 << 20);
+    s.frame_then(0, Some(1)).unwrap(); // nothing in flight yet: frame 0 pages normally
+    s.backend_mut().fail_ahead = true;
+    // frame 1 renders; paging frame 2 ahead fails
+    let (img, _) = s.frame_then(1, Some(2)).unwrap();
+    assert_eq!(bits(&img), want[1]);
+    let e = s.frame_then(2, None).unwrap_err();
+    assert!(e.to_string().contains("injected paging failure"), "{e}");
+    // the run goes on: frame 2 again, paged now, is right
+    let (img, st) = s.frame_then(2, None).unwrap();
+    assert_eq!(bits(&img), want[2]);
+    assert!(!st.paged_ahead);
+    assert!(
+        st.uploads > 0,
+        "frame 2 loads the bricks whose upload failed"
+    );
+    // an error paged ahead for frame 2 is not reported for another frame
+    s.backend_mut().fail_ahead = true;
+    s.frame_then(0, Some(2)).unwrap();
+    let (img, _) = s.frame_then(1, None).unwrap();
+    assert_eq!(bits(&img), want[1]);
 }

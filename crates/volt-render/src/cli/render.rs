@@ -394,15 +394,22 @@ impl Render {
                 s.set_prefetch(prefetch, todo.clone())?;
                 // Each frame's successor is claimed before it renders, so that its cut and
                 // uploads can be prepared while the GPU renders (Session::frame_then).
+                // With several devices a frame claimed early waits for its device while
+                // another may be idle: claim early only where it is paged ahead.
+                let claim_early = self.overlap == Toggle::On
+                    && q.mode != RefinementMode::Capped
+                    && !self.reference;
                 let mut next = queue.next();
                 while let Some(f) = next {
-                    next = queue.next();
-                    let ahead = next.filter(|_| self.overlap == Toggle::On);
+                    next = if claim_early { queue.next() } else { None };
                     emit(
                         f,
                         self.devices.as_ref().map(|_| d),
-                        s.frame_then(f, ahead).map_err(Into::into),
+                        s.frame_then(f, next).map_err(Into::into),
                     );
+                    if !claim_early {
+                        next = queue.next();
+                    }
                 }
                 Ok(())
             };

@@ -8,10 +8,13 @@
 //!
 //! [`Pager`] uploads bricks: a ring of pinned host buffers; CPU threads (rayon) decode bricks
 //! straight into a free buffer, then one DMA copy moves the buffer's filled slots to a device
-//! copy and one paging-kernel launch copies those into the cache, one thread block per brick.
-//! While the GPU pages one buffer the CPU fills the next, so decoding and transfer overlap.
-//! Everything runs on the [`Gpu`]'s one stream, so a render launched after an upload sees the
-//! new bricks (the texture cache is coherent again once the paging kernel has finished).
+//! copy and one paging-kernel launch copies those into the cache, up to 16 thread blocks per
+//! brick. While the GPU pages one buffer the CPU fills the next, so decoding and transfer
+//! overlap. Copies and kernels run on the pager's own stream, ordered against the [`Gpu`]'s by
+//! events ([`Pager::overlap`]): by default an upload follows the work queued before it and the
+//! device's stream waits for it, so a render launched after an upload sees the new bricks (the
+//! texture cache is coherent again once the paging kernel has finished); a deferred upload is
+//! ordered before the next render by [`Pager::join_into`].
 //!
 //! [`VolumeTexture`] holds a whole level-0 volume in one 3D texture, for the in-core marcher.
 
@@ -412,6 +415,13 @@ impl Pager {
         })
     }
 
+    /// Waits for everything queued on the pager's stream.
+    pub fn synchronize(&self) -> Result<(), CudaError> {
+        self.stream
+            .synchronize()
+            .map_err(|e| driver_err("synchronising the pager's stream", e))
+    }
+
     /// Sets how the next uploads are ordered against the device's stream.
     pub fn overlap(&mut self, o: Overlap) {
         self.overlap = o;
@@ -481,7 +491,8 @@ impl Pager {
     /// Uploads bricks into blocks `blocks` (indices on the cache's grid, each at most once):
     /// `fill(i, out)` writes brick `i`'s `B³` voxels (x fastest, NaN = missing) into `out`, on
     /// rayon threads, in pinned memory that must only be written. Returns once the last paging
-    /// launch is queued; the uploads complete in stream order, before any later render.
+    /// launch is queued; the uploads complete before any later work on the device's stream
+    /// (unless [`Overlap::deferred`]: then before the work after [`Pager::join_into`]).
     pub fn upload_with<F>(
         &mut self,
         gpu: &Gpu,
@@ -507,9 +518,29 @@ impl Pager {
                 )));
             }
         }
-        let n = (self.brick as usize).pow(3);
         let mut stats = PagerStats::default();
         self.begin(gpu)?;
+        let r = self.upload_chunks(gpu, cache, blocks, &fill, &mut stats);
+        // On every exit, later work on the device's stream follows what was queued (chunks
+        // launched before an error still run, and their blocks are marked resident).
+        let e = self.end(gpu);
+        r?;
+        e?;
+        Ok(stats)
+    }
+
+    fn upload_chunks<F>(
+        &mut self,
+        gpu: &Gpu,
+        cache: &mut BrickCache,
+        blocks: &[u32],
+        fill: &F,
+        stats: &mut PagerStats,
+    ) -> Result<(), CudaError>
+    where
+        F: Fn(usize, &mut [f32]) -> Result<(), CudaError> + Sync,
+    {
+        let n = (self.brick as usize).pow(3);
         for (chunk_i, chunk) in blocks.chunks(self.slots).enumerate() {
             let first = chunk_i * self.slots;
             let buf = &mut self.ring[self.next];
@@ -543,12 +574,7 @@ impl Pager {
                 queue[4 * j..4 * j + 4].copy_from_slice(bytemuck::cast_slice(&[u]));
             }
             stats.fill_s += t.elapsed().as_secs_f64();
-            let launched = launch_chunk(gpu, &self.stream, buf, cache, self.brick, chunk.len());
-            if let Err(e) = launched {
-                // What was queued still runs; later work on the device's stream follows it.
-                let _ = self.end(gpu);
-                return Err(e);
-            }
+            launch_chunk(gpu, &self.stream, buf, cache, self.brick, chunk.len())?;
             self.next = (self.next + 1) % self.ring.len();
             for &b in chunk {
                 cache.resident[b as usize] = true;
@@ -557,8 +583,7 @@ impl Pager {
             stats.bytes += (chunk.len() * n * 4) as u64;
             stats.launches += 1;
         }
-        self.end(gpu)?;
-        Ok(stats)
+        Ok(())
     }
 
     /// Decodes bricks of a `.volt` file and uploads them: `loads` lists `(block, node)`.
@@ -613,6 +638,12 @@ impl Pager {
         loads: &[(u32, u32)],
         ready: &mut std::collections::HashMap<u32, crate::store::Decoded>,
     ) -> Result<(PagerStats, u64), CudaError> {
+        if index.geometry.brick != self.brick {
+            return Err(CudaError::Misuse(format!(
+                "the file's bricks are {}³, the pager's {}³",
+                index.geometry.brick, self.brick
+            )));
+        }
         let n = index.geometry.brick_voxels();
         let taken: Vec<Option<crate::store::Decoded>> = loads
             .iter()
@@ -694,35 +725,37 @@ impl Pager {
         let cap = cache.capacity() as usize;
         let mut block = 0usize;
         self.begin(gpu)?;
-        while left > 0 {
-            let k = left.min(self.slots);
-            let buf = &mut self.ring[self.next];
-            if buf.in_flight {
-                buf.done
-                    .synchronize()
-                    .map_err(|e| driver_err("waiting for a staging buffer", e))?;
+        let r = (|| -> Result<(), CudaError> {
+            while left > 0 {
+                let k = left.min(self.slots);
+                let buf = &mut self.ring[self.next];
+                if buf.in_flight {
+                    buf.done
+                        .synchronize()
+                        .map_err(|e| driver_err("waiting for a staging buffer", e))?;
+                }
+                let queue = buf
+                    .queue
+                    .as_mut_slice()
+                    .map_err(|e| driver_err("pinned queue", e))?;
+                for j in 0..k {
+                    let u = Upload {
+                        slot: j as u32,
+                        block: block_coords(cache.grid, (block % cap) as u32),
+                    };
+                    block += 1;
+                    queue[4 * j..4 * j + 4].copy_from_slice(bytemuck::cast_slice(&[u]));
+                }
+                launch_chunk(gpu, &self.stream, buf, cache, self.brick, k)?;
+                self.next = (self.next + 1) % self.ring.len();
+                left -= k;
+                launches += 1;
             }
-            let queue = buf
-                .queue
-                .as_mut_slice()
-                .map_err(|e| driver_err("pinned queue", e))?;
-            for j in 0..k {
-                let u = Upload {
-                    slot: j as u32,
-                    block: block_coords(cache.grid, (block % cap) as u32),
-                };
-                block += 1;
-                queue[4 * j..4 * j + 4].copy_from_slice(bytemuck::cast_slice(&[u]));
-            }
-            if let Err(e) = launch_chunk(gpu, &self.stream, buf, cache, self.brick, k) {
-                let _ = self.end(gpu);
-                return Err(e);
-            }
-            self.next = (self.next + 1) % self.ring.len();
-            left -= k;
-            launches += 1;
-        }
-        self.end(gpu)?;
+            Ok(())
+        })();
+        let e = self.end(gpu);
+        r?;
+        e?;
         Ok(launches)
     }
 }

@@ -230,4 +230,86 @@ mod tests {
         )
         .expect("writing the benchmark report");
     }
+
+    /// The session on the CUDA backend, frames paged ahead (`frame_then`, the pager's uploads
+    /// beside the render) against frames one after the other: byte-identical, with a roomy
+    /// and a tight cache (where loads must reuse blocks the render in flight samples, so the
+    /// uploads wait for it), and with the prefetcher (`Pager::upload_ready`).
+    #[test]
+    #[ignore = "needs a CUDA GPU: run by scripts/gpu/run_all.sh"]
+    fn gpu_overlap_frames_identical() {
+        use super::super::CudaBackend;
+        use crate::backend::RenderParams;
+        use crate::scene::Scene;
+        use crate::session::{Session, SessionOptions, Volume};
+        let work = env_path("VOLT_GPU_WORK")
+            .unwrap_or_else(std::env::temp_dir)
+            .join("overlap");
+        std::fs::create_dir_all(&work).unwrap();
+        let path = work.join("waves.volt");
+        write_analytic_volume_refinable(&path, [192, 128, 128], 32, DType::U8, |_, i| {
+            let [x, y, z] = i.map(|v| v as f64);
+            (127.5 + 127.0 * (0.11 * x).sin() * (0.09 * y + 0.3).cos() * (0.07 * z).sin()).round()
+        })
+        .unwrap();
+        let scene = r#"{
+          "image": { "width": 320, "height": 240, "background": [0, 0, 0, 1] },
+          "camera": { "interpolation": "linear", "keyframes": [
+            { "position": [96, 64, -180], "look_at": [0, 64, 64], "up": [0, 1, 0], "fov_y_deg": 14, "frames": 12 },
+            { "position": [96, 64, -180], "look_at": [192, 64, 64], "up": [0, 1, 0], "fov_y_deg": 14, "frames": 1 } ] },
+          "transfer_function": { "colormap": "viridis", "range": [0, 255], "opacity": [[0, 0], [80, 0], [255, 0.2]] },
+          "quality": { "step": 0.5, "early_termination": 0.99, "pixel_error": 0.5 },
+          "shading": { "enabled": true }
+        }"#;
+        let run = |cache_mib: u64, ahead: bool, prefetch: usize| -> Vec<Vec<u32>> {
+            let vol = Volume::open(&path).unwrap();
+            let meta = &vol.index.meta;
+            let sc = Scene::from_json_str(scene, ".").unwrap();
+            let bbox = sc.volume.world_bbox(meta.dims, meta.spacing, meta.origin);
+            let resolved = sc.resolve((0.0, 255.0), bbox).unwrap();
+            let params = crate::session::render_params(&resolved, meta.spacing, false);
+            let _: &RenderParams = &params;
+            let opts = SessionOptions {
+                cache_bytes: cache_mib << 20,
+                uploads: None,
+                capped_ops: 64,
+                reference: false,
+            };
+            let gpu = Gpu::open(0).unwrap_or_else(|e| panic!("{e}"));
+            let max = gpu.info().max_block_grid(vol.index.geometry.brick);
+            let mut s = Session::new(
+                vol,
+                resolved,
+                params,
+                &opts,
+                |v, g| CudaBackend::new(gpu, v, g),
+                max,
+            )
+            .unwrap_or_else(|e| panic!("{e}"));
+            let n = s.scene.camera.frames();
+            s.set_prefetch(prefetch, (0..n).collect()).unwrap();
+            let mut out = Vec::new();
+            let mut paged_ahead = 0;
+            for f in 0..n {
+                let next = (ahead && f + 1 < n).then_some(f + 1);
+                let (img, st) = s
+                    .frame_then(f, next)
+                    .unwrap_or_else(|e| panic!("frame {f}: {e}"));
+                paged_ahead += st.paged_ahead as usize;
+                out.push(img.rgba.iter().map(|v| v.to_bits()).collect());
+            }
+            assert_eq!(paged_ahead, if ahead { n - 1 } else { 0 });
+            out
+        };
+        for cache_mib in [64, 3] {
+            let plain = run(cache_mib, false, 0);
+            for prefetch in [0, 2] {
+                let over = run(cache_mib, true, prefetch);
+                for (f, (a, b)) in plain.iter().zip(&over).enumerate() {
+                    assert!(a == b, "cache {cache_mib} MiB, prefetch {prefetch}: frame {f} differs with overlap");
+                }
+            }
+            println!("overlap: cache {cache_mib} MiB: {} frames identical with and without paging ahead (prefetch 0 and 2)", plain.len());
+        }
+    }
 }

@@ -238,9 +238,14 @@ pub fn block_from_env() -> (u32, u32) {
 
 fn parse_block(v: &str) -> Option<(u32, u32)> {
     let (w, h) = v.split_once('x')?;
-    let (w, h): (u32, u32) = (w.trim().parse().ok()?, h.trim().parse().ok()?);
-    let n = w.checked_mul(h)?;
-    (w > 0 && h > 0 && n <= 128 && n % 32 == 0).then_some((w, h))
+    let b = (w.trim().parse().ok()?, h.trim().parse().ok()?);
+    valid_block(b).then_some(b)
+}
+
+/// At most 128 threads (the kernels' launch bounds), whole warps (the counters' full-mask
+/// shuffles).
+fn valid_block((w, h): (u32, u32)) -> bool {
+    w > 0 && h > 0 && w.checked_mul(h).is_some_and(|n| n <= 128 && n % 32 == 0)
 }
 
 /// Device buffers reused from frame to frame: frame constants, page table, output image,
@@ -260,7 +265,8 @@ pub struct Renderer {
     pub missing_voxels: bool,
     /// Loop structure and register budget of the render kernel (see [`RenderKernel`]).
     pub kernel: RenderKernel,
-    /// Thread block (pixels along x, y): [`block_from_env`].
+    /// Thread block (pixels along x, y): [`block_from_env`]; launches refuse a block that is
+    /// not whole warps or has more than 128 threads.
     pub block: (u32, u32),
 }
 
@@ -503,13 +509,19 @@ impl Renderer {
         Ok(())
     }
 
-    fn grid(block: (u32, u32), params: &RenderParams) -> LaunchConfig {
+    fn grid(block: (u32, u32), params: &RenderParams) -> Result<LaunchConfig, CudaError> {
+        if !valid_block(block) {
+            return Err(CudaError::Misuse(format!(
+                "render block {}×{}: needs a multiple of 32 threads, at most 128",
+                block.0, block.1
+            )));
+        }
         let (bw, bh) = block;
-        LaunchConfig {
+        Ok(LaunchConfig {
             grid_dim: (params.width.div_ceil(bw), params.height.div_ceil(bh), 1),
             block_dim: (bw, bh, 1),
             shared_mem_bytes: 0,
-        }
+        })
     }
 
     /// Queues a render of the page table last given to [`Renderer::set_page_table`] (which
@@ -631,7 +643,7 @@ impl Renderer {
         let tex = cache.texture();
         let lut = self.lut.as_ref().expect("prepared").tex;
         let name = self.kernel.function();
-        let cfg = Self::grid(self.block, params);
+        let cfg = Self::grid(self.block, params)?;
         let mut l = gpu
             .stream
             .launch_builder(&gpu.kernels.render[self.kernel.index()]);
@@ -696,7 +708,7 @@ impl Renderer {
     ) -> Result<(), CudaError> {
         let tex = volume.texture();
         let lut = self.lut.as_ref().expect("prepared").tex;
-        let cfg = Self::grid(self.block, params);
+        let cfg = Self::grid(self.block, params)?;
         let mut l = gpu.stream.launch_builder(&gpu.kernels.incore);
         l.arg(&self.frame)
             .arg(&tex)
@@ -827,6 +839,11 @@ mod tests {
         // more than the kernels' 128-thread launch bounds, not whole warps, zero
         for bad in ["16x16", "4x4", "0x32", "8", "ax4", "8x-4"] {
             assert_eq!(parse_block(bad), None, "{bad}");
+        }
+        let p = RenderParams::new(64, 64, vec![[0.0; 4]; 2], (0.0, 1.0));
+        assert!(Renderer::grid((16, 8), &p).is_ok());
+        for bad in [(16, 16), (5, 8), (0, 32), (u32::MAX, 2)] {
+            assert!(Renderer::grid(bad, &p).is_err(), "{bad:?}");
         }
         for s in BLOCK_SHAPES.into_iter().chain([BLOCK]) {
             assert_eq!(parse_block(&format!("{}x{}", s.0, s.1)), Some(s));

@@ -19,6 +19,20 @@ use crate::backend::{RenderParams, RenderStats};
 use crate::image::Image;
 use crate::session::{Backend, PageReport, RayGen, SessionError, Volume};
 
+/// The kernels' gradient taps reach one texel beyond a sample, whose interpolation cell
+/// reaches half a texel beyond the brick's core: with fewer than 2 ghost voxels they would
+/// read the neighbouring cache block, where the CPU clamps to the brick. Volt writes 2.
+fn check_ghost(vol: &Volume, params: &RenderParams) -> Result<(), SessionError> {
+    let g = vol.index.geometry.ghost;
+    if params.shading.is_some() && g < 2 {
+        return Err(err(CudaError::Misuse(format!(
+            "gradient shading on the GPU needs bricks with 2 ghost voxels; {} has {g} (render with --backend cpu, or without shading)",
+            vol.path.display()
+        ))));
+    }
+    Ok(())
+}
+
 fn err(e: CudaError) -> SessionError {
     SessionError::Backend {
         backend: "cuda",
@@ -34,6 +48,18 @@ pub struct CudaBackend {
     renderer: Renderer,
     /// Image size of the render started by `render_start` and not yet read.
     in_flight: Option<(u32, u32)>,
+    /// Blocks freed since that render started: it may still sample them.
+    freed_in_flight: std::collections::HashSet<u32>,
+}
+
+impl Drop for CudaBackend {
+    fn drop(&mut self) {
+        // Fields drop in declaration order, the cache (its array and surface) before the
+        // pager: a deferred upload (a frame paged ahead and never rendered) must be done
+        // before the cache goes.
+        let _ = self.pager.synchronize();
+        let _ = self.gpu.synchronize();
+    }
 }
 
 impl std::fmt::Debug for CudaBackend {
@@ -60,6 +86,7 @@ impl CudaBackend {
             pager,
             renderer,
             in_flight: None,
+            freed_in_flight: Default::default(),
         })
     }
 
@@ -69,8 +96,10 @@ impl CudaBackend {
             self.cache.evict(b);
         }
         let ahead = self.in_flight.is_some();
-        let freed: std::collections::HashSet<u32> = frees.iter().copied().collect();
-        let reuses_freed = loads.iter().any(|(b, _)| freed.contains(b));
+        if ahead {
+            self.freed_in_flight.extend(frees.iter().copied());
+        }
+        let reuses_freed = loads.iter().any(|(b, _)| self.freed_in_flight.contains(b));
         self.pager.overlap(Overlap {
             concurrent: ahead && !reuses_freed,
             deferred: ahead,
@@ -167,6 +196,12 @@ impl Backend for CudaBackend {
         pt: &[u32],
         rays: &RayGen,
     ) -> Result<(Image, RenderStats), SessionError> {
+        if self.in_flight.is_some() {
+            return Err(err(CudaError::Misuse(
+                "render with a render in flight".into(),
+            )));
+        }
+        check_ghost(vol, params)?;
         self.pager.join_into(&self.gpu).map_err(err)?;
         self.renderer
             .render(&self.gpu, params, pt, &vol.dg, &self.cache, rays)
@@ -187,6 +222,7 @@ impl Backend for CudaBackend {
                 "render_start with a render in flight".into(),
             )));
         }
+        check_ghost(vol, params)?;
         self.pager.join_into(&self.gpu).map_err(err)?;
         self.renderer
             .set_page_table(&self.gpu, pt, &self.cache)
@@ -195,6 +231,7 @@ impl Backend for CudaBackend {
             .launch(&self.gpu, params, &vol.dg, &self.cache, rays)
             .map_err(err)?;
         self.in_flight = Some((params.width, params.height));
+        self.freed_in_flight.clear();
         Ok(None)
     }
 
