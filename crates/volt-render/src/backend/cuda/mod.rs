@@ -444,9 +444,11 @@ impl Gpu {
         }
         let ctx = CudaContext::new(ordinal).map_err(|e| driver_err("creating the context", e))?;
         // SAFETY: cudarc's per-buffer events (for cross-stream hazards) are not needed: buffers
-        // are used on one stream each (the pager's staging on the pager's stream, everything
-        // else on the stream below), and the two streams are ordered by explicit events where
-        // they meet (the brick cache; see cache.rs `Pager::overlap`).
+        // are used on one stream each (the pager's device staging is allocated and zeroed on
+        // the stream below before the pager's stream forks from it, then used only there, and
+        // freed after `Pager::drop` has synchronised that stream; everything else is on the
+        // stream below), and the two streams are ordered by explicit events where they meet
+        // (the brick cache; see cache.rs `Pager::overlap`).
         unsafe { ctx.disable_event_tracking() };
         let stream = ctx
             .new_stream()
