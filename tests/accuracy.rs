@@ -339,14 +339,7 @@ fn extreme_input_values_are_missing_or_data() {
             a.extend_from_slice(&["--range", r]);
         }
         render_ok(&a);
-        let st: serde_json::Value = serde_json::from_str(
-            std::fs::read_to_string(&stats)
-                .unwrap()
-                .lines()
-                .next()
-                .unwrap(),
-        )
-        .unwrap();
+        let st = first_stats(&stats);
         assert_eq!(st["render"]["nan_pixels"], 0, "range {range:?}");
         assert!(st["render"]["rays_hit"].as_u64().unwrap() > 0);
         assert!(
@@ -400,14 +393,7 @@ fn more_than_2_32_voxels_end_to_end() {
         "--progress",
         "never",
     ]);
-    let st: serde_json::Value = serde_json::from_str(
-        std::fs::read_to_string(&stats)
-            .unwrap()
-            .lines()
-            .next()
-            .unwrap(),
-    )
-    .unwrap();
+    let st = first_stats(&stats);
     assert_eq!(st["render"]["nan_pixels"], 0);
     assert!(st["render"]["rays_hit"].as_u64().unwrap() > 0);
 }

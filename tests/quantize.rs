@@ -213,14 +213,7 @@ fn render_cpu(v: &Path, png: &Path, extra: &[&str]) {
     ];
     a.extend_from_slice(extra);
     render_ok(&a);
-    let st: serde_json::Value = serde_json::from_str(
-        std::fs::read_to_string(&stats)
-            .unwrap()
-            .lines()
-            .next()
-            .unwrap(),
-    )
-    .unwrap();
+    let st = first_stats(&stats);
     assert_eq!(st["render"]["nan_pixels"], 0, "{}", v.display());
 }
 

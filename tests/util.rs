@@ -160,3 +160,9 @@ pub fn png_rgba(p: &Path) -> (u32, u32, Vec<u8>) {
     buf.truncate(info.buffer_size());
     (info.width, info.height, buf)
 }
+
+/// The first line of a `--stats` JSON-lines file.
+pub fn first_stats(path: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(path).unwrap();
+    serde_json::from_str(text.lines().next().expect("a stats line")).unwrap()
+}

@@ -431,8 +431,29 @@ fn decode_voxels(
     scratch: &mut Vec<u8>,
     out: &mut Vec<f32>,
 ) -> Result<Option<f32>, StoreError> {
+    out.resize(index.geometry.brick_voxels(), 0.0);
+    decode_voxels_into(index, bytes, node, scratch, out)
+}
+
+/// [`decode_voxels`] into a slice of exactly one brick (`B³` values, x fastest): what both
+/// the CPU store and the CUDA pager's staging buffers hold. Empty bricks are NaN, constant
+/// bricks their value, integers their value (then the file's quantisation, if any); NaN and
+/// the file's `quantization.missing_code` mark missing voxels. `scratch` holds the decoded
+/// bytes between calls (one brick at most).
+pub(crate) fn decode_voxels_into(
+    index: &VoltIndex,
+    bytes: &[u8],
+    node: u32,
+    scratch: &mut Vec<u8>,
+    out: &mut [f32],
+) -> Result<Option<f32>, StoreError> {
     let n = index.geometry.brick_voxels();
-    out.resize(n, 0.0);
+    if out.len() != n {
+        return Err(StoreError::Misuse(format!(
+            "brick buffer of {} voxels for {n}-voxel bricks",
+            out.len()
+        )));
+    }
     let entry = index
         .entry(node)
         .map_err(|source| StoreError::Format { node, source })?;

@@ -8,16 +8,18 @@
 //! asynchronous backend does, which exercises the session's side of the pipeline (the real
 //! overlap with a GPU render is measured on the GPU machine, scripts/gpu/scale.sh).
 
+mod common;
+
 use std::collections::HashMap;
 
-use volt_format::DType;
+use common::session_of;
+
 use volt_render::backend::{RenderParams, RenderStats};
 use volt_render::image::Image;
-use volt_render::scene::Scene;
 use volt_render::session::{
-    Backend, CpuBackend, PageReport, RayGen, Session, SessionError, SessionOptions, Volume,
+    Backend, CpuBackend, PageReport, RayGen, Session, SessionError, Volume,
 };
-use volt_render::store::{write_analytic_volume_refinable, Decoded};
+use volt_render::store::Decoded;
 
 /// The CPU backend, returning each image from `render_finish` rather than `render_start`.
 struct Deferred {
@@ -160,36 +162,6 @@ fn session_with_cache<B: Backend>(
     session_of(SCENE, path, make, cache_bytes)
 }
 
-fn session_of<B: Backend>(
-    scene: &str,
-    path: &std::path::Path,
-    make: impl FnOnce(&Volume, [u32; 3]) -> Result<B, SessionError>,
-    cache_bytes: u64,
-) -> Session<B> {
-    let vol = Volume::open(path).unwrap();
-    let meta = &vol.index.meta;
-    let scene = Scene::from_json_str(scene, ".").unwrap();
-    let bbox = scene
-        .volume
-        .world_bbox(meta.dims, meta.spacing, meta.origin);
-    let resolved = scene.resolve((0.0, 1.0), bbox).unwrap();
-    let mut params = RenderParams::new(
-        resolved.width,
-        resolved.height,
-        resolved.transfer.lut(256),
-        resolved.transfer.range(),
-    );
-    params.early_termination = Some(0.01);
-    let opts = SessionOptions {
-        cache_bytes,
-        uploads: None,
-        capped_ops: 64,
-        reference: false,
-    };
-    let max = volt_format::page_table::MAX_BLOCKS;
-    Session::new(vol, resolved, params, &opts, make, max).unwrap()
-}
-
 fn deferred(v: &Volume, g: [u32; 3]) -> Result<Deferred, SessionError> {
     Ok(Deferred {
         cpu: CpuBackend::new(v, g)?,
@@ -208,13 +180,7 @@ fn bits(img: &Image) -> Vec<u32> {
 }
 
 fn volume(dir: &std::path::Path) -> std::path::PathBuf {
-    let path = dir.join("waves.volt");
-    write_analytic_volume_refinable(&path, [96, 64, 64], 16, DType::U8, |_, i| {
-        let [x, y, z] = i.map(|v| v as f64);
-        (127.5 + 127.0 * (0.21 * x).sin() * (0.17 * y + 0.3).cos() * (0.13 * z).sin()).round()
-    })
-    .unwrap();
-    path
+    common::waves_volume(dir)
 }
 
 #[test]

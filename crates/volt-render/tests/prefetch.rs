@@ -1,11 +1,9 @@
 //! `--prefetch`: the bricks of the next frames decoded ahead on a background thread must not
 //! change a single byte of any frame, and must actually be used.
 
-use volt_format::DType;
-use volt_render::backend::RenderParams;
-use volt_render::scene::Scene;
-use volt_render::session::{CpuBackend, Session, SessionOptions, Volume};
-use volt_render::store::write_analytic_volume_refinable;
+mod common;
+
+use volt_render::session::CpuBackend;
 
 /// A camera flying through the volume with a cache too small for all of it, so that frames
 /// keep uploading bricks that the previous frames did not need.
@@ -23,29 +21,8 @@ const SCENE: &str = r#"{
 }"#;
 
 fn frames(path: &std::path::Path, prefetch: usize) -> (Vec<Vec<f32>>, u64, u64) {
-    let vol = Volume::open(path).unwrap();
-    let meta = &vol.index.meta;
-    let scene = Scene::from_json_str(SCENE, ".").unwrap();
-    let bbox = scene
-        .volume
-        .world_bbox(meta.dims, meta.spacing, meta.origin);
-    let resolved = scene.resolve((0.0, 1.0), bbox).unwrap();
-    let mut params = RenderParams::new(
-        resolved.width,
-        resolved.height,
-        resolved.transfer.lut(256),
-        resolved.transfer.range(),
-    );
-    params.early_termination = Some(0.01);
-    let opts = SessionOptions {
-        cache_bytes: 40 << 14,
-        uploads: None,
-        capped_ops: 64,
-        reference: false,
-    };
-    let n = resolved.camera.frames();
-    let max = volt_format::page_table::MAX_BLOCKS;
-    let mut s = Session::new(vol, resolved, params, &opts, CpuBackend::new, max).unwrap();
+    let mut s = common::session_of(SCENE, path, CpuBackend::new, 40 << 14);
+    let n = s.scene.camera.frames();
     // An order other than 0, 1, 2, …: the prefetcher must follow the run's order.
     let order: Vec<usize> = (0..n).rev().collect();
     s.set_prefetch(prefetch, order.clone()).unwrap();
@@ -62,12 +39,7 @@ fn frames(path: &std::path::Path, prefetch: usize) -> (Vec<Vec<f32>>, u64, u64) 
 #[test]
 fn prefetched_frames_are_byte_identical() {
     let dir = tempfile::tempdir().unwrap();
-    let path = dir.path().join("waves.volt");
-    write_analytic_volume_refinable(&path, [96, 64, 64], 16, DType::U8, |_, i| {
-        let [x, y, z] = i.map(|v| v as f64);
-        (127.5 + 127.0 * (0.21 * x).sin() * (0.17 * y + 0.3).cos() * (0.13 * z).sin()).round()
-    })
-    .unwrap();
+    let path = common::waves_volume(dir.path());
     let (plain, uploads, none) = frames(&path, 0);
     assert_eq!(none, 0, "prefetch off took prefetched bricks");
     eprintln!("{uploads} uploads over {} frames", plain.len());

@@ -18,6 +18,7 @@
 //!
 //! [`VolumeTexture`] holds a whole level-0 volume in one 3D texture, for the in-core marcher.
 
+use std::collections::HashMap;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -26,11 +27,11 @@ use cudarc::driver::{
     CudaContext, CudaEvent, CudaSlice, CudaStream, LaunchConfig, PinnedHostSlice, PushKernelArg,
 };
 use rayon::prelude::*;
-use volt_format::{BrickKind, DType, VoltIndex};
+use volt_format::VoltIndex;
 
 use super::{alloc_err, driver_err, launch_err, CudaError, Gpu};
 use crate::pagetable::{block_coords, BlockPool};
-use crate::store::BrickStore;
+use crate::store::{BrickStore, StoreError};
 
 /// Bytes of one cache block of edge `brick`.
 pub fn block_bytes(brick: u32) -> usize {
@@ -595,40 +596,14 @@ impl Pager {
         bytes: &[u8],
         loads: &[(u32, u32)],
     ) -> Result<PagerStats, CudaError> {
-        if index.geometry.brick != self.brick {
-            return Err(CudaError::Misuse(format!(
-                "the file's bricks are {}³, the pager's {}³",
-                index.geometry.brick, self.brick
-            )));
-        }
-        for &(_, node) in loads {
-            if node as usize >= index.bricks.len() {
-                return Err(CudaError::Misuse(format!(
-                    "node {node} does not exist ({} nodes)",
-                    index.bricks.len()
-                )));
-            }
-        }
-        let blocks: Vec<u32> = loads.iter().map(|l| l.0).collect();
-        let mut stats = self.upload_with(gpu, cache, &blocks, |i, out| {
-            // One scratch buffer per rayon thread and call would allocate per brick; the
-            // decoded bytes are at most one brick, so a thread-local buffer is reused.
-            thread_local! {
-                static SCRATCH: std::cell::RefCell<Vec<u8>> = const { std::cell::RefCell::new(Vec::new()) };
-            }
-            SCRATCH.with(|s| decode_brick_f32(index, bytes, loads[i].1, &mut s.borrow_mut(), out))
-        })?;
-        stats.stored_bytes = loads
-            .iter()
-            .map(|l| index.bricks[l.1 as usize].stored_len as u64)
-            .sum();
+        let (stats, _) = self.upload_ready(gpu, cache, index, bytes, loads, &mut HashMap::new())?;
         Ok(stats)
     }
 
     /// [`Pager::upload`], taking the bricks found in `ready` (decoded ahead by the session's
     /// prefetcher; taken out of it) instead of decoding them: the same voxels either way
-    /// ([`crate::store::Decoded`] decodes as [`decode_brick_f32`] does). Returns the stats and
-    /// how many bricks came from `ready`.
+    /// ([`crate::store::Decoded`] and [`decode_brick_f32`] share one decoder). Returns the
+    /// stats and how many bricks came from `ready`.
     pub fn upload_ready(
         &mut self,
         gpu: &Gpu,
@@ -636,22 +611,13 @@ impl Pager {
         index: &VoltIndex,
         bytes: &[u8],
         loads: &[(u32, u32)],
-        ready: &mut std::collections::HashMap<u32, crate::store::Decoded>,
+        ready: &mut HashMap<u32, crate::store::Decoded>,
     ) -> Result<(PagerStats, u64), CudaError> {
         if index.geometry.brick != self.brick {
             return Err(CudaError::Misuse(format!(
                 "the file's bricks are {}³, the pager's {}³",
                 index.geometry.brick, self.brick
             )));
-        }
-        let n = index.geometry.brick_voxels();
-        let taken: Vec<Option<crate::store::Decoded>> = loads
-            .iter()
-            .map(|&(_, node)| ready.remove(&node).filter(|d| d.voxels().len() == n))
-            .collect();
-        let from_ready = taken.iter().filter(|d| d.is_some()).count() as u64;
-        if from_ready == 0 {
-            return Ok((self.upload(gpu, cache, index, bytes, loads)?, 0));
         }
         for &(_, node) in loads {
             if node as usize >= index.bricks.len() {
@@ -661,6 +627,12 @@ impl Pager {
                 )));
             }
         }
+        let n = index.geometry.brick_voxels();
+        let taken: Vec<Option<crate::store::Decoded>> = loads
+            .iter()
+            .map(|&(_, node)| ready.remove(&node).filter(|d| d.voxels().len() == n))
+            .collect();
+        let from_ready = taken.iter().filter(|d| d.is_some()).count() as u64;
         let blocks: Vec<u32> = loads.iter().map(|l| l.0).collect();
         let mut stats = self.upload_with(gpu, cache, &blocks, |i, out| match &taken[i] {
             Some(d) => {
@@ -668,6 +640,8 @@ impl Pager {
                 Ok(())
             }
             None => {
+                // One scratch buffer per rayon thread and call would allocate per brick; the
+                // decoded bytes are at most one brick, so a thread-local buffer is reused.
                 thread_local! {
                     static SCRATCH: std::cell::RefCell<Vec<u8>> = const { std::cell::RefCell::new(Vec::new()) };
                 }
@@ -850,12 +824,12 @@ fn pager_split(brick: u32, block: (u32, u32, u32)) -> u32 {
     (brick * brick / block.1 / 16).clamp(1, 16)
 }
 
-/// Decodes brick `node` of a `.volt` file into `out` (`B³` values, x fastest) as `f32`,
-/// exactly as [`BrickStore`] does: empty bricks are NaN, constant bricks their value,
-/// integers become their values (then the file's quantisation, if any), NaN marks missing
-/// (the file's `quantization.missing_code` becomes NaN too: the device texture holds `f32`
-/// values, so the kernels see a missing quantised voxel exactly as a missing float voxel).
-/// `scratch` holds the decoded bytes between calls (one brick at most).
+/// Decodes brick `node` of a `.volt` file into `out` (`B³` values, x fastest) as `f32`, with
+/// the CPU store's decoder ([`crate::store`]): empty bricks are NaN, constant bricks their
+/// value, integers their value (then the file's quantisation, if any); NaN and the file's
+/// `quantization.missing_code` mark missing voxels (the device texture holds `f32` values, so
+/// the kernels see a missing quantised voxel exactly as a missing float voxel). `scratch` holds
+/// the decoded bytes between calls (one brick at most).
 pub fn decode_brick_f32(
     index: &VoltIndex,
     bytes: &[u8],
@@ -863,81 +837,10 @@ pub fn decode_brick_f32(
     scratch: &mut Vec<u8>,
     out: &mut [f32],
 ) -> Result<(), CudaError> {
-    let n = index.geometry.brick_voxels();
-    if out.len() != n {
-        return Err(CudaError::Misuse(format!(
-            "brick buffer of {} voxels for {n}-voxel bricks",
-            out.len()
-        )));
-    }
-    let entry = index
-        .entry(node)
-        .map_err(|source| CudaError::Brick { node, source })?;
-    let q = index
-        .meta
-        .quantization
-        .as_ref()
-        .map(|q| (q.scale, q.offset));
-    match entry.kind {
-        BrickKind::Empty => {
-            out.fill(f32::NAN);
-            return Ok(());
-        }
-        BrickKind::Constant => {
-            out.fill(dequantize(entry.stats.min, q));
-            return Ok(());
-        }
-        BrickKind::Data => {}
-    }
-    index
-        .decode_brick(bytes, node, scratch)
-        .map_err(|source| CudaError::Brick { node, source })?;
-    let s = scratch.as_slice();
-    // The missing code of a quantised file with missing voxels (format 1.1) is missing, as
-    // NaN is in a float file: never dequantised.
-    let code = index.meta.missing_code().map(|c| c as f64);
-    macro_rules! convert {
-        ($t:ty, $w:expr) => {{
-            let voxels = out.iter_mut().zip(s.chunks_exact($w));
-            let value = |c: &[u8]| <$t>::from_le_bytes(c.try_into().expect("chunk width"));
-            match code {
-                None => {
-                    for (o, c) in voxels {
-                        let v = value(c);
-                        *o = match q {
-                            None => v as f32,
-                            Some(q) => dequantize(v as f64, Some(q)),
-                        };
-                    }
-                }
-                Some(code) => {
-                    for (o, c) in voxels {
-                        let v = value(c) as f64;
-                        *o = if v == code {
-                            f32::NAN
-                        } else {
-                            dequantize(v, q)
-                        };
-                    }
-                }
-            }
-        }};
-    }
-    match index.meta.stored_dtype {
-        DType::U8 => convert!(u8, 1),
-        DType::U16 => convert!(u16, 2),
-        DType::I16 => convert!(i16, 2),
-        DType::U32 => convert!(u32, 4),
-        DType::F32 => convert!(f32, 4),
-        DType::F64 => convert!(f64, 8),
-    }
-    Ok(())
-}
-
-fn dequantize(v: f64, q: Option<(f64, f64)>) -> f32 {
-    match q {
-        None => v as f32,
-        Some((scale, offset)) => (v * scale + offset) as f32,
+    match crate::store::decode_voxels_into(index, bytes, node, scratch, out) {
+        Ok(_) => Ok(()),
+        Err(StoreError::Format { node, source }) => Err(CudaError::Brick { node, source }),
+        Err(e) => Err(CudaError::Misuse(e.to_string())),
     }
 }
 
@@ -1103,6 +1006,7 @@ pub fn assemble_level0(index: &VoltIndex, bytes: &[u8]) -> Result<Vec<f32>, Cuda
 mod tests {
     use super::*;
     use crate::store::write_analytic_volume;
+    use volt_format::DType;
     use volt_format::MappedFile;
 
     fn f(level: usize, i: [u64; 3]) -> f64 {

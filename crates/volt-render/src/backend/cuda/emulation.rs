@@ -310,34 +310,24 @@ mod tests {
                         &rays,
                         eight,
                     );
-                    // The flat loop (volt_cast_flat) reorders only which lane waits for
-                    // which: every ray's operations, so every pixel and count, are the same.
-                    let (flat_img, flat_st) = emulate(
-                        exe,
-                        "render_flat",
-                        &sc.params,
-                        vol,
-                        &array,
-                        ext,
-                        Some(&pt),
-                        &rays,
-                        eight,
-                    );
-                    assert_eq!(flat_img, img, "{}: the flat loop changed pixels", sc.name);
-                    let (vote_img, vote_st) = emulate(
-                        exe,
-                        "render_vote",
-                        &sc.params,
-                        vol,
-                        &array,
-                        ext,
-                        Some(&pt),
-                        &rays,
-                        eight,
-                    );
-                    assert_eq!(vote_img, img, "{}: the voting loop changed pixels", sc.name);
-                    assert_eq!(vote_st, st, "{}: the voting loop changed counts", sc.name);
-                    assert_eq!(flat_st, st, "{}: the flat loop changed counts", sc.name);
+                    // The flat loops (volt_cast_flat, without and with votes) reorder only
+                    // which lane waits for which: every ray's operations, so every pixel and
+                    // count, are the same.
+                    for variant in ["render_flat", "render_vote"] {
+                        let (v_img, v_st) = emulate(
+                            exe,
+                            variant,
+                            &sc.params,
+                            vol,
+                            &array,
+                            ext,
+                            Some(&pt),
+                            &rays,
+                            eight,
+                        );
+                        assert_eq!(v_img, img, "{}: {variant} changed pixels", sc.name);
+                        assert_eq!(v_st, st, "{}: {variant} changed counts", sc.name);
+                    }
                     let p = psnr(&cpu_img, &img);
                     let m = cpu_img.max_abs_diff(&img);
                     eprintln!(
