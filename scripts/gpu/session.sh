@@ -8,7 +8,8 @@
 #    paging vs pinned cuMemcpy, paged vs in-core, per-frame split (generated 512³ volume);
 # 2. `volt-render trade --backend cuda` (the GPU columns of docs/ACCURACY.md) on the .volt
 #    files carried in .dev/data (scripts/gpu/build.sh copies them there);
-# 3. Nsight Compute sections of the paged and in-core kernels, when ncu is installed;
+# 3. Nsight Compute on one launch each of the paged and in-core kernels, when ncu is installed
+#    (VOLT_NCU=0 skips it);
 # 4. scripts/gpu/scale.sh SIZES: 1920×1080 frame time against volume size.
 # Everything is written to $OUT/gpu/ and packed into $OUT/gpu.tar.gz at the end (the device
 # tool brings back at most 8 files), so a step that fails still leaves the others' results.
@@ -60,11 +61,17 @@ NCU=$(command -v ncu || ls /usr/local/cuda*/bin/ncu 2>/dev/null | head -n1)
 if [ -n "$NCU" ] && [ "${VOLT_NCU:-1}" = 1 ] && [ "$(left)" -gt 250 ]; then
   echo "== ncu ($NCU)"
   mkdir -p "$res/ncu"
-  VOLT_GPU_OUT=$res/ncu VOLT_BENCH_TAG=ncu timeout 90 "$NCU" --section SpeedOfLight \
-    --section Occupancy --section LaunchStats --section MemoryWorkloadAnalysis \
-    -k regex:'^volt_(render|incore)$' -c 2 "$bin/volt-render-lib-tests" --ignored --exact \
-    backend::cuda::gpu_tests::tests::gpu_bench --nocapture --test-threads 1 >"$res/ncu.txt" 2>&1
-  echo "ncu exit $? (report: ncu.txt in the archive)"
+  # One launch of each kernel of the 512³ ET-on render (docs/BENCHMARKS.md, run 4): lanes
+  # active per warp instruction, instruction counts, occupancy and stall state.
+  for k in volt_incore volt_render; do
+    VOLT_GPU_OUT=$res/ncu VOLT_BENCH_TAG=ncu timeout 120 "$NCU" --section SpeedOfLight \
+      --section Occupancy --section WarpStateStats --section InstructionStats \
+      --section SchedulerStats --section ComputeWorkloadAnalysis \
+      --metrics smsp__thread_inst_executed_per_inst_executed.ratio,smsp__inst_executed.sum,smsp__sass_thread_inst_executed_op_dfma_pred_on.sum,smsp__sass_thread_inst_executed_op_dadd_pred_on.sum,smsp__sass_thread_inst_executed_op_dmul_pred_on.sum,smsp__inst_executed_op_texture.sum \
+      -k regex:"^$k\$" -c 1 "$bin/volt-render-lib-tests" --ignored --exact \
+      backend::cuda::gpu_tests::tests::gpu_bench --nocapture --test-threads 1 >"$res/ncu-$k.txt" 2>&1
+    echo "ncu $k exit $? (report: ncu-$k.txt in the archive)"
+  done
 fi
 
 if [ "$(left)" -gt 60 ]; then
