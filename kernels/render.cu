@@ -169,6 +169,7 @@ struct VoltWalk {
     bool has_face[3];  // faces through which the previous leaf was left (cpu.rs `crossed`)
     float face[3];
     unsigned int visits;
+    VoltInner resume;  // the previous leaf's parent (cpu.rs `resume`), level ~0u if none
 };
 
 __device__ __forceinline__ void volt_walk_init(VoltWalk& w, double t0) {
@@ -178,6 +179,7 @@ __device__ __forceinline__ void volt_walk_init(VoltWalk& w, double t0) {
         w.face[a] = 0.0f;
     }
     w.visits = 0;
+    w.resume.level = ~0u;
 }
 
 // The leaf at w.t_cur and the parameter where the ray leaves it (Context::ray's kd-restart
@@ -198,7 +200,8 @@ __device__ __forceinline__ bool volt_locate(const VoltFrame& f, const unsigned i
             p[a] = d[a] > 0.0 ? fmaxf(p[a], w.face[a]) : fminf(p[a], volt_below(w.face[a]));
     }
     for (int attempt = 0; attempt < 4; ++attempt) {
-        leaf = volt_find_leaf(pt, f.geo, make_float3(p[0], p[1], p[2]));
+        leaf = volt_find_leaf_from(pt, f.geo, make_float3(p[0], p[1], p[2]), &w.resume);
+        if (!(f.flags & VOLT_FLAG_RESUME)) w.resume.level = ~0u;
         const unsigned int lc[3] = {leaf.coord.x, leaf.coord.y, leaf.coord.z};
         double lo[3], hi[3], ex[3];
         for (int a = 0; a < 3; ++a) {

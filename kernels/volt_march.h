@@ -48,6 +48,7 @@ struct VoltFrame {
 #define VOLT_FLAG_SHADING 2u
 #define VOLT_FLAG_STATS 4u
 #define VOLT_FLAG_MISSING 8u  // the volume has missing voxels: volt_sample's cell check
+#define VOLT_FLAG_RESUME 16u  // lookups may resume at the last leaf's parent (resume_exact)
 static_assert(sizeof(VoltFrame) == 800 + 176 + 24 + 192 + 576 + 8 + 16 + 16 + 16 + 16 + 16 + 16,
               "FrameConst size in render.rs");
 

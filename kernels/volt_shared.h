@@ -94,6 +94,70 @@ struct VoltLeaf {
     uint3 coord;
 };
 
+// `Inner` of pagetable.rs: an inner entry where a descent can resume (the previous leaf's
+// parent); level ~0u when there is none.
+struct VoltInner {
+    unsigned int entry;
+    unsigned int level;
+    uint3 coord;
+};
+
+// `Inner::holds` of pagetable.rs: whether the descent from the root for p passes through n
+// (exact where every extent is at most 2^24 voxels; the caller checks that).
+__device__ __forceinline__ bool volt_holds(const VoltDeviceGeometry& g, const VoltInner& n,
+                                           float3 p) {
+    const VoltDeviceLevel& lv = g.levels[n.level];
+    const unsigned int c[3] = {n.coord.x, n.coord.y, n.coord.z};
+    const float pa[3] = {p.x, p.y, p.z};
+    bool in = true;
+#pragma unroll
+    for (int a = 0; a < 3; ++a) {
+        const float span = __fmul_rn((float)g.core, (float)(1u << lv.scale_log2[a]));
+        in = in && (c[a] == 0u || pa[a] >= __fmul_rn((float)c[a], span)) &&
+             (c[a] + 1u >= lv.bricks[a] || pa[a] < __fmul_rn((float)(c[a] + 1u), span));
+    }
+    return in;
+}
+
+// `find_leaf_from` of pagetable.rs: the descent of volt_find_leaf, resumed at *start when it
+// is on the way (start->level != ~0u), which then becomes the found leaf's parent (level ~0u
+// for a root leaf).
+__device__ __forceinline__ VoltLeaf volt_find_leaf_from(const unsigned int* __restrict__ pt,
+                                                        const VoltDeviceGeometry& g, float3 p,
+                                                        VoltInner* start) {
+    unsigned int index = 0;
+    unsigned int entry;
+    unsigned int level;
+    uint3 coord;
+    if (start->level != ~0u && volt_holds(g, *start, p)) {
+        entry = start->entry;
+        level = start->level;
+        coord = start->coord;
+    } else {
+        entry = __ldg(&pt[0]);
+        level = g.num_levels - 1u;
+        coord = make_uint3(0, 0, 0);
+    }
+    start->level = ~0u;
+    while (volt_status(entry) == VOLT_STATUS_INNER && level > 0) {
+        start->entry = entry;
+        start->level = level;
+        start->coord = coord;
+        uint3 child;
+        unsigned int rank = volt_child_containing(g, level, coord, p, &child);
+        index = (entry & VOLT_PAYLOAD_MASK) + rank;
+        entry = __ldg(&pt[index]);
+        coord = child;
+        level -= 1u;
+    }
+    VoltLeaf l;
+    l.entry = entry;
+    l.index = index;
+    l.level = level;
+    l.coord = coord;
+    return l;
+}
+
 // `find_leaf` of pagetable.rs: stackless descent from the root to the cut leaf holding p.
 __device__ __forceinline__ VoltLeaf volt_find_leaf(const unsigned int* __restrict__ pt,
                                                    const VoltDeviceGeometry& g, float3 p) {

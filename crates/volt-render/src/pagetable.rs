@@ -9,7 +9,9 @@
 //! order, [`volt_format::page_table::child_containing`]'s rank indexes them directly, which is
 //! what lets the lookup descend without consulting the geometry.
 //!
-//! [`find_leaf`] is the descent. The CUDA kernel mirrors it line by line: keep it explicit.
+//! [`find_leaf`] is the descent, and [`find_leaf_from`] the same descent resumed at the
+//! previous leaf's parent when that is on the way. The CUDA kernel mirrors both line by line:
+//! keep them explicit.
 
 use volt_format::page_table::{
     child_containing, DeviceGeometry, Entry, BLOCK_X_BITS, BLOCK_X_SHIFT, BLOCK_Y_BITS,
@@ -153,6 +155,49 @@ pub fn data_block(entry: u32) -> [u32; 3] {
     ]
 }
 
+/// An inner entry of the page table from which a descent can resume: the parent of the last
+/// leaf found ([`find_leaf_from`]). Consecutive lookups along a ray mostly land in a sibling
+/// of the last leaf, so resuming there saves the descent from the root (on the GPU, a chain of
+/// dependent loads per level).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Inner {
+    /// Its raw entry (status `00`; the payload is its first child's index).
+    pub entry: u32,
+    /// Its level.
+    pub level: u32,
+    /// Its brick coordinate within that level.
+    pub coord: [u32; 3],
+}
+
+/// Whether [`Inner::holds`] is exact for this geometry: every extent at most 2^24 voxels, so
+/// that every split plane and node face the descent and the test compare against is an integer
+/// that `f32` holds exactly (both then round alike; larger volumes always descend from the root).
+#[inline]
+pub fn resume_exact(dg: &DeviceGeometry) -> bool {
+    dg.dims[..3].iter().all(|&d| d <= 1 << 24)
+}
+
+impl Inner {
+    /// Whether the descent from the root for `p` passes through this node.
+    ///
+    /// That descent reaches, at each level, the node whose coordinate is
+    /// `min(floor(p / span), bricks − 1)` along each axis (a point below 0 in node 0), because
+    /// each split test of [`child_containing`] compares `p` with the face between two nodes
+    /// and goes low when the high node does not exist. So the node is on the path exactly when
+    /// `p` is at or past its low face (unless it is first along the axis) and before its high
+    /// face (unless it is last). Exact only where [`resume_exact`] holds.
+    #[inline]
+    pub fn holds(&self, dg: &DeviceGeometry, p: [f32; 3]) -> bool {
+        let lv = &dg.levels[self.level as usize];
+        (0..3).all(|a| {
+            let c = self.coord[a];
+            let span = (dg.core as f32) * ((1u32 << lv.scale_log2[a]) as f32);
+            (c == 0 || p[a] >= (c as f32) * span)
+                && (c + 1 >= lv.bricks[a] || p[a] < ((c + 1) as f32) * span)
+        })
+    }
+}
+
 /// Stackless descent from the root to the leaf of the cut containing level-0 position `p`.
 ///
 /// At each inner entry the child containing `p` is found with
@@ -165,23 +210,51 @@ pub fn data_block(entry: u32) -> [u32; 3] {
 /// an inner entry at level 0, which [`build`] never writes, ends the descent there.
 #[inline]
 pub fn find_leaf(pt: &[u32], dg: &DeviceGeometry, p: [f32; 3]) -> Leaf {
+    find_leaf_from(pt, dg, p, None).0
+}
+
+/// [`find_leaf`], resuming at `start` (the parent of the previous leaf, as this returns it)
+/// when `start` is on the root's path to `p` ([`Inner::holds`]; callers pass `None` where
+/// [`resume_exact`] does not hold); also returns the parent of the leaf found (`None` for a
+/// root leaf). The leaf is the one [`find_leaf`] finds, whatever `start` is.
+#[inline]
+pub fn find_leaf_from(
+    pt: &[u32],
+    dg: &DeviceGeometry,
+    p: [f32; 3],
+    start: Option<Inner>,
+) -> (Leaf, Option<Inner>) {
     let mut index = 0u32;
     let mut entry = pt[0];
     let mut level = dg.num_levels - 1;
     let mut coord = [0u32; 3];
+    if let Some(s) = start.filter(|s| s.holds(dg, p)) {
+        entry = s.entry;
+        level = s.level;
+        coord = s.coord;
+    }
+    let mut parent = None;
     while (entry >> STATUS_SHIFT) == STATUS_INNER && level > 0 {
+        parent = Some(Inner {
+            entry,
+            level,
+            coord,
+        });
         let (rank, child) = child_containing(dg, level as usize, coord, p);
         index = (entry & PAYLOAD_MASK) + rank;
         entry = pt[index as usize];
         coord = child;
         level -= 1;
     }
-    Leaf {
-        entry,
-        index,
-        level,
-        coord,
-    }
+    (
+        Leaf {
+            entry,
+            index,
+            level,
+            coord,
+        },
+        parent,
+    )
 }
 
 /// Cache blocks on a 3D grid (the device's brick texture is `grid · B` voxels along each
@@ -544,5 +617,131 @@ mod tests {
         }
         assert_eq!(BlockPool::grid_for(10, [2, 2, 2]), None);
         assert_eq!(BlockPool::grid_for(8, [2, 2, 2]), Some([2, 2, 2]));
+    }
+
+    /// Points to look up in a volume of `dims` with node faces every `core · 2^s` voxels:
+    /// random ones, ones exactly on faces and one float either side of them, and ones outside.
+    fn probe_points(rng: &mut Rng, dims: [u64; 3], core: u32, n: usize) -> Vec<[f32; 3]> {
+        (0..n)
+            .map(|i| {
+                [0, 1, 2].map(|a| {
+                    let d = dims[a] as f64;
+                    match i % 4 {
+                        0 => (rng.unit() * d) as f32,
+                        1 | 2 => {
+                            let span = core as u64 * (1u64 << (rng.next() % 4));
+                            let f = ((rng.next() % (dims[a] / span + 1)) * span) as f32;
+                            match rng.next() % 3 {
+                                0 => f,
+                                1 => f32::from_bits(f.to_bits() + 1),
+                                _ if f > 0.0 => f32::from_bits(f.to_bits() - 1),
+                                _ => -0.0,
+                            }
+                        }
+                        _ => ((rng.unit() * 1.2 - 0.1) * d) as f32,
+                    }
+                })
+            })
+            .collect()
+    }
+
+    /// The (level, coord) of every node the descent from the root passes for `p`.
+    fn root_path(pt: &[u32], dg: &DeviceGeometry, p: [f32; 3]) -> Vec<(u32, [u32; 3])> {
+        let mut path = Vec::new();
+        let mut entry = pt[0];
+        let mut level = dg.num_levels - 1;
+        let mut coord = [0u32; 3];
+        path.push((level, coord));
+        while (entry >> STATUS_SHIFT) == STATUS_INNER && level > 0 {
+            let (rank, child) = child_containing(dg, level as usize, coord, p);
+            entry = pt[((entry & PAYLOAD_MASK) + rank) as usize];
+            coord = child;
+            level -= 1;
+            path.push((level, coord));
+        }
+        path
+    }
+
+    #[test]
+    fn holds_is_exactly_the_root_path() {
+        for (dims, b) in [
+            ([3602u64, 2394, 80], 64u32),
+            ([200, 130, 70], 16),
+            ([61, 1, 7], 8),
+            ([1000, 999, 3], 16),
+        ] {
+            let geo = Geometry::new(dims, b, 2).unwrap();
+            let dg = DeviceGeometry::new(&geo).unwrap();
+            assert!(resume_exact(&dg));
+            for seed in 1..4u64 {
+                let states = random_cut(&geo, seed * 104729, 0.9);
+                let (pt, order) = build_traced(&geo, |n| states[n as usize]).unwrap();
+                let inner: Vec<Inner> = pt
+                    .iter()
+                    .zip(&order)
+                    .filter(|(&w, _)| w >> STATUS_SHIFT == STATUS_INNER)
+                    .map(|(&w, &node)| {
+                        let n = &geo.nodes[node as usize];
+                        Inner {
+                            entry: w,
+                            level: n.level as u32,
+                            coord: n.coord,
+                        }
+                    })
+                    .collect();
+                let mut rng = Rng(seed * 31 + 7);
+                let (mut on, mut off) = (0, 0);
+                for p in probe_points(&mut rng, dims, dg.core, 400) {
+                    let path = root_path(&pt, &dg, p);
+                    for n in &inner {
+                        let expected = path.contains(&(n.level, n.coord));
+                        assert_eq!(n.holds(&dg, p), expected, "{dims:?} {n:?} at {p:?}");
+                        if expected {
+                            on += 1;
+                        } else {
+                            off += 1;
+                        }
+                    }
+                }
+                assert!(on > 400 && off > 400, "both answers exercised: {on} {off}");
+            }
+        }
+    }
+
+    #[test]
+    fn resumed_lookups_equal_root_lookups() {
+        for (dims, b) in [
+            ([3602u64, 2394, 80], 64u32),
+            ([200, 130, 70], 16),
+            ([61, 1, 7], 8),
+        ] {
+            let geo = Geometry::new(dims, b, 2).unwrap();
+            let dg = DeviceGeometry::new(&geo).unwrap();
+            for seed in 1..4u64 {
+                let states = random_cut(&geo, seed * 7907, 0.9);
+                let pt = build(&geo, |n| states[n as usize]).unwrap();
+                let mut rng = Rng(seed);
+                let (mut resumed, mut lookups) = (0, 0);
+                // walks along random rays, resuming every lookup at the previous one's parent
+                for _ in 0..200 {
+                    let o = [0, 1, 2].map(|a| rng.unit() * dims[a] as f64);
+                    let d = [0, 1, 2].map(|_| rng.unit() - 0.5);
+                    let mut start = None;
+                    for k in 0..64 {
+                        let t = k as f64 * (dims[0] + dims[1]) as f64 / 256.0;
+                        let p = [0, 1, 2].map(|a| (o[a] + t * d[a]) as f32);
+                        let root = find_leaf(&pt, &dg, p);
+                        if start.is_some_and(|s: Inner| s.holds(&dg, p)) {
+                            resumed += 1;
+                        }
+                        let (leaf, parent) = find_leaf_from(&pt, &dg, p, start);
+                        assert_eq!(leaf, root, "{p:?} from {start:?}");
+                        lookups += 1;
+                        start = parent;
+                    }
+                }
+                assert!(resumed * 4 > lookups, "{resumed} of {lookups} resumed");
+            }
+        }
     }
 }

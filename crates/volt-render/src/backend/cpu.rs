@@ -1,7 +1,8 @@
 //! The reference ray caster: the same page table and traversal as the CUDA kernel, on the CPU.
 //!
-//! Per pixel: clip the ray to the volume; then kd-restart — descend from the root with
-//! [`find_leaf`] at the current parameter, march the leaf's part of the ray (or skip it if the
+//! Per pixel: clip the ray to the volume; then kd-restart — descend with
+//! [`find_leaf_from`] at the current parameter (from the root, or from the previous leaf's
+//! parent when the point is inside it: the same leaf either way), march the leaf's part of the ray (or skip it if the
 //! leaf is empty), and restart at its exit. Samples lie on the global grid of
 //! [`super::SampleGrid`]; each is interpolated trilinearly inside the leaf's brick, coloured by
 //! the LUT and composited front to back with opacity correction and a Kahan-summed optical
@@ -36,7 +37,7 @@ use volt_format::page_table::{DeviceGeometry, Entry, STATUS_DATA, STATUS_EMPTY, 
 
 use super::{clip_ray, leaf_box, level_step, RenderError, RenderParams, RenderStats, SampleGrid};
 use crate::image::Image;
-use crate::pagetable::{data_block, find_leaf};
+use crate::pagetable::{data_block, find_leaf_from, resume_exact, Inner};
 use crate::store::{BrickStore, CELL};
 use crate::transfer::LutMapping;
 
@@ -269,6 +270,8 @@ struct Context<'a> {
     /// Largest number of leaves a ray may visit: a ray crosses at most `bx + by + bz`
     /// level-0 bricks, so this is generous, and exists only to guarantee termination.
     max_visits: u32,
+    /// Whether lookups may resume at the previous leaf's parent ([`resume_exact`]).
+    resume: bool,
     /// Premultiplied background.
     background: [f32; 4],
     /// Per store block (empty where not computed), per macro cell `i` (x fastest): 0 when
@@ -354,6 +357,7 @@ impl<'a> Context<'a> {
                 width: hi - lo,
             },
             max_visits: 4 * (b[0] + b[1] + b[2]) + 64,
+            resume: resume_exact(dg),
             background: [bg[0] * bg[3], bg[1] * bg[3], bg[2] * bg[3], bg[3]],
             transparent: Vec::new(),
             cells: store.cells_per_axis() as usize,
@@ -448,6 +452,8 @@ impl<'a> Context<'a> {
         // it back in the leaf just left.
         let mut crossed: [Option<f32>; 3] = [None; 3];
         let mut visits = 0u32;
+        // The previous leaf's parent, where the next lookup resumes when it is on the way.
+        let mut resume: Option<Inner> = None;
         while t_cur < t1 {
             visits += 1;
             if visits > self.max_visits {
@@ -464,7 +470,10 @@ impl<'a> Context<'a> {
             // across one more face, so three suffice unless the table is inconsistent.
             let mut found = None;
             for _ in 0..4 {
-                let leaf = find_leaf(self.pt, self.dg, p);
+                let (leaf, parent) = find_leaf_from(self.pt, self.dg, p, resume);
+                if self.resume {
+                    resume = parent;
+                }
                 let (lo, hi) = leaf_box(self.dg, leaf.level, leaf.coord);
                 let mut exit = [f64::INFINITY; 3];
                 for a in 0..3 {

@@ -369,6 +369,11 @@ pub struct IncoreBench {
     /// The default variant, without the missing-voxel check (what a volume without missing
     /// voxels costs), ms.
     pub paged_no_check_ms: Summary,
+    /// The default variant and [`RenderKernel::Flat`] with every leaf lookup from the root
+    /// ([`Renderer::resume_lookups`] off), ms: what resuming at the last leaf's parent saves.
+    pub paged_no_resume_ms: Summary,
+    /// [`RenderKernel::Flat`] with every lookup from the root, ms.
+    pub flat_no_resume_ms: Summary,
 }
 
 /// The render kernels with one thread-block shape.
@@ -501,6 +506,24 @@ pub fn bench_incore_vs_paged(
         renderer.render(gpu, &p, &pt, &o.dg, &cache, &rays)?;
         let no_check = renderer.time_kernel(gpu, &p, &cache, opts.repeats)?;
         renderer.missing_voxels = missing;
+        renderer.resume_lookups = false;
+        let mut no_resume = Vec::new();
+        for k in [default_kernel, RenderKernel::Flat] {
+            renderer.kernel = k;
+            let (img, _) = renderer.render(gpu, &p, &pt, &o.dg, &cache, &rays)?;
+            if img != reference {
+                kernels_differing.push(format!("{} without resume", k.name()));
+            }
+            renderer.time_kernel(gpu, &p, &cache, opts.warmup)?;
+            no_resume.push(Summary::of(&renderer.time_kernel(
+                gpu,
+                &p,
+                &cache,
+                opts.repeats,
+            )?));
+        }
+        renderer.resume_lookups = true;
+        renderer.kernel = default_kernel;
         let (paged_img, paged_stats) = renderer.render(gpu, &p, &pt, &o.dg, &cache, &rays)?;
         renderer.time_kernel(gpu, &p, &cache, opts.warmup)?;
         let paged = renderer.time_kernel(gpu, &p, &cache, opts.repeats)?;
@@ -529,6 +552,8 @@ pub fn bench_incore_vs_paged(
             blocks,
             missing_check: missing,
             paged_no_check_ms: Summary::of(&no_check),
+            paged_no_resume_ms: no_resume[0],
+            flat_no_resume_ms: no_resume[1],
         });
     }
     Ok(out)

@@ -126,7 +126,7 @@ mod tests {
     ) -> (Image, RenderStats) {
         let dir = tempfile::tempdir().unwrap();
         let d = dir.path();
-        let fc = FrameConst::new(params, &vol.dg, rays, true, true);
+        let fc = FrameConst::new(params, &vol.dg, rays, true, true, true);
         write(d, "frame.bin", bytemuck::bytes_of(&fc));
         write(d, "volume.bin", bytemuck::cast_slice(volume));
         write(d, "lut.bin", bytemuck::cast_slice(&params.lut));

@@ -181,6 +181,10 @@ mod tests {
                 if r.missing_check { "on" } else { "off" },
                 r.paged_no_check_ms.median
             );
+            println!(
+                "  lookups from the root every time (no resume): default {:.3} ms, flat {:.3} ms",
+                r.paged_no_resume_ms.median, r.flat_no_resume_ms.median
+            );
             let bs: Vec<String> = r
                 .blocks
                 .iter()

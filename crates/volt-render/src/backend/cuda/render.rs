@@ -28,6 +28,8 @@ const FLAG_STATS: u32 = 4;
 /// The volume has missing voxels: `volt_sample` checks samples near a texel plane for a NaN
 /// corner that the texture unit gave a zero weight.
 const FLAG_MISSING: u32 = 8;
+/// Leaf lookups may resume at the previous leaf's parent ([`crate::pagetable::resume_exact`]).
+const FLAG_RESUME: u32 = 16;
 
 /// Everything constant over a frame, as the kernels read it (`VoltFrame` in
 /// `kernels/volt_march.h`; the sizes are asserted on both sides).
@@ -71,6 +73,7 @@ impl FrameConst {
         rays: &RayGen,
         stats: bool,
         missing: bool,
+        resume: bool,
     ) -> FrameConst {
         let mut level_delta = [0.0; DEVICE_MAX_LEVELS];
         let mut inv_scale = [[0.0; 3]; DEVICE_MAX_LEVELS];
@@ -97,6 +100,9 @@ impl FrameConst {
         }
         if missing {
             flags |= FLAG_MISSING;
+        }
+        if resume && crate::pagetable::resume_exact(dg) {
+            flags |= FLAG_RESUME;
         }
         FrameConst {
             geo: *dg,
@@ -263,6 +269,10 @@ pub struct Renderer {
     /// checked for a NaN corner of zero texture weight (`volt_sample` in kernels/render.cu).
     /// Off only for volumes without one, where the check cannot change a pixel.
     pub missing_voxels: bool,
+    /// Leaf lookups resume at the previous leaf's parent where that is exact (on by default;
+    /// [`crate::pagetable::find_leaf_from`]): the same leaves, fewer dependent loads. Off
+    /// only to measure what it saves.
+    pub resume_lookups: bool,
     /// Loop structure and register budget of the render kernel (see [`RenderKernel`]).
     pub kernel: RenderKernel,
     /// Thread block (pixels along x, y): [`block_from_env`]; launches refuse a block that is
@@ -403,6 +413,7 @@ impl Renderer {
             lut: None,
             collect_stats: true,
             missing_voxels: true,
+            resume_lookups: true,
             kernel: RenderKernel::from_env(),
             block: block_from_env(),
         })
@@ -483,7 +494,14 @@ impl Renderer {
                 dg.num_levels
             )));
         }
-        let fc = FrameConst::new(params, dg, rays, self.collect_stats, self.missing_voxels);
+        let fc = FrameConst::new(
+            params,
+            dg,
+            rays,
+            self.collect_stats,
+            self.missing_voxels,
+            self.resume_lookups,
+        );
         gpu.stream
             .memcpy_htod(bytemuck::bytes_of(&fc), &mut self.frame)
             .map_err(|e| driver_err("uploading the frame constants", e))?;
@@ -873,7 +891,7 @@ mod tests {
             [0.0; 3],
             [1.0; 3],
         );
-        let f = FrameConst::new(&p, &dg, &rays, true, false);
+        let f = FrameConst::new(&p, &dg, &rays, true, false, true);
         for l in 0..dg.num_levels {
             assert_eq!(f.level_delta[l as usize], level_step(&dg, l, 0.37));
         }
@@ -884,7 +902,7 @@ mod tests {
             (f.lut_lo, f.lut_scale, f.lut_max_coord),
             (m.lo, m.scale, m.max_coord)
         );
-        assert_eq!(f.flags, FLAG_ET | FLAG_STATS);
+        assert_eq!(f.flags, FLAG_ET | FLAG_STATS | FLAG_RESUME);
         let b = dg.levels[0].bricks;
         assert_eq!(f.max_visits, 4 * (b[0] + b[1] + b[2]) + 64);
     }
