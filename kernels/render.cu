@@ -13,13 +13,6 @@
 //   float approximations, copied in volt_march.h.
 #include "volt_march.h"
 
-// Brick-cache texel coordinate of stored-voxel coordinate u (voxel j's centre at j) of the
-// brick in cache block `blk`: the texture unit puts texel i's centre at i + 0.5.
-__device__ __forceinline__ float volt_tex_coord(double base_plus_t, unsigned int blk,
-                                                unsigned int brick) {
-    return (float)(base_plus_t + ((double)(blk * brick) + 0.5));
-}
-
 // The largest float below x (cpu.rs `below`).
 __device__ __forceinline__ float volt_below(float x) {
     if (x > 0.0f) return __uint_as_float(__float_as_uint(x) - 1u);
@@ -67,8 +60,11 @@ struct VoltLeafMarch {
     VoltGrid grid;
     double k, k_hi;
     double t_exit;  // where the ray leaves the leaf
+    // The brick cache's texel coordinate of the sample at ray parameter t is base + t·slope:
+    // March::leaf's stored-voxel coordinate (voxel j's centre at j) plus the cache block's
+    // offset and the texture unit's half texel (texel i's centre at i + 0.5), added once here
+    // rather than per sample.
     double base[3], slope[3];
-    unsigned int bb[3];  // the cache block
     unsigned int level;  // ~0u before the first leaf
 };
 
@@ -96,15 +92,14 @@ __device__ __forceinline__ void volt_leaf_setup(const VoltFrame& f, const double
     m.t_exit = t_exit;
     m.level = level;
     const uint3 blk = volt_block_of(leaf.entry);
-    m.bb[0] = blk.x;
-    m.bb[1] = blk.y;
-    m.bb[2] = blk.z;
+    const unsigned int bb[3] = {blk.x, blk.y, blk.z};
     const double g = (double)f.geo.ghost;
     const double core = (double)f.geo.core;
     const unsigned int cc[3] = {leaf.coord.x, leaf.coord.y, leaf.coord.z};
 #pragma unroll
     for (int a = 0; a < 3; ++a) {
-        m.base[a] = o[a] * f.inv_scale[level][a] - (double)cc[a] * core + g - 0.5;
+        const double local = o[a] * f.inv_scale[level][a] - (double)cc[a] * core + g - 0.5;
+        m.base[a] = local + ((double)(bb[a] * f.geo.brick) + 0.5);
         m.slope[a] = d[a] * f.inv_scale[level][a];
     }
 }
@@ -119,10 +114,9 @@ __device__ __forceinline__ bool volt_leaf_sample(const VoltFrame& f, cudaTexture
     if (w <= 0.0) return false;
     acc.covered = end;
     const double t = volt_grid_pos(m.grid, kk);
-    const unsigned int brick = f.geo.brick;
     float x[3];
 #pragma unroll
-    for (int a = 0; a < 3; ++a) x[a] = volt_tex_coord(m.base[a] + t * m.slope[a], m.bb[a], brick);
+    for (int a = 0; a < 3; ++a) x[a] = (float)(m.base[a] + t * m.slope[a]);
     volt_count(st, VOLT_STAT_SAMPLES);
     const float v = volt_sample(f, bricks, x[0], x[1], x[2]);
     float rgba[4];
@@ -205,8 +199,7 @@ __device__ __forceinline__ bool volt_locate(const VoltFrame& f, const unsigned i
         const unsigned int lc[3] = {leaf.coord.x, leaf.coord.y, leaf.coord.z};
         double lo[3], hi[3], ex[3];
         for (int a = 0; a < 3; ++a) {
-            const double span = (double)f.geo.core *
-                                (double)(1ull << f.geo.levels[leaf.level].scale_log2[a]);
+            const double span = f.span[leaf.level][a];
             lo[a] = (double)lc[a] * span;
             hi[a] = fmin(lo[a] + span, f.dims[a]);
             ex[a] = VOLT_INF_D;

@@ -32,6 +32,7 @@ struct VoltFrame {
     double dims[3];                         // geo.dims as double
     double level_delta[VOLT_DEVICE_MAX_LEVELS];  // level_step(dg, l, step)
     double inv_scale[VOLT_DEVICE_MAX_LEVELS][3]; // 2^-scale_log2
+    double span[VOLT_DEVICE_MAX_LEVELS][3];      // core · 2^scale_log2 (leaf_box's span)
     double inv_unit;                        // 1 / unit_length
     unsigned int width, height;
     unsigned int max_visits;                // 4·(bx + by + bz) + 64 of level 0
@@ -49,7 +50,7 @@ struct VoltFrame {
 #define VOLT_FLAG_STATS 4u
 #define VOLT_FLAG_MISSING 8u  // the volume has missing voxels: volt_sample's cell check
 #define VOLT_FLAG_RESUME 16u  // lookups may resume at the last leaf's parent (resume_exact)
-static_assert(sizeof(VoltFrame) == 800 + 176 + 24 + 192 + 576 + 8 + 16 + 16 + 16 + 16 + 16 + 16,
+static_assert(sizeof(VoltFrame) == 800 + 176 + 24 + 192 + 576 + 576 + 8 + 16 + 16 + 16 + 16 + 16 + 16,
               "FrameConst size in render.rs");
 
 // Counters, in the order of RenderStats in backend/mod.rs (GpuStats in render.rs).

@@ -41,6 +41,9 @@ pub(crate) struct FrameConst {
     dims: [f64; 3],
     level_delta: [f64; DEVICE_MAX_LEVELS],
     inv_scale: [[f64; 3]; DEVICE_MAX_LEVELS],
+    /// A brick's extent per level and axis in level-0 voxels, `core · 2^scale_log2` (exact), as
+    /// `backend::leaf_box` computes it.
+    span: [[f64; 3]; DEVICE_MAX_LEVELS],
     inv_unit: f64,
     width: u32,
     height: u32,
@@ -61,7 +64,7 @@ pub(crate) struct FrameConst {
 }
 const _: () = assert!(
     std::mem::size_of::<FrameConst>()
-        == 800 + 176 + 24 + 192 + 576 + 8 + 16 + 16 + 16 + 16 + 16 + 16
+        == 800 + 176 + 24 + 192 + 576 + 576 + 8 + 16 + 16 + 16 + 16 + 16 + 16
 );
 
 impl FrameConst {
@@ -77,10 +80,12 @@ impl FrameConst {
     ) -> FrameConst {
         let mut level_delta = [0.0; DEVICE_MAX_LEVELS];
         let mut inv_scale = [[0.0; 3]; DEVICE_MAX_LEVELS];
+        let mut span = [[0.0; 3]; DEVICE_MAX_LEVELS];
         for l in 0..(dg.num_levels as usize).min(DEVICE_MAX_LEVELS) {
             let s = dg.levels[l].scale_log2;
             level_delta[l] = level_step(dg, l as u32, params.step);
             inv_scale[l] = [0, 1, 2].map(|a| 1.0 / (1u64 << s[a]) as f64);
+            span[l] = [0, 1, 2].map(|a| dg.core as f64 * (1u64 << s[a]) as f64);
         }
         let n = params.lut.len();
         let map = LutMapping::new(params.lut_range, n);
@@ -110,6 +115,7 @@ impl FrameConst {
             dims: [0, 1, 2].map(|a| dg.dims[a] as f64),
             level_delta,
             inv_scale,
+            span,
             inv_unit: 1.0 / params.unit_length,
             width: params.width,
             height: params.height,
@@ -896,6 +902,10 @@ mod tests {
             assert_eq!(f.level_delta[l as usize], level_step(&dg, l, 0.37));
         }
         assert_eq!(f.inv_scale[2], [0.25, 0.25, 0.25]);
+        for l in 0..dg.num_levels {
+            let (lo, _) = crate::backend::leaf_box(&dg, l, [1, 1, 1]);
+            assert_eq!(f.span[l as usize], lo);
+        }
         assert_eq!(f.background, [0.25, 0.125, 0.5, 0.5]);
         let m = LutMapping::new((271.0, 305.0), 2);
         assert_eq!(
