@@ -158,20 +158,20 @@ __device__ __forceinline__ bool volt_leaf_sample(const VoltFrame& f, cudaTexture
 }
 
 // Where the traversal stands between leaves (Context::ray's loop state).
+// The next lookup is always at the exit of the leaf before (or at t0), so its point is
+// computed when that leaf is found: three floats live between lookups instead of the faces
+// crossed (cpu.rs `crossed`) and whether each was.
 struct VoltWalk {
     double t_cur;
-    bool has_face[3];  // faces through which the previous leaf was left (cpu.rs `crossed`)
-    float face[3];
+    float p[3];  // the lookup point at t_cur, pushed across the faces crossed to get there
     unsigned int visits;
     VoltInner resume;  // the previous leaf's parent (cpu.rs `resume`), level ~0u if none
 };
 
-__device__ __forceinline__ void volt_walk_init(VoltWalk& w, double t0) {
+__device__ __forceinline__ void volt_walk_init(VoltWalk& w, const double o[3], const double d[3],
+                                               double t0) {
     w.t_cur = t0;
-    for (int a = 0; a < 3; ++a) {
-        w.has_face[a] = false;
-        w.face[a] = 0.0f;
-    }
+    for (int a = 0; a < 3; ++a) w.p[a] = (float)(o[a] + t0 * d[a]);
     w.visits = 0;
     w.resume.level = ~0u;
 }
@@ -187,12 +187,7 @@ __device__ __forceinline__ bool volt_locate(const VoltFrame& f, const unsigned i
         volt_count(st, VOLT_STAT_CAPPED);
         return false;
     }
-    float p[3];
-    for (int a = 0; a < 3; ++a) {
-        p[a] = (float)(o[a] + w.t_cur * d[a]);
-        if (w.has_face[a])
-            p[a] = d[a] > 0.0 ? fmaxf(p[a], w.face[a]) : fminf(p[a], volt_below(w.face[a]));
-    }
+    float p[3] = {w.p[0], w.p[1], w.p[2]};
     for (int attempt = 0; attempt < 4; ++attempt) {
         leaf = volt_find_leaf_from(pt, f.geo, make_float3(p[0], p[1], p[2]), &w.resume);
         if (!(f.flags & VOLT_FLAG_RESUME)) w.resume.level = ~0u;
@@ -211,8 +206,12 @@ __device__ __forceinline__ bool volt_locate(const VoltFrame& f, const unsigned i
         const double te = fmin(fmin(fmin(ex[0], ex[1]), ex[2]), t1);
         if (te > w.t_cur) {
             for (int a = 0; a < 3; ++a) {
-                w.has_face[a] = ex[a] == te;
-                w.face[a] = (float)(d[a] > 0.0 ? hi[a] : lo[a]);
+                // cpu.rs: the point at te, forced onto the far side of the faces left through
+                w.p[a] = (float)(o[a] + te * d[a]);
+                if (ex[a] == te) {
+                    const float face = (float)(d[a] > 0.0 ? hi[a] : lo[a]);
+                    w.p[a] = d[a] > 0.0 ? fmaxf(w.p[a], face) : fminf(w.p[a], volt_below(face));
+                }
             }
             t_exit = te;
             return true;
@@ -266,7 +265,7 @@ __device__ bool volt_cast(const VoltFrame& f, const unsigned int* __restrict__ p
     VoltRay r;
     if (!volt_ray_setup(f, o, d, r, acc, st)) return false;
     VoltWalk w;
-    volt_walk_init(w, r.t0);
+    volt_walk_init(w, o, d, r.t0);
     VoltLeafMarch m;
     volt_march_init(m);
     while (w.t_cur < r.t1) {
@@ -311,7 +310,7 @@ __device__ bool volt_cast_flat(const VoltFrame& f, const unsigned int* __restric
     VoltRay r;
     if (!volt_ray_setup(f, o, d, r, acc, st)) return false;
     VoltWalk w;
-    volt_walk_init(w, r.t0);
+    volt_walk_init(w, o, d, r.t0);
     VoltLeafMarch m;
     volt_march_init(m);  // no leaf yet: m.k = m.k_hi
     while (true) {
