@@ -115,7 +115,9 @@ int main(int argc, char** argv) {
     const cudaTextureObject_t vtex = emu_register(volume.data(), ax, ay, az, 1);
     const cudaTextureObject_t ltex = emu_register(lut.data(), a4, 1, 1, 4);
     std::vector<unsigned> pt;
-    if (k == "render" || k == "render_flat" || k == "render_vote") pt = load<unsigned>(dir + "/pt.bin");
+    if (k == "render" || k == "render_flat" || k == "render_vote" || k == "render_pf" ||
+        k == "render_flat_pf")
+        pt = load<unsigned>(dir + "/pt.bin");
     std::vector<float4> out((size_t)frame.width * frame.height);
     unsigned long long stats[VOLT_NUM_STATS] = {0};
     blockDim = {16, 8, 1};
@@ -131,6 +133,10 @@ int main(int argc, char** argv) {
                         volt_render_flat(&frame, pt.data(), vtex, ltex, out.data(), stats);
                     else if (k == "render_vote")
                         volt_render_vote(&frame, pt.data(), vtex, ltex, out.data(), stats);
+                    else if (k == "render_pf")
+                        volt_render_pf(&frame, pt.data(), vtex, ltex, out.data(), stats);
+                    else if (k == "render_flat_pf")
+                        volt_render_flat_pf(&frame, pt.data(), vtex, ltex, out.data(), stats);
                     else
                         volt_incore(&frame, vtex, ltex, out.data(), stats);
                 }

@@ -32,10 +32,14 @@ __device__ __forceinline__ float volt_below(float x) {
 // sample within VOLT_WEIGHT_ZONE of a texel plane can miss a NaN corner that the CPU sees. For
 // such samples, when the volume has missing voxels and the value came out valid, the cell is
 // fetched once more, moved to the cell's centre along those axes, where both corners weigh 1/2.
+//
+// Whether the second fetch is needed depends on the coordinates only, not on the first fetch's
+// value (a NaN value stays NaN either way), so both can be in flight together and a fetch
+// issued ahead of its use (the prefetching loops) does not wait here.
 __device__ __forceinline__ float volt_sample(const VoltFrame& f, cudaTextureObject_t bricks,
                                              float x, float y, float z) {
     const float v = tex3D<float>(bricks, x, y, z);
-    if (!(f.flags & VOLT_FLAG_MISSING) || isnan(v)) return v;
+    if (!(f.flags & VOLT_FLAG_MISSING)) return v;
     float p[3] = {x, y, z};
     bool near = false;
 #pragma unroll
@@ -104,21 +108,37 @@ __device__ __forceinline__ void volt_leaf_setup(const VoltFrame& f, const double
     }
 }
 
-// Sample kk of leaf m (one step of March::leaf). Returns true when the ray is finished.
-__device__ __forceinline__ bool volt_leaf_sample(const VoltFrame& f, cudaTextureObject_t bricks,
-                                                 cudaTextureObject_t lut, const float dir[3],
-                                                 float dir_world, const VoltLeafMarch& m,
-                                                 double kk, VoltAccum& acc, VoltCounters& st) {
+// Texel coordinates of sample kk of leaf m.
+__device__ __forceinline__ void volt_leaf_pos(const VoltLeafMarch& m, double kk, float x[3]) {
+    const double t = volt_grid_pos(m.grid, kk);
+#pragma unroll
+    for (int a = 0; a < 3; ++a) x[a] = (float)(m.base[a] + t * m.slope[a]);
+}
+
+// The brick cache at sample kk of leaf m.
+__device__ __forceinline__ float volt_leaf_fetch(const VoltFrame& f, cudaTextureObject_t bricks,
+                                                 const VoltLeafMarch& m, double kk) {
+    float x[3];
+    volt_leaf_pos(m, kk, x);
+    return volt_sample(f, bricks, x[0], x[1], x[2]);
+}
+
+// Sample kk of leaf m (one step of March::leaf), given its value v when FETCHED (fetched ahead
+// by the prefetching loops), else fetching it. Returns true when the ray is finished.
+template <bool FETCHED>
+__device__ __forceinline__ bool volt_leaf_step(const VoltFrame& f, cudaTextureObject_t bricks,
+                                               cudaTextureObject_t lut, const float dir[3],
+                                               float dir_world, const VoltLeafMarch& m,
+                                               double kk, float v_ahead, VoltAccum& acc,
+                                               VoltCounters& st) {
     const double end = volt_grid_end(m.grid, kk);
     const double w = end - acc.covered;
     if (w <= 0.0) return false;
     acc.covered = end;
-    const double t = volt_grid_pos(m.grid, kk);
     float x[3];
-#pragma unroll
-    for (int a = 0; a < 3; ++a) x[a] = (float)(m.base[a] + t * m.slope[a]);
+    volt_leaf_pos(m, kk, x);
     volt_count(st, VOLT_STAT_SAMPLES);
-    const float v = volt_sample(f, bricks, x[0], x[1], x[2]);
+    const float v = FETCHED ? v_ahead : volt_sample(f, bricks, x[0], x[1], x[2]);
     float rgba[4];
     bool is_missing;
     if (isnan(v)) {
@@ -155,6 +175,14 @@ __device__ __forceinline__ bool volt_leaf_sample(const VoltFrame& f, cudaTexture
         volt_shade(f, grad, dir, dir_world, rgb);
     }
     return volt_composite(f, acc, w, rgb, a0, st);
+}
+
+// Sample kk of leaf m, fetched here.
+__device__ __forceinline__ bool volt_leaf_sample(const VoltFrame& f, cudaTextureObject_t bricks,
+                                                 cudaTextureObject_t lut, const float dir[3],
+                                                 float dir_world, const VoltLeafMarch& m,
+                                                 double kk, VoltAccum& acc, VoltCounters& st) {
+    return volt_leaf_step<false>(f, bricks, lut, dir, dir_world, m, kk, 0.0f, acc, st);
 }
 
 // Where the traversal stands between leaves (Context::ray's loop state).
@@ -259,6 +287,11 @@ __device__ __forceinline__ bool volt_ray_setup(const VoltFrame& f, double o[3], 
 // One ray (Context::ray), loops nested as on the CPU: find a leaf, march all its samples,
 // find the next. A warp's lanes wait at each leaf for the lane with the most samples left in
 // its own leaf. Returns whether the ray met the volume.
+//
+// With PF, each sample's brick-cache fetch is issued one sample ahead, so that its latency
+// overlaps the LUT fetch and compositing of the sample before (the texture fetch is pure: the
+// same values, the same pixels; the fetch ahead of a ray's last sample is wasted).
+template <bool PF>
 __device__ bool volt_cast(const VoltFrame& f, const unsigned int* __restrict__ pt,
                           cudaTextureObject_t bricks, cudaTextureObject_t lut, double o[3],
                           double d[3], VoltAccum& acc, VoltCounters& st) {
@@ -277,10 +310,14 @@ __device__ bool volt_cast(const VoltFrame& f, const unsigned int* __restrict__ p
             volt_count(st, VOLT_STAT_DATA_LEAVES);
             volt_leaf_setup(f, o, d, r.t0, r.t1, leaf, w.t_cur, t_exit, m);
             bool done = false;
+            float v_next = 0.0f;
+            if (PF && m.k < m.k_hi) v_next = volt_leaf_fetch(f, bricks, m, m.k);
             while (m.k < m.k_hi) {
                 const double kk = m.k;
                 m.k += 1.0;
-                if (volt_leaf_sample(f, bricks, lut, r.dir, r.dir_world, m, kk, acc, st)) {
+                const float v = v_next;
+                if (PF && m.k < m.k_hi) v_next = volt_leaf_fetch(f, bricks, m, m.k);
+                if (volt_leaf_step<PF>(f, bricks, lut, r.dir, r.dir_world, m, kk, v, acc, st)) {
                     done = true;
                     break;
                 }
@@ -303,7 +340,8 @@ __device__ bool volt_cast(const VoltFrame& f, const unsigned int* __restrict__ p
 // until at least half of the warp's active lanes are there too, so that leaves are found by
 // many lanes at once (a leaf lookup costs several samples, and the warp pays for it each time
 // any lane does one). Identical results either way.
-template <bool VOTE>
+// PF as for volt_cast: each fetch one sample ahead within a leaf.
+template <bool VOTE, bool PF>
 __device__ bool volt_cast_flat(const VoltFrame& f, const unsigned int* __restrict__ pt,
                                cudaTextureObject_t bricks, cudaTextureObject_t lut, double o[3],
                                double d[3], VoltAccum& acc, VoltCounters& st) {
@@ -313,6 +351,7 @@ __device__ bool volt_cast_flat(const VoltFrame& f, const unsigned int* __restric
     volt_walk_init(w, o, d, r.t0);
     VoltLeafMarch m;
     volt_march_init(m);  // no leaf yet: m.k = m.k_hi
+    float v_next = 0.0f;  // with PF: the value at sample m.k of the leaf (when one is left)
     while (true) {
         const bool used_up = !(m.k < m.k_hi);
 #ifndef VOLT_HOST_EMULATION
@@ -343,18 +382,22 @@ __device__ bool volt_cast_flat(const VoltFrame& f, const unsigned int* __restric
                 w.t_cur = t_exit;
                 continue;
             }
+            if (PF) v_next = volt_leaf_fetch(f, bricks, m, m.k);
         }
         const double kk = m.k;
         m.k += 1.0;
-        if (volt_leaf_sample(f, bricks, lut, r.dir, r.dir_world, m, kk, acc, st)) break;
+        const float v = v_next;
+        if (PF && m.k < m.k_hi) v_next = volt_leaf_fetch(f, bricks, m, m.k);
+        if (volt_leaf_step<PF>(f, bricks, lut, r.dir, r.dir_world, m, kk, v, acc, st)) break;
         if (!(m.k < m.k_hi)) w.t_cur = m.t_exit;
     }
     return true;
 }
 
 // One thread per pixel, in 2D blocks of at most 128 threads whose size is a multiple of 32 (the
-// counters are reduced per warp); LOOP picks volt_cast (0), volt_cast_flat (1) or
-// volt_cast_flat with votes (2). `out` is
+// counters are reduced per warp); LOOP picks volt_cast (0), volt_cast_flat (1),
+// volt_cast_flat with votes (2), or with fetches one sample ahead volt_cast (3) or
+// volt_cast_flat (4). `out` is
 // width·height float4, row-major, top row first, premultiplied (crate::image::Image). `stats`
 // may be null when VOLT_FLAG_STATS is off.
 template <int LOOP>
@@ -375,9 +418,12 @@ __device__ __forceinline__ void volt_render_body(const VoltFrame* __restrict__ f
         volt_make_ray(f.ray, px, py, o, d);
         VoltAccum acc;
         volt_accum_init(acc, 0.0);
-        const bool hit = LOOP == 0   ? volt_cast(f, pt, bricks, lut, o, d, acc, st)
-                         : LOOP == 1 ? volt_cast_flat<false>(f, pt, bricks, lut, o, d, acc, st)
-                                     : volt_cast_flat<true>(f, pt, bricks, lut, o, d, acc, st);
+        const bool hit =
+            LOOP == 0   ? volt_cast<false>(f, pt, bricks, lut, o, d, acc, st)
+            : LOOP == 1 ? volt_cast_flat<false, false>(f, pt, bricks, lut, o, d, acc, st)
+            : LOOP == 2 ? volt_cast_flat<true, false>(f, pt, bricks, lut, o, d, acc, st)
+            : LOOP == 3 ? volt_cast<true>(f, pt, bricks, lut, o, d, acc, st)
+                        : volt_cast_flat<false, true>(f, pt, bricks, lut, o, d, acc, st);
         out[(size_t)py * f.width + px] = volt_finish(f, acc, hit, st);
     }
     if (f.flags & VOLT_FLAG_STATS) volt_counters_flush(st, stats);
@@ -418,6 +464,18 @@ extern "C" __global__ void volt_render_vote(VOLT_RENDER_ARGS) {
 }
 extern "C" __global__ void __launch_bounds__(128, 5) volt_render_vote_r96(VOLT_RENDER_ARGS) {
     volt_render_body<2>(frame, pt, bricks, lut, out, stats);
+}
+extern "C" __global__ void volt_render_pf(VOLT_RENDER_ARGS) {
+    volt_render_body<3>(frame, pt, bricks, lut, out, stats);
+}
+extern "C" __global__ void __launch_bounds__(128, 5) volt_render_pf_r96(VOLT_RENDER_ARGS) {
+    volt_render_body<3>(frame, pt, bricks, lut, out, stats);
+}
+extern "C" __global__ void volt_render_flat_pf(VOLT_RENDER_ARGS) {
+    volt_render_body<4>(frame, pt, bricks, lut, out, stats);
+}
+extern "C" __global__ void __launch_bounds__(128, 5) volt_render_flat_pf_r96(VOLT_RENDER_ARGS) {
+    volt_render_body<4>(frame, pt, bricks, lut, out, stats);
 }
 
 // Self-test probe of the traversal: find_leaf for n points (x, y, z), writing per point

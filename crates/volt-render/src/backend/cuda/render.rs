@@ -316,11 +316,19 @@ pub enum RenderKernel {
     Vote,
     /// The flat loop with votes, at most 96 registers (`volt_render_vote_r96`).
     VoteRegs96,
+    /// Nested loops, each sample's brick fetch issued one sample ahead (`volt_render_pf`).
+    Prefetch,
+    /// Nested loops with fetches ahead, at most 96 registers (`volt_render_pf_r96`).
+    PrefetchRegs96,
+    /// The flat loop with fetches ahead (`volt_render_flat_pf`).
+    FlatPrefetch,
+    /// The flat loop with fetches ahead, at most 96 registers (`volt_render_flat_pf_r96`).
+    FlatPrefetchRegs96,
 }
 
 impl RenderKernel {
     /// Every variant, for benchmarks.
-    pub const ALL: [RenderKernel; 9] = [
+    pub const ALL: [RenderKernel; 13] = [
         RenderKernel::Compiler,
         RenderKernel::Regs96,
         RenderKernel::Regs80,
@@ -330,13 +338,17 @@ impl RenderKernel {
         RenderKernel::FlatRegs80,
         RenderKernel::Vote,
         RenderKernel::VoteRegs96,
+        RenderKernel::Prefetch,
+        RenderKernel::PrefetchRegs96,
+        RenderKernel::FlatPrefetch,
+        RenderKernel::FlatPrefetchRegs96,
     ];
 
     /// The variant used unless `VOLT_RENDER_KERNEL` names another.
     pub const DEFAULT: RenderKernel = RenderKernel::Compiler;
 
     /// Short name: `compiler`, `r96`, `r80`, `r64`, `flat`, `flat-r96`, `flat-r80`, `vote`,
-    /// `vote-r96` (what `VOLT_RENDER_KERNEL` takes).
+    /// `vote-r96`, `pf`, `pf-r96`, `flat-pf`, `flat-pf-r96` (what `VOLT_RENDER_KERNEL` takes).
     pub fn name(self) -> &'static str {
         match self {
             RenderKernel::Compiler => "compiler",
@@ -348,6 +360,10 @@ impl RenderKernel {
             RenderKernel::FlatRegs80 => "flat-r80",
             RenderKernel::Vote => "vote",
             RenderKernel::VoteRegs96 => "vote-r96",
+            RenderKernel::Prefetch => "pf",
+            RenderKernel::PrefetchRegs96 => "pf-r96",
+            RenderKernel::FlatPrefetch => "flat-pf",
+            RenderKernel::FlatPrefetchRegs96 => "flat-pf-r96",
         }
     }
 
@@ -363,6 +379,10 @@ impl RenderKernel {
             RenderKernel::FlatRegs80 => "volt_render_flat_r80",
             RenderKernel::Vote => "volt_render_vote",
             RenderKernel::VoteRegs96 => "volt_render_vote_r96",
+            RenderKernel::Prefetch => "volt_render_pf",
+            RenderKernel::PrefetchRegs96 => "volt_render_pf_r96",
+            RenderKernel::FlatPrefetch => "volt_render_flat_pf",
+            RenderKernel::FlatPrefetchRegs96 => "volt_render_flat_pf_r96",
         }
     }
 
