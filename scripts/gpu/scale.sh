@@ -11,6 +11,8 @@
 # median cut/page ms, median whole-frame wall time (the stats' wall_ms), and the cut's bricks
 # per level (which show the work bounded by the screen, not the volume). Needs .dev/bin
 # (scripts/gpu/build.sh). Deletes each volume after use (the machine's disk is 64 GB).
+# VOLT_SCALE_KERNELS="flat pf …" renders each size once more (overlap on) with each of those
+# render kernel variants (VOLT_RENDER_KERNEL) and checks their frames equal the default's.
 set -uo pipefail
 cd "$(dirname "$0")/../.." || exit 2
 OUT=${OUT:-$PWD/target/gpu-out}
@@ -28,13 +30,15 @@ for n in $sizes; do
   echo "synth+ingest $n³: $((SECONDS - s)) s, $(du -h "$v" | cut -f1)"
   # Twice: the next frame's cut and uploads after this frame's render (--overlap off), and
   # while the GPU renders it (--overlap on, the default); the frames must be byte-identical.
-  for ov in off on; do
+  for ov in off on ${VOLT_SCALE_KERNELS:-}; do
+    kernel="" mode=$ov
+    case $ov in off | on) ;; *) kernel=$ov mode=on ;; esac
     st=$OUT/scale-$n-overlap-$ov.jsonl
     rm -f "$st"
-    "$bin/volt-render" "$v" -o "$work/frames_$n-$ov/f_%03d.png" --backend cuda --size 1920x1080 \
+    VOLT_RENDER_KERNEL=$kernel "$bin/volt-render" "$v" -o "$work/frames_$n-$ov/f_%03d.png" --backend cuda --size 1920x1080 \
       --cache 4096 --orbit 24:25 --opacity 0:0,40:0,128:0.01,255:0.04 --stats "$st" --force \
-      --progress never --overlap $ov || echo "render $n (overlap $ov) failed"
-    python3 - "$st" "$n" "$ov" <<'PY'
+      --progress never --overlap $mode || echo "render $n ($ov) failed"
+    python3 - "$st" "$n" "${kernel:+kernel $kernel, }overlap $mode" <<'PY'
 import json, statistics, sys
 rows = [json.loads(l) for l in open(sys.argv[1])]
 n, ov = sys.argv[2], sys.argv[3]
@@ -45,7 +49,7 @@ up = statistics.median(r["uploads"] for r in tail)
 ahead = sum(r["paged_ahead"] for r in tail)
 lvl = tail[-1]["cut_per_level"]
 walls = [r["wall_ms"] for r in tail]
-print(f"size {n}³ overlap {ov}: render {r:.2f} ms, cut {c:.2f} ms, page {p:.2f} ms, table {t:.2f} ms, "
+print(f"size {n}³ {ov}: render {r:.2f} ms, cut {c:.2f} ms, page {p:.2f} ms, table {t:.2f} ms, "
       f"whole frame (wall) {w:.2f} ms ({1000/w:.0f} fps; min {min(walls):.2f}, max {max(walls):.2f}), "
       f"paged ahead {ahead}/{len(tail)}, uploads/frame {up:.0f}, "
       f"resident {tail[-1]['resident']}/{tail[-1]['blocks']}, samples {tail[-1]['render']['samples']}, cut per level {lvl}")
@@ -56,5 +60,13 @@ PY
   else
     echo "size $n³: FRAMES DIFFER with overlap"
   fi
+  for k in ${VOLT_SCALE_KERNELS:-}; do
+    if cmp -s <(cat "$work/frames_$n-on"/*.png) <(cat "$work/frames_$n-$k"/*.png); then
+      echo "size $n³: kernel $k frames identical to the default's"
+    else
+      echo "size $n³: kernel $k FRAMES DIFFER from the default's"
+    fi
+    rm -rf "$work/frames_$n-$k"
+  done
   rm -rf "$v" "$work/frames_$n-off" "$work/frames_$n-on"
 done
