@@ -342,65 +342,76 @@ impl<T: Voxel> LevelRun<T> {
             .clone()
             .flat_map(|by| self.own_bx.clone().map(move |bx| (bx, by)))
             .collect();
+        let (nx, rx0) = (self.nx(), self.rx.start);
+        let (gu, bu) = (g as usize, b);
         coords.par_iter().try_for_each(|&(bx, by)| {
             let mut vox: Vec<T> = sink.brick_buffer(b * b * b);
+            let coord = [bx, by, k];
+            // core extent: the voxels inside the level's extent
+            let ext = [0, 1, 2].map(|a| (self.dims[a] - coord[a] * core).min(core) as usize);
+            // The brick's statistics row by row as its rows are copied (the row is still in
+            // cache): the whole brick (ghosts included) for min, max and the kind, its core
+            // for the valid count and mean.
+            let (mut whole, mut cs) = (RunStats::EMPTY, RunStats::EMPTY);
             let clamp = |v: i64, d: u64| v.clamp(0, d as i64 - 1) as u64;
-            for kz in 0..b as i64 {
-                let z = clamp((k * core) as i64 - g + kz, self.dims[2]);
+            // x: the voxels inside the level copied as one run, clamped ends repeated
+            let x_first = (bx * core) as i64 - g;
+            let x_last = x_first + b as i64 - 1;
+            let lo = x_first.max(0) as u64;
+            let hi = (x_last as u64).min(self.dims[0] - 1);
+            let (left, right) = (
+                (lo as i64 - x_first) as usize,
+                (x_last - hi as i64) as usize,
+            );
+            let (lo_i, hi_i) = ((lo - rx0) as usize, (hi - rx0) as usize);
+            for kz in 0..b {
+                let z = clamp((k * core) as i64 - g + kz as i64, self.dims[2]);
                 let layer = &self.window[(z - z0) as usize].vals;
-                for jy in 0..b as i64 {
-                    let y = clamp((by * core) as i64 - g + jy, self.dims[1]);
-                    let row = &layer[(y - self.ry.start) as usize * self.nx()..][..self.nx()];
-                    let x_first = (bx * core) as i64 - g;
-                    let x_last = x_first + b as i64 - 1;
-                    if x_first >= 0 && (x_last as u64) < self.dims[0] {
-                        let s = (x_first as u64 - self.rx.start) as usize;
-                        vox.extend_from_slice(&row[s..s + b]);
+                for jy in 0..b {
+                    let y = clamp((by * core) as i64 - g + jy as i64, self.dims[1]);
+                    let row = &layer[(y - self.ry.start) as usize * nx..][..nx];
+                    let at = vox.len();
+                    if left == 0 && right == 0 {
+                        extend_row(&mut vox, &row[lo_i..=hi_i]);
                     } else {
-                        for ix in 0..b as i64 {
-                            let x = clamp(x_first + ix, self.dims[0]);
-                            vox.push(row[(x - self.rx.start) as usize]);
-                        }
+                        vox.extend(std::iter::repeat_n(row[lo_i], left));
+                        vox.extend_from_slice(&row[lo_i..=hi_i]);
+                        vox.extend(std::iter::repeat_n(row[hi_i], right));
+                    }
+                    let row = &vox[at..];
+                    if (gu..gu + ext[2]).contains(&kz) && (gu..gu + ext[1]).contains(&jy) {
+                        let (lead, rest) = row.split_at(gu);
+                        let (mid, tail) = rest.split_at(ext[0]);
+                        let c = T::run_stats(mid);
+                        cs.add(c);
+                        whole.add(c);
+                        whole.add(T::run_stats(lead));
+                        whole.add(T::run_stats(tail));
+                    } else {
+                        whole.add(T::run_stats(row));
                     }
                 }
             }
+            debug_assert_eq!(vox.len(), bu * bu * bu);
             let e = err.map(|v| {
                 v[(by - self.own_by.start) as usize * nbx + (bx - self.own_bx.start) as usize]
             });
-            self.write_brick(sink, [bx, by, k], vox, e)
+            self.write_brick(sink, coord, vox, ext, (whole, cs), e)
         })
     }
 
+    /// Writes brick `coord` from its voxels, the core extent `ext` and the statistics of the
+    /// whole brick and of its core.
     fn write_brick(
         &self,
         sink: &Sink<'_>,
         coord: [u64; 3],
         vox: Vec<T>,
+        ext: [usize; 3],
+        (whole, cs): (RunStats, RunStats),
         err: Option<ErrAcc>,
     ) -> Result<(), volt_format::FormatError> {
         let geo = sink.geo;
-        let b = geo.brick as usize;
-        let g = geo.ghost as usize;
-        let core = geo.core() as u64;
-        // core extent: the voxels inside the level's extent
-        let ext = [0, 1, 2].map(|a| (self.dims[a] - coord[a] * core).min(core) as usize);
-        // One pass: the whole brick (ghosts included) for min, max and the kind, its core
-        // for the valid count and mean.
-        let (mut whole, mut cs) = (RunStats::EMPTY, RunStats::EMPTY);
-        for (ri, row) in vox.chunks_exact(b).enumerate() {
-            let (kz, jy) = (ri / b, ri % b);
-            if (g..g + ext[2]).contains(&kz) && (g..g + ext[1]).contains(&jy) {
-                let (lead, rest) = row.split_at(g);
-                let (mid, tail) = rest.split_at(ext[0]);
-                let c = T::run_stats(mid);
-                cs.add(c);
-                whole.add(c);
-                whole.add(T::run_stats(lead));
-                whole.add(T::run_stats(tail));
-            } else {
-                whole.add(T::run_stats(row));
-            }
-        }
         let (min, max) = (whole.min, whole.max);
         let any_missing = whole.valid < vox.len() as u64;
         // every voxel valid and min = max: constant
@@ -500,6 +511,22 @@ impl<T: Voxel> LevelRun<T> {
             t.max = t.max.max(cmax);
         }
         Ok(())
+    }
+}
+
+/// Appends a row of brick voxels: rows of the usual brick edges as copies of a known length,
+/// which the compiler inlines (a `memmove` call per 64-byte row costs more than the copy).
+#[inline]
+fn extend_row<T: Copy>(vox: &mut Vec<T>, row: &[T]) {
+    fn fixed<T: Copy, const N: usize>(vox: &mut Vec<T>, row: &[T]) {
+        let a: &[T; N] = row.try_into().expect("row of N voxels");
+        vox.extend_from_slice(a);
+    }
+    match row.len() {
+        64 => fixed::<T, 64>(vox, row),
+        32 => fixed::<T, 32>(vox, row),
+        128 => fixed::<T, 128>(vox, row),
+        _ => vox.extend_from_slice(row),
     }
 }
 
