@@ -60,6 +60,21 @@ impl RunStats {
     }
 }
 
+/// `v.round_ties_even()` without the libm call it becomes on x86-64 without SSE4.1 (a fifth
+/// of the averaging's time for integer volumes): below 2^52, adding and subtracting 2^52 rounds
+/// to an integer in the default rounding mode, ties to even; larger values are integers
+/// already, and NaN stays NaN.
+#[inline]
+pub fn round_ties_even(v: f64) -> f64 {
+    const C: f64 = 4_503_599_627_370_496.0; // 2^52
+    let a = v.abs();
+    if a < C {
+        ((a + C) - C).copysign(v)
+    } else {
+        v
+    }
+}
+
 macro_rules! int_voxel {
     ($t:ty, $d:expr, $acc:ty, $total:ty, $chunk:expr, $exact:expr) => {
         impl Voxel for $t {
@@ -71,8 +86,7 @@ macro_rules! int_voxel {
             }
             #[inline]
             fn from_f64(v: f64) -> Self {
-                v.round_ties_even()
-                    .clamp(<$t>::MIN as f64, <$t>::MAX as f64) as $t
+                round_ties_even(v).clamp(<$t>::MIN as f64, <$t>::MAX as f64) as $t
             }
             #[inline]
             fn is_missing(self) -> bool {
@@ -161,7 +175,7 @@ macro_rules! coded_voxel {
                 if v.is_nan() {
                     return $name(Self::MISSING);
                 }
-                $name(v.round_ties_even().clamp(0.0, (Self::MISSING - 1) as f64) as $t)
+                $name(round_ties_even(v).clamp(0.0, (Self::MISSING - 1) as f64) as $t)
             }
             #[inline]
             fn is_missing(self) -> bool {
@@ -303,6 +317,46 @@ float_voxel!(f64, DType::F64);
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn rounding_matches_the_library() {
+        let mut x = 0x1234_5678_9abc_def0u64;
+        let mut vals = vec![
+            0.5,
+            1.5,
+            2.5,
+            -0.5,
+            -1.5,
+            -2.5,
+            0.49999999999999994,
+            4503599627370495.5,
+            4503599627370496.0,
+            -4503599627370497.0,
+            1e300,
+            -1e-300,
+            0.0,
+            -0.0,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            65534.5,
+            254.5,
+            255.5,
+        ];
+        for _ in 0..10_000 {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            vals.push(f64::from_bits(x));
+            vals.push((x % 1_000_000) as f64 / 8.0 - 60_000.0);
+        }
+        for v in vals {
+            let (a, b) = (round_ties_even(v), v.round_ties_even());
+            assert!(
+                a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan()),
+                "{v}: {a} {b}"
+            );
+        }
+    }
 
     #[test]
     fn integer_rounding_is_unbiased_and_clamped() {
