@@ -160,18 +160,17 @@ impl<'a> Sink<'a> {
         }
     }
 
-    /// An empty brick buffer with room for `cap` voxels, recycled when one is spare: a fresh
-    /// brick-sized allocation is faulted in and zeroed by the kernel each time (a fifth of
-    /// the ingest's time for f32 bricks), reuse touches warm pages.
-    fn brick_buffer<T: Voxel>(&self, cap: usize) -> Vec<T> {
+    /// A brick buffer of `len` voxels (of unspecified values), recycled when one is spare: a
+    /// fresh brick-sized allocation is faulted in and zeroed by the kernel each time (a fifth
+    /// of the ingest's time for f32 bricks), reuse touches warm pages.
+    fn brick_buffer<T: Voxel>(&self, len: usize) -> Vec<T> {
         let spare = self.spare.lock().expect("spare buffers").pop();
         match spare.and_then(|b| b.downcast::<Vec<T>>().ok()) {
             Some(mut v) => {
-                v.clear();
-                v.reserve(cap);
+                v.resize(len, T::default());
                 *v
             }
-            None => Vec::with_capacity(cap),
+            None => vec![T::default(); len],
         }
     }
 
@@ -343,7 +342,7 @@ impl<T: Voxel> LevelRun<T> {
             .flat_map(|by| self.own_bx.clone().map(move |bx| (bx, by)))
             .collect();
         let (nx, rx0) = (self.nx(), self.rx.start);
-        let (gu, bu) = (g as usize, b);
+        let gu = g as usize;
         coords.par_iter().try_for_each(|&(bx, by)| {
             let mut vox: Vec<T> = sink.brick_buffer(b * b * b);
             let coord = [bx, by, k];
@@ -370,15 +369,22 @@ impl<T: Voxel> LevelRun<T> {
                 for jy in 0..b {
                     let y = clamp((by * core) as i64 - g + jy as i64, self.dims[1]);
                     let row = &layer[(y - self.ry.start) as usize * nx..][..nx];
-                    let at = vox.len();
-                    if left == 0 && right == 0 {
-                        extend_row(&mut vox, &row[lo_i..=hi_i]);
+                    let at = (kz * b + jy) * b;
+                    let dst = &mut vox[at..at + b];
+                    // statistics from the layer's row where it is the brick's (reading back
+                    // what was just stored would stall on store forwarding)
+                    let row = if left == 0 && right == 0 {
+                        let src = &row[lo_i..=hi_i];
+                        copy_row(dst, src);
+                        src
                     } else {
-                        vox.extend(std::iter::repeat_n(row[lo_i], left));
-                        vox.extend_from_slice(&row[lo_i..=hi_i]);
-                        vox.extend(std::iter::repeat_n(row[hi_i], right));
-                    }
-                    let row = &vox[at..];
+                        let (l, rest) = dst.split_at_mut(left);
+                        let (m, r) = rest.split_at_mut(rest.len() - right);
+                        l.fill(row[lo_i]);
+                        m.copy_from_slice(&row[lo_i..=hi_i]);
+                        r.fill(row[hi_i]);
+                        &vox[at..at + b]
+                    };
                     if (gu..gu + ext[2]).contains(&kz) && (gu..gu + ext[1]).contains(&jy) {
                         let (lead, rest) = row.split_at(gu);
                         let (mid, tail) = rest.split_at(ext[0]);
@@ -392,7 +398,6 @@ impl<T: Voxel> LevelRun<T> {
                     }
                 }
             }
-            debug_assert_eq!(vox.len(), bu * bu * bu);
             let e = err.map(|v| {
                 v[(by - self.own_by.start) as usize * nbx + (bx - self.own_bx.start) as usize]
             });
@@ -514,19 +519,20 @@ impl<T: Voxel> LevelRun<T> {
     }
 }
 
-/// Appends a row of brick voxels: rows of the usual brick edges as copies of a known length,
+/// Copies a row of brick voxels: rows of the usual brick edges as copies of a known length,
 /// which the compiler inlines (a `memmove` call per 64-byte row costs more than the copy).
 #[inline]
-fn extend_row<T: Copy>(vox: &mut Vec<T>, row: &[T]) {
-    fn fixed<T: Copy, const N: usize>(vox: &mut Vec<T>, row: &[T]) {
-        let a: &[T; N] = row.try_into().expect("row of N voxels");
-        vox.extend_from_slice(a);
+fn copy_row<T: Copy>(dst: &mut [T], src: &[T]) {
+    fn fixed<T: Copy, const N: usize>(dst: &mut [T], src: &[T]) {
+        let d: &mut [T; N] = dst.try_into().expect("row of N voxels");
+        let s: &[T; N] = src.try_into().expect("row of N voxels");
+        *d = *s;
     }
-    match row.len() {
-        64 => fixed::<T, 64>(vox, row),
-        32 => fixed::<T, 32>(vox, row),
-        128 => fixed::<T, 128>(vox, row),
-        _ => vox.extend_from_slice(row),
+    match src.len() {
+        64 => fixed::<T, 64>(dst, src),
+        32 => fixed::<T, 32>(dst, src),
+        128 => fixed::<T, 128>(dst, src),
+        _ => dst.copy_from_slice(src),
     }
 }
 
@@ -872,9 +878,31 @@ fn level0_exact<T: Voxel>(
     vals: &mut [T],
     out: &mut [FineStats],
 ) {
+    // Eight parents at a time in lanes (so the loop vectorises) while all their children are
+    // there: the sums are of small integers, exact in any order, so they equal the per-parent
+    // sums of `kids_value`. Their count is then a power of two (1, 2 or 4 rows, 1 or 2
+    // children each), and dividing by it is multiplying by its exact reciprocal.
+    let np = out.len();
+    let rows = kids.len();
+    let full = match (hx, kids.first()) {
+        (true, Some((r, _))) => (r.len() / 2).min(np),
+        (false, Some((r, _))) => r.len().min(np),
+        (_, None) => 0,
+    };
+    let per = if hx { 2 } else { 1 };
+    let count = rows * per;
+    let mut i = 0;
+    if count.is_power_of_two() {
+        // the child stride as a constant, so that the lanes' loads are plain vector loads
+        i = if hx {
+            exact_lanes::<T, 2>(kids, full, count, vals, out)
+        } else {
+            exact_lanes::<T, 1>(kids, full, count, vals, out)
+        };
+    }
     // Per parent in registers, one store of its statistics: the rows of children are few
     // (at most 4) and short, so they stay in cache while the parents are walked.
-    for (i, (o, v)) in out.iter_mut().zip(vals.iter_mut()).enumerate() {
+    for (i, (o, v)) in out.iter_mut().zip(vals.iter_mut()).enumerate().skip(i) {
         let mut acc = [0.0, 0.0, 0.0, f64::INFINITY, f64::NEG_INFINITY];
         kids_value(kids, hx, i, &mut acc);
         // every parent has at least one child, and integer children are never missing: n ≥ 1
@@ -888,6 +916,53 @@ fn level0_exact<T: Voxel>(
             max: hi,
         };
     }
+}
+
+/// The lanes of [`level0_exact`] over parents `0..full` in blocks of eight, `P` children per
+/// row each, `count` children in all (a power of two); returns where the blocks end.
+#[inline]
+fn exact_lanes<T: Voxel, const P: usize>(
+    kids: &[(&[T], Option<&[FineStats]>)],
+    full: usize,
+    count: usize,
+    vals: &mut [T],
+    out: &mut [FineStats],
+) -> usize {
+    const L: usize = 8;
+    let n = count as f64;
+    let inv = 1.0 / n;
+    let mut i = 0;
+    while i + L <= full {
+        let mut s = [0.0f64; L];
+        let mut q = [0.0f64; L];
+        let mut lo = [f64::INFINITY; L];
+        let mut hi = [f64::NEG_INFINITY; L];
+        for (r, _) in kids {
+            let c: &[T] = &r[P * i..P * (i + L)];
+            for k in 0..P {
+                for l in 0..L {
+                    let x = c[P * l + k].to_f64();
+                    s[l] += x;
+                    q[l] += x * x;
+                    lo[l] = if x < lo[l] { x } else { lo[l] };
+                    hi[l] = if x > hi[l] { x } else { hi[l] };
+                }
+            }
+        }
+        for l in 0..L {
+            let mean = s[l] * inv;
+            vals[i + l] = T::from_f64(mean);
+            out[i + l] = FineStats {
+                n,
+                mean,
+                m2: (n * q[l] - s[l] * s[l]) * inv,
+                min: lo[l],
+                max: hi[l],
+            };
+        }
+        i += L;
+    }
+    i
 }
 
 /// Adds the children of parent `i` to `acc` = [n, Σv, Σv², min, max].
@@ -1306,6 +1381,39 @@ mod tests {
                         );
                     }
                     assert_eq!(sum[i], kv.iter().sum::<f64>());
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn exact_lanes_equal_the_per_parent_sums_bit_for_bit() {
+        let w: usize = 77;
+        let mut seed = 99u64;
+        let mut next = || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (seed >> 33) as u16
+        };
+        let rows: Vec<Vec<u16>> = (0..4).map(|_| (0..w).map(|_| next()).collect()).collect();
+        for hx in [true, false] {
+            for nk in [1, 2, 4] {
+                let kids: Vec<(&[u16], Option<&[FineStats]>)> =
+                    rows[..nk].iter().map(|r| (&r[..], None)).collect();
+                let np = if hx { w.div_ceil(2) } else { w };
+                let mut vals = vec![0u16; np];
+                let mut st = vec![FineStats::EMPTY; np];
+                level0_exact(&kids, hx, &mut vals, &mut st);
+                for i in 0..np {
+                    let mut acc = [0.0, 0.0, 0.0, f64::INFINITY, f64::NEG_INFINITY];
+                    kids_value(&kids, hx, i, &mut acc);
+                    let [n, s, q, lo, hi] = acc;
+                    let want = [n, s / n, (n * q - s * s) / n, lo, hi].map(f64::to_bits);
+                    let o = &st[i];
+                    let got = [o.n, o.mean, o.m2, o.min, o.max].map(f64::to_bits);
+                    assert_eq!(got, want, "parent {i} (hx {hx}, {nk} rows)");
+                    assert_eq!(vals[i], u16::from_f64(s / n));
                 }
             }
         }
