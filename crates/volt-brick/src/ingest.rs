@@ -1,13 +1,16 @@
 //! `ingest`: from an opened [`VolumeSource`] to a finished `.volt` file.
 
 use std::path::Path;
+use std::sync::Arc;
 use std::time::Instant;
 
 use rayon::prelude::*;
-use volt_format::{DType, Geometry, Metadata, MissingPolicy, Provenance, VoltWriter};
+use volt_format::{DType, Geometry, MappedFile, Metadata, MissingPolicy, Provenance, VoltWriter};
 
 use crate::input::{InputError, VolumeSource};
-use crate::pipeline::{self, CodecChoice, LayerSource, PipelineError, Plan, Sink, Totals};
+use crate::pipeline::{
+    self, CodecChoice, LayerBuf, LayerSource, PipelineError, Plan, Sink, Totals,
+};
 use crate::voxel::Voxel;
 
 /// Options of one ingest run.
@@ -147,7 +150,80 @@ fn checked<T: Voxel>(v: f64, fills: &[f64]) -> T {
     }
 }
 
+/// Marks the missing values of voxels stored as they come, in place: non-finite values, and
+/// the fill values `f`.
+fn mark_missing<T: Voxel>(out: &mut [T], f: &[f64]) {
+    out.par_chunks_mut(1 << 16).for_each(|o| {
+        if f.is_empty() {
+            for v in o {
+                if !v.to_f64().is_finite() {
+                    *v = T::missing();
+                }
+            }
+        } else {
+            for v in o {
+                *v = checked(v.to_f64(), f);
+            }
+        }
+    });
+}
+
+/// Whether [`mark_missing`] without fill values leaves `vals` as they are: every non-finite
+/// value is already the missing marker, bit for bit.
+fn already_marked<T: Voxel>(vals: &[T]) -> bool {
+    let missing = T::missing();
+    let m = bytemuck::bytes_of(&missing);
+    vals.par_chunks(1 << 16).all(|c| {
+        c.iter()
+            .all(|v| v.to_f64().is_finite() || bytemuck::bytes_of(v) == m)
+    })
+}
+
 impl<T: Voxel> LayerSource<T> for Convert {
+    fn read_mapped(
+        &mut self,
+        z: std::ops::Range<u64>,
+        y: std::ops::Range<u64>,
+    ) -> Option<Result<Vec<LayerBuf<T>>, String>> {
+        let d = self.src.desc();
+        // VOLT_INGEST_NO_MAP: read into buffers instead (to compare the two)
+        if d.dtype != T::DTYPE
+            || !self.fills.is_empty()
+            || std::env::var_os("VOLT_INGEST_NO_MAP").is_some()
+        {
+            return None;
+        }
+        let size = std::mem::size_of::<T>() as u64;
+        let [dx, dy, _] = d.dims;
+        let area = usize::try_from(dx * (y.end - y.start)).ok()?;
+        let len = area as u64 * size;
+        let mut layers = Vec::with_capacity((z.end - z.start) as usize);
+        let mut map: Option<(&std::path::Path, Arc<MappedFile>)> = None;
+        for zi in z {
+            let (path, off) = self.src.in_place((zi * dy + y.start) * dx * size, len)?;
+            let m = match &map {
+                Some((p, m)) if *p == path => m.clone(),
+                // a file that cannot be mapped is read as before
+                _ => {
+                    let m = Arc::new(MappedFile::open(path).ok()?);
+                    map = Some((path, m.clone()));
+                    m
+                }
+            };
+            let buf = LayerBuf::<T>::mapped(m, usize::try_from(off).ok()?, area)?;
+            // Floats: non-finite values become the missing marker; a layer holding any other
+            // non-finite value (±Inf, another NaN) is copied and marked as `read` would.
+            if T::DTYPE.is_float() && !already_marked(&buf) {
+                let mut v = buf.to_vec();
+                mark_missing(&mut v, &[]);
+                layers.push(LayerBuf::Owned(v));
+            } else {
+                layers.push(buf);
+            }
+        }
+        Some(Ok(layers))
+    }
+
     fn read(
         &mut self,
         z: std::ops::Range<u64>,
@@ -164,19 +240,7 @@ impl<T: Voxel> LayerSource<T> for Convert {
                 .read_box(z, y, x, bytemuck::cast_slice_mut(out))
                 .map_err(|e| e.to_string())?;
             if dt.is_float() || !f.is_empty() {
-                out.par_chunks_mut(1 << 16).for_each(|o| {
-                    if f.is_empty() {
-                        for v in o {
-                            if !v.to_f64().is_finite() {
-                                *v = T::missing();
-                            }
-                        }
-                    } else {
-                        for v in o {
-                            *v = checked(v.to_f64(), f);
-                        }
-                    }
-                });
+                mark_missing(out, f);
             }
             return Ok(());
         }

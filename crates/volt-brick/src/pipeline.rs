@@ -233,10 +233,57 @@ impl<T: Voxel> VoxelBuf for Vec<T> {
 /// zeroed by the kernel every time, which costs more than the averaging itself.
 type LayerPool<T> = Arc<Mutex<Vec<Vec<T>>>>;
 
+/// A layer's voxels: owned, or level-0 voxels in place in a mapped input file (no copy, and
+/// no fresh pages for the kernel to zero: the page cache's pages are mapped).
+pub enum LayerBuf<T> {
+    /// Voxels of their own.
+    Owned(Vec<T>),
+    /// `len` voxels at byte `start` of a mapping (aligned for `T`, checked by
+    /// [`LayerBuf::mapped`]).
+    Mapped {
+        /// The file (mapped whole; unmapped when its last layer goes).
+        map: Arc<volt_format::MappedFile>,
+        /// Byte offset of the first voxel.
+        start: usize,
+        /// Voxels.
+        len: usize,
+    },
+}
+
+impl<T: Voxel> LayerBuf<T> {
+    /// `len` voxels at byte `start` of `map`, if they lie inside it and are aligned for `T`.
+    pub fn mapped(map: Arc<volt_format::MappedFile>, start: usize, len: usize) -> Option<Self> {
+        let end = start.checked_add(len.checked_mul(std::mem::size_of::<T>())?)?;
+        let bytes = map.bytes().get(start..end)?;
+        bytemuck::try_cast_slice::<u8, T>(bytes).ok()?;
+        Some(LayerBuf::Mapped { map, start, len })
+    }
+
+    /// The owned buffer, for reuse.
+    fn into_owned(self) -> Option<Vec<T>> {
+        match self {
+            LayerBuf::Owned(v) => Some(v),
+            LayerBuf::Mapped { .. } => None,
+        }
+    }
+}
+
+impl<T: Voxel> std::ops::Deref for LayerBuf<T> {
+    type Target = [T];
+    fn deref(&self) -> &[T] {
+        match self {
+            LayerBuf::Owned(v) => v,
+            LayerBuf::Mapped { map, start, len } => {
+                bytemuck::cast_slice(&map.bytes()[*start..*start + *len * std::mem::size_of::<T>()])
+            }
+        }
+    }
+}
+
 /// A level-`t` layer handed from a column to the collector.
 struct Layer<T> {
     z: u64,
-    vals: Arc<Vec<T>>,
+    vals: Arc<LayerBuf<T>>,
 }
 
 /// One level of a pyramid over a region (x, y ranges in this level's voxels; z is whole).
@@ -320,7 +367,10 @@ impl<T: Voxel> LevelRun<T> {
             let keep_from = ((k + 1) * core).saturating_sub(g);
             while self.window.front().is_some_and(|l| l.z < keep_from) {
                 let old = self.window.pop_front().expect("front exists");
-                if let (Some(pool), Ok(v)) = (&self.pool, Arc::try_unwrap(old.vals)) {
+                let owned = Arc::try_unwrap(old.vals)
+                    .ok()
+                    .and_then(LayerBuf::into_owned);
+                if let (Some(pool), Some(v)) = (&self.pool, owned) {
                     pool.lock().expect("layer pool").push(v);
                 }
             }
@@ -342,16 +392,8 @@ impl<T: Voxel> LevelRun<T> {
             .flat_map(|by| self.own_bx.clone().map(move |bx| (bx, by)))
             .collect();
         let (nx, rx0) = (self.nx(), self.rx.start);
-        let gu = g as usize;
         coords.par_iter().try_for_each(|&(bx, by)| {
             let mut vox: Vec<T> = sink.brick_buffer(b * b * b);
-            let coord = [bx, by, k];
-            // core extent: the voxels inside the level's extent
-            let ext = [0, 1, 2].map(|a| (self.dims[a] - coord[a] * core).min(core) as usize);
-            // The brick's statistics row by row as its rows are copied (the row is still in
-            // cache): the whole brick (ghosts included) for min, max and the kind, its core
-            // for the valid count and mean.
-            let (mut whole, mut cs) = (RunStats::EMPTY, RunStats::EMPTY);
             let clamp = |v: i64, d: u64| v.clamp(0, d as i64 - 1) as u64;
             // x: the voxels inside the level copied as one run, clamped ends repeated
             let x_first = (bx * core) as i64 - g;
@@ -371,52 +413,54 @@ impl<T: Voxel> LevelRun<T> {
                     let row = &layer[(y - self.ry.start) as usize * nx..][..nx];
                     let at = (kz * b + jy) * b;
                     let dst = &mut vox[at..at + b];
-                    // statistics from the layer's row where it is the brick's (reading back
-                    // what was just stored would stall on store forwarding)
-                    let row = if left == 0 && right == 0 {
-                        let src = &row[lo_i..=hi_i];
-                        copy_row(dst, src);
-                        src
+                    if left == 0 && right == 0 {
+                        copy_row(dst, &row[lo_i..=hi_i]);
                     } else {
                         let (l, rest) = dst.split_at_mut(left);
                         let (m, r) = rest.split_at_mut(rest.len() - right);
                         l.fill(row[lo_i]);
                         m.copy_from_slice(&row[lo_i..=hi_i]);
                         r.fill(row[hi_i]);
-                        &vox[at..at + b]
-                    };
-                    if (gu..gu + ext[2]).contains(&kz) && (gu..gu + ext[1]).contains(&jy) {
-                        let (lead, rest) = row.split_at(gu);
-                        let (mid, tail) = rest.split_at(ext[0]);
-                        let c = T::run_stats(mid);
-                        cs.add(c);
-                        whole.add(c);
-                        whole.add(T::run_stats(lead));
-                        whole.add(T::run_stats(tail));
-                    } else {
-                        whole.add(T::run_stats(row));
                     }
                 }
             }
             let e = err.map(|v| {
                 v[(by - self.own_by.start) as usize * nbx + (bx - self.own_bx.start) as usize]
             });
-            self.write_brick(sink, coord, vox, ext, (whole, cs), e)
+            self.write_brick(sink, [bx, by, k], vox, e)
         })
     }
 
-    /// Writes brick `coord` from its voxels, the core extent `ext` and the statistics of the
-    /// whole brick and of its core.
     fn write_brick(
         &self,
         sink: &Sink<'_>,
         coord: [u64; 3],
         vox: Vec<T>,
-        ext: [usize; 3],
-        (whole, cs): (RunStats, RunStats),
         err: Option<ErrAcc>,
     ) -> Result<(), volt_format::FormatError> {
         let geo = sink.geo;
+        let b = geo.brick as usize;
+        let g = geo.ghost as usize;
+        let core = geo.core() as u64;
+        // core extent: the voxels inside the level's extent
+        let ext = [0, 1, 2].map(|a| (self.dims[a] - coord[a] * core).min(core) as usize);
+        // One pass: the whole brick (ghosts included) for min, max and the kind, its core
+        // for the valid count and mean.
+        let (mut whole, mut cs) = (RunStats::EMPTY, RunStats::EMPTY);
+        for (ri, row) in vox.chunks_exact(b).enumerate() {
+            let (kz, jy) = (ri / b, ri % b);
+            if (g..g + ext[2]).contains(&kz) && (g..g + ext[1]).contains(&jy) {
+                let (lead, rest) = row.split_at(g);
+                let (mid, tail) = rest.split_at(ext[0]);
+                let c = T::run_stats(mid);
+                cs.add(c);
+                whole.add(c);
+                whole.add(T::run_stats(lead));
+                whole.add(T::run_stats(tail));
+            } else {
+                whole.add(T::run_stats(row));
+            }
+        }
         let (min, max) = (whole.min, whole.max);
         let any_missing = whole.valid < vox.len() as u64;
         // every voxel valid and min = max: constant
@@ -528,10 +572,11 @@ fn copy_row<T: Copy>(dst: &mut [T], src: &[T]) {
         let s: &[T; N] = src.try_into().expect("row of N voxels");
         *d = *s;
     }
-    match src.len() {
-        64 => fixed::<T, 64>(dst, src),
-        32 => fixed::<T, 32>(dst, src),
-        128 => fixed::<T, 128>(dst, src),
+    // up to 128 bytes: longer rows are copied by `memcpy` either way
+    match (src.len(), std::mem::size_of::<T>()) {
+        (64, 1 | 2) => fixed::<T, 64>(dst, src),
+        (32, 1..=4) => fixed::<T, 32>(dst, src),
+        (128, 1) => fixed::<T, 128>(dst, src),
         _ => dst.copy_from_slice(src),
     }
 }
@@ -539,7 +584,7 @@ fn copy_row<T: Copy>(dst: &mut [T], src: &[T]) {
 /// Pending child layer of a pair that is averaged along z.
 struct Pending<T> {
     z: u64,
-    vals: Arc<Vec<T>>,
+    vals: Arc<LayerBuf<T>>,
     stats: Option<Arc<Vec<FineStats>>>,
 }
 
@@ -639,7 +684,7 @@ impl<'s, 'a, T: Voxel> Pyramid<'s, 'a, T> {
         &mut self,
         i: usize,
         z: u64,
-        vals: Arc<Vec<T>>,
+        vals: Arc<LayerBuf<T>>,
         stats: Option<Arc<Vec<FineStats>>>,
     ) -> Result<(), volt_format::FormatError> {
         let core = self.sink.geo.core() as u64;
@@ -783,7 +828,7 @@ impl<'s, 'a, T: Voxel> Pyramid<'s, 'a, T> {
                 self.stats_pool[i].push(v);
             }
         }
-        self.push(i + 1, pz, Arc::new(pv), Some(Arc::new(ps)))
+        self.push(i + 1, pz, Arc::new(LayerBuf::Owned(pv)), Some(Arc::new(ps)))
     }
 
     /// Flushes every level once the last base layer has been pushed.
@@ -1140,6 +1185,18 @@ pub trait LayerSource<T>: Send {
         x: Range<u64>,
         out: &mut [T],
     ) -> Result<(), String>;
+
+    /// Layers `z` of rows `y` (whole rows in x), one buffer per layer, in place in a mapped
+    /// file where the source's voxels need no conversion (the values [`LayerSource::read`]
+    /// would give, bit for bit); `None` (the default) where they cannot be: use `read`.
+    fn read_mapped(
+        &mut self,
+        z: Range<u64>,
+        y: Range<u64>,
+    ) -> Option<Result<Vec<LayerBuf<T>>, String>> {
+        let _ = (z, y);
+        None
+    }
 }
 
 /// Errors of a pipeline run.
@@ -1232,8 +1289,15 @@ fn run_columns<T: Voxel>(
         let area = (nx * ny) as usize;
         // Read ahead on a second thread so that I/O overlaps the averaging and bricking.
         let chunk = (core as usize / 4).max(1) as u64;
-        let (tx, rx) = std::sync::mpsc::sync_channel::<Result<Vec<Arc<Vec<T>>>, String>>(4);
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Result<Vec<Arc<LayerBuf<T>>>, String>>(4);
+        // Layers in place (mapped) where each is one run of the file (whole rows) and most
+        // layer buffers would be fresh, which is when mapping pays: the window and the
+        // read-ahead hold half the volume's layers or more, so few buffers come back from the
+        // pool warm (the f32 ocean: 80 layers), and the kernel would zero each fresh one.
+        // Recycled buffers are cheaper than mapped pages (faults, 4 KiB TLB entries).
+        let held = (core + 2 * geo.ghost as u64 + 2) + 5 * chunk;
         let dims_z = geo.dims[2];
+        let whole_rows = region[0] == (0..geo.dims[0]) && 2 * held >= dims_z;
         let res: Result<(), PipelineError> = std::thread::scope(|s| {
             let reg = region.clone();
             let src = &mut *source;
@@ -1242,6 +1306,20 @@ fn run_columns<T: Voxel>(
                 let mut z = 0;
                 while z < dims_z {
                     let n = chunk.min(dims_z - z);
+                    let mapped = if whole_rows {
+                        src.read_mapped(z..z + n, reg[1].clone())
+                    } else {
+                        None
+                    };
+                    if let Some(m) = mapped {
+                        let msg = m.map(|v| v.into_iter().map(Arc::new).collect());
+                        let failed = msg.is_err();
+                        if tx.send(msg).is_err() || failed {
+                            return;
+                        }
+                        z += n;
+                        continue;
+                    }
                     let mut layers = Vec::with_capacity(n as usize);
                     let mut r = Ok(());
                     for k in 0..n {
@@ -1254,7 +1332,7 @@ fn run_columns<T: Voxel>(
                         if r.is_err() {
                             break;
                         }
-                        layers.push(Arc::new(buf));
+                        layers.push(Arc::new(LayerBuf::Owned(buf)));
                     }
                     let msg = r.map(|()| layers);
                     let failed = msg.is_err();
@@ -1303,7 +1381,7 @@ fn run_columns<T: Voxel>(
             pyr.push(
                 0,
                 z,
-                Arc::new(c.vals[r.clone()].to_vec()),
+                Arc::new(LayerBuf::Owned(c.vals[r.clone()].to_vec())),
                 Some(Arc::new(c.stats[r].to_vec())),
             )?;
         }

@@ -309,6 +309,15 @@ pub trait VolumeSource: Send {
         out: &mut [u8],
     ) -> Result<(), InputError>;
 
+    /// Where the voxel-stream bytes `off..off + len` (x fastest, then y, then z) lie as they
+    /// are, in native byte order, in one uncompressed data file: that file and the bytes'
+    /// offset in it, so that a reader may map them instead of copying them. `None` (the
+    /// default) for compressed, text or foreign-endian data and for bytes spanning files.
+    fn in_place(&self, off: u64, len: u64) -> Option<(&Path, u64)> {
+        let _ = (off, len);
+        None
+    }
+
     /// Axis descriptions (names, units, coordinate values, orientation choices) for
     /// `Metadata::axes`, from self-describing sources (NetCDF); `None` for the others.
     fn axes(&self) -> Option<&serde_json::Value> {

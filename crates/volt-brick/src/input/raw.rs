@@ -157,6 +157,17 @@ impl VolumeSource for PreadSource {
         &self.desc
     }
 
+    fn in_place(&self, off: u64, len: u64) -> Option<(&Path, u64)> {
+        if self.desc.dtype.size() > 1 && self.desc.endian != Endian::NATIVE {
+            return None;
+        }
+        let idx = self.starts.partition_point(|&s| s <= off).checked_sub(1)?;
+        let within = off - self.starts[idx];
+        let piece = &self.pieces[idx];
+        (within.checked_add(len)? <= piece.len)
+            .then(|| (piece.path.as_path(), piece.offset + within))
+    }
+
     fn read_box(
         &mut self,
         z: Range<u64>,
