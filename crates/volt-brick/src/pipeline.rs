@@ -160,18 +160,17 @@ impl<'a> Sink<'a> {
         }
     }
 
-    /// An empty brick buffer with room for `cap` voxels, recycled when one is spare: a fresh
-    /// brick-sized allocation is faulted in and zeroed by the kernel each time (a fifth of
-    /// the ingest's time for f32 bricks), reuse touches warm pages.
-    fn brick_buffer<T: Voxel>(&self, cap: usize) -> Vec<T> {
+    /// A brick buffer of `len` voxels (of unspecified values), recycled when one is spare: a
+    /// fresh brick-sized allocation is faulted in and zeroed by the kernel each time (a fifth
+    /// of the ingest's time for f32 bricks), reuse touches warm pages.
+    fn brick_buffer<T: Voxel>(&self, len: usize) -> Vec<T> {
         let spare = self.spare.lock().expect("spare buffers").pop();
         match spare.and_then(|b| b.downcast::<Vec<T>>().ok()) {
             Some(mut v) => {
-                v.clear();
-                v.reserve(cap);
+                v.resize(len, T::default());
                 *v
             }
-            None => Vec::with_capacity(cap),
+            None => vec![T::default(); len],
         }
     }
 
@@ -234,10 +233,57 @@ impl<T: Voxel> VoxelBuf for Vec<T> {
 /// zeroed by the kernel every time, which costs more than the averaging itself.
 type LayerPool<T> = Arc<Mutex<Vec<Vec<T>>>>;
 
+/// A layer's voxels: owned, or level-0 voxels in place in a mapped input file (no copy, and
+/// no fresh pages for the kernel to zero: the page cache's pages are mapped).
+pub enum LayerBuf<T> {
+    /// Voxels of their own.
+    Owned(Vec<T>),
+    /// `len` voxels at byte `start` of a mapping (aligned for `T`, checked by
+    /// [`LayerBuf::mapped`]).
+    Mapped {
+        /// The file (mapped whole; unmapped when its last layer goes).
+        map: Arc<volt_format::MappedFile>,
+        /// Byte offset of the first voxel.
+        start: usize,
+        /// Voxels.
+        len: usize,
+    },
+}
+
+impl<T: Voxel> LayerBuf<T> {
+    /// `len` voxels at byte `start` of `map`, if they lie inside it and are aligned for `T`.
+    pub fn mapped(map: Arc<volt_format::MappedFile>, start: usize, len: usize) -> Option<Self> {
+        let end = start.checked_add(len.checked_mul(std::mem::size_of::<T>())?)?;
+        let bytes = map.bytes().get(start..end)?;
+        bytemuck::try_cast_slice::<u8, T>(bytes).ok()?;
+        Some(LayerBuf::Mapped { map, start, len })
+    }
+
+    /// The owned buffer, for reuse.
+    fn into_owned(self) -> Option<Vec<T>> {
+        match self {
+            LayerBuf::Owned(v) => Some(v),
+            LayerBuf::Mapped { .. } => None,
+        }
+    }
+}
+
+impl<T: Voxel> std::ops::Deref for LayerBuf<T> {
+    type Target = [T];
+    fn deref(&self) -> &[T] {
+        match self {
+            LayerBuf::Owned(v) => v,
+            LayerBuf::Mapped { map, start, len } => {
+                bytemuck::cast_slice(&map.bytes()[*start..*start + *len * std::mem::size_of::<T>()])
+            }
+        }
+    }
+}
+
 /// A level-`t` layer handed from a column to the collector.
 struct Layer<T> {
     z: u64,
-    vals: Arc<Vec<T>>,
+    vals: Arc<LayerBuf<T>>,
 }
 
 /// One level of a pyramid over a region (x, y ranges in this level's voxels; z is whole).
@@ -321,7 +367,10 @@ impl<T: Voxel> LevelRun<T> {
             let keep_from = ((k + 1) * core).saturating_sub(g);
             while self.window.front().is_some_and(|l| l.z < keep_from) {
                 let old = self.window.pop_front().expect("front exists");
-                if let (Some(pool), Ok(v)) = (&self.pool, Arc::try_unwrap(old.vals)) {
+                let owned = Arc::try_unwrap(old.vals)
+                    .ok()
+                    .and_then(LayerBuf::into_owned);
+                if let (Some(pool), Some(v)) = (&self.pool, owned) {
                     pool.lock().expect("layer pool").push(v);
                 }
             }
@@ -342,25 +391,36 @@ impl<T: Voxel> LevelRun<T> {
             .clone()
             .flat_map(|by| self.own_bx.clone().map(move |bx| (bx, by)))
             .collect();
+        let (nx, rx0) = (self.nx(), self.rx.start);
         coords.par_iter().try_for_each(|&(bx, by)| {
             let mut vox: Vec<T> = sink.brick_buffer(b * b * b);
             let clamp = |v: i64, d: u64| v.clamp(0, d as i64 - 1) as u64;
-            for kz in 0..b as i64 {
-                let z = clamp((k * core) as i64 - g + kz, self.dims[2]);
+            // x: the voxels inside the level copied as one run, clamped ends repeated
+            let x_first = (bx * core) as i64 - g;
+            let x_last = x_first + b as i64 - 1;
+            let lo = x_first.max(0) as u64;
+            let hi = (x_last as u64).min(self.dims[0] - 1);
+            let (left, right) = (
+                (lo as i64 - x_first) as usize,
+                (x_last - hi as i64) as usize,
+            );
+            let (lo_i, hi_i) = ((lo - rx0) as usize, (hi - rx0) as usize);
+            for kz in 0..b {
+                let z = clamp((k * core) as i64 - g + kz as i64, self.dims[2]);
                 let layer = &self.window[(z - z0) as usize].vals;
-                for jy in 0..b as i64 {
-                    let y = clamp((by * core) as i64 - g + jy, self.dims[1]);
-                    let row = &layer[(y - self.ry.start) as usize * self.nx()..][..self.nx()];
-                    let x_first = (bx * core) as i64 - g;
-                    let x_last = x_first + b as i64 - 1;
-                    if x_first >= 0 && (x_last as u64) < self.dims[0] {
-                        let s = (x_first as u64 - self.rx.start) as usize;
-                        vox.extend_from_slice(&row[s..s + b]);
+                for jy in 0..b {
+                    let y = clamp((by * core) as i64 - g + jy as i64, self.dims[1]);
+                    let row = &layer[(y - self.ry.start) as usize * nx..][..nx];
+                    let at = (kz * b + jy) * b;
+                    let dst = &mut vox[at..at + b];
+                    if left == 0 && right == 0 {
+                        copy_row(dst, &row[lo_i..=hi_i]);
                     } else {
-                        for ix in 0..b as i64 {
-                            let x = clamp(x_first + ix, self.dims[0]);
-                            vox.push(row[(x - self.rx.start) as usize]);
-                        }
+                        let (l, rest) = dst.split_at_mut(left);
+                        let (m, r) = rest.split_at_mut(rest.len() - right);
+                        l.fill(row[lo_i]);
+                        m.copy_from_slice(&row[lo_i..=hi_i]);
+                        r.fill(row[hi_i]);
                     }
                 }
             }
@@ -503,10 +563,28 @@ impl<T: Voxel> LevelRun<T> {
     }
 }
 
+/// Copies a row of brick voxels: rows of the usual brick edges as copies of a known length,
+/// which the compiler inlines (a `memmove` call per 64-byte row costs more than the copy).
+#[inline]
+fn copy_row<T: Copy>(dst: &mut [T], src: &[T]) {
+    fn fixed<T: Copy, const N: usize>(dst: &mut [T], src: &[T]) {
+        let d: &mut [T; N] = dst.try_into().expect("row of N voxels");
+        let s: &[T; N] = src.try_into().expect("row of N voxels");
+        *d = *s;
+    }
+    // up to 128 bytes: longer rows are copied by `memcpy` either way
+    match (src.len(), std::mem::size_of::<T>()) {
+        (64, 1 | 2) => fixed::<T, 64>(dst, src),
+        (32, 1..=4) => fixed::<T, 32>(dst, src),
+        (128, 1) => fixed::<T, 128>(dst, src),
+        _ => dst.copy_from_slice(src),
+    }
+}
+
 /// Pending child layer of a pair that is averaged along z.
 struct Pending<T> {
     z: u64,
-    vals: Arc<Vec<T>>,
+    vals: Arc<LayerBuf<T>>,
     stats: Option<Arc<Vec<FineStats>>>,
 }
 
@@ -606,7 +684,7 @@ impl<'s, 'a, T: Voxel> Pyramid<'s, 'a, T> {
         &mut self,
         i: usize,
         z: u64,
-        vals: Arc<Vec<T>>,
+        vals: Arc<LayerBuf<T>>,
         stats: Option<Arc<Vec<FineStats>>>,
     ) -> Result<(), volt_format::FormatError> {
         let core = self.sink.geo.core() as u64;
@@ -750,7 +828,7 @@ impl<'s, 'a, T: Voxel> Pyramid<'s, 'a, T> {
                 self.stats_pool[i].push(v);
             }
         }
-        self.push(i + 1, pz, Arc::new(pv), Some(Arc::new(ps)))
+        self.push(i + 1, pz, Arc::new(LayerBuf::Owned(pv)), Some(Arc::new(ps)))
     }
 
     /// Flushes every level once the last base layer has been pushed.
@@ -845,9 +923,31 @@ fn level0_exact<T: Voxel>(
     vals: &mut [T],
     out: &mut [FineStats],
 ) {
+    // Eight parents at a time in lanes (so the loop vectorises) while all their children are
+    // there: the sums are of small integers, exact in any order, so they equal the per-parent
+    // sums of `kids_value`. Their count is then a power of two (1, 2 or 4 rows, 1 or 2
+    // children each), and dividing by it is multiplying by its exact reciprocal.
+    let np = out.len();
+    let rows = kids.len();
+    let full = match (hx, kids.first()) {
+        (true, Some((r, _))) => (r.len() / 2).min(np),
+        (false, Some((r, _))) => r.len().min(np),
+        (_, None) => 0,
+    };
+    let per = if hx { 2 } else { 1 };
+    let count = rows * per;
+    let mut i = 0;
+    if count.is_power_of_two() {
+        // the child stride as a constant, so that the lanes' loads are plain vector loads
+        i = if hx {
+            exact_lanes::<T, 2>(kids, full, count, vals, out)
+        } else {
+            exact_lanes::<T, 1>(kids, full, count, vals, out)
+        };
+    }
     // Per parent in registers, one store of its statistics: the rows of children are few
     // (at most 4) and short, so they stay in cache while the parents are walked.
-    for (i, (o, v)) in out.iter_mut().zip(vals.iter_mut()).enumerate() {
+    for (i, (o, v)) in out.iter_mut().zip(vals.iter_mut()).enumerate().skip(i) {
         let mut acc = [0.0, 0.0, 0.0, f64::INFINITY, f64::NEG_INFINITY];
         kids_value(kids, hx, i, &mut acc);
         // every parent has at least one child, and integer children are never missing: n ≥ 1
@@ -861,6 +961,53 @@ fn level0_exact<T: Voxel>(
             max: hi,
         };
     }
+}
+
+/// The lanes of [`level0_exact`] over parents `0..full` in blocks of eight, `P` children per
+/// row each, `count` children in all (a power of two); returns where the blocks end.
+#[inline]
+fn exact_lanes<T: Voxel, const P: usize>(
+    kids: &[(&[T], Option<&[FineStats]>)],
+    full: usize,
+    count: usize,
+    vals: &mut [T],
+    out: &mut [FineStats],
+) -> usize {
+    const L: usize = 8;
+    let n = count as f64;
+    let inv = 1.0 / n;
+    let mut i = 0;
+    while i + L <= full {
+        let mut s = [0.0f64; L];
+        let mut q = [0.0f64; L];
+        let mut lo = [f64::INFINITY; L];
+        let mut hi = [f64::NEG_INFINITY; L];
+        for (r, _) in kids {
+            let c: &[T] = &r[P * i..P * (i + L)];
+            for k in 0..P {
+                for l in 0..L {
+                    let x = c[P * l + k].to_f64();
+                    s[l] += x;
+                    q[l] += x * x;
+                    lo[l] = if x < lo[l] { x } else { lo[l] };
+                    hi[l] = if x > hi[l] { x } else { hi[l] };
+                }
+            }
+        }
+        for l in 0..L {
+            let mean = s[l] * inv;
+            vals[i + l] = T::from_f64(mean);
+            out[i + l] = FineStats {
+                n,
+                mean,
+                m2: (n * q[l] - s[l] * s[l]) * inv,
+                min: lo[l],
+                max: hi[l],
+            };
+        }
+        i += L;
+    }
+    i
 }
 
 /// Adds the children of parent `i` to `acc` = [n, Σv, Σv², min, max].
@@ -1038,6 +1185,18 @@ pub trait LayerSource<T>: Send {
         x: Range<u64>,
         out: &mut [T],
     ) -> Result<(), String>;
+
+    /// Layers `z` of rows `y` (whole rows in x), one buffer per layer, in place in a mapped
+    /// file where the source's voxels need no conversion (the values [`LayerSource::read`]
+    /// would give, bit for bit); `None` (the default) where they cannot be: use `read`.
+    fn read_mapped(
+        &mut self,
+        z: Range<u64>,
+        y: Range<u64>,
+    ) -> Option<Result<Vec<LayerBuf<T>>, String>> {
+        let _ = (z, y);
+        None
+    }
 }
 
 /// Errors of a pipeline run.
@@ -1130,8 +1289,15 @@ fn run_columns<T: Voxel>(
         let area = (nx * ny) as usize;
         // Read ahead on a second thread so that I/O overlaps the averaging and bricking.
         let chunk = (core as usize / 4).max(1) as u64;
-        let (tx, rx) = std::sync::mpsc::sync_channel::<Result<Vec<Arc<Vec<T>>>, String>>(4);
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Result<Vec<Arc<LayerBuf<T>>>, String>>(4);
+        // Layers in place (mapped) where each is one run of the file (whole rows) and most
+        // layer buffers would be fresh, which is when mapping pays: the window and the
+        // read-ahead hold half the volume's layers or more, so few buffers come back from the
+        // pool warm (the f32 ocean: 80 layers), and the kernel would zero each fresh one.
+        // Recycled buffers are cheaper than mapped pages (faults, 4 KiB TLB entries).
+        let held = (core + 2 * geo.ghost as u64 + 2) + 5 * chunk;
         let dims_z = geo.dims[2];
+        let whole_rows = region[0] == (0..geo.dims[0]) && 2 * held >= dims_z;
         let res: Result<(), PipelineError> = std::thread::scope(|s| {
             let reg = region.clone();
             let src = &mut *source;
@@ -1140,6 +1306,20 @@ fn run_columns<T: Voxel>(
                 let mut z = 0;
                 while z < dims_z {
                     let n = chunk.min(dims_z - z);
+                    let mapped = if whole_rows {
+                        src.read_mapped(z..z + n, reg[1].clone())
+                    } else {
+                        None
+                    };
+                    if let Some(m) = mapped {
+                        let msg = m.map(|v| v.into_iter().map(Arc::new).collect());
+                        let failed = msg.is_err();
+                        if tx.send(msg).is_err() || failed {
+                            return;
+                        }
+                        z += n;
+                        continue;
+                    }
                     let mut layers = Vec::with_capacity(n as usize);
                     let mut r = Ok(());
                     for k in 0..n {
@@ -1152,7 +1332,7 @@ fn run_columns<T: Voxel>(
                         if r.is_err() {
                             break;
                         }
-                        layers.push(Arc::new(buf));
+                        layers.push(Arc::new(LayerBuf::Owned(buf)));
                     }
                     let msg = r.map(|()| layers);
                     let failed = msg.is_err();
@@ -1201,7 +1381,7 @@ fn run_columns<T: Voxel>(
             pyr.push(
                 0,
                 z,
-                Arc::new(c.vals[r.clone()].to_vec()),
+                Arc::new(LayerBuf::Owned(c.vals[r.clone()].to_vec())),
                 Some(Arc::new(c.stats[r].to_vec())),
             )?;
         }
@@ -1279,6 +1459,39 @@ mod tests {
                         );
                     }
                     assert_eq!(sum[i], kv.iter().sum::<f64>());
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn exact_lanes_equal_the_per_parent_sums_bit_for_bit() {
+        let w: usize = 77;
+        let mut seed = 99u64;
+        let mut next = || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (seed >> 33) as u16
+        };
+        let rows: Vec<Vec<u16>> = (0..4).map(|_| (0..w).map(|_| next()).collect()).collect();
+        for hx in [true, false] {
+            for nk in [1, 2, 4] {
+                let kids: Vec<(&[u16], Option<&[FineStats]>)> =
+                    rows[..nk].iter().map(|r| (&r[..], None)).collect();
+                let np = if hx { w.div_ceil(2) } else { w };
+                let mut vals = vec![0u16; np];
+                let mut st = vec![FineStats::EMPTY; np];
+                level0_exact(&kids, hx, &mut vals, &mut st);
+                for i in 0..np {
+                    let mut acc = [0.0, 0.0, 0.0, f64::INFINITY, f64::NEG_INFINITY];
+                    kids_value(&kids, hx, i, &mut acc);
+                    let [n, s, q, lo, hi] = acc;
+                    let want = [n, s / n, (n * q - s * s) / n, lo, hi].map(f64::to_bits);
+                    let o = &st[i];
+                    let got = [o.n, o.mean, o.m2, o.min, o.max].map(f64::to_bits);
+                    assert_eq!(got, want, "parent {i} (hx {hx}, {nk} rows)");
+                    assert_eq!(vals[i], u16::from_f64(s / n));
                 }
             }
         }
