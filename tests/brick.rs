@@ -689,3 +689,79 @@ fn disk_full_leaves_nothing_behind() {
     assert!(e.to_lowercase().contains("no space"), "{e}");
     assert!(left.is_empty(), "left behind: {left:?}");
 }
+
+/// `VOLT_INGEST_MAP=1` (level-0 layers used in place in the mapped input) writes the same
+/// file, byte for byte, as reading the input into buffers: an f32 volume with NaN land (whose
+/// NaNs are already the missing marker) and one with other NaN payloads and infinities (copied
+/// and marked), and u16 data.
+#[test]
+fn mapped_input_gives_the_same_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let ocean = dir.path().join("ocean.raw");
+    brick_ok(&[
+        "synth",
+        "ocean",
+        "--dims",
+        "130,70,24",
+        "--raw",
+        "-o",
+        s(&ocean),
+        "--progress",
+        "never",
+    ]);
+    let mut odd = read_f32(&ocean);
+    for (i, v) in odd.iter_mut().enumerate().step_by(97) {
+        *v = [
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::from_bits(0x7fc0_0123),
+        ][i % 3];
+    }
+    let odd_path = dir.path().join("odd.raw");
+    write_f32(&odd_path, &odd);
+    let u16_path = dir.path().join("u16.raw");
+    let u16s: Vec<u8> = (0..90u32 * 50 * 20)
+        .flat_map(|i| (i.wrapping_mul(2654435761) >> 16).to_le_bytes()[..2].to_vec())
+        .collect();
+    std::fs::write(&u16_path, &u16s).unwrap();
+    for (input, dims, dtype) in [
+        (&ocean, "130,70,24", "f32"),
+        (&odd_path, "130,70,24", "f32"),
+        (&u16_path, "90,50,20", "u16"),
+    ] {
+        let mut outs = Vec::new();
+        for map in ["0", "1"] {
+            let out = dir.path().join(format!("o{map}.volt"));
+            let o = std::process::Command::new(bin("volt-brick"))
+                .args([
+                    "ingest",
+                    s(input),
+                    "-o",
+                    s(&out),
+                    "--dims",
+                    dims,
+                    "--dtype",
+                    dtype,
+                ])
+                .args([
+                    "--brick",
+                    "16",
+                    "--threads",
+                    "1",
+                    "--progress",
+                    "never",
+                    "--force",
+                ])
+                .env("VOLT_INGEST_MAP", map)
+                .output()
+                .unwrap();
+            assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+            outs.push(std::fs::read(&out).unwrap());
+        }
+        assert!(
+            outs[0] == outs[1],
+            "{}: mapped input wrote another file",
+            input.display()
+        );
+    }
+}

@@ -186,10 +186,12 @@ impl<T: Voxel> LayerSource<T> for Convert {
         y: std::ops::Range<u64>,
     ) -> Option<Result<Vec<LayerBuf<T>>, String>> {
         let d = self.src.desc();
-        // VOLT_INGEST_NO_MAP: read into buffers instead (to compare the two)
+        // Only with VOLT_INGEST_MAP=1: a mapped input that is truncated while the run reads it
+        // kills the process (SIGBUS) where `read` reports which file ended where, so mapping
+        // is for inputs known not to change (it saves the f32 ocean ~20 % of its CPU time).
         if d.dtype != T::DTYPE
             || !self.fills.is_empty()
-            || std::env::var_os("VOLT_INGEST_NO_MAP").is_some()
+            || std::env::var_os("VOLT_INGEST_MAP").is_none_or(|v| v != "1")
         {
             return None;
         }
