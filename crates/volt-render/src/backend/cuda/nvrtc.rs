@@ -180,7 +180,18 @@ impl Program {
 ///
 /// A compile error names the kernel file and carries NVRTC's full log.
 pub fn compile(src: &KernelSource, arch: u32) -> Result<Compiled, CudaError> {
-    compile_with(src, arch, &[])
+    compile_with(src, arch, profiling_options())
+}
+
+/// `-lineinfo` when `VOLT_NVRTC_LINEINFO=1`: source lines for Nsight Compute's per-line
+/// counters (scripts/gpu/ncu_source.sh). It adds debug sections only, not other code, and such
+/// builds bypass the disk cache so that a cached CUBIN without them is not used.
+fn profiling_options() -> &'static [&'static str] {
+    if std::env::var("VOLT_NVRTC_LINEINFO").is_ok_and(|v| v == "1") {
+        &["-lineinfo"]
+    } else {
+        &[]
+    }
 }
 
 /// As [`compile`], with extra NVRTC options (e.g. `--ptxas-options=--verbose`, whose register
@@ -334,6 +345,7 @@ pub fn compile_cached(
     dir: Option<&Path>,
 ) -> Result<Compiled, CudaError> {
     let ver = nvrtc_version()?;
+    let dir = dir.filter(|_| profiling_options().is_empty());
     let path = dir.map(|d| d.join(cache_key(src, arch, ver)));
     if let Some(p) = &path {
         if let Ok(cubin) = std::fs::read(p) {

@@ -1,0 +1,39 @@
+#!/usr/bin/env bash
+# Per-instruction Nsight Compute counters of the render kernels, to see where the paged
+# kernel's extra warp instructions go (docs/BENCHMARKS.md, paged vs in-core):
+#
+#   scripts/gpu/ncu_source.sh [KERNELS]     (default "volt_render_flat volt_render volt_incore")
+#
+# One launch of each kernel in gpu_bench's 512³ scene (ET on, the first launch of that kernel),
+# compiled with -lineinfo (VOLT_NVRTC_LINEINFO=1), profiled with the SourceCounters,
+# InstructionStats and WarpStateStats sections; the source page (per SASS instruction:
+# executions, thread executions, stall samples) is exported as CSV. Writes $OUT/ncu-src/ and
+# packs it into $OUT/ncu-src.tar.gz. Needs .dev/bin (scripts/gpu/build.sh) and ncu.
+set -uo pipefail
+cd "$(dirname "$0")/../.." || exit 2
+OUT=${OUT:-$PWD/target/gpu-out}
+res=$OUT/ncu-src
+mkdir -p "$res"
+bin=$PWD/.dev/bin
+work=${VOLT_GPU_WORK:-/tmp/volt-gpu-work}
+mkdir -p "$work"
+NCU=$(command -v ncu || ls /usr/local/cuda*/bin/ncu 2>/dev/null | head -n1)
+[ -n "$NCU" ] || { echo "ncu_source.sh: no ncu" >&2; exit 2; }
+for d in /usr/local/cuda/lib64 /usr/local/cuda/targets/x86_64-linux/lib; do
+  [ -e "$d/libnvrtc.so.13" ] && export LD_LIBRARY_PATH="$d${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}" && break
+done
+"$NCU" --version | tail -n1
+for k in ${1:-volt_render_flat volt_render volt_incore}; do
+  s=$SECONDS
+  VOLT_NVRTC_LINEINFO=1 VOLT_GPU_OUT=$res VOLT_GPU_WORK=$work VOLT_BENCH_TAG=ncu-src \
+    VOLT_BENCH_REPEATS=2 VOLT_BENCH_FRAMES=2 timeout 150 "$NCU" --section SourceCounters \
+    --section InstructionStats --section WarpStateStats -k regex:"^$k\$" -c 1 \
+    -o "$res/$k" -f "$bin/volt-render-lib-tests" --ignored --exact \
+    backend::cuda::gpu_tests::tests::gpu_bench --nocapture --test-threads 1 >"$res/$k.log" 2>&1
+  echo "ncu $k: exit $? after $((SECONDS - s)) s"
+  "$NCU" --import "$res/$k.ncu-rep" --page source --csv --print-source sass >"$res/$k-sass.csv" 2>&1 ||
+    "$NCU" --import "$res/$k.ncu-rep" --page source --csv >"$res/$k-sass.csv" 2>&1
+  "$NCU" --import "$res/$k.ncu-rep" --page details >"$res/$k-details.txt" 2>&1
+  echo "$k: $(wc -l <"$res/$k-sass.csv") source rows"
+done
+tar -czf "$OUT/ncu-src.tar.gz" -C "$OUT" ncu-src && ls -la "$OUT/ncu-src.tar.gz"
