@@ -394,10 +394,110 @@ __device__ bool volt_cast_flat(const VoltFrame& f, const unsigned int* __restric
     return true;
 }
 
+// A leaf found ahead of its march (volt_cast_queue): what volt_locate returned, and what it
+// counted, which is added only when the leaf is taken (a ray that ends before it never looked
+// it up, as far as the counters tell).
+struct VoltQueued {
+    unsigned int entry, level, cx, cy, cz;
+    unsigned int retries;  // VOLT_STAT_RETRIES of its lookup
+    unsigned int capped;   // the lookup failed (VOLT_STAT_CAPPED): the ray stops here
+    double t_exit;
+};
+
+// Leaves a lane may hold found ahead.
+#define VOLT_QUEUE 8
+
+// The flat loop (volt_cast_flat) with leaf lookups taken out of it and done in batches: each
+// lane keeps up to VOLT_QUEUE leaves found ahead, and when some lane of the warp has used up
+// its leaf and has none left, every lane of the warp tops up its queue. The lookups (a few
+// hundred instructions each) then run with most of the warp's lanes at once, where in the flat
+// loop each ran with the two or three lanes whose leaf had just ended while the others waited
+// (Nsight Compute, docs/BENCHMARKS.md run 10). Taking a queued leaf costs the per-leaf set-up
+// only. The same lookups in the same order per ray, so the same pixels and counts.
+__device__ bool volt_cast_queue(const VoltFrame& f, const unsigned int* __restrict__ pt,
+                                cudaTextureObject_t bricks, cudaTextureObject_t lut, double o[3],
+                                double d[3], VoltAccum& acc, VoltCounters& st) {
+    VoltRay r;
+    if (!volt_ray_setup(f, o, d, r, acc, st)) return false;
+    VoltWalk w;
+    volt_walk_init(w, o, d, r.t0);
+    VoltLeafMarch m;
+    volt_march_init(m);
+    VoltQueued q[VOLT_QUEUE];
+    unsigned int head = 0, count = 0;
+    bool more = r.t0 < r.t1;  // lookups left: the walk has not reached t1 or failed
+    double t_prev = r.t0;     // where the next leaf taken from the queue begins
+    while (true) {
+        const bool used_up = !(m.k < m.k_hi);
+        const bool starving = used_up && count == 0 && more;
+#ifdef VOLT_HOST_EMULATION
+        const bool refill = starving;
+#else
+        const bool refill = __any_sync(__activemask(), starving);
+#endif
+        if (refill) {
+            while (more && count < VOLT_QUEUE) {
+                VoltCounters c;
+                volt_counters_zero(c);
+                VoltLeaf leaf;
+                double t_exit = 0.0;
+                const bool ok = volt_locate(f, pt, o, d, r.inv_d, r.t1, w, leaf, t_exit, c);
+                VoltQueued& e = q[(head + count) % VOLT_QUEUE];
+                e.entry = leaf.entry;
+                e.level = leaf.level;
+                e.cx = leaf.coord.x;
+                e.cy = leaf.coord.y;
+                e.cz = leaf.coord.z;
+                e.retries = c.retries;
+                e.capped = ok ? 0u : 1u;
+                e.t_exit = t_exit;
+                count += 1;
+                if (!ok) {
+                    more = false;
+                    break;
+                }
+                w.t_cur = t_exit;
+                more = w.t_cur < r.t1;
+            }
+        }
+        if (used_up) {
+            if (count == 0) break;  // nothing queued and no lookups left: the ray is done
+            const VoltQueued e = q[head];
+            head = (head + 1) % VOLT_QUEUE;
+            count -= 1;
+            st.retries += e.retries;
+            if (e.capped) {
+                volt_count(st, VOLT_STAT_CAPPED);
+                break;
+            }
+            const unsigned int status = volt_status(e.entry);
+            const double t_enter = t_prev;
+            t_prev = e.t_exit;
+            if (status != VOLT_STATUS_DATA) {
+                if (status == VOLT_STATUS_EMPTY) volt_count(st, VOLT_STAT_EMPTY_LEAVES);
+                acc.covered = fmax(acc.covered, e.t_exit);
+                continue;
+            }
+            volt_count(st, VOLT_STAT_DATA_LEAVES);
+            VoltLeaf leaf;
+            leaf.entry = e.entry;
+            leaf.index = 0;
+            leaf.level = e.level;
+            leaf.coord = make_uint3(e.cx, e.cy, e.cz);
+            volt_leaf_setup(f, o, d, r.t0, r.t1, leaf, t_enter, e.t_exit, m);
+            if (!(m.k < m.k_hi)) continue;
+        }
+        const double kk = m.k;
+        m.k += 1.0;
+        if (volt_leaf_sample(f, bricks, lut, r.dir, r.dir_world, m, kk, acc, st)) break;
+    }
+    return true;
+}
+
 // One thread per pixel, in 2D blocks of at most 128 threads whose size is a multiple of 32 (the
 // counters are reduced per warp); LOOP picks volt_cast (0), volt_cast_flat (1),
-// volt_cast_flat with votes (2), or with fetches one sample ahead volt_cast (3) or
-// volt_cast_flat (4). `out` is
+// volt_cast_flat with votes (2), with fetches one sample ahead volt_cast (3) or
+// volt_cast_flat (4), or the flat loop with queued lookups volt_cast_queue (5). `out` is
 // width·height float4, row-major, top row first, premultiplied (crate::image::Image). `stats`
 // may be null when VOLT_FLAG_STATS is off.
 template <int LOOP>
@@ -423,7 +523,8 @@ __device__ __forceinline__ void volt_render_body(const VoltFrame* __restrict__ f
             : LOOP == 1 ? volt_cast_flat<false, false>(f, pt, bricks, lut, o, d, acc, st)
             : LOOP == 2 ? volt_cast_flat<true, false>(f, pt, bricks, lut, o, d, acc, st)
             : LOOP == 3 ? volt_cast<true>(f, pt, bricks, lut, o, d, acc, st)
-                        : volt_cast_flat<false, true>(f, pt, bricks, lut, o, d, acc, st);
+            : LOOP == 4 ? volt_cast_flat<false, true>(f, pt, bricks, lut, o, d, acc, st)
+                        : volt_cast_queue(f, pt, bricks, lut, o, d, acc, st);
         out[(size_t)py * f.width + px] = volt_finish(f, acc, hit, st);
     }
     if (f.flags & VOLT_FLAG_STATS) volt_counters_flush(st, stats);
@@ -476,6 +577,12 @@ extern "C" __global__ void volt_render_flat_pf(VOLT_RENDER_ARGS) {
 }
 extern "C" __global__ void __launch_bounds__(128, 5) volt_render_flat_pf_r96(VOLT_RENDER_ARGS) {
     volt_render_body<4>(frame, pt, bricks, lut, out, stats);
+}
+extern "C" __global__ void volt_render_queue(VOLT_RENDER_ARGS) {
+    volt_render_body<5>(frame, pt, bricks, lut, out, stats);
+}
+extern "C" __global__ void __launch_bounds__(128, 5) volt_render_queue_r96(VOLT_RENDER_ARGS) {
+    volt_render_body<5>(frame, pt, bricks, lut, out, stats);
 }
 
 // Self-test probe of the traversal: find_leaf for n points (x, y, z), writing per point

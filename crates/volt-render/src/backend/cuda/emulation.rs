@@ -313,7 +313,13 @@ mod tests {
                     // The flat loops (volt_cast_flat, without and with votes) reorder only
                     // which lane waits for which, and the prefetching loops only when a fetch
                     // is issued: every ray's operations, so every pixel and count, are the same.
-                    for variant in ["render_flat", "render_vote", "render_pf", "render_flat_pf"] {
+                    for variant in [
+                        "render_flat",
+                        "render_vote",
+                        "render_pf",
+                        "render_flat_pf",
+                        "render_queue",
+                    ] {
                         let (v_img, v_st) = emulate(
                             exe,
                             variant,

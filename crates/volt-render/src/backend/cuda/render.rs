@@ -324,11 +324,16 @@ pub enum RenderKernel {
     FlatPrefetch,
     /// The flat loop with fetches ahead, at most 96 registers (`volt_render_flat_pf_r96`).
     FlatPrefetchRegs96,
+    /// The flat loop with leaf lookups queued ahead and done by the whole warp at once
+    /// (`volt_render_queue`).
+    Queue,
+    /// Queued lookups, at most 96 registers (`volt_render_queue_r96`).
+    QueueRegs96,
 }
 
 impl RenderKernel {
     /// Every variant, for benchmarks.
-    pub const ALL: [RenderKernel; 13] = [
+    pub const ALL: [RenderKernel; 15] = [
         RenderKernel::Compiler,
         RenderKernel::Regs96,
         RenderKernel::Regs80,
@@ -342,13 +347,16 @@ impl RenderKernel {
         RenderKernel::PrefetchRegs96,
         RenderKernel::FlatPrefetch,
         RenderKernel::FlatPrefetchRegs96,
+        RenderKernel::Queue,
+        RenderKernel::QueueRegs96,
     ];
 
     /// The variant used unless `VOLT_RENDER_KERNEL` names another.
     pub const DEFAULT: RenderKernel = RenderKernel::Compiler;
 
     /// Short name: `compiler`, `r96`, `r80`, `r64`, `flat`, `flat-r96`, `flat-r80`, `vote`,
-    /// `vote-r96`, `pf`, `pf-r96`, `flat-pf`, `flat-pf-r96` (what `VOLT_RENDER_KERNEL` takes).
+    /// `vote-r96`, `pf`, `pf-r96`, `flat-pf`, `flat-pf-r96`, `queue`, `queue-r96` (what
+    /// `VOLT_RENDER_KERNEL` takes).
     pub fn name(self) -> &'static str {
         match self {
             RenderKernel::Compiler => "compiler",
@@ -364,6 +372,8 @@ impl RenderKernel {
             RenderKernel::PrefetchRegs96 => "pf-r96",
             RenderKernel::FlatPrefetch => "flat-pf",
             RenderKernel::FlatPrefetchRegs96 => "flat-pf-r96",
+            RenderKernel::Queue => "queue",
+            RenderKernel::QueueRegs96 => "queue-r96",
         }
     }
 
@@ -383,6 +393,8 @@ impl RenderKernel {
             RenderKernel::PrefetchRegs96 => "volt_render_pf_r96",
             RenderKernel::FlatPrefetch => "volt_render_flat_pf",
             RenderKernel::FlatPrefetchRegs96 => "volt_render_flat_pf_r96",
+            RenderKernel::Queue => "volt_render_queue",
+            RenderKernel::QueueRegs96 => "volt_render_queue_r96",
         }
     }
 
