@@ -431,7 +431,11 @@ __device__ bool volt_cast_queue(const VoltFrame& f, const unsigned int* __restri
         const bool used_up = !(m.k < m.k_hi);
         const bool starving = used_up && count == 0 && more;
 #ifdef VOLT_HOST_EMULATION
-        const bool refill = starving;
+        // One thread at a time: no warp to vote. Odd columns also top up whenever there is
+        // room, as a lane does on the GPU when another lane of its warp runs dry, so that the
+        // emulation covers lookups done ahead of need as well as on need.
+        const bool refill =
+            starving || ((threadIdx.x & 1u) && more && count < VOLT_QUEUE && !used_up);
 #else
         const bool refill = __any_sync(__activemask(), starving);
 #endif

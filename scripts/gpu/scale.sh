@@ -30,12 +30,20 @@ for n in $sizes; do
   echo "synth+ingest $n³: $((SECONDS - s)) s, $(du -h "$v" | cut -f1)"
   # Twice: the next frame's cut and uploads after this frame's render (--overlap off), and
   # while the GPU renders it (--overlap on, the default); the frames must be byte-identical.
+  for k in ${VOLT_SCALE_KERNELS:-}; do
+    # RenderKernel::from_env falls back to the default for a name it does not know, which
+    # would compare the default with itself: only the variants' own names.
+    case " compiler r96 r80 r64 flat flat-r96 flat-r80 vote vote-r96 pf pf-r96 flat-pf flat-pf-r96 queue queue-r96 " in
+      *" $k "*) ;;
+      *) echo "scale.sh: unknown render kernel '$k' in VOLT_SCALE_KERNELS" >&2; exit 2 ;;
+    esac
+  done
   for ov in off on ${VOLT_SCALE_KERNELS:-}; do
     kernel="" mode=$ov
     case $ov in off | on) ;; *) kernel=$ov mode=on ;; esac
     st=$OUT/scale-$n-overlap-$ov.jsonl
     rm -f "$st"
-    VOLT_RENDER_KERNEL=$kernel "$bin/volt-render" "$v" -o "$work/frames_$n-$ov/f_%03d.png" --backend cuda --size 1920x1080 \
+    env ${kernel:+VOLT_RENDER_KERNEL=$kernel} "$bin/volt-render" "$v" -o "$work/frames_$n-$ov/f_%03d.png" --backend cuda --size 1920x1080 \
       --cache 4096 --orbit 24:25 --opacity 0:0,40:0,128:0.01,255:0.04 --stats "$st" --force \
       --progress never --overlap $mode || echo "render $n ($ov) failed"
     python3 - "$st" "$n" "${kernel:+kernel $kernel, }overlap $mode" <<'PY'

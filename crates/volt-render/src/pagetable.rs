@@ -185,7 +185,9 @@ impl Inner {
     /// each split test of [`child_containing`] compares `p` with the face between two nodes
     /// and goes low when the high node does not exist. So the node is on the path exactly when
     /// `p` is at or past its low face (unless it is first along the axis) and before its high
-    /// face (unless it is last). Exact only where [`resume_exact`] holds.
+    /// face (unless it is last). Exact only where [`resume_exact`] holds; for a NaN coordinate
+    /// (which clipped rays never give) it may answer false where the descent passes, which
+    /// only sends the lookup back to the root.
     #[inline]
     pub fn holds(&self, dg: &DeviceGeometry, p: [f32; 3]) -> bool {
         let lv = &dg.levels[self.level as usize];

@@ -369,8 +369,8 @@ pub struct IncoreBench {
     /// The default variant, without the missing-voxel check (what a volume without missing
     /// voxels costs), ms.
     pub paged_no_check_ms: Summary,
-    /// The default variant and [`RenderKernel::Flat`] with every leaf lookup from the root
-    /// ([`Renderer::resume_lookups`] off), ms: what resuming at the last leaf's parent saves.
+    /// The default variant with every leaf lookup from the root ([`Renderer::resume_lookups`]
+    /// off), ms: what resuming at the last leaf's parent saves.
     pub paged_no_resume_ms: Summary,
     /// [`RenderKernel::Flat`] with every lookup from the root, ms.
     pub flat_no_resume_ms: Summary,
@@ -506,6 +506,7 @@ pub fn bench_incore_vs_paged(
         renderer.render(gpu, &p, &pt, &o.dg, &cache, &rays)?;
         let no_check = renderer.time_kernel(gpu, &p, &cache, opts.repeats)?;
         renderer.missing_voxels = missing;
+        let resume = renderer.resume_lookups;
         renderer.resume_lookups = false;
         let mut no_resume = Vec::new();
         for k in [default_kernel, RenderKernel::Flat] {
@@ -522,7 +523,7 @@ pub fn bench_incore_vs_paged(
                 opts.repeats,
             )?));
         }
-        renderer.resume_lookups = true;
+        renderer.resume_lookups = resume;
         renderer.kernel = default_kernel;
         let (paged_img, paged_stats) = renderer.render(gpu, &p, &pt, &o.dg, &cache, &rays)?;
         renderer.time_kernel(gpu, &p, &cache, opts.warmup)?;
