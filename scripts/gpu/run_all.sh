@@ -95,12 +95,6 @@ fi
 # Benchmarks: the generated volume (512³ f32, 64³ bricks, smooth field with a NaN island).
 VOLT_BENCH_TAG=generated run bench-generated 420 "$tests" --ignored --exact \
   backend::cuda::gpu_tests::tests::gpu_bench --nocapture --test-threads 1
-# The same volume in 128³ bricks (leaves 8× larger, a quarter of the lookups per ray): how
-# much of the paged kernel's extra time is per leaf rather than per sample.
-if [ "$SECONDS" -lt "${VOLT_OCEAN_DEADLINE_S:-330}" ]; then
-  VOLT_BENCH_TAG=b128 VOLT_BENCH_BRICK=128 VOLT_BENCH_FRAMES=12 run bench-b128 300 "$tests" --ignored \
-    --exact backend::cuda::gpu_tests::tests::gpu_bench --nocapture --test-threads 1
-fi
 # The ocean-like file (flat, NaN land) when volt-brick is there and time is left in a
 # 10-minute call (synth takes ~15 s on 16 cores, the benchmarks about a minute).
 if [ -x "$bin/volt-brick" ] && [ "$SECONDS" -lt "${VOLT_OCEAN_DEADLINE_S:-330}" ]; then
@@ -112,6 +106,13 @@ if [ -x "$bin/volt-brick" ] && [ "$SECONDS" -lt "${VOLT_OCEAN_DEADLINE_S:-330}" 
     VOLT_BENCH_TAG=ocean VOLT_BENCH_VOLT=$ocean run bench-ocean 420 "$tests" --ignored --exact \
       backend::cuda::gpu_tests::tests::gpu_bench --nocapture --test-threads 1
   fi
+fi
+
+# The same volume in 128³ bricks (8× fewer leaves, about half the lookups per ray): how
+# much of the paged kernel's extra time is per leaf rather than per sample.
+if [ "$SECONDS" -lt "${VOLT_OCEAN_DEADLINE_S:-330}" ]; then
+  VOLT_BENCH_TAG=b128 VOLT_BENCH_BRICK=128 VOLT_BENCH_FRAMES=12 run bench-b128 300 "$tests" --ignored \
+    --exact backend::cuda::gpu_tests::tests::gpu_bench --nocapture --test-threads 1
 fi
 
 if [ -d "$OUT/selftest-images" ] && [ -n "$(ls -A "$OUT/selftest-images" 2>/dev/null)" ]; then
