@@ -9,7 +9,8 @@
 // image.bin (width·height float4) and stats.bin (VOLT_NUM_STATS u64). pager reads
 // staging.bin and queue.bin and writes array.bin (the ax·ay·az array after paging into zeros).
 // `probe ax ay az n eight_bit` reads volume.bin and coords.bin (n texel coordinates) and
-// writes probe.bin (volt_probe_texture's 2n floats).
+// writes probe.bin (volt_probe_texture's 2n floats). `leaves 0 0 0 n 0` reads frame.bin, pt.bin
+// and points.bin (n level-0 points) and writes leaves.bin (volt_find_leaves' 2n uint4).
 #include "host_emu.h"
 
 #include "incore.cu"
@@ -83,6 +84,22 @@ int main(int argc, char** argv) {
         return 0;
     }
     emu_eight_bit() = a5 != 0;
+    if (k == "leaves") {
+        const unsigned n = a4;
+        std::vector<VoltFrame> frame = load<VoltFrame>(dir + "/frame.bin");
+        std::vector<unsigned> pt = load<unsigned>(dir + "/pt.bin");
+        std::vector<float> points = load<float>(dir + "/points.bin");
+        if (frame.size() != 1 || points.size() != 3 * (size_t)n) return 8;
+        std::vector<uint4> out(2 * (size_t)n);
+        blockDim = {1, 1, 1};
+        threadIdx = {0, 0, 0};
+        for (unsigned i = 0; i < n; ++i) {
+            blockIdx = {i, 0, 0};
+            volt_find_leaves(frame.data(), pt.data(), points.data(), n, out.data());
+        }
+        dump(dir + "/leaves.bin", out.data(), out.size() * sizeof(uint4));
+        return 0;
+    }
     if (k == "probe") {
         const unsigned n = a4;
         std::vector<float> volume = load<float>(dir + "/volume.bin");

@@ -161,22 +161,7 @@ __device__ __forceinline__ VoltLeaf volt_find_leaf_from(const unsigned int* __re
 // `find_leaf` of pagetable.rs: stackless descent from the root to the cut leaf holding p.
 __device__ __forceinline__ VoltLeaf volt_find_leaf(const unsigned int* __restrict__ pt,
                                                    const VoltDeviceGeometry& g, float3 p) {
-    unsigned int index = 0;
-    unsigned int entry = __ldg(&pt[0]);
-    unsigned int level = g.num_levels - 1u;
-    uint3 coord = make_uint3(0, 0, 0);
-    while (volt_status(entry) == VOLT_STATUS_INNER && level > 0) {
-        uint3 child;
-        unsigned int rank = volt_child_containing(g, level, coord, p, &child);
-        index = (entry & VOLT_PAYLOAD_MASK) + rank;
-        entry = __ldg(&pt[index]);
-        coord = child;
-        level -= 1u;
-    }
-    VoltLeaf l;
-    l.entry = entry;
-    l.index = index;
-    l.level = level;
-    l.coord = coord;
-    return l;
+    VoltInner none;
+    none.level = ~0u;
+    return volt_find_leaf_from(pt, g, p, &none);
 }

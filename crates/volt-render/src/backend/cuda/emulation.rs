@@ -551,4 +551,79 @@ mod tests {
             assert_eq!(a.iter().filter(|&&v| v != 0.0).count(), written);
         }
     }
+
+    /// Emulated `volt_find_leaves` (the kernels' root descent, `volt_find_leaf`) finds the
+    /// leaf `pagetable::find_leaf` finds, for random points and points on and just below
+    /// brick faces of a random mixed-level cut.
+    #[test]
+    fn emulated_find_leaf_matches_the_cpu() {
+        let exe = need_harness!();
+        let dir = tempfile::tempdir().unwrap();
+        let vol = Volume::create(
+            dir.path(),
+            "smooth",
+            SMOOTH_DIMS,
+            16,
+            smooth_field(SMOOTH_DIMS),
+            MAX_GRID,
+        )
+        .unwrap();
+        let pt = vol.table(Table::Random(0x5eed, 0.7)).unwrap();
+        let dims = SMOOTH_DIMS;
+        let mut seed = 42u64;
+        let mut unit = move || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let core = vol.dg.core as f64;
+        let mut pts = Vec::new();
+        for i in 0..3000 {
+            let mut p = [0, 1, 2].map(|a| (unit() * dims[a] as f64) as f32);
+            if i % 2 == 1 {
+                let a = i % 3;
+                let k = (unit() * 8.0).floor() * core * (1u64 << (i % 3)) as f64;
+                p[a] = (k as f32).min(dims[a] as f32);
+                if i % 4 == 3 {
+                    p[a] = f32::from_bits(p[a].to_bits().saturating_sub(1));
+                }
+            }
+            pts.push(p);
+        }
+        let d = dir.path().join("leaves");
+        std::fs::create_dir_all(&d).unwrap();
+        let params = RenderParams::new(8, 8, vec![[0.0; 4]; 2], (0.0, 1.0));
+        let cam = Camera::looking_at([-10.0; 3], [0.0; 3]);
+        let rays = RayGen::new(&cam, 8, 8, [0.0; 3], [1.0; 3]);
+        let fc = FrameConst::new(&params, &vol.dg, &rays, false, true, true);
+        write(&d, "frame.bin", bytemuck::bytes_of(&fc));
+        let mut padded = pt.clone();
+        padded.resize(pt.len() + 8, Entry::Empty.encode().unwrap());
+        write(&d, "pt.bin", bytemuck::cast_slice(&padded));
+        write(&d, "points.bin", bytemuck::cast_slice(&pts));
+        std::fs::write(
+            d.join("params.txt"),
+            format!("leaves 0 0 0 {} 0\n", pts.len()),
+        )
+        .unwrap();
+        run(exe, &d);
+        let out: Vec<u32> = std::fs::read(d.join("leaves.bin"))
+            .unwrap()
+            .chunks_exact(4)
+            .map(|c| u32::from_le_bytes(c.try_into().unwrap()))
+            .collect();
+        let mut levels = std::collections::BTreeSet::new();
+        for (i, p) in pts.iter().enumerate() {
+            let l = crate::pagetable::find_leaf(&pt, &vol.dg, *p);
+            let o = &out[8 * i..8 * i + 8];
+            assert_eq!(
+                [o[0], o[1], o[2], o[3], o[4], o[5]],
+                [l.entry, l.index, l.level, l.coord[0], l.coord[1], l.coord[2]],
+                "point {p:?}"
+            );
+            levels.insert(l.level);
+        }
+        assert!(levels.len() > 1, "a mixed-level cut: {levels:?}");
+    }
 }
