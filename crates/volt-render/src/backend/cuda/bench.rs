@@ -461,18 +461,23 @@ pub fn bench_incore_vs_paged(
             p.early_termination = None;
         }
         let default_kernel = renderer.kernel;
+        // The renderer's current settings: its image, then its kernel time after a warm-up.
+        let timed = |renderer: &mut Renderer| -> Result<(crate::image::Image, Summary), CudaError> {
+            let (img, _) = renderer.render(gpu, &p, &pt, &o.dg, &cache, &rays)?;
+            renderer.time_kernel(gpu, &p, &cache, opts.warmup)?;
+            let t = renderer.time_kernel(gpu, &p, &cache, opts.repeats)?;
+            Ok((img, Summary::of(&t)))
+        };
         let (reference, _) = renderer.render(gpu, &p, &pt, &o.dg, &cache, &rays)?;
         let mut kernels = Vec::new();
         let mut kernels_differing = Vec::new();
         for k in RenderKernel::ALL {
             renderer.kernel = k;
-            let (img, _) = renderer.render(gpu, &p, &pt, &o.dg, &cache, &rays)?;
+            let (img, t) = timed(&mut renderer)?;
             if img != reference {
                 kernels_differing.push(k.name().to_string());
             }
-            renderer.time_kernel(gpu, &p, &cache, opts.warmup)?;
-            let t = renderer.time_kernel(gpu, &p, &cache, opts.repeats)?;
-            kernels.push((k.name().to_string(), Summary::of(&t)));
+            kernels.push((k.name().to_string(), t));
         }
         let default_block = renderer.block;
         let mut blocks = Vec::new();
@@ -481,14 +486,7 @@ pub fn bench_incore_vs_paged(
             let mut t = Vec::new();
             for k in [RenderKernel::Compiler, RenderKernel::Flat] {
                 renderer.kernel = k;
-                renderer.render(gpu, &p, &pt, &o.dg, &cache, &rays)?;
-                renderer.time_kernel(gpu, &p, &cache, opts.warmup)?;
-                t.push(Summary::of(&renderer.time_kernel(
-                    gpu,
-                    &p,
-                    &cache,
-                    opts.repeats,
-                )?));
+                t.push(timed(&mut renderer)?.1);
             }
             renderer.render_incore(gpu, &p, &o.dg, &volume, &rays)?;
             renderer.time_incore(gpu, &p, &volume, opts.warmup)?;
@@ -511,17 +509,11 @@ pub fn bench_incore_vs_paged(
         let mut no_resume = Vec::new();
         for k in [default_kernel, RenderKernel::Flat] {
             renderer.kernel = k;
-            let (img, _) = renderer.render(gpu, &p, &pt, &o.dg, &cache, &rays)?;
+            let (img, t) = timed(&mut renderer)?;
             if img != reference {
                 kernels_differing.push(format!("{} without resume", k.name()));
             }
-            renderer.time_kernel(gpu, &p, &cache, opts.warmup)?;
-            no_resume.push(Summary::of(&renderer.time_kernel(
-                gpu,
-                &p,
-                &cache,
-                opts.repeats,
-            )?));
+            no_resume.push(t);
         }
         renderer.resume_lookups = resume;
         renderer.kernel = default_kernel;
