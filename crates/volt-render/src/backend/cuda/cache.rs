@@ -1017,29 +1017,41 @@ mod tests {
     }
 
     /// The pager's decoder must give the CPU store's voxels bit for bit, for every type.
+    /// Decodes every brick of `path` as the pager does and checks it against the CPU store's
+    /// block, bit for bit (any NaN for a NaN); `each` sees every decoded brick.
+    fn decode_equals_store(path: &std::path::Path, what: &str, mut each: impl FnMut(&[f32])) {
+        let map = MappedFile::open(path).unwrap();
+        let index = VoltIndex::parse(map.bytes()).unwrap();
+        let n = index.geometry.nodes.len() as u32;
+        let mut store = BrickStore::new(16, [n, 1, 1]).unwrap();
+        let mut scratch = Vec::new();
+        let mut out = vec![0f32; 16 * 16 * 16];
+        for node in 0..n {
+            store.load(&index, map.bytes(), node, node).unwrap();
+            decode_brick_f32(&index, map.bytes(), node, &mut scratch, &mut out).unwrap();
+            let want = store.block(node).unwrap();
+            assert!(
+                want.iter()
+                    .zip(&out)
+                    .all(|(a, b)| a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan())),
+                "{what} node {node}"
+            );
+            each(&out);
+        }
+    }
+
     #[test]
     fn decode_matches_brick_store() {
         let dir = tempfile::tempdir().unwrap();
         for dt in DType::ALL {
             let path = dir.path().join(format!("v-{dt}.volt"));
             write_analytic_volume(&path, [40, 23, 17], 16, dt, f).unwrap();
+            decode_equals_store(&path, &dt.to_string(), |_| {});
             let map = MappedFile::open(&path).unwrap();
             let index = VoltIndex::parse(map.bytes()).unwrap();
             let n = index.geometry.nodes.len() as u32;
-            let mut store = BrickStore::new(16, [n, 1, 1]).unwrap();
             let mut scratch = Vec::new();
             let mut out = vec![0f32; 16 * 16 * 16];
-            for node in 0..n {
-                store.load(&index, map.bytes(), node, node).unwrap();
-                decode_brick_f32(&index, map.bytes(), node, &mut scratch, &mut out).unwrap();
-                let want = store.block(node).unwrap();
-                assert!(
-                    want.iter()
-                        .zip(&out)
-                        .all(|(a, b)| a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan())),
-                    "{dt} node {node}"
-                );
-            }
             assert!(matches!(
                 decode_brick_f32(&index, map.bytes(), n, &mut scratch, &mut out),
                 Err(CudaError::Brick { .. })
@@ -1068,30 +1080,12 @@ mod tests {
         for dt in [DType::U8, DType::U16] {
             let path = dir.path().join(format!("q-{dt}.volt"));
             crate::store::write_coded_copy(&src, &path, dt, 0.0, 250.0);
-            let map = MappedFile::open(&path).unwrap();
-            let index = VoltIndex::parse(map.bytes()).unwrap();
-            let n = index.geometry.nodes.len() as u32;
-            let mut store = BrickStore::new(16, [n, 1, 1]).unwrap();
-            let mut scratch = Vec::new();
-            let mut out = vec![0f32; 16 * 16 * 16];
             let mut nan = 0;
-            for node in 0..n {
-                store.load(&index, map.bytes(), node, node).unwrap();
-                decode_brick_f32(&index, map.bytes(), node, &mut scratch, &mut out).unwrap();
-                let want = store.block(node).unwrap();
-                assert!(
-                    want.iter()
-                        .zip(&out)
-                        .all(|(a, b)| a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan())),
-                    "{dt} node {node}"
-                );
+            decode_equals_store(&path, &dt.to_string(), |out| {
                 nan += out.iter().filter(|v| v.is_nan()).count();
                 // a code decoded as a value would be 250 + scale or more
-                assert!(
-                    out.iter().all(|&v| v.is_nan() || v <= 250.0),
-                    "{dt} node {node}"
-                );
-            }
+                assert!(out.iter().all(|&v| v.is_nan() || v <= 250.0), "{dt}");
+            });
             assert!(nan > 0);
         }
     }
