@@ -1407,6 +1407,17 @@ mod tests {
         }
     }
 
+    /// Four rows of `w` pseudo-random u16 values (an LCG from `seed`).
+    fn random_rows(mut seed: u64, w: usize) -> Vec<Vec<u16>> {
+        let mut next = || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (seed >> 33) as u16
+        };
+        (0..4).map(|_| (0..w).map(|_| next()).collect()).collect()
+    }
+
     fn close(a: f64, b: f64) -> bool {
         (a - b).abs() <= 1e-12 * a.abs().max(b.abs()).max(1.0)
     }
@@ -1415,14 +1426,7 @@ mod tests {
     fn row_kernels_match_per_voxel_reference() {
         // odd row length: the last parent has one child in x
         let w: usize = 11;
-        let mut seed = 12345u64;
-        let mut next = || {
-            seed = seed
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (seed >> 33) as u16
-        };
-        let rows: Vec<Vec<u16>> = (0..4).map(|_| (0..w).map(|_| next()).collect()).collect();
+        let rows = random_rows(12345, w);
         for hx in [true, false] {
             for nk in [1, 2, 4] {
                 let kids: Vec<(&[u16], Option<&[FineStats]>)> =
@@ -1467,14 +1471,7 @@ mod tests {
     #[test]
     fn exact_lanes_equal_the_per_parent_sums_bit_for_bit() {
         let w: usize = 77;
-        let mut seed = 99u64;
-        let mut next = || {
-            seed = seed
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (seed >> 33) as u16
-        };
-        let rows: Vec<Vec<u16>> = (0..4).map(|_| (0..w).map(|_| next()).collect()).collect();
+        let rows = random_rows(99, w);
         for hx in [true, false] {
             for nk in [1, 2, 4] {
                 let kids: Vec<(&[u16], Option<&[FineStats]>)> =
