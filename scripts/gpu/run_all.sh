@@ -78,7 +78,9 @@ run selftest 300 "$tests" --ignored --exact backend::cuda::gpu_tests::tests::gpu
 selftest_rc=$?
 # The same checks with the render kernel's other variants (RenderKernel), so that the
 # benchmark's fastest variant is known to be correct too.
-for k in r96 r80 r64 flat flat-r96 flat-r80 vote vote-r96 pf pf-r96 flat-pf flat-pf-r96 queue queue-r96; do
+# shellcheck source=scripts/gpu/variants.sh
+. scripts/gpu/variants.sh
+for k in ${VOLT_KERNEL_VARIANTS#compiler }; do
   VOLT_RENDER_KERNEL=$k run selftest-$k 120 "$tests" --ignored --exact \
     backend::cuda::gpu_tests::tests::gpu_selftest --nocapture --test-threads 1 |
     grep -E '^(FAIL|PASSED|FAILED)' | sed "s/^/[$k] /"

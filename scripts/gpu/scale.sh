@@ -21,6 +21,8 @@ bin=$PWD/.dev/bin
 work=${VOLT_GPU_WORK:-/tmp/volt-gpu-work}
 mkdir -p "$work"
 sizes=${1:-512 1024 2048 2560}
+# shellcheck source=scripts/gpu/variants.sh
+. scripts/gpu/variants.sh
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 for n in $sizes; do
   v=$work/spheres_$n.volt
@@ -33,7 +35,7 @@ for n in $sizes; do
   for k in ${VOLT_SCALE_KERNELS:-}; do
     # RenderKernel::from_env falls back to the default for a name it does not know, which
     # would compare the default with itself: only the variants' own names.
-    case " compiler r96 r80 r64 flat flat-r96 flat-r80 vote vote-r96 pf pf-r96 flat-pf flat-pf-r96 queue queue-r96 " in
+    case " $VOLT_KERNEL_VARIANTS " in
       *" $k "*) ;;
       *) echo "scale.sh: unknown render kernel '$k' in VOLT_SCALE_KERNELS" >&2; exit 2 ;;
     esac

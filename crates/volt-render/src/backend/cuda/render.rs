@@ -912,6 +912,16 @@ mod tests {
             assert_eq!(RenderKernel::ALL[k.index()], k);
             assert!(super::super::nvrtc::RENDER.kernels.contains(&k.function()));
         }
+        // the GPU scripts' list of variants (scripts/gpu/variants.sh) is this one
+        let sh = include_str!("../../../../../scripts/gpu/variants.sh");
+        let list = sh
+            .lines()
+            .find_map(|l| l.strip_prefix("VOLT_KERNEL_VARIANTS="))
+            .expect("VOLT_KERNEL_VARIANTS in variants.sh")
+            .trim_matches('"');
+        let names: Vec<&str> = RenderKernel::ALL.iter().map(|k| k.name()).collect();
+        assert_eq!(list.split_whitespace().collect::<Vec<_>>(), names);
+        assert_eq!(names[0], RenderKernel::DEFAULT.name());
     }
 
     #[test]
