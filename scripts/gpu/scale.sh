@@ -13,6 +13,8 @@
 # (scripts/gpu/build.sh). Deletes each volume after use (the machine's disk is 64 GB).
 # VOLT_SCALE_KERNELS="flat pf …" renders each size once more (overlap on) with each of those
 # render kernel variants (VOLT_RENDER_KERNEL) and checks their frames equal the default's.
+# VOLT_SCALE_PAGER="low same" renders each size once more (overlap on, default kernel) per pager
+# stream priority named (VOLT_PAGER_PRIORITY, see PagerPriority) and checks the frames too.
 set -uo pipefail
 cd "$(dirname "$0")/../.." || exit 2
 OUT=${OUT:-$PWD/target/gpu-out}
@@ -40,15 +42,20 @@ for n in $sizes; do
       *) echo "scale.sh: unknown render kernel '$k' in VOLT_SCALE_KERNELS" >&2; exit 2 ;;
     esac
   done
-  for ov in off on ${VOLT_SCALE_KERNELS:-}; do
-    kernel="" mode=$ov
-    case $ov in off | on) ;; *) kernel=$ov mode=on ;; esac
+  for p in ${VOLT_SCALE_PAGER:-}; do
+    case $p in low | same) ;; *) echo "scale.sh: unknown pager priority '$p' in VOLT_SCALE_PAGER" >&2; exit 2 ;; esac
+  done
+  pagers=""
+  for p in ${VOLT_SCALE_PAGER:-}; do pagers="$pagers pager-$p"; done
+  for ov in off on ${VOLT_SCALE_KERNELS:-} $pagers; do
+    kernel="" mode=$ov prio=""
+    case $ov in off | on) ;; pager-*) prio=${ov#pager-} mode=on ;; *) kernel=$ov mode=on ;; esac
     st=$OUT/scale-$n-overlap-$ov.jsonl
     rm -f "$st"
-    env ${kernel:+VOLT_RENDER_KERNEL=$kernel} "$bin/volt-render" "$v" -o "$work/frames_$n-$ov/f_%03d.png" --backend cuda --size 1920x1080 \
+    env ${kernel:+VOLT_RENDER_KERNEL=$kernel} ${prio:+VOLT_PAGER_PRIORITY=$prio} "$bin/volt-render" "$v" -o "$work/frames_$n-$ov/f_%03d.png" --backend cuda --size 1920x1080 \
       --cache 4096 --orbit 24:25 --opacity 0:0,40:0,128:0.01,255:0.04 --stats "$st" --force \
       --progress never --overlap $mode || echo "render $n ($ov) failed"
-    python3 - "$st" "$n" "${kernel:+kernel $kernel, }overlap $mode" <<'PY'
+    python3 - "$st" "$n" "${kernel:+kernel $kernel, }${prio:+pager priority $prio, }overlap $mode" <<'PY'
 import json, statistics, sys
 rows = [json.loads(l) for l in open(sys.argv[1])]
 n, ov = sys.argv[2], sys.argv[3]
@@ -70,7 +77,7 @@ PY
   else
     echo "size $n³: FRAMES DIFFER with overlap"
   fi
-  for k in ${VOLT_SCALE_KERNELS:-}; do
+  for k in ${VOLT_SCALE_KERNELS:-} $pagers; do
     if cmp -s <(cat "$work/frames_$n-on"/*.png) <(cat "$work/frames_$n-$k"/*.png); then
       echo "size $n³: kernel $k frames identical to the default's"
     else

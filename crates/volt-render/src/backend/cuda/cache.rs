@@ -400,10 +400,15 @@ impl Pager {
                 in_flight: false,
             });
         }
+        // Forked from the device's stream (it waits for the staging's zeroing queued there),
+        // at the pager's priority (PagerPriority).
         let stream = gpu
-            .stream
-            .fork()
+            .ctx
+            .new_stream_with_priority(gpu.pager_priority)
             .map_err(|e| driver_err("creating the pager's stream", e))?;
+        stream
+            .join(&gpu.stream)
+            .map_err(|e| driver_err("ordering the pager's stream", e))?;
         Ok(Pager {
             ctx,
             stream,

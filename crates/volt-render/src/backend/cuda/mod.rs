@@ -403,6 +403,39 @@ pub struct StartupReport {
     pub warnings: Vec<(String, String)>,
 }
 
+/// Where the pager's stream stands against the render stream for the block scheduler.
+///
+/// With `--overlap on`, the next frame's paging kernels run while the current frame renders;
+/// a thread block of either that is waiting for an SM is started in priority order, so `Low`
+/// lets the render take the SMs first and the uploads fill in behind it. `VOLT_PAGER_PRIORITY=
+/// low|same` picks (a benchmark switch: `scripts/gpu/scale.sh` compares both); frames are the
+/// same either way, since the streams are ordered by events where they share data.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PagerPriority {
+    /// The device's lowest stream priority (the render stream has the highest).
+    Low,
+    /// The render stream's priority.
+    Same,
+}
+
+impl PagerPriority {
+    /// The default when `VOLT_PAGER_PRIORITY` is unset.
+    pub const DEFAULT: PagerPriority = PagerPriority::Same;
+
+    /// `VOLT_PAGER_PRIORITY` (`low` or `same`), else [`PagerPriority::DEFAULT`].
+    pub fn from_env() -> PagerPriority {
+        Self::parse(&std::env::var("VOLT_PAGER_PRIORITY").unwrap_or_default())
+    }
+
+    fn parse(v: &str) -> PagerPriority {
+        match v {
+            "low" => PagerPriority::Low,
+            "same" => PagerPriority::Same,
+            _ => PagerPriority::DEFAULT,
+        }
+    }
+}
+
 /// An open device: context, the stream renders and read-backs are ordered on, loaded kernels.
 ///
 /// The pager has a stream of its own, ordered against this one by events (`Pager::overlap`):
@@ -413,6 +446,8 @@ pub struct StartupReport {
 pub struct Gpu {
     pub(crate) ctx: Arc<CudaContext>,
     pub(crate) stream: Arc<CudaStream>,
+    /// The priority the pager's stream is created with (see [`PagerPriority`]).
+    pub(crate) pager_priority: i32,
     pub(crate) kernels: Kernels,
     info: DeviceInfo,
     startup: StartupReport,
@@ -450,9 +485,21 @@ impl Gpu {
         // stream below), and the two streams are ordered by explicit events where they meet
         // (the brick cache; see cache.rs `Pager::overlap`).
         unsafe { ctx.disable_event_tracking() };
+        // The render stream gets the device's highest priority, so that with a render and
+        // uploads for the next frame both queued, the block scheduler starts the render's
+        // blocks first; the pager's stream gets the lowest or the same (see PagerPriority).
+        // Devices without priorities report (0, 0), which makes both plain streams.
+        ctx.bind_to_thread()
+            .map_err(|e| driver_err("binding the context", e))?;
+        let (least, greatest) = cudarc::driver::result::stream::get_priority_range()
+            .map_err(|e| driver_err("cuCtxGetStreamPriorityRange", e))?;
         let stream = ctx
-            .new_stream()
+            .new_stream_with_priority(greatest)
             .map_err(|e| driver_err("creating the stream", e))?;
+        let pager_priority = match PagerPriority::from_env() {
+            PagerPriority::Low => least,
+            PagerPriority::Same => greatest,
+        };
         let t = std::time::Instant::now();
         let dir = nvrtc::cache_dir();
         let mut startup = StartupReport::default();
@@ -495,6 +542,7 @@ impl Gpu {
         Ok(Gpu {
             ctx,
             stream,
+            pager_priority,
             kernels,
             info,
             startup,
@@ -586,6 +634,15 @@ mod tests {
             assert!(matches!(available(), Err(CudaError::NoDriver)));
             assert!(matches!(Gpu::open(0), Err(CudaError::NoDriver)));
         }
+    }
+
+    #[test]
+    fn pager_priority_names() {
+        assert_eq!(PagerPriority::parse("low"), PagerPriority::Low);
+        assert_eq!(PagerPriority::parse("same"), PagerPriority::Same);
+        // Anything else (unset included) is the default, as VOLT_RENDER_KERNEL does.
+        assert_eq!(PagerPriority::parse(""), PagerPriority::DEFAULT);
+        assert_eq!(PagerPriority::parse("LOW"), PagerPriority::DEFAULT);
     }
 
     #[test]
