@@ -414,6 +414,15 @@ struct VoltQueued {
 // loop each ran with the two or three lanes whose leaf had just ended while the others waited
 // (Nsight Compute, docs/BENCHMARKS.md run 10). Taking a queued leaf costs the per-leaf set-up
 // only. The same lookups in the same order per ray, so the same pixels and counts.
+//
+// With SYNC, the lanes that took a leaf this iteration and those that did not meet again
+// (__syncwarp) before the sample. Without it the compiler lets the lanes that took none run
+// their sample first and the others take theirs afterwards, so that the whole sample and
+// compositing path runs twice per such iteration, with ~23 of the warp's ~28 lanes and with the
+// rest (Nsight Compute, run 13: the sample path at 23.2 lanes against 27.7 at the loop head).
+// No lane leaves an iteration before that point (what would be `continue` or `break` is a
+// flag), so every lane of the iteration's mask reaches the __syncwarp.
+template <bool SYNC>
 __device__ bool volt_cast_queue(const VoltFrame& f, const unsigned int* __restrict__ pt,
                                 cudaTextureObject_t bricks, cudaTextureObject_t lut, double o[3],
                                 double d[3], VoltAccum& acc, VoltCounters& st) {
@@ -428,6 +437,9 @@ __device__ bool volt_cast_queue(const VoltFrame& f, const unsigned int* __restri
     bool more = r.t0 < r.t1;  // lookups left: the walk has not reached t1 or failed
     double t_prev = r.t0;     // where the next leaf taken from the queue begins
     while (true) {
+#ifndef VOLT_HOST_EMULATION
+        const unsigned int lanes = __activemask();
+#endif
         const bool used_up = !(m.k < m.k_hi);
         const bool starving = used_up && count == 0 && more;
 #ifdef VOLT_HOST_EMULATION
@@ -437,7 +449,7 @@ __device__ bool volt_cast_queue(const VoltFrame& f, const unsigned int* __restri
         const bool refill =
             starving || ((threadIdx.x & 1u) && more && count < VOLT_QUEUE && !used_up);
 #else
-        const bool refill = __any_sync(__activemask(), starving);
+        const bool refill = __any_sync(lanes, starving);
 #endif
         if (refill) {
             while (more && count < VOLT_QUEUE) {
@@ -464,36 +476,47 @@ __device__ bool volt_cast_queue(const VoltFrame& f, const unsigned int* __restri
                 more = w.t_cur < r.t1;
             }
         }
+        bool stop = false;  // the ray is done (after this iteration's sample, if any)
+        bool sample = true;
         if (used_up) {
-            if (count == 0) break;  // nothing queued and no lookups left: the ray is done
-            const VoltQueued e = q[head];
-            head = (head + 1) % VOLT_QUEUE;
-            count -= 1;
-            st.retries += e.retries;
-            if (e.capped) {
-                volt_count(st, VOLT_STAT_CAPPED);
-                break;
+            sample = false;
+            if (count == 0) {
+                stop = true;  // nothing queued and no lookups left: the ray is done
+            } else {
+                const VoltQueued e = q[head];
+                head = (head + 1) % VOLT_QUEUE;
+                count -= 1;
+                st.retries += e.retries;
+                const unsigned int status = volt_status(e.entry);
+                const double t_enter = t_prev;
+                t_prev = e.t_exit;
+                if (e.capped) {
+                    volt_count(st, VOLT_STAT_CAPPED);
+                    stop = true;
+                } else if (status != VOLT_STATUS_DATA) {
+                    if (status == VOLT_STATUS_EMPTY) volt_count(st, VOLT_STAT_EMPTY_LEAVES);
+                    acc.covered = fmax(acc.covered, e.t_exit);
+                } else {
+                    volt_count(st, VOLT_STAT_DATA_LEAVES);
+                    VoltLeaf leaf;
+                    leaf.entry = e.entry;
+                    leaf.index = 0;
+                    leaf.level = e.level;
+                    leaf.coord = make_uint3(e.cx, e.cy, e.cz);
+                    volt_leaf_setup(f, o, d, r.t0, r.t1, leaf, t_enter, e.t_exit, m);
+                    sample = m.k < m.k_hi;
+                }
             }
-            const unsigned int status = volt_status(e.entry);
-            const double t_enter = t_prev;
-            t_prev = e.t_exit;
-            if (status != VOLT_STATUS_DATA) {
-                if (status == VOLT_STATUS_EMPTY) volt_count(st, VOLT_STAT_EMPTY_LEAVES);
-                acc.covered = fmax(acc.covered, e.t_exit);
-                continue;
-            }
-            volt_count(st, VOLT_STAT_DATA_LEAVES);
-            VoltLeaf leaf;
-            leaf.entry = e.entry;
-            leaf.index = 0;
-            leaf.level = e.level;
-            leaf.coord = make_uint3(e.cx, e.cy, e.cz);
-            volt_leaf_setup(f, o, d, r.t0, r.t1, leaf, t_enter, e.t_exit, m);
-            if (!(m.k < m.k_hi)) continue;
         }
-        const double kk = m.k;
-        m.k += 1.0;
-        if (volt_leaf_sample(f, bricks, lut, r.dir, r.dir_world, m, kk, acc, st)) break;
+#ifndef VOLT_HOST_EMULATION
+        if (SYNC) __syncwarp(lanes);
+#endif
+        if (stop) break;
+        if (sample) {
+            const double kk = m.k;
+            m.k += 1.0;
+            if (volt_leaf_sample(f, bricks, lut, r.dir, r.dir_world, m, kk, acc, st)) break;
+        }
     }
     return true;
 }
@@ -501,7 +524,8 @@ __device__ bool volt_cast_queue(const VoltFrame& f, const unsigned int* __restri
 // One thread per pixel, in 2D blocks of at most 128 threads whose size is a multiple of 32 (the
 // counters are reduced per warp); LOOP picks volt_cast (0), volt_cast_flat (1),
 // volt_cast_flat with votes (2), with fetches one sample ahead volt_cast (3) or
-// volt_cast_flat (4), or the flat loop with queued lookups volt_cast_queue (5). `out` is
+// volt_cast_flat (4), or the flat loop with queued lookups volt_cast_queue (5; 6: with the
+// lanes made to meet before each sample). `out` is
 // width·height float4, row-major, top row first, premultiplied (crate::image::Image). `stats`
 // may be null when VOLT_FLAG_STATS is off.
 template <int LOOP>
@@ -528,7 +552,8 @@ __device__ __forceinline__ void volt_render_body(const VoltFrame* __restrict__ f
             : LOOP == 2 ? volt_cast_flat<true, false>(f, pt, bricks, lut, o, d, acc, st)
             : LOOP == 3 ? volt_cast<true>(f, pt, bricks, lut, o, d, acc, st)
             : LOOP == 4 ? volt_cast_flat<false, true>(f, pt, bricks, lut, o, d, acc, st)
-                        : volt_cast_queue(f, pt, bricks, lut, o, d, acc, st);
+            : LOOP == 5 ? volt_cast_queue<false>(f, pt, bricks, lut, o, d, acc, st)
+                        : volt_cast_queue<true>(f, pt, bricks, lut, o, d, acc, st);
         out[(size_t)py * f.width + px] = volt_finish(f, acc, hit, st);
     }
     if (f.flags & VOLT_FLAG_STATS) volt_counters_flush(st, stats);
@@ -587,6 +612,12 @@ extern "C" __global__ void volt_render_queue(VOLT_RENDER_ARGS) {
 }
 extern "C" __global__ void __launch_bounds__(128, 5) volt_render_queue_r96(VOLT_RENDER_ARGS) {
     volt_render_body<5>(frame, pt, bricks, lut, out, stats);
+}
+extern "C" __global__ void volt_render_queue_sync(VOLT_RENDER_ARGS) {
+    volt_render_body<6>(frame, pt, bricks, lut, out, stats);
+}
+extern "C" __global__ void __launch_bounds__(128, 5) volt_render_queue_sync_r96(VOLT_RENDER_ARGS) {
+    volt_render_body<6>(frame, pt, bricks, lut, out, stats);
 }
 
 // Self-test probe of the traversal: find_leaf for n points (x, y, z), writing per point

@@ -14,7 +14,8 @@
 # VOLT_SCALE_KERNELS="flat pf …" renders each size once more (overlap on) with each of those
 # render kernel variants (VOLT_RENDER_KERNEL) and checks their frames equal the default's.
 # VOLT_SCALE_PAGER="low same" renders each size once more (overlap on, default kernel) per pager
-# stream priority named (VOLT_PAGER_PRIORITY, see PagerPriority) and checks the frames too.
+# stream priority named (VOLT_PAGER_PRIORITY, see PagerPriority) and checks the frames too;
+# names may repeat ("low same low same") to alternate the runs.
 set -uo pipefail
 cd "$(dirname "$0")/../.." || exit 2
 OUT=${OUT:-$PWD/target/gpu-out}
@@ -77,11 +78,12 @@ PY
   else
     echo "size $n³: FRAMES DIFFER with overlap"
   fi
-  for k in ${VOLT_SCALE_KERNELS:-} $pagers; do
+  # each variant once (a name may be repeated above to alternate runs; its frames are the last run's)
+  for k in $(printf '%s\n' ${VOLT_SCALE_KERNELS:-} $pagers | awk '!seen[$0]++'); do
     if cmp -s <(cat "$work/frames_$n-on"/*.png) <(cat "$work/frames_$n-$k"/*.png); then
-      echo "size $n³: kernel $k frames identical to the default's"
+      echo "size $n³: $k frames identical to the default's"
     else
-      echo "size $n³: kernel $k FRAMES DIFFER from the default's"
+      echo "size $n³: $k FRAMES DIFFER from the default's"
     fi
     rm -rf "$work/frames_$n-$k"
   done

@@ -319,6 +319,7 @@ mod tests {
                         "render_pf",
                         "render_flat_pf",
                         "render_queue",
+                        "render_queue_sync",
                     ] {
                         let (v_img, v_st) = emulate(
                             exe,

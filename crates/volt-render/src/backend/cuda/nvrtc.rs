@@ -56,6 +56,8 @@ pub const RENDER: KernelSource = KernelSource {
         "volt_render_flat_pf_r96",
         "volt_render_queue",
         "volt_render_queue_r96",
+        "volt_render_queue_sync",
+        "volt_render_queue_sync_r96",
         "volt_find_leaves",
         "volt_probe_texture",
     ],
