@@ -133,7 +133,7 @@ int main(int argc, char** argv) {
     const cudaTextureObject_t ltex = emu_register(lut.data(), a4, 1, 1, 4);
     std::vector<unsigned> pt;
     if (k == "render" || k == "render_flat" || k == "render_vote" || k == "render_pf" ||
-        k == "render_flat_pf" || k == "render_queue" || k == "render_queue_sync")
+        k == "render_flat_pf" || k == "render_queue" || k == "render_queue_run")
         pt = load<unsigned>(dir + "/pt.bin");
     std::vector<float4> out((size_t)frame.width * frame.height);
     unsigned long long stats[VOLT_NUM_STATS] = {0};
@@ -156,8 +156,8 @@ int main(int argc, char** argv) {
                         volt_render_flat_pf(&frame, pt.data(), vtex, ltex, out.data(), stats);
                     else if (k == "render_queue")
                         volt_render_queue(&frame, pt.data(), vtex, ltex, out.data(), stats);
-                    else if (k == "render_queue_sync")
-                        volt_render_queue_sync(&frame, pt.data(), vtex, ltex, out.data(), stats);
+                    else if (k == "render_queue_run")
+                        volt_render_queue_run(&frame, pt.data(), vtex, ltex, out.data(), stats);
                     else
                         volt_incore(&frame, vtex, ltex, out.data(), stats);
                 }

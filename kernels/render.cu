@@ -394,6 +394,20 @@ __device__ bool volt_cast_flat(const VoltFrame& f, const unsigned int* __restric
     return true;
 }
 
+// The smallest v of the warp's lanes that run this together (the lane's own v in the host
+// emulation, which runs one thread at a time). 0 before sm_80, which has no warp reduction:
+// callers then do what they do without it.
+__device__ __forceinline__ unsigned int volt_warp_min(unsigned int v) {
+#ifdef VOLT_HOST_EMULATION
+    return v;
+#elif __CUDA_ARCH__ >= 800
+    return __reduce_min_sync(__activemask(), v);
+#else
+    (void)v;
+    return 0u;
+#endif
+}
+
 // A leaf found ahead of its march (volt_cast_queue): what volt_locate returned, and what it
 // counted, which is added only when the leaf is taken (a ray that ends before it never looked
 // it up, as far as the counters tell).
@@ -415,14 +429,19 @@ struct VoltQueued {
 // (Nsight Compute, docs/BENCHMARKS.md run 10). Taking a queued leaf costs the per-leaf set-up
 // only. The same lookups in the same order per ray, so the same pixels and counts.
 //
-// With SYNC, the lanes that took a leaf this iteration and those that did not meet again
-// (__syncwarp) before the sample. Without it the compiler lets the lanes that took none run
-// their sample first and the others take theirs afterwards, so that the whole sample and
-// compositing path runs twice per such iteration, with ~23 of the warp's ~28 lanes and with the
-// rest (Nsight Compute, run 13: the sample path at 23.2 lanes against 27.7 at the loop head).
-// No lane leaves an iteration before that point (what would be `continue` or `break` is a
-// flag), so every lane of the iteration's mask reaches the __syncwarp.
-template <bool SYNC>
+// No lane leaves an iteration before its sample: what would be `continue` or `break` in the
+// take is a flag. With those exits the compiler let the lanes that took no leaf run their
+// sample first and the others theirs afterwards, so that the sample and compositing path ran
+// twice in such iterations, with ~23 of the warp's ~28 lanes and with the rest (Nsight
+// Compute, runs 13 and 14: compositing at 23.1 lanes before, 27.5 after, in-core 27.7; an
+// explicit __syncwarp before the sample added instructions and nothing else).
+//
+// With RUN, after each iteration the warp takes the samples that every one of its lanes still
+// has in its leaf in a tight loop (their number is the warp's minimum, so no lane waits for
+// another there), without the per-iteration vote, queue and flag work (Nsight Compute, run 14:
+// that loop overhead is ~28 thread instructions a sample, the in-core loop's ~5). Each ray
+// still takes its samples in the same order, so the same pixels and counts.
+template <bool RUN>
 __device__ bool volt_cast_queue(const VoltFrame& f, const unsigned int* __restrict__ pt,
                                 cudaTextureObject_t bricks, cudaTextureObject_t lut, double o[3],
                                 double d[3], VoltAccum& acc, VoltCounters& st) {
@@ -437,9 +456,6 @@ __device__ bool volt_cast_queue(const VoltFrame& f, const unsigned int* __restri
     bool more = r.t0 < r.t1;  // lookups left: the walk has not reached t1 or failed
     double t_prev = r.t0;     // where the next leaf taken from the queue begins
     while (true) {
-#ifndef VOLT_HOST_EMULATION
-        const unsigned int lanes = __activemask();
-#endif
         const bool used_up = !(m.k < m.k_hi);
         const bool starving = used_up && count == 0 && more;
 #ifdef VOLT_HOST_EMULATION
@@ -449,7 +465,7 @@ __device__ bool volt_cast_queue(const VoltFrame& f, const unsigned int* __restri
         const bool refill =
             starving || ((threadIdx.x & 1u) && more && count < VOLT_QUEUE && !used_up);
 #else
-        const bool refill = __any_sync(lanes, starving);
+        const bool refill = __any_sync(__activemask(), starving);
 #endif
         if (refill) {
             while (more && count < VOLT_QUEUE) {
@@ -508,14 +524,27 @@ __device__ bool volt_cast_queue(const VoltFrame& f, const unsigned int* __restri
                 }
             }
         }
-#ifndef VOLT_HOST_EMULATION
-        if (SYNC) __syncwarp(lanes);
-#endif
         if (stop) break;
         if (sample) {
             const double kk = m.k;
             m.k += 1.0;
             if (volt_leaf_sample(f, bricks, lut, r.dir, r.dir_world, m, kk, acc, st)) break;
+        }
+        if (RUN) {
+            // k_hi − k is a whole number of samples, far below 2^32 (a ray has at most
+            // ~1e8 voxels of samples, see March::leaf).
+            const unsigned int left = m.k < m.k_hi ? (unsigned int)(m.k_hi - m.k) : 0u;
+            const unsigned int n = volt_warp_min(left);
+            bool done = false;
+            for (unsigned int i = 0; i < n; ++i) {
+                const double kk = m.k;
+                m.k += 1.0;
+                if (volt_leaf_sample(f, bricks, lut, r.dir, r.dir_world, m, kk, acc, st)) {
+                    done = true;
+                    break;
+                }
+            }
+            if (done) break;
         }
     }
     return true;
@@ -524,8 +553,8 @@ __device__ bool volt_cast_queue(const VoltFrame& f, const unsigned int* __restri
 // One thread per pixel, in 2D blocks of at most 128 threads whose size is a multiple of 32 (the
 // counters are reduced per warp); LOOP picks volt_cast (0), volt_cast_flat (1),
 // volt_cast_flat with votes (2), with fetches one sample ahead volt_cast (3) or
-// volt_cast_flat (4), or the flat loop with queued lookups volt_cast_queue (5; 6: with the
-// lanes made to meet before each sample). `out` is
+// volt_cast_flat (4), the flat loop with queued lookups volt_cast_queue (5), or that with
+// warp-wide runs of samples (6). `out` is
 // width·height float4, row-major, top row first, premultiplied (crate::image::Image). `stats`
 // may be null when VOLT_FLAG_STATS is off.
 template <int LOOP>
@@ -613,10 +642,10 @@ extern "C" __global__ void volt_render_queue(VOLT_RENDER_ARGS) {
 extern "C" __global__ void __launch_bounds__(128, 5) volt_render_queue_r96(VOLT_RENDER_ARGS) {
     volt_render_body<5>(frame, pt, bricks, lut, out, stats);
 }
-extern "C" __global__ void volt_render_queue_sync(VOLT_RENDER_ARGS) {
+extern "C" __global__ void volt_render_queue_run(VOLT_RENDER_ARGS) {
     volt_render_body<6>(frame, pt, bricks, lut, out, stats);
 }
-extern "C" __global__ void __launch_bounds__(128, 5) volt_render_queue_sync_r96(VOLT_RENDER_ARGS) {
+extern "C" __global__ void __launch_bounds__(128, 5) volt_render_queue_run_r96(VOLT_RENDER_ARGS) {
     volt_render_body<6>(frame, pt, bricks, lut, out, stats);
 }
 

@@ -319,7 +319,7 @@ mod tests {
                         "render_pf",
                         "render_flat_pf",
                         "render_queue",
-                        "render_queue_sync",
+                        "render_queue_run",
                     ] {
                         let (v_img, v_st) = emulate(
                             exe,

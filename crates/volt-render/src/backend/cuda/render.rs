@@ -329,11 +329,11 @@ pub enum RenderKernel {
     Queue,
     /// Queued lookups, at most 96 registers (`volt_render_queue_r96`).
     QueueRegs96,
-    /// Queued lookups, the lanes made to meet before each sample (`volt_render_queue_sync`).
-    QueueSync,
-    /// Queued lookups with the lanes meeting, at most 96 registers
-    /// (`volt_render_queue_sync_r96`).
-    QueueSyncRegs96,
+    /// Queued lookups, and the samples every lane of a warp has left in its leaf taken in a
+    /// tight loop (`volt_render_queue_run`).
+    QueueRun,
+    /// Queued lookups with runs, at most 96 registers (`volt_render_queue_run_r96`).
+    QueueRunRegs96,
 }
 
 impl RenderKernel {
@@ -354,16 +354,16 @@ impl RenderKernel {
         RenderKernel::FlatPrefetchRegs96,
         RenderKernel::Queue,
         RenderKernel::QueueRegs96,
-        RenderKernel::QueueSync,
-        RenderKernel::QueueSyncRegs96,
+        RenderKernel::QueueRun,
+        RenderKernel::QueueRunRegs96,
     ];
 
     /// The variant used unless `VOLT_RENDER_KERNEL` names another.
     pub const DEFAULT: RenderKernel = RenderKernel::Compiler;
 
     /// Short name: `compiler`, `r96`, `r80`, `r64`, `flat`, `flat-r96`, `flat-r80`, `vote`,
-    /// `vote-r96`, `pf`, `pf-r96`, `flat-pf`, `flat-pf-r96`, `queue`, `queue-r96`,
-    /// `queue-sync`, `queue-sync-r96` (what `VOLT_RENDER_KERNEL` takes).
+    /// `vote-r96`, `pf`, `pf-r96`, `flat-pf`, `flat-pf-r96`, `queue`, `queue-r96`, `queue-run`,
+    /// `queue-run-r96` (what `VOLT_RENDER_KERNEL` takes).
     pub fn name(self) -> &'static str {
         match self {
             RenderKernel::Compiler => "compiler",
@@ -381,8 +381,8 @@ impl RenderKernel {
             RenderKernel::FlatPrefetchRegs96 => "flat-pf-r96",
             RenderKernel::Queue => "queue",
             RenderKernel::QueueRegs96 => "queue-r96",
-            RenderKernel::QueueSync => "queue-sync",
-            RenderKernel::QueueSyncRegs96 => "queue-sync-r96",
+            RenderKernel::QueueRun => "queue-run",
+            RenderKernel::QueueRunRegs96 => "queue-run-r96",
         }
     }
 
@@ -404,8 +404,8 @@ impl RenderKernel {
             RenderKernel::FlatPrefetchRegs96 => "volt_render_flat_pf_r96",
             RenderKernel::Queue => "volt_render_queue",
             RenderKernel::QueueRegs96 => "volt_render_queue_r96",
-            RenderKernel::QueueSync => "volt_render_queue_sync",
-            RenderKernel::QueueSyncRegs96 => "volt_render_queue_sync_r96",
+            RenderKernel::QueueRun => "volt_render_queue_run",
+            RenderKernel::QueueRunRegs96 => "volt_render_queue_run_r96",
         }
     }
 
