@@ -133,7 +133,8 @@ int main(int argc, char** argv) {
     const cudaTextureObject_t ltex = emu_register(lut.data(), a4, 1, 1, 4);
     std::vector<unsigned> pt;
     if (k == "render" || k == "render_flat" || k == "render_vote" || k == "render_pf" ||
-        k == "render_flat_pf" || k == "render_queue")
+        k == "render_flat_pf" || k == "render_queue" || k == "render_ahead" ||
+        k == "render_ahead4" || k == "render_ahead_all")
         pt = load<unsigned>(dir + "/pt.bin");
     std::vector<float4> out((size_t)frame.width * frame.height);
     unsigned long long stats[VOLT_NUM_STATS] = {0};
@@ -156,6 +157,12 @@ int main(int argc, char** argv) {
                         volt_render_flat_pf(&frame, pt.data(), vtex, ltex, out.data(), stats);
                     else if (k == "render_queue")
                         volt_render_queue(&frame, pt.data(), vtex, ltex, out.data(), stats);
+                    else if (k == "render_ahead")
+                        volt_render_ahead(&frame, pt.data(), vtex, ltex, out.data(), stats);
+                    else if (k == "render_ahead4")
+                        volt_render_ahead4(&frame, pt.data(), vtex, ltex, out.data(), stats);
+                    else if (k == "render_ahead_all")
+                        volt_render_ahead_all(&frame, pt.data(), vtex, ltex, out.data(), stats);
                     else
                         volt_incore(&frame, vtex, ltex, out.data(), stats);
                 }

@@ -498,10 +498,151 @@ __device__ bool volt_cast_queue(const VoltFrame& f, const unsigned int* __restri
     return true;
 }
 
+// A leaf found and set up ahead of its march (volt_cast_ahead): the march state that
+// volt_leaf_setup gave it (k, k_hi, base, its level and that level's grid count; the grid's
+// other fields and the slope follow from the level), what the walk did before it, and the
+// ray's counts as they stand once it is taken.
+struct VoltAhead {
+    double k, k_hi;
+    double count;    // the level's VoltGrid::count (one division, done once per level ahead)
+    double base[3];
+    // fmax'ed into acc.covered when the leaf is taken: the exit of the last non-data leaf
+    // before it that no entry of its own carries (−∞ if none). Exits increase along the walk
+    // and no sample lies between, so this one fmax is all of theirs (covered is never NaN).
+    double cover;
+    unsigned int level;
+    // VOLT_STAT_RETRIES, _EMPTY_LEAVES and _DATA_LEAVES of every lookup up to and including
+    // this leaf's: what the ray has counted of them once it takes the leaf. Only lookups count
+    // these (the samples are other counters), so the take assigns them rather than adding.
+    unsigned int retries, empty_leaves, data_leaves;
+};
+
+// volt_cast_queue with the per-leaf set-up moved into the refill: each lookup done ahead is
+// followed by volt_leaf_setup on a march of its own (`la`, which sees the data leaves in the
+// same order as the march would, so its grid reuse and its k = k_hi shortcut take the same
+// branches and give the same values), so that taking a queued leaf is a few loads where
+// volt_cast_queue ran the set-up's divisions with only the lanes whose leaf had ended. With
+// SKIP, only data leaves with samples enter the queue: the non-data and sample-less leaves
+// between two of them leave only their counts and their exit (VoltAhead::cover) in the next
+// entry, or in `ah` and nothing for the ray's end, and cost the march no iteration. DEPTH:
+// leaves a lane may hold; a refill does at most DEPTH lookups per lane (with SKIP a lane may
+// come out of it still starving, and refills again). The same lookups, set-ups and samples in
+// the same order per ray as volt_cast_queue, so the same pixels and counts.
+template <int DEPTH, bool SKIP>
+__device__ bool volt_cast_ahead(const VoltFrame& f, const unsigned int* __restrict__ pt,
+                                cudaTextureObject_t bricks, cudaTextureObject_t lut, double o[3],
+                                double d[3], VoltAccum& acc, VoltCounters& st) {
+    VoltRay r;
+    if (!volt_ray_setup(f, o, d, r, acc, st)) return false;
+    VoltWalk w;
+    volt_walk_init(w, o, d, r.t0);
+    VoltLeafMarch la;  // the set-up of the last data leaf looked up
+    volt_march_init(la);
+    VoltCounters ah;  // the lookups' counts so far, ahead of the march
+    volt_counters_zero(ah);
+    double cover = -VOLT_INF_D;  // the next entry's VoltAhead::cover
+    VoltLeafMarch m;             // the leaf being marched (its t_exit is unused)
+    volt_march_init(m);
+    VoltAhead q[DEPTH];
+    unsigned int head = 0, queued = 0;
+    bool more = r.t0 < r.t1;  // lookups left: the walk has not reached t1 or failed
+    while (true) {
+        const bool used_up = !(m.k < m.k_hi);
+        const bool starving = used_up && queued == 0 && more;
+#ifdef VOLT_HOST_EMULATION
+        // As in volt_cast_queue: odd columns also top up ahead of need.
+        const bool refill =
+            starving || ((threadIdx.x & 1u) && more && queued < DEPTH && !used_up);
+#else
+        const bool refill = __any_sync(__activemask(), starving);
+#endif
+        if (refill) {
+            for (int n = 0; n < DEPTH && more && queued < DEPTH; ++n) {
+                VoltLeaf leaf;
+                double t_exit = 0.0;
+                if (!volt_locate(f, pt, o, d, r.inv_d, r.t1, w, leaf, t_exit, ah)) {
+                    more = false;
+                    break;
+                }
+                const double t_enter = w.t_cur;
+                w.t_cur = t_exit;
+                more = w.t_cur < r.t1;
+                const unsigned int status = volt_status(leaf.entry);
+                const bool data = status == VOLT_STATUS_DATA;
+                if (data) {
+                    volt_count(ah, VOLT_STAT_DATA_LEAVES);
+                    volt_leaf_setup(f, o, d, r.t0, r.t1, leaf, t_enter, t_exit, la);
+                    if (SKIP && !(la.k < la.k_hi)) continue;
+                } else {
+                    if (status == VOLT_STATUS_EMPTY) volt_count(ah, VOLT_STAT_EMPTY_LEAVES);
+                    cover = t_exit;
+                    if (SKIP) continue;
+                }
+                VoltAhead& e = q[(head + queued) % DEPTH];
+                // Without SKIP a non-data leaf gets an entry without samples (k = k_hi) at
+                // level 0, whose grid and slope the take computes and no sample uses (la may
+                // have none yet).
+                e.k = data ? la.k : 0.0;
+                e.k_hi = data ? la.k_hi : 0.0;
+                e.count = data ? la.grid.count : 1.0;
+#pragma unroll
+                for (int a = 0; a < 3; ++a) e.base[a] = data ? la.base[a] : 0.0;
+                e.cover = cover;
+                e.level = data ? la.level : 0u;
+                e.retries = ah.retries;
+                e.empty_leaves = ah.empty_leaves;
+                e.data_leaves = ah.data_leaves;
+                cover = -VOLT_INF_D;
+                queued += 1;
+            }
+        }
+        if (used_up) {
+            if (queued == 0) {
+                if (more) continue;  // this refill found no samples: the next one goes on
+                // The walk is over (t1 reached, or a lookup failed: CAPPED is in ah.flags).
+                st.retries = ah.retries;
+                st.empty_leaves = ah.empty_leaves;
+                st.data_leaves = ah.data_leaves;
+                st.flags |= ah.flags;
+                break;
+            }
+            const VoltAhead& e = q[head];
+            head = (head + 1) % DEPTH;
+            queued -= 1;
+            st.retries = e.retries;
+            st.empty_leaves = e.empty_leaves;
+            st.data_leaves = e.data_leaves;
+            acc.covered = fmax(acc.covered, e.cover);
+            const unsigned int level = e.level;
+            m.k = e.k;
+            m.k_hi = e.k_hi;
+            m.level = level;
+            // volt_grid(r.t0, r.t1, f.level_delta[level]) and volt_leaf_setup's slope: the
+            // same operands, so the same values.
+            m.grid.t0 = r.t0;
+            m.grid.t1 = r.t1;
+            m.grid.delta = f.level_delta[level];
+            m.grid.count = e.count;
+#pragma unroll
+            for (int a = 0; a < 3; ++a) {
+                m.base[a] = e.base[a];
+                m.slope[a] = d[a] * f.inv_scale[level][a];
+            }
+            if (!SKIP && !(m.k < m.k_hi)) continue;
+        }
+        const double kk = m.k;
+        m.k += 1.0;
+        if (volt_leaf_sample(f, bricks, lut, r.dir, r.dir_world, m, kk, acc, st)) break;
+    }
+    return true;
+}
+
 // One thread per pixel, in 2D blocks of at most 128 threads whose size is a multiple of 32 (the
 // counters are reduced per warp); LOOP picks volt_cast (0), volt_cast_flat (1),
 // volt_cast_flat with votes (2), with fetches one sample ahead volt_cast (3) or
-// volt_cast_flat (4), or the flat loop with queued lookups volt_cast_queue (5). `out` is
+// volt_cast_flat (4), the flat loop with queued lookups volt_cast_queue (5), or with queued
+// lookups and set-ups volt_cast_ahead: 8 data leaves with samples (6), 4 (7), or 8 leaves of
+// any kind (8). `out` is
 // width·height float4, row-major, top row first, premultiplied (crate::image::Image). `stats`
 // may be null when VOLT_FLAG_STATS is off.
 template <int LOOP>
@@ -528,7 +669,10 @@ __device__ __forceinline__ void volt_render_body(const VoltFrame* __restrict__ f
             : LOOP == 2 ? volt_cast_flat<true, false>(f, pt, bricks, lut, o, d, acc, st)
             : LOOP == 3 ? volt_cast<true>(f, pt, bricks, lut, o, d, acc, st)
             : LOOP == 4 ? volt_cast_flat<false, true>(f, pt, bricks, lut, o, d, acc, st)
-                        : volt_cast_queue(f, pt, bricks, lut, o, d, acc, st);
+            : LOOP == 5 ? volt_cast_queue(f, pt, bricks, lut, o, d, acc, st)
+            : LOOP == 6 ? volt_cast_ahead<8, true>(f, pt, bricks, lut, o, d, acc, st)
+            : LOOP == 7 ? volt_cast_ahead<4, true>(f, pt, bricks, lut, o, d, acc, st)
+                        : volt_cast_ahead<8, false>(f, pt, bricks, lut, o, d, acc, st);
         out[(size_t)py * f.width + px] = volt_finish(f, acc, hit, st);
     }
     if (f.flags & VOLT_FLAG_STATS) volt_counters_flush(st, stats);
@@ -587,6 +731,18 @@ extern "C" __global__ void volt_render_queue(VOLT_RENDER_ARGS) {
 }
 extern "C" __global__ void __launch_bounds__(128, 5) volt_render_queue_r96(VOLT_RENDER_ARGS) {
     volt_render_body<5>(frame, pt, bricks, lut, out, stats);
+}
+extern "C" __global__ void volt_render_ahead(VOLT_RENDER_ARGS) {
+    volt_render_body<6>(frame, pt, bricks, lut, out, stats);
+}
+extern "C" __global__ void __launch_bounds__(128, 5) volt_render_ahead_r96(VOLT_RENDER_ARGS) {
+    volt_render_body<6>(frame, pt, bricks, lut, out, stats);
+}
+extern "C" __global__ void volt_render_ahead4(VOLT_RENDER_ARGS) {
+    volt_render_body<7>(frame, pt, bricks, lut, out, stats);
+}
+extern "C" __global__ void volt_render_ahead_all(VOLT_RENDER_ARGS) {
+    volt_render_body<8>(frame, pt, bricks, lut, out, stats);
 }
 
 // Self-test probe of the traversal: find_leaf for n points (x, y, z), writing per point

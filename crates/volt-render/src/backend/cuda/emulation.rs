@@ -319,6 +319,9 @@ mod tests {
                         "render_pf",
                         "render_flat_pf",
                         "render_queue",
+                        "render_ahead",
+                        "render_ahead4",
+                        "render_ahead_all",
                     ] {
                         let (v_img, v_st) = emulate(
                             exe,

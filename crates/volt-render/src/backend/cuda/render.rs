@@ -329,11 +329,20 @@ pub enum RenderKernel {
     Queue,
     /// Queued lookups, at most 96 registers (`volt_render_queue_r96`).
     QueueRegs96,
+    /// Queued lookups and per-leaf set-ups, done by the whole warp at once; only data leaves
+    /// with samples are queued, up to 8 (`volt_render_ahead`).
+    Ahead,
+    /// Queued set-ups, at most 96 registers (`volt_render_ahead_r96`).
+    AheadRegs96,
+    /// Queued set-ups, up to 4 leaves (`volt_render_ahead4`).
+    Ahead4,
+    /// Queued set-ups, every leaf looked up queued, up to 8 (`volt_render_ahead_all`).
+    AheadAll,
 }
 
 impl RenderKernel {
     /// Every variant, for benchmarks.
-    pub const ALL: [RenderKernel; 15] = [
+    pub const ALL: [RenderKernel; 19] = [
         RenderKernel::Compiler,
         RenderKernel::Regs96,
         RenderKernel::Regs80,
@@ -349,14 +358,18 @@ impl RenderKernel {
         RenderKernel::FlatPrefetchRegs96,
         RenderKernel::Queue,
         RenderKernel::QueueRegs96,
+        RenderKernel::Ahead,
+        RenderKernel::AheadRegs96,
+        RenderKernel::Ahead4,
+        RenderKernel::AheadAll,
     ];
 
     /// The variant used unless `VOLT_RENDER_KERNEL` names another.
     pub const DEFAULT: RenderKernel = RenderKernel::Compiler;
 
     /// Short name: `compiler`, `r96`, `r80`, `r64`, `flat`, `flat-r96`, `flat-r80`, `vote`,
-    /// `vote-r96`, `pf`, `pf-r96`, `flat-pf`, `flat-pf-r96`, `queue`, `queue-r96` (what
-    /// `VOLT_RENDER_KERNEL` takes).
+    /// `vote-r96`, `pf`, `pf-r96`, `flat-pf`, `flat-pf-r96`, `queue`, `queue-r96`, `ahead`,
+    /// `ahead-r96`, `ahead4`, `ahead-all` (what `VOLT_RENDER_KERNEL` takes).
     pub fn name(self) -> &'static str {
         match self {
             RenderKernel::Compiler => "compiler",
@@ -374,6 +387,10 @@ impl RenderKernel {
             RenderKernel::FlatPrefetchRegs96 => "flat-pf-r96",
             RenderKernel::Queue => "queue",
             RenderKernel::QueueRegs96 => "queue-r96",
+            RenderKernel::Ahead => "ahead",
+            RenderKernel::AheadRegs96 => "ahead-r96",
+            RenderKernel::Ahead4 => "ahead4",
+            RenderKernel::AheadAll => "ahead-all",
         }
     }
 
@@ -395,6 +412,10 @@ impl RenderKernel {
             RenderKernel::FlatPrefetchRegs96 => "volt_render_flat_pf_r96",
             RenderKernel::Queue => "volt_render_queue",
             RenderKernel::QueueRegs96 => "volt_render_queue_r96",
+            RenderKernel::Ahead => "volt_render_ahead",
+            RenderKernel::AheadRegs96 => "volt_render_ahead_r96",
+            RenderKernel::Ahead4 => "volt_render_ahead4",
+            RenderKernel::AheadAll => "volt_render_ahead_all",
         }
     }
 
