@@ -242,6 +242,19 @@ mod tests {
 
     const MAX_GRID: [u32; 3] = [256, 256, MAX_BLOCKS[2]];
 
+    /// The harness's render variants besides `render` (the nested loops): each must give its
+    /// pixels and counts exactly.
+    const VARIANTS: [&str; 8] = [
+        "render_flat",
+        "render_vote",
+        "render_pf",
+        "render_flat_pf",
+        "render_queue",
+        "render_ahead",
+        "render_ahead4",
+        "render_ahead_all",
+    ];
+
     /// Every parity scene of the self-test: exact filter weights must match the CPU to float
     /// rounding; 8-bit weights (what the texture unit does) must stay inside the self-test's
     /// parity thresholds.
@@ -313,16 +326,7 @@ mod tests {
                     // The flat loops (volt_cast_flat, without and with votes) reorder only
                     // which lane waits for which, and the prefetching loops only when a fetch
                     // is issued: every ray's operations, so every pixel and count, are the same.
-                    for variant in [
-                        "render_flat",
-                        "render_vote",
-                        "render_pf",
-                        "render_flat_pf",
-                        "render_queue",
-                        "render_ahead",
-                        "render_ahead4",
-                        "render_ahead_all",
-                    ] {
+                    for variant in VARIANTS {
                         let (v_img, v_st) = emulate(
                             exe,
                             variant,
@@ -390,6 +394,89 @@ mod tests {
             }
         }
         assert!(failures.is_empty(), "{failures:#?}");
+    }
+
+    /// The variants over a volume with holes of whole bricks (empty leaves at every level,
+    /// between data leaves and at a ray's ends): what the queued loops carry past leaves
+    /// without samples (their counts, `acc.covered`) must come out as the nested loops have
+    /// it. The self-test's volumes have no empty leaves. Exact filter weights only: the
+    /// variants, not the texture unit, are under test.
+    #[test]
+    fn emulated_variants_agree_across_empty_leaves() {
+        let exe = need_harness!();
+        let dir = tempfile::tempdir().unwrap();
+        let (w, h) = (128, 96);
+        let dims = SMOOTH_DIMS;
+        let smooth = smooth_field(dims);
+        let cut = 64.0;
+        let field = move |p: [f64; 3]| {
+            // Bricks are 16 voxels: a third of the level-0 bricks, and past x = 64 every
+            // level's, are all missing.
+            let cell = [0, 1, 2].map(|a| (p[a] / 16.0).floor() as i64);
+            if (cell[0] + cell[1] + cell[2]).rem_euclid(3) == 0 || p[0] > cut {
+                f64::NAN
+            } else {
+                smooth(p)
+            }
+        };
+        let vol = Volume::create(dir.path(), "holes", dims, 16, field, MAX_GRID).unwrap();
+        let (array, ext) = cache_array(&vol);
+        let mut empty = 0;
+        for mut sc in smooth_scenes(dims, w, h) {
+            // Samples next to a hole are missing: visible, their weights (which depend on
+            // where the hole before them ended) show in the pixels.
+            sc.params.missing_color = [1.0, 0.1, 0.1, 0.3];
+            let pt = vol.table(sc.table).unwrap();
+            let rays = sc.rays;
+            let no_skip = RenderParams {
+                cell_skipping: false,
+                ..sc.params.clone()
+            };
+            let (cpu_img, cpu_st) = cpu::render(&no_skip, &pt, &vol.dg, &vol.store, |x, y| {
+                rays.voxel_ray(x, y)
+            })
+            .unwrap();
+            let run = |variant| {
+                emulate(
+                    exe,
+                    variant,
+                    &sc.params,
+                    &vol,
+                    &array,
+                    ext,
+                    Some(&pt),
+                    &rays,
+                    false,
+                )
+            };
+            let (img, st) = run("render");
+            for variant in VARIANTS {
+                let (v_img, v_st) = run(variant);
+                assert_eq!(v_img, img, "{}: {variant} changed pixels", sc.name);
+                assert_eq!(v_st, st, "{}: {variant} changed counts", sc.name);
+            }
+            // With early termination a ray may stop a sample apart from the CPU's (see
+            // emulated_render_matches_cpu_on_selftest_scenes), and so a leaf apart.
+            if sc.params.early_termination.is_none() {
+                assert_eq!(st.samples, cpu_st.samples, "{}", sc.name);
+                assert_eq!(st.data_leaves, cpu_st.data_leaves, "{}", sc.name);
+                assert_eq!(st.empty_leaves, cpu_st.empty_leaves, "{}", sc.name);
+            }
+            // Against the CPU, the self-test's margin: a ray stopped a sample apart by early
+            // termination shows in its pixel.
+            let p = psnr(&cpu_img, &img);
+            assert!(
+                p.is_none_or(|p| p >= super::super::selftest::PARITY_PSNR_DB),
+                "{}: PSNR {p:?} against the CPU",
+                sc.name
+            );
+            eprintln!(
+                "{}: PSNR {p:?}, {} data and {} empty leaves, {} retries",
+                sc.name, st.data_leaves, st.empty_leaves, st.lookup_retries
+            );
+            empty += st.empty_leaves;
+        }
+        assert!(empty > 0, "no empty leaves met");
     }
 
     /// The homogeneous slab through the emulated kernel: `1 − e^(−σL)` within 1e-4.
