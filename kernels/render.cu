@@ -79,6 +79,22 @@ __device__ __forceinline__ void volt_march_init(VoltLeafMarch& m) {
     m.level = ~0u;
 }
 
+// VoltLeafMarch::base of `leaf`.
+__device__ __forceinline__ void volt_leaf_base(const VoltFrame& f, const double o[3],
+                                               const VoltLeaf& leaf, double base[3]) {
+    const unsigned int level = leaf.level;
+    const uint3 blk = volt_block_of(leaf.entry);
+    const unsigned int bb[3] = {blk.x, blk.y, blk.z};
+    const double g = (double)f.geo.ghost;
+    const double core = (double)f.geo.core;
+    const unsigned int cc[3] = {leaf.coord.x, leaf.coord.y, leaf.coord.z};
+#pragma unroll
+    for (int a = 0; a < 3; ++a) {
+        const double local = o[a] * f.inv_scale[level][a] - (double)cc[a] * core + g - 0.5;
+        base[a] = local + ((double)(bb[a] * f.geo.brick) + 0.5);
+    }
+}
+
 __device__ __forceinline__ void volt_leaf_setup(const VoltFrame& f, const double o[3],
                                                 const double d[3], double t0, double t1,
                                                 const VoltLeaf& leaf, double t_enter,
@@ -95,17 +111,9 @@ __device__ __forceinline__ void volt_leaf_setup(const VoltFrame& f, const double
     m.k_hi = volt_grid_first_at_or_after(m.grid, t_exit);
     m.t_exit = t_exit;
     m.level = level;
-    const uint3 blk = volt_block_of(leaf.entry);
-    const unsigned int bb[3] = {blk.x, blk.y, blk.z};
-    const double g = (double)f.geo.ghost;
-    const double core = (double)f.geo.core;
-    const unsigned int cc[3] = {leaf.coord.x, leaf.coord.y, leaf.coord.z};
+    volt_leaf_base(f, o, leaf, m.base);
 #pragma unroll
-    for (int a = 0; a < 3; ++a) {
-        const double local = o[a] * f.inv_scale[level][a] - (double)cc[a] * core + g - 0.5;
-        m.base[a] = local + ((double)(bb[a] * f.geo.brick) + 0.5);
-        m.slope[a] = d[a] * f.inv_scale[level][a];
-    }
+    for (int a = 0; a < 3; ++a) m.slope[a] = d[a] * f.inv_scale[level][a];
 }
 
 // Texel coordinates of sample kk of leaf m.
@@ -517,10 +525,47 @@ struct VoltAhead {
     unsigned int retries, empty_leaves, data_leaves;
 };
 
+// volt_leaf_setup's k, k_hi and base of the data leaves looked up ahead (volt_cast_ahead),
+// holding less between leaves than a VoltLeafMarch: of the grid only its count (what the
+// division gives; t0, t1 are the ray's, delta the frame's), and in place of the last leaf's
+// exit whether the leaf before this one in the walk was that leaf, `follows`: exits increase
+// strictly along the walk (volt_locate returns te > t_cur), so t_enter == m.t_exit exactly
+// when it was. The same branches on the same values as volt_leaf_setup, so the same results.
+struct VoltAheadMarch {
+    double k, k_hi, count;
+    double base[3];
+    unsigned int level;  // ~0u before the first data leaf
+};
+
+__device__ __forceinline__ void volt_ahead_setup(const VoltFrame& f, const double o[3],
+                                                 double t0, double t1, const VoltLeaf& leaf,
+                                                 double t_enter, double t_exit, bool follows,
+                                                 VoltAheadMarch& m) {
+    const unsigned int level = leaf.level;
+    VoltGrid grid;
+    if (level != m.level) {
+        grid = volt_grid(t0, t1, f.level_delta[level]);
+        m.count = grid.count;
+        m.k = volt_grid_first_at_or_after(grid, t_enter);
+    } else {
+        grid.t0 = t0;
+        grid.t1 = t1;
+        grid.delta = f.level_delta[level];
+        grid.count = m.count;
+        if (follows)
+            m.k = m.k_hi;
+        else
+            m.k = volt_grid_first_at_or_after(grid, t_enter);
+    }
+    m.k_hi = volt_grid_first_at_or_after(grid, t_exit);
+    m.level = level;
+    volt_leaf_base(f, o, leaf, m.base);
+}
+
 // volt_cast_queue with the per-leaf set-up moved into the refill: each lookup done ahead is
-// followed by volt_leaf_setup on a march of its own (`la`, which sees the data leaves in the
-// same order as the march would, so its grid reuse and its k = k_hi shortcut take the same
-// branches and give the same values), so that taking a queued leaf is a few loads where
+// followed by the set-up (volt_ahead_setup on a march of its own, `la`, which sees the data
+// leaves in the same order as the march would, so its grid reuse and its k = k_hi shortcut
+// take the same branches and give the same values), so that taking a queued leaf is a few loads where
 // volt_cast_queue ran the set-up's divisions with only the lanes whose leaf had ended. With
 // SKIP, only data leaves with samples enter the queue: the non-data and sample-less leaves
 // between two of them leave only their counts and their exit (VoltAhead::cover) in the next
@@ -536,8 +581,10 @@ __device__ bool volt_cast_ahead(const VoltFrame& f, const unsigned int* __restri
     if (!volt_ray_setup(f, o, d, r, acc, st)) return false;
     VoltWalk w;
     volt_walk_init(w, o, d, r.t0);
-    VoltLeafMarch la;  // the set-up of the last data leaf looked up
-    volt_march_init(la);
+    VoltAheadMarch la;  // the set-up of the last data leaf looked up
+    la.k = la.k_hi = la.count = 0.0;
+    la.level = ~0u;
+    bool follows = false;  // the last leaf looked up is la's
     VoltCounters ah;  // the lookups' counts so far, ahead of the march
     volt_counters_zero(ah);
     double cover = -VOLT_INF_D;  // the next entry's VoltAhead::cover
@@ -569,9 +616,11 @@ __device__ bool volt_cast_ahead(const VoltFrame& f, const unsigned int* __restri
                 more = w.t_cur < r.t1;
                 const unsigned int status = volt_status(leaf.entry);
                 const bool data = status == VOLT_STATUS_DATA;
+                const bool after = follows;
+                follows = data;
                 if (data) {
                     volt_count(ah, VOLT_STAT_DATA_LEAVES);
-                    volt_leaf_setup(f, o, d, r.t0, r.t1, leaf, t_enter, t_exit, la);
+                    volt_ahead_setup(f, o, r.t0, r.t1, leaf, t_enter, t_exit, after, la);
                     if (SKIP && !(la.k < la.k_hi)) continue;
                 } else {
                     if (status == VOLT_STATUS_EMPTY) volt_count(ah, VOLT_STAT_EMPTY_LEAVES);
@@ -584,7 +633,7 @@ __device__ bool volt_cast_ahead(const VoltFrame& f, const unsigned int* __restri
                 // have none yet).
                 e.k = data ? la.k : 0.0;
                 e.k_hi = data ? la.k_hi : 0.0;
-                e.count = data ? la.grid.count : 1.0;
+                e.count = data ? la.count : 1.0;
 #pragma unroll
                 for (int a = 0; a < 3; ++a) e.base[a] = data ? la.base[a] : 0.0;
                 e.cover = cover;
