@@ -731,7 +731,8 @@ __device__ __forceinline__ void volt_render_body(const VoltFrame* __restrict__ f
 // CPU (volt_cast) or the flat loop (volt_cast_flat, without and with votes), each with the compiler's register
 // choice or at most 96 or 80 registers (5 or 6 blocks of 128 threads per SM), and the nested
 // loops at most 64 (8 blocks): fewer registers trade spills for the occupancy that hides
-// texture latency; benchmarks pick.
+// texture latency; benchmarks pick. volt_render_ahead_all is bounded to 128 (4 blocks), what
+// volt_render_ahead and _ahead4 take unbounded, so that the three compare at one occupancy.
 #define VOLT_RENDER_ARGS                                                                      \
     const VoltFrame *__restrict__ frame, const unsigned int *__restrict__ pt,                  \
         cudaTextureObject_t bricks, cudaTextureObject_t lut, float4 *__restrict__ out,         \
@@ -790,7 +791,7 @@ extern "C" __global__ void __launch_bounds__(128, 5) volt_render_ahead_r96(VOLT_
 extern "C" __global__ void volt_render_ahead4(VOLT_RENDER_ARGS) {
     volt_render_body<7>(frame, pt, bricks, lut, out, stats);
 }
-extern "C" __global__ void volt_render_ahead_all(VOLT_RENDER_ARGS) {
+extern "C" __global__ void __launch_bounds__(128, 4) volt_render_ahead_all(VOLT_RENDER_ARGS) {
     volt_render_body<8>(frame, pt, bricks, lut, out, stats);
 }
 

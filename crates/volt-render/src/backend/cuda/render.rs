@@ -336,7 +336,8 @@ pub enum RenderKernel {
     AheadRegs96,
     /// Queued set-ups, up to 4 leaves (`volt_render_ahead4`).
     Ahead4,
-    /// Queued set-ups, every leaf looked up queued, up to 8 (`volt_render_ahead_all`).
+    /// Queued set-ups, every leaf looked up queued, up to 8, at most 128 registers as `Ahead`
+    /// has without a bound (4 blocks of 128 per SM; `volt_render_ahead_all`).
     AheadAll,
 }
 
