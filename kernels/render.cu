@@ -562,17 +562,19 @@ __device__ __forceinline__ void volt_ahead_setup(const VoltFrame& f, const doubl
     volt_leaf_base(f, o, leaf, m.base);
 }
 
-// volt_cast_queue with the per-leaf set-up moved into the refill: each lookup done ahead is
-// followed by the set-up (volt_ahead_setup on a march of its own, `la`, which sees the data
-// leaves in the same order as the march would, so its grid reuse and its k = k_hi shortcut
-// take the same branches and give the same values), so that taking a queued leaf is a few loads where
-// volt_cast_queue ran the set-up's divisions with only the lanes whose leaf had ended. With
-// SKIP, only data leaves with samples enter the queue: the non-data and sample-less leaves
-// between two of them leave only their counts and their exit (VoltAhead::cover) in the next
-// entry, or in `ah` and nothing for the ray's end, and cost the march no iteration. DEPTH:
-// leaves a lane may hold; a refill does at most DEPTH lookups per lane (with SKIP a lane may
-// come out of it still starving, and refills again). The same lookups, set-ups and samples in
-// the same order per ray as volt_cast_queue, so the same pixels and counts.
+// volt_cast_queue with the per-leaf set-up moved into the refill: each data leaf looked up
+// ahead is set up there too (volt_ahead_setup on a march of its own, `la`, which sees the data
+// leaves in the march's order, so its grid reuse and its k = k_hi shortcut take the same
+// branches on the same values), with most of the warp's lanes at once, and taking a queued
+// leaf is a few loads, where volt_cast_queue ran the set-up's divisions with only the lanes
+// whose leaf had ended. With SKIP only data leaves with samples enter the queue: the leaves
+// between two of them cost the march no iteration and leave only their counts and exit
+// (VoltAhead::cover) to the next entry, or, after the last one, their counts in `ah` for the
+// ray's end. DEPTH: leaves a lane may hold; a refill does at most DEPTH lookups per lane, so
+// that with SKIP a lane in a run of empty leaves holds up the others no longer than in
+// volt_cast_queue (it may come out still starving, and the next iteration refills again).
+// The same lookups, set-ups and samples in the same order per ray as volt_cast_queue, so the
+// same pixels and counts.
 template <int DEPTH, bool SKIP>
 __device__ bool volt_cast_ahead(const VoltFrame& f, const unsigned int* __restrict__ pt,
                                 cudaTextureObject_t bricks, cudaTextureObject_t lut, double o[3],
