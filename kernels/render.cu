@@ -79,6 +79,22 @@ __device__ __forceinline__ void volt_march_init(VoltLeafMarch& m) {
     m.level = ~0u;
 }
 
+// VoltLeafMarch::base of `leaf`.
+__device__ __forceinline__ void volt_leaf_base(const VoltFrame& f, const double o[3],
+                                               const VoltLeaf& leaf, double base[3]) {
+    const unsigned int level = leaf.level;
+    const uint3 blk = volt_block_of(leaf.entry);
+    const unsigned int bb[3] = {blk.x, blk.y, blk.z};
+    const double g = (double)f.geo.ghost;
+    const double core = (double)f.geo.core;
+    const unsigned int cc[3] = {leaf.coord.x, leaf.coord.y, leaf.coord.z};
+#pragma unroll
+    for (int a = 0; a < 3; ++a) {
+        const double local = o[a] * f.inv_scale[level][a] - (double)cc[a] * core + g - 0.5;
+        base[a] = local + ((double)(bb[a] * f.geo.brick) + 0.5);
+    }
+}
+
 __device__ __forceinline__ void volt_leaf_setup(const VoltFrame& f, const double o[3],
                                                 const double d[3], double t0, double t1,
                                                 const VoltLeaf& leaf, double t_enter,
@@ -95,17 +111,9 @@ __device__ __forceinline__ void volt_leaf_setup(const VoltFrame& f, const double
     m.k_hi = volt_grid_first_at_or_after(m.grid, t_exit);
     m.t_exit = t_exit;
     m.level = level;
-    const uint3 blk = volt_block_of(leaf.entry);
-    const unsigned int bb[3] = {blk.x, blk.y, blk.z};
-    const double g = (double)f.geo.ghost;
-    const double core = (double)f.geo.core;
-    const unsigned int cc[3] = {leaf.coord.x, leaf.coord.y, leaf.coord.z};
+    volt_leaf_base(f, o, leaf, m.base);
 #pragma unroll
-    for (int a = 0; a < 3; ++a) {
-        const double local = o[a] * f.inv_scale[level][a] - (double)cc[a] * core + g - 0.5;
-        m.base[a] = local + ((double)(bb[a] * f.geo.brick) + 0.5);
-        m.slope[a] = d[a] * f.inv_scale[level][a];
-    }
+    for (int a = 0; a < 3; ++a) m.slope[a] = d[a] * f.inv_scale[level][a];
 }
 
 // Texel coordinates of sample kk of leaf m.
@@ -408,6 +416,25 @@ __device__ __forceinline__ unsigned int volt_warp_min(unsigned int v) {
 #endif
 }
 
+// The samples that every lane of the warp running this has left in its leaf, in a tight loop
+// (their number is the warp's minimum, so no lane waits for another here; the host emulation
+// takes all of its own). True when the ray is finished.
+__device__ __forceinline__ bool volt_warp_run(const VoltFrame& f, cudaTextureObject_t bricks,
+                                              cudaTextureObject_t lut, const float dir[3],
+                                              float dir_world, VoltLeafMarch& m, VoltAccum& acc,
+                                              VoltCounters& st) {
+    // k_hi − k is a whole number of samples, far below 2^32 (a ray has at most ~1e8 voxels of
+    // samples, see March::leaf).
+    const unsigned int left = m.k < m.k_hi ? (unsigned int)(m.k_hi - m.k) : 0u;
+    const unsigned int n = volt_warp_min(left);
+    for (unsigned int i = 0; i < n; ++i) {
+        const double kk = m.k;
+        m.k += 1.0;
+        if (volt_leaf_sample(f, bricks, lut, dir, dir_world, m, kk, acc, st)) return true;
+    }
+    return false;
+}
+
 // A leaf found ahead of its march (volt_cast_queue): what volt_locate returned, and what it
 // counted, which is added only when the leaf is taken (a ray that ends before it never looked
 // it up, as far as the counters tell).
@@ -530,22 +557,200 @@ __device__ bool volt_cast_queue(const VoltFrame& f, const unsigned int* __restri
             m.k += 1.0;
             if (volt_leaf_sample(f, bricks, lut, r.dir, r.dir_world, m, kk, acc, st)) break;
         }
-        if (RUN) {
-            // k_hi − k is a whole number of samples, far below 2^32 (a ray has at most
-            // ~1e8 voxels of samples, see March::leaf).
-            const unsigned int left = m.k < m.k_hi ? (unsigned int)(m.k_hi - m.k) : 0u;
-            const unsigned int n = volt_warp_min(left);
-            bool done = false;
-            for (unsigned int i = 0; i < n; ++i) {
-                const double kk = m.k;
-                m.k += 1.0;
-                if (volt_leaf_sample(f, bricks, lut, r.dir, r.dir_world, m, kk, acc, st)) {
-                    done = true;
+        if (RUN && volt_warp_run(f, bricks, lut, r.dir, r.dir_world, m, acc, st)) break;
+    }
+    return true;
+}
+
+// A leaf found and set up ahead of its march (volt_cast_ahead): the march state that
+// volt_leaf_setup gave it (k, k_hi, base, its level and that level's grid count; the grid's
+// other fields and the slope follow from the level), what the walk did before it, and the
+// ray's counts as they stand once it is taken.
+struct VoltAhead {
+    double k, k_hi;
+    double count;    // the level's VoltGrid::count (one division, done once per level ahead)
+    double base[3];
+    // fmax'ed into acc.covered when the leaf is taken: the exit of the last non-data leaf
+    // before it that no entry of its own carries (−∞ if none). Exits increase along the walk
+    // and no sample lies between, so this one fmax is all of theirs (covered is never NaN).
+    double cover;
+    unsigned int level;
+    // VOLT_STAT_RETRIES, _EMPTY_LEAVES and _DATA_LEAVES of every lookup up to and including
+    // this leaf's: what the ray has counted of them once it takes the leaf. Only lookups count
+    // these (the samples are other counters), so the take assigns them rather than adding.
+    unsigned int retries, empty_leaves, data_leaves;
+};
+
+// volt_leaf_setup's k, k_hi and base of the data leaves looked up ahead (volt_cast_ahead),
+// holding less between leaves than a VoltLeafMarch: of the grid only its count (what the
+// division gives; t0, t1 are the ray's, delta the frame's), and in place of the last leaf's
+// exit whether the leaf before this one in the walk was that leaf, `follows`: exits increase
+// strictly along the walk (volt_locate returns te > t_cur), so t_enter == m.t_exit exactly
+// when it was. The same branches on the same values as volt_leaf_setup, so the same results.
+struct VoltAheadMarch {
+    double k, k_hi, count;
+    double base[3];
+    unsigned int level;  // ~0u before the first data leaf
+};
+
+__device__ __forceinline__ void volt_ahead_setup(const VoltFrame& f, const double o[3],
+                                                 double t0, double t1, const VoltLeaf& leaf,
+                                                 double t_enter, double t_exit, bool follows,
+                                                 VoltAheadMarch& m) {
+    const unsigned int level = leaf.level;
+    VoltGrid grid;
+    if (level != m.level) {
+        grid = volt_grid(t0, t1, f.level_delta[level]);
+        m.count = grid.count;
+        m.k = volt_grid_first_at_or_after(grid, t_enter);
+    } else {
+        grid.t0 = t0;
+        grid.t1 = t1;
+        grid.delta = f.level_delta[level];
+        grid.count = m.count;
+        if (follows)
+            m.k = m.k_hi;
+        else
+            m.k = volt_grid_first_at_or_after(grid, t_enter);
+    }
+    m.k_hi = volt_grid_first_at_or_after(grid, t_exit);
+    m.level = level;
+    volt_leaf_base(f, o, leaf, m.base);
+}
+
+// volt_cast_queue with the per-leaf set-up moved into the refill: each data leaf looked up
+// ahead is set up there too (volt_ahead_setup on a march of its own, `la`, which sees the data
+// leaves in the march's order, so its grid reuse and its k = k_hi shortcut take the same
+// branches on the same values), with most of the warp's lanes at once, and taking a queued
+// leaf is a few loads, where volt_cast_queue ran the set-up's divisions with only the lanes
+// whose leaf had ended. With SKIP only data leaves with samples enter the queue: the leaves
+// between two of them cost the march no iteration and leave only their counts and exit
+// (VoltAhead::cover) to the next entry, or, after the last one, their counts in `ah` for the
+// ray's end. DEPTH: leaves a lane may hold; a refill does at most DEPTH lookups per lane, so
+// that with SKIP a lane in a run of empty leaves holds up the others no longer than in
+// volt_cast_queue (it may come out still starving, and the next iteration refills again).
+// RUN as in volt_cast_queue. The same lookups, set-ups and samples in the same order per ray
+// as volt_cast_queue, so the same pixels and counts.
+template <int DEPTH, bool SKIP, bool RUN>
+__device__ bool volt_cast_ahead(const VoltFrame& f, const unsigned int* __restrict__ pt,
+                                cudaTextureObject_t bricks, cudaTextureObject_t lut, double o[3],
+                                double d[3], VoltAccum& acc, VoltCounters& st) {
+    VoltRay r;
+    if (!volt_ray_setup(f, o, d, r, acc, st)) return false;
+    VoltWalk w;
+    volt_walk_init(w, o, d, r.t0);
+    VoltAheadMarch la;  // the set-up of the last data leaf looked up
+    la.k = la.k_hi = la.count = 0.0;
+    la.level = ~0u;
+    bool follows = false;  // the last leaf looked up is la's
+    VoltCounters ah;  // the lookups' counts so far, ahead of the march
+    volt_counters_zero(ah);
+    double cover = -VOLT_INF_D;  // the next entry's VoltAhead::cover
+    VoltLeafMarch m;             // the leaf being marched (its t_exit is unused)
+    volt_march_init(m);
+    VoltAhead q[DEPTH];
+    unsigned int head = 0, queued = 0;
+    bool more = r.t0 < r.t1;  // lookups left: the walk has not reached t1 or failed
+    while (true) {
+        const bool used_up = !(m.k < m.k_hi);
+        const bool starving = used_up && queued == 0 && more;
+#ifdef VOLT_HOST_EMULATION
+        // As in volt_cast_queue: odd columns also top up ahead of need.
+        const bool refill =
+            starving || ((threadIdx.x & 1u) && more && queued < DEPTH && !used_up);
+#else
+        const bool refill = __any_sync(__activemask(), starving);
+#endif
+        if (refill) {
+            for (int n = 0; n < DEPTH && more && queued < DEPTH; ++n) {
+                VoltLeaf leaf;
+                double t_exit = 0.0;
+                if (!volt_locate(f, pt, o, d, r.inv_d, r.t1, w, leaf, t_exit, ah)) {
+                    more = false;
                     break;
                 }
+                const double t_enter = w.t_cur;
+                w.t_cur = t_exit;
+                more = w.t_cur < r.t1;
+                const unsigned int status = volt_status(leaf.entry);
+                const bool data = status == VOLT_STATUS_DATA;
+                const bool after = follows;
+                follows = data;
+                if (data) {
+                    volt_count(ah, VOLT_STAT_DATA_LEAVES);
+                    volt_ahead_setup(f, o, r.t0, r.t1, leaf, t_enter, t_exit, after, la);
+                    if (SKIP && !(la.k < la.k_hi)) continue;
+                } else {
+                    if (status == VOLT_STATUS_EMPTY) volt_count(ah, VOLT_STAT_EMPTY_LEAVES);
+                    cover = t_exit;
+                    if (SKIP) continue;
+                }
+                VoltAhead& e = q[(head + queued) % DEPTH];
+                // Without SKIP a non-data leaf gets an entry without samples (k = k_hi) at
+                // level 0, whose grid and slope the take computes and no sample uses (la may
+                // have none yet).
+                e.k = data ? la.k : 0.0;
+                e.k_hi = data ? la.k_hi : 0.0;
+                e.count = data ? la.count : 1.0;
+#pragma unroll
+                for (int a = 0; a < 3; ++a) e.base[a] = data ? la.base[a] : 0.0;
+                e.cover = cover;
+                e.level = data ? la.level : 0u;
+                e.retries = ah.retries;
+                e.empty_leaves = ah.empty_leaves;
+                e.data_leaves = ah.data_leaves;
+                cover = -VOLT_INF_D;
+                queued += 1;
             }
-            if (done) break;
         }
+        // No lane leaves the iteration before its sample (see volt_cast_queue).
+        bool stop = false;
+        bool sample = true;
+        if (used_up) {
+            sample = false;
+            if (queued == 0) {
+                // Unless the walk is over, this refill found no samples: the next one goes on.
+                if (!more) {
+                    // The walk is over (t1 reached, or a lookup failed: CAPPED is in ah.flags).
+                    st.retries = ah.retries;
+                    st.empty_leaves = ah.empty_leaves;
+                    st.data_leaves = ah.data_leaves;
+                    st.flags |= ah.flags;
+                    stop = true;
+                }
+            } else {
+                const VoltAhead& e = q[head];
+                head = (head + 1) % DEPTH;
+                queued -= 1;
+                st.retries = e.retries;
+                st.empty_leaves = e.empty_leaves;
+                st.data_leaves = e.data_leaves;
+                acc.covered = fmax(acc.covered, e.cover);
+                const unsigned int level = e.level;
+                m.k = e.k;
+                m.k_hi = e.k_hi;
+                m.level = level;
+                // volt_grid(r.t0, r.t1, f.level_delta[level]) and volt_leaf_setup's slope: the
+                // same operands, so the same values.
+                m.grid.t0 = r.t0;
+                m.grid.t1 = r.t1;
+                m.grid.delta = f.level_delta[level];
+                m.grid.count = e.count;
+#pragma unroll
+                for (int a = 0; a < 3; ++a) {
+                    m.base[a] = e.base[a];
+                    m.slope[a] = d[a] * f.inv_scale[level][a];
+                }
+                sample = SKIP || m.k < m.k_hi;
+            }
+        }
+        if (stop) break;
+        if (sample) {
+            const double kk = m.k;
+            m.k += 1.0;
+            if (volt_leaf_sample(f, bricks, lut, r.dir, r.dir_world, m, kk, acc, st)) break;
+        }
+        if (RUN && volt_warp_run(f, bricks, lut, r.dir, r.dir_world, m, acc, st)) break;
     }
     return true;
 }
@@ -553,8 +758,9 @@ __device__ bool volt_cast_queue(const VoltFrame& f, const unsigned int* __restri
 // One thread per pixel, in 2D blocks of at most 128 threads whose size is a multiple of 32 (the
 // counters are reduced per warp); LOOP picks volt_cast (0), volt_cast_flat (1),
 // volt_cast_flat with votes (2), with fetches one sample ahead volt_cast (3) or
-// volt_cast_flat (4), the flat loop with queued lookups volt_cast_queue (5), or that with
-// warp-wide runs of samples (6). `out` is
+// volt_cast_flat (4), the flat loop with queued lookups volt_cast_queue (5; with warp-wide
+// runs of samples 6), or with queued lookups and set-ups volt_cast_ahead: 8 data leaves with
+// samples (7), 4 (8), 8 leaves of any kind (9), and with warp-wide runs 8 (10) or 4 (11). `out` is
 // width·height float4, row-major, top row first, premultiplied (crate::image::Image). `stats`
 // may be null when VOLT_FLAG_STATS is off.
 template <int LOOP>
@@ -582,7 +788,12 @@ __device__ __forceinline__ void volt_render_body(const VoltFrame* __restrict__ f
             : LOOP == 3 ? volt_cast<true>(f, pt, bricks, lut, o, d, acc, st)
             : LOOP == 4 ? volt_cast_flat<false, true>(f, pt, bricks, lut, o, d, acc, st)
             : LOOP == 5 ? volt_cast_queue<false>(f, pt, bricks, lut, o, d, acc, st)
-                        : volt_cast_queue<true>(f, pt, bricks, lut, o, d, acc, st);
+            : LOOP == 6 ? volt_cast_queue<true>(f, pt, bricks, lut, o, d, acc, st)
+            : LOOP == 7 ? volt_cast_ahead<8, true, false>(f, pt, bricks, lut, o, d, acc, st)
+            : LOOP == 8 ? volt_cast_ahead<4, true, false>(f, pt, bricks, lut, o, d, acc, st)
+            : LOOP == 9 ? volt_cast_ahead<8, false, false>(f, pt, bricks, lut, o, d, acc, st)
+            : LOOP == 10 ? volt_cast_ahead<8, true, true>(f, pt, bricks, lut, o, d, acc, st)
+                         : volt_cast_ahead<4, true, true>(f, pt, bricks, lut, o, d, acc, st);
         out[(size_t)py * f.width + px] = volt_finish(f, acc, hit, st);
     }
     if (f.flags & VOLT_FLAG_STATS) volt_counters_flush(st, stats);
@@ -592,7 +803,8 @@ __device__ __forceinline__ void volt_render_body(const VoltFrame* __restrict__ f
 // CPU (volt_cast) or the flat loop (volt_cast_flat, without and with votes), each with the compiler's register
 // choice or at most 96 or 80 registers (5 or 6 blocks of 128 threads per SM), and the nested
 // loops at most 64 (8 blocks): fewer registers trade spills for the occupancy that hides
-// texture latency; benchmarks pick.
+// texture latency; benchmarks pick. volt_render_ahead_all is bounded to 128 (4 blocks), what
+// volt_render_ahead and _ahead4 take unbounded, so that the three compare at one occupancy.
 #define VOLT_RENDER_ARGS                                                                      \
     const VoltFrame *__restrict__ frame, const unsigned int *__restrict__ pt,                  \
         cudaTextureObject_t bricks, cudaTextureObject_t lut, float4 *__restrict__ out,         \
@@ -647,6 +859,24 @@ extern "C" __global__ void volt_render_queue_run(VOLT_RENDER_ARGS) {
 }
 extern "C" __global__ void __launch_bounds__(128, 5) volt_render_queue_run_r96(VOLT_RENDER_ARGS) {
     volt_render_body<6>(frame, pt, bricks, lut, out, stats);
+}
+extern "C" __global__ void volt_render_ahead(VOLT_RENDER_ARGS) {
+    volt_render_body<7>(frame, pt, bricks, lut, out, stats);
+}
+extern "C" __global__ void __launch_bounds__(128, 5) volt_render_ahead_r96(VOLT_RENDER_ARGS) {
+    volt_render_body<7>(frame, pt, bricks, lut, out, stats);
+}
+extern "C" __global__ void volt_render_ahead4(VOLT_RENDER_ARGS) {
+    volt_render_body<8>(frame, pt, bricks, lut, out, stats);
+}
+extern "C" __global__ void __launch_bounds__(128, 4) volt_render_ahead_all(VOLT_RENDER_ARGS) {
+    volt_render_body<9>(frame, pt, bricks, lut, out, stats);
+}
+extern "C" __global__ void volt_render_ahead_run(VOLT_RENDER_ARGS) {
+    volt_render_body<10>(frame, pt, bricks, lut, out, stats);
+}
+extern "C" __global__ void volt_render_ahead4_run(VOLT_RENDER_ARGS) {
+    volt_render_body<11>(frame, pt, bricks, lut, out, stats);
 }
 
 // Self-test probe of the traversal: find_leaf for n points (x, y, z), writing per point

@@ -334,11 +334,25 @@ pub enum RenderKernel {
     QueueRun,
     /// Queued lookups with runs, at most 96 registers (`volt_render_queue_run_r96`).
     QueueRunRegs96,
+    /// Queued lookups and per-leaf set-ups, done by the whole warp at once; only data leaves
+    /// with samples are queued, up to 8 (`volt_render_ahead`).
+    Ahead,
+    /// Queued set-ups, at most 96 registers (`volt_render_ahead_r96`).
+    AheadRegs96,
+    /// Queued set-ups, up to 4 leaves (`volt_render_ahead4`).
+    Ahead4,
+    /// Queued set-ups, every leaf looked up queued, up to 8, at most 128 registers as `Ahead`
+    /// has without a bound (4 blocks of 128 per SM; `volt_render_ahead_all`).
+    AheadAll,
+    /// Queued set-ups, up to 8, with warp-wide runs of samples (`volt_render_ahead_run`).
+    AheadRun,
+    /// Queued set-ups, up to 4, with warp-wide runs of samples (`volt_render_ahead4_run`).
+    Ahead4Run,
 }
 
 impl RenderKernel {
     /// Every variant, for benchmarks.
-    pub const ALL: [RenderKernel; 17] = [
+    pub const ALL: [RenderKernel; 23] = [
         RenderKernel::Compiler,
         RenderKernel::Regs96,
         RenderKernel::Regs80,
@@ -356,6 +370,12 @@ impl RenderKernel {
         RenderKernel::QueueRegs96,
         RenderKernel::QueueRun,
         RenderKernel::QueueRunRegs96,
+        RenderKernel::Ahead,
+        RenderKernel::AheadRegs96,
+        RenderKernel::Ahead4,
+        RenderKernel::AheadAll,
+        RenderKernel::AheadRun,
+        RenderKernel::Ahead4Run,
     ];
 
     /// The variant used unless `VOLT_RENDER_KERNEL` names another.
@@ -363,7 +383,8 @@ impl RenderKernel {
 
     /// Short name: `compiler`, `r96`, `r80`, `r64`, `flat`, `flat-r96`, `flat-r80`, `vote`,
     /// `vote-r96`, `pf`, `pf-r96`, `flat-pf`, `flat-pf-r96`, `queue`, `queue-r96`, `queue-run`,
-    /// `queue-run-r96` (what `VOLT_RENDER_KERNEL` takes).
+    /// `queue-run-r96`, `ahead`, `ahead-r96`, `ahead4`, `ahead-all`, `ahead-run`, `ahead4-run`
+    /// (what `VOLT_RENDER_KERNEL` takes).
     pub fn name(self) -> &'static str {
         match self {
             RenderKernel::Compiler => "compiler",
@@ -383,6 +404,12 @@ impl RenderKernel {
             RenderKernel::QueueRegs96 => "queue-r96",
             RenderKernel::QueueRun => "queue-run",
             RenderKernel::QueueRunRegs96 => "queue-run-r96",
+            RenderKernel::Ahead => "ahead",
+            RenderKernel::AheadRegs96 => "ahead-r96",
+            RenderKernel::Ahead4 => "ahead4",
+            RenderKernel::AheadAll => "ahead-all",
+            RenderKernel::AheadRun => "ahead-run",
+            RenderKernel::Ahead4Run => "ahead4-run",
         }
     }
 
@@ -406,6 +433,12 @@ impl RenderKernel {
             RenderKernel::QueueRegs96 => "volt_render_queue_r96",
             RenderKernel::QueueRun => "volt_render_queue_run",
             RenderKernel::QueueRunRegs96 => "volt_render_queue_run_r96",
+            RenderKernel::Ahead => "volt_render_ahead",
+            RenderKernel::AheadRegs96 => "volt_render_ahead_r96",
+            RenderKernel::Ahead4 => "volt_render_ahead4",
+            RenderKernel::AheadAll => "volt_render_ahead_all",
+            RenderKernel::AheadRun => "volt_render_ahead_run",
+            RenderKernel::Ahead4Run => "volt_render_ahead4_run",
         }
     }
 
