@@ -30,16 +30,17 @@ __device__ __forceinline__ float volt_below(float x) {
 // result NaN, whatever its weight). The texture unit drops a corner whose 8-bit weight is 0
 // (measured on H100: a valid voxel's centre beside a NaN filters to the valid value), so a
 // sample within VOLT_WEIGHT_ZONE of a texel plane can miss a NaN corner that the CPU sees. For
-// such samples, when the volume has missing voxels and the value came out valid, the cell is
-// fetched once more, moved to the cell's centre along those axes, where both corners weigh 1/2.
+// such samples, when the block may hold missing voxels (`check`: volt_block_check) and the
+// value came out valid, the cell is fetched once more, moved to the cell's centre along those
+// axes, where both corners weigh 1/2.
 //
 // Whether the second fetch is needed depends on the coordinates only, not on the first fetch's
 // value (a NaN value stays NaN either way), so both can be in flight together and a fetch
 // issued ahead of its use (the prefetching loops) does not wait here.
-__device__ __forceinline__ float volt_sample(const VoltFrame& f, cudaTextureObject_t bricks,
-                                             float x, float y, float z) {
+__device__ __forceinline__ float volt_sample(bool check, cudaTextureObject_t bricks, float x,
+                                             float y, float z) {
     const float v = tex3D<float>(bricks, x, y, z);
-    if (!(f.flags & VOLT_FLAG_MISSING)) return v;
+    if (!check) return v;
     float p[3] = {x, y, z};
     bool near = false;
 #pragma unroll
@@ -56,6 +57,19 @@ __device__ __forceinline__ float volt_sample(const VoltFrame& f, cudaTextureObje
     return isnan(tex3D<float>(bricks, p[0], p[1], p[2])) ? __int_as_float(0x7fc00000) : v;
 }
 
+// Whether samples of the data leaf `entry` need volt_sample's check: the volume has missing
+// voxels and the leaf's cache block may hold one (VoltFrame::check_at; without the bits,
+// every block may).
+__device__ __forceinline__ bool volt_block_check(const VoltFrame& f,
+                                                 const unsigned int* __restrict__ pt,
+                                                 unsigned int entry) {
+    if (!(f.flags & VOLT_FLAG_MISSING)) return false;
+    if (f.check_at == 0) return true;
+    const uint3 b = volt_block_of(entry);
+    const unsigned int i = b.x + f.cache_grid[0] * (b.y + f.cache_grid[1] * b.z);
+    return ((__ldg(&pt[f.check_at + (i >> 5)]) >> (i & 31u)) & 1u) != 0;
+}
+
 // One data leaf's samples k .. k_hi − 1 and the map from the ray parameter to the brick
 // cache's texel coordinates (March::leaf's set-up). Kept from leaf to leaf: the next leaf of
 // the same level reuses the grid and, when it starts where this one ended, its first sample
@@ -70,6 +84,7 @@ struct VoltLeafMarch {
     // rather than per sample.
     double base[3], slope[3];
     unsigned int level;  // ~0u before the first leaf
+    bool check;          // volt_block_check of the leaf
 };
 
 __device__ __forceinline__ void volt_march_init(VoltLeafMarch& m) {
@@ -77,6 +92,7 @@ __device__ __forceinline__ void volt_march_init(VoltLeafMarch& m) {
     m.k_hi = 0.0;
     m.t_exit = 0.0;
     m.level = ~0u;
+    m.check = false;
 }
 
 // VoltLeafMarch::base of `leaf`.
@@ -95,7 +111,9 @@ __device__ __forceinline__ void volt_leaf_base(const VoltFrame& f, const double 
     }
 }
 
-__device__ __forceinline__ void volt_leaf_setup(const VoltFrame& f, const double o[3],
+__device__ __forceinline__ void volt_leaf_setup(const VoltFrame& f,
+                                                const unsigned int* __restrict__ pt,
+                                                const double o[3],
                                                 const double d[3], double t0, double t1,
                                                 const VoltLeaf& leaf, double t_enter,
                                                 double t_exit, VoltLeafMarch& m) {
@@ -111,6 +129,7 @@ __device__ __forceinline__ void volt_leaf_setup(const VoltFrame& f, const double
     m.k_hi = volt_grid_first_at_or_after(m.grid, t_exit);
     m.t_exit = t_exit;
     m.level = level;
+    m.check = volt_block_check(f, pt, leaf.entry);
     volt_leaf_base(f, o, leaf, m.base);
 #pragma unroll
     for (int a = 0; a < 3; ++a) m.slope[a] = d[a] * f.inv_scale[level][a];
@@ -128,7 +147,7 @@ __device__ __forceinline__ float volt_leaf_fetch(const VoltFrame& f, cudaTexture
                                                  const VoltLeafMarch& m, double kk) {
     float x[3];
     volt_leaf_pos(m, kk, x);
-    return volt_sample(f, bricks, x[0], x[1], x[2]);
+    return volt_sample(m.check, bricks, x[0], x[1], x[2]);
 }
 
 // Sample kk of leaf m (one step of March::leaf), given its value v when FETCHED (fetched ahead
@@ -146,7 +165,7 @@ __device__ __forceinline__ bool volt_leaf_step(const VoltFrame& f, cudaTextureOb
     float x[3];
     volt_leaf_pos(m, kk, x);
     volt_count(st, VOLT_STAT_SAMPLES);
-    const float v = FETCHED ? v_ahead : volt_sample(f, bricks, x[0], x[1], x[2]);
+    const float v = FETCHED ? v_ahead : volt_sample(m.check, bricks, x[0], x[1], x[2]);
     float rgba[4];
     bool is_missing;
     if (isnan(v)) {
@@ -170,14 +189,14 @@ __device__ __forceinline__ bool volt_leaf_step(const VoltFrame& f, cudaTextureOb
     if ((f.flags & VOLT_FLAG_SHADING) && !is_missing) {
         // ±1 voxel of the leaf's level; per level-0 voxel that is 2·2^s apart.
         const unsigned int level = m.level;
-        const float gx = (volt_sample(f, bricks, x[0] + 1.0f, x[1], x[2]) -
-                          volt_sample(f, bricks, x[0] - 1.0f, x[1], x[2])) *
+        const float gx = (volt_sample(m.check, bricks, x[0] + 1.0f, x[1], x[2]) -
+                          volt_sample(m.check, bricks, x[0] - 1.0f, x[1], x[2])) *
                          (float)(0.5 * f.inv_scale[level][0]);
-        const float gy = (volt_sample(f, bricks, x[0], x[1] + 1.0f, x[2]) -
-                          volt_sample(f, bricks, x[0], x[1] - 1.0f, x[2])) *
+        const float gy = (volt_sample(m.check, bricks, x[0], x[1] + 1.0f, x[2]) -
+                          volt_sample(m.check, bricks, x[0], x[1] - 1.0f, x[2])) *
                          (float)(0.5 * f.inv_scale[level][1]);
-        const float gz = (volt_sample(f, bricks, x[0], x[1], x[2] + 1.0f) -
-                          volt_sample(f, bricks, x[0], x[1], x[2] - 1.0f)) *
+        const float gz = (volt_sample(m.check, bricks, x[0], x[1], x[2] + 1.0f) -
+                          volt_sample(m.check, bricks, x[0], x[1], x[2] - 1.0f)) *
                          (float)(0.5 * f.inv_scale[level][2]);
         const float grad[3] = {gx, gy, gz};
         volt_shade(f, grad, dir, dir_world, rgb);
@@ -316,7 +335,7 @@ __device__ bool volt_cast(const VoltFrame& f, const unsigned int* __restrict__ p
         const unsigned int status = volt_status(leaf.entry);
         if (status == VOLT_STATUS_DATA) {
             volt_count(st, VOLT_STAT_DATA_LEAVES);
-            volt_leaf_setup(f, o, d, r.t0, r.t1, leaf, w.t_cur, t_exit, m);
+            volt_leaf_setup(f, pt, o, d, r.t0, r.t1, leaf, w.t_cur, t_exit, m);
             bool done = false;
             float v_next = 0.0f;
             if (PF && m.k < m.k_hi) v_next = volt_leaf_fetch(f, bricks, m, m.k);
@@ -385,7 +404,7 @@ __device__ bool volt_cast_flat(const VoltFrame& f, const unsigned int* __restric
                 continue;
             }
             volt_count(st, VOLT_STAT_DATA_LEAVES);
-            volt_leaf_setup(f, o, d, r.t0, r.t1, leaf, w.t_cur, t_exit, m);
+            volt_leaf_setup(f, pt, o, d, r.t0, r.t1, leaf, w.t_cur, t_exit, m);
             if (!(m.k < m.k_hi)) {
                 w.t_cur = t_exit;
                 continue;
@@ -546,7 +565,7 @@ __device__ bool volt_cast_queue(const VoltFrame& f, const unsigned int* __restri
                     leaf.index = 0;
                     leaf.level = e.level;
                     leaf.coord = make_uint3(e.cx, e.cy, e.cz);
-                    volt_leaf_setup(f, o, d, r.t0, r.t1, leaf, t_enter, e.t_exit, m);
+                    volt_leaf_setup(f, pt, o, d, r.t0, r.t1, leaf, t_enter, e.t_exit, m);
                     sample = m.k < m.k_hi;
                 }
             }
@@ -579,6 +598,7 @@ struct VoltAhead {
     // this leaf's: what the ray has counted of them once it takes the leaf. Only lookups count
     // these (the samples are other counters), so the take assigns them rather than adding.
     unsigned int retries, empty_leaves, data_leaves;
+    bool check;  // volt_block_check of the leaf
 };
 
 // volt_leaf_setup's k, k_hi and base of the data leaves looked up ahead (volt_cast_ahead),
@@ -696,6 +716,7 @@ __device__ bool volt_cast_ahead(const VoltFrame& f, const unsigned int* __restri
                 for (int a = 0; a < 3; ++a) e.base[a] = data ? la.base[a] : 0.0;
                 e.cover = cover;
                 e.level = data ? la.level : 0u;
+                e.check = data && volt_block_check(f, pt, leaf.entry);
                 e.retries = ah.retries;
                 e.empty_leaves = ah.empty_leaves;
                 e.data_leaves = ah.data_leaves;
@@ -730,6 +751,7 @@ __device__ bool volt_cast_ahead(const VoltFrame& f, const unsigned int* __restri
                 m.k = e.k;
                 m.k_hi = e.k_hi;
                 m.level = level;
+                m.check = e.check;
                 // volt_grid(r.t0, r.t1, f.level_delta[level]) and volt_leaf_setup's slope: the
                 // same operands, so the same values.
                 m.grid.t0 = r.t0;
@@ -804,7 +826,8 @@ __device__ __forceinline__ void volt_render_body(const VoltFrame* __restrict__ f
 // choice or at most 96 or 80 registers (5 or 6 blocks of 128 threads per SM), and the nested
 // loops at most 64 (8 blocks): fewer registers trade spills for the occupancy that hides
 // texture latency; benchmarks pick. volt_render_ahead_all is bounded to 128 (4 blocks), what
-// volt_render_ahead and _ahead4 take unbounded, so that the three compare at one occupancy.
+// volt_render_ahead and _ahead4 take unbounded, so that the three compare at one occupancy;
+// the runs variants are bounded the same way.
 #define VOLT_RENDER_ARGS                                                                      \
     const VoltFrame *__restrict__ frame, const unsigned int *__restrict__ pt,                  \
         cudaTextureObject_t bricks, cudaTextureObject_t lut, float4 *__restrict__ out,         \
@@ -872,10 +895,10 @@ extern "C" __global__ void volt_render_ahead4(VOLT_RENDER_ARGS) {
 extern "C" __global__ void __launch_bounds__(128, 4) volt_render_ahead_all(VOLT_RENDER_ARGS) {
     volt_render_body<9>(frame, pt, bricks, lut, out, stats);
 }
-extern "C" __global__ void volt_render_ahead_run(VOLT_RENDER_ARGS) {
+extern "C" __global__ void __launch_bounds__(128, 4) volt_render_ahead_run(VOLT_RENDER_ARGS) {
     volt_render_body<10>(frame, pt, bricks, lut, out, stats);
 }
-extern "C" __global__ void volt_render_ahead4_run(VOLT_RENDER_ARGS) {
+extern "C" __global__ void __launch_bounds__(128, 4) volt_render_ahead4_run(VOLT_RENDER_ARGS) {
     volt_render_body<11>(frame, pt, bricks, lut, out, stats);
 }
 
@@ -902,8 +925,6 @@ extern "C" __global__ void volt_probe_texture(cudaTextureObject_t tex,
     const unsigned int i = blockIdx.x * blockDim.x + threadIdx.x;
     if (i >= n) return;
     const float x = coords[3 * i], y = coords[3 * i + 1], z = coords[3 * i + 2];
-    VoltFrame f;
-    f.flags = VOLT_FLAG_MISSING;
     out[2 * i] = tex3D<float>(tex, x, y, z);
-    out[2 * i + 1] = volt_sample(f, tex, x, y, z);
+    out[2 * i + 1] = volt_sample(true, tex, x, y, z);
 }

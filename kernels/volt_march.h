@@ -44,13 +44,18 @@ struct VoltFrame {
     float ambient, diffuse, specular, shininess;
     float spacing[3];                       // world size of a level-0 voxel (shading)
     float grad_threshold;                   // (min_gradient · |hi − lo|) as f32
+    // Where the page-table buffer holds one bit per cache block (block_index order over
+    // cache_grid), set when the block's brick, ghosts included, may hold a missing voxel: only
+    // those blocks' samples need volt_sample's check. 0: no bits, every block may.
+    unsigned int check_at;
+    unsigned int cache_grid[3];
 };
 #define VOLT_FLAG_ET 1u
 #define VOLT_FLAG_SHADING 2u
 #define VOLT_FLAG_STATS 4u
 #define VOLT_FLAG_MISSING 8u  // the volume has missing voxels: volt_sample's cell check
 #define VOLT_FLAG_RESUME 16u  // lookups may resume at the last leaf's parent (resume_exact)
-static_assert(sizeof(VoltFrame) == 800 + 176 + 24 + 192 + 576 + 576 + 8 + 16 + 16 + 16 + 16 + 16 + 16,
+static_assert(sizeof(VoltFrame) == 800 + 176 + 24 + 192 + 576 + 576 + 8 + 16 + 16 + 16 + 16 + 16 + 16 + 16,
               "FrameConst size in render.rs");
 
 // Counters, in the order of RenderStats in backend/mod.rs (GpuStats in render.rs).

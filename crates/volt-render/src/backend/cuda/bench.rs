@@ -366,6 +366,9 @@ pub struct IncoreBench {
     pub blocks: Vec<BlockTiming>,
     /// Whether the volume has missing voxels (`volt_sample` checks samples near texel planes).
     pub missing_check: bool,
+    /// Of the volume's data bricks, those whose samples are checked (they, or the bricks their
+    /// ghosts copy, hold a missing voxel: [`super::cache::may_hold_missing`]).
+    pub checked_bricks: (usize, usize),
     /// The default variant, without the missing-voxel check (what a volume without missing
     /// voxels costs), ms.
     pub paged_no_check_ms: Summary,
@@ -426,6 +429,7 @@ pub fn bench_incore_vs_paged(
         })
         .collect();
     pager.upload(gpu, &mut cache, &o.index, o.map.bytes(), &loads)?;
+    let checked = loads.iter().filter(|&&(b, _)| cache.checks(b)).count();
     let pt = pagetable::build(geo, |n| {
         let node = &geo.nodes[n as usize];
         if node.level > 0 {
@@ -544,6 +548,7 @@ pub fn bench_incore_vs_paged(
             kernels_differing,
             blocks,
             missing_check: missing,
+            checked_bricks: (if missing { checked } else { 0 }, loads.len()),
             paged_no_check_ms: Summary::of(&no_check),
             paged_no_resume_ms: no_resume[0],
             flat_no_resume_ms: no_resume[1],

@@ -108,6 +108,10 @@ pub struct BrickCache {
     grid: [u32; 3],
     /// Which blocks hold a brick (written by the pager, cleared by [`BrickCache::evict`]).
     resident: Vec<bool>,
+    /// One bit per block: its brick, ghosts included, may hold a missing voxel, so the
+    /// render kernel checks its samples near texel planes (`volt_sample`). Set by the pager
+    /// for every upload, cleared only where the brick is known to be free of them.
+    check: Vec<u32>,
 }
 
 impl std::fmt::Debug for BrickCache {
@@ -145,6 +149,7 @@ impl BrickCache {
             brick,
             grid,
             resident: vec![false; (grid[0] * grid[1] * grid[2]) as usize],
+            check: vec![u32::MAX; (grid[0] * grid[1] * grid[2]).div_ceil(32) as usize],
         };
         // From here on Drop releases whatever was created.
         cache.tex = linear_texture(&cache.ctx, array)?;
@@ -205,6 +210,30 @@ impl BrickCache {
         if let Some(r) = self.resident.get_mut(block as usize) {
             *r = false;
         }
+    }
+
+    /// Whether block `block`'s samples are checked for missing voxels (see `check`).
+    pub fn checks(&self, block: u32) -> bool {
+        self.check
+            .get(block as usize / 32)
+            .is_none_or(|w| w >> (block % 32) & 1 == 1)
+    }
+
+    fn set_check(&mut self, block: u32, on: bool) {
+        if let Some(w) = self.check.get_mut(block as usize / 32) {
+            let bit = 1u32 << (block % 32);
+            if on {
+                *w |= bit;
+            } else {
+                *w &= !bit;
+            }
+        }
+    }
+
+    /// The check bits, block [`crate::pagetable::block_index`] `i` at bit `i % 32` of word
+    /// `i / 32` (`VoltFrame::check_at` in kernels/volt_march.h).
+    pub(crate) fn check_words(&self) -> &[u32] {
+        &self.check
     }
 
     /// The texture object (for kernels).
@@ -584,6 +613,9 @@ impl Pager {
             self.next = (self.next + 1) % self.ring.len();
             for &b in chunk {
                 cache.resident[b as usize] = true;
+                // Unknown voxels: checked, unless the caller knows better (upload_ready,
+                // upload_store).
+                cache.set_check(b, true);
             }
             stats.bricks += chunk.len() as u64;
             stats.bytes += (chunk.len() * n * 4) as u64;
@@ -659,6 +691,9 @@ impl Pager {
             .iter()
             .map(|l| index.bricks[l.1 as usize].stored_len as u64)
             .sum();
+        for &(block, node) in loads {
+            cache.set_check(block, may_hold_missing(index, node));
+        }
         Ok((stats, from_ready))
     }
 
@@ -681,13 +716,18 @@ impl Pager {
                 cache.brick()
             )));
         }
-        self.upload_with(gpu, cache, blocks, |i, out| {
+        let stats = self.upload_with(gpu, cache, blocks, |i, out| {
             let src = store.block(blocks[i]).ok_or_else(|| {
                 CudaError::Misuse(format!("store block {} holds no brick", blocks[i]))
             })?;
             out.copy_from_slice(src);
             Ok(())
-        })
+        })?;
+        for &b in blocks {
+            let nan = store.block(b).is_none_or(|v| v.iter().any(|x| x.is_nan()));
+            cache.set_check(b, nan);
+        }
+        Ok(stats)
     }
 
     /// Re-launches the paging kernel on the staging buffers as they are (already filled),
@@ -827,6 +867,41 @@ fn pager_block(brick: u32) -> (u32, u32, u32) {
 /// copy engine's rate (docs/BENCHMARKS.md, GPU run 2).
 fn pager_split(brick: u32, block: (u32, u32, u32)) -> u32 {
     (brick * brick / block.1 / 16).clamp(1, 16)
+}
+
+/// Whether node `node`'s brick may hold a missing voxel, ghosts included: its own core or the
+/// core of a brick of the same level next to it (the ghosts are copies of those, DESIGN.md §1;
+/// two voxels, never more than one brick away) has one. From the brick statistics alone
+/// (`valid_fraction`, which covers a core), so without reading a payload; at the volume's
+/// boundary the ghosts repeat the brick's own voxels.
+pub(crate) fn may_hold_missing(index: &VoltIndex, node: u32) -> bool {
+    let geo = &index.geometry;
+    let Some(n) = geo.nodes.get(node as usize) else {
+        return true;
+    };
+    let level = n.level as usize;
+    let c = n.coord.map(i64::from);
+    for dz in -1..=1 {
+        for dy in -1..=1 {
+            for dx in -1..=1 {
+                let q = [c[0] + dx, c[1] + dy, c[2] + dz];
+                if q.iter().any(|&v| v < 0) {
+                    continue;
+                }
+                let Some(m) = geo.node_index(level, q.map(|v| v as u64)) else {
+                    continue;
+                };
+                if index
+                    .bricks
+                    .get(m as usize)
+                    .is_none_or(|b| !super::render::core_all_valid(index, b))
+                {
+                    return true;
+                }
+            }
+        }
+    }
+    false
 }
 
 /// Decodes brick `node` of a `.volt` file into `out` (`B³` values, x fastest) as `f32`, with
@@ -1093,6 +1168,49 @@ mod tests {
             });
             assert!(nan > 0);
         }
+    }
+
+    /// `may_hold_missing` never clears a block whose brick holds a NaN anywhere, ghosts
+    /// included, and does clear the others: checked against every decoded brick of a volume
+    /// whose missing voxels sit in one brick's core (level 0, next to a brick face, so the
+    /// neighbour's ghosts copy them) and in a box at level 1.
+    #[test]
+    fn may_hold_missing_covers_every_brick_with_a_nan() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("m.volt");
+        // 16³ bricks, cores of 12: level-0 voxel x = 12 is brick 1's first core voxel and
+        // brick 0's ghost.
+        write_analytic_volume(&path, [60, 44, 30], 16, DType::F32, |l, i| {
+            if (l == 0 && i == [12, 5, 5]) || (l == 1 && (i[0] >= 20 && i[1] < 3)) {
+                f64::NAN
+            } else {
+                ((i[0] + 2 * i[1] + 3 * i[2]) % 97) as f64
+            }
+        })
+        .unwrap();
+        let map = MappedFile::open(&path).unwrap();
+        let index = VoltIndex::parse(map.bytes()).unwrap();
+        let mut scratch = Vec::new();
+        let mut out = vec![0f32; 16 * 16 * 16];
+        let (mut clear, mut ghost_only) = (0, 0);
+        for node in 0..index.geometry.nodes.len() as u32 {
+            decode_brick_f32(&index, map.bytes(), node, &mut scratch, &mut out).unwrap();
+            let nan = out.iter().any(|v| v.is_nan());
+            let flagged = may_hold_missing(&index, node);
+            assert!(
+                flagged || !nan,
+                "node {node} holds a NaN but is not flagged"
+            );
+            if !flagged {
+                clear += 1;
+            }
+            if nan && index.bricks[node as usize].stats.valid_fraction == 1.0 {
+                ghost_only += 1;
+            }
+        }
+        assert!(clear > 0, "no brick cleared");
+        assert!(ghost_only > 0, "no brick whose only NaN are ghosts");
+        assert!(may_hold_missing(&index, u32::MAX));
     }
 
     #[test]

@@ -126,15 +126,39 @@ mod tests {
     ) -> (Image, RenderStats) {
         let dir = tempfile::tempdir().unwrap();
         let d = dir.path();
-        let fc = FrameConst::new(params, &vol.dg, rays, true, true, true);
+        let mut fc = FrameConst::new(params, &vol.dg, rays, true, true, true);
+        if let Some(pt) = pt {
+            // After the padding, the cache's check bits as Renderer::set_page_table puts
+            // them: a block is checked exactly when its voxels hold a NaN (what upload_store
+            // sets), so the kernels' per-block skip of the check is exercised too.
+            let b = vol.dg.brick as usize;
+            let grid = ext.map(|e| e / vol.dg.brick);
+            let blocks = (grid[0] * grid[1] * grid[2]) as usize;
+            let mut bits = vec![0u32; blocks.div_ceil(32)];
+            for (i, &v) in volume.iter().enumerate() {
+                if v.is_nan() {
+                    let (x, y, z) = (
+                        i % ext[0] as usize,
+                        i / ext[0] as usize % ext[1] as usize,
+                        i / (ext[0] as usize * ext[1] as usize),
+                    );
+                    let bi = crate::pagetable::block_index(
+                        grid,
+                        [(x / b) as u32, (y / b) as u32, (z / b) as u32],
+                    ) as usize;
+                    bits[bi / 32] |= 1 << (bi % 32);
+                }
+            }
+            let mut padded = pt.to_vec();
+            padded.resize(pt.len() + 8, Entry::Empty.encode().unwrap());
+            fc.check_at = padded.len() as u32;
+            fc.cache_grid = grid;
+            padded.extend_from_slice(&bits);
+            write(d, "pt.bin", bytemuck::cast_slice(&padded));
+        }
         write(d, "frame.bin", bytemuck::bytes_of(&fc));
         write(d, "volume.bin", bytemuck::cast_slice(volume));
         write(d, "lut.bin", bytemuck::cast_slice(&params.lut));
-        if let Some(pt) = pt {
-            let mut padded = pt.to_vec();
-            padded.resize(pt.len() + 8, Entry::Empty.encode().unwrap());
-            write(d, "pt.bin", bytemuck::cast_slice(&padded));
-        }
         std::fs::write(
             d.join("params.txt"),
             format!(

@@ -176,9 +176,11 @@ mod tests {
                 .map(|(n, t)| format!("{n} {:.3} ms", t.median))
                 .collect();
             println!(
-                "  render kernel per variant: {}; missing-voxel check {} (without it {:.3} ms)",
+                "  render kernel per variant: {}; missing-voxel check {} in {} of {} bricks (without it {:.3} ms)",
                 ks.join(", "),
                 if r.missing_check { "on" } else { "off" },
+                r.checked_bricks.0,
+                r.checked_bricks.1,
                 r.paged_no_check_ms.median
             );
             println!(

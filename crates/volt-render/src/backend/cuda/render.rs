@@ -61,10 +61,15 @@ pub(crate) struct FrameConst {
     shininess: f32,
     spacing: [f32; 3],
     grad_threshold: f32,
+    /// Where the page-table buffer holds the cache's per-block check bits
+    /// ([`BrickCache::check_words`]); 0: none, every block is checked.
+    pub(crate) check_at: u32,
+    /// The cache's grid, for the bits' block index.
+    pub(crate) cache_grid: [u32; 3],
 }
 const _: () = assert!(
     std::mem::size_of::<FrameConst>()
-        == 800 + 176 + 24 + 192 + 576 + 576 + 8 + 16 + 16 + 16 + 16 + 16 + 16
+        == 800 + 176 + 24 + 192 + 576 + 576 + 8 + 16 + 16 + 16 + 16 + 16 + 16 + 16
 );
 
 impl FrameConst {
@@ -133,6 +138,8 @@ impl FrameConst {
             shininess: sh.shininess,
             spacing: sh.spacing,
             grad_threshold: (sh.min_gradient as f64 * (hi - lo).abs()) as f32,
+            check_at: 0,
+            cache_grid: [0; 3],
         }
     }
 }
@@ -266,6 +273,9 @@ pub struct Renderer {
     frame: CudaSlice<u8>,
     pt: CudaSlice<u32>,
     pt_len: usize,
+    /// [`FrameConst::check_at`] and `cache_grid` of the page table last set.
+    check_at: u32,
+    cache_grid: [u32; 3],
     out: CudaSlice<f32>,
     stats: CudaSlice<u64>,
     lut: Option<LutTexture>,
@@ -289,7 +299,15 @@ pub struct Renderer {
 /// Whether `index`'s volume has missing voxels, i.e. [`Renderer::missing_voxels`] must be on:
 /// every brick's statistics cover its core's validity (empty bricks: 0).
 pub(crate) fn has_missing_voxels(index: &volt_format::VoltIndex) -> bool {
-    index.bricks.iter().any(|b| b.stats.valid_fraction < 1.0)
+    index.bricks.iter().any(|b| !core_all_valid(index, b))
+}
+
+/// Whether brick `b`'s statistics prove every voxel of its core valid. Its `valid_fraction`
+/// is an `f32`: one missing voxel among 2^24 or more rounds to 1, so cores that large prove
+/// nothing.
+pub(crate) fn core_all_valid(index: &volt_format::VoltIndex, b: &volt_format::BrickEntry) -> bool {
+    let core = index.geometry.core() as u64;
+    b.stats.valid_fraction >= 1.0 && core * core * core < 1 << 24
 }
 
 /// The render kernel: one source (kernels/render.cu), two loop structures and register
@@ -488,6 +506,8 @@ impl Renderer {
                 .alloc_zeros::<u32>(1)
                 .map_err(|e| alloc("page table", e))?,
             pt_len: 0,
+            check_at: 0,
+            cache_grid: [0; 3],
             out: s.alloc_zeros::<f32>(4).map_err(|e| alloc("image", e))?,
             stats: s
                 .alloc_zeros::<u64>(NUM_STATS)
@@ -540,7 +560,10 @@ impl Renderer {
                 Entry::Empty => {}
             }
         }
-        let need = pt.len() + PT_PAD;
+        // The cache's check bits follow the padding (FrameConst::check_at).
+        let check = cache.check_words();
+        let at = pt.len() + PT_PAD;
+        let need = at + check.len();
         if self.pt.len() < need {
             self.pt = gpu
                 .stream
@@ -549,11 +572,15 @@ impl Renderer {
         }
         let mut padded = Vec::with_capacity(need);
         padded.extend_from_slice(pt);
-        padded.resize(need, Entry::Empty.encode().expect("empty encodes"));
+        padded.resize(at, Entry::Empty.encode().expect("empty encodes"));
+        padded.extend_from_slice(check);
         gpu.stream
             .memcpy_htod(&padded, &mut self.pt)
             .map_err(|e| driver_err("uploading the page table", e))?;
         self.pt_len = pt.len();
+        self.check_at = u32::try_from(at)
+            .map_err(|_| CudaError::Misuse(format!("a page table of {} entries", pt.len())))?;
+        self.cache_grid = cache.grid();
         Ok(())
     }
 
@@ -576,7 +603,7 @@ impl Renderer {
                 dg.num_levels
             )));
         }
-        let fc = FrameConst::new(
+        let mut fc = FrameConst::new(
             params,
             dg,
             rays,
@@ -584,6 +611,8 @@ impl Renderer {
             self.missing_voxels,
             self.resume_lookups,
         );
+        fc.check_at = self.check_at;
+        fc.cache_grid = self.cache_grid;
         gpu.stream
             .memcpy_htod(bytemuck::bytes_of(&fc), &mut self.frame)
             .map_err(|e| driver_err("uploading the frame constants", e))?;
