@@ -442,9 +442,9 @@ __device__ __forceinline__ bool volt_warp_run(const VoltFrame& f, cudaTextureObj
                                               cudaTextureObject_t lut, const float dir[3],
                                               float dir_world, VoltLeafMarch& m, VoltAccum& acc,
                                               VoltCounters& st) {
-    // k_hi − k is a whole number of samples, far below 2^32 (a ray has at most ~1e8 voxels of
-    // samples, see March::leaf).
-    const unsigned int left = m.k < m.k_hi ? (unsigned int)(m.k_hi - m.k) : 0u;
+    // k_hi − k is a whole number of samples; clamped, since a leaf may hold more than 2^32 of
+    // a tiny step (the conversion would be undefined in C++, the host emulation).
+    const unsigned int left = m.k < m.k_hi ? (unsigned int)fmin(m.k_hi - m.k, 4294967295.0) : 0u;
     const unsigned int n = volt_warp_min(left);
     for (unsigned int i = 0; i < n; ++i) {
         const double kk = m.k;

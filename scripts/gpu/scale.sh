@@ -27,6 +27,20 @@ sizes=${1:-512 1024 2048 2560}
 # shellcheck source=scripts/gpu/variants.sh
 . scripts/gpu/variants.sh
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
+for k in ${VOLT_SCALE_KERNELS:-}; do
+  # RenderKernel::from_env falls back to the default for a name it does not know, which
+  # would compare the default with itself: only the variants' own names. Checked before any
+  # volume is made.
+  case " $VOLT_KERNEL_VARIANTS " in
+    *" $k "*) ;;
+    *) echo "scale.sh: unknown render kernel '$k' in VOLT_SCALE_KERNELS" >&2; exit 2 ;;
+  esac
+done
+for p in ${VOLT_SCALE_PAGER:-}; do
+  case $p in low | same) ;; *) echo "scale.sh: unknown pager priority '$p' in VOLT_SCALE_PAGER" >&2; exit 2 ;; esac
+done
+pagers=""
+for p in ${VOLT_SCALE_PAGER:-}; do pagers="$pagers pager-$p"; done
 for n in $sizes; do
   v=$work/spheres_$n.volt
   s=$SECONDS
@@ -35,24 +49,12 @@ for n in $sizes; do
   echo "synth+ingest $n³: $((SECONDS - s)) s, $(du -h "$v" | cut -f1)"
   # Twice: the next frame's cut and uploads after this frame's render (--overlap off), and
   # while the GPU renders it (--overlap on, the default); the frames must be byte-identical.
-  for k in ${VOLT_SCALE_KERNELS:-}; do
-    # RenderKernel::from_env falls back to the default for a name it does not know, which
-    # would compare the default with itself: only the variants' own names.
-    case " $VOLT_KERNEL_VARIANTS " in
-      *" $k "*) ;;
-      *) echo "scale.sh: unknown render kernel '$k' in VOLT_SCALE_KERNELS" >&2; exit 2 ;;
-    esac
-  done
-  for p in ${VOLT_SCALE_PAGER:-}; do
-    case $p in low | same) ;; *) echo "scale.sh: unknown pager priority '$p' in VOLT_SCALE_PAGER" >&2; exit 2 ;; esac
-  done
-  pagers=""
-  for p in ${VOLT_SCALE_PAGER:-}; do pagers="$pagers pager-$p"; done
   for ov in off on ${VOLT_SCALE_KERNELS:-} $pagers; do
     kernel="" mode=$ov prio=""
     case $ov in off | on) ;; pager-*) prio=${ov#pager-} mode=on ;; *) kernel=$ov mode=on ;; esac
     st=$OUT/scale-$n-overlap-$ov.jsonl
-    rm -f "$st"
+    # a repeated name keeps its last run's stats and frames (none of an earlier run's left)
+    rm -rf "$st" "$work/frames_$n-$ov"
     env ${kernel:+VOLT_RENDER_KERNEL=$kernel} ${prio:+VOLT_PAGER_PRIORITY=$prio} "$bin/volt-render" "$v" -o "$work/frames_$n-$ov/f_%03d.png" --backend cuda --size 1920x1080 \
       --cache 4096 --orbit 24:25 --opacity 0:0,40:0,128:0.01,255:0.04 --stats "$st" --force \
       --progress never --overlap $mode || echo "render $n ($ov) failed"

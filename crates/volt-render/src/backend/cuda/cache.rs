@@ -870,12 +870,16 @@ fn pager_split(brick: u32, block: (u32, u32, u32)) -> u32 {
 }
 
 /// Whether node `node`'s brick may hold a missing voxel, ghosts included: its own core or the
-/// core of a brick of the same level next to it (the ghosts are copies of those, DESIGN.md §1;
-/// two voxels, never more than one brick away) has one. From the brick statistics alone
-/// (`valid_fraction`, which covers a core), so without reading a payload; at the volume's
-/// boundary the ghosts repeat the brick's own voxels.
+/// core of a brick of the same level next to it (the ghosts are copies of those, DESIGN.md §1)
+/// has one. From the brick statistics alone (`valid_fraction`, which covers a core), so
+/// without reading a payload; at the volume's boundary the ghosts repeat the brick's own
+/// voxels. A ghost border wider than the core (the format allows it; volt-brick writes 2)
+/// reaches bricks further away: then always true.
 pub(crate) fn may_hold_missing(index: &VoltIndex, node: u32) -> bool {
     let geo = &index.geometry;
+    if geo.ghost > geo.core() {
+        return true;
+    }
     let Some(n) = geo.nodes.get(node as usize) else {
         return true;
     };

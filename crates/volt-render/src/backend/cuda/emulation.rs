@@ -267,7 +267,10 @@ mod tests {
     const MAX_GRID: [u32; 3] = [256, 256, MAX_BLOCKS[2]];
 
     /// The harness's render variants besides `render` (the nested loops): each must give its
-    /// pixels and counts exactly.
+    /// pixels and counts exactly. One thread at a time has no warp: a `-run` variant's run is
+    /// always the lane's whole leaf here (on the GPU, the warp's minimum), and after it no
+    /// refill ahead of need happens; those paths are checked on the GPU, where the benchmark
+    /// and `scale.sh` compare every variant's frames with the default's.
     const VARIANTS: [&str; 11] = [
         "render_flat",
         "render_vote",
