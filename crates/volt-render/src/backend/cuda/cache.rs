@@ -724,8 +724,7 @@ impl Pager {
             Ok(())
         })?;
         for &b in blocks {
-            let nan = store.block(b).is_none_or(|v| v.iter().any(|x| x.is_nan()));
-            cache.set_check(b, nan);
+            cache.set_check(b, store_block_checks(store, b));
         }
         Ok(stats)
     }
@@ -867,6 +866,12 @@ fn pager_block(brick: u32) -> (u32, u32, u32) {
 /// copy engine's rate (docs/BENCHMARKS.md, GPU run 2).
 fn pager_split(brick: u32, block: (u32, u32, u32)) -> u32 {
     (brick * brick / block.1 / 16).clamp(1, 16)
+}
+
+/// Whether block `b` of a CPU store, uploaded by [`Pager::upload_store`], is checked for
+/// missing voxels: exactly when its voxels (ghosts included) hold a NaN, or it holds no brick.
+pub(crate) fn store_block_checks(store: &BrickStore, b: u32) -> bool {
+    store.block(b).is_none_or(|v| v.iter().any(|x| x.is_nan()))
 }
 
 /// Whether node `node`'s brick may hold a missing voxel, ghosts included: its own core or the

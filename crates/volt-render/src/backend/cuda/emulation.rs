@@ -129,24 +129,13 @@ mod tests {
         let mut fc = FrameConst::new(params, &vol.dg, rays, true, true, true);
         if let Some(pt) = pt {
             // After the padding, the cache's check bits as Renderer::set_page_table puts
-            // them: a block is checked exactly when its voxels hold a NaN (what upload_store
-            // sets), so the kernels' per-block skip of the check is exercised too.
-            let b = vol.dg.brick as usize;
-            let grid = ext.map(|e| e / vol.dg.brick);
-            let blocks = (grid[0] * grid[1] * grid[2]) as usize;
-            let mut bits = vec![0u32; blocks.div_ceil(32)];
-            for (i, &v) in volume.iter().enumerate() {
-                if v.is_nan() {
-                    let (x, y, z) = (
-                        i % ext[0] as usize,
-                        i / ext[0] as usize % ext[1] as usize,
-                        i / (ext[0] as usize * ext[1] as usize),
-                    );
-                    let bi = crate::pagetable::block_index(
-                        grid,
-                        [(x / b) as u32, (y / b) as u32, (z / b) as u32],
-                    ) as usize;
-                    bits[bi / 32] |= 1 << (bi % 32);
+            // them, set as Pager::upload_store sets them (a block is checked exactly when its
+            // voxels hold a NaN), so the kernels' per-block skip of the check is exercised too.
+            let grid = vol.pool_grid;
+            let mut bits = vec![0u32; vol.store.capacity().div_ceil(32) as usize];
+            for b in 0..vol.store.capacity() {
+                if super::super::cache::store_block_checks(&vol.store, b) {
+                    bits[b as usize / 32] |= 1 << (b % 32);
                 }
             }
             let mut padded = pt.to_vec();

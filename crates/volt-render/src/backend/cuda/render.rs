@@ -273,9 +273,6 @@ pub struct Renderer {
     frame: CudaSlice<u8>,
     pt: CudaSlice<u32>,
     pt_len: usize,
-    /// [`FrameConst::check_at`] and `cache_grid` of the page table last set.
-    check_at: u32,
-    cache_grid: [u32; 3],
     out: CudaSlice<f32>,
     stats: CudaSlice<u64>,
     lut: Option<LutTexture>,
@@ -506,8 +503,6 @@ impl Renderer {
                 .alloc_zeros::<u32>(1)
                 .map_err(|e| alloc("page table", e))?,
             pt_len: 0,
-            check_at: 0,
-            cache_grid: [0; 3],
             out: s.alloc_zeros::<f32>(4).map_err(|e| alloc("image", e))?,
             stats: s
                 .alloc_zeros::<u64>(NUM_STATS)
@@ -578,18 +573,18 @@ impl Renderer {
             .memcpy_htod(&padded, &mut self.pt)
             .map_err(|e| driver_err("uploading the page table", e))?;
         self.pt_len = pt.len();
-        self.check_at = u32::try_from(at)
-            .map_err(|_| CudaError::Misuse(format!("a page table of {} entries", pt.len())))?;
-        self.cache_grid = cache.grid();
         Ok(())
     }
 
+    /// Frame constants, LUT, output and counters for a render; `cache` for a paged one (whose
+    /// check bits [`Renderer::set_page_table`] put after the padded page table).
     fn prepare(
         &mut self,
         gpu: &Gpu,
         params: &RenderParams,
         dg: &DeviceGeometry,
         rays: &RayGen,
+        cache: Option<&BrickCache>,
     ) -> Result<(), CudaError> {
         params.validate()?;
         if params.reference {
@@ -611,8 +606,12 @@ impl Renderer {
             self.missing_voxels,
             self.resume_lookups,
         );
-        fc.check_at = self.check_at;
-        fc.cache_grid = self.cache_grid;
+        if let Some(cache) = cache {
+            fc.check_at = u32::try_from(self.pt_len + PT_PAD).map_err(|_| {
+                CudaError::Misuse(format!("a page table of {} entries", self.pt_len))
+            })?;
+            fc.cache_grid = cache.grid();
+        }
         gpu.stream
             .memcpy_htod(bytemuck::bytes_of(&fc), &mut self.frame)
             .map_err(|e| driver_err("uploading the frame constants", e))?;
@@ -673,7 +672,7 @@ impl Renderer {
             }
             .into());
         }
-        self.prepare(gpu, params, dg, rays)?;
+        self.prepare(gpu, params, dg, rays, Some(cache))?;
         self.launch_prepared(gpu, params, cache)?;
         Ok(())
     }
@@ -747,7 +746,7 @@ impl Renderer {
             }
             .into());
         }
-        self.prepare(gpu, params, dg, rays)?;
+        self.prepare(gpu, params, dg, rays, Some(cache))?;
         let e1 = gpu.timer()?;
         self.launch_prepared(gpu, params, cache)?;
         let e2 = gpu.timer()?;
@@ -824,7 +823,7 @@ impl Renderer {
                 &dg.dims[..3]
             )));
         }
-        self.prepare(gpu, params, dg, rays)?;
+        self.prepare(gpu, params, dg, rays, None)?;
         self.launch_incore_prepared(gpu, params, volume)?;
         self.read(gpu, params.width, params.height)
     }
