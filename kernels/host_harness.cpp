@@ -135,7 +135,7 @@ int main(int argc, char** argv) {
     if (k == "render" || k == "render_flat" || k == "render_vote" || k == "render_pf" ||
         k == "render_flat_pf" || k == "render_queue" || k == "render_queue_run" ||
         k == "render_ahead" || k == "render_ahead4" || k == "render_ahead_all" ||
-        k == "render_ahead_run" || k == "render_ahead4_run")
+        k == "render_ahead_run" || k == "render_ahead4_run" || k == "render_split")
         pt = load<unsigned>(dir + "/pt.bin");
     std::vector<float4> out((size_t)frame.width * frame.height);
     unsigned long long stats[VOLT_NUM_STATS] = {0};
@@ -170,6 +170,8 @@ int main(int argc, char** argv) {
                         volt_render_ahead_run(&frame, pt.data(), vtex, ltex, out.data(), stats);
                     else if (k == "render_ahead4_run")
                         volt_render_ahead4_run(&frame, pt.data(), vtex, ltex, out.data(), stats);
+                    else if (k == "render_split")
+                        volt_render_split(&frame, pt.data(), vtex, ltex, out.data(), stats);
                     else
                         volt_incore(&frame, vtex, ltex, out.data(), stats);
                 }

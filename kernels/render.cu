@@ -638,6 +638,82 @@ __device__ __forceinline__ void volt_ahead_setup(const VoltFrame& f, const doubl
     volt_leaf_base(f, o, leaf, m.base);
 }
 
+// The walk's side of volt_cast_ahead: the ray, and everything the lookups and set-ups ahead
+// carry from one refill to the next.
+struct VoltAheadWalk {
+    double o[3], d[3];
+    VoltRay r;
+    VoltWalk w;
+    VoltAheadMarch la;  // the set-up of the last data leaf looked up
+    VoltCounters ah;    // the lookups' counts so far, ahead of the march
+    double cover;       // the next entry's VoltAhead::cover
+    bool follows;       // the last leaf looked up is la's
+    bool more;          // lookups left: the walk has not reached t1 or failed
+};
+
+// One refill of volt_cast_ahead: up to DEPTH lookups (and set-ups of their data leaves) while
+// the queue q (`queued` entries from `head`) has room.
+template <int DEPTH, bool SKIP>
+__device__ __forceinline__ void volt_ahead_refill_body(const VoltFrame& f,
+                                                       const unsigned int* __restrict__ pt,
+                                                       VoltAheadWalk& s, VoltAhead* q,
+                                                       unsigned int head, unsigned int& queued) {
+    for (int n = 0; n < DEPTH && s.more && queued < DEPTH; ++n) {
+        VoltLeaf leaf;
+        double t_exit = 0.0;
+        if (!volt_locate(f, pt, s.o, s.d, s.r.inv_d, s.r.t1, s.w, leaf, t_exit, s.ah)) {
+            s.more = false;
+            break;
+        }
+        const double t_enter = s.w.t_cur;
+        s.w.t_cur = t_exit;
+        s.more = s.w.t_cur < s.r.t1;
+        const unsigned int status = volt_status(leaf.entry);
+        const bool data = status == VOLT_STATUS_DATA;
+        const bool after = s.follows;
+        s.follows = data;
+        if (data) {
+            volt_count(s.ah, VOLT_STAT_DATA_LEAVES);
+            volt_ahead_setup(f, s.o, s.r.t0, s.r.t1, leaf, t_enter, t_exit, after, s.la);
+            if (SKIP && !(s.la.k < s.la.k_hi)) continue;
+        } else {
+            if (status == VOLT_STATUS_EMPTY) volt_count(s.ah, VOLT_STAT_EMPTY_LEAVES);
+            s.cover = t_exit;
+            if (SKIP) continue;
+        }
+        VoltAhead& e = q[(head + queued) % DEPTH];
+        // Without SKIP a non-data leaf gets an entry without samples (k = k_hi) at level 0,
+        // whose grid and slope the take computes and no sample uses (la may have none yet).
+        e.k = data ? s.la.k : 0.0;
+        e.k_hi = data ? s.la.k_hi : 0.0;
+        e.count = data ? s.la.count : 1.0;
+#pragma unroll
+        for (int a = 0; a < 3; ++a) e.base[a] = data ? s.la.base[a] : 0.0;
+        e.cover = s.cover;
+        e.level = data ? s.la.level : 0u;
+        e.check = data && volt_block_check(f, pt, leaf.entry);
+        e.retries = s.ah.retries;
+        e.empty_leaves = s.ah.empty_leaves;
+        e.data_leaves = s.ah.data_leaves;
+        s.cover = -VOLT_INF_D;
+        queued += 1;
+    }
+}
+
+// The refill as a function of its own (volt_cast_ahead with OUT). The walk's state reaches it
+// through a pointer, so it stays in local memory while the march runs, and the call's ABI
+// saves the march's registers while the lookups run: neither side's state holds registers
+// while the other side works, and the kernel's register count is the larger side's rather
+// than their sum (ptxas: 112 against 128 for `ahead4-run`; 96 with 60 bytes of spills where
+// `ahead4-run` spills 246).
+template <int DEPTH, bool SKIP>
+__device__ __noinline__ void volt_ahead_refill(const VoltFrame& f,
+                                               const unsigned int* __restrict__ pt,
+                                               VoltAheadWalk& s, VoltAhead* q,
+                                               unsigned int head, unsigned int& queued) {
+    volt_ahead_refill_body<DEPTH, SKIP>(f, pt, s, q, head, queued);
+}
+
 // volt_cast_queue with the per-leaf set-up moved into the refill: each data leaf looked up
 // ahead is set up there too (volt_ahead_setup on a march of its own, `la`, which sees the data
 // leaves in the march's order, so its grid reuse and its k = k_hi shortcut take the same
@@ -649,28 +725,35 @@ __device__ __forceinline__ void volt_ahead_setup(const VoltFrame& f, const doubl
 // ray's end. DEPTH: leaves a lane may hold; a refill does at most DEPTH lookups per lane, so
 // that with SKIP a lane in a run of empty leaves holds up the others no longer than in
 // volt_cast_queue (it may come out still starving, and the next iteration refills again).
-// RUN as in volt_cast_queue. The same lookups, set-ups and samples in the same order per ray
-// as volt_cast_queue, so the same pixels and counts.
-template <int DEPTH, bool SKIP, bool RUN>
+// RUN as in volt_cast_queue; OUT: the refill out of line (volt_ahead_refill). The same
+// lookups, set-ups and samples in the same order per ray as volt_cast_queue, so the same
+// pixels and counts.
+template <int DEPTH, bool SKIP, bool RUN, bool OUT>
 __device__ bool volt_cast_ahead(const VoltFrame& f, const unsigned int* __restrict__ pt,
                                 cudaTextureObject_t bricks, cudaTextureObject_t lut, double o[3],
                                 double d[3], VoltAccum& acc, VoltCounters& st) {
-    VoltRay r;
-    if (!volt_ray_setup(f, o, d, r, acc, st)) return false;
-    VoltWalk w;
-    volt_walk_init(w, o, d, r.t0);
-    VoltAheadMarch la;  // the set-up of the last data leaf looked up
-    la.k = la.k_hi = la.count = 0.0;
-    la.level = ~0u;
-    bool follows = false;  // the last leaf looked up is la's
-    VoltCounters ah;  // the lookups' counts so far, ahead of the march
-    volt_counters_zero(ah);
-    double cover = -VOLT_INF_D;  // the next entry's VoltAhead::cover
-    VoltLeafMarch m;             // the leaf being marched (its t_exit is unused)
+    VoltAheadWalk s;
+#pragma unroll
+    for (int a = 0; a < 3; ++a) {
+        s.o[a] = o[a];
+        s.d[a] = d[a];
+    }
+    if (!volt_ray_setup(f, s.o, s.d, s.r, acc, st)) return false;
+    volt_walk_init(s.w, s.o, s.d, s.r.t0);
+    s.la.k = s.la.k_hi = s.la.count = 0.0;
+    s.la.level = ~0u;
+    volt_counters_zero(s.ah);
+    s.cover = -VOLT_INF_D;
+    s.follows = false;
+    s.more = s.r.t0 < s.r.t1;
+    // What the march uses of the ray, kept apart from s (which OUT keeps in local memory).
+    const float dir[3] = {s.r.dir[0], s.r.dir[1], s.r.dir[2]};
+    const float dir_world = s.r.dir_world;
+    VoltLeafMarch m;  // the leaf being marched (its t_exit is unused)
     volt_march_init(m);
     VoltAhead q[DEPTH];
     unsigned int head = 0, queued = 0;
-    bool more = r.t0 < r.t1;  // lookups left: the walk has not reached t1 or failed
+    bool more = s.more;
     while (true) {
         const bool used_up = !(m.k < m.k_hi);
         const bool starving = used_up && queued == 0 && more;
@@ -682,47 +765,11 @@ __device__ bool volt_cast_ahead(const VoltFrame& f, const unsigned int* __restri
         const bool refill = __any_sync(__activemask(), starving);
 #endif
         if (refill) {
-            for (int n = 0; n < DEPTH && more && queued < DEPTH; ++n) {
-                VoltLeaf leaf;
-                double t_exit = 0.0;
-                if (!volt_locate(f, pt, o, d, r.inv_d, r.t1, w, leaf, t_exit, ah)) {
-                    more = false;
-                    break;
-                }
-                const double t_enter = w.t_cur;
-                w.t_cur = t_exit;
-                more = w.t_cur < r.t1;
-                const unsigned int status = volt_status(leaf.entry);
-                const bool data = status == VOLT_STATUS_DATA;
-                const bool after = follows;
-                follows = data;
-                if (data) {
-                    volt_count(ah, VOLT_STAT_DATA_LEAVES);
-                    volt_ahead_setup(f, o, r.t0, r.t1, leaf, t_enter, t_exit, after, la);
-                    if (SKIP && !(la.k < la.k_hi)) continue;
-                } else {
-                    if (status == VOLT_STATUS_EMPTY) volt_count(ah, VOLT_STAT_EMPTY_LEAVES);
-                    cover = t_exit;
-                    if (SKIP) continue;
-                }
-                VoltAhead& e = q[(head + queued) % DEPTH];
-                // Without SKIP a non-data leaf gets an entry without samples (k = k_hi) at
-                // level 0, whose grid and slope the take computes and no sample uses (la may
-                // have none yet).
-                e.k = data ? la.k : 0.0;
-                e.k_hi = data ? la.k_hi : 0.0;
-                e.count = data ? la.count : 1.0;
-#pragma unroll
-                for (int a = 0; a < 3; ++a) e.base[a] = data ? la.base[a] : 0.0;
-                e.cover = cover;
-                e.level = data ? la.level : 0u;
-                e.check = data && volt_block_check(f, pt, leaf.entry);
-                e.retries = ah.retries;
-                e.empty_leaves = ah.empty_leaves;
-                e.data_leaves = ah.data_leaves;
-                cover = -VOLT_INF_D;
-                queued += 1;
-            }
+            if (OUT)
+                volt_ahead_refill<DEPTH, SKIP>(f, pt, s, q, head, queued);
+            else
+                volt_ahead_refill_body<DEPTH, SKIP>(f, pt, s, q, head, queued);
+            more = s.more;
         }
         // No lane leaves the iteration before its sample (see volt_cast_queue).
         bool stop = false;
@@ -733,10 +780,10 @@ __device__ bool volt_cast_ahead(const VoltFrame& f, const unsigned int* __restri
                 // Unless the walk is over, this refill found no samples: the next one goes on.
                 if (!more) {
                     // The walk is over (t1 reached, or a lookup failed: CAPPED is in ah.flags).
-                    st.retries = ah.retries;
-                    st.empty_leaves = ah.empty_leaves;
-                    st.data_leaves = ah.data_leaves;
-                    st.flags |= ah.flags;
+                    st.retries = s.ah.retries;
+                    st.empty_leaves = s.ah.empty_leaves;
+                    st.data_leaves = s.ah.data_leaves;
+                    st.flags |= s.ah.flags;
                     stop = true;
                 }
             } else {
@@ -754,14 +801,14 @@ __device__ bool volt_cast_ahead(const VoltFrame& f, const unsigned int* __restri
                 m.check = e.check;
                 // volt_grid(r.t0, r.t1, f.level_delta[level]) and volt_leaf_setup's slope: the
                 // same operands, so the same values.
-                m.grid.t0 = r.t0;
-                m.grid.t1 = r.t1;
+                m.grid.t0 = s.r.t0;
+                m.grid.t1 = s.r.t1;
                 m.grid.delta = f.level_delta[level];
                 m.grid.count = e.count;
 #pragma unroll
                 for (int a = 0; a < 3; ++a) {
                     m.base[a] = e.base[a];
-                    m.slope[a] = d[a] * f.inv_scale[level][a];
+                    m.slope[a] = s.d[a] * f.inv_scale[level][a];
                 }
                 sample = SKIP || m.k < m.k_hi;
             }
@@ -770,9 +817,9 @@ __device__ bool volt_cast_ahead(const VoltFrame& f, const unsigned int* __restri
         if (sample) {
             const double kk = m.k;
             m.k += 1.0;
-            if (volt_leaf_sample(f, bricks, lut, r.dir, r.dir_world, m, kk, acc, st)) break;
+            if (volt_leaf_sample(f, bricks, lut, dir, dir_world, m, kk, acc, st)) break;
         }
-        if (RUN && volt_warp_run(f, bricks, lut, r.dir, r.dir_world, m, acc, st)) break;
+        if (RUN && volt_warp_run(f, bricks, lut, dir, dir_world, m, acc, st)) break;
     }
     return true;
 }
@@ -782,7 +829,8 @@ __device__ bool volt_cast_ahead(const VoltFrame& f, const unsigned int* __restri
 // volt_cast_flat with votes (2), with fetches one sample ahead volt_cast (3) or
 // volt_cast_flat (4), the flat loop with queued lookups volt_cast_queue (5; with warp-wide
 // runs of samples 6), or with queued lookups and set-ups volt_cast_ahead: 8 data leaves with
-// samples (7), 4 (8), 8 leaves of any kind (9), and with warp-wide runs 8 (10) or 4 (11). `out` is
+// samples (7), 4 (8), 8 leaves of any kind (9), with warp-wide runs 8 (10) or 4 (11), and
+// 4 with runs and the refill out of line (12). `out` is
 // width·height float4, row-major, top row first, premultiplied (crate::image::Image). `stats`
 // may be null when VOLT_FLAG_STATS is off.
 template <int LOOP>
@@ -811,11 +859,12 @@ __device__ __forceinline__ void volt_render_body(const VoltFrame* __restrict__ f
             : LOOP == 4 ? volt_cast_flat<false, true>(f, pt, bricks, lut, o, d, acc, st)
             : LOOP == 5 ? volt_cast_queue<false>(f, pt, bricks, lut, o, d, acc, st)
             : LOOP == 6 ? volt_cast_queue<true>(f, pt, bricks, lut, o, d, acc, st)
-            : LOOP == 7 ? volt_cast_ahead<8, true, false>(f, pt, bricks, lut, o, d, acc, st)
-            : LOOP == 8 ? volt_cast_ahead<4, true, false>(f, pt, bricks, lut, o, d, acc, st)
-            : LOOP == 9 ? volt_cast_ahead<8, false, false>(f, pt, bricks, lut, o, d, acc, st)
-            : LOOP == 10 ? volt_cast_ahead<8, true, true>(f, pt, bricks, lut, o, d, acc, st)
-                         : volt_cast_ahead<4, true, true>(f, pt, bricks, lut, o, d, acc, st);
+            : LOOP == 7 ? volt_cast_ahead<8, true, false, false>(f, pt, bricks, lut, o, d, acc, st)
+            : LOOP == 8 ? volt_cast_ahead<4, true, false, false>(f, pt, bricks, lut, o, d, acc, st)
+            : LOOP == 9 ? volt_cast_ahead<8, false, false, false>(f, pt, bricks, lut, o, d, acc, st)
+            : LOOP == 10 ? volt_cast_ahead<8, true, true, false>(f, pt, bricks, lut, o, d, acc, st)
+            : LOOP == 11 ? volt_cast_ahead<4, true, true, false>(f, pt, bricks, lut, o, d, acc, st)
+                         : volt_cast_ahead<4, true, true, true>(f, pt, bricks, lut, o, d, acc, st);
         out[(size_t)py * f.width + px] = volt_finish(f, acc, hit, st);
     }
     if (f.flags & VOLT_FLAG_STATS) volt_counters_flush(st, stats);
@@ -827,7 +876,8 @@ __device__ __forceinline__ void volt_render_body(const VoltFrame* __restrict__ f
 // loops at most 64 (8 blocks): fewer registers trade spills for the occupancy that hides
 // texture latency; benchmarks pick. volt_render_ahead_all is bounded to 128 (4 blocks), what
 // volt_render_ahead and _ahead4 take unbounded, so that the three compare at one occupancy;
-// the runs variants are bounded the same way.
+// the runs variants are bounded the same way. volt_render_split (the refill out of line) comes
+// with the compiler's choice and at most 96 or 80 registers.
 #define VOLT_RENDER_ARGS                                                                      \
     const VoltFrame *__restrict__ frame, const unsigned int *__restrict__ pt,                  \
         cudaTextureObject_t bricks, cudaTextureObject_t lut, float4 *__restrict__ out,         \
@@ -900,6 +950,15 @@ extern "C" __global__ void __launch_bounds__(128, 4) volt_render_ahead_run(VOLT_
 }
 extern "C" __global__ void __launch_bounds__(128, 4) volt_render_ahead4_run(VOLT_RENDER_ARGS) {
     volt_render_body<11>(frame, pt, bricks, lut, out, stats);
+}
+extern "C" __global__ void volt_render_split(VOLT_RENDER_ARGS) {
+    volt_render_body<12>(frame, pt, bricks, lut, out, stats);
+}
+extern "C" __global__ void __launch_bounds__(128, 5) volt_render_split_r96(VOLT_RENDER_ARGS) {
+    volt_render_body<12>(frame, pt, bricks, lut, out, stats);
+}
+extern "C" __global__ void __launch_bounds__(128, 6) volt_render_split_r80(VOLT_RENDER_ARGS) {
+    volt_render_body<12>(frame, pt, bricks, lut, out, stats);
 }
 
 // Self-test probe of the traversal: find_leaf for n points (x, y, z), writing per point

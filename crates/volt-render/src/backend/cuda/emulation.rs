@@ -260,7 +260,7 @@ mod tests {
     /// always the lane's whole leaf here (on the GPU, the warp's minimum), and after it no
     /// refill ahead of need happens; those paths are checked on the GPU, where the benchmark
     /// and `scale.sh` compare every variant's frames with the default's.
-    const VARIANTS: [&str; 11] = [
+    const VARIANTS: [&str; 12] = [
         "render_flat",
         "render_vote",
         "render_pf",
@@ -272,6 +272,7 @@ mod tests {
         "render_ahead_all",
         "render_ahead_run",
         "render_ahead4_run",
+        "render_split",
     ];
 
     /// Every parity scene of the self-test: exact filter weights must match the CPU to float

@@ -363,11 +363,18 @@ pub enum RenderKernel {
     AheadRun,
     /// Queued set-ups, up to 4, with warp-wide runs of samples (`volt_render_ahead4_run`).
     Ahead4Run,
+    /// `Ahead4Run` with the refill out of line, so that the walk's and the march's state do
+    /// not hold registers at the same time (`volt_render_split`).
+    Split,
+    /// The refill out of line, at most 96 registers (`volt_render_split_r96`).
+    SplitRegs96,
+    /// The refill out of line, at most 80 registers (`volt_render_split_r80`).
+    SplitRegs80,
 }
 
 impl RenderKernel {
     /// Every variant, for benchmarks.
-    pub const ALL: [RenderKernel; 23] = [
+    pub const ALL: [RenderKernel; 26] = [
         RenderKernel::Compiler,
         RenderKernel::Regs96,
         RenderKernel::Regs80,
@@ -391,6 +398,9 @@ impl RenderKernel {
         RenderKernel::AheadAll,
         RenderKernel::AheadRun,
         RenderKernel::Ahead4Run,
+        RenderKernel::Split,
+        RenderKernel::SplitRegs96,
+        RenderKernel::SplitRegs80,
     ];
 
     /// The variant used unless `VOLT_RENDER_KERNEL` names another.
@@ -398,8 +408,8 @@ impl RenderKernel {
 
     /// Short name: `compiler`, `r96`, `r80`, `r64`, `flat`, `flat-r96`, `flat-r80`, `vote`,
     /// `vote-r96`, `pf`, `pf-r96`, `flat-pf`, `flat-pf-r96`, `queue`, `queue-r96`, `queue-run`,
-    /// `queue-run-r96`, `ahead`, `ahead-r96`, `ahead4`, `ahead-all`, `ahead-run`, `ahead4-run`
-    /// (what `VOLT_RENDER_KERNEL` takes).
+    /// `queue-run-r96`, `ahead`, `ahead-r96`, `ahead4`, `ahead-all`, `ahead-run`, `ahead4-run`,
+    /// `split`, `split-r96`, `split-r80` (what `VOLT_RENDER_KERNEL` takes).
     pub fn name(self) -> &'static str {
         match self {
             RenderKernel::Compiler => "compiler",
@@ -425,6 +435,9 @@ impl RenderKernel {
             RenderKernel::AheadAll => "ahead-all",
             RenderKernel::AheadRun => "ahead-run",
             RenderKernel::Ahead4Run => "ahead4-run",
+            RenderKernel::Split => "split",
+            RenderKernel::SplitRegs96 => "split-r96",
+            RenderKernel::SplitRegs80 => "split-r80",
         }
     }
 
@@ -454,6 +467,9 @@ impl RenderKernel {
             RenderKernel::AheadAll => "volt_render_ahead_all",
             RenderKernel::AheadRun => "volt_render_ahead_run",
             RenderKernel::Ahead4Run => "volt_render_ahead4_run",
+            RenderKernel::Split => "volt_render_split",
+            RenderKernel::SplitRegs96 => "volt_render_split_r96",
+            RenderKernel::SplitRegs80 => "volt_render_split_r80",
         }
     }
 
