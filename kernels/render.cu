@@ -649,6 +649,10 @@ struct VoltAheadWalk {
     double cover;       // the next entry's VoltAhead::cover
     bool follows;       // the last leaf looked up is la's
     bool more;          // lookups left: the walk has not reached t1 or failed
+    // VOLT_STAT_RETRIES, _EMPTY_LEAVES and _DATA_LEAVES as the march stands (those of the
+    // last leaf taken, or of the whole walk at its end): kept here rather than in the march's
+    // counters, which the ray's end sets from them.
+    unsigned int retries, empty_leaves, data_leaves;
 };
 
 // One refill of volt_cast_ahead: up to DEPTH lookups (and set-ups of their data leaves) while
@@ -704,8 +708,9 @@ __device__ __forceinline__ void volt_ahead_refill_body(const VoltFrame& f,
 // through a pointer, so it stays in local memory while the march runs, and the call's ABI
 // saves the march's registers while the lookups run: neither side's state holds registers
 // while the other side works, and the kernel's register count is the larger side's rather
-// than their sum (ptxas: 112 against 128 for `ahead4-run`; 96 with 60 bytes of spills where
-// `ahead4-run` spills 246).
+// than their sum (ptxas, sm_90: 106 registers against `ahead4-run`'s 128; bounded to 96, 20
+// bytes spilled, none in the sample loop). The march reads the ray's direction (shading only)
+// from the walk's state too, and the lookups' counts wait there for the ray's end.
 template <int DEPTH, bool SKIP>
 __device__ __noinline__ void volt_ahead_refill(const VoltFrame& f,
                                                const unsigned int* __restrict__ pt,
@@ -746,9 +751,7 @@ __device__ bool volt_cast_ahead(const VoltFrame& f, const unsigned int* __restri
     s.cover = -VOLT_INF_D;
     s.follows = false;
     s.more = s.r.t0 < s.r.t1;
-    // What the march uses of the ray, kept apart from s (which OUT keeps in local memory).
-    const float dir[3] = {s.r.dir[0], s.r.dir[1], s.r.dir[2]};
-    const float dir_world = s.r.dir_world;
+    s.retries = s.empty_leaves = s.data_leaves = 0;
     VoltLeafMarch m;  // the leaf being marched (its t_exit is unused)
     volt_march_init(m);
     VoltAhead q[DEPTH];
@@ -780,9 +783,9 @@ __device__ bool volt_cast_ahead(const VoltFrame& f, const unsigned int* __restri
                 // Unless the walk is over, this refill found no samples: the next one goes on.
                 if (!more) {
                     // The walk is over (t1 reached, or a lookup failed: CAPPED is in ah.flags).
-                    st.retries = s.ah.retries;
-                    st.empty_leaves = s.ah.empty_leaves;
-                    st.data_leaves = s.ah.data_leaves;
+                    s.retries = s.ah.retries;
+                    s.empty_leaves = s.ah.empty_leaves;
+                    s.data_leaves = s.ah.data_leaves;
                     st.flags |= s.ah.flags;
                     stop = true;
                 }
@@ -790,9 +793,9 @@ __device__ bool volt_cast_ahead(const VoltFrame& f, const unsigned int* __restri
                 const VoltAhead& e = q[head];
                 head = (head + 1) % DEPTH;
                 queued -= 1;
-                st.retries = e.retries;
-                st.empty_leaves = e.empty_leaves;
-                st.data_leaves = e.data_leaves;
+                s.retries = e.retries;
+                s.empty_leaves = e.empty_leaves;
+                s.data_leaves = e.data_leaves;
                 acc.covered = fmax(acc.covered, e.cover);
                 const unsigned int level = e.level;
                 m.k = e.k;
@@ -817,10 +820,13 @@ __device__ bool volt_cast_ahead(const VoltFrame& f, const unsigned int* __restri
         if (sample) {
             const double kk = m.k;
             m.k += 1.0;
-            if (volt_leaf_sample(f, bricks, lut, dir, dir_world, m, kk, acc, st)) break;
+            if (volt_leaf_sample(f, bricks, lut, s.r.dir, s.r.dir_world, m, kk, acc, st)) break;
         }
-        if (RUN && volt_warp_run(f, bricks, lut, dir, dir_world, m, acc, st)) break;
+        if (RUN && volt_warp_run(f, bricks, lut, s.r.dir, s.r.dir_world, m, acc, st)) break;
     }
+    st.retries = s.retries;
+    st.empty_leaves = s.empty_leaves;
+    st.data_leaves = s.data_leaves;
     return true;
 }
 
