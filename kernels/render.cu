@@ -714,9 +714,10 @@ __device__ __forceinline__ void volt_ahead_refill_body(const VoltFrame& f,
 template <int DEPTH, bool SKIP>
 __device__ __noinline__ void volt_ahead_refill(const VoltFrame& f,
                                                const unsigned int* __restrict__ pt,
-                                               VoltAheadWalk& s, VoltAhead* q,
-                                               unsigned int head, unsigned int& queued) {
-    volt_ahead_refill_body<DEPTH, SKIP>(f, pt, s, q, head, queued);
+                                               VoltAheadWalk* __restrict__ s,
+                                               VoltAhead* __restrict__ q, unsigned int head,
+                                               unsigned int* __restrict__ queued) {
+    volt_ahead_refill_body<DEPTH, SKIP>(f, pt, *s, q, head, *queued);
 }
 
 // volt_cast_queue with the per-leaf set-up moved into the refill: each data leaf looked up
@@ -769,7 +770,7 @@ __device__ bool volt_cast_ahead(const VoltFrame& f, const unsigned int* __restri
 #endif
         if (refill) {
             if (OUT)
-                volt_ahead_refill<DEPTH, SKIP>(f, pt, s, q, head, queued);
+                volt_ahead_refill<DEPTH, SKIP>(f, pt, &s, q, head, &queued);
             else
                 volt_ahead_refill_body<DEPTH, SKIP>(f, pt, s, q, head, queued);
             more = s.more;
