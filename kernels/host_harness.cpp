@@ -132,10 +132,8 @@ int main(int argc, char** argv) {
     const cudaTextureObject_t vtex = emu_register(volume.data(), ax, ay, az, 1);
     const cudaTextureObject_t ltex = emu_register(lut.data(), a4, 1, 1, 4);
     std::vector<unsigned> pt;
-    if (k == "render" || k == "render_flat" || k == "render_vote" || k == "render_pf" ||
-        k == "render_flat_pf" || k == "render_queue" || k == "render_queue_run" ||
-        k == "render_ahead" || k == "render_ahead4" || k == "render_ahead_all" ||
-        k == "render_ahead_run" || k == "render_ahead4_run" || k == "render_split")
+    if (k == "render" || k == "render_ahead_run" || k == "render_ahead4_run" ||
+        k == "render_split")
         pt = load<unsigned>(dir + "/pt.bin");
     std::vector<float4> out((size_t)frame.width * frame.height);
     unsigned long long stats[VOLT_NUM_STATS] = {0};
@@ -148,24 +146,6 @@ int main(int argc, char** argv) {
                     threadIdx = {x, y, 0};
                     if (k == "render")
                         volt_render(&frame, pt.data(), vtex, ltex, out.data(), stats);
-                    else if (k == "render_flat")
-                        volt_render_flat(&frame, pt.data(), vtex, ltex, out.data(), stats);
-                    else if (k == "render_vote")
-                        volt_render_vote(&frame, pt.data(), vtex, ltex, out.data(), stats);
-                    else if (k == "render_pf")
-                        volt_render_pf(&frame, pt.data(), vtex, ltex, out.data(), stats);
-                    else if (k == "render_flat_pf")
-                        volt_render_flat_pf(&frame, pt.data(), vtex, ltex, out.data(), stats);
-                    else if (k == "render_queue")
-                        volt_render_queue(&frame, pt.data(), vtex, ltex, out.data(), stats);
-                    else if (k == "render_queue_run")
-                        volt_render_queue_run(&frame, pt.data(), vtex, ltex, out.data(), stats);
-                    else if (k == "render_ahead")
-                        volt_render_ahead(&frame, pt.data(), vtex, ltex, out.data(), stats);
-                    else if (k == "render_ahead4")
-                        volt_render_ahead4(&frame, pt.data(), vtex, ltex, out.data(), stats);
-                    else if (k == "render_ahead_all")
-                        volt_render_ahead_all(&frame, pt.data(), vtex, ltex, out.data(), stats);
                     else if (k == "render_ahead_run")
                         volt_render_ahead_run(&frame, pt.data(), vtex, ltex, out.data(), stats);
                     else if (k == "render_ahead4_run")

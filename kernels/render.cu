@@ -35,8 +35,7 @@ __device__ __forceinline__ float volt_below(float x) {
 // axes, where both corners weigh 1/2.
 //
 // Whether the second fetch is needed depends on the coordinates only, not on the first fetch's
-// value (a NaN value stays NaN either way), so both can be in flight together and a fetch
-// issued ahead of its use (the prefetching loops) does not wait here.
+// value (a NaN value stays NaN either way), so both can be in flight together.
 __device__ __forceinline__ float volt_sample(bool check, cudaTextureObject_t bricks, float x,
                                              float y, float z) {
     const float v = tex3D<float>(bricks, x, y, z);
@@ -142,22 +141,11 @@ __device__ __forceinline__ void volt_leaf_pos(const VoltLeafMarch& m, double kk,
     for (int a = 0; a < 3; ++a) x[a] = (float)(m.base[a] + t * m.slope[a]);
 }
 
-// The brick cache at sample kk of leaf m.
-__device__ __forceinline__ float volt_leaf_fetch(const VoltFrame& f, cudaTextureObject_t bricks,
-                                                 const VoltLeafMarch& m, double kk) {
-    float x[3];
-    volt_leaf_pos(m, kk, x);
-    return volt_sample(m.check, bricks, x[0], x[1], x[2]);
-}
-
-// Sample kk of leaf m (one step of March::leaf), given its value v when FETCHED (fetched ahead
-// by the prefetching loops), else fetching it. Returns true when the ray is finished.
-template <bool FETCHED>
-__device__ __forceinline__ bool volt_leaf_step(const VoltFrame& f, cudaTextureObject_t bricks,
-                                               cudaTextureObject_t lut, const float dir[3],
-                                               float dir_world, const VoltLeafMarch& m,
-                                               double kk, float v_ahead, VoltAccum& acc,
-                                               VoltCounters& st) {
+// Sample kk of leaf m (one step of March::leaf). Returns true when the ray is finished.
+__device__ __forceinline__ bool volt_leaf_sample(const VoltFrame& f, cudaTextureObject_t bricks,
+                                                 cudaTextureObject_t lut, const float dir[3],
+                                                 float dir_world, const VoltLeafMarch& m,
+                                                 double kk, VoltAccum& acc, VoltCounters& st) {
     const double end = volt_grid_end(m.grid, kk);
     const double w = end - acc.covered;
     if (w <= 0.0) return false;
@@ -165,7 +153,7 @@ __device__ __forceinline__ bool volt_leaf_step(const VoltFrame& f, cudaTextureOb
     float x[3];
     volt_leaf_pos(m, kk, x);
     volt_count(st, VOLT_STAT_SAMPLES);
-    const float v = FETCHED ? v_ahead : volt_sample(m.check, bricks, x[0], x[1], x[2]);
+    const float v = volt_sample(m.check, bricks, x[0], x[1], x[2]);
     float rgba[4];
     bool is_missing;
     if (isnan(v)) {
@@ -202,14 +190,6 @@ __device__ __forceinline__ bool volt_leaf_step(const VoltFrame& f, cudaTextureOb
         volt_shade(f, grad, dir, dir_world, rgb);
     }
     return volt_composite(f, acc, w, rgb, a0, st);
-}
-
-// Sample kk of leaf m, fetched here.
-__device__ __forceinline__ bool volt_leaf_sample(const VoltFrame& f, cudaTextureObject_t bricks,
-                                                 cudaTextureObject_t lut, const float dir[3],
-                                                 float dir_world, const VoltLeafMarch& m,
-                                                 double kk, VoltAccum& acc, VoltCounters& st) {
-    return volt_leaf_step<false>(f, bricks, lut, dir, dir_world, m, kk, 0.0f, acc, st);
 }
 
 // Where the traversal stands between leaves (Context::ray's loop state).
@@ -314,11 +294,6 @@ __device__ __forceinline__ bool volt_ray_setup(const VoltFrame& f, double o[3], 
 // One ray (Context::ray), loops nested as on the CPU: find a leaf, march all its samples,
 // find the next. A warp's lanes wait at each leaf for the lane with the most samples left in
 // its own leaf. Returns whether the ray met the volume.
-//
-// With PF, each sample's brick-cache fetch is issued one sample ahead, so that its latency
-// overlaps the LUT fetch and compositing of the sample before (the texture fetch is pure: the
-// same values, the same pixels; the fetch ahead of a ray's last sample is wasted).
-template <bool PF>
 __device__ bool volt_cast(const VoltFrame& f, const unsigned int* __restrict__ pt,
                           cudaTextureObject_t bricks, cudaTextureObject_t lut, double o[3],
                           double d[3], VoltAccum& acc, VoltCounters& st) {
@@ -337,14 +312,10 @@ __device__ bool volt_cast(const VoltFrame& f, const unsigned int* __restrict__ p
             volt_count(st, VOLT_STAT_DATA_LEAVES);
             volt_leaf_setup(f, pt, o, d, r.t0, r.t1, leaf, w.t_cur, t_exit, m);
             bool done = false;
-            float v_next = 0.0f;
-            if (PF && m.k < m.k_hi) v_next = volt_leaf_fetch(f, bricks, m, m.k);
             while (m.k < m.k_hi) {
                 const double kk = m.k;
                 m.k += 1.0;
-                const float v = v_next;
-                if (PF && m.k < m.k_hi) v_next = volt_leaf_fetch(f, bricks, m, m.k);
-                if (volt_leaf_step<PF>(f, bricks, lut, r.dir, r.dir_world, m, kk, v, acc, st)) {
+                if (volt_leaf_sample(f, bricks, lut, r.dir, r.dir_world, m, kk, acc, st)) {
                     done = true;
                     break;
                 }
@@ -355,68 +326,6 @@ __device__ bool volt_cast(const VoltFrame& f, const unsigned int* __restrict__ p
             acc.covered = fmax(acc.covered, t_exit);
         }
         w.t_cur = t_exit;
-    }
-    return true;
-}
-
-// The same ray, the same operations in the same order, as one flat loop: each iteration a
-// lane either takes its next sample or, when its leaf is used up, finds its next leaf and
-// takes that leaf's first sample. Lanes no longer wait for each other at leaf ends (the
-// nested loops keep a warp's lanes idle until the lane with the most samples left in its leaf
-// is done), only while some lane finds a leaf. With VOTE, a lane whose leaf is used up waits
-// until at least half of the warp's active lanes are there too, so that leaves are found by
-// many lanes at once (a leaf lookup costs several samples, and the warp pays for it each time
-// any lane does one). Identical results either way.
-// PF as for volt_cast: each fetch one sample ahead within a leaf.
-template <bool VOTE, bool PF>
-__device__ bool volt_cast_flat(const VoltFrame& f, const unsigned int* __restrict__ pt,
-                               cudaTextureObject_t bricks, cudaTextureObject_t lut, double o[3],
-                               double d[3], VoltAccum& acc, VoltCounters& st) {
-    VoltRay r;
-    if (!volt_ray_setup(f, o, d, r, acc, st)) return false;
-    VoltWalk w;
-    volt_walk_init(w, o, d, r.t0);
-    VoltLeafMarch m;
-    volt_march_init(m);  // no leaf yet: m.k = m.k_hi
-    float v_next = 0.0f;  // with PF: the value at sample m.k of the leaf (when one is left)
-    while (true) {
-        const bool used_up = !(m.k < m.k_hi);
-#ifndef VOLT_HOST_EMULATION
-        if (VOTE) {
-            // Every lane still in the loop votes; a lane whose leaf is used up waits (skips
-            // this iteration) while fewer than half of them are done with their leaves.
-            const unsigned int active = __activemask();
-            const unsigned int done = __ballot_sync(active, used_up);
-            if (used_up && 2 * __popc(done) < __popc(active)) continue;
-        }
-#endif
-        if (used_up) {
-            // The current leaf (if any) is used up: on to the next one.
-            if (!(w.t_cur < r.t1)) break;
-            VoltLeaf leaf;
-            double t_exit;
-            if (!volt_locate(f, pt, o, d, r.inv_d, r.t1, w, leaf, t_exit, st)) break;
-            const unsigned int status = volt_status(leaf.entry);
-            if (status != VOLT_STATUS_DATA) {
-                if (status == VOLT_STATUS_EMPTY) volt_count(st, VOLT_STAT_EMPTY_LEAVES);
-                acc.covered = fmax(acc.covered, t_exit);
-                w.t_cur = t_exit;
-                continue;
-            }
-            volt_count(st, VOLT_STAT_DATA_LEAVES);
-            volt_leaf_setup(f, pt, o, d, r.t0, r.t1, leaf, w.t_cur, t_exit, m);
-            if (!(m.k < m.k_hi)) {
-                w.t_cur = t_exit;
-                continue;
-            }
-            if (PF) v_next = volt_leaf_fetch(f, bricks, m, m.k);
-        }
-        const double kk = m.k;
-        m.k += 1.0;
-        const float v = v_next;
-        if (PF && m.k < m.k_hi) v_next = volt_leaf_fetch(f, bricks, m, m.k);
-        if (volt_leaf_step<PF>(f, bricks, lut, r.dir, r.dir_world, m, kk, v, acc, st)) break;
-        if (!(m.k < m.k_hi)) w.t_cur = m.t_exit;
     }
     return true;
 }
@@ -452,133 +361,6 @@ __device__ __forceinline__ bool volt_warp_run(const VoltFrame& f, cudaTextureObj
         if (volt_leaf_sample(f, bricks, lut, dir, dir_world, m, kk, acc, st)) return true;
     }
     return false;
-}
-
-// A leaf found ahead of its march (volt_cast_queue): what volt_locate returned, and what it
-// counted, which is added only when the leaf is taken (a ray that ends before it never looked
-// it up, as far as the counters tell).
-struct VoltQueued {
-    unsigned int entry, level, cx, cy, cz;
-    unsigned int retries;  // VOLT_STAT_RETRIES of its lookup
-    unsigned int capped;   // the lookup failed (VOLT_STAT_CAPPED): the ray stops here
-    double t_exit;
-};
-
-// Leaves a lane may hold found ahead.
-#define VOLT_QUEUE 8
-
-// The flat loop (volt_cast_flat) with leaf lookups taken out of it and done in batches: each
-// lane keeps up to VOLT_QUEUE leaves found ahead, and when some lane of the warp has used up
-// its leaf and has none left, every lane of the warp tops up its queue. The lookups (a few
-// hundred instructions each) then run with most of the warp's lanes at once, where in the flat
-// loop each ran with the two or three lanes whose leaf had just ended while the others waited
-// (Nsight Compute, docs/BENCHMARKS.md run 10). Taking a queued leaf costs the per-leaf set-up
-// only. The same lookups in the same order per ray, so the same pixels and counts.
-//
-// No lane leaves an iteration before its sample: what would be `continue` or `break` in the
-// take is a flag. With those exits the compiler let the lanes that took no leaf run their
-// sample first and the others theirs afterwards, so that the sample and compositing path ran
-// twice in such iterations, with ~23 of the warp's ~28 lanes and with the rest (Nsight
-// Compute, runs 13 and 14: compositing at 23.1 lanes before, 27.5 after, in-core 27.7; an
-// explicit __syncwarp before the sample added instructions and nothing else).
-//
-// With RUN, after each iteration the warp takes the samples that every one of its lanes still
-// has in its leaf in a tight loop (their number is the warp's minimum, so no lane waits for
-// another there), without the per-iteration vote, queue and flag work (Nsight Compute, run 14:
-// that loop overhead is ~28 thread instructions a sample, the in-core loop's ~5). Each ray
-// still takes its samples in the same order, so the same pixels and counts.
-template <bool RUN>
-__device__ bool volt_cast_queue(const VoltFrame& f, const unsigned int* __restrict__ pt,
-                                cudaTextureObject_t bricks, cudaTextureObject_t lut, double o[3],
-                                double d[3], VoltAccum& acc, VoltCounters& st) {
-    VoltRay r;
-    if (!volt_ray_setup(f, o, d, r, acc, st)) return false;
-    VoltWalk w;
-    volt_walk_init(w, o, d, r.t0);
-    VoltLeafMarch m;
-    volt_march_init(m);
-    VoltQueued q[VOLT_QUEUE];
-    unsigned int head = 0, count = 0;
-    bool more = r.t0 < r.t1;  // lookups left: the walk has not reached t1 or failed
-    double t_prev = r.t0;     // where the next leaf taken from the queue begins
-    while (true) {
-        const bool used_up = !(m.k < m.k_hi);
-        const bool starving = used_up && count == 0 && more;
-#ifdef VOLT_HOST_EMULATION
-        // One thread at a time: no warp to vote. Odd columns also top up whenever there is
-        // room, as a lane does on the GPU when another lane of its warp runs dry, so that the
-        // emulation covers lookups done ahead of need as well as on need.
-        const bool refill =
-            starving || ((threadIdx.x & 1u) && more && count < VOLT_QUEUE && !used_up);
-#else
-        const bool refill = __any_sync(__activemask(), starving);
-#endif
-        if (refill) {
-            while (more && count < VOLT_QUEUE) {
-                VoltCounters c;
-                volt_counters_zero(c);
-                VoltLeaf leaf;
-                double t_exit = 0.0;
-                const bool ok = volt_locate(f, pt, o, d, r.inv_d, r.t1, w, leaf, t_exit, c);
-                VoltQueued& e = q[(head + count) % VOLT_QUEUE];
-                e.entry = leaf.entry;
-                e.level = leaf.level;
-                e.cx = leaf.coord.x;
-                e.cy = leaf.coord.y;
-                e.cz = leaf.coord.z;
-                e.retries = c.retries;
-                e.capped = ok ? 0u : 1u;
-                e.t_exit = t_exit;
-                count += 1;
-                if (!ok) {
-                    more = false;
-                    break;
-                }
-                w.t_cur = t_exit;
-                more = w.t_cur < r.t1;
-            }
-        }
-        bool stop = false;  // the ray is done (after this iteration's sample, if any)
-        bool sample = true;
-        if (used_up) {
-            sample = false;
-            if (count == 0) {
-                stop = true;  // nothing queued and no lookups left: the ray is done
-            } else {
-                const VoltQueued e = q[head];
-                head = (head + 1) % VOLT_QUEUE;
-                count -= 1;
-                st.retries += e.retries;
-                const unsigned int status = volt_status(e.entry);
-                const double t_enter = t_prev;
-                t_prev = e.t_exit;
-                if (e.capped) {
-                    volt_count(st, VOLT_STAT_CAPPED);
-                    stop = true;
-                } else if (status != VOLT_STATUS_DATA) {
-                    if (status == VOLT_STATUS_EMPTY) volt_count(st, VOLT_STAT_EMPTY_LEAVES);
-                    acc.covered = fmax(acc.covered, e.t_exit);
-                } else {
-                    volt_count(st, VOLT_STAT_DATA_LEAVES);
-                    VoltLeaf leaf;
-                    leaf.entry = e.entry;
-                    leaf.index = 0;
-                    leaf.level = e.level;
-                    leaf.coord = make_uint3(e.cx, e.cy, e.cz);
-                    volt_leaf_setup(f, pt, o, d, r.t0, r.t1, leaf, t_enter, e.t_exit, m);
-                    sample = m.k < m.k_hi;
-                }
-            }
-        }
-        if (stop) break;
-        if (sample) {
-            const double kk = m.k;
-            m.k += 1.0;
-            if (volt_leaf_sample(f, bricks, lut, r.dir, r.dir_world, m, kk, acc, st)) break;
-        }
-        if (RUN && volt_warp_run(f, bricks, lut, r.dir, r.dir_world, m, acc, st)) break;
-    }
-    return true;
 }
 
 // A leaf found and set up ahead of its march (volt_cast_ahead): the march state that
@@ -656,8 +438,13 @@ struct VoltAheadWalk {
 };
 
 // One refill of volt_cast_ahead: up to DEPTH lookups (and set-ups of their data leaves) while
-// the queue q (`queued` entries from `head`) has room.
-template <int DEPTH, bool SKIP>
+// the queue q (`queued` entries from `head`) has room. Only data leaves with samples enter the
+// queue: the leaves between two of them cost the march no iteration and leave only their
+// counts and exit (VoltAhead::cover) to the next entry, or, after the last one, their counts
+// in `ah` for the ray's end. At most DEPTH lookups, so that a lane in a run of empty leaves
+// holds up the others for no longer than that (it may come out still starving, and the next
+// iteration refills again).
+template <int DEPTH>
 __device__ __forceinline__ void volt_ahead_refill_body(const VoltFrame& f,
                                                        const unsigned int* __restrict__ pt,
                                                        VoltAheadWalk& s, VoltAhead* q,
@@ -676,26 +463,23 @@ __device__ __forceinline__ void volt_ahead_refill_body(const VoltFrame& f,
         const bool data = status == VOLT_STATUS_DATA;
         const bool after = s.follows;
         s.follows = data;
-        if (data) {
-            volt_count(s.ah, VOLT_STAT_DATA_LEAVES);
-            volt_ahead_setup(f, s.o, s.r.t0, s.r.t1, leaf, t_enter, t_exit, after, s.la);
-            if (SKIP && !(s.la.k < s.la.k_hi)) continue;
-        } else {
+        if (!data) {
             if (status == VOLT_STATUS_EMPTY) volt_count(s.ah, VOLT_STAT_EMPTY_LEAVES);
             s.cover = t_exit;
-            if (SKIP) continue;
+            continue;
         }
+        volt_count(s.ah, VOLT_STAT_DATA_LEAVES);
+        volt_ahead_setup(f, s.o, s.r.t0, s.r.t1, leaf, t_enter, t_exit, after, s.la);
+        if (!(s.la.k < s.la.k_hi)) continue;
         VoltAhead& e = q[(head + queued) % DEPTH];
-        // Without SKIP a non-data leaf gets an entry without samples (k = k_hi) at level 0,
-        // whose grid and slope the take computes and no sample uses (la may have none yet).
-        e.k = data ? s.la.k : 0.0;
-        e.k_hi = data ? s.la.k_hi : 0.0;
-        e.count = data ? s.la.count : 1.0;
+        e.k = s.la.k;
+        e.k_hi = s.la.k_hi;
+        e.count = s.la.count;
 #pragma unroll
-        for (int a = 0; a < 3; ++a) e.base[a] = data ? s.la.base[a] : 0.0;
+        for (int a = 0; a < 3; ++a) e.base[a] = s.la.base[a];
         e.cover = s.cover;
-        e.level = data ? s.la.level : 0u;
-        e.check = data && volt_block_check(f, pt, leaf.entry);
+        e.level = s.la.level;
+        e.check = volt_block_check(f, pt, leaf.entry);
         e.retries = s.ah.retries;
         e.empty_leaves = s.ah.empty_leaves;
         e.data_leaves = s.ah.data_leaves;
@@ -708,33 +492,44 @@ __device__ __forceinline__ void volt_ahead_refill_body(const VoltFrame& f,
 // through a pointer, so it stays in local memory while the march runs, and the call's ABI
 // saves the march's registers while the lookups run: neither side's state holds registers
 // while the other side works, and the kernel's register count is the larger side's rather
-// than their sum (ptxas, sm_90: 106 registers against `ahead4-run`'s 128; bounded to 96, 20
+// than their sum (ptxas, sm_90: 104 registers against `ahead4-run`'s 128; bounded to 96, 20
 // bytes spilled, none in the sample loop). The march reads the ray's direction (shading only)
 // from the walk's state too, and the lookups' counts wait there for the ray's end.
-template <int DEPTH, bool SKIP>
+template <int DEPTH>
 __device__ __noinline__ void volt_ahead_refill(const VoltFrame& f,
                                                const unsigned int* __restrict__ pt,
                                                VoltAheadWalk* __restrict__ s,
                                                VoltAhead* __restrict__ q, unsigned int head,
                                                unsigned int* __restrict__ queued) {
-    volt_ahead_refill_body<DEPTH, SKIP>(f, pt, *s, q, head, *queued);
+    volt_ahead_refill_body<DEPTH>(f, pt, *s, q, head, *queued);
 }
 
-// volt_cast_queue with the per-leaf set-up moved into the refill: each data leaf looked up
-// ahead is set up there too (volt_ahead_setup on a march of its own, `la`, which sees the data
-// leaves in the march's order, so its grid reuse and its k = k_hi shortcut take the same
-// branches on the same values), with most of the warp's lanes at once, and taking a queued
-// leaf is a few loads, where volt_cast_queue ran the set-up's divisions with only the lanes
-// whose leaf had ended. With SKIP only data leaves with samples enter the queue: the leaves
-// between two of them cost the march no iteration and leave only their counts and exit
-// (VoltAhead::cover) to the next entry, or, after the last one, their counts in `ah` for the
-// ray's end. DEPTH: leaves a lane may hold; a refill does at most DEPTH lookups per lane, so
-// that with SKIP a lane in a run of empty leaves holds up the others no longer than in
-// volt_cast_queue (it may come out still starving, and the next iteration refills again).
-// RUN as in volt_cast_queue; OUT: the refill out of line (volt_ahead_refill). The same
-// lookups, set-ups and samples in the same order per ray as volt_cast_queue, so the same
-// pixels and counts.
-template <int DEPTH, bool SKIP, bool RUN, bool OUT>
+// One ray, the same operations in the same order as volt_cast (so the same pixels and
+// counts), with the loops flattened and the leaf lookups and set-ups done ahead, in batches:
+//
+// - Each iteration a lane either takes its leaf's next sample or, when its leaf is used up,
+//   takes the next leaf from its queue of up to DEPTH leaves looked up and set up ahead, and
+//   its first sample. Lanes no longer wait at leaf ends for the lane of the warp with the
+//   most samples left in its leaf (the nested loops of volt_cast ran their compositing with
+//   16 of a warp's 32 lanes, Nsight Compute, docs/BENCHMARKS.md run 10).
+// - When some lane's queue runs dry, every lane of the warp refills its queue (the lookups,
+//   a few hundred instructions each, and the set-up's divisions run with most of the warp's
+//   lanes at once; done as each lane's leaf ended, they ran with 2–3 lanes while the others
+//   waited: run 10). Taking a queued leaf is a few loads. The set-ups run on a march of their
+//   own, `la`, which sees the data leaves in the march's order, so that its grid reuse and
+//   its k = k_hi shortcut take the same branches on the same values as volt_leaf_setup.
+// - No lane leaves an iteration before its sample: what would be `continue` or `break` in the
+//   take is a flag. With those exits the compiler let the lanes that took no leaf run their
+//   sample first and the others theirs afterwards, so that the sample and compositing path ran
+//   twice in such iterations (runs 13 and 14: compositing at 23.1 lanes before, 27.5 after,
+//   in-core 27.7).
+// - After each iteration the warp takes the samples that every one of its lanes still has in
+//   its leaf in a tight loop (volt_warp_run: their number is the warp's minimum, so no lane
+//   waits for another there), without the per-iteration vote and flags (run 14: that loop
+//   overhead was ~28 thread instructions a sample, the in-core loop's ~5).
+//
+// OUT: the refill out of line (volt_ahead_refill).
+template <int DEPTH, bool OUT>
 __device__ bool volt_cast_ahead(const VoltFrame& f, const unsigned int* __restrict__ pt,
                                 cudaTextureObject_t bricks, cudaTextureObject_t lut, double o[3],
                                 double d[3], VoltAccum& acc, VoltCounters& st) {
@@ -762,7 +557,9 @@ __device__ bool volt_cast_ahead(const VoltFrame& f, const unsigned int* __restri
         const bool used_up = !(m.k < m.k_hi);
         const bool starving = used_up && queued == 0 && more;
 #ifdef VOLT_HOST_EMULATION
-        // As in volt_cast_queue: odd columns also top up ahead of need.
+        // One thread at a time: no warp to vote. Odd columns also top up whenever there is
+        // room, as a lane does on the GPU when another lane of its warp runs dry, so that the
+        // emulation covers lookups done ahead of need as well as on need.
         const bool refill =
             starving || ((threadIdx.x & 1u) && more && queued < DEPTH && !used_up);
 #else
@@ -770,12 +567,11 @@ __device__ bool volt_cast_ahead(const VoltFrame& f, const unsigned int* __restri
 #endif
         if (refill) {
             if (OUT)
-                volt_ahead_refill<DEPTH, SKIP>(f, pt, &s, q, head, &queued);
+                volt_ahead_refill<DEPTH>(f, pt, &s, q, head, &queued);
             else
-                volt_ahead_refill_body<DEPTH, SKIP>(f, pt, s, q, head, queued);
+                volt_ahead_refill_body<DEPTH>(f, pt, s, q, head, queued);
             more = s.more;
         }
-        // No lane leaves the iteration before its sample (see volt_cast_queue).
         bool stop = false;
         bool sample = true;
         if (used_up) {
@@ -814,7 +610,7 @@ __device__ bool volt_cast_ahead(const VoltFrame& f, const unsigned int* __restri
                     m.base[a] = e.base[a];
                     m.slope[a] = s.d[a] * f.inv_scale[level][a];
                 }
-                sample = SKIP || m.k < m.k_hi;
+                sample = true;  // every queued leaf has samples
             }
         }
         if (stop) break;
@@ -823,7 +619,7 @@ __device__ bool volt_cast_ahead(const VoltFrame& f, const unsigned int* __restri
             m.k += 1.0;
             if (volt_leaf_sample(f, bricks, lut, s.r.dir, s.r.dir_world, m, kk, acc, st)) break;
         }
-        if (RUN && volt_warp_run(f, bricks, lut, s.r.dir, s.r.dir_world, m, acc, st)) break;
+        if (volt_warp_run(f, bricks, lut, s.r.dir, s.r.dir_world, m, acc, st)) break;
     }
     st.retries = s.retries;
     st.empty_leaves = s.empty_leaves;
@@ -832,14 +628,10 @@ __device__ bool volt_cast_ahead(const VoltFrame& f, const unsigned int* __restri
 }
 
 // One thread per pixel, in 2D blocks of at most 128 threads whose size is a multiple of 32 (the
-// counters are reduced per warp); LOOP picks volt_cast (0), volt_cast_flat (1),
-// volt_cast_flat with votes (2), with fetches one sample ahead volt_cast (3) or
-// volt_cast_flat (4), the flat loop with queued lookups volt_cast_queue (5; with warp-wide
-// runs of samples 6), or with queued lookups and set-ups volt_cast_ahead: 8 data leaves with
-// samples (7), 4 (8), 8 leaves of any kind (9), with warp-wide runs 8 (10) or 4 (11), and
-// 4 with runs and the refill out of line (12). `out` is
-// width·height float4, row-major, top row first, premultiplied (crate::image::Image). `stats`
-// may be null when VOLT_FLAG_STATS is off.
+// counters are reduced per warp); LOOP picks volt_cast (0) or volt_cast_ahead with 8 leaves
+// queued (1), 4 (2), or 4 and the refill out of line (3). `out` is width·height float4,
+// row-major, top row first, premultiplied (crate::image::Image). `stats` may be null when
+// VOLT_FLAG_STATS is off.
 template <int LOOP>
 __device__ __forceinline__ void volt_render_body(const VoltFrame* __restrict__ frame,
                                                  const unsigned int* __restrict__ pt,
@@ -858,33 +650,23 @@ __device__ __forceinline__ void volt_render_body(const VoltFrame* __restrict__ f
         volt_make_ray(f.ray, px, py, o, d);
         VoltAccum acc;
         volt_accum_init(acc, 0.0);
-        const bool hit =
-            LOOP == 0   ? volt_cast<false>(f, pt, bricks, lut, o, d, acc, st)
-            : LOOP == 1 ? volt_cast_flat<false, false>(f, pt, bricks, lut, o, d, acc, st)
-            : LOOP == 2 ? volt_cast_flat<true, false>(f, pt, bricks, lut, o, d, acc, st)
-            : LOOP == 3 ? volt_cast<true>(f, pt, bricks, lut, o, d, acc, st)
-            : LOOP == 4 ? volt_cast_flat<false, true>(f, pt, bricks, lut, o, d, acc, st)
-            : LOOP == 5 ? volt_cast_queue<false>(f, pt, bricks, lut, o, d, acc, st)
-            : LOOP == 6 ? volt_cast_queue<true>(f, pt, bricks, lut, o, d, acc, st)
-            : LOOP == 7 ? volt_cast_ahead<8, true, false, false>(f, pt, bricks, lut, o, d, acc, st)
-            : LOOP == 8 ? volt_cast_ahead<4, true, false, false>(f, pt, bricks, lut, o, d, acc, st)
-            : LOOP == 9 ? volt_cast_ahead<8, false, false, false>(f, pt, bricks, lut, o, d, acc, st)
-            : LOOP == 10 ? volt_cast_ahead<8, true, true, false>(f, pt, bricks, lut, o, d, acc, st)
-            : LOOP == 11 ? volt_cast_ahead<4, true, true, false>(f, pt, bricks, lut, o, d, acc, st)
-                         : volt_cast_ahead<4, true, true, true>(f, pt, bricks, lut, o, d, acc, st);
+        const bool hit = LOOP == 0   ? volt_cast(f, pt, bricks, lut, o, d, acc, st)
+                         : LOOP == 1 ? volt_cast_ahead<8, false>(f, pt, bricks, lut, o, d, acc, st)
+                         : LOOP == 2 ? volt_cast_ahead<4, false>(f, pt, bricks, lut, o, d, acc, st)
+                                     : volt_cast_ahead<4, true>(f, pt, bricks, lut, o, d, acc, st);
         out[(size_t)py * f.width + px] = volt_finish(f, acc, hit, st);
     }
     if (f.flags & VOLT_FLAG_STATS) volt_counters_flush(st, stats);
 }
 
 // The render kernels (render.rs RenderKernel), one thread per pixel: the nested loops of the
-// CPU (volt_cast) or the flat loop (volt_cast_flat, without and with votes), each with the compiler's register
-// choice or at most 96 or 80 registers (5 or 6 blocks of 128 threads per SM), and the nested
-// loops at most 64 (8 blocks): fewer registers trade spills for the occupancy that hides
-// texture latency; benchmarks pick. volt_render_ahead_all is bounded to 128 (4 blocks), what
-// volt_render_ahead and _ahead4 take unbounded, so that the three compare at one occupancy;
-// the runs variants are bounded the same way. volt_render_split (the refill out of line) comes
-// with the compiler's choice and at most 96 or 80 registers.
+// CPU (volt_cast) with the compiler's register choice; the queued lookups and set-ups
+// (volt_cast_ahead) bounded to 128 registers (4 blocks of 128 threads per SM), what they take
+// unbounded; and the same with the refill out of line with the compiler's choice or at most 96
+// or 80 registers (5 or 6 blocks): fewer registers trade spills for the occupancy that hides
+// texture latency; benchmarks pick. The variants measured before and dropped (flat loops, votes,
+// fetches ahead, queued lookups without set-ups, other register bounds) are in
+// docs/BENCHMARKS.md, runs 5–19.
 #define VOLT_RENDER_ARGS                                                                      \
     const VoltFrame *__restrict__ frame, const unsigned int *__restrict__ pt,                  \
         cudaTextureObject_t bricks, cudaTextureObject_t lut, float4 *__restrict__ out,         \
@@ -892,80 +674,20 @@ __device__ __forceinline__ void volt_render_body(const VoltFrame* __restrict__ f
 extern "C" __global__ void volt_render(VOLT_RENDER_ARGS) {
     volt_render_body<0>(frame, pt, bricks, lut, out, stats);
 }
-extern "C" __global__ void __launch_bounds__(128, 6) volt_render_r80(VOLT_RENDER_ARGS) {
-    volt_render_body<0>(frame, pt, bricks, lut, out, stats);
-}
-extern "C" __global__ void __launch_bounds__(128, 5) volt_render_r96(VOLT_RENDER_ARGS) {
-    volt_render_body<0>(frame, pt, bricks, lut, out, stats);
-}
-extern "C" __global__ void __launch_bounds__(128, 8) volt_render_r64(VOLT_RENDER_ARGS) {
-    volt_render_body<0>(frame, pt, bricks, lut, out, stats);
-}
-extern "C" __global__ void volt_render_flat(VOLT_RENDER_ARGS) {
-    volt_render_body<1>(frame, pt, bricks, lut, out, stats);
-}
-extern "C" __global__ void __launch_bounds__(128, 5) volt_render_flat_r96(VOLT_RENDER_ARGS) {
-    volt_render_body<1>(frame, pt, bricks, lut, out, stats);
-}
-extern "C" __global__ void __launch_bounds__(128, 6) volt_render_flat_r80(VOLT_RENDER_ARGS) {
-    volt_render_body<1>(frame, pt, bricks, lut, out, stats);
-}
-extern "C" __global__ void volt_render_vote(VOLT_RENDER_ARGS) {
-    volt_render_body<2>(frame, pt, bricks, lut, out, stats);
-}
-extern "C" __global__ void __launch_bounds__(128, 5) volt_render_vote_r96(VOLT_RENDER_ARGS) {
-    volt_render_body<2>(frame, pt, bricks, lut, out, stats);
-}
-extern "C" __global__ void volt_render_pf(VOLT_RENDER_ARGS) {
-    volt_render_body<3>(frame, pt, bricks, lut, out, stats);
-}
-extern "C" __global__ void __launch_bounds__(128, 5) volt_render_pf_r96(VOLT_RENDER_ARGS) {
-    volt_render_body<3>(frame, pt, bricks, lut, out, stats);
-}
-extern "C" __global__ void volt_render_flat_pf(VOLT_RENDER_ARGS) {
-    volt_render_body<4>(frame, pt, bricks, lut, out, stats);
-}
-extern "C" __global__ void __launch_bounds__(128, 5) volt_render_flat_pf_r96(VOLT_RENDER_ARGS) {
-    volt_render_body<4>(frame, pt, bricks, lut, out, stats);
-}
-extern "C" __global__ void volt_render_queue(VOLT_RENDER_ARGS) {
-    volt_render_body<5>(frame, pt, bricks, lut, out, stats);
-}
-extern "C" __global__ void __launch_bounds__(128, 5) volt_render_queue_r96(VOLT_RENDER_ARGS) {
-    volt_render_body<5>(frame, pt, bricks, lut, out, stats);
-}
-extern "C" __global__ void volt_render_queue_run(VOLT_RENDER_ARGS) {
-    volt_render_body<6>(frame, pt, bricks, lut, out, stats);
-}
-extern "C" __global__ void __launch_bounds__(128, 5) volt_render_queue_run_r96(VOLT_RENDER_ARGS) {
-    volt_render_body<6>(frame, pt, bricks, lut, out, stats);
-}
-extern "C" __global__ void volt_render_ahead(VOLT_RENDER_ARGS) {
-    volt_render_body<7>(frame, pt, bricks, lut, out, stats);
-}
-extern "C" __global__ void __launch_bounds__(128, 5) volt_render_ahead_r96(VOLT_RENDER_ARGS) {
-    volt_render_body<7>(frame, pt, bricks, lut, out, stats);
-}
-extern "C" __global__ void volt_render_ahead4(VOLT_RENDER_ARGS) {
-    volt_render_body<8>(frame, pt, bricks, lut, out, stats);
-}
-extern "C" __global__ void __launch_bounds__(128, 4) volt_render_ahead_all(VOLT_RENDER_ARGS) {
-    volt_render_body<9>(frame, pt, bricks, lut, out, stats);
-}
 extern "C" __global__ void __launch_bounds__(128, 4) volt_render_ahead_run(VOLT_RENDER_ARGS) {
-    volt_render_body<10>(frame, pt, bricks, lut, out, stats);
+    volt_render_body<1>(frame, pt, bricks, lut, out, stats);
 }
 extern "C" __global__ void __launch_bounds__(128, 4) volt_render_ahead4_run(VOLT_RENDER_ARGS) {
-    volt_render_body<11>(frame, pt, bricks, lut, out, stats);
+    volt_render_body<2>(frame, pt, bricks, lut, out, stats);
 }
 extern "C" __global__ void volt_render_split(VOLT_RENDER_ARGS) {
-    volt_render_body<12>(frame, pt, bricks, lut, out, stats);
+    volt_render_body<3>(frame, pt, bricks, lut, out, stats);
 }
 extern "C" __global__ void __launch_bounds__(128, 5) volt_render_split_r96(VOLT_RENDER_ARGS) {
-    volt_render_body<12>(frame, pt, bricks, lut, out, stats);
+    volt_render_body<3>(frame, pt, bricks, lut, out, stats);
 }
 extern "C" __global__ void __launch_bounds__(128, 6) volt_render_split_r80(VOLT_RENDER_ARGS) {
-    volt_render_body<12>(frame, pt, bricks, lut, out, stats);
+    volt_render_body<3>(frame, pt, bricks, lut, out, stats);
 }
 
 // Self-test probe of the traversal: find_leaf for n points (x, y, z), writing per point

@@ -11,7 +11,7 @@
 # median cut/page ms, median whole-frame wall time (the stats' wall_ms), and the cut's bricks
 # per level (which show the work bounded by the screen, not the volume). Needs .dev/bin
 # (scripts/gpu/build.sh). Deletes each volume after use (the machine's disk is 64 GB).
-# VOLT_SCALE_KERNELS="flat pf …" renders each size once more (overlap on) with each of those
+# VOLT_SCALE_KERNELS="split-r96 ahead4-run …" renders each size once more (overlap on) with each of those
 # render kernel variants (VOLT_RENDER_KERNEL) and checks their frames equal the default's.
 # VOLT_SCALE_PAGER="low same" renders each size once more (overlap on, default kernel) per pager
 # stream priority named (VOLT_PAGER_PRIORITY, see PagerPriority) and checks the frames too;

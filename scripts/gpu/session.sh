@@ -75,7 +75,7 @@ if [ -n "$NCU" ] && [ "${VOLT_NCU:-1}" = 1 ] && [ "$(left)" -gt 250 ]; then
 fi
 
 if [ "$(left)" -gt 60 ]; then
-  OUT=$res VOLT_SCALE_KERNELS=${VOLT_SCALE_KERNELS-flat pf flat-pf} timeout $(($(left) - 15)) \
+  OUT=$res VOLT_SCALE_KERNELS=${VOLT_SCALE_KERNELS-split-r96 ahead4-run} timeout $(($(left) - 15)) \
     bash scripts/gpu/scale.sh "$sizes" 2>&1 | tee "$res/scale.log"
 fi
 echo "session.sh done at ${SECONDS} s"

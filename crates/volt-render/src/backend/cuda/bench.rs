@@ -361,7 +361,7 @@ pub struct IncoreBench {
     pub kernels: Vec<(String, Summary)>,
     /// Variants whose image differs from the default variant's (should be none).
     pub kernels_differing: Vec<String>,
-    /// Per thread-block shape ([`BLOCK_SHAPES`], `WxH`): the nested and the flat paged
+    /// Per thread-block shape ([`BLOCK_SHAPES`], `WxH`): the nested and the `split-r96` paged
     /// kernel and the in-core kernel, ms.
     pub blocks: Vec<BlockTiming>,
     /// Whether the volume has missing voxels (`volt_sample` checks samples near texel planes).
@@ -375,8 +375,8 @@ pub struct IncoreBench {
     /// The default variant with every leaf lookup from the root ([`Renderer::resume_lookups`]
     /// off), ms: what resuming at the last leaf's parent saves.
     pub paged_no_resume_ms: Summary,
-    /// [`RenderKernel::Flat`] with every lookup from the root, ms.
-    pub flat_no_resume_ms: Summary,
+    /// [`RenderKernel::SplitRegs96`] with every lookup from the root, ms.
+    pub split_no_resume_ms: Summary,
 }
 
 /// The render kernels with one thread-block shape.
@@ -386,8 +386,8 @@ pub struct BlockTiming {
     pub block: String,
     /// [`RenderKernel::Compiler`] (nested loops), ms.
     pub nested_ms: Summary,
-    /// [`RenderKernel::Flat`], ms.
-    pub flat_ms: Summary,
+    /// [`RenderKernel::SplitRegs96`], ms.
+    pub split_ms: Summary,
     /// The in-core kernel, ms.
     pub incore_ms: Summary,
 }
@@ -488,7 +488,7 @@ pub fn bench_incore_vs_paged(
         for shape in BLOCK_SHAPES {
             renderer.block = shape;
             let mut t = Vec::new();
-            for k in [RenderKernel::Compiler, RenderKernel::Flat] {
+            for k in [RenderKernel::Compiler, RenderKernel::SplitRegs96] {
                 renderer.kernel = k;
                 t.push(timed(&mut renderer)?.1);
             }
@@ -498,7 +498,7 @@ pub fn bench_incore_vs_paged(
             blocks.push(BlockTiming {
                 block: format!("{}x{}", shape.0, shape.1),
                 nested_ms: t[0],
-                flat_ms: t[1],
+                split_ms: t[1],
                 incore_ms: incore,
             });
         }
@@ -511,7 +511,7 @@ pub fn bench_incore_vs_paged(
         let resume = renderer.resume_lookups;
         renderer.resume_lookups = false;
         let mut no_resume = Vec::new();
-        for k in [default_kernel, RenderKernel::Flat] {
+        for k in [default_kernel, RenderKernel::SplitRegs96] {
             renderer.kernel = k;
             let (img, t) = timed(&mut renderer)?;
             if img != reference {
@@ -551,7 +551,7 @@ pub fn bench_incore_vs_paged(
             checked_bricks: (if missing { checked } else { 0 }, loads.len()),
             paged_no_check_ms: Summary::of(&no_check),
             paged_no_resume_ms: no_resume[0],
-            flat_no_resume_ms: no_resume[1],
+            split_no_resume_ms: no_resume[1],
         });
     }
     Ok(out)

@@ -260,20 +260,7 @@ mod tests {
     /// always the lane's whole leaf here (on the GPU, the warp's minimum), and after it no
     /// refill ahead of need happens; those paths are checked on the GPU, where the benchmark
     /// and `scale.sh` compare every variant's frames with the default's.
-    const VARIANTS: [&str; 12] = [
-        "render_flat",
-        "render_vote",
-        "render_pf",
-        "render_flat_pf",
-        "render_queue",
-        "render_queue_run",
-        "render_ahead",
-        "render_ahead4",
-        "render_ahead_all",
-        "render_ahead_run",
-        "render_ahead4_run",
-        "render_split",
-    ];
+    const VARIANTS: [&str; 3] = ["render_ahead_run", "render_ahead4_run", "render_split"];
 
     /// Every parity scene of the self-test: exact filter weights must match the CPU to float
     /// rounding; 8-bit weights (what the texture unit does) must stay inside the self-test's
@@ -343,9 +330,9 @@ mod tests {
                         &rays,
                         eight,
                     );
-                    // The flat loops (volt_cast_flat, without and with votes) reorder only
-                    // which lane waits for which, and the prefetching loops only when a fetch
-                    // is issued: every ray's operations, so every pixel and count, are the same.
+                    // The queued loops (volt_cast_ahead) reorder only which lane waits for
+                    // which and when a lookup is done: every ray's operations, so every pixel
+                    // and count, are the same.
                     for variant in VARIANTS {
                         let (v_img, v_st) = emulate(
                             exe,

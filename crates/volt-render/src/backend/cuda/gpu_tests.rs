@@ -184,16 +184,16 @@ mod tests {
                 r.paged_no_check_ms.median
             );
             println!(
-                "  lookups from the root every time (no resume): default {:.3} ms, flat {:.3} ms",
-                r.paged_no_resume_ms.median, r.flat_no_resume_ms.median
+                "  lookups from the root every time (no resume): default {:.3} ms, split-r96 {:.3} ms",
+                r.paged_no_resume_ms.median, r.split_no_resume_ms.median
             );
             let bs: Vec<String> = r
                 .blocks
                 .iter()
                 .map(|b| {
                     format!(
-                        "{} nested {:.3} / flat {:.3} / in-core {:.3} ms",
-                        b.block, b.nested_ms.median, b.flat_ms.median, b.incore_ms.median
+                        "{} nested {:.3} / split-r96 {:.3} / in-core {:.3} ms",
+                        b.block, b.nested_ms.median, b.split_ms.median, b.incore_ms.median
                     )
                 })
                 .collect();

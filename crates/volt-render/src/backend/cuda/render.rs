@@ -308,60 +308,21 @@ pub(crate) fn core_all_valid(index: &volt_format::VoltIndex, b: &volt_format::Br
 }
 
 /// The render kernel: one source (kernels/render.cu), two loop structures and register
-/// budgets. Fewer registers give more warps per SM to hide texture latency, at the price of
-/// spills; the flat loop keeps a warp's lanes sampling when some of them reach the end of
-/// their leaf, where the nested loops make them wait. Every variant computes the same pixels.
+/// budgets. The nested loops are the CPU's own; the queued loop (`volt_cast_ahead`) keeps a
+/// warp's lanes sampling when some of them reach the end of their leaf, where the nested loops
+/// make them wait, and does the leaf lookups ahead with the whole warp at once. Fewer
+/// registers give more warps per SM to hide texture latency, at the price of spills. Every
+/// variant computes the same pixels. docs/BENCHMARKS.md (GPU runs 5–19) has the measurements,
+/// and those of the variants dropped since.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum RenderKernel {
-    /// Nested loops as on the CPU, the compiler's register choice (`volt_render`).
+    /// The nested loops with the compiler's register choice (`volt_render`).
     Compiler,
-    /// Nested loops, at most 96 registers (`volt_render_r96`, 5 blocks of 128 per SM).
-    Regs96,
-    /// Nested loops, at most 80 registers (`volt_render_r80`, 6 blocks of 128 per SM).
-    Regs80,
-    /// Nested loops, at most 64 registers (`volt_render_r64`, 8 blocks of 128 per SM).
-    Regs64,
-    /// The flat loop, the compiler's register choice (`volt_render_flat`).
-    Flat,
-    /// The flat loop, at most 96 registers (`volt_render_flat_r96`).
-    FlatRegs96,
-    /// The flat loop, at most 80 registers (`volt_render_flat_r80`).
-    FlatRegs80,
-    /// The flat loop with votes, the compiler's register choice (`volt_render_vote`).
-    Vote,
-    /// The flat loop with votes, at most 96 registers (`volt_render_vote_r96`).
-    VoteRegs96,
-    /// Nested loops, each sample's brick fetch issued one sample ahead (`volt_render_pf`).
-    Prefetch,
-    /// Nested loops with fetches ahead, at most 96 registers (`volt_render_pf_r96`).
-    PrefetchRegs96,
-    /// The flat loop with fetches ahead (`volt_render_flat_pf`).
-    FlatPrefetch,
-    /// The flat loop with fetches ahead, at most 96 registers (`volt_render_flat_pf_r96`).
-    FlatPrefetchRegs96,
-    /// The flat loop with leaf lookups queued ahead and done by the whole warp at once
-    /// (`volt_render_queue`).
-    Queue,
-    /// Queued lookups, at most 96 registers (`volt_render_queue_r96`).
-    QueueRegs96,
-    /// Queued lookups, and the samples every lane of a warp has left in its leaf taken in a
-    /// tight loop (`volt_render_queue_run`).
-    QueueRun,
-    /// Queued lookups with runs, at most 96 registers (`volt_render_queue_run_r96`).
-    QueueRunRegs96,
-    /// Queued lookups and per-leaf set-ups, done by the whole warp at once; only data leaves
-    /// with samples are queued, up to 8 (`volt_render_ahead`).
-    Ahead,
-    /// Queued set-ups, at most 96 registers (`volt_render_ahead_r96`).
-    AheadRegs96,
-    /// Queued set-ups, up to 4 leaves (`volt_render_ahead4`).
-    Ahead4,
-    /// Queued set-ups, every leaf looked up queued, up to 8, at most 128 registers as `Ahead`
-    /// has without a bound (4 blocks of 128 per SM; `volt_render_ahead_all`).
-    AheadAll,
-    /// Queued set-ups, up to 8, with warp-wide runs of samples (`volt_render_ahead_run`).
+    /// Queued lookups and per-leaf set-ups, done by the whole warp at once, up to 8 data
+    /// leaves with samples, and the samples every lane of a warp has left in its leaf taken in
+    /// a tight loop (`volt_render_ahead_run`).
     AheadRun,
-    /// Queued set-ups, up to 4, with warp-wide runs of samples (`volt_render_ahead4_run`).
+    /// The same, up to 4 leaves (`volt_render_ahead4_run`).
     Ahead4Run,
     /// `Ahead4Run` with the refill out of line, so that the walk's and the march's state do
     /// not hold registers at the same time (`volt_render_split`).
@@ -374,28 +335,8 @@ pub enum RenderKernel {
 
 impl RenderKernel {
     /// Every variant, for benchmarks.
-    pub const ALL: [RenderKernel; 26] = [
+    pub const ALL: [RenderKernel; 6] = [
         RenderKernel::Compiler,
-        RenderKernel::Regs96,
-        RenderKernel::Regs80,
-        RenderKernel::Regs64,
-        RenderKernel::Flat,
-        RenderKernel::FlatRegs96,
-        RenderKernel::FlatRegs80,
-        RenderKernel::Vote,
-        RenderKernel::VoteRegs96,
-        RenderKernel::Prefetch,
-        RenderKernel::PrefetchRegs96,
-        RenderKernel::FlatPrefetch,
-        RenderKernel::FlatPrefetchRegs96,
-        RenderKernel::Queue,
-        RenderKernel::QueueRegs96,
-        RenderKernel::QueueRun,
-        RenderKernel::QueueRunRegs96,
-        RenderKernel::Ahead,
-        RenderKernel::AheadRegs96,
-        RenderKernel::Ahead4,
-        RenderKernel::AheadAll,
         RenderKernel::AheadRun,
         RenderKernel::Ahead4Run,
         RenderKernel::Split,
@@ -406,33 +347,11 @@ impl RenderKernel {
     /// The variant used unless `VOLT_RENDER_KERNEL` names another.
     pub const DEFAULT: RenderKernel = RenderKernel::Compiler;
 
-    /// Short name: `compiler`, `r96`, `r80`, `r64`, `flat`, `flat-r96`, `flat-r80`, `vote`,
-    /// `vote-r96`, `pf`, `pf-r96`, `flat-pf`, `flat-pf-r96`, `queue`, `queue-r96`, `queue-run`,
-    /// `queue-run-r96`, `ahead`, `ahead-r96`, `ahead4`, `ahead-all`, `ahead-run`, `ahead4-run`,
-    /// `split`, `split-r96`, `split-r80` (what `VOLT_RENDER_KERNEL` takes).
+    /// Short name: `compiler`, `ahead-run`, `ahead4-run`, `split`, `split-r96`, `split-r80`
+    /// (what `VOLT_RENDER_KERNEL` takes).
     pub fn name(self) -> &'static str {
         match self {
             RenderKernel::Compiler => "compiler",
-            RenderKernel::Regs96 => "r96",
-            RenderKernel::Regs80 => "r80",
-            RenderKernel::Regs64 => "r64",
-            RenderKernel::Flat => "flat",
-            RenderKernel::FlatRegs96 => "flat-r96",
-            RenderKernel::FlatRegs80 => "flat-r80",
-            RenderKernel::Vote => "vote",
-            RenderKernel::VoteRegs96 => "vote-r96",
-            RenderKernel::Prefetch => "pf",
-            RenderKernel::PrefetchRegs96 => "pf-r96",
-            RenderKernel::FlatPrefetch => "flat-pf",
-            RenderKernel::FlatPrefetchRegs96 => "flat-pf-r96",
-            RenderKernel::Queue => "queue",
-            RenderKernel::QueueRegs96 => "queue-r96",
-            RenderKernel::QueueRun => "queue-run",
-            RenderKernel::QueueRunRegs96 => "queue-run-r96",
-            RenderKernel::Ahead => "ahead",
-            RenderKernel::AheadRegs96 => "ahead-r96",
-            RenderKernel::Ahead4 => "ahead4",
-            RenderKernel::AheadAll => "ahead-all",
             RenderKernel::AheadRun => "ahead-run",
             RenderKernel::Ahead4Run => "ahead4-run",
             RenderKernel::Split => "split",
@@ -445,26 +364,6 @@ impl RenderKernel {
     pub fn function(self) -> &'static str {
         match self {
             RenderKernel::Compiler => "volt_render",
-            RenderKernel::Regs96 => "volt_render_r96",
-            RenderKernel::Regs80 => "volt_render_r80",
-            RenderKernel::Regs64 => "volt_render_r64",
-            RenderKernel::Flat => "volt_render_flat",
-            RenderKernel::FlatRegs96 => "volt_render_flat_r96",
-            RenderKernel::FlatRegs80 => "volt_render_flat_r80",
-            RenderKernel::Vote => "volt_render_vote",
-            RenderKernel::VoteRegs96 => "volt_render_vote_r96",
-            RenderKernel::Prefetch => "volt_render_pf",
-            RenderKernel::PrefetchRegs96 => "volt_render_pf_r96",
-            RenderKernel::FlatPrefetch => "volt_render_flat_pf",
-            RenderKernel::FlatPrefetchRegs96 => "volt_render_flat_pf_r96",
-            RenderKernel::Queue => "volt_render_queue",
-            RenderKernel::QueueRegs96 => "volt_render_queue_r96",
-            RenderKernel::QueueRun => "volt_render_queue_run",
-            RenderKernel::QueueRunRegs96 => "volt_render_queue_run_r96",
-            RenderKernel::Ahead => "volt_render_ahead",
-            RenderKernel::AheadRegs96 => "volt_render_ahead_r96",
-            RenderKernel::Ahead4 => "volt_render_ahead4",
-            RenderKernel::AheadAll => "volt_render_ahead_all",
             RenderKernel::AheadRun => "volt_render_ahead_run",
             RenderKernel::Ahead4Run => "volt_render_ahead4_run",
             RenderKernel::Split => "volt_render_split",
