@@ -7,7 +7,9 @@
 # file (64³ bricks), then `volt-render --backend cuda` at 1920×1080 with a low-opacity
 # transfer function and a 4 GiB cache along a 24-frame orbit, with per-frame stats, once
 # with --overlap off and once on (next frame's cut and uploads while the GPU renders). Prints,
-# per size and mode: median render ms (frames 4..23, after the cut has filled the cache),
+# per size and mode: median render ms (frames 4..23, after the cut has filled the cache; the
+# host time from launch to image, and the render kernel's device time and the device wait
+# before it, the stats' device_times),
 # median cut/page ms, median whole-frame wall time (the stats' wall_ms), and the cut's bricks
 # per level (which show the work bounded by the screen, not the volume). Needs .dev/bin
 # (scripts/gpu/build.sh). Deletes each volume after use (the machine's disk is 64 GB).
@@ -69,7 +71,10 @@ up = statistics.median(r["uploads"] for r in tail)
 ahead = sum(r["paged_ahead"] for r in tail)
 lvl = tail[-1]["cut_per_level"]
 walls = [r["wall_ms"] for r in tail]
-print(f"size {n}³ {ov}: render {r:.2f} ms, cut {c:.2f} ms, page {p:.2f} ms, table {t:.2f} ms, "
+dev = [r["device_times"] for r in tail if r.get("device_times")]
+gpu = (f"kernel {statistics.median(d['kernel_ms'] for d in dev):.2f} ms after waiting "
+       f"{statistics.median(d['wait_ms'] for d in dev):.2f} ms on the device, ") if dev else ""
+print(f"size {n}³ {ov}: render {r:.2f} ms ({gpu}host from launch to image), cut {c:.2f} ms, page {p:.2f} ms, table {t:.2f} ms, "
       f"whole frame (wall) {w:.2f} ms ({1000/w:.0f} fps; min {min(walls):.2f}, max {max(walls):.2f}), "
       f"paged ahead {ahead}/{len(tail)}, uploads/frame {up:.0f}, "
       f"resident {tail[-1]['resident']}/{tail[-1]['blocks']}, samples {tail[-1]['render']['samples']}, cut per level {lvl}")

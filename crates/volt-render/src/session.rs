@@ -165,6 +165,16 @@ pub struct PageReport {
     pub stored_bytes: u64,
 }
 
+/// Device times of a render (CUDA events on the render stream), where the backend has them.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct DeviceTimes {
+    /// From the render's turn on its stream to the kernel's start: waiting for the uploads
+    /// it must see, then the page table, frame constants and LUT copies.
+    pub wait_ms: f64,
+    /// The render kernel.
+    pub kernel_ms: f64,
+}
+
 /// A brick cache and a ray caster.
 pub trait Backend {
     /// Short name (`cpu`, `cuda`).
@@ -217,6 +227,11 @@ pub trait Backend {
             backend: self.name(),
             message: "render_finish without a render in flight".into(),
         })
+    }
+    /// The device times of the last render whose image was returned; none for a backend
+    /// without them (the CPU's render time is `render_ms`).
+    fn device_times(&self) -> Option<DeviceTimes> {
+        None
     }
 }
 
@@ -317,6 +332,10 @@ pub struct FrameStats {
     /// Milliseconds ray casting (with an asynchronous backend, from the launch to the image,
     /// which includes paging the next frame ahead where that took longer).
     pub render_ms: f64,
+    /// The render's device times (CUDA backend): the kernel alone, and how long the render
+    /// stream waited before it (for this frame's uploads, and the table and constants): what
+    /// `render_ms`, a host time, does not separate from the paging done ahead beside it.
+    pub device_times: Option<DeviceTimes>,
     /// Milliseconds from the call to the image: what the frame cost the caller (without the
     /// cut and paging done ahead, when `paged_ahead`; with the next frame's, where paging it
     /// ahead took longer than this render).
@@ -994,6 +1013,7 @@ impl<B: Backend> Session<B> {
             page_ms,
             table_ms: ms(t2, t3),
             render_ms: ms(t3, t4),
+            device_times: self.backend.device_times(),
             wall_ms: ms(t_start, t4),
             paged_ahead,
             cut_per_level: cut_stats.cut_per_level.clone(),

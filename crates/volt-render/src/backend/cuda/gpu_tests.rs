@@ -302,6 +302,15 @@ mod tests {
                     .frame_then(f, next)
                     .unwrap_or_else(|e| panic!("frame {f}: {e}"));
                 paged_ahead += st.paged_ahead as usize;
+                // every CUDA frame reports its kernel's device time, within the host's
+                let t = st
+                    .device_times
+                    .unwrap_or_else(|| panic!("frame {f}: no device times"));
+                assert!(
+                    t.kernel_ms > 0.0 && t.wait_ms >= 0.0 && t.kernel_ms <= st.render_ms + 0.5,
+                    "frame {f}: {t:?} against render_ms {}",
+                    st.render_ms
+                );
                 out.push(img.rgba.iter().map(|v| v.to_bits()).collect());
             }
             assert_eq!(paged_ahead, if ahead { n - 1 } else { 0 });

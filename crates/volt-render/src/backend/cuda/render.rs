@@ -7,6 +7,7 @@
 //! `|x, y| rays.voxel_ray(x, y)` and both cast the same rays to the last bit.
 
 use cudarc::driver::sys;
+use cudarc::driver::CudaEvent;
 use cudarc::driver::{CudaSlice, LaunchConfig, PushKernelArg};
 use volt_format::page_table::{DeviceGeometry, Entry, DEVICE_MAX_LEVELS};
 
@@ -590,6 +591,33 @@ impl Renderer {
         self.prepare(gpu, params, dg, rays, Some(cache))?;
         self.launch_prepared(gpu, params, cache)?;
         Ok(())
+    }
+
+    /// [`Renderer::launch`] with events on the render stream right before and after the
+    /// kernel (after the page table, frame constants and LUT are queued), for its device time.
+    pub fn launch_timed(
+        &mut self,
+        gpu: &Gpu,
+        params: &RenderParams,
+        dg: &DeviceGeometry,
+        cache: &BrickCache,
+        rays: &RayGen,
+    ) -> Result<(CudaEvent, CudaEvent), CudaError> {
+        if self.pt_len == 0 {
+            return Err(CudaError::Misuse("no page table set".into()));
+        }
+        if cache.brick() != dg.brick {
+            return Err(crate::backend::RenderError::BrickSize {
+                store: cache.brick(),
+                geometry: dg.brick,
+            }
+            .into());
+        }
+        self.prepare(gpu, params, dg, rays, Some(cache))?;
+        let a = gpu.timer()?;
+        self.launch_prepared(gpu, params, cache)?;
+        let b = gpu.timer()?;
+        Ok((a, b))
     }
 
     /// Waits for the last render and returns its image and counters (counters are zero when

@@ -17,7 +17,7 @@
 use super::{BrickCache, CudaError, Gpu, Overlap, Pager, Renderer};
 use crate::backend::{RenderParams, RenderStats};
 use crate::image::Image;
-use crate::session::{Backend, PageReport, RayGen, SessionError, Volume};
+use crate::session::{Backend, DeviceTimes, PageReport, RayGen, SessionError, Volume};
 
 /// The kernels' gradient taps reach one texel beyond a sample, whose interpolation cell
 /// reaches half a texel beyond the brick's core: with fewer than 2 ghost voxels they would
@@ -50,6 +50,11 @@ pub struct CudaBackend {
     in_flight: Option<(u32, u32)>,
     /// Blocks freed since that render started: it may still sample them.
     freed_in_flight: std::collections::HashSet<u32>,
+    /// Events of the last render on the render stream: its turn (before it waits for the
+    /// uploads), the kernel's start and end ([`Backend::device_times`]).
+    events: Option<[cudarc::driver::CudaEvent; 3]>,
+    /// The device times of the last render read.
+    times: Option<DeviceTimes>,
 }
 
 impl Drop for CudaBackend {
@@ -87,6 +92,8 @@ impl CudaBackend {
             renderer,
             in_flight: None,
             freed_in_flight: Default::default(),
+            events: None,
+            times: None,
         })
     }
 
@@ -201,11 +208,8 @@ impl Backend for CudaBackend {
                 "render with a render in flight".into(),
             )));
         }
-        check_ghost(vol, params)?;
-        self.pager.join_into(&self.gpu).map_err(err)?;
-        self.renderer
-            .render(&self.gpu, params, pt, &vol.dg, &self.cache, rays)
-            .map_err(err)
+        self.start(vol, params, pt, rays)?;
+        self.finish(params.width, params.height)
     }
 
     /// Uploads the page table and launches the render kernel; the GPU renders while the
@@ -222,14 +226,7 @@ impl Backend for CudaBackend {
                 "render_start with a render in flight".into(),
             )));
         }
-        check_ghost(vol, params)?;
-        self.pager.join_into(&self.gpu).map_err(err)?;
-        self.renderer
-            .set_page_table(&self.gpu, pt, &self.cache)
-            .map_err(err)?;
-        self.renderer
-            .launch(&self.gpu, params, &vol.dg, &self.cache, rays)
-            .map_err(err)?;
+        self.start(vol, params, pt, rays)?;
         self.in_flight = Some((params.width, params.height));
         self.freed_in_flight.clear();
         Ok(None)
@@ -241,6 +238,47 @@ impl Backend for CudaBackend {
                 "render_finish without a render in flight".into(),
             ))
         })?;
-        self.renderer.read(&self.gpu, w, h).map_err(err)
+        self.finish(w, h)
+    }
+
+    fn device_times(&self) -> Option<DeviceTimes> {
+        self.times
+    }
+}
+
+impl CudaBackend {
+    /// Queues a render behind the uploads, with the events of [`CudaBackend::events`].
+    fn start(
+        &mut self,
+        vol: &Volume,
+        params: &RenderParams,
+        pt: &[u32],
+        rays: &RayGen,
+    ) -> Result<(), SessionError> {
+        check_ghost(vol, params)?;
+        self.times = None;
+        let turn = self.gpu.timer().map_err(err)?;
+        self.pager.join_into(&self.gpu).map_err(err)?;
+        self.renderer
+            .set_page_table(&self.gpu, pt, &self.cache)
+            .map_err(err)?;
+        let (a, b) = self
+            .renderer
+            .launch_timed(&self.gpu, params, &vol.dg, &self.cache, rays)
+            .map_err(err)?;
+        self.events = Some([turn, a, b]);
+        Ok(())
+    }
+
+    /// Reads the image of the render queued by [`CudaBackend::start`] and its device times.
+    fn finish(&mut self, w: u32, h: u32) -> Result<(Image, RenderStats), SessionError> {
+        let out = self.renderer.read(&self.gpu, w, h).map_err(err)?;
+        if let Some([turn, a, b]) = self.events.take() {
+            self.times = Some(DeviceTimes {
+                wait_ms: super::elapsed_ms(&turn, &a).map_err(err)?,
+                kernel_ms: super::elapsed_ms(&a, &b).map_err(err)?,
+            });
+        }
+        Ok(out)
     }
 }
