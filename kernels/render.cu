@@ -330,12 +330,14 @@ __device__ bool volt_cast(const VoltFrame& f, const unsigned int* __restrict__ p
     return true;
 }
 
-// The smallest v of the warp's lanes that run this together (the lane's own v in the host
-// emulation, which runs one thread at a time). 0 before sm_80, which has no warp reduction:
-// callers then do what they do without it.
+// The smallest v of the warp's lanes that run this together. 0 before sm_80, which has no
+// warp reduction: callers then do what they do without it. The host emulation runs one thread
+// at a time, so it stands in for both: columns 2 and 3 of every 4 take no run (as a lane whose
+// neighbour's leaf ends next sample), the others their whole leaf, so that the per-iteration
+// samples and the refills ahead of need (volt_cast_ahead) run there too.
 __device__ __forceinline__ unsigned int volt_warp_min(unsigned int v) {
 #ifdef VOLT_HOST_EMULATION
-    return v;
+    return (threadIdx.x & 2u) ? 0u : v;
 #elif __CUDA_ARCH__ >= 800
     return __reduce_min_sync(__activemask(), v);
 #else
@@ -345,8 +347,8 @@ __device__ __forceinline__ unsigned int volt_warp_min(unsigned int v) {
 }
 
 // The samples that every lane of the warp running this has left in its leaf, in a tight loop
-// (their number is the warp's minimum, so no lane waits for another here; the host emulation
-// takes all of its own). True when the ray is finished.
+// (their number is the warp's minimum, so no lane waits for another here; in the host
+// emulation all of its own or none, volt_warp_min). True when the ray is finished.
 __device__ __forceinline__ bool volt_warp_run(const VoltFrame& f, cudaTextureObject_t bricks,
                                               cudaTextureObject_t lut, const float dir[3],
                                               float dir_world, VoltLeafMarch& m, VoltAccum& acc,
@@ -665,8 +667,8 @@ __device__ __forceinline__ void volt_render_body(const VoltFrame* __restrict__ f
 // unbounded; and the same with the refill out of line with the compiler's choice or at most 96
 // or 80 registers (5 or 6 blocks): fewer registers trade spills for the occupancy that hides
 // texture latency; benchmarks pick. The variants measured before and dropped (flat loops, votes,
-// fetches ahead, queued lookups without set-ups, other register bounds) are in
-// docs/BENCHMARKS.md, runs 5–19.
+// fetches ahead, queued lookups without set-ups, queued set-ups without warp-wide runs or with
+// every leaf queued, other register bounds) are in docs/BENCHMARKS.md, runs 5–19.
 #define VOLT_RENDER_ARGS                                                                      \
     const VoltFrame *__restrict__ frame, const unsigned int *__restrict__ pt,                  \
         cudaTextureObject_t bricks, cudaTextureObject_t lut, float4 *__restrict__ out,         \

@@ -169,7 +169,9 @@ pub struct PageReport {
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct DeviceTimes {
     /// From the render's turn on its stream to the kernel's start: waiting for the uploads
-    /// it must see, then the page table, frame constants and LUT copies.
+    /// it must see, then the page table, frame constants and LUT copies. An upper bound: the
+    /// turn is recorded before the host checks and queues the table, so an idle stream also
+    /// counts that host time.
     pub wait_ms: f64,
     /// The render kernel.
     pub kernel_ms: f64,
@@ -329,8 +331,9 @@ pub struct FrameStats {
     pub page_ms: f64,
     /// Milliseconds building the page table.
     pub table_ms: f64,
-    /// Milliseconds ray casting (with an asynchronous backend, from the launch to the image,
-    /// which includes paging the next frame ahead where that took longer).
+    /// Milliseconds ray casting, as the host sees it: from the launch to the image, so with the
+    /// CUDA backend the image's download too, and with an asynchronous backend the paging of
+    /// the next frame ahead where that took longer (`device_times` has the kernel alone).
     pub render_ms: f64,
     /// The render's device times (CUDA backend): the kernel alone, and how long the render
     /// stream waited before it (for this frame's uploads, and the table and constants): what

@@ -257,9 +257,11 @@ mod tests {
 
     /// The harness's render variants besides `render` (the nested loops): each must give its
     /// pixels and counts exactly. One thread at a time has no warp: a `-run` variant's run is
-    /// always the lane's whole leaf here (on the GPU, the warp's minimum), and after it no
-    /// refill ahead of need happens; those paths are checked on the GPU, where the benchmark
-    /// and `scale.sh` compare every variant's frames with the default's.
+    /// the lane's whole leaf in two columns of every four and nothing in the others (on the
+    /// GPU, the warp's minimum), so that both the runs and the per-iteration samples, with
+    /// refills ahead of need in the odd columns, are exercised; the GPU's own warps are checked
+    /// there, where the benchmark and `scale.sh` compare every variant's frames with the
+    /// default's.
     const VARIANTS: [&str; 3] = ["render_ahead_run", "render_ahead4_run", "render_split"];
 
     /// Every parity scene of the self-test: exact filter weights must match the CPU to float

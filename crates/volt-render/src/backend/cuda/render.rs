@@ -381,13 +381,27 @@ impl RenderKernel {
             .expect("in ALL")
     }
 
-    /// `VOLT_RENDER_KERNEL` when it names a variant, else [`RenderKernel::DEFAULT`].
-    pub fn from_env() -> RenderKernel {
-        let v = std::env::var("VOLT_RENDER_KERNEL").unwrap_or_default();
+    /// The variant `VOLT_RENDER_KERNEL` names, [`RenderKernel::DEFAULT`] when it is unset or
+    /// empty; an error naming the known variants for any other value (a benchmark script
+    /// with a stale name would otherwise time the default without knowing it).
+    pub fn from_env() -> Result<RenderKernel, CudaError> {
+        Self::parse(&std::env::var("VOLT_RENDER_KERNEL").unwrap_or_default())
+    }
+
+    fn parse(v: &str) -> Result<RenderKernel, CudaError> {
+        if v.is_empty() {
+            return Ok(RenderKernel::DEFAULT);
+        }
         RenderKernel::ALL
             .into_iter()
             .find(|k| k.name() == v)
-            .unwrap_or(RenderKernel::DEFAULT)
+            .ok_or_else(|| {
+                let known: Vec<&str> = RenderKernel::ALL.iter().map(|k| k.name()).collect();
+                CudaError::Misuse(format!(
+                    "VOLT_RENDER_KERNEL={v}: no such render kernel variant (known: {})",
+                    known.join(", ")
+                ))
+            })
     }
 }
 
@@ -427,7 +441,7 @@ impl Renderer {
             collect_stats: true,
             missing_voxels: true,
             resume_lookups: true,
-            kernel: RenderKernel::from_env(),
+            kernel: RenderKernel::from_env()?,
             block: block_from_env(),
         })
     }
@@ -919,6 +933,20 @@ mod tests {
         for s in BLOCK_SHAPES.into_iter().chain([BLOCK]) {
             assert_eq!(parse_block(&format!("{}x{}", s.0, s.1)), Some(s));
         }
+    }
+
+    #[test]
+    fn unknown_kernel_variant_is_an_error() {
+        assert_eq!(RenderKernel::parse("").unwrap(), RenderKernel::DEFAULT);
+        assert_eq!(
+            RenderKernel::parse("split-r96").unwrap(),
+            RenderKernel::SplitRegs96
+        );
+        let e = RenderKernel::parse("flat").unwrap_err().to_string();
+        assert!(
+            e.contains("VOLT_RENDER_KERNEL=flat") && e.contains("split-r80"),
+            "{e}"
+        );
     }
 
     #[test]

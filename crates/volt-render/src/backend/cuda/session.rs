@@ -273,12 +273,13 @@ impl CudaBackend {
     /// Reads the image of the render queued by [`CudaBackend::start`] and its device times.
     fn finish(&mut self, w: u32, h: u32) -> Result<(Image, RenderStats), SessionError> {
         let out = self.renderer.read(&self.gpu, w, h).map_err(err)?;
-        if let Some([turn, a, b]) = self.events.take() {
-            self.times = Some(DeviceTimes {
-                wait_ms: super::elapsed_ms(&turn, &a).map_err(err)?,
-                kernel_ms: super::elapsed_ms(&a, &b).map_err(err)?,
-            });
-        }
+        // Best effort: a good image is not lost to a failed event query.
+        self.times = self.events.take().and_then(|[turn, a, b]| {
+            Some(DeviceTimes {
+                wait_ms: super::elapsed_ms(&turn, &a).ok()?,
+                kernel_ms: super::elapsed_ms(&a, &b).ok()?,
+            })
+        });
         Ok(out)
     }
 }
