@@ -7,8 +7,9 @@
 # NaN land, and a 1024³ u8 noise volume), warms the page cache for each (so cp and ingest both
 # read from memory and both write to the same disk), then times, three times each and keeping
 # the median: cp, `ingest --codec none`, `ingest --codec zstd`. Peak RSS from /usr/bin/time -v.
-# Prints a table; the ratios are ingest time over cp time. cpu_s is user + system time of the
-# median-time run (on a loaded machine wall time swings, CPU time much less); the load average
+# Prints a table; the ratios are ingest time over cp time. With the uncompressed output, also
+# the time to write that many bytes from memory (dd), the floor under any ingest's time.
+# cpu_s is user + system time of the median-time run (on a loaded machine wall time swings, CPU time much less); the load average
 # is printed before and after.
 set -euo pipefail
 here=$(cd "$(dirname "$0")/../.." && pwd)
@@ -57,6 +58,16 @@ for input in "$ocean" "$cube"; do
     size=$(stat -c %s "$work/out.volt")
     printf '%-24s %-22s %8s %6s %6s %6s %6.2f %6d MiB  (out %d MiB)\n' "$name" "ingest --codec $codec" "$t" "$cpu" \
       "$cp_s" "$cp_cpu" "$(echo "$t / $cp_s" | bc -l)" $((m / 1024)) $((size / 1048576))
+    if [ "$codec" = none ]; then
+      # The floor: writing the output's bytes alone, from memory (dd from /dev/zero), to the
+      # same disk; no ingest can take less.
+      mib=$(((size + 1048575) / 1048576))
+      fl=(); for i in 1 2 3; do rm -f "$work/floor"; sync; fl+=("$(timed dd if=/dev/zero of="$work/floor" bs=1M count=$mib status=none)"); done
+      rm -f "$work/floor"
+      fl_s=$(printf '%s\n' "${fl[@]}" | sort -n | sed -n 2p | cut -d' ' -f1)
+      printf '%-24s %-22s %8s %6s %6s %6s %6.2f   (writing %d MiB of zeros: the output alone)\n' "$name" "floor: write output" "$fl_s" "" \
+        "$cp_s" "$cp_cpu" "$(echo "$fl_s / $cp_s" | bc -l)" "$mib"
+    fi
   done
   rm -f "$work/out.volt"
 done
