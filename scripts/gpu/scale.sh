@@ -11,7 +11,8 @@
 # host time from launch to image, and the render kernel's device time and the device wait
 # before it, the stats' device_times),
 # median cut/page ms, median whole-frame wall time (the stats' wall_ms), and the cut's bricks
-# per level (which show the work bounded by the screen, not the volume). Needs .dev/bin
+# per level (which show the work bounded by the screen, not the volume); at the end, how much
+# the whole frames and the render kernel vary across the sizes. Needs .dev/bin
 # (scripts/gpu/build.sh). Deletes each volume after use (the machine's disk is 64 GB).
 # VOLT_SCALE_KERNELS="split-r96 ahead4-run …" renders each size once more (overlap on) with each of those
 # render kernel variants (VOLT_RENDER_KERNEL) and checks their frames equal the default's.
@@ -96,3 +97,25 @@ PY
   done
   rm -rf "$v" "$work/frames_$n-off" "$work/frames_$n-on"
 done
+# The requirement's figure: how much the whole frames (default kernel, overlap on) vary across
+# the sizes run, and the same for the render kernel's device time.
+python3 - "$OUT" $sizes <<'PY'
+import json, os, statistics, sys
+out, sizes = sys.argv[1], sys.argv[2:]
+walls, kernels = {}, {}
+for n in sizes:
+    f = os.path.join(out, f"scale-{n}-overlap-on.jsonl")
+    if not os.path.exists(f):
+        continue
+    rows = [json.loads(l) for l in open(f)]
+    tail = rows[4:] or rows
+    walls[n] = statistics.median(r["wall_ms"] for r in tail)
+    dev = [r["device_times"]["kernel_ms"] for r in tail if r.get("device_times")]
+    if dev:
+        kernels[n] = statistics.median(dev)
+for name, m in (("whole frames", walls), ("render kernel", kernels)):
+    if len(m) >= 2:
+        lo, hi = min(m.values()), max(m.values())
+        print(f"spread of {name} (overlap on, default kernel) across {' '.join(f'{n}³' for n in m)}: "
+              f"{lo:.2f}–{hi:.2f} ms, max/min − 1 = {100 * (hi / lo - 1):.0f} %")
+PY
