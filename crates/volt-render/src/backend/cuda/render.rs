@@ -592,6 +592,21 @@ impl Renderer {
         cache: &BrickCache,
         rays: &RayGen,
     ) -> Result<(), CudaError> {
+        self.prepare_launch(gpu, params, dg, cache, rays)?;
+        self.launch_prepared(gpu, params, cache)
+    }
+
+    /// What the launches ([`Renderer::launch`], [`Renderer::launch_timed`],
+    /// [`Renderer::render_timed`]) do before the kernel: check
+    /// the table and the cache's brick size against `dg`, then [`Renderer::prepare`].
+    fn prepare_launch(
+        &mut self,
+        gpu: &Gpu,
+        params: &RenderParams,
+        dg: &DeviceGeometry,
+        cache: &BrickCache,
+        rays: &RayGen,
+    ) -> Result<(), CudaError> {
         if self.pt_len == 0 {
             return Err(CudaError::Misuse("no page table set".into()));
         }
@@ -603,7 +618,6 @@ impl Renderer {
             .into());
         }
         self.prepare(gpu, params, dg, rays, Some(cache))?;
-        self.launch_prepared(gpu, params, cache)?;
         Ok(())
     }
 
@@ -617,17 +631,7 @@ impl Renderer {
         cache: &BrickCache,
         rays: &RayGen,
     ) -> Result<(CudaEvent, CudaEvent), CudaError> {
-        if self.pt_len == 0 {
-            return Err(CudaError::Misuse("no page table set".into()));
-        }
-        if cache.brick() != dg.brick {
-            return Err(crate::backend::RenderError::BrickSize {
-                store: cache.brick(),
-                geometry: dg.brick,
-            }
-            .into());
-        }
-        self.prepare(gpu, params, dg, rays, Some(cache))?;
+        self.prepare_launch(gpu, params, dg, cache, rays)?;
         let a = gpu.timer()?;
         self.launch_prepared(gpu, params, cache)?;
         let b = gpu.timer()?;
@@ -696,14 +700,7 @@ impl Renderer {
     ) -> Result<(Image, RenderStats, RenderTiming), CudaError> {
         let e0 = gpu.timer()?;
         self.set_page_table(gpu, pt, cache)?;
-        if cache.brick() != dg.brick {
-            return Err(crate::backend::RenderError::BrickSize {
-                store: cache.brick(),
-                geometry: dg.brick,
-            }
-            .into());
-        }
-        self.prepare(gpu, params, dg, rays, Some(cache))?;
+        self.prepare_launch(gpu, params, dg, cache, rays)?;
         let e1 = gpu.timer()?;
         self.launch_prepared(gpu, params, cache)?;
         let e2 = gpu.timer()?;
