@@ -14,7 +14,7 @@ cd "$(dirname "$0")/../.." || exit 2
 OUT=${OUT:-$PWD/target/gpu-out}
 res=$OUT/ncu-src
 mkdir -p "$res"
-bin=$PWD/.dev/bin
+bin=${VOLT_GPU_BIN:-$PWD/.dev/bin}
 work=${VOLT_GPU_WORK:-/tmp/volt-gpu-work}
 mkdir -p "$work"
 NCU=$(command -v ncu || ls /usr/local/cuda*/bin/ncu 2>/dev/null | head -n1)

@@ -16,12 +16,14 @@
 # Writes under $OUT (default target/gpu-out): run_all.log, selftest.json, bench-*.json,
 # images.tar.gz (images of failed parity checks, if any). Numbers are measured, never written
 # in here. Exit status: 0 only if the self-test passed.
+# VOLT_GPU_BIN=DIR runs the binaries in DIR instead of .dev/bin (another commit's build, carried
+# beside it); scale.sh, session.sh and ncu_source.sh take it too.
 set -uo pipefail
 cd "$(dirname "$0")/../.." || exit 2
 OUT=${OUT:-$PWD/target/gpu-out}
 mkdir -p "$OUT"
 exec > >(tee -a "$OUT/run_all.log") 2>&1
-bin=$PWD/.dev/bin
+bin=${VOLT_GPU_BIN:-$PWD/.dev/bin}
 work=${VOLT_GPU_WORK:-/tmp/volt-gpu-work}
 mkdir -p "$work"
 export VOLT_GPU_OUT=$OUT VOLT_GPU_WORK=$work VOLT_KERNEL_CACHE=$work/kernel-cache

@@ -19,11 +19,13 @@
 # VOLT_SCALE_PAGER="low same" renders each size once more (overlap on, default kernel) per pager
 # stream priority named (VOLT_PAGER_PRIORITY, see PagerPriority) and checks the frames too;
 # names may repeat ("low same low same") to alternate the runs.
+# VOLT_SCALE_ALT_BIN=DIR renders each size once more (overlap on) with DIR's volt-render (another
+# commit's build carried beside .dev/bin) and checks its frames equal the default's.
 set -uo pipefail
 cd "$(dirname "$0")/../.." || exit 2
 OUT=${OUT:-$PWD/target/gpu-out}
 mkdir -p "$OUT"
-bin=$PWD/.dev/bin
+bin=${VOLT_GPU_BIN:-$PWD/.dev/bin}
 work=${VOLT_GPU_WORK:-/tmp/volt-gpu-work}
 mkdir -p "$work"
 sizes=${1:-512 1024 2048 2560}
@@ -31,9 +33,8 @@ sizes=${1:-512 1024 2048 2560}
 . scripts/gpu/variants.sh
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 for k in ${VOLT_SCALE_KERNELS:-}; do
-  # RenderKernel::from_env falls back to the default for a name it does not know, which
-  # would compare the default with itself: only the variants' own names. Checked before any
-  # volume is made.
+  # Renderer::new refuses a name it does not know too, but only after a volume is made:
+  # checked here first.
   case " $VOLT_KERNEL_VARIANTS " in
     *" $k "*) ;;
     *) echo "scale.sh: unknown render kernel '$k' in VOLT_SCALE_KERNELS" >&2; exit 2 ;;
@@ -44,6 +45,11 @@ for p in ${VOLT_SCALE_PAGER:-}; do
 done
 pagers=""
 for p in ${VOLT_SCALE_PAGER:-}; do pagers="$pagers pager-$p"; done
+alt_bin=${VOLT_SCALE_ALT_BIN:-}
+if [ -n "$alt_bin" ] && [ ! -x "$alt_bin/volt-render" ]; then
+  echo "scale.sh: no $alt_bin/volt-render (VOLT_SCALE_ALT_BIN)" >&2
+  exit 2
+fi
 for n in $sizes; do
   v=$work/spheres_$n.volt
   s=$SECONDS
@@ -52,16 +58,21 @@ for n in $sizes; do
   echo "synth+ingest $n³: $((SECONDS - s)) s, $(du -h "$v" | cut -f1)"
   # Twice: the next frame's cut and uploads after this frame's render (--overlap off), and
   # while the GPU renders it (--overlap on, the default); the frames must be byte-identical.
-  for ov in off on ${VOLT_SCALE_KERNELS:-} $pagers; do
-    kernel="" mode=$ov prio=""
-    case $ov in off | on) ;; pager-*) prio=${ov#pager-} mode=on ;; *) kernel=$ov mode=on ;; esac
+  for ov in off on ${VOLT_SCALE_KERNELS:-} $pagers ${alt_bin:+alt}; do
+    kernel="" mode=$ov prio="" exe=$bin/volt-render label=""
+    case $ov in
+      off | on) ;;
+      pager-*) prio=${ov#pager-} mode=on label="pager priority $prio, " ;;
+      alt) exe=$alt_bin/volt-render mode=on label="binaries $alt_bin, " ;;
+      *) kernel=$ov mode=on label="kernel $kernel, " ;;
+    esac
     st=$OUT/scale-$n-overlap-$ov.jsonl
     # a repeated name keeps its last run's stats and frames (none of an earlier run's left)
     rm -rf "$st" "$work/frames_$n-$ov"
-    env ${kernel:+VOLT_RENDER_KERNEL=$kernel} ${prio:+VOLT_PAGER_PRIORITY=$prio} "$bin/volt-render" "$v" -o "$work/frames_$n-$ov/f_%03d.png" --backend cuda --size 1920x1080 \
+    env ${kernel:+VOLT_RENDER_KERNEL=$kernel} ${prio:+VOLT_PAGER_PRIORITY=$prio} "$exe" "$v" -o "$work/frames_$n-$ov/f_%03d.png" --backend cuda --size 1920x1080 \
       --cache 4096 --orbit 24:25 --opacity 0:0,40:0,128:0.01,255:0.04 --stats "$st" --force \
       --progress never --overlap $mode || echo "render $n ($ov) failed"
-    python3 - "$st" "$n" "${kernel:+kernel $kernel, }${prio:+pager priority $prio, }overlap $mode" <<'PY'
+    python3 - "$st" "$n" "${label}overlap $mode" <<'PY'
 import json, statistics, sys
 rows = [json.loads(l) for l in open(sys.argv[1])]
 n, ov = sys.argv[2], sys.argv[3]
@@ -87,7 +98,7 @@ PY
     echo "size $n³: FRAMES DIFFER with overlap"
   fi
   # each variant once (a name may be repeated above to alternate runs; its frames are the last run's)
-  for k in $(printf '%s\n' ${VOLT_SCALE_KERNELS:-} $pagers | awk '!seen[$0]++'); do
+  for k in $(printf '%s\n' ${VOLT_SCALE_KERNELS:-} $pagers ${alt_bin:+alt} | awk '!seen[$0]++'); do
     if cmp -s <(cat "$work/frames_$n-on"/*.png) <(cat "$work/frames_$n-$k"/*.png); then
       echo "size $n³: $k frames identical to the default's"
     else

@@ -27,7 +27,7 @@ trap pack EXIT
 OUT=$res VOLT_OCEAN_DEADLINE_S=$((deadline - 330)) timeout $(($(left) - 200)) bash scripts/gpu/run_all.sh
 echo "run_all.sh exit $? at ${SECONDS} s"
 
-bin=$PWD/.dev/bin
+bin=${VOLT_GPU_BIN:-$PWD/.dev/bin}
 for f in .dev/data/*.volt; do
   [ -f "$f" ] || continue
   name=$(basename "$f" .volt)
