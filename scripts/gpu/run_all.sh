@@ -88,6 +88,9 @@ for k in ${VOLT_KERNEL_VARIANTS#compiler }; do
     grep -E '^(FAIL|PASSED|FAILED)' | sed "s/^/[$k] /"
 done
 
+# The pager's DMA from a registered file mapping against staging, block for block.
+run direct 120 "$tests" --ignored --exact backend::cuda::gpu_tests::tests::gpu_direct_paging_equals_staging \
+  --nocapture --test-threads 1
 # Frames paged ahead (--overlap) against frames one after the other, byte for byte.
 run overlap 120 "$tests" --ignored --exact backend::cuda::gpu_tests::tests::gpu_overlap_frames_identical \
   --nocapture --test-threads 1

@@ -3,12 +3,16 @@
 
 use std::fs::File;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use crate::error::{FormatError, Result};
 
-/// A file mapped read-only.
+/// A file mapped read-only. Clones share the mapping, which lasts until the last clone is
+/// dropped: what holds on to the mapped bytes beyond a borrow (a GPU pager that registered them
+/// with the driver) keeps a clone.
+#[derive(Clone)]
 pub struct MappedFile {
-    map: Option<memmap2::Mmap>,
+    map: Option<Arc<memmap2::Mmap>>,
     path: PathBuf,
 }
 
@@ -25,7 +29,9 @@ impl MappedFile {
             // complete, so a file we open is not written while mapped by Volt itself; another
             // program truncating it underneath us could fault (SIGBUS), the documented caveat of
             // every file mapping, which we accept for zero-copy reads.
-            Some(unsafe { memmap2::Mmap::map(&f) }.map_err(|e| FormatError::io(path, e))?)
+            Some(Arc::new(
+                unsafe { memmap2::Mmap::map(&f) }.map_err(|e| FormatError::io(path, e))?,
+            ))
         };
         Ok(MappedFile {
             map,
@@ -35,7 +41,7 @@ impl MappedFile {
 
     /// The mapped bytes.
     pub fn bytes(&self) -> &[u8] {
-        self.map.as_deref().unwrap_or(&[])
+        self.map.as_deref().map_or(&[], |m| &m[..])
     }
 
     /// The path mapped.

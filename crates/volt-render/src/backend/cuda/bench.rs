@@ -122,6 +122,24 @@ pub struct DecodeBench {
     pub stored_gbps: Summary,
     /// Voxel (`f32`) bytes per second into the cache, GB/s.
     pub voxel_gbps: Summary,
+    /// The same passes with the file's mapping registered ([`Pager::register_source`]): raw
+    /// f32 bricks by DMA straight from it. None where the driver refused (`direct_error`).
+    pub direct: Option<DirectBench>,
+    /// Why the mapping could not be registered, if it could not.
+    pub direct_error: Option<String>,
+}
+
+/// Paging from a registered file mapping.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct DirectBench {
+    /// Seconds `cuMemHostRegister` took for the whole file (pinning every page).
+    pub register_s: f64,
+    /// File bytes registered.
+    pub registered_bytes: u64,
+    /// Bricks of a pass copied straight from the mapping (the rest went through staging).
+    pub direct_bricks: u64,
+    /// Voxel (`f32`) bytes per second into the cache, GB/s.
+    pub voxel_gbps: Summary,
 }
 
 fn gbps(bytes: u64, ms: f64) -> f64 {
@@ -259,11 +277,45 @@ pub fn bench_paging(
                     voxel.push(gbps(s.bytes, ms));
                 }
             }
+            // SAFETY: `map` outlives the registration: unregistered below, on every path,
+            // before `map` goes out of scope.
+            let direct = match unsafe { pager.register_source(gpu, map.bytes()) } {
+                Err(e) => Err(e.to_string()),
+                Ok(register_s) => {
+                    let mut rates = Vec::new();
+                    let mut direct_bricks = 0;
+                    let r = (|| -> Result<(), CudaError> {
+                        for r in 0..total {
+                            gpu.synchronize()?;
+                            let t = Instant::now();
+                            let s = pager.upload(gpu, &mut cache, &index, map.bytes(), &loads)?;
+                            gpu.synchronize()?;
+                            let ms = t.elapsed().as_secs_f64() * 1e3;
+                            direct_bricks = s.direct_bricks;
+                            if r >= opts.warmup {
+                                rates.push(gbps(s.bytes, ms));
+                            }
+                        }
+                        Ok(())
+                    })();
+                    let u = pager.unregister_source();
+                    r?;
+                    u?;
+                    Ok(DirectBench {
+                        register_s,
+                        registered_bytes: map.bytes().len() as u64,
+                        direct_bricks,
+                        voxel_gbps: Summary::of(&rates),
+                    })
+                }
+            };
             Some(DecodeBench {
                 bricks: loads.len() as u64,
                 stored_bytes,
                 stored_gbps: Summary::of(&stored),
                 voxel_gbps: Summary::of(&voxel),
+                direct_error: direct.as_ref().err().cloned(),
+                direct: direct.ok(),
             })
         }
     };

@@ -24,10 +24,11 @@ use std::time::Instant;
 
 use cudarc::driver::sys;
 use cudarc::driver::{
-    CudaContext, CudaEvent, CudaSlice, CudaStream, LaunchConfig, PinnedHostSlice, PushKernelArg,
+    CudaContext, CudaEvent, CudaSlice, CudaStream, DevicePtr, LaunchConfig, PinnedHostSlice,
+    PushKernelArg,
 };
 use rayon::prelude::*;
-use volt_format::VoltIndex;
+use volt_format::{BrickKind, Codec, DType, VoltIndex};
 
 use super::{alloc_err, driver_err, launch_err, CudaError, Gpu};
 use crate::pagetable::{block_coords, BlockPool};
@@ -204,6 +205,56 @@ impl BrickCache {
             && self.is_resident(crate::pagetable::block_index(self.grid, c))
     }
 
+    /// Copies block `block`'s `B³` voxels (x fastest) back to the host, waiting for the
+    /// device's work queued before (`gpu`'s stream and every pager's uploads it waits for):
+    /// what the GPU tests compare paths of the pager with.
+    pub fn read_block(&self, gpu: &Gpu, block: u32) -> Result<Vec<f32>, CudaError> {
+        if block >= self.capacity() {
+            return Err(CudaError::Misuse(format!(
+                "block {block} of a {}-block cache",
+                self.capacity()
+            )));
+        }
+        gpu.synchronize()?;
+        let b = self.brick as usize;
+        let c = block_coords(self.grid, block);
+        let mut out = vec![0f32; b * b * b];
+        let copy = sys::CUDA_MEMCPY3D {
+            srcXInBytes: c[0] as usize * b * 4,
+            srcY: c[1] as usize * b,
+            srcZ: c[2] as usize * b,
+            srcLOD: 0,
+            srcMemoryType: sys::CUmemorytype::CU_MEMORYTYPE_ARRAY,
+            srcHost: std::ptr::null(),
+            srcDevice: 0,
+            srcArray: self.array,
+            reserved0: std::ptr::null_mut(),
+            srcPitch: 0,
+            srcHeight: 0,
+            dstXInBytes: 0,
+            dstY: 0,
+            dstZ: 0,
+            dstLOD: 0,
+            dstMemoryType: sys::CUmemorytype::CU_MEMORYTYPE_HOST,
+            dstHost: out.as_mut_ptr() as *mut _,
+            dstDevice: 0,
+            dstArray: std::ptr::null_mut(),
+            reserved1: std::ptr::null_mut(),
+            dstPitch: b * 4,
+            dstHeight: b,
+            WidthInBytes: b * 4,
+            Height: b,
+            Depth: b,
+        };
+        // SAFETY: the source box is block `block` of the live cache array (inside its extent:
+        // `block` < capacity); the destination is `out`, exactly `B³` floats with the pitches
+        // described. cuMemcpy3D to pageable memory returns once the copy is done.
+        unsafe { sys::cuMemcpy3D_v2(&copy) }
+            .result()
+            .map_err(|e| driver_err("reading a cache block back", e))?;
+        Ok(out)
+    }
+
     /// Forgets what block `block` holds (a freed block of the cut). Its voxels stay until
     /// overwritten; the page table must no longer name it.
     pub fn evict(&mut self, block: u32) {
@@ -313,6 +364,9 @@ pub struct PagerStats {
     pub fill_s: f64,
     /// Host seconds spent waiting for a staging buffer the GPU was still paging from.
     pub wait_s: f64,
+    /// Bricks copied by DMA straight from the registered file mapping
+    /// ([`Pager::register_source`]), not through staging.
+    pub direct_bricks: u64,
 }
 
 impl std::ops::AddAssign for PagerStats {
@@ -323,6 +377,7 @@ impl std::ops::AddAssign for PagerStats {
         self.launches += o.launches;
         self.fill_s += o.fill_s;
         self.wait_s += o.wait_s;
+        self.direct_bricks += o.direct_bricks;
     }
 }
 
@@ -346,6 +401,36 @@ pub struct Pager {
     overlap: Overlap,
     /// Recorded after the last deferred upload; the device's stream has not waited for it yet.
     pending: Option<CudaEvent>,
+    /// The file mapping registered by [`Pager::register_source`]. Declared after `ring`: it
+    /// is unregistered after [`Pager`]'s `Drop` has waited for every copy out of it.
+    direct: Option<Registered>,
+}
+
+/// A read-only host range (a `.volt` file's mapping) registered with the driver
+/// (`cuMemHostRegister`, read-only), so that the copy engine reads brick payloads straight out
+/// of it instead of the CPU copying them into staging first. Registering pins every page of
+/// the range, reading in whatever is not yet in the page cache.
+struct Registered {
+    ctx: Arc<CudaContext>,
+    base: usize,
+    len: usize,
+}
+
+impl Registered {
+    /// Whether `s` lies inside the registered range.
+    fn contains(&self, s: &[u8]) -> bool {
+        let p = s.as_ptr() as usize;
+        p >= self.base && p + s.len() <= self.base + self.len
+    }
+}
+
+impl Drop for Registered {
+    fn drop(&mut self) {
+        let _ = self.ctx.bind_to_thread();
+        // SAFETY: `base` was registered in this context by `Pager::register_source` and not
+        // unregistered since; the pager waited for every copy out of it before dropping this.
+        let _ = unsafe { sys::cuMemHostUnregister(self.base as *mut std::ffi::c_void) };
+    }
 }
 
 /// How the next upload is ordered against the device's stream (see [`Pager::overlap`]).
@@ -447,7 +532,83 @@ impl Pager {
             next: 0,
             overlap: Overlap::default(),
             pending: None,
+            direct: None,
         })
+    }
+
+    /// Registers `bytes`, a read-only file mapping, with the driver, so that
+    /// [`Pager::upload_ready`] copies its raw f32 bricks ([`raw_f32_payload`]) to the device by
+    /// DMA straight from it (through no staging buffer and no CPU copy). Replaces an earlier
+    /// registration. Returns the seconds registering took: it pins every page of `bytes`, reading
+    /// in what is not in the page cache yet, so it costs about one read of the file.
+    ///
+    /// # Safety
+    /// `bytes` must stay mapped and unchanged until this pager is dropped or registers another
+    /// range (or [`Pager::unregister_source`]): copies queued out of it read it asynchronously.
+    pub unsafe fn register_source(&mut self, gpu: &Gpu, bytes: &[u8]) -> Result<f64, CudaError> {
+        self.unregister_source()?;
+        if bytes.is_empty() {
+            return Err(CudaError::Misuse("registering an empty range".into()));
+        }
+        let supported = gpu
+            .ctx
+            .attribute(
+                sys::CUdevice_attribute::CU_DEVICE_ATTRIBUTE_READ_ONLY_HOST_REGISTER_SUPPORTED,
+            )
+            .map_err(|e| driver_err("querying read-only host registration", e))?;
+        if supported == 0 {
+            return Err(CudaError::Limit(format!(
+                "{} cannot register read-only host memory",
+                gpu.info().name
+            )));
+        }
+        let t = Instant::now();
+        gpu.ctx
+            .bind_to_thread()
+            .map_err(|e| driver_err("binding the context", e))?;
+        // SAFETY: `bytes` is a live read-only range (the caller keeps it mapped while it is
+        // registered); READ_ONLY is what a mapping without write permission needs, and the
+        // device only reads it.
+        unsafe {
+            sys::cuMemHostRegister_v2(
+                bytes.as_ptr() as *mut std::ffi::c_void,
+                bytes.len(),
+                sys::CU_MEMHOSTREGISTER_READ_ONLY,
+            )
+        }
+        .result()
+        .map_err(|e| {
+            driver_err(
+                format!(
+                    "registering {} MiB of the file mapping (cuMemHostRegister)",
+                    bytes.len() >> 20
+                ),
+                e,
+            )
+        })?;
+        self.direct = Some(Registered {
+            ctx: gpu.ctx.clone(),
+            base: bytes.as_ptr() as usize,
+            len: bytes.len(),
+        });
+        Ok(t.elapsed().as_secs_f64())
+    }
+
+    /// Waits for the copies out of the registered range and unregisters it (nothing when none
+    /// is registered): uploads decode into staging again.
+    pub fn unregister_source(&mut self) -> Result<(), CudaError> {
+        if self.direct.is_none() {
+            return Ok(());
+        }
+        // Dropped even when waiting fails (a lost device copies nothing any more).
+        let r = self.synchronize();
+        self.direct = None;
+        r
+    }
+
+    /// Whether a file mapping is registered ([`Pager::register_source`]).
+    pub fn has_source(&self) -> bool {
+        self.direct.is_some()
     }
 
     /// Waits for everything queued on the pager's stream.
@@ -538,6 +699,33 @@ impl Pager {
     where
         F: Fn(usize, &mut [f32]) -> Result<(), CudaError> + Sync,
     {
+        self.upload_from(gpu, cache, blocks, &[], fill)
+    }
+
+    /// [`Pager::upload_with`], where `direct[i]`, when given, holds brick `i`'s `B³` texels
+    /// as little-endian f32 inside the registered range, copied by DMA from there (`fill` is
+    /// not called for it). `direct` may be shorter than `blocks` (missing entries are `None`).
+    fn upload_from<F>(
+        &mut self,
+        gpu: &Gpu,
+        cache: &mut BrickCache,
+        blocks: &[u32],
+        direct: &[Option<&[u8]>],
+        fill: F,
+    ) -> Result<PagerStats, CudaError>
+    where
+        F: Fn(usize, &mut [f32]) -> Result<(), CudaError> + Sync,
+    {
+        let n = (self.brick as usize).pow(3);
+        for d in direct.iter().flatten() {
+            if d.len() != n * 4 || !self.direct.as_ref().is_some_and(|r| r.contains(d)) {
+                return Err(CudaError::Misuse(format!(
+                    "a direct brick of {} bytes outside the registered range (or not {} bytes)",
+                    d.len(),
+                    n * 4
+                )));
+            }
+        }
         if cache.brick != self.brick {
             return Err(CudaError::Misuse(format!(
                 "pager for {}³ bricks used with a cache of {}³ bricks",
@@ -555,7 +743,7 @@ impl Pager {
         }
         let mut stats = PagerStats::default();
         self.begin(gpu)?;
-        let r = self.upload_chunks(gpu, cache, blocks, &fill, &mut stats);
+        let r = self.upload_chunks(gpu, cache, blocks, direct, &fill, &mut stats);
         // On every exit, later work on the device's stream follows what was queued (chunks
         // launched before an error still run, and their blocks are marked resident).
         let e = self.end(gpu);
@@ -569,6 +757,7 @@ impl Pager {
         gpu: &Gpu,
         cache: &mut BrickCache,
         blocks: &[u32],
+        direct: &[Option<&[u8]>],
         fill: &F,
         stats: &mut PagerStats,
     ) -> Result<(), CudaError>
@@ -576,8 +765,17 @@ impl Pager {
         F: Fn(usize, &mut [f32]) -> Result<(), CudaError> + Sync,
     {
         let n = (self.brick as usize).pow(3);
+        let direct_of = |i: usize| direct.get(i).copied().flatten();
         for (chunk_i, chunk) in blocks.chunks(self.slots).enumerate() {
             let first = chunk_i * self.slots;
+            // Slots 0..filled are filled on the CPU and copied from staging; the rest are
+            // copied from the registered mapping, in the chunk's order.
+            let filled: Vec<usize> = (0..chunk.len())
+                .filter(|&j| direct_of(first + j).is_none())
+                .collect();
+            let copied: Vec<(usize, &[u8])> = (0..chunk.len())
+                .filter_map(|j| direct_of(first + j).map(|d| (j, d)))
+                .collect();
             let buf = &mut self.ring[self.next];
             if buf.in_flight {
                 let t = Instant::now();
@@ -592,24 +790,34 @@ impl Pager {
                 .voxels
                 .as_mut_slice()
                 .map_err(|e| driver_err("pinned staging", e))?;
-            voxels[..chunk.len() * n]
+            voxels[..filled.len() * n]
                 .par_chunks_mut(n)
-                .enumerate()
-                .try_for_each(|(j, out)| fill(first + j, out))?;
+                .zip(filled.par_iter())
+                .try_for_each(|(out, &j)| fill(first + j, out))?;
             let queue = buf
                 .queue
                 .as_mut_slice()
                 .map_err(|e| driver_err("pinned queue", e))?;
-            for (j, &b) in chunk.iter().enumerate() {
-                let c = block_coords(cache.grid, b);
+            let order = filled.iter().copied().chain(copied.iter().map(|c| c.0));
+            for (slot, j) in order.enumerate() {
                 let u = Upload {
-                    slot: j as u32,
-                    block: c,
+                    slot: slot as u32,
+                    block: block_coords(cache.grid, chunk[j]),
                 };
-                queue[4 * j..4 * j + 4].copy_from_slice(bytemuck::cast_slice(&[u]));
+                queue[4 * slot..4 * slot + 4].copy_from_slice(bytemuck::cast_slice(&[u]));
             }
             stats.fill_s += t.elapsed().as_secs_f64();
-            launch_chunk(gpu, &self.stream, buf, cache, self.brick, chunk.len())?;
+            let sources: Vec<&[u8]> = copied.iter().map(|c| c.1).collect();
+            launch_chunk(
+                gpu,
+                &self.stream,
+                buf,
+                cache,
+                self.brick,
+                filled.len(),
+                &sources,
+            )?;
+            stats.direct_bricks += sources.len() as u64;
             self.next = (self.next + 1) % self.ring.len();
             for &b in chunk {
                 cache.resident[b as usize] = true;
@@ -640,7 +848,9 @@ impl Pager {
     /// [`Pager::upload`], taking the bricks found in `ready` (decoded ahead by the session's
     /// prefetcher; taken out of it) instead of decoding them: the same voxels either way
     /// ([`crate::store::Decoded`] and [`decode_brick_f32`] share one decoder). Returns the
-    /// stats and how many bricks came from `ready`.
+    /// stats and how many bricks came from `ready`. With a registered file mapping
+    /// ([`Pager::register_source`]) holding `bytes`, its raw f32 bricks are copied from there
+    /// by DMA instead ([`PagerStats::direct_bricks`]).
     pub fn upload_ready(
         &mut self,
         gpu: &Gpu,
@@ -669,9 +879,20 @@ impl Pager {
             .iter()
             .map(|&(_, node)| ready.remove(&node).filter(|d| d.voxels().len() == n))
             .collect();
-        let from_ready = taken.iter().filter(|d| d.is_some()).count() as u64;
         let blocks: Vec<u32> = loads.iter().map(|l| l.0).collect();
-        let mut stats = self.upload_with(gpu, cache, &blocks, |i, out| match &taken[i] {
+        // Raw f32 bricks of a registered mapping go by DMA from there (a decoded copy taken
+        // from `ready` is not needed then).
+        let direct: Vec<Option<&[u8]>> = match &self.direct {
+            Some(r) if r.contains(bytes) => loads
+                .iter()
+                .map(|&(_, node)| raw_f32_payload(index, bytes, node))
+                .collect(),
+            _ => Vec::new(),
+        };
+        let from_ready = (0..loads.len())
+            .filter(|&i| taken[i].is_some() && direct.get(i).is_none_or(|d| d.is_none()))
+            .count() as u64;
+        let mut stats = self.upload_from(gpu, cache, &blocks, &direct, |i, out| match &taken[i] {
             Some(d) => {
                 out.copy_from_slice(d.voxels());
                 Ok(())
@@ -764,7 +985,7 @@ impl Pager {
                     block += 1;
                     queue[4 * j..4 * j + 4].copy_from_slice(bytemuck::cast_slice(&[u]));
                 }
-                launch_chunk(gpu, &self.stream, buf, cache, self.brick, k)?;
+                launch_chunk(gpu, &self.stream, buf, cache, self.brick, k, &[])?;
                 self.next = (self.next + 1) % self.ring.len();
                 left -= k;
                 launches += 1;
@@ -778,10 +999,11 @@ impl Pager {
     }
 }
 
-/// Pages the first `k` slots of `buf` (queue filled): one DMA copy of their voxels from the
-/// pinned buffer into its device copy, then the paging kernel from there into the cache, then
-/// `done` recorded and the buffer marked in flight (also when the launch fails, since the copy
-/// is queued by then). Copy and kernel run in stream order, one after the other; reading mapped
+/// Pages `filled + direct.len()` slots of `buf` (queue filled): one DMA copy of the first
+/// `filled` slots' voxels from the pinned buffer into its device copy, one DMA copy per run of
+/// `direct` bricks adjacent in the registered file mapping into the slots after those, then
+/// the paging kernel from there into the cache, then `done` recorded and the buffer marked in
+/// flight (also when a copy or the launch fails, since copies are queued by then). Copy and kernel run in stream order, one after the other; reading mapped
 /// host memory from the kernel instead reached 79 % of the copy engine's rate on H100, the
 /// copy followed by a kernel of one block per brick 72 % (docs/BENCHMARKS.md, GPU runs 1–2),
 /// which is why the kernel now splits bricks over up to 16 blocks ([`pager_split`]; not yet
@@ -792,10 +1014,13 @@ fn launch_chunk(
     buf: &mut Staging,
     cache: &BrickCache,
     brick: u32,
-    k: usize,
+    filled: usize,
+    direct: &[&[u8]],
 ) -> Result<(), CudaError> {
-    let len = k * (brick as usize).pow(3);
-    {
+    let n = (brick as usize).pow(3);
+    let k = filled + direct.len();
+    if filled > 0 {
+        let len = filled * n;
         let host = buf
             .voxels
             .as_slice()
@@ -805,6 +1030,16 @@ fn launch_chunk(
         stream
             .memcpy_htod(&host[..len], &mut buf.dev_stage.slice_mut(..len))
             .map_err(|e| driver_err("copying staging to the device", e))?;
+    }
+    let copied = copy_direct(stream, buf, filled * n, direct);
+    if let Err(e) = copied {
+        // Copies before the failed one are queued: the buffer is in flight until they ran.
+        if buf.done.record(stream).is_err() {
+            let _ = stream.synchronize();
+        } else {
+            buf.in_flight = true;
+        }
+        return Err(e);
     }
     let surf = cache.surface();
     let block = pager_block(brick);
@@ -839,6 +1074,59 @@ fn launch_chunk(
         }
     }
     launched
+}
+
+/// Queues DMA copies of `direct` (each one brick's texels, inside the pager's registered
+/// mapping, checked by [`Pager::upload_from`]) into `buf`'s device copy from float `at` on,
+/// one copy per run of bricks adjacent in the file (the brick table stores payloads in node
+/// order, so a cut's siblings often are).
+fn copy_direct(
+    stream: &Arc<CudaStream>,
+    buf: &Staging,
+    at: usize,
+    direct: &[&[u8]],
+) -> Result<(), CudaError> {
+    if direct.is_empty() {
+        return Ok(());
+    }
+    let total: usize = direct.iter().map(|d| d.len()).sum();
+    if at * 4 + total > buf.dev_stage.len() * 4 {
+        return Err(CudaError::Misuse(format!(
+            "{} direct bytes after float {at} of a {}-float staging copy",
+            total,
+            buf.dev_stage.len()
+        )));
+    }
+    let (base, _guard) = buf.dev_stage.device_ptr(stream);
+    let mut dst = base + (at * 4) as u64;
+    let mut t = 0;
+    while t < direct.len() {
+        let start = direct[t].as_ptr();
+        let mut len = direct[t].len();
+        let mut u = t + 1;
+        while u < direct.len() && direct[u].as_ptr() == start.wrapping_add(len) {
+            len += direct[u].len();
+            u += 1;
+        }
+        // SAFETY: [start, start + len) lies in the registered, page-locked file mapping (each
+        // brick checked by `upload_from`, runs only joined where adjacent), which stays mapped
+        // until the pager is dropped after waiting for its copies; [dst, dst + len) lies in
+        // `dev_stage` (checked above), which the next copy into it reaches only in stream order,
+        // after the paging kernel that reads this one.
+        unsafe {
+            sys::cuMemcpyHtoDAsync_v2(
+                dst,
+                start as *const std::ffi::c_void,
+                len,
+                stream.cu_stream(),
+            )
+        }
+        .result()
+        .map_err(|e| driver_err("copying bricks from the registered file mapping", e))?;
+        dst += len as u64;
+        t = u;
+    }
+    Ok(())
 }
 
 impl Drop for Pager {
@@ -911,6 +1199,27 @@ pub(crate) fn may_hold_missing(index: &VoltIndex, node: u32) -> bool {
         }
     }
     false
+}
+
+/// The stored bytes of `node` when they are exactly the `B³` texels the cache holds, as
+/// little-endian f32: a raw payload of an f32 file without quantisation or missing code (NaN is
+/// missing there, as in the cache). What [`Pager::upload_ready`] copies straight from a
+/// registered file mapping instead of decoding; None for every other brick.
+pub fn raw_f32_payload<'a>(index: &VoltIndex, bytes: &'a [u8], node: u32) -> Option<&'a [u8]> {
+    let m = &index.meta;
+    if !cfg!(target_endian = "little")
+        || m.stored_dtype != DType::F32
+        || m.quantization.is_some()
+        || m.missing_code().is_some()
+    {
+        return None;
+    }
+    let e = index.entry(node).ok()?;
+    if e.kind != BrickKind::Data || e.codec != Codec::None {
+        return None;
+    }
+    let p = index.try_payload(bytes, node).ok()?;
+    (p.len() == index.geometry.brick_voxels() * 4 && (p.as_ptr() as usize) % 4 == 0).then_some(p)
 }
 
 /// Decodes brick `node` of a `.volt` file into `out` (`B³` values, x fastest) as `f32`, with
@@ -1149,6 +1458,57 @@ mod tests {
                 decode_brick_f32(&index, map.bytes(), 0, &mut scratch, &mut out[..5]),
                 Err(CudaError::Misuse(_))
             ));
+        }
+    }
+
+    /// Exactly the raw f32 data bricks may skip the decoder, and their payload is then the
+    /// decoder's output byte for byte; nothing of another type (or constant, or empty) does.
+    #[test]
+    fn raw_f32_payload_is_the_decoded_brick() {
+        let dir = tempfile::tempdir().unwrap();
+        for dt in DType::ALL {
+            let path = dir.path().join(format!("r-{dt}.volt"));
+            // constant where x ≥ 30: bricks that store no payload
+            write_analytic_volume(&path, [40, 23, 17], 16, dt, |l, i| {
+                if i[0] >= 30 {
+                    7.0
+                } else {
+                    f(l, i)
+                }
+            })
+            .unwrap();
+            let map = MappedFile::open(&path).unwrap();
+            let index = VoltIndex::parse(map.bytes()).unwrap();
+            let mut scratch = Vec::new();
+            let mut out = vec![0f32; 16 * 16 * 16];
+            let (mut raw, mut data) = (0, 0);
+            for node in 0..index.bricks.len() as u32 {
+                let p = raw_f32_payload(&index, map.bytes(), node);
+                let is_data = index.bricks[node as usize].kind == BrickKind::Data;
+                data += is_data as u32;
+                match p {
+                    Some(p) => {
+                        raw += 1;
+                        assert!(dt == DType::F32 && is_data, "{dt} node {node}");
+                        decode_brick_f32(&index, map.bytes(), node, &mut scratch, &mut out)
+                            .unwrap();
+                        assert!(
+                            p == bytemuck::cast_slice::<f32, u8>(&out),
+                            "{dt} node {node}"
+                        );
+                    }
+                    None => assert!(dt != DType::F32 || !is_data, "{dt} node {node}"),
+                }
+            }
+            assert!(
+                data > 0 && (data as usize) < index.bricks.len(),
+                "{dt}: data and other bricks"
+            );
+            assert_eq!(raw > 0, dt == DType::F32, "{dt}");
+            assert_eq!(
+                raw_f32_payload(&index, map.bytes(), index.bricks.len() as u32),
+                None
+            );
         }
     }
 

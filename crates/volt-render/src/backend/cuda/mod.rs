@@ -51,7 +51,9 @@ use cudarc::driver::sys::{self, CUdevice_attribute as Attr};
 use cudarc::driver::{CudaContext, CudaFunction, CudaModule, CudaStream, DriverError};
 use volt_format::page_table::MAX_BLOCKS;
 
-pub use cache::{decode_brick_f32, BrickCache, Overlap, Pager, PagerStats, VolumeTexture};
+pub use cache::{
+    decode_brick_f32, raw_f32_payload, BrickCache, Overlap, Pager, PagerStats, VolumeTexture,
+};
 pub use render::{RayGen, RenderKernel, Renderer, BLOCK, BLOCK_SHAPES};
 pub use selftest::{selftest, SelftestOptions, SelftestReport};
 pub use session::CudaBackend;
@@ -418,6 +420,62 @@ pub enum PagerPriority {
     Same,
 }
 
+/// Whether the pager copies raw f32 bricks by DMA straight from the `.volt` file's mapping,
+/// registered with the driver ([`Pager::register_source`]), instead of through the staging
+/// buffers that CPU threads fill (`VOLT_PAGER_DIRECT`). On a host whose PCIe outruns the CPU's
+/// copies into staging (55 GB/s against 39, GPU run 23) the CPU copy is what limits paging.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DirectPaging {
+    /// When the file has raw f32 bricks and is at most a quarter of the host's memory
+    /// (registering pins all of it, and reads in what is not cached yet); staging where the
+    /// driver refuses.
+    Auto,
+    /// Whenever the file has raw f32 bricks; an error where the driver refuses.
+    On,
+    /// Never: every brick through staging.
+    Off,
+}
+
+impl DirectPaging {
+    /// The default when `VOLT_PAGER_DIRECT` is unset.
+    pub const DEFAULT: DirectPaging = DirectPaging::Auto;
+
+    /// `VOLT_PAGER_DIRECT` (`auto`, `on` or `off`), else [`DirectPaging::DEFAULT`]; any other
+    /// value is an error naming the choices.
+    pub fn from_env() -> Result<DirectPaging, CudaError> {
+        Self::parse(&std::env::var("VOLT_PAGER_DIRECT").unwrap_or_default())
+    }
+
+    fn parse(v: &str) -> Result<DirectPaging, CudaError> {
+        match v {
+            "" | "auto" => Ok(DirectPaging::Auto),
+            "on" => Ok(DirectPaging::On),
+            "off" => Ok(DirectPaging::Off),
+            other => Err(CudaError::Misuse(format!(
+                "VOLT_PAGER_DIRECT={other}: expected auto, on or off"
+            ))),
+        }
+    }
+
+    /// Whether to register a mapping of `file_bytes` bytes holding raw f32 bricks (`raw`), on
+    /// a host of `host_bytes` of memory (None: unknown).
+    pub fn wants(self, raw: bool, file_bytes: u64, host_bytes: Option<u64>) -> bool {
+        match self {
+            DirectPaging::Off => false,
+            DirectPaging::On => raw,
+            DirectPaging::Auto => raw && host_bytes.is_some_and(|m| file_bytes <= m / 4),
+        }
+    }
+}
+
+/// The host's physical memory (`MemTotal` of /proc/meminfo), where it can be read.
+pub fn host_memory_bytes() -> Option<u64> {
+    let info = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = info.lines().find(|l| l.starts_with("MemTotal:"))?;
+    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    kib.checked_mul(1024)
+}
+
 impl PagerPriority {
     /// The default when `VOLT_PAGER_PRIORITY` is unset.
     pub const DEFAULT: PagerPriority = PagerPriority::Same;
@@ -643,6 +701,32 @@ mod tests {
         // Anything else (unset included) is the default, as VOLT_RENDER_KERNEL does.
         assert_eq!(PagerPriority::parse(""), PagerPriority::DEFAULT);
         assert_eq!(PagerPriority::parse("LOW"), PagerPriority::DEFAULT);
+    }
+
+    #[test]
+    fn direct_paging_choice() {
+        assert!(matches!(DirectPaging::parse(""), Ok(DirectPaging::Auto)));
+        assert!(matches!(
+            DirectPaging::parse("auto"),
+            Ok(DirectPaging::Auto)
+        ));
+        assert!(matches!(DirectPaging::parse("on"), Ok(DirectPaging::On)));
+        assert!(matches!(DirectPaging::parse("off"), Ok(DirectPaging::Off)));
+        let e = DirectPaging::parse("yes").unwrap_err().to_string();
+        assert!(
+            e.contains("VOLT_PAGER_DIRECT=yes") && e.contains("auto, on or off"),
+            "{e}"
+        );
+        let gib = 1u64 << 30;
+        // Auto: raw f32 bricks and at most a quarter of the host's memory.
+        assert!(DirectPaging::Auto.wants(true, 4 * gib, Some(16 * gib)));
+        assert!(!DirectPaging::Auto.wants(true, 4 * gib + 1, Some(16 * gib)));
+        assert!(!DirectPaging::Auto.wants(false, gib, Some(16 * gib)));
+        assert!(!DirectPaging::Auto.wants(true, gib, None));
+        assert!(DirectPaging::On.wants(true, 64 * gib, Some(16 * gib)));
+        assert!(!DirectPaging::On.wants(false, gib, Some(16 * gib)));
+        assert!(!DirectPaging::Off.wants(true, gib, Some(16 * gib)));
+        assert!(host_memory_bytes().is_some_and(|m| m > 1 << 20));
     }
 
     #[test]

@@ -14,7 +14,7 @@
 //! # Ok(()) }
 //! ```
 
-use super::{BrickCache, CudaError, Gpu, Overlap, Pager, Renderer};
+use super::{BrickCache, CudaError, DirectPaging, Gpu, Overlap, Pager, Renderer};
 use crate::backend::{RenderParams, RenderStats};
 use crate::image::Image;
 use crate::session::{Backend, DeviceTimes, PageReport, RayGen, SessionError, Volume};
@@ -55,6 +55,9 @@ pub struct CudaBackend {
     events: Option<[cudarc::driver::CudaEvent; 3]>,
     /// The device times of the last render read.
     times: Option<DeviceTimes>,
+    /// The file's mapping, held while the pager has it registered (declared after `pager`,
+    /// so that the pager unregisters it before the mapping can go).
+    _map: Option<volt_format::MappedFile>,
 }
 
 impl Drop for CudaBackend {
@@ -82,7 +85,8 @@ impl CudaBackend {
     pub fn new(gpu: Gpu, vol: &Volume, grid: [u32; 3]) -> Result<CudaBackend, SessionError> {
         let brick = vol.index.geometry.brick;
         let cache = BrickCache::new(&gpu, brick, grid).map_err(err)?;
-        let pager = Pager::with_defaults(&gpu, brick).map_err(err)?;
+        let mut pager = Pager::with_defaults(&gpu, brick).map_err(err)?;
+        let map = Self::register(&gpu, &mut pager, vol)?;
         let mut renderer = Renderer::new(&gpu).map_err(err)?;
         renderer.missing_voxels = super::render::has_missing_voxels(&vol.index);
         Ok(CudaBackend {
@@ -94,7 +98,34 @@ impl CudaBackend {
             freed_in_flight: Default::default(),
             events: None,
             times: None,
+            _map: map,
         })
+    }
+
+    /// Registers `vol`'s mapping with `pager` where [`DirectPaging`] (`VOLT_PAGER_DIRECT`)
+    /// asks for it, and returns the clone of the mapping that keeps it alive while registered.
+    fn register(
+        gpu: &Gpu,
+        pager: &mut Pager,
+        vol: &Volume,
+    ) -> Result<Option<volt_format::MappedFile>, SessionError> {
+        let policy = DirectPaging::from_env().map_err(err)?;
+        let bytes = vol.map.bytes();
+        let raw = (0..vol.index.bricks.len() as u32)
+            .any(|node| super::raw_f32_payload(&vol.index, bytes, node).is_some());
+        if !policy.wants(raw, bytes.len() as u64, super::host_memory_bytes()) {
+            return Ok(None);
+        }
+        let map = vol.map.clone();
+        // SAFETY: `map` shares `vol`'s read-only mapping and is kept in the backend until
+        // after the pager (see `_map`), so the registered bytes stay mapped while registered;
+        // `.volt` files are not written in place (MappedFile::open's caveat).
+        match unsafe { pager.register_source(gpu, map.bytes()) } {
+            Ok(_) => Ok(Some(map)),
+            // Auto: staging, as without registration.
+            Err(_) if policy == DirectPaging::Auto => Ok(None),
+            Err(e) => Err(err(e)),
+        }
     }
 
     /// Evicts `frees` and orders the coming uploads (see [`Backend::page`] here).
@@ -111,6 +142,12 @@ impl CudaBackend {
             concurrent: ahead && !reuses_freed,
             deferred: ahead,
         });
+    }
+
+    /// Whether the pager copies the file's raw f32 bricks straight from its registered
+    /// mapping ([`DirectPaging`], `VOLT_PAGER_DIRECT`).
+    pub fn pages_direct(&self) -> bool {
+        self.pager.has_source()
     }
 
     /// The device.
