@@ -7,8 +7,9 @@
 //! `|x, y| rays.voxel_ray(x, y)` and both cast the same rays to the last bit.
 
 use cudarc::driver::sys;
-use cudarc::driver::CudaEvent;
+use cudarc::driver::{CudaEvent, PinnedHostSlice};
 use cudarc::driver::{CudaSlice, LaunchConfig, PushKernelArg};
+use rayon::prelude::*;
 use volt_format::page_table::{DeviceGeometry, Entry, DEVICE_MAX_LEVELS};
 
 use super::cache::{linear_texture, BrickCache, VolumeTexture};
@@ -292,6 +293,15 @@ pub struct Renderer {
     /// Thread block (pixels along x, y): [`block_from_env`]; launches refuse a block that is
     /// not whole warps or has more than 128 threads.
     pub block: (u32, u32),
+    /// Page-locked host copy of the image, queued on the render stream right after the kernel
+    /// ([`Renderer::launch`]) so that it overlaps what the host does before [`Renderer::read`]
+    /// (paging the next frame ahead): a copy into pageable memory is staged by the driver and
+    /// only starts when asked for (3.3 ms of a 1920×1080 frame's 8.4 on H100, GPU run 22).
+    /// Cached memory, not write-combined: the host reads it.
+    image_host: Option<PinnedHostSlice<f32>>,
+    /// Floats of `image_host` queued by the last launch and not yet read; none when the last
+    /// kernel queued no copy (then `read` copies synchronously).
+    download: Option<usize>,
 }
 
 /// Whether `index`'s volume has missing voxels, i.e. [`Renderer::missing_voxels`] must be on:
@@ -443,7 +453,29 @@ impl Renderer {
             resume_lookups: true,
             kernel: RenderKernel::from_env()?,
             block: block_from_env(),
+            image_host: None,
+            download: None,
         })
+    }
+
+    /// Queues the copy of the image just rendered into `image_host` (after the kernel, on the
+    /// same stream), allocating it at the image's size first when it has another.
+    fn queue_download(&mut self, gpu: &Gpu, params: &RenderParams) -> Result<(), CudaError> {
+        let n = params.width as usize * params.height as usize * 4;
+        if self.image_host.as_ref().map(|h| h.len()) != Some(n) {
+            self.image_host = None;
+            // SAFETY: page-locked host memory of n floats; nothing reads it before the copy
+            // below has written all n (`read` waits on the copy's event).
+            let h = unsafe { gpu.ctx.alloc_pinned_with_flags::<f32>(n, 0) }
+                .map_err(|e| driver_err("allocating page-locked memory for the image", e))?;
+            self.image_host = Some(h);
+        }
+        let host = self.image_host.as_mut().expect("allocated above");
+        gpu.stream
+            .memcpy_dtoh(&self.out.slice(..n), host)
+            .map_err(|e| driver_err("queueing the image's download", e))?;
+        self.download = Some(n);
+        Ok(())
     }
 
     /// Checks the page table as the CPU backend does (valid statuses, inner entries pointing
@@ -593,7 +625,8 @@ impl Renderer {
         rays: &RayGen,
     ) -> Result<(), CudaError> {
         self.prepare_launch(gpu, params, dg, cache, rays)?;
-        self.launch_prepared(gpu, params, cache)
+        self.launch_prepared(gpu, params, cache)?;
+        self.queue_download(gpu, params)
     }
 
     /// What the launches ([`Renderer::launch`], [`Renderer::launch_timed`],
@@ -635,6 +668,7 @@ impl Renderer {
         let a = gpu.timer()?;
         self.launch_prepared(gpu, params, cache)?;
         let b = gpu.timer()?;
+        self.queue_download(gpu, params)?;
         Ok((a, b))
     }
 
@@ -648,9 +682,22 @@ impl Renderer {
     ) -> Result<(Image, RenderStats), CudaError> {
         let n = width as usize * height as usize * 4;
         let mut rgba = vec![0f32; n];
-        gpu.stream
-            .memcpy_dtoh(&self.out.slice(..n), &mut rgba)
-            .map_err(|e| driver_err("reading the image", e))?;
+        match (self.download.take(), self.image_host.as_ref()) {
+            (Some(queued), Some(host)) if queued == n => {
+                let src = host
+                    .as_slice()
+                    .map_err(|e| driver_err("waiting for the image's download", e))?;
+                // Several threads: one copies ~10 GB/s, and the fresh Vec's pages fault in
+                // on first touch.
+                rgba.par_chunks_mut(1 << 16)
+                    .zip(src.par_chunks(1 << 16))
+                    .for_each(|(d, s)| d.copy_from_slice(s));
+            }
+            _ => gpu
+                .stream
+                .memcpy_dtoh(&self.out.slice(..n), &mut rgba)
+                .map_err(|e| driver_err("reading the image", e))?,
+        }
         let c = gpu
             .stream
             .clone_dtoh(&self.stats)
@@ -722,6 +769,8 @@ impl Renderer {
         params: &RenderParams,
         cache: &BrickCache,
     ) -> Result<(), CudaError> {
+        // A copy queued before this kernel holds the image of an earlier one.
+        self.download = None;
         let tex = cache.texture();
         let lut = self.lut.as_ref().expect("prepared").tex;
         let name = self.kernel.function();
@@ -788,6 +837,7 @@ impl Renderer {
         params: &RenderParams,
         volume: &VolumeTexture,
     ) -> Result<(), CudaError> {
+        self.download = None;
         let tex = volume.texture();
         let lut = self.lut.as_ref().expect("prepared").tex;
         let cfg = Self::grid(self.block, params)?;
