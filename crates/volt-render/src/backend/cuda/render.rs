@@ -459,18 +459,19 @@ impl Renderer {
     }
 
     /// Queues the copy of the image just rendered into `image_host` (after the kernel, on the
-    /// same stream), allocating it at the image's size first when it has another.
+    /// same stream), growing it first when the image is larger. Where page-locked memory cannot
+    /// be had, queues nothing: [`Renderer::read`] then copies synchronously, as without it.
     fn queue_download(&mut self, gpu: &Gpu, params: &RenderParams) -> Result<(), CudaError> {
         let n = params.width as usize * params.height as usize * 4;
-        if self.image_host.as_ref().map(|h| h.len()) != Some(n) {
+        if self.image_host.as_ref().is_none_or(|h| h.len() < n) {
             self.image_host = None;
-            // SAFETY: page-locked host memory of n floats; nothing reads it before the copy
-            // below has written all n (`read` waits on the copy's event).
-            let h = unsafe { gpu.ctx.alloc_pinned_with_flags::<f32>(n, 0) }
-                .map_err(|e| driver_err("allocating page-locked memory for the image", e))?;
-            self.image_host = Some(h);
+            // SAFETY: page-locked host memory of n floats; nothing reads it before a copy has
+            // written the part read (`read` takes the first n of the copy it waits for).
+            self.image_host = unsafe { gpu.ctx.alloc_pinned_with_flags::<f32>(n, 0) }.ok();
         }
-        let host = self.image_host.as_mut().expect("allocated above");
+        let Some(host) = self.image_host.as_mut() else {
+            return Ok(());
+        };
         gpu.stream
             .memcpy_dtoh(&self.out.slice(..n), host)
             .map_err(|e| driver_err("queueing the image's download", e))?;
@@ -684,9 +685,9 @@ impl Renderer {
         let mut rgba = vec![0f32; n];
         match (self.download.take(), self.image_host.as_ref()) {
             (Some(queued), Some(host)) if queued == n => {
-                let src = host
+                let src = &host
                     .as_slice()
-                    .map_err(|e| driver_err("waiting for the image's download", e))?;
+                    .map_err(|e| driver_err("waiting for the image's download", e))?[..n];
                 // Several threads: one copies ~10 GB/s, and the fresh Vec's pages fault in
                 // on first touch.
                 rgba.par_chunks_mut(1 << 16)
