@@ -299,9 +299,11 @@ pub struct Renderer {
     /// only starts when asked for (3.3 ms of a 1920×1080 frame's 8.4 on H100, GPU run 22).
     /// Cached memory, not write-combined: the host reads it.
     image_host: Option<PinnedHostSlice<f32>>,
-    /// Floats of `image_host` queued by the last launch and not yet read; none when the last
-    /// kernel queued no copy (then `read` copies synchronously).
-    download: Option<usize>,
+    /// The download queued by the last launch and not yet read: its floats and the event
+    /// recorded after it, which `read` waits for. (This context's event tracking is off, so
+    /// `image_host`'s own event is never recorded and waiting on it returns at once.) None
+    /// when the last kernel queued no copy: then `read` copies synchronously.
+    download: Option<(usize, CudaEvent)>,
 }
 
 /// Whether `index`'s volume has missing voxels, i.e. [`Renderer::missing_voxels`] must be on:
@@ -459,23 +461,36 @@ impl Renderer {
     }
 
     /// Queues the copy of the image just rendered into `image_host` (after the kernel, on the
-    /// same stream), growing it first when the image is larger. Where page-locked memory cannot
-    /// be had, queues nothing: [`Renderer::read`] then copies synchronously, as without it.
+    /// same stream) and records its event, growing the buffer first when the image is larger.
+    /// Where page-locked memory cannot be had, queues nothing: [`Renderer::read`] then copies
+    /// synchronously, as without it.
     fn queue_download(&mut self, gpu: &Gpu, params: &RenderParams) -> Result<(), CudaError> {
         let n = params.width as usize * params.height as usize * 4;
         if self.image_host.as_ref().is_none_or(|h| h.len() < n) {
+            if self.image_host.is_some() {
+                // An earlier copy into the old buffer may still be queued: not freed under it.
+                gpu.synchronize()?;
+            }
             self.image_host = None;
             // SAFETY: page-locked host memory of n floats; nothing reads it before a copy has
-            // written the part read (`read` takes the first n of the copy it waits for).
+            // written the part read (`read` waits for the copy's event, then takes its n).
             self.image_host = unsafe { gpu.ctx.alloc_pinned_with_flags::<f32>(n, 0) }.ok();
         }
         let Some(host) = self.image_host.as_mut() else {
             return Ok(());
         };
+        // Exactly n floats: the driver copies the whole destination slice.
+        let dst = &mut host
+            .as_mut_slice()
+            .map_err(|e| driver_err("page-locked image memory", e))?[..n];
         gpu.stream
-            .memcpy_dtoh(&self.out.slice(..n), host)
+            .memcpy_dtoh(&self.out.slice(..n), dst)
             .map_err(|e| driver_err("queueing the image's download", e))?;
-        self.download = Some(n);
+        let done = gpu
+            .stream
+            .record_event(None)
+            .map_err(|e| driver_err("recording the image's download", e))?;
+        self.download = Some((n, done));
         Ok(())
     }
 
@@ -684,10 +699,12 @@ impl Renderer {
         let n = width as usize * height as usize * 4;
         let mut rgba = vec![0f32; n];
         match (self.download.take(), self.image_host.as_ref()) {
-            (Some(queued), Some(host)) if queued == n => {
+            (Some((queued, done)), Some(host)) if queued == n => {
+                done.synchronize()
+                    .map_err(|e| driver_err("waiting for the image's download", e))?;
                 let src = &host
                     .as_slice()
-                    .map_err(|e| driver_err("waiting for the image's download", e))?[..n];
+                    .map_err(|e| driver_err("page-locked image memory", e))?[..n];
                 // Several threads: one copies ~10 GB/s, and the fresh Vec's pages fault in
                 // on first touch.
                 rgba.par_chunks_mut(1 << 16)
