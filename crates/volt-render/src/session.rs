@@ -190,6 +190,13 @@ pub trait Backend {
         frees: &[u32],
         loads: &[(u32, u32)],
     ) -> Result<PageReport, SessionError>;
+    /// Whether paging `node` decodes it on the host, which is what prefetching does ahead: a
+    /// backend that copies some bricks straight from the file says no for those, and they
+    /// are not prefetched. The default: every brick is decoded.
+    fn decodes(&self, vol: &Volume, node: u32) -> bool {
+        let _ = (vol, node);
+        true
+    }
     /// [`Backend::page`], given bricks already decoded by the prefetcher (taken out of
     /// `ready` when used); returns the report and how many loads came from `ready`. The
     /// default decodes everything itself.
@@ -937,6 +944,7 @@ impl<B: Backend> Session<B> {
                 let cam = self.scene.camera.camera_at(f);
                 wanted.extend(self.wanted(&cam));
             }
+            wanted.retain(|&n| self.backend.decodes(&self.vol, n));
             let resident = &self.blocks_of;
             if let Some(p) = self.prefetch.as_mut() {
                 p.request(wanted, resident);

@@ -952,7 +952,8 @@ impl Pager {
 
     /// Re-launches the paging kernel on the staging buffers as they are (already filled),
     /// `bricks` bricks in total: the transfer alone, for benchmarks. Every slot must have been
-    /// filled by an earlier upload (the voxels are whatever is there).
+    /// filled by an earlier upload (the voxels are whatever is there; slots of bricks copied
+    /// straight from a registered mapping were never written in host staging).
     pub(crate) fn repage(
         &mut self,
         gpu: &Gpu,

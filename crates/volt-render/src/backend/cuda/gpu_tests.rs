@@ -349,7 +349,6 @@ mod tests {
     #[test]
     #[ignore = "needs a CUDA GPU: run by scripts/gpu/run_all.sh"]
     fn gpu_direct_paging_equals_staging() {
-        use super::super::cache::grid_within;
         use super::super::{decode_brick_f32, raw_f32_payload, BrickCache, CudaBackend, Pager};
         use volt_format::{MappedFile, VoltIndex};
         let work = env_path("VOLT_GPU_WORK")
@@ -394,7 +393,9 @@ mod tests {
             raw > 0 && raw < nodes as u64,
             "the volume must mix raw and other bricks: {raw} of {nodes}"
         );
-        let grid = grid_within(nodes, gpu.info().max_block_grid(32));
+        // one block per node (grid_within rounds down to what a budget holds)
+        let grid = crate::pagetable::BlockPool::grid_for(nodes, gpu.info().max_block_grid(32))
+            .expect("a grid of one block per node");
         let upload = |direct: bool| -> Vec<Vec<u32>> {
             let mut cache = BrickCache::new(&gpu, 32, grid).unwrap();
             // 8 bricks a buffer: several chunks, each mixing both kinds

@@ -426,9 +426,9 @@ pub enum PagerPriority {
 /// copies into staging (55 GB/s against 39, GPU run 23) the CPU copy is what limits paging.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum DirectPaging {
-    /// When the file has raw f32 bricks and is at most a quarter of the host's memory
-    /// (registering pins all of it, and reads in what is not cached yet); staging where the
-    /// driver refuses.
+    /// When the file has raw f32 bricks and is at most a quarter of the memory this process
+    /// may use ([`host_memory_bytes`]; registering pins all of it at start-up, reading in what
+    /// is not cached yet); staging where the driver refuses.
     Auto,
     /// Whenever the file has raw f32 bricks; an error where the driver refuses.
     On,
@@ -468,12 +468,24 @@ impl DirectPaging {
     }
 }
 
-/// The host's physical memory (`MemTotal` of /proc/meminfo), where it can be read.
+/// The memory this process may use: the host's (`MemTotal` of /proc/meminfo) or its cgroup's
+/// limit (`memory.max`, cgroup v2: a batch job's), whichever is smaller; None where neither
+/// can be read. Pinned page-cache pages count against a cgroup's limit.
 pub fn host_memory_bytes() -> Option<u64> {
-    let info = std::fs::read_to_string("/proc/meminfo").ok()?;
-    let line = info.lines().find(|l| l.starts_with("MemTotal:"))?;
-    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    kib.checked_mul(1024)
+    let total = std::fs::read_to_string("/proc/meminfo")
+        .ok()
+        .and_then(|info| {
+            let line = info.lines().find(|l| l.starts_with("MemTotal:"))?;
+            let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+            kib.checked_mul(1024)
+        });
+    let cgroup = std::fs::read_to_string("/sys/fs/cgroup/memory.max")
+        .ok()
+        .and_then(|v| v.trim().parse::<u64>().ok());
+    match (total, cgroup) {
+        (Some(t), Some(c)) => Some(t.min(c)),
+        (t, c) => t.or(c),
+    }
 }
 
 impl PagerPriority {

@@ -304,6 +304,17 @@ pub struct Renderer {
     /// `image_host`'s own event is never recorded and waiting on it returns at once.) None
     /// when the last kernel queued no copy: then `read` copies synchronously.
     download: Option<(usize, CudaEvent)>,
+    /// The stream the downloads are queued on: [`Renderer`]'s `Drop` waits for it, since freeing
+    /// `image_host` does not wait for a copy into it (its own event is never recorded).
+    stream: std::sync::Arc<cudarc::driver::CudaStream>,
+}
+
+impl Drop for Renderer {
+    fn drop(&mut self) {
+        if self.image_host.is_some() {
+            let _ = self.stream.synchronize();
+        }
+    }
 }
 
 /// Whether `index`'s volume has missing voxels, i.e. [`Renderer::missing_voxels`] must be on:
@@ -457,6 +468,7 @@ impl Renderer {
             block: block_from_env(),
             image_host: None,
             download: None,
+            stream: gpu.stream.clone(),
         })
     }
 

@@ -202,6 +202,10 @@ impl Backend for CudaBackend {
 
     /// [`Backend::page`] with the bricks the prefetcher decoded ahead copied instead of
     /// decoded.
+    fn decodes(&self, vol: &Volume, node: u32) -> bool {
+        !self.pages_direct() || super::raw_f32_payload(&vol.index, vol.map.bytes(), node).is_none()
+    }
+
     fn page_ready(
         &mut self,
         vol: &Volume,
