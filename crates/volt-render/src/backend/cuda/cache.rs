@@ -1004,9 +1004,10 @@ impl Pager {
 /// `filled` slots' voxels from the pinned buffer into its device copy, one DMA copy per run of
 /// `direct` bricks adjacent in the registered file mapping into the slots after those, then
 /// the paging kernel from there into the cache, then `done` recorded and the buffer marked in
-/// flight (also when a copy or the launch fails, since copies are queued by then). Copy and kernel run in stream order, one after the other; reading mapped
-/// host memory from the kernel instead reached 79 % of the copy engine's rate on H100, the
-/// copy followed by a kernel of one block per brick 72 % (docs/BENCHMARKS.md, GPU runs 1–2),
+/// flight (also when a copy or the launch fails, since copies are queued by then). Copies and
+/// kernel run in stream order, one after the other; reading mapped host memory from the kernel
+/// instead reached 79 % of the copy engine's rate on H100, the copy followed by a kernel of one
+/// block per brick 72 % (docs/BENCHMARKS.md, GPU runs 1–2),
 /// which is why the kernel now splits bricks over up to 16 blocks ([`pager_split`]; not yet
 /// measured on a GPU).
 fn launch_chunk(
@@ -1079,8 +1080,8 @@ fn launch_chunk(
 
 /// Queues DMA copies of `direct` (each one brick's texels, inside the pager's registered
 /// mapping, checked by [`Pager::upload_from`]) into `buf`'s device copy from float `at` on,
-/// one copy per run of bricks adjacent in the file (the brick table stores payloads in node
-/// order, so a cut's siblings often are).
+/// one copy per run of bricks adjacent in the file (rare in files written by parallel workers,
+/// which store payloads in the order they finish them: GPU run 24).
 fn copy_direct(
     stream: &Arc<CudaStream>,
     buf: &Staging,

@@ -468,9 +468,10 @@ impl DirectPaging {
     }
 }
 
-/// The memory this process may use: the host's (`MemTotal` of /proc/meminfo) or its cgroup's
-/// limit (`memory.max`, cgroup v2: a batch job's), whichever is smaller; None where neither
-/// can be read. Pinned page-cache pages count against a cgroup's limit.
+/// The memory this process may use: the host's (`MemTotal` of /proc/meminfo) or the smallest
+/// `memory.max` of its cgroup (v2) and the cgroup's ancestors (a batch job's or a container's
+/// limit), whichever is smaller; None where neither can be read. Pinned page-cache pages count
+/// against a cgroup's limit.
 pub fn host_memory_bytes() -> Option<u64> {
     let total = std::fs::read_to_string("/proc/meminfo")
         .ok()
@@ -479,13 +480,36 @@ pub fn host_memory_bytes() -> Option<u64> {
             let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
             kib.checked_mul(1024)
         });
-    let cgroup = std::fs::read_to_string("/sys/fs/cgroup/memory.max")
-        .ok()
-        .and_then(|v| v.trim().parse::<u64>().ok());
+    let own = std::fs::read_to_string("/proc/self/cgroup").unwrap_or_default();
+    let cgroup = cgroup_dirs(&own)
+        .iter()
+        .filter_map(|d| std::fs::read_to_string(format!("/sys/fs/cgroup{d}/memory.max")).ok())
+        .filter_map(|v| v.trim().parse::<u64>().ok())
+        .min();
     match (total, cgroup) {
         (Some(t), Some(c)) => Some(t.min(c)),
         (t, c) => t.or(c),
     }
+}
+
+/// The cgroup v2 folders whose `memory.max` bound this process, given /proc/self/cgroup: its
+/// own (the `0::PATH` line) and every ancestor, up to the root of the hierarchy as mounted.
+fn cgroup_dirs(proc_self_cgroup: &str) -> Vec<String> {
+    let Some(path) = proc_self_cgroup
+        .lines()
+        .find_map(|l| l.strip_prefix("0::"))
+        .map(|p| p.trim().trim_end_matches('/'))
+    else {
+        return vec![String::new()];
+    };
+    let mut dirs = vec![String::new()];
+    let mut at = String::new();
+    for part in path.split('/').filter(|p| !p.is_empty()) {
+        at.push('/');
+        at.push_str(part);
+        dirs.push(at.clone());
+    }
+    dirs
 }
 
 impl PagerPriority {
@@ -739,6 +763,27 @@ mod tests {
         assert!(!DirectPaging::On.wants(false, gib, Some(16 * gib)));
         assert!(!DirectPaging::Off.wants(true, gib, Some(16 * gib)));
         assert!(host_memory_bytes().is_some_and(|m| m > 1 << 20));
+    }
+
+    #[test]
+    fn cgroup_folders_from_proc_self_cgroup() {
+        let v2 = "0::/system.slice/slurmstepd.scope/job_42\n";
+        assert_eq!(
+            cgroup_dirs(v2),
+            [
+                "",
+                "/system.slice",
+                "/system.slice/slurmstepd.scope",
+                "/system.slice/slurmstepd.scope/job_42"
+            ]
+        );
+        // a container's namespace: its own cgroup is the root
+        assert_eq!(cgroup_dirs("0::/\n"), [""]);
+        // cgroup v1 only: no 0:: line, only the mount's root is tried
+        assert_eq!(
+            cgroup_dirs("4:memory:/user.slice\n1:name=systemd:/x\n"),
+            [""]
+        );
     }
 
     #[test]

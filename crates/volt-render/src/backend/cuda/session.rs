@@ -200,12 +200,13 @@ impl Backend for CudaBackend {
         })
     }
 
-    /// [`Backend::page`] with the bricks the prefetcher decoded ahead copied instead of
-    /// decoded.
+    /// Not the raw f32 bricks of a registered mapping: the pager copies those from the file.
     fn decodes(&self, vol: &Volume, node: u32) -> bool {
         !self.pages_direct() || super::raw_f32_payload(&vol.index, vol.map.bytes(), node).is_none()
     }
 
+    /// [`Backend::page`] with the bricks the prefetcher decoded ahead copied instead of
+    /// decoded.
     fn page_ready(
         &mut self,
         vol: &Volume,
