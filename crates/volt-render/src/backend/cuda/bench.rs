@@ -21,8 +21,8 @@ use volt_format::page_table::DeviceGeometry;
 use volt_format::{BrickKind, MappedFile, VoltIndex};
 
 use super::{
-    driver_err, BrickCache, CudaError, Gpu, Pager, RayGen, RenderKernel, Renderer, VolumeTexture,
-    BLOCK_SHAPES,
+    driver_err, BrickCache, CudaError, Gpu, Pager, PagerStats, RayGen, RenderKernel, Renderer,
+    VolumeTexture, BLOCK_SHAPES,
 };
 use crate::backend::RenderParams;
 use crate::camera::fit_view;
@@ -262,49 +262,41 @@ pub fn bench_paging(
                 .enumerate()
                 .map(|(b, &i)| (b as u32, i))
                 .collect();
-            let mut stored = Vec::new();
-            let mut voxel = Vec::new();
-            let mut stored_bytes = 0;
-            for r in 0..total {
-                gpu.synchronize()?;
-                let t = Instant::now();
-                let s = pager.upload(gpu, &mut cache, &index, map.bytes(), &loads)?;
-                gpu.synchronize()?;
-                let ms = t.elapsed().as_secs_f64() * 1e3;
-                stored_bytes = s.stored_bytes;
-                if r >= opts.warmup {
-                    stored.push(gbps(s.stored_bytes, ms));
-                    voxel.push(gbps(s.bytes, ms));
-                }
-            }
+            // `total` uploads of `loads`, each timed from an idle device to its completion.
+            let mut passes = |pager: &mut Pager| -> Result<Vec<(PagerStats, f64)>, CudaError> {
+                (0..total)
+                    .map(|_| {
+                        gpu.synchronize()?;
+                        let t = Instant::now();
+                        let s = pager.upload(gpu, &mut cache, &index, map.bytes(), &loads)?;
+                        gpu.synchronize()?;
+                        Ok((s, t.elapsed().as_secs_f64() * 1e3))
+                    })
+                    .collect()
+            };
+            let staged = passes(&mut pager)?;
+            let stored_bytes = staged.last().map_or(0, |p| p.0.stored_bytes);
+            let timed = &staged[opts.warmup.min(staged.len())..];
+            let stored: Vec<f64> = timed
+                .iter()
+                .map(|(s, ms)| gbps(s.stored_bytes, *ms))
+                .collect();
+            let voxel: Vec<f64> = timed.iter().map(|(s, ms)| gbps(s.bytes, *ms)).collect();
             // SAFETY: `map` outlives the registration: unregistered below, on every path,
             // before `map` goes out of scope.
             let direct = match unsafe { pager.register_source(gpu, map.bytes()) } {
                 Err(e) => Err(e.to_string()),
                 Ok(register_s) => {
-                    let mut rates = Vec::new();
-                    let mut direct_bricks = 0;
-                    let r = (|| -> Result<(), CudaError> {
-                        for r in 0..total {
-                            gpu.synchronize()?;
-                            let t = Instant::now();
-                            let s = pager.upload(gpu, &mut cache, &index, map.bytes(), &loads)?;
-                            gpu.synchronize()?;
-                            let ms = t.elapsed().as_secs_f64() * 1e3;
-                            direct_bricks = s.direct_bricks;
-                            if r >= opts.warmup {
-                                rates.push(gbps(s.bytes, ms));
-                            }
-                        }
-                        Ok(())
-                    })();
+                    let r = passes(&mut pager);
                     let u = pager.unregister_source();
-                    r?;
+                    let direct = r?;
                     u?;
+                    let timed = &direct[opts.warmup.min(direct.len())..];
+                    let rates: Vec<f64> = timed.iter().map(|(s, ms)| gbps(s.bytes, *ms)).collect();
                     Ok(DirectBench {
                         register_s,
                         registered_bytes: map.bytes().len() as u64,
-                        direct_bricks,
+                        direct_bricks: direct.last().map_or(0, |p| p.0.direct_bricks),
                         voxel_gbps: Summary::of(&rates),
                     })
                 }
