@@ -163,6 +163,9 @@ pub struct PageReport {
     pub bytes: u64,
     /// Stored (file) bytes read.
     pub stored_bytes: u64,
+    /// Bricks copied by DMA straight from the file's mapping, not decoded on the host (the
+    /// CUDA backend's raw f32 bricks, `VOLT_PAGER_DIRECT`).
+    pub direct: u64,
 }
 
 /// Device times of a render (CUDA events on the render stream), where the backend has them.
@@ -303,6 +306,7 @@ impl Backend for CpuBackend {
             bricks: loads.len() as u64,
             bytes: loads.len() as u64 * vol.block_bytes(),
             stored_bytes: stored,
+            direct: 0,
         };
         Ok((report, taken))
     }
@@ -377,6 +381,9 @@ pub struct FrameStats {
     pub page_table_entries: usize,
     /// Uploads this frame whose bricks the prefetcher had decoded ahead (`--prefetch`).
     pub prefetched: u64,
+    /// Uploads this frame copied by DMA straight from the file's mapping instead of decoded
+    /// on the host (CUDA backend, raw f32 bricks; `VOLT_PAGER_DIRECT`).
+    pub uploads_direct: u64,
     /// Milliseconds of `page_ms` spent waiting for the prefetcher to finish bricks this
     /// frame needs that were queued or being decoded.
     pub prefetch_wait_ms: f64,
@@ -1039,6 +1046,7 @@ impl<B: Backend> Session<B> {
             missing_bricks: cut_stats.holes,
             page_table_entries: pt.len(),
             prefetched,
+            uploads_direct: page.direct,
             prefetch_wait_ms: wait_ms,
             render: rs.into(),
         };

@@ -433,13 +433,18 @@ mod tests {
             );
         }
         let vol = crate::session::Volume::open(&path).unwrap();
-        let backend = CudaBackend::new(gpu, &vol, grid).unwrap_or_else(|e| panic!("{e}"));
+        let mut backend = CudaBackend::new(gpu, &vol, grid).unwrap_or_else(|e| panic!("{e}"));
         let policy = std::env::var("VOLT_PAGER_DIRECT").unwrap_or_default();
         assert_eq!(
             backend.pages_direct(),
             policy != "off",
             "VOLT_PAGER_DIRECT={policy:?}: a small raw f32 file is registered unless off"
         );
+        // ... and says so in its paging report (the frame stats' `uploads_direct`).
+        use crate::session::Backend;
+        let report = backend.page(&vol, &[], &loads).unwrap();
+        assert_eq!(report.bricks, nodes as u64);
+        assert_eq!(report.direct, if backend.pages_direct() { raw } else { 0 });
         println!(
             "direct paging: {raw} of {nodes} bricks by DMA from the registered mapping, the rest through staging; every block equals the decoder's, bit for bit; the session's backend registers the file ({})",
             if policy.is_empty() { "auto" } else { &policy }

@@ -197,6 +197,7 @@ impl Backend for CudaBackend {
             bricks: s.bricks,
             bytes: s.bytes,
             stored_bytes: s.stored_bytes,
+            direct: s.direct_bricks,
         })
     }
 
@@ -233,6 +234,7 @@ impl Backend for CudaBackend {
                 bricks: s.bricks,
                 bytes: s.bytes,
                 stored_bytes: s.stored_bytes,
+                direct: s.direct_bricks,
             },
             taken,
         ))
