@@ -138,6 +138,8 @@ pub struct DirectBench {
     pub registered_bytes: u64,
     /// Bricks of a pass copied straight from the mapping (the rest went through staging).
     pub direct_bricks: u64,
+    /// DMA copies those took (runs of bricks adjacent in the file share one).
+    pub direct_copies: u64,
     /// Voxel (`f32`) bytes per second into the cache, GB/s.
     pub voxel_gbps: Summary,
 }
@@ -297,6 +299,7 @@ pub fn bench_paging(
                         register_s,
                         registered_bytes: map.bytes().len() as u64,
                         direct_bricks: direct.last().map_or(0, |p| p.0.direct_bricks),
+                        direct_copies: direct.last().map_or(0, |p| p.0.direct_copies),
                         voxel_gbps: Summary::of(&rates),
                     })
                 }

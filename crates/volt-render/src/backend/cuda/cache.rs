@@ -367,6 +367,9 @@ pub struct PagerStats {
     /// Bricks copied by DMA straight from the registered file mapping
     /// ([`Pager::register_source`]), not through staging.
     pub direct_bricks: u64,
+    /// DMA copies those took: one per run of bricks adjacent in the file and in a chunk
+    /// ([`adjacent_runs`]); `direct_bricks / direct_copies` is the mean copy in bricks.
+    pub direct_copies: u64,
 }
 
 impl std::ops::AddAssign for PagerStats {
@@ -378,6 +381,7 @@ impl std::ops::AddAssign for PagerStats {
         self.fill_s += o.fill_s;
         self.wait_s += o.wait_s;
         self.direct_bricks += o.direct_bricks;
+        self.direct_copies += o.direct_copies;
     }
 }
 
@@ -808,7 +812,7 @@ impl Pager {
             }
             stats.fill_s += t.elapsed().as_secs_f64();
             let sources: Vec<&[u8]> = copied.iter().map(|c| c.1).collect();
-            launch_chunk(
+            stats.direct_copies += launch_chunk(
                 gpu,
                 &self.stream,
                 buf,
@@ -816,7 +820,7 @@ impl Pager {
                 self.brick,
                 filled.len(),
                 &sources,
-            )?;
+            )? as u64;
             stats.direct_bricks += sources.len() as u64;
             self.next = (self.next + 1) % self.ring.len();
             for &b in chunk {
@@ -874,6 +878,14 @@ impl Pager {
                 )));
             }
         }
+        // In file order: raw payloads adjacent in the file land in adjacent slots of a chunk
+        // and go in one DMA copy (a 1 MiB copy from the registered mapping reached 47.7 GB/s,
+        // 8 MiB 54.3 of the link's 55.2: GPU run 24), and the CPU's reads of the others move
+        // forward through the mapping. Which block a node goes to is the caller's; the order
+        // of the slots is the pager's.
+        let mut loads = loads.to_vec();
+        loads.sort_by_key(|&(_, node)| index.bricks[node as usize].offset);
+        let loads = &loads[..];
         let n = index.geometry.brick_voxels();
         let taken: Vec<Option<crate::store::Decoded>> = loads
             .iter()
@@ -1004,7 +1016,8 @@ impl Pager {
 /// `filled` slots' voxels from the pinned buffer into its device copy, one DMA copy per run of
 /// `direct` bricks adjacent in the registered file mapping into the slots after those, then
 /// the paging kernel from there into the cache, then `done` recorded and the buffer marked in
-/// flight (also when a copy or the launch fails, since copies are queued by then). Copies and
+/// flight (also when a copy or the launch fails, since copies are queued by then); returns the
+/// number of copies from the mapping. Copies and
 /// kernel run in stream order, one after the other; reading mapped host memory from the kernel
 /// instead reached 79 % of the copy engine's rate on H100, the copy followed by a kernel of one
 /// block per brick 72 % (docs/BENCHMARKS.md, GPU runs 1–2),
@@ -1018,7 +1031,7 @@ fn launch_chunk(
     brick: u32,
     filled: usize,
     direct: &[&[u8]],
-) -> Result<(), CudaError> {
+) -> Result<usize, CudaError> {
     let n = (brick as usize).pow(3);
     let k = filled + direct.len();
     if filled > 0 {
@@ -1033,16 +1046,18 @@ fn launch_chunk(
             .memcpy_htod(&host[..len], &mut buf.dev_stage.slice_mut(..len))
             .map_err(|e| driver_err("copying staging to the device", e))?;
     }
-    let copied = copy_direct(stream, buf, filled * n, direct);
-    if let Err(e) = copied {
-        // Copies before the failed one are queued: the buffer is in flight until they ran.
-        if buf.done.record(stream).is_err() {
-            let _ = stream.synchronize();
-        } else {
-            buf.in_flight = true;
+    let copies = match copy_direct(stream, buf, filled * n, direct) {
+        Ok(c) => c,
+        Err(e) => {
+            // Copies before the failed one are queued: the buffer is in flight until they ran.
+            if buf.done.record(stream).is_err() {
+                let _ = stream.synchronize();
+            } else {
+                buf.in_flight = true;
+            }
+            return Err(e);
         }
-        return Err(e);
-    }
+    };
     let surf = cache.surface();
     let block = pager_block(brick);
     let mut launch = stream.launch_builder(&gpu.kernels.pager);
@@ -1075,21 +1090,33 @@ fn launch_chunk(
             return Err(driver_err("recording a staging event", e));
         }
     }
-    launched
+    launched.map(|()| copies)
+}
+
+/// Runs of slices adjacent in memory, in order: `(start, bytes)` of each, one DMA copy apiece.
+fn adjacent_runs(slices: &[&[u8]]) -> Vec<(*const u8, usize)> {
+    let mut runs: Vec<(*const u8, usize)> = Vec::new();
+    for d in slices {
+        match runs.last_mut() {
+            Some((start, len)) if start.wrapping_add(*len) == d.as_ptr() => *len += d.len(),
+            _ => runs.push((d.as_ptr(), d.len())),
+        }
+    }
+    runs
 }
 
 /// Queues DMA copies of `direct` (each one brick's texels, inside the pager's registered
 /// mapping, checked by [`Pager::upload_from`]) into `buf`'s device copy from float `at` on,
-/// one copy per run of bricks adjacent in the file (rare in files written by parallel workers,
-/// which store payloads in the order they finish them: GPU run 24).
+/// one copy per run of bricks adjacent in the file ([`adjacent_runs`]; the pager puts a
+/// chunk's bricks in file order); returns the number of copies.
 fn copy_direct(
     stream: &Arc<CudaStream>,
     buf: &Staging,
     at: usize,
     direct: &[&[u8]],
-) -> Result<(), CudaError> {
+) -> Result<usize, CudaError> {
     if direct.is_empty() {
-        return Ok(());
+        return Ok(0);
     }
     let total: usize = direct.iter().map(|d| d.len()).sum();
     if at * 4 + total > buf.dev_stage.len() * 4 {
@@ -1099,17 +1126,10 @@ fn copy_direct(
             buf.dev_stage.len()
         )));
     }
+    let runs = adjacent_runs(direct);
     let (base, _guard) = buf.dev_stage.device_ptr(stream);
     let mut dst = base + (at * 4) as u64;
-    let mut t = 0;
-    while t < direct.len() {
-        let start = direct[t].as_ptr();
-        let mut len = direct[t].len();
-        let mut u = t + 1;
-        while u < direct.len() && direct[u].as_ptr() == start.wrapping_add(len) {
-            len += direct[u].len();
-            u += 1;
-        }
+    for &(start, len) in &runs {
         // SAFETY: [start, start + len) lies in the registered, page-locked file mapping (each
         // brick checked by `upload_from`, runs only joined where adjacent), which stays mapped
         // until the pager is dropped after waiting for its copies; [dst, dst + len) lies in
@@ -1126,9 +1146,8 @@ fn copy_direct(
         .result()
         .map_err(|e| driver_err("copying bricks from the registered file mapping", e))?;
         dst += len as u64;
-        t = u;
     }
-    Ok(())
+    Ok(runs.len())
 }
 
 impl Drop for Pager {
@@ -1461,6 +1480,30 @@ mod tests {
                 Err(CudaError::Misuse(_))
             ));
         }
+    }
+
+    /// One DMA copy per run: slices are joined only where one ends where the next begins.
+    #[test]
+    fn adjacent_runs_join_only_touching_slices() {
+        let buf = [0u8; 64];
+        let p = buf.as_ptr();
+        // [0,8) [8,16) touch; [20,24) does not; [24,32) touches it; [0,8) again is not after 32
+        let s: Vec<&[u8]> = vec![
+            &buf[0..8],
+            &buf[8..16],
+            &buf[20..24],
+            &buf[24..32],
+            &buf[0..8],
+        ];
+        let runs = adjacent_runs(&s);
+        let got: Vec<(usize, usize)> = runs
+            .iter()
+            .map(|&(a, l)| (a as usize - p as usize, l))
+            .collect();
+        assert_eq!(got, vec![(0, 16), (20, 12), (0, 8)]);
+        assert!(adjacent_runs(&[]).is_empty());
+        // out of order: adjacent, but the later one first, is two runs
+        assert_eq!(adjacent_runs(&[&buf[8..16], &buf[0..8]]).len(), 2);
     }
 
     /// Exactly the raw f32 data bricks may skip the decoder, and their payload is then the

@@ -152,10 +152,11 @@ mod tests {
             );
             match (&d.direct, &d.direct_error) {
                 (Some(x), _) => println!(
-                    "paging from the registered mapping of {} ({} of {} bricks by DMA from it): {:.2} GB/s voxels = {:.1} % of pinned cuMemcpy; registering {} MiB took {:.3} s",
+                    "paging from the registered mapping of {} ({} of {} bricks by DMA from it, in {} copies): {:.2} GB/s voxels = {:.1} % of pinned cuMemcpy; registering {} MiB took {:.3} s",
                     volt.display(),
                     x.direct_bricks,
                     d.bricks,
+                    x.direct_copies,
                     x.voxel_gbps.median,
                     100.0 * x.voxel_gbps.median / paging.memcpy_gbps.median,
                     x.registered_bytes >> 20,
@@ -408,6 +409,20 @@ mod tests {
                 .upload(&gpu, &mut cache, &index, bytes, &loads)
                 .unwrap();
             assert_eq!(st.direct_bricks, if direct { raw } else { 0 });
+            // The pager puts bricks in file order, so payloads adjacent in the file (a
+            // single-threaded writer stores them in node order) share copies.
+            if direct {
+                assert!(
+                    st.direct_copies > 0 && st.direct_copies < st.direct_bricks,
+                    "{} copies for {} direct bricks",
+                    st.direct_copies,
+                    st.direct_bricks
+                );
+                println!(
+                    "direct: {} bricks in {} copies",
+                    st.direct_bricks, st.direct_copies
+                );
+            }
             assert_eq!(st.bricks, nodes as u64);
             (0..nodes)
                 .map(|b| {
