@@ -10,7 +10,9 @@
 //! straight into a free buffer, then one DMA copy moves the buffer's filled slots to a device
 //! copy and one paging-kernel launch copies those into the cache, up to 16 thread blocks per
 //! brick. While the GPU pages one buffer the CPU fills the next, so decoding and transfer
-//! overlap. Copies and kernels run on the pager's own stream, ordered against the [`Gpu`]'s by
+//! overlap. Copies and kernels run on the pager's own two streams, chunks alternating between
+//! them so that one chunk's copy runs while the chunk before is paged (on one stream the copy
+//! engine idled during each paging kernel), ordered against the [`Gpu`]'s by
 //! events ([`Pager::overlap`]): by default an upload follows the work queued before it and the
 //! device's stream waits for it, so a render launched after an upload sees the new bricks (the
 //! texture cache is coherent again once the paging kernel has finished); a deferred upload is
@@ -398,6 +400,12 @@ pub struct Pager {
     /// the work queued on the device's stream before it and that stream waits for the upload
     /// ([`Pager::overlap`] relaxes both), so callers see one order of operations.
     stream: Arc<CudaStream>,
+    /// The second stream: every other chunk's copies and paging kernel, so that a chunk's copy
+    /// overlaps the paging kernel of the chunk before. It joins `stream` at the start of each
+    /// upload and `stream` joins it at the end, so outside an upload the pager is one stream.
+    stream2: Arc<CudaStream>,
+    /// Chunks launched so far: chunk `c` runs on `stream` when `c` is even.
+    chunks: u64,
     brick: u32,
     slots: usize,
     ring: Vec<Staging>,
@@ -527,9 +535,18 @@ impl Pager {
         stream
             .join(&gpu.stream)
             .map_err(|e| driver_err("ordering the pager's stream", e))?;
+        let stream2 = gpu
+            .ctx
+            .new_stream_with_priority(gpu.pager_priority)
+            .map_err(|e| driver_err("creating the pager's second stream", e))?;
+        stream2
+            .join(&stream)
+            .map_err(|e| driver_err("ordering the pager's second stream", e))?;
         Ok(Pager {
             ctx,
             stream,
+            stream2,
+            chunks: 0,
             brick,
             slots,
             ring,
@@ -615,11 +632,23 @@ impl Pager {
         self.direct.is_some()
     }
 
-    /// Waits for everything queued on the pager's stream.
+    /// Waits for everything queued on the pager's streams.
     pub fn synchronize(&self) -> Result<(), CudaError> {
-        self.stream
-            .synchronize()
-            .map_err(|e| driver_err("synchronising the pager's stream", e))
+        let a = self.stream.synchronize();
+        let b = self.stream2.synchronize();
+        a.and(b)
+            .map_err(|e| driver_err("synchronising the pager's streams", e))
+    }
+
+    /// The stream of the next chunk (alternating, see `stream2`).
+    fn chunk_stream(&mut self) -> Arc<CudaStream> {
+        let s = if self.chunks % 2 == 0 {
+            &self.stream
+        } else {
+            &self.stream2
+        };
+        self.chunks += 1;
+        s.clone()
     }
 
     /// Sets how the next uploads are ordered against the device's stream.
@@ -638,19 +667,28 @@ impl Pager {
         Ok(())
     }
 
-    /// Before an upload: unless concurrent, the pager's stream waits for the device's.
+    /// Before an upload: unless concurrent, the pager's stream waits for the device's; the
+    /// second stream waits for the first (which holds all earlier uploads, see `end`), so that
+    /// an upload into a block reused since an earlier upload lands after it.
     fn begin(&mut self, gpu: &Gpu) -> Result<(), CudaError> {
         if !self.overlap.concurrent {
             self.stream
                 .join(&gpu.stream)
                 .map_err(|e| driver_err("ordering the uploads after earlier work", e))?;
         }
+        self.stream2
+            .join(&self.stream)
+            .map_err(|e| driver_err("ordering the pager's second stream", e))?;
+        self.chunks = 0;
         Ok(())
     }
 
     /// After an upload: the device's stream waits for it now, or at the next
     /// [`Pager::join_into`] when deferred.
     fn end(&mut self, gpu: &Gpu) -> Result<(), CudaError> {
+        self.stream
+            .join(&self.stream2)
+            .map_err(|e| driver_err("joining the pager's streams", e))?;
         let e = self
             .stream
             .record_event(None)
@@ -812,15 +850,10 @@ impl Pager {
             }
             stats.fill_s += t.elapsed().as_secs_f64();
             let sources: Vec<&[u8]> = copied.iter().map(|c| c.1).collect();
-            stats.direct_copies += launch_chunk(
-                gpu,
-                &self.stream,
-                buf,
-                cache,
-                self.brick,
-                filled.len(),
-                &sources,
-            )? as u64;
+            let stream = self.chunk_stream();
+            let buf = &mut self.ring[self.next];
+            stats.direct_copies +=
+                launch_chunk(gpu, &stream, buf, cache, self.brick, filled.len(), &sources)? as u64;
             stats.direct_bricks += sources.len() as u64;
             self.next = (self.next + 1) % self.ring.len();
             for &b in chunk {
@@ -998,7 +1031,9 @@ impl Pager {
                     block += 1;
                     queue[4 * j..4 * j + 4].copy_from_slice(bytemuck::cast_slice(&[u]));
                 }
-                launch_chunk(gpu, &self.stream, buf, cache, self.brick, k, &[])?;
+                let stream = self.chunk_stream();
+                let buf = &mut self.ring[self.next];
+                launch_chunk(gpu, &stream, buf, cache, self.brick, k, &[])?;
                 self.next = (self.next + 1) % self.ring.len();
                 left -= k;
                 launches += 1;
@@ -1160,6 +1195,7 @@ impl Drop for Pager {
             }
         }
         let _ = self.stream.synchronize();
+        let _ = self.stream2.synchronize();
     }
 }
 

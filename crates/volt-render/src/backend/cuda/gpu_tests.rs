@@ -405,6 +405,21 @@ mod tests {
                 // SAFETY: `map` outlives `pager` (dropped at the end of this closure).
                 unsafe { pager.register_source(&gpu, bytes) }.unwrap_or_else(|e| panic!("{e}"));
             }
+            // Garbage into every block first, deferred and concurrent (nothing orders it
+            // against the device's stream): the upload below must still land after it,
+            // although chunks of both alternate between the pager's two streams.
+            let all: Vec<u32> = (0..nodes).collect();
+            pager.overlap(super::super::Overlap {
+                concurrent: true,
+                deferred: true,
+            });
+            pager
+                .upload_with(&gpu, &mut cache, &all, |i, out| {
+                    out.fill(-1.0 - i as f32);
+                    Ok(())
+                })
+                .unwrap();
+            pager.overlap(super::super::Overlap::default());
             let st = pager
                 .upload(&gpu, &mut cache, &index, bytes, &loads)
                 .unwrap();
