@@ -1052,12 +1052,11 @@ impl Pager {
 /// `direct` bricks adjacent in the registered file mapping into the slots after those, then
 /// the paging kernel from there into the cache, then `done` recorded and the buffer marked in
 /// flight (also when a copy or the launch fails, since copies are queued by then); returns the
-/// number of copies from the mapping. Copies and
-/// kernel run in stream order, one after the other; reading mapped host memory from the kernel
-/// instead reached 79 % of the copy engine's rate on H100, the copy followed by a kernel of one
-/// block per brick 72 % (docs/BENCHMARKS.md, GPU runs 1–2),
-/// which is why the kernel now splits bricks over up to 16 blocks ([`pager_split`]; not yet
-/// measured on a GPU).
+/// number of copies from the mapping. Copies and kernel run in `stream`'s order, one after the
+/// other (the next chunk goes on the pager's other stream, so its copy overlaps this kernel);
+/// reading mapped host memory from the kernel instead reached 79 % of the copy engine's rate on
+/// H100, the copy followed by a kernel of one block per brick 72 % (docs/BENCHMARKS.md, GPU
+/// runs 1–2), which is why the kernel splits bricks over up to 16 blocks ([`pager_split`]).
 fn launch_chunk(
     gpu: &Gpu,
     stream: &Arc<CudaStream>,
