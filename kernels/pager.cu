@@ -37,3 +37,36 @@ extern "C" __global__ void volt_pager(cudaSurfaceObject_t surf, const float* __r
         }
     }
 }
+
+// Raw integer bricks copied by DMA straight from the registered file mapping (cache.rs
+// `raw_payload`: no codec, no quantisation, no missing code), converted here as the CPU's
+// decoder converts them (store.rs `decode_voxels_into`: the value as f32, rounded to nearest).
+// `staging` holds the queue's bricks packed at B³·width bytes each; `kind` is the stored type:
+// 1 u8, 2 u16, 3 i16, 4 u32 (cache.rs `DirectKind`). Little-endian, like the file.
+extern "C" __global__ void volt_pager_typed(cudaSurfaceObject_t surf,
+                                            const unsigned char* __restrict__ staging,
+                                            const VoltUpload* __restrict__ queue,
+                                            unsigned int brick, unsigned int kind) {
+    const VoltUpload job = queue[blockIdx.x];
+    const size_t n = (size_t)brick * brick * brick;
+    const size_t width = kind == 1 ? 1 : (kind == 4 ? 4 : 2);
+    const unsigned char* __restrict__ src = staging + (size_t)job.slot * n * width;
+    const unsigned int rows = brick * brick;
+    const unsigned int ox = job.bx * brick, oy = job.by * brick, oz = job.bz * brick;
+    for (unsigned int row = blockIdx.y * blockDim.y + threadIdx.y; row < rows;
+         row += gridDim.y * blockDim.y) {
+        const unsigned int y = row % brick, z = row / brick;
+        const size_t r = (size_t)row * brick;
+        for (unsigned int x = threadIdx.x; x < brick; x += blockDim.x) {
+            float v;
+            switch (kind) {
+                case 1: v = (float)src[r + x]; break;
+                case 2: v = (float)reinterpret_cast<const unsigned short*>(src)[r + x]; break;
+                case 3: v = (float)reinterpret_cast<const short*>(src)[r + x]; break;
+                default: v = __uint2float_rn(reinterpret_cast<const unsigned int*>(src)[r + x]); break;
+            }
+            surf3Dwrite(v, surf, (int)((ox + x) * sizeof(float)), (int)(oy + y), (int)(oz + z),
+                        cudaBoundaryModeTrap);
+        }
+    }
+}

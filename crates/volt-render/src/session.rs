@@ -164,7 +164,7 @@ pub struct PageReport {
     /// Stored (file) bytes read.
     pub stored_bytes: u64,
     /// Bricks copied by DMA straight from the file's mapping, not decoded on the host (the
-    /// CUDA backend's raw f32 bricks, `VOLT_PAGER_DIRECT`).
+    /// CUDA backend's raw bricks, `VOLT_PAGER_DIRECT`).
     pub direct: u64,
 }
 
@@ -382,7 +382,7 @@ pub struct FrameStats {
     /// Uploads this frame whose bricks the prefetcher had decoded ahead (`--prefetch`).
     pub prefetched: u64,
     /// Uploads this frame copied by DMA straight from the file's mapping instead of decoded
-    /// on the host (CUDA backend, raw f32 bricks; `VOLT_PAGER_DIRECT`).
+    /// on the host (CUDA backend, raw bricks; `VOLT_PAGER_DIRECT`).
     pub uploads_direct: u64,
     /// Milliseconds of `page_ms` spent waiting for the prefetcher to finish bricks this
     /// frame needs that were queued or being decoded.

@@ -122,8 +122,8 @@ pub struct DecodeBench {
     pub stored_gbps: Summary,
     /// Voxel (`f32`) bytes per second into the cache, GB/s.
     pub voxel_gbps: Summary,
-    /// The same passes with the file's mapping registered ([`Pager::register_source`]): raw
-    /// f32 bricks by DMA straight from it. None where the driver refused (`direct_error`).
+    /// The same passes with the file's mapping registered ([`Pager::register_source`]):
+    /// raw bricks by DMA straight from it. None where the driver refused (`direct_error`).
     pub direct: Option<DirectBench>,
     /// Why the mapping could not be registered, if it could not.
     pub direct_error: Option<String>,

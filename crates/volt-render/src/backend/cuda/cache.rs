@@ -558,7 +558,7 @@ impl Pager {
     }
 
     /// Registers `bytes`, a read-only file mapping, with the driver, so that
-    /// [`Pager::upload_ready`] copies its raw f32 bricks ([`raw_f32_payload`]) to the device by
+    /// [`Pager::upload_ready`] copies its raw f32 bricks ([`raw_payload`]) to the device by
     /// DMA straight from it (through no staging buffer and no CPU copy). Replaces an earlier
     /// registration. Returns the seconds registering took: it pins every page of `bytes`, reading
     /// in what is not in the page cache yet, so it costs about one read of the file.
@@ -741,30 +741,31 @@ impl Pager {
     where
         F: Fn(usize, &mut [f32]) -> Result<(), CudaError> + Sync,
     {
-        self.upload_from(gpu, cache, blocks, &[], fill)
+        self.upload_from(gpu, cache, blocks, &[], DirectKind::F32, fill)
     }
 
-    /// [`Pager::upload_with`], where `direct[i]`, when given, holds brick `i`'s `B³` texels
-    /// as little-endian f32 inside the registered range, copied by DMA from there (`fill` is
-    /// not called for it). `direct` may be shorter than `blocks` (missing entries are `None`).
+    /// [`Pager::upload_with`], where `direct[i]`, when given, holds brick `i`'s `B³` voxels
+    /// as `kind` (little-endian) inside the registered range, copied by DMA from there (`fill`
+    /// is not called for it). `direct` may be shorter than `blocks` (missing entries are `None`).
     fn upload_from<F>(
         &mut self,
         gpu: &Gpu,
         cache: &mut BrickCache,
         blocks: &[u32],
         direct: &[Option<&[u8]>],
+        kind: DirectKind,
         fill: F,
     ) -> Result<PagerStats, CudaError>
     where
         F: Fn(usize, &mut [f32]) -> Result<(), CudaError> + Sync,
     {
         let n = (self.brick as usize).pow(3);
+        let want = n * kind.width();
         for d in direct.iter().flatten() {
-            if d.len() != n * 4 || !self.direct.as_ref().is_some_and(|r| r.contains(d)) {
+            if d.len() != want || !self.direct.as_ref().is_some_and(|r| r.contains(d)) {
                 return Err(CudaError::Misuse(format!(
-                    "a direct brick of {} bytes outside the registered range (or not {} bytes)",
+                    "a direct brick of {} bytes outside the registered range (or not {want} bytes)",
                     d.len(),
-                    n * 4
                 )));
             }
         }
@@ -785,7 +786,7 @@ impl Pager {
         }
         let mut stats = PagerStats::default();
         self.begin(gpu)?;
-        let r = self.upload_chunks(gpu, cache, blocks, direct, &fill, &mut stats);
+        let r = self.upload_chunks(gpu, cache, blocks, direct, kind, &fill, &mut stats);
         // On every exit, later work on the device's stream follows what was queued (chunks
         // launched before an error still run, and their blocks are marked resident).
         let e = self.end(gpu);
@@ -794,12 +795,14 @@ impl Pager {
         Ok(stats)
     }
 
+    #[allow(clippy::too_many_arguments)] // private plumbing of upload_from's arguments
     fn upload_chunks<F>(
         &mut self,
         gpu: &Gpu,
         cache: &mut BrickCache,
         blocks: &[u32],
         direct: &[Option<&[u8]>],
+        kind: DirectKind,
         fill: &F,
         stats: &mut PagerStats,
     ) -> Result<(), CudaError>
@@ -842,8 +845,14 @@ impl Pager {
                 .map_err(|e| driver_err("pinned queue", e))?;
             let order = filled.iter().copied().chain(copied.iter().map(|c| c.0));
             for (slot, j) in order.enumerate() {
+                // Raw integer bricks are packed after the f32 slots at their own width, and
+                // `volt_pager_typed` reads the queue from its first one: slots count from 0.
+                let at = match kind {
+                    DirectKind::Int { .. } if slot >= filled.len() => slot - filled.len(),
+                    _ => slot,
+                };
                 let u = Upload {
-                    slot: slot as u32,
+                    slot: at as u32,
                     block: block_coords(cache.grid, chunk[j]),
                 };
                 queue[4 * slot..4 * slot + 4].copy_from_slice(bytemuck::cast_slice(&[u]));
@@ -852,8 +861,16 @@ impl Pager {
             let sources: Vec<&[u8]> = copied.iter().map(|c| c.1).collect();
             let stream = self.chunk_stream();
             let buf = &mut self.ring[self.next];
-            stats.direct_copies +=
-                launch_chunk(gpu, &stream, buf, cache, self.brick, filled.len(), &sources)? as u64;
+            stats.direct_copies += launch_chunk(
+                gpu,
+                &stream,
+                buf,
+                cache,
+                self.brick,
+                filled.len(),
+                &sources,
+                kind,
+            )? as u64;
             stats.direct_bricks += sources.len() as u64;
             self.next = (self.next + 1) % self.ring.len();
             for &b in chunk {
@@ -927,17 +944,18 @@ impl Pager {
         let blocks: Vec<u32> = loads.iter().map(|l| l.0).collect();
         // Raw f32 bricks of a registered mapping go by DMA from there (a decoded copy taken
         // from `ready` is not needed then).
+        let kind = DirectKind::of(index.meta.stored_dtype).unwrap_or(DirectKind::F32);
         let direct: Vec<Option<&[u8]>> = match &self.direct {
             Some(r) if r.contains(bytes) => loads
                 .iter()
-                .map(|&(_, node)| raw_f32_payload(index, bytes, node))
+                .map(|&(_, node)| raw_payload(index, bytes, node))
                 .collect(),
             _ => Vec::new(),
         };
         let from_ready = (0..loads.len())
             .filter(|&i| taken[i].is_some() && direct.get(i).is_none_or(|d| d.is_none()))
             .count() as u64;
-        let mut stats = self.upload_from(gpu, cache, &blocks, &direct, |i, out| match &taken[i] {
+        let mut stats = self.upload_from(gpu, cache, &blocks, &direct, kind, |i, out| match &taken[i] {
             Some(d) => {
                 out.copy_from_slice(d.voxels());
                 Ok(())
@@ -1033,7 +1051,16 @@ impl Pager {
                 }
                 let stream = self.chunk_stream();
                 let buf = &mut self.ring[self.next];
-                launch_chunk(gpu, &stream, buf, cache, self.brick, k, &[])?;
+                launch_chunk(
+                    gpu,
+                    &stream,
+                    buf,
+                    cache,
+                    self.brick,
+                    k,
+                    &[],
+                    DirectKind::F32,
+                )?;
                 self.next = (self.next + 1) % self.ring.len();
                 left -= k;
                 launches += 1;
@@ -1049,14 +1076,16 @@ impl Pager {
 
 /// Pages `filled + direct.len()` slots of `buf` (queue filled): one DMA copy of the first
 /// `filled` slots' voxels from the pinned buffer into its device copy, one DMA copy per run of
-/// `direct` bricks adjacent in the registered file mapping into the slots after those, then
-/// the paging kernel from there into the cache, then `done` recorded and the buffer marked in
+/// `direct` bricks adjacent in the registered file mapping into the slots after those (packed
+/// at `kind`'s width), then the paging kernel from there into the cache (`volt_pager`, and
+/// `volt_pager_typed` for raw integer bricks), then `done` recorded and the buffer marked in
 /// flight (also when a copy or the launch fails, since copies are queued by then); returns the
 /// number of copies from the mapping. Copies and kernel run in `stream`'s order, one after the
 /// other (the next chunk goes on the pager's other stream, so its copy overlaps this kernel);
 /// reading mapped host memory from the kernel instead reached 79 % of the copy engine's rate on
 /// H100, the copy followed by a kernel of one block per brick 72 % (docs/BENCHMARKS.md, GPU
 /// runs 1–2), which is why the kernel splits bricks over up to 16 blocks ([`pager_split`]).
+#[allow(clippy::too_many_arguments)] // private plumbing of upload_chunks' state
 fn launch_chunk(
     gpu: &Gpu,
     stream: &Arc<CudaStream>,
@@ -1065,6 +1094,7 @@ fn launch_chunk(
     brick: u32,
     filled: usize,
     direct: &[&[u8]],
+    kind: DirectKind,
 ) -> Result<usize, CudaError> {
     let n = (brick as usize).pow(3);
     let k = filled + direct.len();
@@ -1094,26 +1124,61 @@ fn launch_chunk(
     };
     let surf = cache.surface();
     let block = pager_block(brick);
-    let mut launch = stream.launch_builder(&gpu.kernels.pager);
-    launch
-        .arg(&surf)
-        .arg(&buf.dev_stage)
-        .arg(&buf.dev_queue)
-        .arg(&brick);
-    // SAFETY: the arguments match `volt_pager(cudaSurfaceObject_t, const float*,
-    // const VoltUpload*, unsigned int)`; `dev_stage` holds the `k` slots just copied (the next
-    // copy into it is queued on the same stream, so it cannot overtake this kernel) and the
-    // queue (mapped pinned memory, not written by the host until `done` has completed) their
-    // `k` entries; both are owned by the ring.
-    let launched = unsafe {
-        launch.launch(LaunchConfig {
-            grid_dim: (k as u32, pager_split(brick, block), 1),
-            block_dim: block,
-            shared_mem_bytes: 0,
-        })
+    // f32 slots (CPU-filled, and raw f32 bricks) in one launch of `volt_pager`; raw integer
+    // bricks, packed after the CPU-filled slots, in one of `volt_pager_typed`.
+    let (f32_slots, typed) = match kind {
+        DirectKind::F32 => (k, None),
+        DirectKind::Int { code, .. } => (filled, Some(code).filter(|_| !direct.is_empty())),
+    };
+    let mut launched = Ok(());
+    if f32_slots > 0 {
+        let mut launch = stream.launch_builder(&gpu.kernels.pager);
+        launch
+            .arg(&surf)
+            .arg(&buf.dev_stage)
+            .arg(&buf.dev_queue)
+            .arg(&brick);
+        // SAFETY: the arguments match `volt_pager(cudaSurfaceObject_t, const float*,
+        // const VoltUpload*, unsigned int)`; `dev_stage` holds the `f32_slots` slots just
+        // copied (the next copy into it is queued on the same stream, so it cannot overtake
+        // this kernel) and the queue (mapped pinned memory, not written by the host until
+        // `done` has completed) their entries first; both are owned by the ring.
+        launched = unsafe {
+            launch.launch(LaunchConfig {
+                grid_dim: (f32_slots as u32, pager_split(brick, block), 1),
+                block_dim: block,
+                shared_mem_bytes: 0,
+            })
+        }
+        .map(|_| ())
+        .map_err(|e| launch_err("volt_pager", e));
     }
-    .map(|_| ())
-    .map_err(|e| launch_err("volt_pager", e));
+    if let (Some(code), Ok(())) = (typed, &launched) {
+        let (base, _guard) = buf.dev_stage.device_ptr(stream);
+        let staging = base + (filled * n * 4) as u64;
+        let queue = buf.dev_queue + (filled * std::mem::size_of::<Upload>()) as u64;
+        let mut launch = stream.launch_builder(&gpu.kernels.pager_typed);
+        launch
+            .arg(&surf)
+            .arg(&staging)
+            .arg(&queue)
+            .arg(&brick)
+            .arg(&code);
+        // SAFETY: the arguments match `volt_pager_typed(cudaSurfaceObject_t, const unsigned
+        // char*, const VoltUpload*, unsigned int, unsigned int)`; from `staging` on,
+        // `dev_stage` holds the `direct.len()` bricks of B³·width bytes just copied there
+        // (`copy_direct`, in this stream's order), and the queue from entry `filled` on
+        // their entries, whose slots count from 0 there (`upload_chunks`).
+        launched = unsafe {
+            launch.launch(LaunchConfig {
+                grid_dim: (direct.len() as u32, pager_split(brick, block), 1),
+                block_dim: block,
+                shared_mem_bytes: 0,
+            })
+        }
+        .map(|_| ())
+        .map_err(|e| launch_err("volt_pager_typed", e));
+    }
     match buf.done.record(stream) {
         Ok(()) => buf.in_flight = true,
         Err(e) => {
@@ -1139,8 +1204,9 @@ fn adjacent_runs(slices: &[&[u8]]) -> Vec<(*const u8, usize)> {
     runs
 }
 
-/// Queues DMA copies of `direct` (each one brick's texels, inside the pager's registered
+/// Queues DMA copies of `direct` (each one brick's payload, inside the pager's registered
 /// mapping, checked by [`Pager::upload_from`]) into `buf`'s device copy from float `at` on,
+/// packed,
 /// one copy per run of bricks adjacent in the file ([`adjacent_runs`]; the pager puts a
 /// chunk's bricks in file order); returns the number of copies.
 fn copy_direct(
@@ -1257,25 +1323,64 @@ pub(crate) fn may_hold_missing(index: &VoltIndex, node: u32) -> bool {
     false
 }
 
-/// The stored bytes of `node` when they are exactly the `B³` texels the cache holds, as
-/// little-endian f32: a raw payload of an f32 file without quantisation or missing code (NaN is
-/// missing there, as in the cache). What [`Pager::upload_ready`] copies straight from a
-/// registered file mapping instead of decoding; None for every other brick.
-pub fn raw_f32_payload<'a>(index: &VoltIndex, bytes: &'a [u8], node: u32) -> Option<&'a [u8]> {
+/// How the paging kernels read a raw payload copied straight from the file: `F32` as the
+/// texels themselves (`volt_pager`), the integer types converted to f32 as the CPU's decoder
+/// converts them (`volt_pager_typed`, its `kind` argument).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DirectKind {
+    /// Little-endian f32, the texels.
+    F32,
+    /// An integer type converted on the device.
+    Int {
+        /// The code `volt_pager_typed` takes: 1 u8, 2 u16, 3 i16, 4 u32.
+        code: u32,
+        /// Bytes per voxel.
+        width: usize,
+    },
+}
+
+impl DirectKind {
+    /// The kind for a stored type; None for f64 (no smaller than the texels it becomes).
+    pub fn of(dt: DType) -> Option<DirectKind> {
+        let int = |code, width| Some(DirectKind::Int { code, width });
+        match dt {
+            DType::F32 => Some(DirectKind::F32),
+            DType::U8 => int(1, 1),
+            DType::U16 => int(2, 2),
+            DType::I16 => int(3, 2),
+            DType::U32 => int(4, 4),
+            DType::F64 => None,
+        }
+    }
+
+    /// Bytes per voxel of the payload.
+    pub fn width(self) -> usize {
+        match self {
+            DirectKind::F32 => 4,
+            DirectKind::Int { width, .. } => width,
+        }
+    }
+}
+
+/// The stored bytes of `node` when the paging kernels can turn them into the `B³` texels the
+/// cache holds by themselves: a raw payload of an f32, u8, u16, i16 or u32 file without
+/// quantisation or missing code (NaN is missing in a float file, as in the cache; integers
+/// have no missing value then), little-endian. What [`Pager::upload_ready`] copies straight
+/// from a registered file mapping instead of decoding (see [`DirectKind`]); None for every
+/// other brick.
+pub fn raw_payload<'a>(index: &VoltIndex, bytes: &'a [u8], node: u32) -> Option<&'a [u8]> {
     let m = &index.meta;
-    if !cfg!(target_endian = "little")
-        || m.stored_dtype != DType::F32
-        || m.quantization.is_some()
-        || m.missing_code().is_some()
-    {
+    let kind = DirectKind::of(m.stored_dtype)?;
+    if !cfg!(target_endian = "little") || m.quantization.is_some() || m.missing_code().is_some() {
         return None;
     }
     let e = index.entry(node).ok()?;
     if e.kind != BrickKind::Data || e.codec != Codec::None {
         return None;
     }
+    let w = kind.width();
     let p = index.try_payload(bytes, node).ok()?;
-    (p.len() == index.geometry.brick_voxels() * 4 && (p.as_ptr() as usize) % 4 == 0).then_some(p)
+    (p.len() == index.geometry.brick_voxels() * w && (p.as_ptr() as usize) % w == 0).then_some(p)
 }
 
 /// Decodes brick `node` of a `.volt` file into `out` (`B³` values, x fastest) as `f32`, with
@@ -1541,10 +1646,12 @@ mod tests {
         assert_eq!(adjacent_runs(&[&buf[8..16], &buf[0..8]]).len(), 2);
     }
 
-    /// Exactly the raw f32 data bricks may skip the decoder, and their payload is then the
-    /// decoder's output byte for byte; nothing of another type (or constant, or empty) does.
+    /// Exactly the raw data bricks of f32, u8, u16, i16 and u32 files may skip the decoder,
+    /// and their payload, read as the paging kernels read it (the value as f32, rounded to
+    /// nearest: `volt_pager_typed`), is then the decoder's output bit for bit; nothing of
+    /// another type (or constant, or empty) does.
     #[test]
-    fn raw_f32_payload_is_the_decoded_brick() {
+    fn raw_payload_is_the_decoded_brick() {
         let dir = tempfile::tempdir().unwrap();
         for dt in DType::ALL {
             let path = dir.path().join(format!("r-{dt}.volt"));
@@ -1559,34 +1666,49 @@ mod tests {
             .unwrap();
             let map = MappedFile::open(&path).unwrap();
             let index = VoltIndex::parse(map.bytes()).unwrap();
+            let kind = DirectKind::of(dt);
             let mut scratch = Vec::new();
             let mut out = vec![0f32; 16 * 16 * 16];
             let (mut raw, mut data) = (0, 0);
             for node in 0..index.bricks.len() as u32 {
-                let p = raw_f32_payload(&index, map.bytes(), node);
+                let p = raw_payload(&index, map.bytes(), node);
                 let is_data = index.bricks[node as usize].kind == BrickKind::Data;
                 data += is_data as u32;
-                match p {
-                    Some(p) => {
+                match (p, kind) {
+                    (Some(p), Some(kind)) => {
                         raw += 1;
-                        assert!(dt == DType::F32 && is_data, "{dt} node {node}");
+                        assert!(is_data, "{dt} node {node}");
+                        assert_eq!(p.len(), out.len() * kind.width(), "{dt} node {node}");
                         decode_brick_f32(&index, map.bytes(), node, &mut scratch, &mut out)
                             .unwrap();
-                        assert!(
-                            p == bytemuck::cast_slice::<f32, u8>(&out),
-                            "{dt} node {node}"
-                        );
+                        let as_kernel: Vec<u32> = p
+                            .chunks_exact(kind.width())
+                            .map(|c| {
+                                let v = match dt {
+                                    DType::U8 => c[0] as f32,
+                                    DType::U16 => u16::from_le_bytes([c[0], c[1]]) as f32,
+                                    DType::I16 => i16::from_le_bytes([c[0], c[1]]) as f32,
+                                    DType::U32 => u32::from_le_bytes(c.try_into().unwrap()) as f32,
+                                    DType::F32 => f32::from_le_bytes(c.try_into().unwrap()),
+                                    DType::F64 => unreachable!("f64 is never direct"),
+                                };
+                                v.to_bits()
+                            })
+                            .collect();
+                        let want: Vec<u32> = out.iter().map(|v| v.to_bits()).collect();
+                        assert!(as_kernel == want, "{dt} node {node}");
                     }
-                    None => assert!(dt != DType::F32 || !is_data, "{dt} node {node}"),
+                    (Some(_), None) => panic!("{dt} node {node}: f64 is never direct"),
+                    (None, _) => assert!(kind.is_none() || !is_data, "{dt} node {node}"),
                 }
             }
             assert!(
                 data > 0 && (data as usize) < index.bricks.len(),
                 "{dt}: data and other bricks"
             );
-            assert_eq!(raw > 0, dt == DType::F32, "{dt}");
+            assert_eq!(raw > 0, kind.is_some(), "{dt}");
             assert_eq!(
-                raw_f32_payload(&index, map.bytes(), index.bricks.len() as u32),
+                raw_payload(&index, map.bytes(), index.bricks.len() as u32),
                 None
             );
         }
@@ -1616,6 +1738,12 @@ mod tests {
                 assert!(out.iter().all(|&v| v.is_nan() || v <= 250.0), "{dt}");
             });
             assert!(nan > 0);
+            // quantised, with a missing code: never copied raw (the kernels would not apply
+            // either)
+            let map = MappedFile::open(&path).unwrap();
+            let index = VoltIndex::parse(map.bytes()).unwrap();
+            assert!((0..index.bricks.len() as u32)
+                .all(|n| raw_payload(&index, map.bytes(), n).is_none()));
         }
     }
 

@@ -343,141 +343,152 @@ mod tests {
         }
     }
 
-    /// The pager's DMA straight from a registered file mapping (raw f32 bricks) leaves the
-    /// same bits in the cache as decoding into staging, and both the CPU decoder's: for bricks
-    /// adjacent in the file and not, in chunks that mix them with bricks that go through staging
-    /// (constant ones). And the session's backend registers such a file by default.
+    /// The pager's DMA straight from a registered file mapping (raw bricks of f32, u8, u16,
+    /// i16 and u32 files; integers converted by `volt_pager_typed`) leaves the same bits in the
+    /// cache as decoding into staging, and both the CPU decoder's: for bricks adjacent in the
+    /// file and not, in chunks that mix them with bricks that go through staging (constant
+    /// ones). And the session's backend registers such a file by default.
     #[test]
     #[ignore = "needs a CUDA GPU: run by scripts/gpu/run_all.sh"]
     fn gpu_direct_paging_equals_staging() {
-        use super::super::{decode_brick_f32, raw_f32_payload, BrickCache, CudaBackend, Pager};
+        use super::super::{decode_brick_f32, raw_payload, BrickCache, CudaBackend, Pager};
         use volt_format::{MappedFile, VoltIndex};
         let work = env_path("VOLT_GPU_WORK")
             .unwrap_or_else(std::env::temp_dir)
             .join("direct");
         std::fs::create_dir_all(&work).unwrap();
-        let path = work.join("direct.volt");
-        write_analytic_volume_refinable(&path, [150, 100, 90], 32, DType::F32, |l, i| {
-            let [x, y, z] = i.map(|v| v as f64);
-            if x >= 96.0 {
-                2.5 // constant bricks: no payload, filled on the CPU
-            } else if (i[0] * 7 + i[1] * 3 + i[2]) % 97 == 0 {
-                f64::NAN
-            } else {
-                (0.1 * x).sin() + 0.01 * y + 1e-3 * z + l as f64
+        for dt in [DType::F32, DType::U8, DType::U16, DType::I16, DType::U32] {
+            let path = work.join(format!("direct-{dt}.volt"));
+            write_analytic_volume_refinable(&path, [150, 100, 90], 32, dt, |l, i| {
+                let [x, y, z] = i.map(|v| v as f64);
+                // integer patterns over each type's range; u32 past 2^24, where the conversion
+                // to f32 rounds
+                let h = ((i[0] * 7 + i[1] * 3 + i[2] * 5 + l as u64 * 11) % 251) as f64;
+                if x >= 96.0 {
+                    2.0 // constant bricks: no payload, filled on the CPU
+                } else {
+                    match dt {
+                        DType::U8 => h,
+                        DType::U16 => h * 261.0,
+                        DType::I16 => h * 250.0 - 31000.0,
+                        DType::U32 => h * 17_000_017.0 + 3.0,
+                        _ if (i[0] * 7 + i[1] * 3 + i[2]) % 97 == 0 => f64::NAN,
+                        _ => (0.1 * x).sin() + 0.01 * y + 1e-3 * z + l as f64,
+                    }
+                }
+            })
+            .unwrap();
+            let map = MappedFile::open(&path).unwrap();
+            let bytes = map.bytes();
+            let index = VoltIndex::parse(bytes).unwrap();
+            let gpu = Gpu::open(0).unwrap_or_else(|e| panic!("{e}"));
+            let nodes = index.bricks.len() as u32;
+            // Every node; every other run of 4 reversed, so that some bricks adjacent in the file
+            // follow each other and some do not.
+            let mut order: Vec<u32> = (0..nodes).collect();
+            for (k, c) in order.chunks_mut(4).enumerate() {
+                if k % 2 == 1 {
+                    c.reverse();
+                }
             }
-        })
-        .unwrap();
-        let map = MappedFile::open(&path).unwrap();
-        let bytes = map.bytes();
-        let index = VoltIndex::parse(bytes).unwrap();
-        let gpu = Gpu::open(0).unwrap_or_else(|e| panic!("{e}"));
-        let nodes = index.bricks.len() as u32;
-        // Every node; every other run of 4 reversed, so that some bricks adjacent in the file
-        // follow each other and some do not.
-        let mut order: Vec<u32> = (0..nodes).collect();
-        for (k, c) in order.chunks_mut(4).enumerate() {
-            if k % 2 == 1 {
-                c.reverse();
-            }
-        }
-        let loads: Vec<(u32, u32)> = order
-            .iter()
-            .enumerate()
-            .map(|(b, &n)| (b as u32, n))
-            .collect();
-        let raw = loads
-            .iter()
-            .filter(|l| raw_f32_payload(&index, bytes, l.1).is_some())
-            .count() as u64;
-        assert!(
-            raw > 0 && raw < nodes as u64,
-            "the volume must mix raw and other bricks: {raw} of {nodes}"
-        );
-        // one block per node (grid_within rounds down to what a budget holds)
-        let grid = crate::pagetable::BlockPool::grid_for(nodes, gpu.info().max_block_grid(32))
-            .expect("a grid of one block per node");
-        let upload = |direct: bool| -> Vec<Vec<u32>> {
-            let mut cache = BrickCache::new(&gpu, 32, grid).unwrap();
-            // 8 bricks a buffer: several chunks, each mixing both kinds
-            let mut pager = Pager::new(&gpu, 32, 8, 3).unwrap();
-            if direct {
-                // SAFETY: `map` outlives `pager` (dropped at the end of this closure).
-                unsafe { pager.register_source(&gpu, bytes) }.unwrap_or_else(|e| panic!("{e}"));
-            }
-            // Garbage into every block first, deferred and concurrent (nothing orders it
-            // against the device's stream): the upload below must still land after it,
-            // although chunks of both alternate between the pager's two streams.
-            let all: Vec<u32> = (0..nodes).collect();
-            pager.overlap(super::super::Overlap {
-                concurrent: true,
-                deferred: true,
-            });
-            pager
-                .upload_with(&gpu, &mut cache, &all, |i, out| {
-                    out.fill(-1.0 - i as f32);
-                    Ok(())
-                })
-                .unwrap();
-            pager.overlap(super::super::Overlap::default());
-            let st = pager
-                .upload(&gpu, &mut cache, &index, bytes, &loads)
-                .unwrap();
-            assert_eq!(st.direct_bricks, if direct { raw } else { 0 });
-            // The pager puts bricks in file order, so payloads adjacent in the file (a
-            // single-threaded writer stores them in node order) share copies.
-            if direct {
+            let loads: Vec<(u32, u32)> = order
+                .iter()
+                .enumerate()
+                .map(|(b, &n)| (b as u32, n))
+                .collect();
+            let raw = loads
+                .iter()
+                .filter(|l| raw_payload(&index, bytes, l.1).is_some())
+                .count() as u64;
+            assert!(
+                raw > 0 && raw < nodes as u64,
+                "the volume must mix raw and other bricks: {raw} of {nodes}"
+            );
+            // one block per node (grid_within rounds down to what a budget holds)
+            let grid = crate::pagetable::BlockPool::grid_for(nodes, gpu.info().max_block_grid(32))
+                .expect("a grid of one block per node");
+            let upload = |direct: bool| -> Vec<Vec<u32>> {
+                let mut cache = BrickCache::new(&gpu, 32, grid).unwrap();
+                // 8 bricks a buffer: several chunks, each mixing both kinds
+                let mut pager = Pager::new(&gpu, 32, 8, 3).unwrap();
+                if direct {
+                    // SAFETY: `map` outlives `pager` (dropped at the end of this closure).
+                    unsafe { pager.register_source(&gpu, bytes) }.unwrap_or_else(|e| panic!("{e}"));
+                }
+                // Garbage into every block first, deferred and concurrent (nothing orders it
+                // against the device's stream): the upload below must still land after it,
+                // although chunks of both alternate between the pager's two streams.
+                let all: Vec<u32> = (0..nodes).collect();
+                pager.overlap(super::super::Overlap {
+                    concurrent: true,
+                    deferred: true,
+                });
+                pager
+                    .upload_with(&gpu, &mut cache, &all, |i, out| {
+                        out.fill(-1.0 - i as f32);
+                        Ok(())
+                    })
+                    .unwrap();
+                pager.overlap(super::super::Overlap::default());
+                let st = pager
+                    .upload(&gpu, &mut cache, &index, bytes, &loads)
+                    .unwrap();
+                assert_eq!(st.direct_bricks, if direct { raw } else { 0 });
+                // The pager puts bricks in file order, so payloads adjacent in the file (a
+                // single-threaded writer stores them in node order) share copies.
+                if direct {
+                    assert!(
+                        st.direct_copies > 0 && st.direct_copies < st.direct_bricks,
+                        "{} copies for {} direct bricks",
+                        st.direct_copies,
+                        st.direct_bricks
+                    );
+                    println!(
+                        "direct, {dt}: {} bricks in {} copies",
+                        st.direct_bricks, st.direct_copies
+                    );
+                }
+                assert_eq!(st.bricks, nodes as u64);
+                (0..nodes)
+                    .map(|b| {
+                        let v = cache.read_block(&gpu, b).unwrap();
+                        v.iter().map(|x| x.to_bits()).collect()
+                    })
+                    .collect()
+            };
+            let staged = upload(false);
+            let direct = upload(true);
+            let mut scratch = Vec::new();
+            let mut want = vec![0f32; 32 * 32 * 32];
+            for (b, &(_, node)) in loads.iter().enumerate() {
+                decode_brick_f32(&index, bytes, node, &mut scratch, &mut want).unwrap();
+                let want: Vec<u32> = want.iter().map(|x| x.to_bits()).collect();
                 assert!(
-                    st.direct_copies > 0 && st.direct_copies < st.direct_bricks,
-                    "{} copies for {} direct bricks",
-                    st.direct_copies,
-                    st.direct_bricks
+                    staged[b] == want,
+                    "{dt}: block {b} (node {node}): staging differs from the decoder"
                 );
-                println!(
-                    "direct: {} bricks in {} copies",
-                    st.direct_bricks, st.direct_copies
+                assert!(
+                    direct[b] == want,
+                    "{dt}: block {b} (node {node}): direct DMA differs from the decoder"
                 );
             }
-            assert_eq!(st.bricks, nodes as u64);
-            (0..nodes)
-                .map(|b| {
-                    let v = cache.read_block(&gpu, b).unwrap();
-                    v.iter().map(|x| x.to_bits()).collect()
-                })
-                .collect()
-        };
-        let staged = upload(false);
-        let direct = upload(true);
-        let mut scratch = Vec::new();
-        let mut want = vec![0f32; 32 * 32 * 32];
-        for (b, &(_, node)) in loads.iter().enumerate() {
-            decode_brick_f32(&index, bytes, node, &mut scratch, &mut want).unwrap();
-            let want: Vec<u32> = want.iter().map(|x| x.to_bits()).collect();
-            assert!(
-                staged[b] == want,
-                "block {b} (node {node}): staging differs from the decoder"
+            let vol = crate::session::Volume::open(&path).unwrap();
+            let mut backend = CudaBackend::new(gpu, &vol, grid).unwrap_or_else(|e| panic!("{e}"));
+            let policy = std::env::var("VOLT_PAGER_DIRECT").unwrap_or_default();
+            assert_eq!(
+                backend.pages_direct(),
+                policy != "off",
+                "{dt}, VOLT_PAGER_DIRECT={policy:?}: a small raw file is registered unless off"
             );
-            assert!(
-                direct[b] == want,
-                "block {b} (node {node}): direct DMA differs from the decoder"
-            );
-        }
-        let vol = crate::session::Volume::open(&path).unwrap();
-        let mut backend = CudaBackend::new(gpu, &vol, grid).unwrap_or_else(|e| panic!("{e}"));
-        let policy = std::env::var("VOLT_PAGER_DIRECT").unwrap_or_default();
-        assert_eq!(
-            backend.pages_direct(),
-            policy != "off",
-            "VOLT_PAGER_DIRECT={policy:?}: a small raw f32 file is registered unless off"
-        );
-        // ... and says so in its paging report (the frame stats' `uploads_direct`).
-        use crate::session::Backend;
-        let report = backend.page(&vol, &[], &loads).unwrap();
-        assert_eq!(report.bricks, nodes as u64);
-        assert_eq!(report.direct, if backend.pages_direct() { raw } else { 0 });
-        println!(
-            "direct paging: {raw} of {nodes} bricks by DMA from the registered mapping, the rest through staging; every block equals the decoder's, bit for bit; the session's backend registers the file ({})",
+            // ... and says so in its paging report (the frame stats' `uploads_direct`).
+            use crate::session::Backend;
+            let report = backend.page(&vol, &[], &loads).unwrap();
+            assert_eq!(report.bricks, nodes as u64);
+            assert_eq!(report.direct, if backend.pages_direct() { raw } else { 0 });
+            println!(
+            "direct paging, {dt}: {raw} of {nodes} bricks by DMA from the registered mapping, the rest through staging; every block equals the decoder's, bit for bit; the session's backend registers the file ({})",
             if policy.is_empty() { "auto" } else { &policy }
         );
+        }
     }
 }

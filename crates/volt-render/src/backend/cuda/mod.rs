@@ -52,7 +52,7 @@ use cudarc::driver::{CudaContext, CudaFunction, CudaModule, CudaStream, DriverEr
 use volt_format::page_table::MAX_BLOCKS;
 
 pub use cache::{
-    decode_brick_f32, raw_f32_payload, BrickCache, Overlap, Pager, PagerStats, VolumeTexture,
+    decode_brick_f32, raw_payload, BrickCache, Overlap, Pager, PagerStats, VolumeTexture,
 };
 pub use render::{RayGen, RenderKernel, Renderer, BLOCK, BLOCK_SHAPES};
 pub use selftest::{selftest, SelftestOptions, SelftestReport};
@@ -388,6 +388,8 @@ pub(crate) struct Kernels {
     pub(crate) find_leaves: CudaFunction,
     pub(crate) probe_texture: CudaFunction,
     pub(crate) pager: CudaFunction,
+    /// The paging kernel for raw integer bricks (converted to f32 as it writes them).
+    pub(crate) pager_typed: CudaFunction,
     pub(crate) incore: CudaFunction,
     _modules: Vec<Arc<CudaModule>>,
 }
@@ -420,17 +422,18 @@ pub enum PagerPriority {
     Same,
 }
 
-/// Whether the pager copies raw f32 bricks by DMA straight from the `.volt` file's mapping,
-/// registered with the driver ([`Pager::register_source`]), instead of through the staging
+/// Whether the pager copies raw bricks ([`raw_payload`]: f32, u8, u16, i16, u32; integers are
+/// converted on the device) by DMA straight from the `.volt` file's mapping, registered with
+/// the driver ([`Pager::register_source`]), instead of through the staging
 /// buffers that CPU threads fill (`VOLT_PAGER_DIRECT`). On a host whose PCIe outruns the CPU's
 /// copies into staging (55 GB/s against 39, GPU run 23) the CPU copy is what limits paging.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum DirectPaging {
-    /// When the file has raw f32 bricks and is at most a quarter of the memory this process
+    /// When the file has raw bricks and is at most a quarter of the memory this process
     /// may use ([`host_memory_bytes`]; registering pins all of it at start-up, reading in what
     /// is not cached yet); staging where the driver refuses.
     Auto,
-    /// Whenever the file has raw f32 bricks; an error where the driver refuses.
+    /// Whenever the file has raw bricks; an error where the driver refuses.
     On,
     /// Never: every brick through staging.
     Off,
@@ -457,7 +460,7 @@ impl DirectPaging {
         }
     }
 
-    /// Whether to register a mapping of `file_bytes` bytes holding raw f32 bricks (`raw`), on
+    /// Whether to register a mapping of `file_bytes` bytes holding raw bricks (`raw`), on
     /// a host of `host_bytes` of memory (None: unknown).
     pub fn wants(self, raw: bool, file_bytes: u64, host_bytes: Option<u64>) -> bool {
         match self {
@@ -630,6 +633,7 @@ impl Gpu {
             find_leaves: f(&render_m, "volt_find_leaves")?,
             probe_texture: f(&render_m, "volt_probe_texture")?,
             pager: f(&pager_m, "volt_pager")?,
+            pager_typed: f(&pager_m, "volt_pager_typed")?,
             incore: f(&incore_m, "volt_incore")?,
             _modules: modules,
         };
@@ -675,7 +679,11 @@ impl Gpu {
         RenderKernel::ALL
             .iter()
             .map(|r| (r.function(), &k.render[r.index()]))
-            .chain([("volt_pager", &k.pager), ("volt_incore", &k.incore)])
+            .chain([
+                ("volt_pager", &k.pager),
+                ("volt_pager_typed", &k.pager_typed),
+                ("volt_incore", &k.incore),
+            ])
             .map(|(n, f)| {
                 (
                     n.to_string(),
@@ -754,7 +762,7 @@ mod tests {
             "{e}"
         );
         let gib = 1u64 << 30;
-        // Auto: raw f32 bricks and at most a quarter of the host's memory.
+        // Auto: raw bricks and at most a quarter of the host's memory.
         assert!(DirectPaging::Auto.wants(true, 4 * gib, Some(16 * gib)));
         assert!(!DirectPaging::Auto.wants(true, 4 * gib + 1, Some(16 * gib)));
         assert!(!DirectPaging::Auto.wants(false, gib, Some(16 * gib)));

@@ -52,11 +52,12 @@ pub const RENDER: KernelSource = KernelSource {
     ],
 };
 
-/// The paging kernel: staging buffer → cache blocks through a surface.
+/// The paging kernels: staging buffer (f32, or raw integer bricks) → cache blocks through a
+/// surface.
 pub const PAGER: KernelSource = KernelSource {
     file: "pager.cu",
     source: include_str!("../../../../../kernels/pager.cu"),
-    kernels: &["volt_pager"],
+    kernels: &["volt_pager", "volt_pager_typed"],
 };
 
 /// The in-core ray marcher (one texture over the whole level-0 volume), for benchmarks.

@@ -112,7 +112,7 @@ impl CudaBackend {
         let policy = DirectPaging::from_env().map_err(err)?;
         let bytes = vol.map.bytes();
         let raw = (0..vol.index.bricks.len() as u32)
-            .any(|node| super::raw_f32_payload(&vol.index, bytes, node).is_some());
+            .any(|node| super::raw_payload(&vol.index, bytes, node).is_some());
         if !policy.wants(raw, bytes.len() as u64, super::host_memory_bytes()) {
             return Ok(None);
         }
@@ -144,7 +144,7 @@ impl CudaBackend {
         });
     }
 
-    /// Whether the pager copies the file's raw f32 bricks straight from its registered
+    /// Whether the pager copies the file's raw bricks straight from its registered
     /// mapping ([`DirectPaging`], `VOLT_PAGER_DIRECT`).
     pub fn pages_direct(&self) -> bool {
         self.pager.has_source()
@@ -201,9 +201,9 @@ impl Backend for CudaBackend {
         })
     }
 
-    /// Not the raw f32 bricks of a registered mapping: the pager copies those from the file.
+    /// Not the raw bricks of a registered mapping: the pager copies those from the file.
     fn decodes(&self, vol: &Volume, node: u32) -> bool {
-        !self.pages_direct() || super::raw_f32_payload(&vol.index, vol.map.bytes(), node).is_none()
+        !self.pages_direct() || super::raw_payload(&vol.index, vol.map.bytes(), node).is_none()
     }
 
     /// [`Backend::page`] with the bricks the prefetcher decoded ahead copied instead of
