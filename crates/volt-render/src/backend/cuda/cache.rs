@@ -360,7 +360,8 @@ pub struct PagerStats {
     pub bytes: u64,
     /// Stored (file) bytes decoded, when uploading from a file.
     pub stored_bytes: u64,
-    /// Paging-kernel launches.
+    /// Chunks paged (staging buffers used): one paging-kernel launch each, two where raw
+    /// integer bricks share a chunk with CPU-filled ones.
     pub launches: u32,
     /// Host seconds spent decoding/filling staging buffers.
     pub fill_s: f64,
@@ -404,7 +405,8 @@ pub struct Pager {
     /// overlaps the paging kernel of the chunk before. It joins `stream` at the start of each
     /// upload and `stream` joins it at the end, so outside an upload the pager is one stream.
     stream2: Arc<CudaStream>,
-    /// Chunks launched so far: chunk `c` runs on `stream` when `c` is even.
+    /// Chunks launched in this upload (reset by `begin`): chunk `c` runs on `stream` when
+    /// `c` is even.
     chunks: u64,
     brick: u32,
     slots: usize,
@@ -558,7 +560,7 @@ impl Pager {
     }
 
     /// Registers `bytes`, a read-only file mapping, with the driver, so that
-    /// [`Pager::upload_ready`] copies its raw f32 bricks ([`raw_payload`]) to the device by
+    /// [`Pager::upload_ready`] copies its raw bricks ([`raw_payload`]) to the device by
     /// DMA straight from it (through no staging buffer and no CPU copy). Replaces an earlier
     /// registration. Returns the seconds registering took: it pins every page of `bytes`, reading
     /// in what is not in the page cache yet, so it costs about one read of the file.
@@ -686,9 +688,12 @@ impl Pager {
     /// After an upload: the device's stream waits for it now, or at the next
     /// [`Pager::join_into`] when deferred.
     fn end(&mut self, gpu: &Gpu) -> Result<(), CudaError> {
-        self.stream
-            .join(&self.stream2)
-            .map_err(|e| driver_err("joining the pager's streams", e))?;
+        if let Err(e) = self.stream.join(&self.stream2) {
+            // The event below would not cover the second stream's chunks: wait for them here,
+            // so that the next upload (which orders itself after `stream` only) still follows.
+            let _ = self.stream2.synchronize();
+            return Err(driver_err("joining the pager's streams", e));
+        }
         let e = self
             .stream
             .record_event(None)
@@ -903,7 +908,7 @@ impl Pager {
     /// prefetcher; taken out of it) instead of decoding them: the same voxels either way
     /// ([`crate::store::Decoded`] and [`decode_brick_f32`] share one decoder). Returns the
     /// stats and how many bricks came from `ready`. With a registered file mapping
-    /// ([`Pager::register_source`]) holding `bytes`, its raw f32 bricks are copied from there
+    /// ([`Pager::register_source`]) holding `bytes`, its raw bricks are copied from there
     /// by DMA instead ([`PagerStats::direct_bricks`]).
     pub fn upload_ready(
         &mut self,
@@ -1140,9 +1145,10 @@ fn launch_chunk(
             .arg(&brick);
         // SAFETY: the arguments match `volt_pager(cudaSurfaceObject_t, const float*,
         // const VoltUpload*, unsigned int)`; `dev_stage` holds the `f32_slots` slots just
-        // copied (the next copy into it is queued on the same stream, so it cannot overtake
-        // this kernel) and the queue (mapped pinned memory, not written by the host until
-        // `done` has completed) their entries first; both are owned by the ring.
+        // copied in this stream's order, and the queue (mapped pinned memory) their entries
+        // first; both are owned by the ring, and neither is written again (by the host, or by
+        // a copy on either pager stream) before the host has waited for `done`, recorded
+        // below after this kernel (`upload_chunks`, `repage`).
         launched = unsafe {
             launch.launch(LaunchConfig {
                 grid_dim: (f32_slots as u32, pager_split(brick, block), 1),
@@ -1233,8 +1239,8 @@ fn copy_direct(
         // SAFETY: [start, start + len) lies in the registered, page-locked file mapping (each
         // brick checked by `upload_from`, runs only joined where adjacent), which stays mapped
         // until the pager is dropped after waiting for its copies; [dst, dst + len) lies in
-        // `dev_stage` (checked above), which the next copy into it reaches only in stream order,
-        // after the paging kernel that reads this one.
+        // `dev_stage` (checked above), which no other copy writes before the host has waited
+        // for this buffer's `done` event, recorded after the paging kernel that reads it.
         unsafe {
             sys::cuMemcpyHtoDAsync_v2(
                 dst,

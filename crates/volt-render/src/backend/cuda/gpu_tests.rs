@@ -409,16 +409,23 @@ mod tests {
                 .expect("a grid of one block per node");
             let upload = |direct: bool| -> Vec<Vec<u32>> {
                 let mut cache = BrickCache::new(&gpu, 32, grid).unwrap();
-                // 8 bricks a buffer: several chunks, each mixing both kinds
-                let mut pager = Pager::new(&gpu, 32, 8, 3).unwrap();
+                // 8 bricks a buffer: several chunks, each mixing both kinds; buffers for both
+                // uploads below, so that no chunk waits for one and the second upload is
+                // queued while the first still runs
+                let mut pager =
+                    Pager::new(&gpu, 32, 8, 2 * nodes.div_ceil(8) as usize + 1).unwrap();
                 if direct {
                     // SAFETY: `map` outlives `pager` (dropped at the end of this closure).
                     unsafe { pager.register_source(&gpu, bytes) }.unwrap_or_else(|e| panic!("{e}"));
                 }
                 // Garbage into every block first, deferred and concurrent (nothing orders it
-                // against the device's stream): the upload below must still land after it,
-                // although chunks of both alternate between the pager's two streams.
-                let all: Vec<u32> = (0..nodes).collect();
+                // against the device's stream), in the reverse of the order in which the
+                // upload below writes them (the pager's file order): its last chunks, on both
+                // pager streams, hit the blocks of that upload's first chunks, on both too,
+                // which must still land after them.
+                let mut by_file = loads.clone();
+                by_file.sort_by_key(|&(_, n)| index.bricks[n as usize].offset);
+                let all: Vec<u32> = by_file.iter().rev().map(|l| l.0).collect();
                 pager.overlap(super::super::Overlap {
                     concurrent: true,
                     deferred: true,

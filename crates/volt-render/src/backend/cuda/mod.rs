@@ -575,12 +575,14 @@ impl Gpu {
             )));
         }
         let ctx = CudaContext::new(ordinal).map_err(|e| driver_err("creating the context", e))?;
-        // SAFETY: cudarc's per-buffer events (for cross-stream hazards) are not needed: buffers
-        // are used on one stream each (the pager's device staging is allocated and zeroed on
-        // the stream below before the pager's stream forks from it, then used only there, and
-        // freed after `Pager::drop` has synchronised that stream; everything else is on the
-        // stream below), and the two streams are ordered by explicit events where they meet
-        // (the brick cache; see cache.rs `Pager::overlap`).
+        // SAFETY: cudarc's per-buffer events (for cross-stream hazards) are not needed: the
+        // pager's device staging is allocated and zeroed on the stream below before the pager's
+        // streams fork from it, then used on either pager stream, one chunk at a time: a
+        // buffer is written again only after the host has waited for the event recorded after
+        // its last paging kernel (cache.rs `Staging::done`), and freed after `Pager::drop` has
+        // synchronised both streams; everything else is on the stream below, and the streams
+        // are ordered by explicit events where they meet (the brick cache; see cache.rs
+        // `Pager::overlap`).
         unsafe { ctx.disable_event_tracking() };
         // The render stream gets the device's highest priority, so that with a render and
         // uploads for the next frame both queued, the block scheduler starts the render's
