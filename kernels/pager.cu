@@ -42,7 +42,8 @@ extern "C" __global__ void volt_pager(cudaSurfaceObject_t surf, const float* __r
 // `raw_payload`: no codec, no quantisation, no missing code), converted here as the CPU's
 // decoder converts them (store.rs `decode_voxels_into`: the value as f32, rounded to nearest).
 // `staging` holds the queue's bricks packed at B³·width bytes each; `kind` is the stored type:
-// 1 u8, 2 u16, 3 i16, 4 u32 (cache.rs `DirectKind`). Little-endian, like the file.
+// 1 u8, 2 u16, 3 i16, 4 u32 (cache.rs `DirectKind`). Little-endian, like the file. The casts
+// round to nearest (u32 above 2^24), as Rust's `as f32` does.
 extern "C" __global__ void volt_pager_typed(cudaSurfaceObject_t surf,
                                             const unsigned char* __restrict__ staging,
                                             const VoltUpload* __restrict__ queue,
@@ -63,7 +64,7 @@ extern "C" __global__ void volt_pager_typed(cudaSurfaceObject_t surf,
                 case 1: v = (float)src[r + x]; break;
                 case 2: v = (float)reinterpret_cast<const unsigned short*>(src)[r + x]; break;
                 case 3: v = (float)reinterpret_cast<const short*>(src)[r + x]; break;
-                default: v = __uint2float_rn(reinterpret_cast<const unsigned int*>(src)[r + x]); break;
+                default: v = (float)reinterpret_cast<const unsigned int*>(src)[r + x]; break;
             }
             surf3Dwrite(v, surf, (int)((ox + x) * sizeof(float)), (int)(oy + y), (int)(oz + z),
                         cudaBoundaryModeTrap);
