@@ -3,7 +3,8 @@
 //
 //   host_harness DIR
 //
-// DIR/params.txt: `render|incore ax ay az lut_n eight_bit` or `pager ax ay az brick n`.
+// DIR/params.txt: `render|incore ax ay az lut_n eight_bit` or `pager|typedK ax ay az brick n`
+// (typedK: volt_pager_typed with kind K, staging.bin raw integer bricks).
 // render/incore read frame.bin (one VoltFrame), volume.bin (ax·ay·az floats: the brick cache
 // array or the in-core volume), lut.bin (lut_n float4) and, for render, pt.bin; they write
 // image.bin (width·height float4) and stats.bin (VOLT_NUM_STATS u64). pager reads
@@ -60,9 +61,17 @@ int main(int argc, char** argv) {
     if (std::fscanf(pf, "%31s %u %u %u %u %u", kind, &ax, &ay, &az, &a4, &a5) != 6) return 4;
     std::fclose(pf);
     const std::string k = kind;
-    if (k == "pager") {
+    // pager (f32 staging) or typed1 … typed4 (raw integer staging, volt_pager_typed's kind).
+    if (k == "pager" || (k.size() == 6 && k.compare(0, 5, "typed") == 0)) {
         const unsigned brick = a4, n = a5;
-        std::vector<float> staging = load<float>(dir + "/staging.bin");
+        const bool typed = k != "pager";
+        const unsigned code = typed ? (unsigned)(k[5] - '0') : 0;
+        std::vector<float> staging;
+        std::vector<unsigned char> raw;
+        if (typed)
+            raw = load<unsigned char>(dir + "/staging.bin");
+        else
+            staging = load<float>(dir + "/staging.bin");
         std::vector<VoltUpload> queue = load<VoltUpload>(dir + "/queue.bin");
         std::vector<float> array((size_t)ax * ay * az, 0.0f);
         const cudaSurfaceObject_t surf = emu_register(array.data(), ax, ay, az, 1);
@@ -77,7 +86,10 @@ int main(int argc, char** argv) {
                 for (unsigned y = 0; y < blockDim.y; ++y)
                     for (unsigned x = 0; x < blockDim.x; ++x) {
                         threadIdx = {x, y, 0};
-                        volt_pager(surf, staging.data(), queue.data(), brick);
+                        if (typed)
+                            volt_pager_typed(surf, raw.data(), queue.data(), brick, code);
+                        else
+                            volt_pager(surf, staging.data(), queue.data(), brick);
                     }
             }
         dump(dir + "/array.bin", array.data(), array.size() * 4);

@@ -16,6 +16,7 @@ mod tests {
     use std::sync::OnceLock;
 
     use volt_format::page_table::Entry;
+    use volt_format::DType;
 
     use super::super::render::FrameConst;
     use super::super::selftest::{
@@ -648,6 +649,93 @@ mod tests {
                 }
             }
             assert_eq!(a.iter().filter(|&&v| v != 0.0).count(), written);
+        }
+    }
+
+    /// Emulated `volt_pager_typed` puts each raw integer brick of its packed staging into its
+    /// block as the CPU's decoder converts it (`v as f32`; u32 past 2^24 rounds to nearest),
+    /// for every kind cache.rs's `DirectKind` gives it.
+    #[test]
+    fn emulated_typed_pager_converts_like_the_decoder() {
+        use super::super::cache::DirectKind;
+        let exe = need_harness!();
+        let brick = 17u32;
+        let b = brick as usize;
+        let n = b * b * b;
+        let grid = [2u32, 2, 1];
+        let ext = grid.map(|g| g * brick);
+        let jobs: Vec<(u32, [u32; 3])> = vec![(1, [1, 0, 0]), (0, [0, 1, 0])];
+        for dt in [DType::U8, DType::U16, DType::I16, DType::U32] {
+            let Some(DirectKind::Int { code, width }) = DirectKind::of(dt) else {
+                panic!("{dt} is converted on the device");
+            };
+            let dir = tempfile::tempdir().unwrap();
+            let d = dir.path();
+            // values over each type's range (u32 ones past 2^24, not all representable)
+            let vals: Vec<f64> = (0..jobs.len() * n)
+                .map(|i| {
+                    let h = ((i * 7919) % 65521) as f64;
+                    match dt {
+                        DType::U8 => h % 256.0,
+                        DType::U16 => h,
+                        DType::I16 => h - 32768.0,
+                        _ => h * 65537.0 + (i % 3) as f64,
+                    }
+                })
+                .collect();
+            let mut staging = Vec::with_capacity(vals.len() * width);
+            for &v in &vals {
+                match dt {
+                    DType::U8 => staging.push(v as u8),
+                    DType::U16 => staging.extend((v as u16).to_le_bytes()),
+                    DType::I16 => staging.extend((v as i16).to_le_bytes()),
+                    _ => staging.extend((v as u32).to_le_bytes()),
+                }
+            }
+            let queue: Vec<u32> = jobs
+                .iter()
+                .flat_map(|(s, c)| [*s, c[0], c[1], c[2]])
+                .collect();
+            write(d, "staging.bin", &staging);
+            write(d, "queue.bin", bytemuck::cast_slice(&queue));
+            std::fs::write(
+                d.join("params.txt"),
+                format!(
+                    "typed{code} {} {} {} {brick} {}\n",
+                    ext[0],
+                    ext[1],
+                    ext[2],
+                    jobs.len()
+                ),
+            )
+            .unwrap();
+            run(exe, d);
+            let a = f32s(&std::fs::read(d.join("array.bin")).unwrap());
+            let (ax, ay) = (ext[0] as usize, ext[1] as usize);
+            let mut rounded = 0;
+            for (slot, c) in &jobs {
+                for z in 0..b {
+                    for y in 0..b {
+                        for x in 0..b {
+                            let v = vals[*slot as usize * n + (z * b + y) * b + x];
+                            let want = match dt {
+                                DType::U32 => v as u32 as f32,
+                                _ => v as f32,
+                            };
+                            rounded += (want as f64 != v) as usize;
+                            let at = ((c[2] as usize * b + z) * ay + c[1] as usize * b + y) * ax
+                                + c[0] as usize * b
+                                + x;
+                            assert_eq!(
+                                a[at].to_bits(),
+                                want.to_bits(),
+                                "{dt} slot {slot} voxel {x},{y},{z}"
+                            );
+                        }
+                    }
+                }
+            }
+            assert_eq!(rounded > 0, dt == DType::U32, "{dt}: rounding exercised");
         }
     }
 
