@@ -11,8 +11,8 @@
 #    after the other, with a roomy and a tight cache and with prefetch (gpu_tests.rs);
 #    the CLI's own `volt-render selftest --require-gpu`, when that binary is there;
 # 4. the benchmarks (backend/cuda/bench.rs): paging vs pinned cuMemcpy, paged vs in-core, the
-#    per-frame split; on a generated 512³ volume, and on `volt-brick synth ocean` when
-#    volt-brick is there.
+#    per-frame split; on a generated 512³ volume (64³ and 128³ bricks), and on `volt-brick synth
+#    ocean` and an uncompressed u8 `synth spheres` 1024³ when volt-brick is there.
 # Writes under $OUT (default target/gpu-out): run_all.log, selftest.json, bench-*.json,
 # images.tar.gz (images of failed parity checks, if any). Numbers are measured, never written
 # in here. Exit status: 0 only if the self-test passed.
@@ -120,6 +120,20 @@ fi
 if [ "$SECONDS" -lt "${VOLT_OCEAN_DEADLINE_S:-330}" ]; then
   VOLT_BENCH_TAG=b128 VOLT_BENCH_BRICK=128 VOLT_BENCH_FRAMES=12 run bench-b128 300 "$tests" --ignored \
     --exact backend::cuda::gpu_tests::tests::gpu_bench --nocapture --test-threads 1
+fi
+
+# An uncompressed u8 file (the integer path: raw bricks by DMA, converted by volt_pager_typed;
+# GPU run 30): paging measured in f32 texels, so it can pass the f32 cuMemcpy (synth ~10 s).
+if [ -x "$bin/volt-brick" ] && [ "$SECONDS" -lt "${VOLT_OCEAN_DEADLINE_S:-330}" ]; then
+  u8=$work/spheres-1024-u8.volt
+  if [ ! -f "$u8" ]; then
+    run synth-u8 120 "$bin/volt-brick" synth spheres --dims 1024,1024,1024 --dtype u8 -o "$u8" \
+      --progress never
+  fi
+  if [ -f "$u8" ]; then
+    VOLT_BENCH_TAG=u8 VOLT_BENCH_VOLT=$u8 run bench-u8 300 "$tests" --ignored --exact \
+      backend::cuda::gpu_tests::tests::gpu_bench --nocapture --test-threads 1
+  fi
 fi
 
 if [ -d "$OUT/selftest-images" ] && [ -n "$(ls -A "$OUT/selftest-images" 2>/dev/null)" ]; then

@@ -407,7 +407,7 @@ pub struct StartupReport {
     pub warnings: Vec<(String, String)>,
 }
 
-/// Where the pager's stream stands against the render stream for the block scheduler.
+/// Where the pager's streams stand against the render stream for the block scheduler.
 ///
 /// With `--overlap on`, the next frame's paging kernels run while the current frame renders;
 /// a thread block of either that is waiting for an SM is started in priority order, so `Low`
@@ -543,7 +543,7 @@ impl PagerPriority {
 pub struct Gpu {
     pub(crate) ctx: Arc<CudaContext>,
     pub(crate) stream: Arc<CudaStream>,
-    /// The priority the pager's stream is created with (see [`PagerPriority`]).
+    /// The priority the pager's streams are created with (see [`PagerPriority`]).
     pub(crate) pager_priority: i32,
     pub(crate) kernels: Kernels,
     info: DeviceInfo,
@@ -586,7 +586,7 @@ impl Gpu {
         unsafe { ctx.disable_event_tracking() };
         // The render stream gets the device's highest priority, so that with a render and
         // uploads for the next frame both queued, the block scheduler starts the render's
-        // blocks first; the pager's stream gets the lowest or the same (see PagerPriority).
+        // blocks first; the pager's streams get the lowest or the same (see PagerPriority).
         // Devices without priorities report (0, 0), which makes both plain streams.
         ctx.bind_to_thread()
             .map_err(|e| driver_err("binding the context", e))?;

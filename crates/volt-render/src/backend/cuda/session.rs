@@ -173,7 +173,7 @@ impl Backend for CudaBackend {
     /// Frees, uploads, and waits for the uploads to land, so that the session's paging time
     /// includes the transfer rather than hiding it in the render that follows. While a render
     /// is in flight (the session pages the next frame ahead) it does not wait, and the uploads
-    /// run on the pager's stream beside the render: the session puts loads into blocks that
+    /// run on the pager's streams beside the render: the session puts loads into blocks that
     /// were free before this update where it can, which the render in flight does not sample;
     /// if any load reuses a block freed now (one the render may still sample), the uploads
     /// wait for the render first. The image's read-back does not wait for them; the next
