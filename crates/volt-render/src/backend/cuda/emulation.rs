@@ -599,13 +599,51 @@ mod tests {
         }
     }
 
+    /// Runs the emulated paging kernel `kernel` (`pager`, or `typedK` for `volt_pager_typed`
+    /// with kind K) on `staging` with the upload queue `jobs` ((slot, block)) into an array of
+    /// `ext` texels; returns the array.
+    fn run_pager(
+        exe: &Path,
+        kernel: &str,
+        ext: [u32; 3],
+        brick: u32,
+        jobs: &[(u32, [u32; 3])],
+        staging: &[u8],
+    ) -> Vec<f32> {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        let queue: Vec<u32> = jobs
+            .iter()
+            .flat_map(|(s, c)| [*s, c[0], c[1], c[2]])
+            .collect();
+        write(d, "staging.bin", staging);
+        write(d, "queue.bin", bytemuck::cast_slice(&queue));
+        std::fs::write(
+            d.join("params.txt"),
+            format!(
+                "{kernel} {} {} {} {brick} {}\n",
+                ext[0],
+                ext[1],
+                ext[2],
+                jobs.len()
+            ),
+        )
+        .unwrap();
+        run(exe, d);
+        f32s(&std::fs::read(d.join("array.bin")).unwrap())
+    }
+
+    /// Index in an array of `ext` texels of voxel `v` of the brick of edge `b` in block `c`.
+    fn texel(ext: [u32; 3], b: usize, c: [u32; 3], v: [usize; 3]) -> usize {
+        let (ax, ay) = (ext[0] as usize, ext[1] as usize);
+        ((c[2] as usize * b + v[2]) * ay + c[1] as usize * b + v[1]) * ax + c[0] as usize * b + v[0]
+    }
+
     /// The paging kernel puts every voxel of every queued brick where the texture reads it.
     #[test]
     fn emulated_pager_places_bricks() {
         let exe = need_harness!();
         for brick in [16u32, 33, 64] {
-            let dir = tempfile::tempdir().unwrap();
-            let d = dir.path();
             let b = brick as usize;
             let grid = [3u32, 2, 2];
             let ext = grid.map(|g| g * brick);
@@ -613,35 +651,21 @@ mod tests {
             let staging: Vec<f32> = (0..jobs.len() * b * b * b)
                 .map(|i| i as f32 + 0.25)
                 .collect();
-            let queue: Vec<u32> = jobs
-                .iter()
-                .flat_map(|(s, c)| [*s, c[0], c[1], c[2]])
-                .collect();
-            write(d, "staging.bin", bytemuck::cast_slice(&staging));
-            write(d, "queue.bin", bytemuck::cast_slice(&queue));
-            std::fs::write(
-                d.join("params.txt"),
-                format!(
-                    "pager {} {} {} {brick} {}\n",
-                    ext[0],
-                    ext[1],
-                    ext[2],
-                    jobs.len()
-                ),
-            )
-            .unwrap();
-            run(exe, d);
-            let a = f32s(&std::fs::read(d.join("array.bin")).unwrap());
-            let (ax, ay) = (ext[0] as usize, ext[1] as usize);
+            let a = run_pager(
+                exe,
+                "pager",
+                ext,
+                brick,
+                &jobs,
+                bytemuck::cast_slice(&staging),
+            );
             let mut written = 0;
             for (slot, c) in &jobs {
                 for z in 0..b {
                     for y in 0..b {
                         for x in 0..b {
                             let want = staging[*slot as usize * b * b * b + (z * b + y) * b + x];
-                            let at = ((c[2] as usize * b + z) * ay + c[1] as usize * b + y) * ax
-                                + c[0] as usize * b
-                                + x;
+                            let at = texel(ext, b, *c, [x, y, z]);
                             assert_eq!(a[at], want, "brick {brick} slot {slot} voxel {x},{y},{z}");
                             written += 1;
                         }
@@ -669,8 +693,6 @@ mod tests {
             let Some(DirectKind::Int { code, width }) = DirectKind::of(dt) else {
                 panic!("{dt} is converted on the device");
             };
-            let dir = tempfile::tempdir().unwrap();
-            let d = dir.path();
             // values over each type's range (u32 ones past 2^24, not all representable)
             let vals: Vec<f64> = (0..jobs.len() * n)
                 .map(|i| {
@@ -692,26 +714,7 @@ mod tests {
                     _ => staging.extend((v as u32).to_le_bytes()),
                 }
             }
-            let queue: Vec<u32> = jobs
-                .iter()
-                .flat_map(|(s, c)| [*s, c[0], c[1], c[2]])
-                .collect();
-            write(d, "staging.bin", &staging);
-            write(d, "queue.bin", bytemuck::cast_slice(&queue));
-            std::fs::write(
-                d.join("params.txt"),
-                format!(
-                    "typed{code} {} {} {} {brick} {}\n",
-                    ext[0],
-                    ext[1],
-                    ext[2],
-                    jobs.len()
-                ),
-            )
-            .unwrap();
-            run(exe, d);
-            let a = f32s(&std::fs::read(d.join("array.bin")).unwrap());
-            let (ax, ay) = (ext[0] as usize, ext[1] as usize);
+            let a = run_pager(exe, &format!("typed{code}"), ext, brick, &jobs, &staging);
             let mut rounded = 0;
             for (slot, c) in &jobs {
                 for z in 0..b {
@@ -723,9 +726,7 @@ mod tests {
                                 _ => v as f32,
                             };
                             rounded += (want as f64 != v) as usize;
-                            let at = ((c[2] as usize * b + z) * ay + c[1] as usize * b + y) * ax
-                                + c[0] as usize * b
-                                + x;
+                            let at = texel(ext, b, *c, [x, y, z]);
                             assert_eq!(
                                 a[at].to_bits(),
                                 want.to_bits(),
