@@ -184,21 +184,9 @@ impl Backend for CudaBackend {
         frees: &[u32],
         loads: &[(u32, u32)],
     ) -> Result<PageReport, SessionError> {
-        self.begin_page(frees, loads);
-        let s = self
-            .pager
-            .upload(&self.gpu, &mut self.cache, &vol.index, vol.bytes(), loads);
-        self.pager.overlap(Overlap::default());
-        let s = s.map_err(err)?;
-        if self.in_flight.is_none() {
-            self.gpu.synchronize().map_err(err)?;
-        }
-        Ok(PageReport {
-            bricks: s.bricks,
-            bytes: s.bytes,
-            stored_bytes: s.stored_bytes,
-            direct: s.direct_bricks,
-        })
+        // Nothing decoded ahead: what `Pager::upload` does too.
+        let (report, _) = self.page_ready(vol, frees, loads, &mut Default::default())?;
+        Ok(report)
     }
 
     /// Not the raw bricks of a registered mapping: the pager copies those from the file.
