@@ -82,7 +82,7 @@ selftest_rc=$?
 # benchmark's fastest variant is known to be correct too.
 # shellcheck source=scripts/gpu/variants.sh
 . scripts/gpu/variants.sh
-for k in ${VOLT_KERNEL_VARIANTS#compiler }; do
+for k in ${VOLT_KERNEL_VARIANTS#* }; do  # the default (the first) ran above
   VOLT_RENDER_KERNEL=$k run selftest-$k 120 "$tests" --ignored --exact \
     backend::cuda::gpu_tests::tests::gpu_selftest --nocapture --test-threads 1 |
     grep -E '^(FAIL|PASSED|FAILED)' | sed "s/^/[$k] /"

@@ -336,7 +336,7 @@ pub(crate) fn core_all_valid(index: &volt_format::VoltIndex, b: &volt_format::Br
 /// warp's lanes sampling when some of them reach the end of their leaf, where the nested loops
 /// make them wait, and does the leaf lookups ahead with the whole warp at once. Fewer
 /// registers give more warps per SM to hide texture latency, at the price of spills. Every
-/// variant computes the same pixels. docs/BENCHMARKS.md (GPU runs 5–19) has the measurements,
+/// variant computes the same pixels. docs/BENCHMARKS.md (GPU runs 5–33) has the measurements,
 /// and those of the variants dropped since.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum RenderKernel {
@@ -360,16 +360,18 @@ pub enum RenderKernel {
 impl RenderKernel {
     /// Every variant, for benchmarks.
     pub const ALL: [RenderKernel; 6] = [
-        RenderKernel::Compiler,
         RenderKernel::AheadRun,
+        RenderKernel::Compiler,
         RenderKernel::Ahead4Run,
         RenderKernel::Split,
         RenderKernel::SplitRegs96,
         RenderKernel::SplitRegs80,
     ];
 
-    /// The variant used unless `VOLT_RENDER_KERNEL` names another.
-    pub const DEFAULT: RenderKernel = RenderKernel::Compiler;
+    /// The variant used unless `VOLT_RENDER_KERNEL` names another: the fastest in every scene
+    /// measured (docs/BENCHMARKS.md, GPU runs 31 and 33: 8–24 % less kernel time than the
+    /// nested loops in the 1280×720 benchmarks, 13–14 % at 1920×1080 on 1024³ and 2560³).
+    pub const DEFAULT: RenderKernel = RenderKernel::AheadRun;
 
     /// Short name: `compiler`, `ahead-run`, `ahead4-run`, `split`, `split-r96`, `split-r80`
     /// (what `VOLT_RENDER_KERNEL` takes).
