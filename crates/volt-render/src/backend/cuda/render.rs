@@ -368,9 +368,11 @@ impl RenderKernel {
         RenderKernel::SplitRegs80,
     ];
 
-    /// The variant used unless `VOLT_RENDER_KERNEL` names another: the fastest in every scene
-    /// measured (docs/BENCHMARKS.md, GPU runs 31 and 33: 8–24 % less kernel time than the
-    /// nested loops in the 1280×720 benchmarks, 13–14 % at 1920×1080 on 1024³ and 2560³).
+    /// The variant used unless `VOLT_RENDER_KERNEL` names another: faster than the nested
+    /// loops in every scene measured (docs/BENCHMARKS.md, GPU runs 31 and 33: 8–24 % less
+    /// kernel time in the 1280×720 benchmarks, 13–14 % at 1920×1080 on 1024³ and 2560³), and
+    /// the fastest variant except on the 512³ benchmark volume, where `split-r96`/`split-r80`
+    /// take 2–10 % less.
     pub const DEFAULT: RenderKernel = RenderKernel::AheadRun;
 
     /// Short name: `compiler`, `ahead-run`, `ahead4-run`, `split`, `split-r96`, `split-r80`
