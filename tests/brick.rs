@@ -412,6 +412,45 @@ fn fill_values_become_missing() {
 }
 
 #[test]
+fn a_refused_memory_budget_names_the_smallest_that_fits() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("m.volt");
+    let synth = |mem: &str| -> Vec<String> {
+        [
+            "synth",
+            "ocean",
+            "--dims",
+            "300,200,40",
+            "-o",
+            s(&out),
+            "--brick",
+            "16",
+        ]
+        .into_iter()
+        .chain(["--memory", mem, "--progress", "never"])
+        .map(String::from)
+        .collect()
+    };
+    fn args(v: &[String]) -> Vec<&str> {
+        v.iter().map(String::as_str).collect()
+    }
+    let e = brick_err(&args(&synth("1M")));
+    assert!(e.contains("memory budget 1.00 MiB is too small"), "{e}");
+    assert!(!out.exists(), "nothing at the output path after a refusal");
+    let need: u64 = e
+        .split("--memory ")
+        .nth(1)
+        .and_then(|t| t.split('M').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no `--memory NM` in: {e}"));
+    // the suggestion is the edge: it runs, one MiB less is refused with the same suggestion
+    let e2 = brick_err(&args(&synth(&format!("{}M", need - 1))));
+    assert!(e2.contains(&format!("--memory {need}M")), "{e2}");
+    brick_ok(&args(&synth(&format!("{need}M"))));
+    assert!(out.exists());
+}
+
+#[test]
 fn memory_tiling_gives_identical_levels_and_statistics() {
     let dir = tempfile::tempdir().unwrap();
     let a = dir.path().join("a.volt");

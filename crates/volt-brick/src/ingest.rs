@@ -339,13 +339,16 @@ pub(crate) fn checked_plan(
     stored: DType,
     source: DType,
 ) -> Result<Plan, IngestError> {
-    let plan = pipeline::plan(geo, opts.memory, stored.size() as u64, source.size() as u64);
+    let (tsize, ssize) = (stored.size() as u64, source.size() as u64);
+    let plan = pipeline::plan(geo, opts.memory, tsize, ssize);
     if plan.estimate > opts.memory {
+        let need = pipeline::min_memory(geo, tsize, ssize);
         return Err(IngestError::Options(format!(
-            "memory budget {} is too small for this volume and brick size: it needs about {} \
-             (raise --memory or lower --brick)",
+            "memory budget {} is too small for this volume and brick size: the smallest that \
+             fits is about {} (--memory {}M; or lower --brick)",
             crate::units::format_bytes(opts.memory),
-            crate::units::format_bytes(plan.estimate)
+            crate::units::format_bytes(need),
+            need >> 20
         )));
     }
     Ok(plan)

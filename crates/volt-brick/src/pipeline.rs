@@ -1174,6 +1174,34 @@ pub fn plan(geo: &Geometry, memory: u64, tsize: u64, ssize: u64) -> Plan {
     }
 }
 
+/// The smallest memory budget, in whole MiB, for which [`plan`] finds a tiling within it
+/// (`estimate ≤ memory`), for the error that refuses a smaller one. Not the estimate of the
+/// fallback plan that `plan` returns when nothing fits: that one holds a whole level-0
+/// collector and can be larger than the budget that does fit by orders of magnitude.
+/// Whether a budget fits is monotone in the budget (each fit test compares a need that does
+/// not depend on it with a share of it that grows with it), so a bisection finds the edge.
+pub fn min_memory(geo: &Geometry, tsize: u64, ssize: u64) -> u64 {
+    const MIB: u64 = 1 << 20;
+    let fits = |mib: u64| plan(geo, mib * MIB, tsize, ssize).estimate <= mib * MIB;
+    let mut hi = 1u64;
+    while !fits(hi) {
+        if hi >= 1 << 40 {
+            return hi * MIB; // a petabyte of MiB: no budget is that large
+        }
+        hi *= 2;
+    }
+    let mut lo = hi / 2; // does not fit (or is 0)
+    while hi - lo > 1 {
+        let mid = lo + (hi - lo) / 2;
+        if fits(mid) {
+            hi = mid;
+        } else {
+            lo = mid;
+        }
+    }
+    hi * MIB
+}
+
 /// A source of level-0 layers for a region: fills `out` with layers `z` (x fastest) of the
 /// region `x × y`, already converted to the stored type.
 pub trait LayerSource<T>: Send {
@@ -1420,6 +1448,36 @@ mod tests {
 
     fn close(a: f64, b: f64) -> bool {
         (a - b).abs() <= 1e-12 * a.abs().max(b.abs()).max(1.0)
+    }
+
+    #[test]
+    fn min_memory_is_the_edge_of_the_budgets_that_fit() {
+        const MIB: u64 = 1 << 20;
+        // the ocean file (f32), and a 3000³ u8 volume that ingested within 1 GiB (BENCHMARKS)
+        for (dims, tsize) in [
+            ([1801, 1197, 80], 4),
+            ([3000, 3000, 3000], 1),
+            ([300, 200, 40], 4),
+        ] {
+            let geo = Geometry::new(dims, 64, 2).unwrap();
+            let need = min_memory(&geo, tsize, tsize);
+            assert_eq!(need % MIB, 0);
+            assert!(
+                plan(&geo, need, tsize, tsize).estimate <= need,
+                "{dims:?}: {need}"
+            );
+            let below = need - MIB;
+            assert!(
+                plan(&geo, below, tsize, tsize).estimate > below,
+                "{dims:?}: {need}"
+            );
+            // what the refusal used to quote: the fallback plan, far above the real need
+            let fallback = plan(&geo, MIB, tsize, tsize).estimate;
+            assert!(fallback > need, "{dims:?}: {fallback} vs {need}");
+            if dims == [3000, 3000, 3000] {
+                assert!(need <= 1 << 30 && fallback > 1 << 40, "{need} {fallback}");
+            }
+        }
     }
 
     #[test]
