@@ -2,7 +2,7 @@
 # Per-instruction Nsight Compute counters of the render kernels, to see where the paged
 # kernel's extra warp instructions go (docs/BENCHMARKS.md, paged vs in-core):
 #
-#   scripts/gpu/ncu_source.sh [KERNELS]     (default "volt_render_split_r96 volt_render volt_incore")
+#   scripts/gpu/ncu_source.sh [KERNELS]     (default "volt_render_ahead_run volt_render_split_r96 volt_render volt_incore")
 #
 # One launch of each kernel in gpu_bench's 512³ scene (ET on, the first launch of that kernel),
 # compiled with -lineinfo (VOLT_NVRTC_LINEINFO=1), profiled with the SourceCounters,
@@ -23,7 +23,7 @@ for d in /usr/local/cuda/lib64 /usr/local/cuda/targets/x86_64-linux/lib; do
   [ -e "$d/libnvrtc.so.13" ] && export LD_LIBRARY_PATH="$d${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}" && break
 done
 "$NCU" --version | tail -n1
-for k in ${1:-volt_render_split_r96 volt_render volt_incore}; do
+for k in ${1:-volt_render_ahead_run volt_render_split_r96 volt_render volt_incore}; do
   s=$SECONDS
   VOLT_NVRTC_LINEINFO=1 VOLT_GPU_OUT=$res VOLT_GPU_WORK=$work VOLT_BENCH_TAG=ncu-src \
     VOLT_BENCH_REPEATS=2 VOLT_BENCH_FRAMES=2 timeout 150 "$NCU" --section SourceCounters \

@@ -62,8 +62,9 @@ if [ -n "$NCU" ] && [ "${VOLT_NCU:-1}" = 1 ] && [ "$(left)" -gt 250 ]; then
   echo "== ncu ($NCU)"
   mkdir -p "$res/ncu"
   # One launch of each kernel of the 512³ ET-on render (docs/BENCHMARKS.md, run 4): lanes
-  # active per warp instruction, instruction counts, occupancy and stall state.
-  for k in volt_incore volt_render; do
+  # active per warp instruction, instruction counts, occupancy and stall state; the in-core
+  # marcher, the default paged kernel (`ahead-run`) and the nested loops.
+  for k in volt_incore volt_render_ahead_run volt_render; do
     VOLT_GPU_OUT=$res/ncu VOLT_BENCH_TAG=ncu timeout 120 "$NCU" --section SpeedOfLight \
       --section Occupancy --section WarpStateStats --section InstructionStats \
       --section SchedulerStats --section ComputeWorkloadAnalysis \
@@ -75,7 +76,7 @@ if [ -n "$NCU" ] && [ "${VOLT_NCU:-1}" = 1 ] && [ "$(left)" -gt 250 ]; then
 fi
 
 if [ "$(left)" -gt 60 ]; then
-  OUT=$res VOLT_SCALE_KERNELS=${VOLT_SCALE_KERNELS-split-r96 ahead4-run} timeout $(($(left) - 15)) \
+  OUT=$res VOLT_SCALE_KERNELS=${VOLT_SCALE_KERNELS-compiler split-r96} timeout $(($(left) - 15)) \
     bash scripts/gpu/scale.sh "$sizes" 2>&1 | tee "$res/scale.log"
 fi
 echo "session.sh done at ${SECONDS} s"
