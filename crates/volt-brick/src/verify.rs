@@ -69,9 +69,17 @@ pub fn verify(bytes: &[u8], idx: &VoltIndex) -> Result<VerifyReport, VerifyError
             }
         }
     }
+    // One cache per rayon job, kept across the job's run of consecutive nodes: a brick's
+    // neighbours are mostly its predecessor's too (nodes go x fastest within a level), so
+    // each brick is decoded about once per row of neighbours instead of once per neighbour
+    // that reads its ghosts (27 times, and once more for its parent's means).
     let results: Vec<Result<(u64, u64), VerifyError>> = (0..g.nodes.len() as u32)
         .into_par_iter()
-        .map(|i| check_brick(bytes, idx, i).map_err(|m| err(i, m)))
+        .with_min_len(16)
+        .map_init(
+            || BrickCache::new(bytes, idx, CACHE_BRICKS),
+            |cache, i| check_brick(cache, idx, i).map_err(|m| err(i, m)),
+        )
         .collect();
     let mut rep = VerifyReport {
         bricks: g.nodes.len() as u64,
@@ -85,9 +93,13 @@ pub fn verify(bytes: &[u8], idx: &VoltIndex) -> Result<VerifyReport, VerifyError
     Ok(rep)
 }
 
-fn check_brick(bytes: &[u8], idx: &VoltIndex, i: u32) -> Result<(u64, u64), String> {
+/// Bricks each verifying thread keeps decoded: the 27 of a brick's neighbourhood, its 8
+/// children, and the rows of neighbours the next bricks along x share with it.
+const CACHE_BRICKS: usize = 64;
+
+fn check_brick(cache: &mut BrickCache, idx: &VoltIndex, i: u32) -> Result<(u64, u64), String> {
     let fe = |e: FormatError| e.to_string();
-    idx.verify_brick(bytes, i).map_err(fe)?;
+    idx.verify_brick(cache.bytes(), i).map_err(fe)?;
     let g = &idx.geometry;
     let node = g.nodes[i as usize];
     let l = node.level as usize;
@@ -95,7 +107,6 @@ fn check_brick(bytes: &[u8], idx: &VoltIndex, i: u32) -> Result<(u64, u64), Stri
     let b = g.brick as i64;
     let c = g.core() as i64;
     let gh = g.ghost as i64;
-    let mut cache = BrickCache::new(bytes, idx, 64);
     let own: Vec<f64> = cache.get(i).map_err(fe)?.to_vec();
     let e = &idx.bricks[i as usize];
     // the stored statistics bound every stored voxel
