@@ -341,12 +341,13 @@ pub(crate) fn checked_plan(
 ) -> Result<Plan, IngestError> {
     let (tsize, ssize) = (stored.size() as u64, source.size() as u64);
     let plan = pipeline::plan(geo, opts.memory, tsize, ssize);
-    if plan.estimate > opts.memory {
+    if !pipeline::plan_fits(&plan, opts.memory) {
         let need = pipeline::min_memory(geo, tsize, ssize);
         return Err(IngestError::Options(format!(
             "memory budget {} is too small for this volume and brick size: the smallest that \
-             fits is about {} (--memory {}M; or lower --brick)",
+             fits with {} threads is {} (--memory {}M; or fewer --threads, or a smaller --brick)",
             crate::units::format_bytes(opts.memory),
+            rayon::current_num_threads(),
             crate::units::format_bytes(need),
             need >> 20
         )));

@@ -1165,8 +1165,9 @@ pub fn plan(geo: &Geometry, memory: u64, tsize: u64, ssize: u64) -> Plan {
         }
     }
     let w = core + 4;
-    let estimate =
-        lv.voxel_count() * (tsize + STATS_BYTES) + column_bytes(geo, 0, w, w, tsize, ssize);
+    let estimate = lv.voxel_count() * (tsize + STATS_BYTES)
+        + column_bytes(geo, 0, w, w, tsize, ssize)
+        + per_brick;
     Plan {
         top: 0,
         columns,
@@ -1174,19 +1175,26 @@ pub fn plan(geo: &Geometry, memory: u64, tsize: u64, ssize: u64) -> Plan {
     }
 }
 
-/// The smallest memory budget, in whole MiB, for which [`plan`] finds a tiling within it
-/// (`estimate ≤ memory`), for the error that refuses a smaller one. Not the estimate of the
-/// fallback plan that `plan` returns when nothing fits: that one holds a whole level-0
-/// collector and can be larger than the budget that does fit by orders of magnitude.
-/// Whether a budget fits is monotone in the budget (each fit test compares a need that does
-/// not depend on it with a share of it that grows with it), so a bisection finds the edge.
+/// Whether `plan` (made for `memory`) runs within it: its estimate within the share of the
+/// budget that [`plan`] itself plans with (the rest is headroom for the allocator).
+pub fn plan_fits(plan: &Plan, memory: u64) -> bool {
+    plan.estimate <= memory - memory / 16
+}
+
+/// The smallest memory budget, in whole MiB, whose [`plan`] fits it ([`plan_fits`]), for the
+/// error that refuses a smaller one. Not the estimate of the plan `plan` returns when nothing
+/// fits (its level-0 fallback holds a whole level-0 collector and can be larger than the
+/// budget that does fit by orders of magnitude), though that one counts where it fits.
+/// Fitting is monotone in the budget (each fit test in `plan` compares a need that does not
+/// depend on the budget with a share of it that grows with it), so a bisection finds the edge.
+/// Like `plan`, it depends on the number of rayon threads (per-thread brick buffers).
 pub fn min_memory(geo: &Geometry, tsize: u64, ssize: u64) -> u64 {
     const MIB: u64 = 1 << 20;
-    let fits = |mib: u64| plan(geo, mib * MIB, tsize, ssize).estimate <= mib * MIB;
+    let fits = |mib: u64| plan_fits(&plan(geo, mib * MIB, tsize, ssize), mib * MIB);
     let mut hi = 1u64;
     while !fits(hi) {
         if hi >= 1 << 40 {
-            return hi * MIB; // a petabyte of MiB: no budget is that large
+            return hi * MIB; // 2^60 bytes: no budget anyone can give fits then
         }
         hi *= 2;
     }
@@ -1452,6 +1460,15 @@ mod tests {
 
     #[test]
     fn min_memory_is_the_edge_of_the_budgets_that_fit() {
+        // plan's per-thread buffers depend on the pool: fix it, as --threads 2 would
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build()
+            .unwrap();
+        pool.install(min_memory_edges);
+    }
+
+    fn min_memory_edges() {
         const MIB: u64 = 1 << 20;
         // the ocean file (f32), and a 3000³ u8 volume that ingested within 1 GiB (BENCHMARKS)
         for (dims, tsize) in [
@@ -1463,12 +1480,12 @@ mod tests {
             let need = min_memory(&geo, tsize, tsize);
             assert_eq!(need % MIB, 0);
             assert!(
-                plan(&geo, need, tsize, tsize).estimate <= need,
+                plan_fits(&plan(&geo, need, tsize, tsize), need),
                 "{dims:?}: {need}"
             );
             let below = need - MIB;
             assert!(
-                plan(&geo, below, tsize, tsize).estimate > below,
+                !plan_fits(&plan(&geo, below, tsize, tsize), below),
                 "{dims:?}: {need}"
             );
             // what the refusal used to quote: the fallback plan, far above the real need

@@ -69,15 +69,17 @@ pub fn verify(bytes: &[u8], idx: &VoltIndex) -> Result<VerifyReport, VerifyError
             }
         }
     }
-    // One cache per rayon job, kept across the job's run of consecutive nodes: a brick's
-    // neighbours are mostly its predecessor's too (nodes go x fastest within a level), so
-    // each brick is decoded about once per row of neighbours instead of once per neighbour
-    // that reads its ghosts (27 times, and once more for its parent's means).
+    // One cache per rayon job, kept across the job's run of consecutive nodes: nodes are
+    // numbered breadth-first with siblings together, so consecutive bricks of a level are
+    // spatial neighbours and share most of their neighbourhoods. With a fresh cache per
+    // brick, each brick was decoded once per neighbour reading its ghosts (27 times) and once
+    // more for its parent's means.
+    let cap = cache_bricks(g.brick_voxels());
     let results: Vec<Result<(u64, u64), VerifyError>> = (0..g.nodes.len() as u32)
         .into_par_iter()
         .with_min_len(16)
         .map_init(
-            || BrickCache::new(bytes, idx, CACHE_BRICKS),
+            || BrickCache::new(bytes, idx, cap),
             |cache, i| check_brick(cache, idx, i).map_err(|m| err(i, m)),
         )
         .collect();
@@ -93,9 +95,12 @@ pub fn verify(bytes: &[u8], idx: &VoltIndex) -> Result<VerifyReport, VerifyError
     Ok(rep)
 }
 
-/// Bricks each verifying thread keeps decoded: the 27 of a brick's neighbourhood, its 8
-/// children, and the rows of neighbours the next bricks along x share with it.
-const CACHE_BRICKS: usize = 64;
+/// Bricks each verifying worker keeps decoded (as f64): about 128 MiB of them (64 bricks of
+/// 64³), and at least a brick's neighbourhood (27) and its children (8) whatever the brick
+/// size. Per worker, so verify holds that times the thread count.
+fn cache_bricks(brick_voxels: usize) -> usize {
+    ((128usize << 20) / (8 * brick_voxels.max(1))).max(36)
+}
 
 fn check_brick(cache: &mut BrickCache, idx: &VoltIndex, i: u32) -> Result<(u64, u64), String> {
     let fe = |e: FormatError| e.to_string();
