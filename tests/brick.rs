@@ -411,6 +411,74 @@ fn fill_values_become_missing() {
     assert_eq!(info(&out2)["value_range"], serde_json::json!([1.0, 1.0]));
 }
 
+/// Byte surgery on an uncompressed f32 file: stored voxel `v` of brick `node` set to `x`, with
+/// the brick's checksum and the tables' recomputed, so that only an invariant is broken.
+fn with_voxel(bytes: &[u8], node: usize, v: usize, x: f32) -> Vec<u8> {
+    let idx = volt_format::VoltIndex::parse(bytes).unwrap();
+    let e = &idx.bricks[node];
+    assert_eq!(e.codec, volt_format::Codec::None);
+    let (off, len) = (e.offset as usize, e.stored_len as usize);
+    let mut b = bytes.to_vec();
+    b[off + 4 * v..off + 4 * v + 4].copy_from_slice(&x.to_le_bytes());
+    let sum = xxhash_rust::xxh3::xxh3_64(&b[off..off + len]);
+    let bricks_off = u64::from_le_bytes(b[56..64].try_into().unwrap()) as usize;
+    let at = bricks_off + 72 * node + 16;
+    b[at..at + 8].copy_from_slice(&sum.to_le_bytes());
+    rechecksum_tables(&mut b);
+    b
+}
+
+/// `verify` catches a wrong ghost voxel and a wrong coarse mean that every checksum agrees with
+/// (what only its structural checks can see), naming the brick and the invariant.
+#[test]
+fn verify_names_a_broken_ghost_and_a_broken_mean() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("r.volt");
+    brick_ok(&[
+        "synth",
+        "ramp",
+        "--dims",
+        "40,36,28",
+        "-o",
+        s(&out),
+        "--brick",
+        "16",
+        "--progress",
+        "never",
+    ]);
+    brick_ok(&["verify", s(&out)]);
+    let bytes = std::fs::read(&out).unwrap();
+    let idx = volt_format::VoltIndex::parse(&bytes).unwrap();
+    let g = &idx.geometry;
+    let node = (0..g.nodes.len())
+        .find(|&i| g.nodes[i].level == 0 && g.nodes[i].coord == [0, 0, 0])
+        .unwrap();
+    let b = g.brick as usize;
+    let at = |x: usize, y: usize, z: usize| (z * b + y) * b + x;
+    let bad = dir.path().join("bad.volt");
+    // a ghost voxel past the core along x (stored x = G + C = 14): the neighbour's core voxel
+    let e = &idx.bricks[node];
+    let ghost = (e.stats.min + e.stats.max) as f32 / 2.0 + 0.25;
+    std::fs::write(&bad, with_voxel(&bytes, node, at(14, 5, 5), ghost)).unwrap();
+    let msg = brick_err(&["verify", s(&bad)]);
+    assert!(
+        msg.contains(&format!("brick {node} (level 0")) && msg.contains("replicates"),
+        "{msg}"
+    );
+    // a core voxel no ghost copies (3 from every core face), set to the brick's own minimum so
+    // that its statistics still hold: only the parent's mean is now wrong
+    std::fs::write(
+        &bad,
+        with_voxel(&bytes, node, at(7, 7, 7), e.stats.min as f32),
+    )
+    .unwrap();
+    let msg = brick_err(&["verify", s(&bad)]);
+    assert!(
+        msg.contains("level 1") && msg.contains("mask-aware mean"),
+        "{msg}"
+    );
+}
+
 #[test]
 fn a_refused_memory_budget_names_the_smallest_that_fits() {
     let dir = tempfile::tempdir().unwrap();

@@ -355,21 +355,13 @@ fn with_missing_code_text(bytes: &[u8], old: &str, new: &str) -> Vec<u8> {
     assert_eq!(old.len(), new.len());
     let u64_at = |o: usize| u64::from_le_bytes(bytes[o..o + 8].try_into().unwrap());
     let (meta_off, meta_len) = (u64_at(24) as usize, u64_at(32) as usize);
-    let (nodes_off, nodes) = (u64_at(40) as usize, u64_at(48) as usize);
-    let (bricks_off, bricks) = (u64_at(56) as usize, u64_at(64) as usize);
     let meta = std::str::from_utf8(&bytes[meta_off..meta_off + meta_len]).unwrap();
     let key = format!("\"missing_code\": {old}");
     assert!(meta.contains(&key), "{meta}");
     let meta = meta.replace(&key, &format!("\"missing_code\": {new}"));
     let mut b = bytes.to_vec();
     b[meta_off..meta_off + meta_len].copy_from_slice(meta.as_bytes());
-    let mut h = xxhash_rust::xxh3::Xxh3::new();
-    h.update(&b[meta_off..meta_off + meta_len]);
-    h.update(&b[nodes_off..nodes_off + 20 * nodes]);
-    h.update(&b[bricks_off..bricks_off + 72 * bricks]);
-    b[96..104].copy_from_slice(&h.digest().to_le_bytes());
-    let sum = xxhash_rust::xxh3::xxh3_64(&b[..120]);
-    b[120..128].copy_from_slice(&sum.to_le_bytes());
+    rechecksum_tables(&mut b);
     b
 }
 

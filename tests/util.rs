@@ -166,3 +166,20 @@ pub fn first_stats(path: &Path) -> serde_json::Value {
     let text = std::fs::read_to_string(path).unwrap();
     serde_json::from_str(text.lines().next().expect("a stats line")).unwrap()
 }
+
+/// After byte surgery on a `.volt` file's tables: recomputes `tables_checksum` and
+/// `header_checksum` as the writer does (docs/FORMAT.md §3), so that only the edited value is
+/// wrong.
+pub fn rechecksum_tables(b: &mut [u8]) {
+    let u64_at = |b: &[u8], o: usize| u64::from_le_bytes(b[o..o + 8].try_into().unwrap());
+    let (meta_off, meta_len) = (u64_at(b, 24) as usize, u64_at(b, 32) as usize);
+    let (nodes_off, nodes) = (u64_at(b, 40) as usize, u64_at(b, 48) as usize);
+    let (bricks_off, bricks) = (u64_at(b, 56) as usize, u64_at(b, 64) as usize);
+    let mut h = xxhash_rust::xxh3::Xxh3::new();
+    h.update(&b[meta_off..meta_off + meta_len]);
+    h.update(&b[nodes_off..nodes_off + 20 * nodes]);
+    h.update(&b[bricks_off..bricks_off + 72 * bricks]);
+    b[96..104].copy_from_slice(&h.digest().to_le_bytes());
+    let sum = xxhash_rust::xxh3::xxh3_64(&b[..120]);
+    b[120..128].copy_from_slice(&sum.to_le_bytes());
+}
