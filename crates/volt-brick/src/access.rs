@@ -19,13 +19,14 @@ pub fn round_to(dt: DType, v: f64) -> f64 {
     }
 }
 
-/// Decoded bricks as f64 values (NaN = missing: NaN in float files, the missing code in
-/// integer files that have one), cached by node, least recently used evicted first.
-pub struct BrickCache<'a> {
+/// Decoded bricks of a file stored as `T`, cached by node, least recently used evicted first.
+/// Kept in the stored type, not widened: 8× more u8 bricks fit the same memory, and widening
+/// every decode was most of what a decode cost.
+pub struct BrickCache<'a, T> {
     bytes: &'a [u8],
     idx: &'a VoltIndex,
     /// Decoded voxels and the tick of their last use.
-    map: HashMap<u32, (Vec<f64>, u64)>,
+    map: HashMap<u32, (Vec<T>, u64)>,
     scratch: Vec<u8>,
     cap: usize,
     tick: u64,
@@ -33,10 +34,17 @@ pub struct BrickCache<'a> {
     pub decoded: u64,
 }
 
-impl<'a> BrickCache<'a> {
-    /// A cache holding at most `cap` (≥ 1) bricks.
-    pub fn new(bytes: &'a [u8], idx: &'a VoltIndex, cap: usize) -> Self {
-        BrickCache {
+impl<'a, T: Voxel> BrickCache<'a, T> {
+    /// A cache holding at most `cap` (≥ 1) bricks of a file whose stored type is `T`.
+    pub fn new(bytes: &'a [u8], idx: &'a VoltIndex, cap: usize) -> Result<Self, FormatError> {
+        if idx.meta.stored_dtype != T::DTYPE {
+            return Err(FormatError::Misuse(format!(
+                "a cache of {} bricks for a file stored as {}",
+                T::DTYPE,
+                idx.meta.stored_dtype
+            )));
+        }
+        Ok(BrickCache {
             bytes,
             idx,
             map: HashMap::new(),
@@ -44,18 +52,18 @@ impl<'a> BrickCache<'a> {
             cap: cap.max(1),
             tick: 0,
             decoded: 0,
-        }
+        })
     }
 
-    /// The decoded voxels of brick `node`.
-    pub fn get(&mut self, node: u32) -> Result<&[f64], FormatError> {
+    /// The decoded voxels of brick `node` (as stored: the missing code of a quantised file is
+    /// returned as it is).
+    pub fn get(&mut self, node: u32) -> Result<&[T], FormatError> {
         self.tick += 1;
         let tick = self.tick;
         if let Some(e) = self.map.get_mut(&node) {
             e.1 = tick;
         } else {
-            // The evicted brick's buffer is reused: a fresh one is zeroed by the kernel first
-            // (a brick is megabytes of f64), most of what a decode costs.
+            // The evicted brick's buffer is reused: a fresh one is zeroed by the kernel first.
             let mut v = Vec::new();
             if self.map.len() >= self.cap {
                 let old = self.map.iter().min_by_key(|(_, e)| e.1).map(|(&k, _)| k);
@@ -65,19 +73,7 @@ impl<'a> BrickCache<'a> {
             }
             self.idx.decode_brick(self.bytes, node, &mut self.scratch)?;
             self.decoded += 1;
-            let dt = self.idx.meta.stored_dtype;
-            let n = self.idx.geometry.brick_voxels();
-            // The file's missing code (quantised files with missing voxels) is missing.
-            let code = self.idx.meta.missing_code().map(|c| c as f64);
-            v.clear();
-            v.extend((0..n).map(|i| {
-                let v = dt.read_f64(&self.scratch, i);
-                if Some(v) == code {
-                    f64::NAN
-                } else {
-                    v
-                }
-            }));
+            from_le(self.idx.meta.stored_dtype, &self.scratch, &mut v);
             self.map.insert(node, (v, tick));
         }
         Ok(&self.map[&node].0)
@@ -87,19 +83,20 @@ impl<'a> BrickCache<'a> {
     pub fn bytes(&self) -> &'a [u8] {
         self.bytes
     }
+}
 
-    /// Voxel `p` (level coordinates, inside the level) of level `l`, read from its owning brick.
-    pub fn voxel(&mut self, l: usize, p: [u64; 3]) -> Result<f64, FormatError> {
-        let g = &self.idx.geometry;
-        let c = g.core() as u64;
-        let b = g.brick as usize;
-        let gh = g.ghost as u64;
-        let owner = p.map(|v| v / c);
-        let node = g
-            .node_index(l, owner)
-            .ok_or_else(|| FormatError::Misuse(format!("voxel {p:?} is outside level {l}")))?;
-        let loc = [0, 1, 2].map(|a| (p[a] - owner[a] * c + gh) as usize);
-        Ok(self.get(node)?[(loc[2] * b + loc[1]) * b + loc[0]])
+/// The little-endian voxels `bytes` of type `dt` (`T`'s) into `out`.
+fn from_le<T: Voxel>(dt: DType, bytes: &[u8], out: &mut Vec<T>) {
+    let n = bytes.len() / dt.size();
+    out.clear();
+    out.resize(n, T::default());
+    if cfg!(target_endian = "little") {
+        bytemuck::cast_slice_mut::<T, u8>(out).copy_from_slice(&bytes[..n * dt.size()]);
+    } else {
+        // exact: every stored value is one of T's
+        for (k, o) in out.iter_mut().enumerate() {
+            *o = T::from_f64(dt.read_f64(bytes, k));
+        }
     }
 }
 
@@ -129,10 +126,15 @@ mod tests {
             panic!("fewer than 3 data bricks")
         };
         // bit patterns: the ocean's land is NaN
-        let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-        let want_a = bits(BrickCache::new(&bytes, &idx, 8).get(a).unwrap());
-        let want_b = bits(BrickCache::new(&bytes, &idx, 8).get(b).unwrap());
-        let mut cache = BrickCache::new(&bytes, &idx, 2);
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        let fresh = || BrickCache::<f32>::new(&bytes, &idx, 8).unwrap();
+        let want_a = bits(fresh().get(a).unwrap());
+        let want_b = bits(fresh().get(b).unwrap());
+        assert!(
+            BrickCache::<u8>::new(&bytes, &idx, 8).is_err(),
+            "an f32 file read as u8"
+        );
+        let mut cache = BrickCache::<f32>::new(&bytes, &idx, 2).unwrap();
         for n in [a, b, a, c] {
             cache.get(n).unwrap();
         }
