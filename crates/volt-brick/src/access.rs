@@ -1,5 +1,5 @@
-//! Random access to the voxels of a `.volt` level, through decoded bricks (used by `verify`
-//! and `extract`).
+//! Decoded bricks of a `.volt` file, whole, in a least-recently-used cache (used by `verify`),
+//! and the stored types' rounding.
 
 use std::collections::HashMap;
 
@@ -63,7 +63,7 @@ impl<'a, T: Voxel> BrickCache<'a, T> {
         if let Some(e) = self.map.get_mut(&node) {
             e.1 = tick;
         } else {
-            // The evicted brick's buffer is reused: a fresh one is zeroed by the kernel first.
+            // The evicted brick's buffer is reused (same length: no zeroing, no fresh pages).
             let mut v = Vec::new();
             if self.map.len() >= self.cap {
                 let old = self.map.iter().min_by_key(|(_, e)| e.1).map(|(&k, _)| k);
@@ -87,9 +87,12 @@ impl<'a, T: Voxel> BrickCache<'a, T> {
 
 /// The little-endian voxels `bytes` of type `dt` (`T`'s) into `out`.
 fn from_le<T: Voxel>(dt: DType, bytes: &[u8], out: &mut Vec<T>) {
+    debug_assert_eq!(dt.size(), std::mem::size_of::<T>());
     let n = bytes.len() / dt.size();
-    out.clear();
-    out.resize(n, T::default());
+    if out.len() != n {
+        out.clear();
+        out.resize(n, T::default());
+    }
     if cfg!(target_endian = "little") {
         bytemuck::cast_slice_mut::<T, u8>(out).copy_from_slice(&bytes[..n * dt.size()]);
     } else {

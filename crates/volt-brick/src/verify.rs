@@ -12,7 +12,8 @@
 //! are, and the stored min/max must be those of the valid voxels.
 //!
 //! Bricks are read whole, through one [`BrickCache`] per worker in the stored type: a brick's
-//! ghosts are compared run by run with the (at most 27) bricks they replicate, and a coarse
+//! ghosts are compared run by run with the bricks they replicate (27 when the ghost is no
+//! wider than the core), and a coarse
 //! brick's means are recomputed from its children's cores gathered into one block.
 
 use rayon::prelude::*;
@@ -122,8 +123,8 @@ fn verify_typed<T: Voxel>(bytes: &[u8], idx: &VoltIndex) -> Result<VerifyReport,
 }
 
 /// Bricks each verifying worker keeps decoded: about 128 MiB of them (512 bricks of 64³ u8,
-/// 128 of f32), and at least a brick's neighbourhood (27) and its children (8) whatever the
-/// brick size. Per worker, so verify holds that times the thread count.
+/// 128 of f32), and at least a brick's neighbourhood (27, with the usual ghost no wider than
+/// the core) and its children (8) whatever the brick size. Per worker, so verify holds that times the thread count.
 fn cache_bricks(brick_bytes: usize) -> usize {
     ((128usize << 20) / brick_bytes.max(1)).max(36)
 }
@@ -225,7 +226,7 @@ fn check_ghosts<T: Voxel>(
     let gh = g.ghost as u64;
     // Per axis and stored index: the (clamped) level voxel replicated, and whether the index
     // is inside the brick's own core. The owners of the replicated voxels grow with the index,
-    // so they fall into at most three runs per axis.
+    // so they fall into runs (three per axis when the ghost is no wider than the core).
     let mut src = [vec![0u64; b], vec![0u64; b], vec![0u64; b]];
     let mut inner = [vec![false; b], vec![false; b], vec![false; b]];
     let mut runs: [Vec<(usize, usize, u64)>; 3] = Default::default();
@@ -421,12 +422,18 @@ mod tests {
 
     use super::*;
     use crate::ingest::{ingest, IngestOptions};
+    use crate::quantize::QuantizeOptions;
     use crate::synth::{Synth, SynthKind};
 
     /// The invariants checked the plain way, one voxel at a time from its owning brick (what
     /// `verify` did before it read neighbours and children a brick at a time): the oracle the
     /// fast checks must agree with, message for message.
-    fn reference(bytes: &[u8], idx: &VoltIndex, i: u32) -> Result<(u64, u64), String> {
+    fn reference(
+        bytes: &[u8],
+        idx: &VoltIndex,
+        i: u32,
+        bricks: &mut HashMap<u32, Vec<f64>>,
+    ) -> Result<(u64, u64), String> {
         let g = &idx.geometry;
         let dt = idx.meta.stored_dtype;
         let code = idx.meta.missing_code().map(|c| c as f64);
@@ -444,7 +451,6 @@ mod tests {
                 })
                 .collect())
         };
-        let mut bricks: HashMap<u32, Vec<f64>> = HashMap::new();
         let (c, b, gh) = (g.core() as u64, g.brick as usize, g.ghost as u64);
         let mut voxel = |l: usize, p: [u64; 3]| -> Result<f64, String> {
             let owner = p.map(|v| v / c);
@@ -565,13 +571,38 @@ mod tests {
     /// The brick-at-a-time checks give exactly the per-voxel oracle's result (counts, or the
     /// first wrong voxel's message) for every brick, on intact files and after corrupting
     /// voxels (ghosts and cores), with NaN land, partial bricks, axes that stop halving
-    /// (the ocean's 30 layers) and an integer type.
+    /// (the ocean's 30 layers), odd cores, ghosts wider than the core, integer types and a
+    /// quantised file's missing code.
     #[test]
     fn brick_at_a_time_checks_equal_the_per_voxel_oracle() {
         let dir = tempfile::tempdir().unwrap();
+        // (kind, dims, source type, brick, ghost, quantised to)
         let cases = [
-            (SynthKind::Ocean, [70u64, 50, 30], DType::F32),
-            (SynthKind::Spheres, [43, 37, 29], DType::U16),
+            (
+                SynthKind::Ocean,
+                [70u64, 50, 30],
+                DType::F32,
+                16u32,
+                2u32,
+                None,
+            ),
+            (SynthKind::Spheres, [43, 37, 29], DType::U16, 16, 2, None),
+            // f64: sums of f64 children round, so the order of summation shows
+            (SynthKind::Ocean, [70, 50, 30], DType::F64, 16, 2, None),
+            // odd cores (11): a coarse voxel's two children in different bricks
+            (SynthKind::Ocean, [70, 50, 30], DType::F64, 15, 2, None),
+            (SynthKind::Spheres, [43, 37, 29], DType::U16, 15, 2, None),
+            // ghosts wider than the core: more than three runs per axis
+            (SynthKind::Spheres, [23, 19, 17], DType::U16, 16, 6, None),
+            // u8 codes with 255 for missing (the land), and empty bricks
+            (
+                SynthKind::Ocean,
+                [70, 50, 30],
+                DType::F32,
+                16,
+                2,
+                Some(DType::U8),
+            ),
         ];
         let mut rng = 0x9e37_79b9_7f4a_7c15u64;
         let mut next = move || {
@@ -580,39 +611,47 @@ mod tests {
             rng ^= rng << 17;
             rng
         };
-        for (kind, dims, dt) in cases {
-            let out = dir.path().join(format!("{kind:?}.volt"));
-            let src = Synth::new(kind, dims, dt, 3).unwrap();
+        for (n, (kind, dims, source, brick, ghost, quantize)) in cases.into_iter().enumerate() {
+            let out = dir.path().join(format!("{n}.volt"));
+            let src = Synth::new(kind, dims, source, 3).unwrap();
             let opts = IngestOptions {
-                brick: 16,
+                brick,
+                ghost,
+                quantize: quantize.map(|dtype| QuantizeOptions { dtype, range: None }),
                 ..IngestOptions::default()
             };
             ingest(Box::new(src), &out, &opts, &|_, _| {}).unwrap();
+            let dt = quantize.unwrap_or(source);
+            let kind = format!("{kind:?} {dt} brick {brick} ghost {ghost}");
             let bytes = std::fs::read(&out).unwrap();
             let idx = VoltIndex::parse(&bytes).unwrap();
             let run = |bytes: &[u8]| -> (Vec<_>, Vec<_>) {
+                let mut decoded = HashMap::new();
                 let want: Vec<_> = (0..idx.geometry.nodes.len() as u32)
-                    .map(|i| reference(bytes, &idx, i))
+                    .map(|i| reference(bytes, &idx, i, &mut decoded))
                     .collect();
                 let got = match dt {
+                    DType::U8 => fast::<u8>(bytes, &idx),
+                    DType::U16 => fast::<u16>(bytes, &idx),
                     DType::F32 => fast::<f32>(bytes, &idx),
-                    _ => fast::<u16>(bytes, &idx),
+                    DType::F64 => fast::<f64>(bytes, &idx),
+                    _ => unreachable!("no case of {dt}"),
                 };
                 (want, got)
             };
             let (want, got) = run(&bytes);
-            assert!(want.iter().all(|r| r.is_ok()), "{kind:?}: {want:?}");
-            assert_eq!(got, want, "{kind:?} intact");
+            assert!(want.iter().all(|r| r.is_ok()), "{kind}: {want:?}");
+            assert_eq!(got, want, "{kind} intact");
             assert!(
                 idx.geometry.levels.len() >= 3,
-                "{kind:?}: coarse levels to check"
+                "{kind}: coarse levels to check"
             );
             let data: Vec<usize> = (0..idx.bricks.len())
                 .filter(|&i| idx.bricks[i].kind == BrickKind::Data)
                 .collect();
             let s = dt.size();
             let mut caught = 0;
-            let trials = 40;
+            let trials = 24;
             for _ in 0..trials {
                 // three voxels of one brick: which wrong voxel comes first is checked too
                 let i = data[(next() % data.len() as u64) as usize];
@@ -626,6 +665,13 @@ mod tests {
                             let w = if v.is_nan() { 1.5 } else { v * 0.5 + 0.75 };
                             bad[at..at + 4].copy_from_slice(&w.to_le_bytes());
                         }
+                        DType::F64 => {
+                            let v = f64::from_le_bytes(bad[at..at + 8].try_into().unwrap());
+                            let w = if v.is_nan() { 1.5 } else { v * 0.5 + 0.75 };
+                            bad[at..at + 8].copy_from_slice(&w.to_le_bytes());
+                        }
+                        // u8: 255 (missing) and back
+                        DType::U8 => bad[at] ^= 0xff,
                         _ => {
                             let v = u16::from_le_bytes([bad[at], bad[at + 1]]);
                             bad[at..at + 2].copy_from_slice(&(v ^ 0x0101).to_le_bytes());
@@ -633,12 +679,12 @@ mod tests {
                     }
                 }
                 let (want, got) = run(&bad);
-                assert_eq!(got, want, "{kind:?}: voxels of brick {i} changed");
+                assert_eq!(got, want, "{kind}: voxels of brick {i} changed");
                 caught += want.iter().any(|r| r.is_err()) as usize;
             }
             assert!(
                 caught > trials / 2,
-                "{kind:?}: only {caught} of {trials} corruptions seen"
+                "{kind}: only {caught} of {trials} corruptions seen"
             );
         }
     }
