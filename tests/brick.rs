@@ -479,6 +479,41 @@ fn verify_names_a_broken_ghost_and_a_broken_mean() {
     );
 }
 
+/// `verify` in a batch log (stderr not a terminal) prints plain progress lines ending at
+/// 100 %, nothing with `--progress never`, and gives the same report on one thread.
+#[test]
+fn verify_reports_progress_and_takes_threads() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("p.volt");
+    brick_ok(&[
+        "synth",
+        "spheres",
+        "--dims",
+        "50,40,30",
+        "--brick",
+        "16",
+        "-o",
+        s(&out),
+        "--progress",
+        "never",
+    ]);
+    let auto = brick_ok(&["verify", s(&out)]);
+    let log = String::from_utf8_lossy(&auto.stderr);
+    assert!(
+        log.lines()
+            .any(|l| l.starts_with("volt-brick: 100.0%") && l.contains("checked")),
+        "{log}"
+    );
+    let quiet = brick_ok(&["verify", s(&out), "--threads", "1", "--progress", "never"]);
+    assert!(
+        quiet.stderr.is_empty(),
+        "{}",
+        String::from_utf8_lossy(&quiet.stderr)
+    );
+    assert_eq!(quiet.stdout, auto.stdout, "one thread, the same report");
+    assert!(String::from_utf8_lossy(&quiet.stdout).contains(": ok ("));
+}
+
 #[test]
 fn a_refused_memory_budget_names_the_smallest_that_fits() {
     let dir = tempfile::tempdir().unwrap();

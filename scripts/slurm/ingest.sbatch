@@ -81,6 +81,7 @@ echo "volt-ingest.sbatch: job ${SLURM_JOB_ID:-?} on $(hostname), restart ${SLURM
 echo "volt-ingest.sbatch: $VOLT_BRICK ingest $INPUT -o $OUTPUT ${args[*]}"
 "$VOLT_BRICK" ingest "$INPUT" -o "$OUTPUT" "${args[@]}"
 if [ "${VERIFY:-0}" = 1 ]; then
-  "$VOLT_BRICK" verify "$OUTPUT"
+  # about 128 MiB of decoded bricks per thread
+  "$VOLT_BRICK" verify "$OUTPUT" ${THREADS:+--threads "$THREADS"}
 fi
 "$VOLT_BRICK" info "$OUTPUT"

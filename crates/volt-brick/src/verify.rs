@@ -16,6 +16,8 @@
 //! wider than the core), and a coarse
 //! brick's means are recomputed from its children's cores gathered into one block.
 
+use std::sync::atomic::{AtomicU64, Ordering};
+
 use rayon::prelude::*;
 use volt_format::{DType, FormatError, Geometry, VoltIndex};
 
@@ -63,6 +65,15 @@ fn same(a: f64, b: f64) -> bool {
 
 /// Checks every invariant; returns the first failing brick (lowest node index).
 pub fn verify(bytes: &[u8], idx: &VoltIndex) -> Result<VerifyReport, VerifyError> {
+    verify_with_progress(bytes, idx, &|_, _| {})
+}
+
+/// [`verify`], calling `progress(bricks checked, bricks)` as it goes (from worker threads).
+pub fn verify_with_progress(
+    bytes: &[u8],
+    idx: &VoltIndex,
+    progress: &(dyn Fn(u64, u64) + Sync),
+) -> Result<VerifyReport, VerifyError> {
     let g = &idx.geometry;
     let err = |node: u32, message: String| failure(g, node, message);
     // coverage: per level, the brick grid is exactly ceil(level dims / core), each brick once
@@ -78,16 +89,20 @@ pub fn verify(bytes: &[u8], idx: &VoltIndex) -> Result<VerifyReport, VerifyError
         }
     }
     match idx.meta.stored_dtype {
-        DType::U8 => verify_typed::<u8>(bytes, idx),
-        DType::U16 => verify_typed::<u16>(bytes, idx),
-        DType::I16 => verify_typed::<i16>(bytes, idx),
-        DType::U32 => verify_typed::<u32>(bytes, idx),
-        DType::F32 => verify_typed::<f32>(bytes, idx),
-        DType::F64 => verify_typed::<f64>(bytes, idx),
+        DType::U8 => verify_typed::<u8>(bytes, idx, progress),
+        DType::U16 => verify_typed::<u16>(bytes, idx, progress),
+        DType::I16 => verify_typed::<i16>(bytes, idx, progress),
+        DType::U32 => verify_typed::<u32>(bytes, idx, progress),
+        DType::F32 => verify_typed::<f32>(bytes, idx, progress),
+        DType::F64 => verify_typed::<f64>(bytes, idx, progress),
     }
 }
 
-fn verify_typed<T: Voxel>(bytes: &[u8], idx: &VoltIndex) -> Result<VerifyReport, VerifyError> {
+fn verify_typed<T: Voxel>(
+    bytes: &[u8],
+    idx: &VoltIndex,
+    progress: &(dyn Fn(u64, u64) + Sync),
+) -> Result<VerifyReport, VerifyError> {
     let g = &idx.geometry;
     let err = |node: u32, message: String| failure(g, node, message);
     // One worker (cache and buffers) per rayon job, kept across the job's run of consecutive
@@ -96,17 +111,20 @@ fn verify_typed<T: Voxel>(bytes: &[u8], idx: &VoltIndex) -> Result<VerifyReport,
     // cache per brick, each brick was decoded once per neighbour reading its ghosts (27 times)
     // and once more for its parent's means.
     let cap = cache_bricks(g.brick_voxels() * std::mem::size_of::<T>());
+    let total = g.nodes.len() as u64;
+    let done = AtomicU64::new(0);
     let results: Vec<Result<(u64, u64), VerifyError>> = (0..g.nodes.len() as u32)
         .into_par_iter()
         .with_min_len(16)
         .map_init(
             || BrickCache::<T>::new(bytes, idx, cap).map(Worker::new),
             |w, i| {
-                match w {
+                let r = match w {
                     Ok(w) => check_brick(w, idx, i),
                     Err(e) => Err(e.to_string()),
-                }
-                .map_err(|m| err(i, m))
+                };
+                progress(done.fetch_add(1, Ordering::Relaxed) + 1, total);
+                r.map_err(|m| err(i, m))
             },
         )
         .collect();

@@ -111,6 +111,8 @@ pub fn guard_output(out: &Path) {
 pub struct Progress {
     bar: Option<indicatif::ProgressBar>,
     plain: bool,
+    /// What the plain lines say of the bytes done ("read").
+    verb: &'static str,
     last: Mutex<Instant>,
     start: Instant,
 }
@@ -139,9 +141,15 @@ impl Progress {
         Progress {
             bar: pb,
             plain: mode == ProgressMode::Auto && !tty,
+            verb: "read",
             last: Mutex::new(Instant::now()),
             start: Instant::now(),
         }
+    }
+
+    /// The same reporter, saying `verb` of the bytes done in its plain lines.
+    pub fn with_verb(self, verb: &'static str) -> Progress {
+        Progress { verb, ..self }
     }
 
     /// Reports `done` of `total` units of `unit_bytes` bytes.
@@ -156,10 +164,11 @@ impl Progress {
                 let t = self.start.elapsed().as_secs_f64();
                 let rate = done as f64 * unit_bytes as f64 / t.max(1e-9);
                 eprintln!(
-                    "volt-brick: {:5.1}% {} of {} read, {}/s, {:.0} s",
+                    "volt-brick: {:5.1}% {} of {} {}, {}/s, {:.0} s",
                     100.0 * done as f64 / total.max(1) as f64,
                     format_bytes(done * unit_bytes),
                     format_bytes(total * unit_bytes),
+                    self.verb,
                     format_bytes(rate as u64),
                     t
                 );
