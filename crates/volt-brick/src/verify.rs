@@ -13,8 +13,8 @@
 //!
 //! Bricks are read whole, through one [`BrickCache`] per worker in the stored type: a brick's
 //! ghosts are compared run by run with the bricks they replicate (27 when the ghost is no
-//! wider than the core), and a coarse
-//! brick's means are recomputed from its children's cores gathered into one block.
+//! wider than the core), and a coarse brick's means are recomputed from its children's cores
+//! gathered into one block.
 
 use std::sync::atomic::{AtomicU64, Ordering};
 
