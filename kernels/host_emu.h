@@ -37,6 +37,13 @@ inline float4 make_float4(float a, float b, float c, float d) { return {a, b, c,
 inline thread_local dim3 threadIdx, blockIdx, blockDim, gridDim;
 
 template <class T> inline T __ldg(const T* p) { return *p; }
+// One thread at a time: no other thread to race with.
+inline unsigned int atomicAdd(unsigned int* p, unsigned int v) {
+    const unsigned int old = *p;
+    *p = old + v;
+    return old;
+}
+inline unsigned int max(unsigned int a, unsigned int b) { return a > b ? a : b; }
 inline float __fmul_rn(float a, float b) { return a * b; }
 inline float __uint_as_float(unsigned int u) { float f; std::memcpy(&f, &u, 4); return f; }
 inline unsigned int __float_as_uint(float f) { unsigned int u; std::memcpy(&u, &f, 4); return u; }

@@ -144,12 +144,53 @@ int main(int argc, char** argv) {
     const cudaTextureObject_t vtex = emu_register(volume.data(), ax, ay, az, 1);
     const cudaTextureObject_t ltex = emu_register(lut.data(), a4, 1, 1, 4);
     std::vector<unsigned> pt;
+    const bool segments = k == "render_segments" || k == "render_segments3";
     if (k == "render" || k == "render_ahead_run" || k == "render_ahead4_run" ||
-        k == "render_split")
+        k == "render_split" || segments)
         pt = load<unsigned>(dir + "/pt.bin");
     std::vector<float4> out((size_t)frame.width * frame.height);
     unsigned long long stats[VOLT_NUM_STATS] = {0};
     blockDim = {16, 8, 1};
+    if (segments) {
+        // The walk over every pixel, then the march, then the fallback for the rays with more
+        // than `cap` segments (3: many rays here, so that both paths run; fallback.bin says
+        // how many took it).
+        const unsigned cap = k == "render_segments3" ? 3 : 64;
+        const size_t rays = (size_t)frame.width * frame.height;
+        std::vector<VoltSeg> segs(rays * cap);
+        std::vector<VoltSegTail> tails(rays);
+        std::vector<unsigned> fallback(rays);
+        unsigned fallback_n = 0;
+        for (int pass = 0; pass < 2; ++pass)
+            for (unsigned by = 0; by < (frame.height + 7) / 8; ++by)
+                for (unsigned bx = 0; bx < (frame.width + 15) / 16; ++bx) {
+                    blockIdx = {bx, by, 0};
+                    for (unsigned y = 0; y < 8; ++y)
+                        for (unsigned x = 0; x < 16; ++x) {
+                            threadIdx = {x, y, 0};
+                            if (pass == 0)
+                                volt_seg_walk(&frame, pt.data(), segs.data(), tails.data(),
+                                              fallback.data(), &fallback_n, cap);
+                            else
+                                volt_seg_march(&frame, vtex, ltex, segs.data(), tails.data(),
+                                               out.data(), stats);
+                        }
+                }
+        dump(dir + "/fallback.bin", &fallback_n, sizeof fallback_n);
+        blockDim = {128, 1, 1};
+        gridDim = {2, 1, 1};
+        for (unsigned b = 0; b < gridDim.x; ++b) {
+            blockIdx = {b, 0, 0};
+            for (unsigned x = 0; x < 128; ++x) {
+                threadIdx = {x, 0, 0};
+                volt_seg_fallback(&frame, pt.data(), vtex, ltex, out.data(), stats,
+                                  fallback.data(), &fallback_n);
+            }
+        }
+        dump(dir + "/image.bin", out.data(), out.size() * sizeof(float4));
+        dump(dir + "/stats.bin", stats, sizeof stats);
+        return 0;
+    }
     for (unsigned by = 0; by < (frame.height + 7) / 8; ++by)
         for (unsigned bx = 0; bx < (frame.width + 15) / 16; ++bx) {
             blockIdx = {bx, by, 0};

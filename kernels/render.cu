@@ -629,6 +629,302 @@ __device__ bool volt_cast_ahead(const VoltFrame& f, const unsigned int* __restri
     return true;
 }
 
+// ---- The walk and the march in two kernels (`segments`) ----
+//
+// volt_cast_ahead keeps the walk's state (about 60 registers) live across the march, since a
+// refill may come at any iteration; that is what holds the default kernel at 128 registers
+// and 16 warps per SM against the in-core marcher's 24 (docs/BENCHMARKS.md, run 35), and its
+// queue of set-up leaves (656 bytes a thread) lives in local memory, which shares the L1 with
+// the texture cache. Here one kernel walks every ray to its end and writes the set-up data
+// leaves with samples (what the queue would hold) to a buffer, and a second kernel marches
+// them with nothing of the walk live. Rays with more than `cap` such leaves, or whose leaves
+// do not fit a VoltSeg, are marched by the third kernel, volt_cast_ahead itself. The same
+// operations on the same values in the same order as volt_cast_ahead, so the same pixels and
+// counts (the emulation test checks both paths).
+
+// A data leaf with samples, set up by the walk (VoltAhead, packed): 32 bytes, one sector.
+struct VoltSeg {
+    double cover;          // VoltAhead::cover
+    unsigned int k, k_hi;  // the leaf's samples (exact: the walk checks k_hi < 2^32)
+    unsigned int entry;    // its page-table entry (the cache block)
+    unsigned int coord;    // leaf.coord: x | y << 11 | z << 22
+    unsigned int counts;   // VOLT_STAT_RETRIES | VOLT_STAT_EMPTY_LEAVES << 16, as VoltAhead
+    unsigned int meta;     // VOLT_STAT_DATA_LEAVES | level << 16 | check << 24
+};
+static_assert(sizeof(VoltSeg) == 32, "VoltSeg is one 32-byte sector");
+
+// Per ray: its number of segments (VOLT_SEG_FALLBACK: marched by volt_seg_fallback), and the
+// walk's counts at its end (what volt_cast_ahead takes from `ah` when the walk is over).
+struct VoltSegTail {
+    unsigned int n;
+    unsigned int retries, empty_leaves, data_leaves;
+    unsigned int flags;  // the walk's once-per-ray bits (VOLT_STAT_CAPPED)
+    unsigned int pad[3];
+};
+static_assert(sizeof(VoltSegTail) == 32, "VoltSegTail is 32 bytes (SegTail in render.rs)");
+#define VOLT_SEG_FALLBACK 0xffffffffu
+
+// The walk of volt_cast_ahead's refills, to the ray's end, writing segment i of ray `ray` at
+// segs[i · rays + ray] (neighbouring lanes write neighbouring sectors).
+extern "C" __global__ void __launch_bounds__(128) volt_seg_walk(
+    const VoltFrame* __restrict__ frame, const unsigned int* __restrict__ pt,
+    VoltSeg* __restrict__ segs, VoltSegTail* __restrict__ tails,
+    unsigned int* __restrict__ fallback, unsigned int* __restrict__ fallback_n,
+    unsigned int cap) {
+    const VoltFrame& f = *frame;
+    const unsigned int px = blockIdx.x * blockDim.x + threadIdx.x;
+    const unsigned int py = blockIdx.y * blockDim.y + threadIdx.y;
+    if (px >= f.width || py >= f.height) return;
+    const size_t rays = (size_t)f.width * f.height;
+    const unsigned int ray = py * f.width + px;
+    VoltAheadWalk s;
+    volt_make_ray(f.ray, px, py, s.o, s.d);
+    VoltAccum acc;
+    VoltCounters unused;  // the march counts the ray, its hit and its samples
+    volt_counters_zero(unused);
+    VoltSegTail tail;
+    tail.n = 0;
+    tail.retries = tail.empty_leaves = tail.data_leaves = tail.flags = 0;
+    tail.pad[0] = tail.pad[1] = tail.pad[2] = 0;
+    if (volt_ray_setup(f, s.o, s.d, s.r, acc, unused)) {
+        volt_walk_init(s.w, s.o, s.d, s.r.t0);
+        s.la.k = s.la.k_hi = s.la.count = 0.0;
+        s.la.level = ~0u;
+        volt_counters_zero(s.ah);
+        s.cover = -VOLT_INF_D;
+        s.follows = false;
+        s.more = s.r.t0 < s.r.t1;
+        unsigned int n = 0;
+        bool fits = true;
+        // volt_ahead_refill_body's step, without its depth bound.
+        while (s.more) {
+            VoltLeaf leaf;
+            double t_exit = 0.0;
+            if (!volt_locate(f, pt, s.o, s.d, s.r.inv_d, s.r.t1, s.w, leaf, t_exit, s.ah)) {
+                s.more = false;
+                break;
+            }
+            const double t_enter = s.w.t_cur;
+            s.w.t_cur = t_exit;
+            s.more = s.w.t_cur < s.r.t1;
+            const unsigned int status = volt_status(leaf.entry);
+            const bool data = status == VOLT_STATUS_DATA;
+            const bool after = s.follows;
+            s.follows = data;
+            if (!data) {
+                if (status == VOLT_STATUS_EMPTY) volt_count(s.ah, VOLT_STAT_EMPTY_LEAVES);
+                s.cover = t_exit;
+                continue;
+            }
+            volt_count(s.ah, VOLT_STAT_DATA_LEAVES);
+            volt_ahead_setup(f, s.o, s.r.t0, s.r.t1, leaf, t_enter, t_exit, after, s.la);
+            if (!(s.la.k < s.la.k_hi)) continue;
+            if (n == cap || s.la.k_hi >= 4294967295.0 || leaf.coord.x >= 2048u ||
+                leaf.coord.y >= 2048u || leaf.coord.z >= 1024u || s.ah.retries > 0xffffu ||
+                s.ah.empty_leaves > 0xffffu || s.ah.data_leaves > 0xffffu) {
+                fits = false;
+                break;
+            }
+            VoltSeg g;
+            g.cover = s.cover;
+            g.k = (unsigned int)s.la.k;
+            g.k_hi = (unsigned int)s.la.k_hi;
+            g.entry = leaf.entry;
+            g.coord = leaf.coord.x | (leaf.coord.y << 11) | (leaf.coord.z << 22);
+            g.counts = s.ah.retries | (s.ah.empty_leaves << 16);
+            g.meta = s.ah.data_leaves | (leaf.level << 16) |
+                     ((volt_block_check(f, pt, leaf.entry) ? 1u : 0u) << 24);
+            segs[(size_t)n * rays + ray] = g;
+            s.cover = -VOLT_INF_D;
+            n += 1;
+        }
+        tail.n = fits ? n : VOLT_SEG_FALLBACK;
+        tail.retries = s.ah.retries;
+        tail.empty_leaves = s.ah.empty_leaves;
+        tail.data_leaves = s.ah.data_leaves;
+        tail.flags = s.ah.flags;
+        if (!fits) fallback[atomicAdd(fallback_n, 1u)] = ray;
+    }
+    tails[ray] = tail;
+}
+
+// Takes segment g as the leaf to march (VoltAhead's take in volt_cast_ahead, with the slope
+// and grid count kept while the level stays). The slope of another level is the current one
+// times a power of two, exactly `d · inv_scale[level]` (volt_leaf_setup's): so after the first
+// take the march needs no `d`, and does not hold its registers.
+__device__ __forceinline__ void volt_seg_take(const VoltFrame& f, const VoltRay& r,
+                                              const double o[3], const VoltSeg& g,
+                                              double& count, unsigned int& count_level,
+                                              VoltAccum& acc, VoltLeafMarch& m) {
+    acc.covered = fmax(acc.covered, g.cover);
+    const unsigned int level = (g.meta >> 16) & 0xffu;
+    if (level != count_level) {
+        // volt_ahead_setup's volt_grid(r.t0, r.t1, delta): the same operands.
+        count = volt_grid(r.t0, r.t1, f.level_delta[level]).count;
+#pragma unroll
+        for (int a = 0; a < 3; ++a)
+            m.slope[a] = m.slope[a] * (f.inv_scale[level][a] / f.inv_scale[count_level][a]);
+        count_level = level;
+    }
+    m.k = (double)g.k;
+    m.k_hi = (double)g.k_hi;
+    m.level = level;
+    m.check = ((g.meta >> 24) & 1u) != 0;
+    m.grid.t0 = r.t0;
+    m.grid.t1 = r.t1;
+    m.grid.delta = f.level_delta[level];
+    m.grid.count = count;
+    VoltLeaf leaf;
+    leaf.entry = g.entry;
+    leaf.index = 0;
+    leaf.level = level;
+    leaf.coord = make_uint3(g.coord & 0x7ffu, (g.coord >> 11) & 0x7ffu, g.coord >> 22);
+    volt_leaf_base(f, o, leaf, m.base);
+}
+
+// volt_cast_ahead's march over the segments the walk wrote (`seg` = segs + ray, `stride` =
+// rays): a used-up leaf takes the next segment instead of the next queue entry, and there is
+// no refill. So every lane that goes on past the take has samples left, and each iteration is
+// one warp-wide run (volt_warp_run's), of at least one sample: the sample path is compiled
+// once, not also for a per-iteration sample as in volt_cast_ahead.
+//
+// Registers are what this kernel is for, so what is needed only at the ray's end is read
+// again there rather than carried: the tail's counts, and the counts of the segment the ray
+// ended in.
+__device__ bool volt_cast_segments(const VoltFrame& f, cudaTextureObject_t bricks,
+                                   cudaTextureObject_t lut, double o[3], double d[3],
+                                   const VoltSeg* __restrict__ seg,
+                                   const VoltSegTail* __restrict__ tail, size_t stride,
+                                   unsigned int n_segs, VoltAccum& acc, VoltCounters& st) {
+    VoltRay r;
+    if (!volt_ray_setup(f, o, d, r, acc, st)) return false;
+    VoltLeafMarch m;
+    volt_march_init(m);
+    unsigned int next = 0;
+    double count = 0.0;
+    unsigned int count_level = ~0u;
+    bool walked = n_segs == 0;  // ended at the walk's end rather than in a segment
+    if (!walked) {
+        // The first take, with the slope from `d` (volt_leaf_setup's product).
+        const unsigned int level = (seg[0].meta >> 16) & 0xffu;
+#pragma unroll
+        for (int a = 0; a < 3; ++a) m.slope[a] = d[a] * f.inv_scale[level][a];
+        count = volt_grid(r.t0, r.t1, f.level_delta[level]).count;
+        count_level = level;
+        volt_seg_take(f, r, o, seg[0], count, count_level, acc, m);
+        next = 1;
+    }
+    while (!walked) {
+        if (!(m.k < m.k_hi)) {
+            if (next == n_segs) {
+                walked = true;
+                break;
+            }
+            volt_seg_take(f, r, o, seg[(size_t)next * stride], count, count_level, acc, m);
+            next += 1;
+        }
+        // Samples left: at least one (k_hi − k < 2^32: both are u32 in the segment). The
+        // warp's minimum is at least one too on the GPU; the host emulation's may be 0
+        // (volt_warp_min), and then this lane takes one.
+        const unsigned int left = (unsigned int)(m.k_hi - m.k);
+        const unsigned int n = max(volt_warp_min(left), 1u);
+        bool done = false;
+        for (unsigned int i = 0; i < n; ++i) {
+            const double kk = m.k;
+            m.k += 1.0;
+            if (volt_leaf_sample(f, bricks, lut, r.dir, r.dir_world, m, kk, acc, st)) {
+                done = true;
+                break;
+            }
+        }
+        if (done) break;
+    }
+    if (walked) {
+        st.retries = tail->retries;
+        st.empty_leaves = tail->empty_leaves;
+        st.data_leaves = tail->data_leaves;
+        st.flags |= tail->flags;
+    } else {
+        const VoltSeg& g = seg[(size_t)(next - 1) * stride];
+        st.retries = g.counts & 0xffffu;
+        st.empty_leaves = g.counts >> 16;
+        st.data_leaves = g.meta & 0xffffu;
+    }
+    return true;
+}
+
+// The march of the rays the walk wrote segments for; the others are left to volt_seg_fallback.
+__device__ __forceinline__ void volt_seg_march_body(
+    const VoltFrame* __restrict__ frame, cudaTextureObject_t bricks, cudaTextureObject_t lut,
+    const VoltSeg* __restrict__ segs, const VoltSegTail* __restrict__ tails,
+    float4* __restrict__ out, unsigned long long* __restrict__ stats) {
+    const VoltFrame& f = *frame;
+    const unsigned int px = blockIdx.x * blockDim.x + threadIdx.x;
+    const unsigned int py = blockIdx.y * blockDim.y + threadIdx.y;
+    VoltCounters st;
+    volt_counters_zero(st);
+    if (px < f.width && py < f.height) {
+        const size_t rays = (size_t)f.width * f.height;
+        const unsigned int ray = py * f.width + px;
+        const unsigned int n_segs = tails[ray].n;
+        if (n_segs != VOLT_SEG_FALLBACK) {
+            volt_count(st, VOLT_STAT_RAYS);
+            double o[3], d[3];
+            volt_make_ray(f.ray, px, py, o, d);
+            VoltAccum acc;
+            volt_accum_init(acc, 0.0);
+            const bool hit =
+                volt_cast_segments(f, bricks, lut, o, d, segs + ray, tails + ray, rays, n_segs, acc, st);
+            out[ray] = volt_finish(f, acc, hit, st);
+        }
+    }
+    if (f.flags & VOLT_FLAG_STATS) volt_counters_flush(st, stats);
+}
+
+// The march with the compiler's register choice (96 on sm_90, no spill: 5 blocks of 128
+// threads per SM), and bounded to 80 registers (6 blocks, as the in-core marcher's 77 give).
+#define VOLT_SEG_MARCH_ARGS                                                                   \
+    const VoltFrame *__restrict__ frame, cudaTextureObject_t bricks, cudaTextureObject_t lut,  \
+        const VoltSeg *__restrict__ segs, const VoltSegTail *__restrict__ tails,               \
+        float4 *__restrict__ out, unsigned long long *__restrict__ stats
+extern "C" __global__ void __launch_bounds__(128) volt_seg_march(VOLT_SEG_MARCH_ARGS) {
+    volt_seg_march_body(frame, bricks, lut, segs, tails, out, stats);
+}
+extern "C" __global__ void __launch_bounds__(128, 6) volt_seg_march_r80(VOLT_SEG_MARCH_ARGS) {
+    volt_seg_march_body(frame, bricks, lut, segs, tails, out, stats);
+}
+
+// The rays listed in fallback[0 .. *fallback_n) by the walk, with volt_cast_ahead (8 leaves
+// queued), in 1D blocks of 128 threads striding over the list.
+extern "C" __global__ void __launch_bounds__(128, 4) volt_seg_fallback(
+    const VoltFrame* __restrict__ frame, const unsigned int* __restrict__ pt,
+    cudaTextureObject_t bricks, cudaTextureObject_t lut, float4* __restrict__ out,
+    unsigned long long* __restrict__ stats, const unsigned int* __restrict__ fallback,
+    const unsigned int* __restrict__ fallback_n) {
+    const VoltFrame& f = *frame;
+    const unsigned int n = *fallback_n;
+    const unsigned int threads = gridDim.x * blockDim.x;
+    // `first` is the same for every lane of a block, so whole warps run or leave together
+    // (the counters' flush needs every lane of its warp).
+    for (unsigned int first = blockIdx.x * blockDim.x; first < n; first += threads) {
+        const unsigned int i = first + threadIdx.x;
+        VoltCounters st;
+        volt_counters_zero(st);
+        if (i < n) {
+            const unsigned int ray = fallback[i];
+            const unsigned int px = ray % f.width, py = ray / f.width;
+            volt_count(st, VOLT_STAT_RAYS);
+            double o[3], d[3];
+            volt_make_ray(f.ray, px, py, o, d);
+            VoltAccum acc;
+            volt_accum_init(acc, 0.0);
+            const bool hit = volt_cast_ahead<8, false>(f, pt, bricks, lut, o, d, acc, st);
+            out[ray] = volt_finish(f, acc, hit, st);
+        }
+        if (f.flags & VOLT_FLAG_STATS) volt_counters_flush(st, stats);
+    }
+}
+
 // One thread per pixel, in 2D blocks of at most 128 threads whose size is a multiple of 32 (the
 // counters are reduced per warp); LOOP picks volt_cast (0) or volt_cast_ahead with 8 leaves
 // queued (1), 4 (2), or 4 and the refill out of line (3). `out` is width·height float4,

@@ -408,6 +408,9 @@ pub struct IncoreBench {
     pub kernels: Vec<(String, Summary)>,
     /// Variants whose image differs from the default variant's (should be none).
     pub kernels_differing: Vec<String>,
+    /// Rays of the image that the `segments` variants' walk left to their fallback kernel
+    /// (more data leaves than [`super::render::SEG_CAP`] per ray, or leaves that do not pack).
+    pub segment_fallback_rays: u32,
     /// Per thread-block shape ([`BLOCK_SHAPES`], `WxH`): the nested and the `split-r96` paged
     /// kernel and the in-core kernel, ms.
     pub blocks: Vec<BlockTiming>,
@@ -522,11 +525,15 @@ pub fn bench_incore_vs_paged(
         let (reference, _) = renderer.render(gpu, &p, &pt, &o.dg, &cache, &rays)?;
         let mut kernels = Vec::new();
         let mut kernels_differing = Vec::new();
+        let mut segment_fallback_rays = 0;
         for k in RenderKernel::ALL {
             renderer.kernel = k;
             let (img, t) = timed(&mut renderer)?;
             if img != reference {
                 kernels_differing.push(k.name().to_string());
+            }
+            if let Some(n) = renderer.fallback_rays(gpu)? {
+                segment_fallback_rays = n;
             }
             kernels.push((k.name().to_string(), t));
         }
@@ -593,6 +600,7 @@ pub fn bench_incore_vs_paged(
             max_abs: incore_img.max_abs_diff(&paged_img),
             kernels,
             kernels_differing,
+            segment_fallback_rays,
             blocks,
             missing_check: missing,
             checked_bricks: (if missing { checked } else { 0 }, loads.len()),

@@ -79,6 +79,16 @@ mod tests {
         std::fs::write(dir.join(name), bytes).unwrap();
     }
 
+    thread_local! {
+        /// Rays the `render_segments*` kinds left to their fallback kernel in this test's
+        /// emulations (the harness's fallback.bin), so that a test can check both paths ran.
+        static FALLBACK_RAYS: std::cell::Cell<u64> = const { std::cell::Cell::new(0) };
+    }
+
+    fn fallback_rays() -> u64 {
+        FALLBACK_RAYS.with(|c| c.get())
+    }
+
     fn run(exe: &Path, dir: &Path) {
         let out = Command::new(exe).arg(dir).output().unwrap();
         assert!(
@@ -162,6 +172,10 @@ mod tests {
         )
         .unwrap();
         run(exe, d);
+        if let Ok(b) = std::fs::read(d.join("fallback.bin")) {
+            let n = u32::from_le_bytes(b[..4].try_into().unwrap());
+            FALLBACK_RAYS.with(|c| c.set(c.get() + u64::from(n)));
+        }
         let px = f32s(&std::fs::read(d.join("image.bin")).unwrap());
         let st: Vec<u64> = std::fs::read(d.join("stats.bin"))
             .unwrap()
@@ -263,7 +277,16 @@ mod tests {
     /// refills ahead of need in the odd columns, are exercised; the GPU's own warps are checked
     /// there, where the benchmark and `scale.sh` compare every variant's frames with the
     /// default's.
-    const VARIANTS: [&str; 3] = ["render_ahead_run", "render_ahead4_run", "render_split"];
+    /// `render_segments` is the walk and the march in two kernels (every ray here within its
+    /// cap), `render_segments3` the same with 3 segments a ray, so that many rays take its
+    /// fallback kernel (the harness fails if none does).
+    const VARIANTS: [&str; 5] = [
+        "render_ahead_run",
+        "render_ahead4_run",
+        "render_split",
+        "render_segments",
+        "render_segments3",
+    ];
 
     /// Every parity scene of the self-test: exact filter weights must match the CPU to float
     /// rounding; 8-bit weights (what the texture unit does) must stay inside the self-test's
@@ -404,6 +427,10 @@ mod tests {
             }
         }
         assert!(failures.is_empty(), "{failures:#?}");
+        assert!(
+            fallback_rays() > 0,
+            "no ray took render_segments3's fallback"
+        );
     }
 
     /// The variants over a volume with holes of whole bricks (empty leaves at every level,
@@ -487,6 +514,10 @@ mod tests {
             empty += st.empty_leaves;
         }
         assert!(empty > 0, "no empty leaves met");
+        assert!(
+            fallback_rays() > 0,
+            "no ray took render_segments3's fallback"
+        );
     }
 
     /// The homogeneous slab through the emulated kernel: `1 − e^(−σL)` within 1e-4.

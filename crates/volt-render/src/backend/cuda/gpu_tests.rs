@@ -191,8 +191,9 @@ mod tests {
                 .map(|(n, t)| format!("{n} {:.3} ms", t.median))
                 .collect();
             println!(
-                "  render kernel per variant: {}; missing-voxel check {} in {} of {} bricks (without it {:.3} ms)",
+                "  render kernel per variant: {}; segments: {} rays left to the fallback; missing-voxel check {} in {} of {} bricks (without it {:.3} ms)",
                 ks.join(", "),
+                r.segment_fallback_rays,
                 if r.missing_check { "on" } else { "off" },
                 r.checked_bricks.0,
                 r.checked_bricks.1,

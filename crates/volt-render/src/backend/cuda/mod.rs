@@ -391,6 +391,9 @@ pub(crate) struct Kernels {
     /// The paging kernel for raw integer bricks (converted to f32 as it writes them).
     pub(crate) pager_typed: CudaFunction,
     pub(crate) incore: CudaFunction,
+    /// The walk and the fallback of the `Segments` variants (their march is in `render`).
+    pub(crate) seg_walk: CudaFunction,
+    pub(crate) seg_fallback: CudaFunction,
     _modules: Vec<Arc<CudaModule>>,
 }
 
@@ -637,6 +640,8 @@ impl Gpu {
             pager: f(&pager_m, "volt_pager")?,
             pager_typed: f(&pager_m, "volt_pager_typed")?,
             incore: f(&incore_m, "volt_incore")?,
+            seg_walk: f(&render_m, "volt_seg_walk")?,
+            seg_fallback: f(&render_m, "volt_seg_fallback")?,
             _modules: modules,
         };
         Ok(Gpu {
@@ -685,6 +690,8 @@ impl Gpu {
                 ("volt_pager", &k.pager),
                 ("volt_pager_typed", &k.pager_typed),
                 ("volt_incore", &k.incore),
+                ("volt_seg_walk", &k.seg_walk),
+                ("volt_seg_fallback", &k.seg_fallback),
             ])
             .map(|(n, f)| {
                 (

@@ -307,6 +307,25 @@ pub struct Renderer {
     /// The stream the downloads are queued on: [`Renderer`]'s `Drop` waits for it, since freeing
     /// `image_host` does not wait for a copy into it (its own event is never recorded).
     stream: std::sync::Arc<cudarc::driver::CudaStream>,
+    /// The `Segments` kernels' buffers, allocated on their first use.
+    seg: Option<SegBuffers>,
+}
+
+/// The buffers of the `Segments` kernels (kernels/render.cu `VoltSeg`, `VoltSegTail`).
+struct SegBuffers {
+    /// Rays they are sized for, and segments per ray.
+    rays: usize,
+    cap: u32,
+    /// `cap · rays` segments of 32 bytes, segment i of ray r at i · rays + r.
+    segs: CudaSlice<u8>,
+    /// One 32-byte tail per ray.
+    tails: CudaSlice<u8>,
+    /// The rays left to the fallback kernel, and their number.
+    fallback: CudaSlice<u32>,
+    fallback_n: CudaSlice<u32>,
+    /// The fallback kernel's stream: it needs only the walk, so it runs beside the march
+    /// (its rays are the longest; after the march it would run as a tail of few blocks).
+    side: std::sync::Arc<cudarc::driver::CudaStream>,
 }
 
 impl Drop for Renderer {
@@ -355,17 +374,31 @@ pub enum RenderKernel {
     SplitRegs96,
     /// The refill out of line, at most 80 registers (`volt_render_split_r80`).
     SplitRegs80,
+    /// The walk and the march in two kernels: `volt_seg_walk` writes each ray's set-up data
+    /// leaves to a buffer, `volt_seg_march` marches them with none of the walk's state live
+    /// (96 registers, no local memory, against `AheadRun`'s 128 and 656 bytes), and
+    /// `volt_seg_fallback` renders as `AheadRun` the rays with more leaves than the buffer
+    /// holds per ray ([`SEG_CAP`]).
+    Segments,
+    /// `Segments` with the march at most 80 registers (`volt_seg_march_r80`).
+    SegmentsRegs80,
 }
+
+/// Data leaves with samples the `Segments` kernels keep per ray (32 bytes each); a ray with
+/// more is rendered by `volt_seg_fallback`. `VOLT_SEG_CAP` overrides it (benchmarks).
+pub const SEG_CAP: u32 = 32;
 
 impl RenderKernel {
     /// Every variant, for benchmarks.
-    pub const ALL: [RenderKernel; 6] = [
+    pub const ALL: [RenderKernel; 8] = [
         RenderKernel::AheadRun,
         RenderKernel::Compiler,
         RenderKernel::Ahead4Run,
         RenderKernel::Split,
         RenderKernel::SplitRegs96,
         RenderKernel::SplitRegs80,
+        RenderKernel::Segments,
+        RenderKernel::SegmentsRegs80,
     ];
 
     /// The variant used unless `VOLT_RENDER_KERNEL` names another: faster than the nested
@@ -385,6 +418,8 @@ impl RenderKernel {
             RenderKernel::Split => "split",
             RenderKernel::SplitRegs96 => "split-r96",
             RenderKernel::SplitRegs80 => "split-r80",
+            RenderKernel::Segments => "segments",
+            RenderKernel::SegmentsRegs80 => "segments-r80",
         }
     }
 
@@ -397,7 +432,14 @@ impl RenderKernel {
             RenderKernel::Split => "volt_render_split",
             RenderKernel::SplitRegs96 => "volt_render_split_r96",
             RenderKernel::SplitRegs80 => "volt_render_split_r80",
+            RenderKernel::Segments => "volt_seg_march",
+            RenderKernel::SegmentsRegs80 => "volt_seg_march_r80",
         }
+    }
+
+    /// Whether this variant is the walk, the march and the fallback of `Segments`.
+    pub fn segments(self) -> bool {
+        matches!(self, RenderKernel::Segments | RenderKernel::SegmentsRegs80)
     }
 
     /// Position in [`RenderKernel::ALL`].
@@ -473,6 +515,7 @@ impl Renderer {
             image_host: None,
             download: None,
             stream: gpu.stream.clone(),
+            seg: None,
         })
     }
 
@@ -809,6 +852,9 @@ impl Renderer {
         let lut = self.lut.as_ref().expect("prepared").tex;
         let name = self.kernel.function();
         let cfg = Self::grid(self.block, params)?;
+        if self.kernel.segments() {
+            return self.launch_segments(gpu, params, tex, lut, cfg);
+        }
         let mut l = gpu
             .stream
             .launch_builder(&gpu.kernels.render[self.kernel.index()]);
@@ -821,6 +867,131 @@ impl Renderer {
         // SAFETY: as in `launch`.
         unsafe { l.launch(cfg) }.map_err(|e| launch_err(name, e))?;
         Ok(())
+    }
+
+    /// The `Segments` variants' three launches: walk, march, fallback (see [`RenderKernel`]).
+    fn launch_segments(
+        &mut self,
+        gpu: &Gpu,
+        params: &RenderParams,
+        tex: sys::CUtexObject,
+        lut: sys::CUtexObject,
+        cfg: LaunchConfig,
+    ) -> Result<(), CudaError> {
+        let rays = params.width as usize * params.height as usize;
+        let cap = match std::env::var("VOLT_SEG_CAP") {
+            Ok(v) if !v.is_empty() => {
+                v.parse::<u32>().ok().filter(|&c| c > 0).ok_or_else(|| {
+                    CudaError::Misuse(format!("VOLT_SEG_CAP={v}: needs a whole number above 0"))
+                })?
+            }
+            _ => SEG_CAP,
+        };
+        if self
+            .seg
+            .as_ref()
+            .is_none_or(|b| b.rays < rays || b.cap != cap)
+        {
+            // Freed first: the old buffers may be most of the room for the new ones (the
+            // stream orders the free after any kernel still reading them).
+            self.seg = None;
+            let s = &gpu.stream;
+            let seg_bytes = rays * cap as usize * 32;
+            self.seg = Some(SegBuffers {
+                rays,
+                cap,
+                segs: s
+                    .alloc_zeros::<u8>(seg_bytes)
+                    .map_err(|e| super::alloc_err(&gpu.ctx, "the leaf segments", seg_bytes, e))?,
+                tails: s
+                    .alloc_zeros::<u8>(rays * 32)
+                    .map_err(|e| super::alloc_err(&gpu.ctx, "the segment tails", rays * 32, e))?,
+                fallback: s
+                    .alloc_zeros::<u32>(rays)
+                    .map_err(|e| super::alloc_err(&gpu.ctx, "the fallback list", rays * 4, e))?,
+                fallback_n: s
+                    .alloc_zeros::<u32>(1)
+                    .map_err(|e| super::alloc_err(&gpu.ctx, "the fallback count", 4, e))?,
+                side: s
+                    .fork()
+                    .map_err(|e| driver_err("creating the fallback kernel's stream", e))?,
+            });
+        }
+        let b = self.seg.as_mut().expect("allocated above");
+        gpu.stream
+            .memset_zeros(&mut b.fallback_n)
+            .map_err(|e| driver_err("clearing the fallback count", e))?;
+        let k = &gpu.kernels;
+        let mut l = gpu.stream.launch_builder(&k.seg_walk);
+        l.arg(&self.frame)
+            .arg(&self.pt)
+            .arg(&mut b.segs)
+            .arg(&mut b.tails)
+            .arg(&mut b.fallback)
+            .arg(&mut b.fallback_n)
+            .arg(&cap);
+        // SAFETY: the arguments are volt_seg_walk's, in order: frame constants and page table
+        // as for the render kernels; `segs` holds cap · rays segments and `tails`, `fallback`
+        // one entry per ray of this launch's grid (sized above), `fallback_n` one counter.
+        unsafe { l.launch(cfg) }.map_err(|e| launch_err("volt_seg_walk", e))?;
+        let fork = |e| driver_err("ordering the fallback kernel after the walk", e);
+        b.side.join(&gpu.stream).map_err(fork)?;
+        let march = self.kernel.function();
+        let mut l = gpu.stream.launch_builder(&k.render[self.kernel.index()]);
+        l.arg(&self.frame)
+            .arg(&tex)
+            .arg(&lut)
+            .arg(&b.segs)
+            .arg(&b.tails)
+            .arg(&mut self.out)
+            .arg(&mut self.stats);
+        // SAFETY: volt_seg_march's arguments in order, over the buffers the walk just wrote
+        // (same stream, so after it); `out` and `stats` as for the render kernels.
+        unsafe { l.launch(cfg) }.map_err(|e| launch_err(march, e))?;
+        // At most as many threads as the device keeps resident at 4 blocks an SM: the list
+        // is usually empty or short, and the kernel strides over it.
+        let blocks = (gpu.info().multiprocessors.max(1) as usize * 4).min(rays.div_ceil(128));
+        let fb = LaunchConfig {
+            grid_dim: (blocks.max(1) as u32, 1, 1),
+            block_dim: (128, 1, 1),
+            shared_mem_bytes: 0,
+        };
+        let mut l = b.side.launch_builder(&k.seg_fallback);
+        l.arg(&self.frame)
+            .arg(&self.pt)
+            .arg(&tex)
+            .arg(&lut)
+            .arg(&mut self.out)
+            .arg(&mut self.stats)
+            .arg(&b.fallback)
+            .arg(&b.fallback_n);
+        // SAFETY: volt_seg_fallback's arguments in order; it reads `fallback_n` entries of
+        // `fallback` (at most one per ray, written by the walk, which its stream waits for)
+        // and writes their pixels, which the march leaves alone; counters are atomic adds.
+        unsafe { l.launch(fb) }.map_err(|e| launch_err("volt_seg_fallback", e))?;
+        // Whatever follows on the render stream (the image's download, the next frame's
+        // walk, which rewrites the list) waits for it.
+        gpu.stream
+            .join(&b.side)
+            .map_err(|e| driver_err("ordering the frame after the fallback kernel", e))?;
+        Ok(())
+    }
+
+    /// Rays the last `Segments` launch left to the fallback kernel (None for other variants
+    /// or before one): how well [`SEG_CAP`] fits the scene, for benchmarks.
+    pub fn fallback_rays(&self, gpu: &Gpu) -> Result<Option<u32>, CudaError> {
+        if !self.kernel.segments() {
+            return Ok(None);
+        }
+        let Some(b) = self.seg.as_ref() else {
+            return Ok(None);
+        };
+        let v = gpu
+            .stream
+            .clone_dtoh(&b.fallback_n)
+            .map_err(|e| driver_err("reading the fallback count", e))?;
+        gpu.synchronize()?;
+        Ok(v.first().copied())
     }
 
     /// Only the render kernel, `repeats` times, with everything already on the device from a

@@ -1,0 +1,38 @@
+#!/usr/bin/env bash
+# Nsight Compute memory counters of the render kernels: does the paged kernel lose to the
+# in-core marcher in the texture cache (hit rate, sectors), in local memory (its leaf queue
+# lives there) or in occupancy?
+#
+#   scripts/gpu/ncu_memory.sh [KERNELS]     (default "volt_incore volt_render_ahead_run volt_seg_march volt_seg_walk")
+#
+# One launch of each kernel in gpu_bench's 512³ scene (1280×720, step 0.5, early termination
+# on: the kernel's first launch there), with the SpeedOfLight, Occupancy, LaunchStats,
+# MemoryWorkloadAnalysis (with its tables: L1/TEX per access kind, L2, device memory) and
+# WarpStateStats sections. Writes $OUT/ncu-mem/KERNEL.txt (the details page) and prints a
+# summary of the rows that answer the question. Needs .dev/bin (scripts/gpu/build.sh) and ncu.
+set -uo pipefail
+cd "$(dirname "$0")/../.." || exit 2
+OUT=${OUT:-$PWD/target/gpu-out}
+res=$OUT/ncu-mem
+mkdir -p "$res"
+bin=${VOLT_GPU_BIN:-$PWD/.dev/bin}
+work=${VOLT_GPU_WORK:-/tmp/volt-gpu-work}
+mkdir -p "$work"
+NCU=$(command -v ncu || ls /usr/local/cuda*/bin/ncu 2>/dev/null | head -n1)
+[ -n "$NCU" ] || { echo "ncu_memory.sh: no ncu" >&2; exit 2; }
+for d in /usr/local/cuda/lib64 /usr/local/cuda/targets/x86_64-linux/lib; do
+  [ -e "$d/libnvrtc.so.13" ] && export LD_LIBRARY_PATH="$d${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}" && break
+done
+"$NCU" --version | tail -n1
+for k in ${1:-volt_incore volt_render_ahead_run volt_seg_march volt_seg_walk}; do
+  s=$SECONDS
+  VOLT_GPU_OUT=$res VOLT_GPU_WORK=$work VOLT_BENCH_TAG=ncu-mem VOLT_BENCH_REPEATS=2 \
+    VOLT_BENCH_FRAMES=2 timeout 150 "$NCU" --section SpeedOfLight --section Occupancy \
+    --section LaunchStats --section MemoryWorkloadAnalysis \
+    --section MemoryWorkloadAnalysis_Tables --section WarpStateStats \
+    -k regex:"^$k\$" -c 1 "$bin/volt-render-lib-tests" --ignored --exact \
+    backend::cuda::gpu_tests::tests::gpu_bench --nocapture --test-threads 1 >"$res/$k.txt" 2>&1
+  echo "== $k: ncu exit $? after $((SECONDS - s)) s"
+  grep -E "Duration|Registers Per Thread|Achieved Occupancy|Theoretical Occupancy|Local Memory|L1/TEX Hit Rate|L2 Hit Rate|Mem(ory)? Throughput|L1/TEX Cache Throughput|Texture|Local|Stall|Warp Cycles Per Issued|Dynamic Shared|Shared Memory Configuration|Driver Shared" \
+    "$res/$k.txt" | sed 's/  */ /g' | head -n 60
+done
