@@ -900,9 +900,13 @@ impl Renderer {
             self.seg = Some(SegBuffers {
                 rays,
                 cap,
-                segs: s
-                    .alloc_zeros::<u8>(seg_bytes)
-                    .map_err(|e| super::alloc_err(&gpu.ctx, "the leaf segments", seg_bytes, e))?,
+                segs: s.alloc_zeros::<u8>(seg_bytes).map_err(|e| {
+                    let what = format!(
+                        "the segments render kernel's leaf buffer ({cap} leaves a ray; a \
+                             smaller VOLT_SEG_CAP, or another VOLT_RENDER_KERNEL, needs less)"
+                    );
+                    super::alloc_err(&gpu.ctx, what, seg_bytes, e)
+                })?,
                 tails: s
                     .alloc_zeros::<u8>(rays * 32)
                     .map_err(|e| super::alloc_err(&gpu.ctx, "the segment tails", rays * 32, e))?,
