@@ -409,7 +409,7 @@ pub struct IncoreBench {
     /// Variants whose image differs from the default variant's (should be none).
     pub kernels_differing: Vec<String>,
     /// Rays of the image that the `segments` variants' walk left to their fallback kernel
-    /// (more data leaves than [`super::render::SEG_CAP`] per ray, or leaves that do not pack).
+    /// (more data leaves than [`super::render::seg_cap`] per ray, or leaves that do not pack).
     pub segment_fallback_rays: u32,
     /// Per thread-block shape ([`BLOCK_SHAPES`], `WxH`): the nested and the `split-r96` paged
     /// kernel and the in-core kernel, ms.

@@ -309,6 +309,8 @@ pub struct Renderer {
     stream: std::sync::Arc<cudarc::driver::CudaStream>,
     /// The `Segments` kernels' buffers, allocated on their first use.
     seg: Option<SegBuffers>,
+    /// bx + by + bz of the last prepared geometry's level 0 (for [`seg_cap`]).
+    seg_crossing: u32,
 }
 
 /// The buffers of the `Segments` kernels (kernels/render.cu `VoltSeg`, `VoltSegTail`).
@@ -378,15 +380,24 @@ pub enum RenderKernel {
     /// leaves to a buffer, `volt_seg_march` marches them with none of the walk's state live
     /// (96 registers, no local memory, against `AheadRun`'s 128 and 656 bytes), and
     /// `volt_seg_fallback` renders as `AheadRun` the rays with more leaves than the buffer
-    /// holds per ray ([`SEG_CAP`]).
+    /// holds per ray ([`seg_cap`]).
     Segments,
     /// `Segments` with the march at most 80 registers (`volt_seg_march_r80`).
     SegmentsRegs80,
 }
 
-/// Data leaves with samples the `Segments` kernels keep per ray (32 bytes each); a ray with
-/// more is rendered by `volt_seg_fallback`. `VOLT_SEG_CAP` overrides it (benchmarks).
-pub const SEG_CAP: u32 = 32;
+/// Device memory the `Segments` kernels' leaf buffer may take (rays × cap × 32 bytes).
+pub const SEG_BUDGET_BYTES: usize = 2 << 30;
+
+/// Data leaves with samples the `Segments` kernels keep per ray (32 bytes each) for `rays`
+/// rays over a geometry of `crossing` = bx + by + bz level-0 bricks: as many as a ray can
+/// cross (a straight line meets at most bx + by + bz − 2 cells of a grid, and a cut's leaves
+/// are unions of them), within [`SEG_BUDGET_BYTES`], at least 4. A ray with more is rendered
+/// by `volt_seg_fallback`. `VOLT_SEG_CAP` overrides it (benchmarks).
+pub fn seg_cap(rays: usize, crossing: u32) -> u32 {
+    let budget = (SEG_BUDGET_BYTES / (rays.max(1) * 32)).min(u32::MAX as usize) as u32;
+    crossing.min(budget.max(4)).max(1)
+}
 
 impl RenderKernel {
     /// Every variant, for benchmarks.
@@ -516,6 +527,7 @@ impl Renderer {
             download: None,
             stream: gpu.stream.clone(),
             seg: None,
+            seg_crossing: 0,
         })
     }
 
@@ -635,6 +647,8 @@ impl Renderer {
                 dg.num_levels
             )));
         }
+        let b0 = &dg.levels[0].bricks;
+        self.seg_crossing = b0[0].saturating_add(b0[1]).saturating_add(b0[2]);
         let mut fc = FrameConst::new(
             params,
             dg,
@@ -885,7 +899,7 @@ impl Renderer {
                     CudaError::Misuse(format!("VOLT_SEG_CAP={v}: needs a whole number above 0"))
                 })?
             }
-            _ => SEG_CAP,
+            _ => seg_cap(rays, self.seg_crossing),
         };
         if self
             .seg
@@ -982,7 +996,7 @@ impl Renderer {
     }
 
     /// Rays the last `Segments` launch left to the fallback kernel (None for other variants
-    /// or before one): how well [`SEG_CAP`] fits the scene, for benchmarks.
+    /// or before one): how well [`seg_cap`] fits the scene, for benchmarks.
     pub fn fallback_rays(&self, gpu: &Gpu) -> Result<Option<u32>, CudaError> {
         if !self.kernel.segments() {
             return Ok(None);
@@ -1189,6 +1203,17 @@ mod tests {
         for s in BLOCK_SHAPES.into_iter().chain([BLOCK]) {
             assert_eq!(parse_block(&format!("{}x{}", s.0, s.1)), Some(s));
         }
+    }
+
+    #[test]
+    fn segment_cap_covers_a_ray_within_the_budget() {
+        // 512³ in 60³ cores at 1280×720: every ray's leaves (at most 9 + 9 + 9 − 2).
+        assert_eq!(seg_cap(1280 * 720, 27), 27);
+        // 2560³ (43 a side) at 1920×1080: the 2 GiB budget's 32 a ray.
+        assert_eq!(seg_cap(1920 * 1080, 129), 32);
+        // 8K: the floor of 4 (the rest go to the fallback kernel), and never 0.
+        assert_eq!(seg_cap(7680 * 4320, 129), 4);
+        assert_eq!(seg_cap(16, 0), 1);
     }
 
     #[test]
