@@ -661,7 +661,7 @@ struct VoltSegTail {
     unsigned int flags;  // the walk's once-per-ray bits (VOLT_STAT_CAPPED)
     unsigned int pad[3];
 };
-static_assert(sizeof(VoltSegTail) == 32, "VoltSegTail is 32 bytes (SegTail in render.rs)");
+static_assert(sizeof(VoltSegTail) == 32, "VoltSegTail is 32 bytes (render.rs sizes its buffer so)");
 #define VOLT_SEG_FALLBACK 0xffffffffu
 
 // The walk of volt_cast_ahead's refills, to the ray's end, writing segment i of ray `ray` at

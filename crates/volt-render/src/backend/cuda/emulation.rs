@@ -80,8 +80,8 @@ mod tests {
     }
 
     thread_local! {
-        /// Rays the `render_segments*` kinds left to their fallback kernel in this test's
-        /// emulations (the harness's fallback.bin), so that a test can check both paths ran.
+        /// Rays `render_segments3` left to its fallback kernel in this test's emulations (the
+        /// harness's fallback.bin), so that a test can check both paths ran.
         static FALLBACK_RAYS: std::cell::Cell<u64> = const { std::cell::Cell::new(0) };
     }
 
@@ -172,7 +172,8 @@ mod tests {
         )
         .unwrap();
         run(exe, d);
-        if let Ok(b) = std::fs::read(d.join("fallback.bin")) {
+        if kind == "render_segments3" {
+            let b = std::fs::read(d.join("fallback.bin")).unwrap();
             let n = u32::from_le_bytes(b[..4].try_into().unwrap());
             FALLBACK_RAYS.with(|c| c.set(c.get() + u64::from(n)));
         }
@@ -279,7 +280,7 @@ mod tests {
     /// default's.
     /// `render_segments` is the walk and the march in two kernels (every ray here within its
     /// cap), `render_segments3` the same with 3 segments a ray, so that many rays take its
-    /// fallback kernel (the harness fails if none does).
+    /// fallback kernel (the tests that run it fail if none does).
     const VARIANTS: [&str; 5] = [
         "render_ahead_run",
         "render_ahead4_run",

@@ -392,7 +392,8 @@ pub const SEG_BUDGET_BYTES: usize = 2 << 30;
 /// Data leaves with samples the `Segments` kernels keep per ray (32 bytes each) for `rays`
 /// rays over a geometry of `crossing` = bx + by + bz level-0 bricks: as many as a ray can
 /// cross (a straight line meets at most bx + by + bz − 2 cells of a grid, and a cut's leaves
-/// are unions of them), within [`SEG_BUDGET_BYTES`], at least 4. A ray with more is rendered
+/// are unions of them), within [`SEG_BUDGET_BYTES`] but at least 4 (beyond the budget above
+/// 16 megapixels). A ray with more is rendered
 /// by `volt_seg_fallback`. `VOLT_SEG_CAP` overrides it (benchmarks).
 pub fn seg_cap(rays: usize, crossing: u32) -> u32 {
     let budget = (SEG_BUDGET_BYTES / (rays.max(1) * 32)).min(u32::MAX as usize) as u32;
@@ -930,9 +931,15 @@ impl Renderer {
                 fallback_n: s
                     .alloc_zeros::<u32>(1)
                     .map_err(|e| super::alloc_err(&gpu.ctx, "the fallback count", 4, e))?,
-                side: s
-                    .fork()
-                    .map_err(|e| driver_err("creating the fallback kernel's stream", e))?,
+                side: {
+                    // The render stream's priority (the device's highest, Gpu::open), so that
+                    // the block scheduler does not hold the fallback's blocks back behind the
+                    // march's; ordered after the walk by the join below, each frame.
+                    let side = |e| driver_err("creating the fallback kernel's stream", e);
+                    let (_, greatest) =
+                        cudarc::driver::result::stream::get_priority_range().map_err(side)?;
+                    gpu.ctx.new_stream_with_priority(greatest).map_err(side)?
+                },
             });
         }
         let b = self.seg.as_mut().expect("allocated above");
