@@ -151,6 +151,18 @@ int main(int argc, char** argv) {
     std::vector<float4> out((size_t)frame.width * frame.height);
     unsigned long long stats[VOLT_NUM_STATS] = {0};
     blockDim = {16, 8, 1};
+    // Runs `kernel` once per thread of the image's grid of 16×8 blocks, one thread at a time.
+    const auto each_thread = [&](auto kernel) {
+        for (unsigned by = 0; by < (frame.height + 7) / 8; ++by)
+            for (unsigned bx = 0; bx < (frame.width + 15) / 16; ++bx) {
+                blockIdx = {bx, by, 0};
+                for (unsigned y = 0; y < 8; ++y)
+                    for (unsigned x = 0; x < 16; ++x) {
+                        threadIdx = {x, y, 0};
+                        kernel();
+                    }
+            }
+    };
     if (segments) {
         // The walk over every pixel, then the march, then the fallback for the rays with more
         // than `cap` segments (3: many rays here, so that both paths run; fallback.bin says
@@ -161,21 +173,13 @@ int main(int argc, char** argv) {
         std::vector<VoltSegTail> tails(rays);
         std::vector<unsigned> fallback(rays);
         unsigned fallback_n = 0;
-        for (int pass = 0; pass < 2; ++pass)
-            for (unsigned by = 0; by < (frame.height + 7) / 8; ++by)
-                for (unsigned bx = 0; bx < (frame.width + 15) / 16; ++bx) {
-                    blockIdx = {bx, by, 0};
-                    for (unsigned y = 0; y < 8; ++y)
-                        for (unsigned x = 0; x < 16; ++x) {
-                            threadIdx = {x, y, 0};
-                            if (pass == 0)
-                                volt_seg_walk(&frame, pt.data(), segs.data(), tails.data(),
-                                              fallback.data(), &fallback_n, cap);
-                            else
-                                volt_seg_march(&frame, vtex, ltex, segs.data(), tails.data(),
-                                               out.data(), stats);
-                        }
-                }
+        each_thread([&] {
+            volt_seg_walk(&frame, pt.data(), segs.data(), tails.data(), fallback.data(),
+                          &fallback_n, cap);
+        });
+        each_thread([&] {
+            volt_seg_march(&frame, vtex, ltex, segs.data(), tails.data(), out.data(), stats);
+        });
         dump(dir + "/fallback.bin", &fallback_n, sizeof fallback_n);
         blockDim = {128, 1, 1};
         gridDim = {2, 1, 1};
@@ -191,24 +195,18 @@ int main(int argc, char** argv) {
         dump(dir + "/stats.bin", stats, sizeof stats);
         return 0;
     }
-    for (unsigned by = 0; by < (frame.height + 7) / 8; ++by)
-        for (unsigned bx = 0; bx < (frame.width + 15) / 16; ++bx) {
-            blockIdx = {bx, by, 0};
-            for (unsigned y = 0; y < 8; ++y)
-                for (unsigned x = 0; x < 16; ++x) {
-                    threadIdx = {x, y, 0};
-                    if (k == "render")
-                        volt_render(&frame, pt.data(), vtex, ltex, out.data(), stats);
-                    else if (k == "render_ahead_run")
-                        volt_render_ahead_run(&frame, pt.data(), vtex, ltex, out.data(), stats);
-                    else if (k == "render_ahead4_run")
-                        volt_render_ahead4_run(&frame, pt.data(), vtex, ltex, out.data(), stats);
-                    else if (k == "render_split")
-                        volt_render_split(&frame, pt.data(), vtex, ltex, out.data(), stats);
-                    else
-                        volt_incore(&frame, vtex, ltex, out.data(), stats);
-                }
-        }
+    each_thread([&] {
+        if (k == "render")
+            volt_render(&frame, pt.data(), vtex, ltex, out.data(), stats);
+        else if (k == "render_ahead_run")
+            volt_render_ahead_run(&frame, pt.data(), vtex, ltex, out.data(), stats);
+        else if (k == "render_ahead4_run")
+            volt_render_ahead4_run(&frame, pt.data(), vtex, ltex, out.data(), stats);
+        else if (k == "render_split")
+            volt_render_split(&frame, pt.data(), vtex, ltex, out.data(), stats);
+        else
+            volt_incore(&frame, vtex, ltex, out.data(), stats);
+    });
     dump(dir + "/image.bin", out.data(), out.size() * sizeof(float4));
     dump(dir + "/stats.bin", stats, sizeof stats);
     return 0;

@@ -439,6 +439,17 @@ struct VoltAheadWalk {
     unsigned int retries, empty_leaves, data_leaves;
 };
 
+// The walk ahead's state before the first lookup of a ray that volt_ray_setup has set up.
+__device__ __forceinline__ void volt_ahead_walk_init(VoltAheadWalk& s) {
+    volt_walk_init(s.w, s.o, s.d, s.r.t0);
+    s.la.k = s.la.k_hi = s.la.count = 0.0;
+    s.la.level = ~0u;
+    volt_counters_zero(s.ah);
+    s.cover = -VOLT_INF_D;
+    s.follows = false;
+    s.more = s.r.t0 < s.r.t1;
+}
+
 // One refill of volt_cast_ahead: up to DEPTH lookups (and set-ups of their data leaves) while
 // the queue q (`queued` entries from `head`) has room. Only data leaves with samples enter the
 // queue: the leaves between two of them cost the march no iteration and leave only their
@@ -542,13 +553,7 @@ __device__ bool volt_cast_ahead(const VoltFrame& f, const unsigned int* __restri
         s.d[a] = d[a];
     }
     if (!volt_ray_setup(f, s.o, s.d, s.r, acc, st)) return false;
-    volt_walk_init(s.w, s.o, s.d, s.r.t0);
-    s.la.k = s.la.k_hi = s.la.count = 0.0;
-    s.la.level = ~0u;
-    volt_counters_zero(s.ah);
-    s.cover = -VOLT_INF_D;
-    s.follows = false;
-    s.more = s.r.t0 < s.r.t1;
+    volt_ahead_walk_init(s);
     s.retries = s.empty_leaves = s.data_leaves = 0;
     VoltLeafMarch m;  // the leaf being marched (its t_exit is unused)
     volt_march_init(m);
@@ -687,16 +692,14 @@ extern "C" __global__ void __launch_bounds__(128) volt_seg_walk(
     tail.retries = tail.empty_leaves = tail.data_leaves = tail.flags = 0;
     tail.pad[0] = tail.pad[1] = tail.pad[2] = 0;
     if (volt_ray_setup(f, s.o, s.d, s.r, acc, unused)) {
-        volt_walk_init(s.w, s.o, s.d, s.r.t0);
-        s.la.k = s.la.k_hi = s.la.count = 0.0;
-        s.la.level = ~0u;
-        volt_counters_zero(s.ah);
-        s.cover = -VOLT_INF_D;
-        s.follows = false;
-        s.more = s.r.t0 < s.r.t1;
+        volt_ahead_walk_init(s);
         unsigned int n = 0;
         bool fits = true;
-        // volt_ahead_refill_body's step, without its depth bound.
+        // volt_ahead_refill_body's step, without its depth bound, copied rather than shared:
+        // the same loop body as a function of both (a step function, or the body templated
+        // on what takes a leaf) changed ptxas's register allocation of the default kernel
+        // (`ahead-run`: 4 bytes spilled against 76 or 0), which no GPU run has timed. Keep the
+        // two in step; the emulation test compares their pixels and counts.
         while (s.more) {
             VoltLeaf leaf;
             double t_exit = 0.0;

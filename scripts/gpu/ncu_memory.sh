@@ -12,18 +12,9 @@
 # summary of the rows that answer the question. Needs .dev/bin (scripts/gpu/build.sh) and ncu.
 set -uo pipefail
 cd "$(dirname "$0")/../.." || exit 2
-OUT=${OUT:-$PWD/target/gpu-out}
-res=$OUT/ncu-mem
-mkdir -p "$res"
-bin=${VOLT_GPU_BIN:-$PWD/.dev/bin}
-work=${VOLT_GPU_WORK:-/tmp/volt-gpu-work}
-mkdir -p "$work"
-NCU=$(command -v ncu || ls /usr/local/cuda*/bin/ncu 2>/dev/null | head -n1)
-[ -n "$NCU" ] || { echo "ncu_memory.sh: no ncu" >&2; exit 2; }
-for d in /usr/local/cuda/lib64 /usr/local/cuda/targets/x86_64-linux/lib; do
-  [ -e "$d/libnvrtc.so.13" ] && export LD_LIBRARY_PATH="$d${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}" && break
-done
-"$NCU" --version | tail -n1
+NCU_RES=ncu-mem
+# shellcheck source=scripts/gpu/ncu_env.sh
+. scripts/gpu/ncu_env.sh
 for k in ${1:-volt_incore volt_render_ahead_run volt_seg_march volt_seg_walk}; do
   s=$SECONDS
   VOLT_GPU_OUT=$res VOLT_GPU_WORK=$work VOLT_BENCH_TAG=ncu-mem VOLT_BENCH_REPEATS=2 \

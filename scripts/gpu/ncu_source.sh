@@ -11,18 +11,9 @@
 # packs it into $OUT/ncu-src.tar.gz. Needs .dev/bin (scripts/gpu/build.sh) and ncu.
 set -uo pipefail
 cd "$(dirname "$0")/../.." || exit 2
-OUT=${OUT:-$PWD/target/gpu-out}
-res=$OUT/ncu-src
-mkdir -p "$res"
-bin=${VOLT_GPU_BIN:-$PWD/.dev/bin}
-work=${VOLT_GPU_WORK:-/tmp/volt-gpu-work}
-mkdir -p "$work"
-NCU=$(command -v ncu || ls /usr/local/cuda*/bin/ncu 2>/dev/null | head -n1)
-[ -n "$NCU" ] || { echo "ncu_source.sh: no ncu" >&2; exit 2; }
-for d in /usr/local/cuda/lib64 /usr/local/cuda/targets/x86_64-linux/lib; do
-  [ -e "$d/libnvrtc.so.13" ] && export LD_LIBRARY_PATH="$d${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}" && break
-done
-"$NCU" --version | tail -n1
+NCU_RES=ncu-src
+# shellcheck source=scripts/gpu/ncu_env.sh
+. scripts/gpu/ncu_env.sh
 for k in ${1:-volt_render_ahead_run volt_render_split_r96 volt_render volt_incore}; do
   s=$SECONDS
   VOLT_NVRTC_LINEINFO=1 VOLT_GPU_OUT=$res VOLT_GPU_WORK=$work VOLT_BENCH_TAG=ncu-src \

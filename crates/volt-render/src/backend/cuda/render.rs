@@ -311,6 +311,8 @@ pub struct Renderer {
     seg: Option<SegBuffers>,
     /// bx + by + bz of the last prepared geometry's level 0 (for [`seg_cap`]).
     seg_crossing: u32,
+    /// `VOLT_SEG_CAP`, read once by [`Renderer::new`]: leaves a ray instead of [`seg_cap`].
+    seg_cap_override: Option<u32>,
 }
 
 /// The buffers of the `Segments` kernels (kernels/render.cu `VoltSeg`, `VoltSegTail`).
@@ -529,6 +531,14 @@ impl Renderer {
             stream: gpu.stream.clone(),
             seg: None,
             seg_crossing: 0,
+            seg_cap_override: match std::env::var("VOLT_SEG_CAP") {
+                Ok(v) if !v.is_empty() => {
+                    Some(v.parse::<u32>().ok().filter(|&c| c > 0).ok_or_else(|| {
+                        CudaError::Misuse(format!("VOLT_SEG_CAP={v}: needs a whole number above 0"))
+                    })?)
+                }
+                _ => None,
+            },
         })
     }
 
@@ -894,14 +904,9 @@ impl Renderer {
         cfg: LaunchConfig,
     ) -> Result<(), CudaError> {
         let rays = params.width as usize * params.height as usize;
-        let cap = match std::env::var("VOLT_SEG_CAP") {
-            Ok(v) if !v.is_empty() => {
-                v.parse::<u32>().ok().filter(|&c| c > 0).ok_or_else(|| {
-                    CudaError::Misuse(format!("VOLT_SEG_CAP={v}: needs a whole number above 0"))
-                })?
-            }
-            _ => seg_cap(rays, self.seg_crossing),
-        };
+        let cap = self
+            .seg_cap_override
+            .unwrap_or_else(|| seg_cap(rays, self.seg_crossing));
         if self
             .seg
             .as_ref()
