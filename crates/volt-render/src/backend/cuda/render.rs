@@ -317,10 +317,12 @@ pub struct Renderer {
 
 /// The buffers of the `Segments` kernels (kernels/render.cu `VoltSeg`, `VoltSegTail`).
 struct SegBuffers {
-    /// Rays they are sized for, and segments per ray.
+    /// Rays they are sized for, and segments per ray: `cap` as asked for ([`seg_cap`]), and
+    /// as allocated (`held`; less where the device had too little free memory).
     rays: usize,
     cap: u32,
-    /// `cap · rays` segments of 32 bytes, segment i of ray r at i · rays + r.
+    held: u32,
+    /// `held · rays` segments of 32 bytes, segment i of ray r at i · rays + r.
     segs: CudaSlice<u8>,
     /// One 32-byte tail per ray.
     tails: CudaSlice<u8>,
@@ -405,6 +407,7 @@ pub fn seg_cap(rays: usize, crossing: u32) -> u32 {
 impl RenderKernel {
     /// Every variant, for benchmarks.
     pub const ALL: [RenderKernel; 8] = [
+        RenderKernel::SegmentsRegs80,
         RenderKernel::AheadRun,
         RenderKernel::Compiler,
         RenderKernel::Ahead4Run,
@@ -412,15 +415,12 @@ impl RenderKernel {
         RenderKernel::SplitRegs96,
         RenderKernel::SplitRegs80,
         RenderKernel::Segments,
-        RenderKernel::SegmentsRegs80,
     ];
 
-    /// The variant used unless `VOLT_RENDER_KERNEL` names another: faster than the nested
-    /// loops in every scene measured (docs/BENCHMARKS.md, GPU runs 31 and 33: 8–24 % less
-    /// kernel time in the 1280×720 benchmarks, 13–14 % at 1920×1080 on 1024³ and 2560³), and
-    /// the fastest variant except on the 512³ benchmark volume, where `split-r96`/`split-r80`
-    /// take 2–10 % less.
-    pub const DEFAULT: RenderKernel = RenderKernel::AheadRun;
+    /// The variant used unless `VOLT_RENDER_KERNEL` names another: the fastest in every scene
+    /// measured (docs/BENCHMARKS.md, GPU run 39: 7–19 % less kernel time than `ahead-run` in
+    /// the four 1280×720 benchmarks, 16 % and 11 % less at 1920×1080 on 1024³ and 2560³).
+    pub const DEFAULT: RenderKernel = RenderKernel::SegmentsRegs80;
 
     /// Short name: `compiler`, `ahead-run`, `ahead4-run`, `split`, `split-r96`, `split-r80`
     /// (what `VOLT_RENDER_KERNEL` takes).
@@ -916,17 +916,30 @@ impl Renderer {
             // stream orders the free after any kernel still reading them).
             self.seg = None;
             let s = &gpu.stream;
-            let seg_bytes = rays * cap as usize * 32;
+            // Where the device lacks the room (a small card, a large cache), fewer leaves a
+            // ray: the rays with more go to the fallback kernel, slower but the same pixels.
+            let mut held = cap;
+            let segs = loop {
+                let seg_bytes = rays * held as usize * 32;
+                match s.alloc_zeros::<u8>(seg_bytes) {
+                    Ok(b) => break b,
+                    Err(e) if held > 1 && e.0 == sys::CUresult::CUDA_ERROR_OUT_OF_MEMORY => {
+                        held /= 2;
+                    }
+                    Err(e) => {
+                        let what = format!(
+                            "the segments render kernel's leaf buffer ({held} leaves a ray; \
+                             another VOLT_RENDER_KERNEL, e.g. ahead-run, needs none)"
+                        );
+                        return Err(super::alloc_err(&gpu.ctx, what, seg_bytes, e));
+                    }
+                }
+            };
             self.seg = Some(SegBuffers {
                 rays,
                 cap,
-                segs: s.alloc_zeros::<u8>(seg_bytes).map_err(|e| {
-                    let what = format!(
-                        "the segments render kernel's leaf buffer ({cap} leaves a ray; a \
-                             smaller VOLT_SEG_CAP, or another VOLT_RENDER_KERNEL, needs less)"
-                    );
-                    super::alloc_err(&gpu.ctx, what, seg_bytes, e)
-                })?,
+                held,
+                segs,
                 tails: s
                     .alloc_zeros::<u8>(rays * 32)
                     .map_err(|e| super::alloc_err(&gpu.ctx, "the segment tails", rays * 32, e))?,
@@ -959,9 +972,9 @@ impl Renderer {
             .arg(&mut b.tails)
             .arg(&mut b.fallback)
             .arg(&mut b.fallback_n)
-            .arg(&cap);
+            .arg(&b.held);
         // SAFETY: the arguments are volt_seg_walk's, in order: frame constants and page table
-        // as for the render kernels; `segs` holds cap · rays segments and `tails`, `fallback`
+        // as for the render kernels; `segs` holds held · rays segments and `tails`, `fallback`
         // one entry per ray of this launch's grid (sized above), `fallback_n` one counter.
         unsafe { l.launch(cfg) }.map_err(|e| launch_err("volt_seg_walk", e))?;
         let fork = |e| driver_err("ordering the fallback kernel after the walk", e);
