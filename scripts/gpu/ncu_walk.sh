@@ -1,0 +1,33 @@
+#!/usr/bin/env bash
+# Where the default render kernel's time goes: device time of the walk (`volt_seg_walk`) and
+# of the march (`volt_seg_march_r80`), one launch each under Nsight Compute with the clocks as
+# they are (`--clock-control none`, so the durations compare with gpu_bench's timings of the
+# in-core marcher), in gpu_bench's scenes (1280×720, step 0.5, early termination on: the
+# default kernel's first launch there).
+#
+#   scripts/gpu/ncu_walk.sh [VOLT_FILES]     (default: the generated 512³ scene only)
+#
+# Each VOLT_FILE (e.g. the ocean and u8 spheres volumes that run_all.sh leaves in
+# /tmp/volt-gpu-work) is benchmarked as VOLT_BENCH_VOLT; "generated" names the 512³ scene.
+# Writes $OUT/ncu-walk/NAME.txt and prints each kernel's duration, registers and achieved
+# occupancy. Needs .dev/bin (scripts/gpu/build.sh) and ncu.
+set -uo pipefail
+cd "$(dirname "$0")/../.." || exit 2
+NCU_RES=ncu-walk
+# shellcheck source=scripts/gpu/ncu_env.sh
+. scripts/gpu/ncu_env.sh
+for v in ${1:-generated}; do
+  name=$(basename "$v" .volt)
+  vol=()
+  [ "$v" = generated ] || vol=(VOLT_BENCH_VOLT="$v")
+  s=$SECONDS
+  env "${vol[@]}" VOLT_GPU_OUT="$res" VOLT_GPU_WORK="$work" VOLT_BENCH_TAG="ncu-walk-$name" \
+    VOLT_BENCH_REPEATS=2 VOLT_BENCH_FRAMES=2 timeout 150 "$NCU" --clock-control none \
+    --section SpeedOfLight --section Occupancy --section LaunchStats \
+    -k regex:'^(volt_seg_walk|volt_seg_march_r80)$' -c 2 \
+    "$bin/volt-render-lib-tests" --ignored --exact backend::cuda::gpu_tests::tests::gpu_bench \
+    --nocapture --test-threads 1 >"$res/$name.txt" 2>&1
+  echo "== $name: ncu exit $? after $((SECONDS - s)) s"
+  grep -E "^  volt_|Duration|Registers Per Thread|Achieved Occupancy" "$res/$name.txt" |
+    sed 's/  */ /g' | head -n 30
+done
