@@ -188,7 +188,7 @@ impl Inner {
     /// face (unless it is last). Exact only where [`resume_exact`] holds; for a NaN coordinate
     /// (which clipped rays never give) it may answer false where the descent passes, which
     /// only sends the lookup back to the root.
-    #[inline]
+    #[inline(always)]
     pub fn holds(&self, dg: &DeviceGeometry, p: [f32; 3]) -> bool {
         let lv = &dg.levels[self.level as usize];
         (0..3).all(|a| {
@@ -219,7 +219,9 @@ pub fn find_leaf(pt: &[u32], dg: &DeviceGeometry, p: [f32; 3]) -> Leaf {
 /// when `start` is on the root's path to `p` ([`Inner::holds`]; callers pass `None` where
 /// [`resume_exact`] does not hold); also returns the parent of the leaf found (`None` for a
 /// root leaf). The leaf is the one [`find_leaf`] finds, whatever `start` is.
-#[inline]
+// Always inlined: the CPU march calls it once per leaf from its AVX2 build, where it was an
+// out-of-line call (baseline code, its result returned through memory).
+#[inline(always)]
 pub fn find_leaf_from(
     pt: &[u32],
     dg: &DeviceGeometry,

@@ -136,21 +136,25 @@ impl RayGen {
         let aspect = self.width / self.height;
         let sx = (x as f64 + 0.5) / self.width * 2.0 - 1.0;
         let sy = 1.0 - (y as f64 + 0.5) / self.height * 2.0;
-        let (o, d) = if self.ortho_half > 0.0 {
+        // Loops, not `array::map`: called per pixel from the CPU march's AVX2 build, where the
+        // `map` closures stayed out-of-line calls.
+        let (mut o, mut d) = (self.origin, self.forward);
+        if self.ortho_half > 0.0 {
             let h = self.ortho_half;
-            let o = [0, 1, 2]
-                .map(|a| self.origin[a] + self.right[a] * sx * h * aspect + self.up[a] * sy * h);
-            (o, self.forward)
+            for (a, o) in o.iter_mut().enumerate() {
+                *o = self.origin[a] + self.right[a] * sx * h * aspect + self.up[a] * sy * h;
+            }
         } else {
             let t = self.tan_half;
-            let d = [0, 1, 2]
-                .map(|a| self.forward[a] + self.right[a] * sx * t * aspect + self.up[a] * sy * t);
-            (self.origin, d)
-        };
-        (
-            [0, 1, 2].map(|a| (o[a] - self.offset[a]) / self.scale[a]),
-            [0, 1, 2].map(|a| d[a] / self.scale[a]),
-        )
+            for (a, d) in d.iter_mut().enumerate() {
+                *d = self.forward[a] + self.right[a] * sx * t * aspect + self.up[a] * sy * t;
+            }
+        }
+        for a in 0..3 {
+            o[a] = (o[a] - self.offset[a]) / self.scale[a];
+            d[a] /= self.scale[a];
+        }
+        (o, d)
     }
 }
 

@@ -460,12 +460,18 @@ impl<'a> Context<'a> {
                 stats.capped_rays += 1;
                 break;
             }
-            let p = [0, 1, 2].map(|a| (o[a] + t_cur * d[a]) as f32);
-            let mut p = [0, 1, 2].map(|a| match crossed[a] {
-                Some(face) if d[a] > 0.0 => p[a].max(face),
-                Some(face) => p[a].min(below(face)),
-                None => p[a],
-            });
+            // Plain loops rather than `array::map` here and below: inside the march, which is
+            // all inlined into one large function, `map`'s closures were left as out-of-line
+            // calls (compiled without AVX2, with the arrays passed through memory).
+            let mut p = [0.0f32; 3];
+            for a in 0..3 {
+                let pa = (o[a] + t_cur * d[a]) as f32;
+                p[a] = match crossed[a] {
+                    Some(face) if d[a] > 0.0 => pa.max(face),
+                    Some(face) => pa.min(below(face)),
+                    None => pa,
+                };
+            }
             // Find a leaf that the ray leaves after `t_cur`; each retry moves the point
             // across one more face, so three suffice unless the table is inconsistent.
             let mut found = None;
@@ -485,9 +491,10 @@ impl<'a> Context<'a> {
                 }
                 let t_exit = exit[0].min(exit[1]).min(exit[2]).min(t1);
                 if t_exit > t_cur {
-                    crossed = [0, 1, 2].map(|a| {
-                        (exit[a] == t_exit).then(|| if d[a] > 0.0 { hi[a] } else { lo[a] } as f32)
-                    });
+                    for a in 0..3 {
+                        crossed[a] = (exit[a] == t_exit)
+                            .then(|| if d[a] > 0.0 { hi[a] } else { lo[a] } as f32);
+                    }
                     found = Some((leaf, t_exit));
                     break;
                 }
@@ -1089,27 +1096,37 @@ impl<'c, 'a, R: Real> March<'c, 'a, R> {
         // boxes [m·CELL, (m+1)·CELL) of u): consecutive cells of one kind make one run.
         let cell = CELL as f64;
         let nc = ctx.cells as i64;
-        let mut dda = transparent.map(|mask| {
-            let t = grid.pos(k_lo);
-            let mut m = [0i64; 3];
-            let mut next = [f64::INFINITY; 3];
-            let mut dt = [f64::INFINITY; 3];
-            let mut step = [0i64; 3];
-            for a in 0..3 {
-                let u = base[a] + t * slope[a];
-                m[a] = ((u.max(0.0) / cell) as i64).min(nc - 1);
-                if slope[a] != 0.0 {
-                    let inv = 1.0 / slope[a];
-                    let face = if slope[a] > 0.0 { m[a] + 1 } else { m[a] } as f64 * cell;
-                    next[a] = (face - base[a]) * inv;
-                    dt[a] = cell * inv.abs();
-                    step[a] = if slope[a] > 0.0 { 1 } else { -1 };
+        // `match`, not `Option::map`: the closure was an out-of-line call (see `ray`).
+        #[allow(clippy::manual_map)]
+        let mut dda = match transparent {
+            None => None,
+            Some(mask) => Some({
+                let t = grid.pos(k_lo);
+                let mut m = [0i64; 3];
+                let mut next = [f64::INFINITY; 3];
+                let mut dt = [f64::INFINITY; 3];
+                let mut step = [0i64; 3];
+                for a in 0..3 {
+                    let u = base[a] + t * slope[a];
+                    m[a] = ((u.max(0.0) / cell) as i64).min(nc - 1);
+                    if slope[a] != 0.0 {
+                        let inv = 1.0 / slope[a];
+                        let face = if slope[a] > 0.0 { m[a] + 1 } else { m[a] } as f64 * cell;
+                        next[a] = (face - base[a]) * inv;
+                        dt[a] = cell * inv.abs();
+                        step[a] = if slope[a] > 0.0 { 1 } else { -1 };
+                    }
                 }
+                let dist = move |m: [i64; 3]| mask[(m[0] + nc * (m[1] + nc * m[2])) as usize];
+                (m, next, dt, step, dist)
+            }),
+        };
+        let mut inv_slope = [0.0; 3];
+        for a in 0..3 {
+            if slope[a] != 0.0 {
+                inv_slope[a] = 1.0 / slope[a];
             }
-            let dist = move |m: [i64; 3]| mask[(m[0] + nc * (m[1] + nc * m[2])) as usize];
-            (m, next, dt, step, dist)
-        });
-        let inv_slope = slope.map(|s| if s != 0.0 { 1.0 / s } else { 0.0 });
+        }
         // Counted locally: a counter in `stats` would be a store per sample.
         let (mut samples, mut n_missing) = (0u64, 0u64);
         let mut done = false;
@@ -1405,7 +1422,8 @@ impl<'c, 'a, R: Real> March<'c, 'a, R> {
     /// Blinn-Phong with a headlight: light and view both along `−d`, so the half vector is
     /// the light direction and the highlight is `cos^shininess`. Two-sided, since the
     /// gradient's sign says nothing about which side of a feature the eye is on.
-    #[inline]
+    // Always inlined: out of line it was compiled without the AVX2 build's features.
+    #[inline(always)]
     fn shade(
         &self,
         voxels: &[f32],
