@@ -979,6 +979,27 @@ struct March<'c, 'a, R: Real> {
     dir: [R; 3],
     /// `|d · spacing|`, the world length of the unit voxel-space direction.
     dir_world: R,
+    /// What [`March::leaf`] derives from the ray and the level alone, for the level of the
+    /// last data leaf: computed once per ray and level instead of once per leaf (it holds
+    /// six divisions).
+    level_ray: Option<LevelRay>,
+}
+
+/// One ray's constants at one level (see [`March::level_ray`]).
+#[derive(Clone, Copy, Debug)]
+struct LevelRay {
+    level: u32,
+    grid: SampleGrid,
+    /// `o · 2^-s`, the origin in level voxels.
+    origin: [f64; 3],
+    /// `d · 2^-s`, the direction in level voxels per level-0 voxel of `t`.
+    slope: [f64; 3],
+    /// `1 / slope` (0 where `slope` is 0).
+    inv_slope: [f64; 3],
+    /// `CELL / |slope|`, the `t` across one macro cell (∞ where `slope` is 0).
+    dt: [f64; 3],
+    /// Direction of the DDA's steps per axis.
+    step: [i64; 3],
 }
 
 impl<'c, 'a, R: Real> March<'c, 'a, R> {
@@ -1004,7 +1025,40 @@ impl<'c, 'a, R: Real> March<'c, 'a, R> {
             transmittance: R::ONE,
             dir: [R::of(d[0]), R::of(d[1]), R::of(d[2])],
             dir_world: R::of((dw[0] * dw[0] + dw[1] * dw[1] + dw[2] * dw[2]).sqrt()),
+            level_ray: None,
         }
+    }
+
+    /// The ray's [`LevelRay`] at `level`, computed on first use.
+    #[inline(always)]
+    fn level_ray(&mut self, level: u32) -> LevelRay {
+        if let Some(lr) = self.level_ray.filter(|lr| lr.level == level) {
+            return lr;
+        }
+        let lc = self.ctx.levels[level as usize];
+        let cell = CELL as f64;
+        let mut lr = LevelRay {
+            level,
+            grid: SampleGrid::new(self.t0, self.t1, lc.delta),
+            origin: [0.0; 3],
+            slope: [0.0; 3],
+            inv_slope: [0.0; 3],
+            dt: [f64::INFINITY; 3],
+            step: [0; 3],
+        };
+        for a in 0..3 {
+            lr.origin[a] = self.o[a] * lc.inv_scale[a];
+            let s = self.d[a] * lc.inv_scale[a];
+            lr.slope[a] = s;
+            if s != 0.0 {
+                let inv = 1.0 / s;
+                lr.inv_slope[a] = inv;
+                lr.dt[a] = cell * inv.abs();
+                lr.step[a] = if s > 0.0 { 1 } else { -1 };
+            }
+        }
+        self.level_ray = Some(lr);
+        lr
     }
 
     fn skip(&mut self, t_exit: f64) {
@@ -1056,7 +1110,8 @@ impl<'c, 'a, R: Real> March<'c, 'a, R> {
         let ctx = self.ctx;
         let params = ctx.params;
         let lc = ctx.levels[level as usize];
-        let grid = SampleGrid::new(self.t0, self.t1, lc.delta);
+        let lr = self.level_ray(level);
+        let grid = lr.grid;
         let k_lo = grid.first_at_or_after(t_enter);
         let k_hi = grid.first_at_or_after(t_exit);
         if k_lo >= k_hi {
@@ -1070,8 +1125,8 @@ impl<'c, 'a, R: Real> March<'c, 'a, R> {
         let mut base = [0.0; 3];
         let mut slope = [0.0; 3];
         for a in 0..3 {
-            base[a] = self.o[a] * lc.inv_scale[a] - coord[a] as f64 * core + g - 0.5;
-            slope[a] = self.d[a] * lc.inv_scale[a];
+            base[a] = lr.origin[a] - coord[a] as f64 * core + g - 0.5;
+            slope[a] = lr.slope[a];
         }
         let inv_unit = 1.0 / params.unit_length;
         let et = params.early_termination.map(R::of32);
@@ -1104,29 +1159,20 @@ impl<'c, 'a, R: Real> March<'c, 'a, R> {
                 let t = grid.pos(k_lo);
                 let mut m = [0i64; 3];
                 let mut next = [f64::INFINITY; 3];
-                let mut dt = [f64::INFINITY; 3];
-                let mut step = [0i64; 3];
+                let (dt, step) = (lr.dt, lr.step);
                 for a in 0..3 {
                     let u = base[a] + t * slope[a];
                     m[a] = ((u.max(0.0) / cell) as i64).min(nc - 1);
                     if slope[a] != 0.0 {
-                        let inv = 1.0 / slope[a];
                         let face = if slope[a] > 0.0 { m[a] + 1 } else { m[a] } as f64 * cell;
-                        next[a] = (face - base[a]) * inv;
-                        dt[a] = cell * inv.abs();
-                        step[a] = if slope[a] > 0.0 { 1 } else { -1 };
+                        next[a] = (face - base[a]) * lr.inv_slope[a];
                     }
                 }
                 let dist = move |m: [i64; 3]| mask[(m[0] + nc * (m[1] + nc * m[2])) as usize];
                 (m, next, dt, step, dist)
             }),
         };
-        let mut inv_slope = [0.0; 3];
-        for a in 0..3 {
-            if slope[a] != 0.0 {
-                inv_slope[a] = 1.0 / slope[a];
-            }
-        }
+        let inv_slope = lr.inv_slope;
         // Counted locally: a counter in `stats` would be a store per sample.
         let (mut samples, mut n_missing) = (0u64, 0u64);
         let mut done = false;
