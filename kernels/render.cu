@@ -637,7 +637,7 @@ __device__ bool volt_cast_ahead(const VoltFrame& f, const unsigned int* __restri
 // ---- The walk and the march in two kernels (`segments`) ----
 //
 // volt_cast_ahead keeps the walk's state (about 60 registers) live across the march, since a
-// refill may come at any iteration; that is what holds the default kernel at 128 registers
+// refill may come at any iteration; that is what holds `ahead-run` at 128 registers
 // and 16 warps per SM against the in-core marcher's 24 (docs/BENCHMARKS.md, run 35), and its
 // queue of set-up leaves (656 bytes a thread) lives in local memory, which shares the L1 with
 // the texture cache. Here one kernel walks every ray to its end and writes the set-up data
@@ -697,8 +697,8 @@ extern "C" __global__ void __launch_bounds__(128) volt_seg_walk(
         bool fits = true;
         // volt_ahead_refill_body's step, without its depth bound, copied rather than shared:
         // the same loop body as a function of both (a step function, or the body templated
-        // on what takes a leaf) changed ptxas's register allocation of the default kernel
-        // (`ahead-run`: 4 bytes spilled against 76 or 0), which no GPU run has timed. Keep the
+        // on what takes a leaf) changed ptxas's register allocation of `ahead-run`
+        // (volt_cast_ahead: 4 bytes spilled against 76 or 0), which no GPU run has timed. Keep the
         // two in step; the emulation test compares their pixels and counts.
         while (s.more) {
             VoltLeaf leaf;

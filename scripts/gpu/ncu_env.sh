@@ -1,5 +1,5 @@
 # shellcheck shell=bash disable=SC2034  # res, bin, work and NCU are for the scripts that source this
-# What the Nsight Compute scripts (ncu_source.sh, ncu_memory.sh) share; sourced from the
+# What the Nsight Compute scripts (ncu_source.sh, ncu_memory.sh, ncu_walk.sh) share; sourced from the
 # repository root with NCU_RES set to their results folder's name under $OUT. Sets res, bin,
 # work and NCU (exits 2 without ncu), and puts the toolkit's NVRTC on LD_LIBRARY_PATH.
 OUT=${OUT:-$PWD/target/gpu-out}

@@ -12,11 +12,16 @@
 # Writes $OUT/ncu-walk/NAME.txt and prints each kernel's duration, registers and achieved
 # occupancy. Needs .dev/bin (scripts/gpu/build.sh) and ncu.
 set -uo pipefail
+# the volumes' paths as given, before the cd below
+vols=()
+for v in ${1:-generated}; do
+  if [ "$v" = generated ]; then vols+=("$v"); else vols+=("$(realpath "$v")"); fi
+done
 cd "$(dirname "$0")/../.." || exit 2
 NCU_RES=ncu-walk
 # shellcheck source=scripts/gpu/ncu_env.sh
 . scripts/gpu/ncu_env.sh
-for v in ${1:-generated}; do
+for v in "${vols[@]}"; do
   name=$(basename "$v" .volt)
   vol=()
   [ "$v" = generated ] || vol=(VOLT_BENCH_VOLT="$v")

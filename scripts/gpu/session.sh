@@ -76,7 +76,7 @@ if [ -n "$NCU" ] && [ "${VOLT_NCU:-1}" = 1 ] && [ "$(left)" -gt 250 ]; then
 fi
 
 if [ "$(left)" -gt 60 ]; then
-  OUT=$res VOLT_SCALE_KERNELS=${VOLT_SCALE_KERNELS-compiler split-r96} timeout $(($(left) - 15)) \
+  OUT=$res VOLT_SCALE_KERNELS=${VOLT_SCALE_KERNELS-ahead-run compiler} timeout $(($(left) - 15)) \
     bash scripts/gpu/scale.sh "$sizes" 2>&1 | tee "$res/scale.log"
 fi
 echo "session.sh done at ${SECONDS} s"

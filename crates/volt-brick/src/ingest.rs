@@ -278,7 +278,7 @@ pub fn ingest(
     let geo = Geometry::new(desc.dims, opts.brick, opts.ghost)?;
     let fills = normalise_fills(desc.dtype, &opts.fill_values);
     let stored = stored_dtype(desc.dtype, !fills.is_empty());
-    let plan = checked_plan(&geo, opts, stored, desc.dtype)?;
+    let plan = checked_plan(&geo, opts, stored, desc.dtype, src.random_access())?;
     let writer = VoltWriter::create(out, geo.clone(), stored, opts.overwrite)?;
     let sink = Sink::new(&geo, &writer, opts.codec);
     let mut conv = Convert {
@@ -332,15 +332,23 @@ pub fn ingest(
     })
 }
 
-/// The tiling for `opts.memory`, or an error naming the memory the volume needs.
+/// The tiling for `opts.memory`, or an error naming the memory the volume needs. Within
+/// [`pipeline::PREFERRED_WORKING_SET`] only for a `random_access` source
+/// ([`crate::input::VolumeSource::random_access`]): a forward-decoding one would decode its
+/// stream once more for every extra column.
 pub(crate) fn checked_plan(
     geo: &Geometry,
     opts: &IngestOptions,
     stored: DType,
     source: DType,
+    random_access: bool,
 ) -> Result<Plan, IngestError> {
     let (tsize, ssize) = (stored.size() as u64, source.size() as u64);
-    let plan = pipeline::plan(geo, opts.memory, tsize, ssize);
+    let plan = if random_access {
+        pipeline::plan(geo, opts.memory, tsize, ssize)
+    } else {
+        pipeline::plan_within(geo, opts.memory, tsize, ssize)
+    };
     if !pipeline::plan_fits(&plan, opts.memory) {
         let need = pipeline::min_memory(geo, tsize, ssize);
         return Err(IngestError::Options(format!(

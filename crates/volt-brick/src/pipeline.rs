@@ -1088,20 +1088,31 @@ fn column_bytes(geo: &Geometry, top: usize, wx: u64, wy: u64, tsize: u64, ssize:
     total + (geo.core() as u64 + 2) * wx * wy * tsize + 8 * wx * wy * ssize
 }
 
-/// The working set [`plan`] keeps to when the budget allows more and a plan fits this one.
-/// A larger one is slower, not faster: its buffers are fresh pages, which the kernel must
-/// fault in and zero (docs/BENCHMARKS.md, "The planner's working set": the ocean-like
-/// 1801×1197×80 f32 file in one column of 680 MiB took 3.2–3.4 s, 2.0 s of it system time,
-/// against 2.3–2.6 s in columns of 340–400 MiB, alternated on the 2-core dev machine).
+/// The working set [`plan`] keeps to (besides the per-thread brick buffers) when the budget
+/// allows more and a plan fits this one. A larger one was slower, not faster: its buffers are
+/// fresh pages, which the kernel must fault in and zero (docs/BENCHMARKS.md, "The planner's
+/// working set": the ocean-like 1801×1197×80 f32 raw file in three columns estimated at
+/// 802 MiB took 3.2–3.4 s, 2.0 s of it system time, against 2.3–2.6 s in six of 391 MiB,
+/// alternated on the 2-core dev machine). Measured there only, on raw input.
 pub const PREFERRED_WORKING_SET: u64 = 512 << 20;
 
+/// Per-thread brick buffers [`plan_within`] counts, which grow with the thread count.
+fn per_brick_bytes(geo: &Geometry, tsize: u64) -> u64 {
+    (geo.brick_voxels() as u64) * (tsize + 1) * 4 * rayon::current_num_threads() as u64
+}
+
 /// Chooses the tiling for a memory budget. `tsize`: stored voxel bytes, `ssize`: source bytes.
-/// Within [`PREFERRED_WORKING_SET`] when a plan fits it, else within `memory`. The output is
-/// the same with any tiling (`tests/brick.rs`, `memory_tiling_gives_identical_levels_and_statistics`).
+/// Within [`PREFERRED_WORKING_SET`] (plus the per-thread buffers) when a plan fits it, else
+/// within `memory`; for random-access sources only (each column reads its own z range: a
+/// forward-decoding source would decode again, see `ingest::checked_plan`). Any tiling gives
+/// the same voxels, and statistics equal to rounding (`tests/brick.rs`,
+/// `memory_tiling_gives_identical_levels_and_statistics`).
 pub fn plan(geo: &Geometry, memory: u64, tsize: u64, ssize: u64) -> Plan {
-    if memory > PREFERRED_WORKING_SET {
-        let p = plan_within(geo, PREFERRED_WORKING_SET, tsize, ssize);
-        if plan_fits(&p, PREFERRED_WORKING_SET) {
+    // the share plan_within plans with is 15/16 of its budget
+    let pref = (PREFERRED_WORKING_SET + per_brick_bytes(geo, tsize)) / 15 * 16;
+    if memory > pref {
+        let p = plan_within(geo, pref, tsize, ssize);
+        if plan_fits(&p, pref) {
             return p;
         }
     }
@@ -1110,13 +1121,12 @@ pub fn plan(geo: &Geometry, memory: u64, tsize: u64, ssize: u64) -> Plan {
 
 /// [`plan`] for exactly `memory`: one column (whole layers) when it fits, else the smallest
 /// collector level and the widest columns that do.
-fn plan_within(geo: &Geometry, memory: u64, tsize: u64, ssize: u64) -> Plan {
+pub fn plan_within(geo: &Geometry, memory: u64, tsize: u64, ssize: u64) -> Plan {
     let top_all = geo.levels.len() - 1;
     let whole = column_bytes(geo, top_all, geo.dims[0], geo.dims[1], tsize, ssize);
     // headroom for the allocator, the output writer and the per-thread brick buffers
     let budget = memory - memory / 16;
-    let per_brick =
-        (geo.brick_voxels() as u64) * (tsize + 1) * 4 * rayon::current_num_threads() as u64;
+    let per_brick = per_brick_bytes(geo, tsize);
     if whole + per_brick <= budget {
         return Plan {
             top: top_all,
@@ -1526,28 +1536,32 @@ mod tests {
             .unwrap();
         pool.install(|| {
             const GIB: u64 = 1 << 30;
-            let pref = PREFERRED_WORKING_SET;
             // the ocean file: within 1 GiB alone the planner takes 3 columns of 802 MiB
-            // (peak RSS 680 MiB), within the preferred set 6 of 391 MiB
+            // (peak RSS 680 MiB), within the preferred set narrower ones
             let geo = Geometry::new([1801, 1197, 80], 64, 2).unwrap();
+            let pref = (PREFERRED_WORKING_SET + per_brick_bytes(&geo, 4)) / 15 * 16;
             let wide = plan_within(&geo, GIB, 4, 4);
             assert!(plan_fits(&wide, GIB) && !plan_fits(&wide, pref), "{wide:?}");
-            for memory in [GIB, 4 * GIB, 64 * GIB] {
+            for memory in [pref + 1, GIB, 4 * GIB, 64 * GIB] {
                 let p = plan(&geo, memory, 4, 4);
                 assert!(plan_fits(&p, pref), "{memory}: {p:?}");
                 assert!(p.columns.len() > wide.columns.len(), "{memory}: {p:?}");
+                assert_eq!(p.estimate, plan_within(&geo, pref, 4, 4).estimate);
             }
-            // below the preferred set the budget alone decides, as before
-            let p = plan(&geo, 256 << 20, 4, 4);
-            assert_eq!(p.estimate, plan_within(&geo, 256 << 20, 4, 4).estimate);
             // a volume whose whole layers fit the preferred set still runs as one column
             let small = Geometry::new([300, 200, 40], 64, 2).unwrap();
             assert_eq!(plan(&small, GIB, 4, 4).top, small.levels.len() - 1);
             // one that needs more than the preferred set gets the budget
             let big = Geometry::new([3000, 3000, 3000], 64, 2).unwrap();
-            assert!(min_memory(&big, 1, 1) > pref);
+            let pref1 = (PREFERRED_WORKING_SET + per_brick_bytes(&big, 1)) / 15 * 16;
+            assert!(min_memory(&big, 1, 1) > pref1);
             let p = plan(&big, GIB, 1, 1);
-            assert!(plan_fits(&p, GIB) && !plan_fits(&p, pref), "{}", p.estimate);
+            assert!(
+                plan_fits(&p, GIB) && !plan_fits(&p, pref1),
+                "{}",
+                p.estimate
+            );
+            assert_eq!(p.estimate, plan_within(&big, GIB, 1, 1).estimate);
         });
     }
 

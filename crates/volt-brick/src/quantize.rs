@@ -303,7 +303,8 @@ pub fn ingest_quantized(
     let coded = first_pass_missing != Some(0);
     let code = missing_code(stored) as i64;
     let map = Map::new(lo, hi, stored);
-    let plan: Plan = crate::ingest::checked_plan(&geo, opts, stored, desc.dtype)?;
+    let plan: Plan =
+        crate::ingest::checked_plan(&geo, opts, stored, desc.dtype, src.random_access())?;
     let writer = VoltWriter::create(out, geo.clone(), stored, opts.overwrite)?;
     let writer = if coded {
         writer.with_missing_code(code)?

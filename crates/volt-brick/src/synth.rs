@@ -215,6 +215,10 @@ impl VolumeSource for Synth {
         &self.desc
     }
 
+    fn random_access(&self) -> bool {
+        true
+    }
+
     fn read_box(
         &mut self,
         z: Range<u64>,

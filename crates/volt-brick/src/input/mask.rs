@@ -98,6 +98,10 @@ impl VolumeSource for MaskedSource {
         self.src.axes()
     }
 
+    fn random_access(&self) -> bool {
+        self.src.random_access()
+    }
+
     fn read_box(
         &mut self,
         z: Range<u64>,

@@ -309,6 +309,14 @@ pub trait VolumeSource: Send {
         out: &mut [u8],
     ) -> Result<(), InputError>;
 
+    /// Whether [`VolumeSource::read_box`] costs the same in any order (positioned reads of
+    /// uncompressed data, computed voxels): then the planner may cut the volume into more
+    /// columns than the budget forces, each of which reads its own z range again. False (the
+    /// default) for sources that decode forward, where each column decodes the stream anew.
+    fn random_access(&self) -> bool {
+        false
+    }
+
     /// Where the voxel-stream bytes `off..off + len` (x fastest, then y, then z) lie as they
     /// are, in native byte order, in one uncompressed data file: that file and the bytes'
     /// offset in it, so that a reader may map them instead of copying them. `None` (the

@@ -157,6 +157,10 @@ impl VolumeSource for PreadSource {
         &self.desc
     }
 
+    fn random_access(&self) -> bool {
+        true
+    }
+
     fn in_place(&self, off: u64, len: u64) -> Option<(&Path, u64)> {
         if self.desc.dtype.size() > 1 && self.desc.endian != Endian::NATIVE {
             return None;

@@ -975,3 +975,25 @@ fn file_name_templates() {
     assert!(matches!(layout::parse_pattern("x%d 1 5 0"), Some(Err(_))));
     assert!(matches!(layout::parse_pattern("x%d%d 1 5 1"), Some(Err(_))));
 }
+
+#[test]
+fn only_uncompressed_sources_are_random_access() {
+    // The planner cuts a random-access source into more columns than its budget forces; a
+    // forward-decoding one would decode its stream again for each.
+    let dir = tmpdir();
+    let vol = small_i16_le();
+    let raw = write(dir.path(), "v.raw", &vol);
+    assert!(open_ok(&raw, &raw_ov([5, 4, 3], DType::I16)).random_access());
+    let head = "NRRD0004\ntype: int16\ndimension: 3\nsizes: 5 4 3\nendian: little\n";
+    let mut plain = format!("{head}encoding: raw\n\n").into_bytes();
+    plain.extend_from_slice(&vol);
+    let p = write(dir.path(), "plain.nrrd", &plain);
+    assert!(open_ok(&p, &Overrides::default()).random_access());
+    let mut gz = format!("{head}encoding: gzip\n\n").into_bytes();
+    gz.extend_from_slice(&gzip(&vol));
+    let p = write(dir.path(), "gz.nrrd", &gz);
+    assert!(!open_ok(&p, &Overrides::default()).random_access());
+    let text = format!("{head}encoding: ascii\n\n{}", "1 ".repeat(60));
+    let p = write(dir.path(), "text.nrrd", text.as_bytes());
+    assert!(!open_ok(&p, &Overrides::default()).random_access());
+}

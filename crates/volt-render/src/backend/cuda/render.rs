@@ -417,9 +417,10 @@ impl RenderKernel {
         RenderKernel::Segments,
     ];
 
-    /// The variant used unless `VOLT_RENDER_KERNEL` names another: the fastest in every scene
-    /// measured (docs/BENCHMARKS.md, GPU run 39: 7–19 % less kernel time than `ahead-run` in
-    /// the four 1280×720 benchmarks, 16 % and 11 % less at 1920×1080 on 1024³ and 2560³).
+    /// The variant used unless `VOLT_RENDER_KERNEL` names another: the fastest kernel in every
+    /// scene measured (docs/BENCHMARKS.md, GPU run 39: 7–19 % less kernel time than `ahead-run`
+    /// in the four 1280×720 benchmarks, 16 % and 11 % less at 1920×1080 on 1024³ and 2560³).
+    /// It needs a leaf buffer of up to 2 GiB; `AheadRun` needs none.
     pub const DEFAULT: RenderKernel = RenderKernel::SegmentsRegs80;
 
     /// Short name: `compiler`, `ahead-run`, `ahead4-run`, `split`, `split-r96`, `split-r80`
@@ -916,6 +917,26 @@ impl Renderer {
             // stream orders the free after any kernel still reading them).
             self.seg = None;
             let s = &gpu.stream;
+            // The small buffers and the stream first, so that the leaf buffer may take what
+            // is left.
+            let tails = s
+                .alloc_zeros::<u8>(rays * 32)
+                .map_err(|e| super::alloc_err(&gpu.ctx, "the segment tails", rays * 32, e))?;
+            let fallback = s
+                .alloc_zeros::<u32>(rays)
+                .map_err(|e| super::alloc_err(&gpu.ctx, "the fallback list", rays * 4, e))?;
+            let fallback_n = s
+                .alloc_zeros::<u32>(1)
+                .map_err(|e| super::alloc_err(&gpu.ctx, "the fallback count", 4, e))?;
+            // The render stream's priority (the device's highest, Gpu::open), so that the
+            // block scheduler does not hold the fallback's blocks back behind the march's;
+            // ordered after the walk by the join below, each frame.
+            let side = {
+                let side = |e| driver_err("creating the fallback kernel's stream", e);
+                let (_, greatest) =
+                    cudarc::driver::result::stream::get_priority_range().map_err(side)?;
+                gpu.ctx.new_stream_with_priority(greatest).map_err(side)?
+            };
             // Where the device lacks the room (a small card, a large cache), fewer leaves a
             // ray: the rays with more go to the fallback kernel, slower but the same pixels.
             let mut held = cap;
@@ -940,24 +961,10 @@ impl Renderer {
                 cap,
                 held,
                 segs,
-                tails: s
-                    .alloc_zeros::<u8>(rays * 32)
-                    .map_err(|e| super::alloc_err(&gpu.ctx, "the segment tails", rays * 32, e))?,
-                fallback: s
-                    .alloc_zeros::<u32>(rays)
-                    .map_err(|e| super::alloc_err(&gpu.ctx, "the fallback list", rays * 4, e))?,
-                fallback_n: s
-                    .alloc_zeros::<u32>(1)
-                    .map_err(|e| super::alloc_err(&gpu.ctx, "the fallback count", 4, e))?,
-                side: {
-                    // The render stream's priority (the device's highest, Gpu::open), so that
-                    // the block scheduler does not hold the fallback's blocks back behind the
-                    // march's; ordered after the walk by the join below, each frame.
-                    let side = |e| driver_err("creating the fallback kernel's stream", e);
-                    let (_, greatest) =
-                        cudarc::driver::result::stream::get_priority_range().map_err(side)?;
-                    gpu.ctx.new_stream_with_priority(greatest).map_err(side)?
-                },
+                tails,
+                fallback,
+                fallback_n,
+                side,
             });
         }
         let b = self.seg.as_mut().expect("allocated above");
