@@ -14,3 +14,14 @@ for d in /usr/local/cuda/lib64 /usr/local/cuda/targets/x86_64-linux/lib; do
   [ -e "$d/libnvrtc.so.13" ] && export LD_LIBRARY_PATH="$d${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}" && break
 done
 "$NCU" --version | tail -n1
+
+# ncu_bench TAG LOG NCU_ARGS…: gpu_bench (2 repeats, 2 frames; its results tagged TAG under
+# $res) under Nsight Compute with NCU_ARGS, all output into LOG; at most 150 s. Variables set
+# on the call (VOLT_BENCH_VOLT, VOLT_NVRTC_LINEINFO) reach the benchmark.
+ncu_bench() {
+  local tag=$1 log=$2
+  shift 2
+  VOLT_GPU_OUT=$res VOLT_GPU_WORK=$work VOLT_BENCH_TAG=$tag VOLT_BENCH_REPEATS=2 \
+    VOLT_BENCH_FRAMES=2 timeout 150 "$NCU" "$@" "$bin/volt-render-lib-tests" --ignored --exact \
+    backend::cuda::gpu_tests::tests::gpu_bench --nocapture --test-threads 1 >"$log" 2>&1
+}

@@ -17,12 +17,9 @@ NCU_RES=ncu-mem
 . scripts/gpu/ncu_env.sh
 for k in ${1:-volt_incore volt_render_ahead_run volt_seg_march_r80 volt_seg_walk}; do
   s=$SECONDS
-  VOLT_GPU_OUT=$res VOLT_GPU_WORK=$work VOLT_BENCH_TAG=ncu-mem VOLT_BENCH_REPEATS=2 \
-    VOLT_BENCH_FRAMES=2 timeout 150 "$NCU" --section SpeedOfLight --section Occupancy \
+  ncu_bench ncu-mem "$res/$k.txt" --section SpeedOfLight --section Occupancy \
     --section LaunchStats --section MemoryWorkloadAnalysis \
-    --section MemoryWorkloadAnalysis_Tables --section WarpStateStats \
-    -k regex:"^$k\$" -c 1 "$bin/volt-render-lib-tests" --ignored --exact \
-    backend::cuda::gpu_tests::tests::gpu_bench --nocapture --test-threads 1 >"$res/$k.txt" 2>&1
+    --section MemoryWorkloadAnalysis_Tables --section WarpStateStats -k regex:"^$k\$" -c 1
   echo "== $k: ncu exit $? after $((SECONDS - s)) s"
   grep -E "Duration|Registers Per Thread|Achieved Occupancy|Theoretical Occupancy|Local Memory|L1/TEX Hit Rate|L2 Hit Rate|Mem(ory)? Throughput|L1/TEX Cache Throughput|Texture|Local|Stall|Warp Cycles Per Issued|Dynamic Shared|Shared Memory Configuration|Driver Shared" \
     "$res/$k.txt" | sed 's/  */ /g' | head -n 60

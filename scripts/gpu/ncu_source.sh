@@ -16,11 +16,8 @@ NCU_RES=ncu-src
 . scripts/gpu/ncu_env.sh
 for k in ${1:-volt_seg_march_r80 volt_render_ahead_run volt_render volt_incore}; do
   s=$SECONDS
-  VOLT_NVRTC_LINEINFO=1 VOLT_GPU_OUT=$res VOLT_GPU_WORK=$work VOLT_BENCH_TAG=ncu-src \
-    VOLT_BENCH_REPEATS=2 VOLT_BENCH_FRAMES=2 timeout 150 "$NCU" --section SourceCounters \
-    --section InstructionStats --section WarpStateStats -k regex:"^$k\$" -c 1 \
-    -o "$res/$k" -f "$bin/volt-render-lib-tests" --ignored --exact \
-    backend::cuda::gpu_tests::tests::gpu_bench --nocapture --test-threads 1 >"$res/$k.log" 2>&1
+  VOLT_NVRTC_LINEINFO=1 ncu_bench ncu-src "$res/$k.log" --section SourceCounters \
+    --section InstructionStats --section WarpStateStats -k regex:"^$k\$" -c 1 -o "$res/$k" -f
   echo "ncu $k: exit $? after $((SECONDS - s)) s"
   "$NCU" --import "$res/$k.ncu-rep" --page source --csv --print-source sass >"$res/$k-sass.csv" 2>&1 ||
     "$NCU" --import "$res/$k.ncu-rep" --page source --csv >"$res/$k-sass.csv" 2>&1

@@ -23,15 +23,12 @@ NCU_RES=ncu-walk
 . scripts/gpu/ncu_env.sh
 for v in "${vols[@]}"; do
   name=$(basename "$v" .volt)
-  vol=()
-  [ "$v" = generated ] || vol=(VOLT_BENCH_VOLT="$v")
+  vol=$v
+  [ "$v" = generated ] && vol=""  # gpu_bench takes an empty VOLT_BENCH_VOLT as unset
   s=$SECONDS
-  env "${vol[@]}" VOLT_GPU_OUT="$res" VOLT_GPU_WORK="$work" VOLT_BENCH_TAG="ncu-walk-$name" \
-    VOLT_BENCH_REPEATS=2 VOLT_BENCH_FRAMES=2 timeout 150 "$NCU" --clock-control none \
+  VOLT_BENCH_VOLT=$vol ncu_bench "ncu-walk-$name" "$res/$name.txt" --clock-control none \
     --section SpeedOfLight --section Occupancy --section LaunchStats \
-    -k regex:'^(volt_seg_walk|volt_seg_march_r80)$' -c 2 \
-    "$bin/volt-render-lib-tests" --ignored --exact backend::cuda::gpu_tests::tests::gpu_bench \
-    --nocapture --test-threads 1 >"$res/$name.txt" 2>&1
+    -k regex:'^(volt_seg_walk|volt_seg_march_r80)$' -c 2
   echo "== $name: ncu exit $? after $((SECONDS - s)) s"
   grep -E "^  volt_|Duration|Registers Per Thread|Achieved Occupancy" "$res/$name.txt" |
     sed 's/  */ /g' | head -n 30

@@ -1122,11 +1122,10 @@ impl<'c, 'a, R: Real> March<'c, 'a, R> {
         let core = ctx.dg.core as f64;
         // Continuous stored-voxel coordinate of a level-0 position, shifted by −0.5 so that
         // stored voxel j's centre is at j: u = p·2^-s − c·C + G − 0.5 = base + t·slope.
+        let slope = lr.slope;
         let mut base = [0.0; 3];
-        let mut slope = [0.0; 3];
         for a in 0..3 {
             base[a] = lr.origin[a] - coord[a] as f64 * core + g - 0.5;
-            slope[a] = lr.slope[a];
         }
         let inv_unit = 1.0 / params.unit_length;
         let et = params.early_termination.map(R::of32);
