@@ -510,6 +510,24 @@ pub(crate) fn check_file_count(
     Ok(())
 }
 
+/// The paths of a header's list of data files (`DataFiles::Many`), after checking that they
+/// tile the array: its header `sizes` (N-D), or with `--dims` the flag's three `dims`, which
+/// the files are then cut along (a slab dimension above 3 becomes 3). Returns a message on
+/// mismatch.
+pub(crate) fn many_files(
+    header: &Path,
+    names: &[String],
+    subdim: Option<usize>,
+    sizes: &[u64],
+    dims_flag: Option<[u64; 3]>,
+) -> Result<Vec<PathBuf>, String> {
+    match dims_flag {
+        Some(d) => check_file_count(&d, names.len(), subdim.map(|s| s.min(3)))?,
+        None => check_file_count(sizes, names.len(), subdim)?,
+    }
+    Ok(names.iter().map(|n| resolve(header, n)).collect())
+}
+
 /// Resolves a data file name against the header's folder (absolute names stay).
 pub(crate) fn resolve(header: &Path, name: &str) -> PathBuf {
     let p = Path::new(name);

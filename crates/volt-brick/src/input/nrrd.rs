@@ -432,23 +432,10 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
         }
         DataFiles::Single(name) => vec![piece(layout::resolve(path, &name), 0)],
         DataFiles::Many { names, subdim } => {
-            // Check the file count against the axes the files are cut along: the header's,
-            // or with --dims the flag's.
-            let check_sizes: Vec<u64> = if ov.dims.is_some() {
-                dims.to_vec()
-            } else {
-                sizes.clone()
-            };
-            let subdim = if ov.dims.is_some() {
-                subdim.map(|s| s.min(3))
-            } else {
-                subdim
-            };
-            layout::check_file_count(&check_sizes, names.len(), subdim)
-                .map_err(|m| herr(files_line, m))?;
-            names
-                .iter()
-                .map(|n| piece(layout::resolve(path, n), 0))
+            layout::many_files(path, &names, subdim, &sizes, ov.dims.map(|_| dims))
+                .map_err(|m| herr(files_line, m))?
+                .into_iter()
+                .map(|p| piece(p, 0))
                 .collect()
         }
     };

@@ -593,6 +593,42 @@ fn metaimage_local_msb_and_header_size() {
 }
 
 #[test]
+fn data_file_lists_in_both_formats() {
+    // Per-layer files listed in the header (one reader each), and lists that do not tile the
+    // array, refused with the header line and both counts.
+    let dir = tmpdir();
+    let vol = small_i16_le();
+    let want: Vec<u8> = le_i16(&vol).iter().flat_map(|v| v.to_ne_bytes()).collect();
+    let be: Vec<u8> = le_i16(&vol).iter().flat_map(|v| v.to_be_bytes()).collect();
+    for (i, layer) in be.chunks(40).enumerate() {
+        write(dir.path(), &format!("layer{i}.bin"), layer);
+    }
+    let mha = |n: usize, list: &str| {
+        let names: String = (0..n).map(|i| format!("layer{i}.bin\n")).collect();
+        format!("NDims = 3\nDimSize = 5 4 3\nElementType = MET_SHORT\nBinaryDataByteOrderMSB = True\nElementDataFile = {list}\n{names}")
+    };
+    let p = write(dir.path(), "list.mhd", mha(3, "LIST").as_bytes());
+    assert!(read_all(&mut *open_ok(&p, &Overrides::default())) == want);
+    let p = write(dir.path(), "list2d.mhd", mha(3, "LIST 2D").as_bytes());
+    assert!(read_all(&mut *open_ok(&p, &Overrides::default())) == want);
+    let p = write(dir.path(), "short.mhd", mha(2, "LIST").as_bytes());
+    let m = open_err(&p, &Overrides::default()).to_string();
+    assert!(
+        m.contains("expected 3 data files") && m.contains("found 2"),
+        "{m}"
+    );
+    assert!(m.contains("short.mhd"), "{m}");
+    let h = "NRRD0004\ntype: short\ndimension: 3\nsizes: 5 4 3\nendian: big\nencoding: raw\ndata file: LIST\nlayer0.bin\nlayer1.bin\n";
+    let p = write(dir.path(), "short.nhdr", h.as_bytes());
+    let m = open_err(&p, &Overrides::default()).to_string();
+    assert!(
+        m.contains("expected 3 data files") && m.contains("found 2"),
+        "{m}"
+    );
+    assert!(m.contains("short.nhdr") && m.contains("line 7"), "{m}");
+}
+
+#[test]
 fn nrrd_detected_by_content() {
     let dir = tmpdir();
     let bytes = fs::read(data("pynrrd_ball/BallBinary30x30x30_gz.nrrd")).unwrap();
