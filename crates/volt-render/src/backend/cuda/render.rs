@@ -390,6 +390,23 @@ pub enum RenderKernel {
     SegmentsRegs80,
 }
 
+/// The device time (ms) of each of `repeats` calls of `launch`, between events on the render
+/// stream.
+fn timed(
+    gpu: &Gpu,
+    repeats: usize,
+    mut launch: impl FnMut() -> Result<(), CudaError>,
+) -> Result<Vec<f64>, CudaError> {
+    let mut times = Vec::with_capacity(repeats);
+    for _ in 0..repeats {
+        let a = gpu.timer()?;
+        launch()?;
+        let b = gpu.timer()?;
+        times.push(super::elapsed_ms(&a, &b)?);
+    }
+    Ok(times)
+}
+
 /// Device memory the `Segments` kernels' leaf buffer may take (rays × cap × 32 bytes).
 pub const SEG_BUDGET_BYTES: usize = 2 << 30;
 
@@ -1054,14 +1071,7 @@ impl Renderer {
         cache: &BrickCache,
         repeats: usize,
     ) -> Result<Vec<f64>, CudaError> {
-        let mut times = Vec::with_capacity(repeats);
-        for _ in 0..repeats {
-            let a = gpu.timer()?;
-            self.launch_prepared(gpu, params, cache)?;
-            let b = gpu.timer()?;
-            times.push(super::elapsed_ms(&a, &b)?);
-        }
-        Ok(times)
+        timed(gpu, repeats, || self.launch_prepared(gpu, params, cache))
     }
 
     /// Renders with the in-core marcher over `volume` (level 0 only, no page table): same
@@ -1117,14 +1127,9 @@ impl Renderer {
         volume: &VolumeTexture,
         repeats: usize,
     ) -> Result<Vec<f64>, CudaError> {
-        let mut times = Vec::with_capacity(repeats);
-        for _ in 0..repeats {
-            let a = gpu.timer()?;
-            self.launch_incore_prepared(gpu, params, volume)?;
-            let b = gpu.timer()?;
-            times.push(super::elapsed_ms(&a, &b)?);
-        }
-        Ok(times)
+        timed(gpu, repeats, || {
+            self.launch_incore_prepared(gpu, params, volume)
+        })
     }
 
     /// Runs the traversal alone for `points` (level-0 positions): `(entry, index, level,
