@@ -3,6 +3,7 @@
 
 use std::io::Read;
 use std::path::{Path, PathBuf};
+use std::process::Command;
 
 use crate::util::*;
 
@@ -906,4 +907,134 @@ fn mapped_input_gives_the_same_file() {
             input.display()
         );
     }
+}
+
+#[test]
+fn outputs_that_exist_are_inputs_links_or_not_files_are_handled() {
+    // The output is written under a temporary name and renamed: what stands at the path must
+    // be a regular file (the rename would swap a device or FIFO for a plain file), replaced
+    // only with --force, never the input; a symlink is written through.
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let v = synth(d, "ramp", "8,8,8", &["--brick", "8"]);
+    let want = std::fs::read(&v).unwrap();
+    let raw = d.join("l0.raw");
+    brick_ok(&["extract", s(&v), "-o", s(&raw)]);
+    let l0 = std::fs::read(&raw).unwrap();
+    assert_eq!(l0.len(), 8 * 8 * 8 * 4);
+    let e = brick_err(&["extract", s(&v), "-o", s(&raw)]);
+    assert!(e.contains("exists") && e.contains("--force"), "{e}");
+    brick_ok(&["extract", s(&v), "-o", s(&raw), "--force"]);
+    assert_eq!(std::fs::read(&raw).unwrap(), l0);
+
+    // The input as output, by its name or another one.
+    let e = brick_err(&["extract", s(&v), "-o", s(&v), "--force"]);
+    assert!(e.contains("is the input"), "{e}");
+    let hard = d.join("hard.volt");
+    std::fs::hard_link(&v, &hard).unwrap();
+    let e = brick_err(&["extract", s(&v), "-o", s(&hard), "--force"]);
+    assert!(e.contains("is the input"), "{e}");
+    let e = brick_err(&[
+        "ingest",
+        s(&raw),
+        "--dims",
+        "8,8,8",
+        "--dtype",
+        "f32",
+        "-o",
+        s(&raw),
+        "--force",
+    ]);
+    assert!(e.contains("is the input"), "{e}");
+    assert_eq!(std::fs::read(&v).unwrap(), want);
+    assert_eq!(std::fs::read(&raw).unwrap(), l0);
+
+    // A symlink stays a symlink; its target gets the output.
+    let target = d.join("target.raw");
+    std::fs::write(&target, b"old").unwrap();
+    let link = d.join("link.raw");
+    std::os::unix::fs::symlink("target.raw", &link).unwrap();
+    brick_ok(&["extract", s(&v), "-o", s(&link), "--force"]);
+    assert!(std::fs::symlink_metadata(&link)
+        .unwrap()
+        .file_type()
+        .is_symlink());
+    assert_eq!(std::fs::read(&target).unwrap(), l0);
+
+    // A FIFO (as /dev/null would be) and a directory are refused before any work, --force or
+    // not, and stay what they were.
+    let fifo = d.join("fifo");
+    assert!(Command::new("mkfifo")
+        .arg(&fifo)
+        .status()
+        .unwrap()
+        .success());
+    for force in [&[][..], &["--force"][..]] {
+        let mut args = vec!["extract", s(&v), "-o", s(&fifo)];
+        args.extend_from_slice(force);
+        let e = brick_err(&args);
+        assert!(e.contains("not a regular file"), "{e}");
+    }
+    use std::os::unix::fs::FileTypeExt;
+    assert!(std::fs::symlink_metadata(&fifo)
+        .unwrap()
+        .file_type()
+        .is_fifo());
+    let sub = d.join("sub");
+    std::fs::create_dir(&sub).unwrap();
+    let e = brick_err(&[
+        "ingest",
+        s(&raw),
+        "--dims",
+        "8,8,8",
+        "--dtype",
+        "f32",
+        "-o",
+        s(&sub),
+        "--force",
+    ]);
+    assert!(e.contains("is a directory"), "{e}");
+    let e = brick_err(&["synth", "ramp", "--dims", "8,8,8", "-o", s(&sub)]);
+    assert!(e.contains("is a directory"), "{e}");
+    assert!(sub.is_dir());
+    let e = brick_err(&[
+        "synth",
+        "ramp",
+        "--dims",
+        "8,8,8",
+        "-o",
+        s(&d.join("no/such/x.volt")),
+    ]);
+    assert!(e.contains("does not exist"), "{e}");
+    // Nothing temporary left anywhere.
+    let left: Vec<_> = std::fs::read_dir(d)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.contains(".tmp-"))
+        .collect();
+    assert!(left.is_empty(), "{left:?}");
+}
+
+#[test]
+fn extract_checks_brick_checksums() {
+    // A flipped byte in an uncompressed brick's payload: extract refuses it, naming the
+    // brick, and writes nothing, instead of returning wrong voxels.
+    let dir = tempfile::tempdir().unwrap();
+    let v = synth(
+        dir.path(),
+        "noise",
+        "24,24,24",
+        &["--brick", "16", "--dtype", "u16"],
+    );
+    let mut b = std::fs::read(&v).unwrap();
+    // The first payload starts at the first page (docs/FORMAT.md); its middle is voxel data.
+    let at = 4096 + 16 * 16 * 8 * 2 + 1;
+    b[at] ^= 0x40;
+    let bad = dir.path().join("bad.volt");
+    std::fs::write(&bad, &b).unwrap();
+    let out = dir.path().join("l0.raw");
+    let e = brick_err(&["extract", s(&bad), "-o", s(&out)]);
+    assert!(e.contains("checksum"), "{e}");
+    assert!(!out.exists());
+    brick_ok(&["extract", s(&v), "-o", s(&out)]);
 }

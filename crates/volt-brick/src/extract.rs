@@ -3,13 +3,13 @@
 use std::fs::OpenOptions;
 use std::ops::Range;
 use std::os::unix::fs::FileExt;
-use std::path::Path;
 
-use volt_format::{FormatError, VoltIndex};
+use volt_format::{FormatError, Output, VoltIndex};
 
 /// Writes `region` (level voxels, `[lo, hi)` per axis) of level `level` to `out` as raw
-/// little-endian voxels of the stored type, x fastest; written under a temporary name and
-/// renamed when complete. Values are as stored: quantised files give their codes (not
+/// little-endian voxels of the stored type, x fastest; written to `out`'s temporary name and
+/// renamed over its target when complete. Every brick read is checked against its checksum
+/// first, so that a corrupt file gives an error rather than wrong voxels. Values are as stored: quantised files give their codes (not
 /// dequantised), missing voxels as NaN in float files and as `quantization.missing_code`
 /// in integer files (empty bricks included, see `VoltIndex::decode_brick`).
 pub fn extract(
@@ -17,7 +17,7 @@ pub fn extract(
     idx: &VoltIndex,
     level: usize,
     region: [Range<u64>; 3],
-    out: &Path,
+    out: &Output,
 ) -> Result<u64, FormatError> {
     let g = &idx.geometry;
     let lv = g.levels.get(level).ok_or_else(|| {
@@ -39,17 +39,15 @@ pub fn extract(
     let b = g.brick as usize;
     let gh = g.ghost as usize;
     let n = region.clone().map(|r| r.end - r.start);
-    let mut tmp_name = out.file_name().unwrap_or_default().to_os_string();
-    tmp_name.push(format!(".tmp-{}", std::process::id()));
-    let tmp = out.with_file_name(tmp_name);
+    let tmp = out.temp();
     let f = OpenOptions::new()
         .write(true)
         .create(true)
         .truncate(true)
-        .open(&tmp)
-        .map_err(|e| FormatError::io(&tmp, e))?;
+        .open(tmp)
+        .map_err(|e| FormatError::io(tmp, e))?;
     let cleanup = |e: FormatError| {
-        let _ = std::fs::remove_file(&tmp);
+        let _ = std::fs::remove_file(tmp);
         e
     };
     let mut brick = Vec::new();
@@ -71,6 +69,7 @@ pub fn extract(
                 let node = g
                     .node_index(level, [kx, ky, kz])
                     .expect("brick inside the level");
+                idx.verify_brick(bytes, node).map_err(cleanup)?;
                 idx.decode_brick(bytes, node, &mut brick).map_err(cleanup)?;
                 for z in z0..z1 {
                     for y in y0..y1 {
@@ -92,11 +91,12 @@ pub fn extract(
                 let off =
                     (((z - region[2].start) * n[1] + (y0 - region[1].start)) * n[0]) * s as u64;
                 f.write_all_at(src, off)
-                    .map_err(|e| cleanup(FormatError::io(&tmp, e)))?;
+                    .map_err(|e| cleanup(FormatError::io(tmp, e)))?;
             }
         }
     }
     drop(f);
-    std::fs::rename(&tmp, out).map_err(|e| cleanup(FormatError::io(out, e)))?;
+    out.commit()
+        .map_err(|e| cleanup(FormatError::io(out.target(), e)))?;
     Ok(n.iter().product::<u64>() * s as u64)
 }

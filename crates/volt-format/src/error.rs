@@ -13,6 +13,9 @@ pub enum FormatError {
         /// The underlying error (part of the message, not a `source`, to avoid repetition).
         error: std::io::Error,
     },
+    /// A path that cannot be an output ([`crate::output::Output::prepare`]).
+    #[error(transparent)]
+    Output(#[from] crate::output::OutputError),
     /// The file does not start with the `.volt` magic.
     #[error("not a .volt file: magic is {found:02x?}, expected {expected:02x?}")]
     BadMagic {

@@ -20,6 +20,7 @@ use crate::dtype::DType;
 use crate::error::{FormatError, Result};
 use crate::geometry::Geometry;
 use crate::meta::Metadata;
+use crate::output::Output;
 use crate::table::{self, BrickEntry, BrickKind, BrickStats, Codec, Header};
 
 struct State {
@@ -32,7 +33,9 @@ struct State {
 pub struct VoltWriter {
     file: File,
     tmp: PathBuf,
+    /// The path as given, for messages.
     path: PathBuf,
+    out: Output,
     overwrite: bool,
     geometry: Geometry,
     stored: DType,
@@ -55,23 +58,12 @@ fn align(x: u64, a: u64) -> u64 {
 }
 
 impl VoltWriter {
-    /// Creates `<path>.tmp-<pid>` beside `path`. Refuses an existing `path` unless `overwrite`.
+    /// Creates `<path>.tmp-<pid>` beside `path` (beside the file it names, if a symlink).
+    /// Refuses an existing `path` unless `overwrite`, and a `path` that is not a regular file
+    /// ([`Output::prepare`]).
     pub fn create(path: &Path, geometry: Geometry, stored: DType, overwrite: bool) -> Result<Self> {
-        if !overwrite && path.exists() {
-            return Err(FormatError::io(
-                path,
-                std::io::Error::new(
-                    std::io::ErrorKind::AlreadyExists,
-                    "output exists (use --force to replace it)",
-                ),
-            ));
-        }
-        let name = path.file_name().ok_or_else(|| {
-            FormatError::Misuse(format!("output path {} has no file name", path.display()))
-        })?;
-        let mut tmp_name = name.to_os_string();
-        tmp_name.push(format!(".tmp-{}", std::process::id()));
-        let tmp = path.with_file_name(tmp_name);
+        let out = Output::prepare(path, overwrite, &[])?;
+        let tmp = out.temp().to_path_buf();
         let file = OpenOptions::new()
             .read(true)
             .write(true)
@@ -84,6 +76,7 @@ impl VoltWriter {
             file,
             tmp,
             path: path.to_path_buf(),
+            out,
             overwrite,
             geometry,
             stored,
@@ -321,7 +314,7 @@ impl VoltWriter {
         head[..table::HEADER_LEN].copy_from_slice(&header.to_bytes());
         self.file.write_all_at(&head, 0).map_err(io)?;
         self.file.sync_data().map_err(io)?;
-        if !self.overwrite && self.path.exists() {
+        if !self.overwrite && self.out.target().exists() {
             return Err(FormatError::io(
                 &self.path,
                 std::io::Error::new(
@@ -330,7 +323,9 @@ impl VoltWriter {
                 ),
             ));
         }
-        std::fs::rename(&self.tmp, &self.path).map_err(|e| FormatError::io(&self.path, e))?;
+        self.out
+            .commit()
+            .map_err(|e| FormatError::io(&self.path, e))?;
         self.done = true;
         Ok(FinishReport {
             file_len,

@@ -75,7 +75,10 @@ fn existing_output_refused_unless_overwrite() {
     let e = VoltWriter::create(&path, s.geometry.clone(), s.dtype, false)
         .err()
         .unwrap();
-    assert!(matches!(e, FormatError::Io { .. }), "{e}");
+    assert!(
+        matches!(e, FormatError::Output(volt_format::OutputError::Exists(_))),
+        "{e}"
+    );
     assert!(e.to_string().contains("v.volt"), "{e}");
     assert_eq!(std::fs::read(&path).unwrap(), b"precious");
     assert_eq!(listing(dir.path()), vec!["v.volt".to_string()]);

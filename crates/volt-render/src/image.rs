@@ -13,6 +13,8 @@ use std::fs::File;
 use std::io::{self, BufWriter, Write};
 use std::path::Path;
 
+use volt_format::{Output, OutputError};
+
 /// A float RGBA image (see the module documentation).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Image {
@@ -198,32 +200,34 @@ fn npy_header(h: u32, w: u32) -> Vec<u8> {
 
 /// Writes `path` through `write` into a temporary file beside it, flushed and synced, then
 /// renamed over `path`; on failure the temporary file is removed and `path` is untouched.
-/// Errors name the path.
+/// A symlink at `path` is written through; a directory, device or FIFO there is refused
+/// ([`Output::prepare`]): the rename would replace it. Errors name the path.
 pub fn write_atomic(
     path: &Path,
     write: impl FnOnce(&mut BufWriter<File>) -> io::Result<()>,
 ) -> io::Result<()> {
-    let named = |e: io::Error, p: &Path| io::Error::new(e.kind(), format!("{}: {e}", p.display()));
-    let name = path.file_name().ok_or_else(|| {
-        io::Error::new(
-            io::ErrorKind::InvalidInput,
-            format!("{}: no file name", path.display()),
-        )
-    })?;
-    let mut tmp_name = std::ffi::OsString::from(".");
-    tmp_name.push(name);
-    tmp_name.push(format!(".tmp-{}", std::process::id()));
-    let tmp = path.with_file_name(tmp_name);
+    // Hidden (`.<name>.tmp-<pid>`): frames sit in folders that scripts list while a render
+    // runs (docs/CLUSTER.md, scripts/slurm/finish.sbatch).
+    let out = Output::prepare(path, true, &[])
+        .map_err(|e| {
+            let kind = match &e {
+                OutputError::Io { error, .. } => error.kind(),
+                _ => io::ErrorKind::InvalidInput,
+            };
+            io::Error::new(kind, e.to_string())
+        })?
+        .hidden_temp();
+    let tmp = out.temp();
     let result = (|| {
-        let mut w = BufWriter::new(File::create(&tmp)?);
+        let mut w = BufWriter::new(File::create(tmp)?);
         write(&mut w)?;
         let f = w.into_inner().map_err(|e| e.into_error())?;
         f.sync_all()?;
-        std::fs::rename(&tmp, path)
+        out.commit()
     })();
     if let Err(e) = result {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(named(e, path));
+        let _ = std::fs::remove_file(tmp);
+        return Err(io::Error::new(e.kind(), format!("{}: {e}", path.display())));
     }
     Ok(())
 }
@@ -315,6 +319,34 @@ mod tests {
             .write_png(&dir.path().join("no/such/dir.png"))
             .unwrap_err();
         assert!(e.to_string().contains("dir.png"), "{e}");
+    }
+
+    #[cfg(unix)]
+    #[test]
+    fn frames_write_through_links_and_refuse_fifos() {
+        let dir = tempfile::tempdir().unwrap();
+        let real = dir.path().join("real.png");
+        let link = dir.path().join("link.png");
+        std::os::unix::fs::symlink("real.png", &link).unwrap();
+        sample().write_png(&link).unwrap();
+        assert!(std::fs::symlink_metadata(&link)
+            .unwrap()
+            .file_type()
+            .is_symlink());
+        assert!(std::fs::read(&real).unwrap().starts_with(b"\x89PNG"));
+        let fifo = dir.path().join("fifo.png");
+        assert!(std::process::Command::new("mkfifo")
+            .arg(&fifo)
+            .status()
+            .unwrap()
+            .success());
+        let e = sample().write_png(&fifo).unwrap_err();
+        assert!(e.to_string().contains("not a regular file"), "{e}");
+        use std::os::unix::fs::FileTypeExt;
+        assert!(std::fs::symlink_metadata(&fifo)
+            .unwrap()
+            .file_type()
+            .is_fifo());
     }
 
     #[test]

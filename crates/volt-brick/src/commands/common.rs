@@ -11,6 +11,7 @@ use volt_brick::input::VolumeSource;
 use volt_brick::pipeline::CodecChoice;
 use volt_brick::quantize::QuantizeOptions;
 use volt_brick::units::{format_bytes, parse_bytes};
+use volt_format::Output;
 
 /// When to draw a progress bar.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -92,12 +93,13 @@ pub fn parse_triple<T: std::str::FromStr>(s: &str, what: &str) -> anyhow::Result
 
 static CLEANUP: Mutex<Option<PathBuf>> = Mutex::new(None);
 
-/// Removes the temporary output if the process is interrupted (SIGINT, or SIGTERM as Slurm
+/// Checks `out` as the output of a command reading `inputs` ([`Output::prepare`]: not a
+/// directory, device or input; existing only with `--force`), before any work is done, and
+/// removes its temporary file if the process is interrupted (SIGINT, or SIGTERM as Slurm
 /// sends at a time limit), so that nothing half-written is left behind.
-pub fn guard_output(out: &Path) {
-    let mut tmp_name = out.file_name().unwrap_or_default().to_os_string();
-    tmp_name.push(format!(".tmp-{}", std::process::id()));
-    *CLEANUP.lock().expect("cleanup lock") = Some(out.with_file_name(tmp_name));
+pub fn guard_output(out: &Path, force: bool, inputs: &[&Path]) -> anyhow::Result<Output> {
+    let out = Output::prepare(out, force, inputs)?;
+    *CLEANUP.lock().expect("cleanup lock") = Some(out.temp().to_path_buf());
     let _ = ctrlc::set_handler(|| {
         if let Some(p) = CLEANUP.lock().ok().and_then(|g| g.clone()) {
             let _ = std::fs::remove_file(p);
@@ -105,6 +107,7 @@ pub fn guard_output(out: &Path) {
         eprintln!("volt-brick: interrupted; no output written");
         std::process::exit(130);
     });
+    Ok(out)
 }
 
 /// A progress reporter: an indicatif bar on a terminal, plain lines every 10 s otherwise.
@@ -187,6 +190,7 @@ impl Progress {
 /// Runs the ingest pipeline with the common options; prints a one-paragraph summary.
 pub fn run_ingest(
     src: Box<dyn VolumeSource>,
+    inputs: &[&Path],
     out: &Path,
     args: &BrickArgs,
     fill_values: Vec<f64>,
@@ -209,13 +213,7 @@ pub fn run_ingest(
             .transpose()
             .map_err(anyhow::Error::msg)?,
     };
-    if !args.force && out.exists() {
-        bail!(
-            "{}: output exists (use --force to replace it)",
-            out.display()
-        );
-    }
-    guard_output(out);
+    guard_output(out, args.force, inputs)?;
     let unit = src.desc().dtype.size() as u64;
     let progress = Progress::new(args.progress, "bricking");
     let pool = rayon::ThreadPoolBuilder::new()

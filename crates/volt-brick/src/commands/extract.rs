@@ -5,6 +5,8 @@ use std::path::PathBuf;
 use anyhow::bail;
 use volt_format::{MappedFile, VoltIndex};
 
+use super::common::guard_output;
+
 /// Write one level's voxels (cores only) as raw in the stored type; missing is NaN (in a
 /// quantised file: the stored codes, missing voxels as its `quantization.missing_code`).
 #[derive(clap::Args, Debug)]
@@ -20,6 +22,9 @@ pub struct Extract {
     /// Output raw file.
     #[arg(short, long)]
     pub output: PathBuf,
+    /// Replace an existing output.
+    #[arg(long)]
+    pub force: bool,
 }
 
 impl Extract {
@@ -30,6 +35,7 @@ impl Extract {
             level,
             region,
             output,
+            force,
         } = self;
         let map = MappedFile::open(file)?;
         let idx = VoltIndex::parse(map.bytes()).map_err(|e| e.in_file(file))?;
@@ -58,7 +64,8 @@ impl Extract {
                 [v[0]..v[3], v[1]..v[4], v[2]..v[5]]
             }
         };
-        let n = volt_brick::extract::extract(map.bytes(), &idx, *level, r.clone(), output)?;
+        let out = guard_output(output, *force, &[file])?;
+        let n = volt_brick::extract::extract(map.bytes(), &idx, *level, r.clone(), &out)?;
         eprintln!(
             "volt-brick: wrote {} ({} bytes, level {level}, region {:?}, {} little-endian)",
             output.display(),

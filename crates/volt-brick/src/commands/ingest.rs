@@ -333,7 +333,9 @@ impl Ingest {
                 );
             }
         }
-        run_ingest(src, output, brick, fills, spacing, recorded)?;
+        let mut inputs = vec![input.as_path()];
+        inputs.extend(mask.as_deref());
+        run_ingest(src, &inputs, output, brick, fills, spacing, recorded)?;
         Ok(())
     }
 }

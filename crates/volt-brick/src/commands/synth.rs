@@ -57,21 +57,21 @@ impl Synth {
                 "command": "synth", "kind": kind.name(), "seed": seed, "dtype": dtype,
                 "brick": brick.brick, "codec": brick.codec, "memory": brick.memory,
             });
-            run_ingest(Box::new(src), output, brick, Vec::new(), None, recorded)?;
+            run_ingest(
+                Box::new(src),
+                &[],
+                output,
+                brick,
+                Vec::new(),
+                None,
+                recorded,
+            )?;
             return Ok(());
         }
-        if !brick.force && output.exists() {
-            bail!(
-                "{}: output exists (use --force to replace it)",
-                output.display()
-            );
-        }
-        guard_output(output);
-        let mut tmp_name = output.file_name().unwrap_or_default().to_os_string();
-        tmp_name.push(format!(".tmp-{}", std::process::id()));
-        let tmp = output.with_file_name(tmp_name);
+        let out = guard_output(output, brick.force, &[])?;
+        let tmp = out.temp();
         let f =
-            std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+            std::fs::File::create(tmp).with_context(|| format!("creating {}", tmp.display()))?;
         let mut w = std::io::BufWriter::with_capacity(8 << 20, f);
         let layer = (dims[0] * dims[1]) as usize * dt.size();
         let per = ((64usize << 20) / layer.max(1)).clamp(1, dims[2] as usize) as u64;
@@ -97,10 +97,10 @@ impl Synth {
         })();
         progress.finish();
         if let Err(e) = res {
-            let _ = std::fs::remove_file(&tmp);
+            let _ = std::fs::remove_file(tmp);
             return Err(e);
         }
-        std::fs::rename(&tmp, output)
+        out.commit()
             .with_context(|| format!("renaming to {}", output.display()))?;
         eprintln!(
             "volt-brick: wrote {} ({}×{}×{} {dt}, raw little-endian)",

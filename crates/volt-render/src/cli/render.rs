@@ -1,9 +1,10 @@
 //! `volt-render FILE -o PATTERN`: the frame loop with outputs, stats, resume and shards.
 
 use std::io::{IsTerminal, Write};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::{bail, Context};
+use volt_format::Output;
 use volt_render::backend::cuda;
 use volt_render::frames::{self, OutputPattern, Shard};
 
@@ -174,14 +175,6 @@ fn progress_bar(mode: ProgressMode, n: u64) -> Option<indicatif::ProgressBar> {
     })
 }
 
-/// Writes `text` to `path` atomically.
-fn write_text(path: &Path, text: &str) -> anyhow::Result<()> {
-    let tmp = path.with_extension(format!("tmp-{}", std::process::id()));
-    std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))?;
-    Ok(())
-}
-
 impl Render {
     /// Runs the render; returns the exit code (1 when any frame failed).
     pub fn run(&self) -> anyhow::Result<i32> {
@@ -238,6 +231,19 @@ impl Render {
                 std::fs::create_dir_all(dir)
                     .with_context(|| format!("creating output folder {}", dir.display()))?;
             }
+            // A frame path that cannot be written (a directory, a device, the input) is an
+            // error now, not after the first frame has rendered.
+            Output::prepare(&p, true, &[file.as_path()])?;
+        }
+        for p in todo
+            .iter()
+            .filter_map(|&f| float_pattern.as_ref().map(|fp| fp.path(f)))
+        {
+            if let Some(dir) = p.parent().filter(|d| !d.as_os_str().is_empty()) {
+                std::fs::create_dir_all(dir)
+                    .with_context(|| format!("creating output folder {}", dir.display()))?;
+            }
+            Output::prepare(&p, true, &[file.as_path()])?;
         }
         let q = &resolved.quality;
         let params = render_params(&resolved, meta.spacing, self.reference);
@@ -299,7 +305,8 @@ impl Render {
                 shard.index, shard.count
             )),
         };
-        write_text(&prov_path, &serde_json::to_string_pretty(&provenance)?)?;
+        let text = serde_json::to_string_pretty(&provenance)?;
+        volt_render::image::write_atomic(&prov_path, |w| w.write_all(text.as_bytes()))?;
 
         let mut stats_out = match &self.stats {
             Some(p) => Some(std::io::BufWriter::new(
