@@ -587,16 +587,25 @@ pub(crate) fn to_3d(path: &Path, sizes: &[u64], nonspatial: &[bool]) -> Result<A
     Ok(Axes3 { dims, from })
 }
 
-/// Maps per-axis spacings (NaN: unknown) to x/y/z; padded axes get 1. `None` unless all
-/// three are finite and non-zero. Negative spacings (flipped axes) give their magnitude.
-pub(crate) fn spacing_3d(axes: &Axes3, per_axis: &[f64]) -> Option<[f64; 3]> {
+/// The three spatial axes' spacings from a header's per-axis values (`axes.from` picks them):
+/// a sign is dropped (a flipped axis), NaN, the headers' "unknown", is 1 for that axis alone,
+/// and zero or an infinity is an error, which `--spacing` avoids by replacing the header's.
+pub(crate) fn spacing_3d(axes: &Axes3, per_axis: &[f64]) -> Result<[f64; 3], String> {
     let mut s = [1.0; 3];
     for (i, f) in axes.from.iter().enumerate() {
-        if let Some(a) = f {
-            s[i] = per_axis.get(*a)?.abs();
+        let Some(a) = f else { continue };
+        let Some(&v) = per_axis.get(*a) else { continue };
+        if v.is_nan() {
+            continue;
         }
+        if v == 0.0 || v.is_infinite() {
+            return Err(format!(
+                "spacing {v} of axis {a} is not a positive finite number (--spacing X,Y,Z sets the spacing instead)"
+            ));
+        }
+        s[i] = v.abs();
     }
-    s.iter().all(|v| v.is_finite() && *v > 0.0).then_some(s)
+    Ok(s)
 }
 
 /// Most header bytes we read: real headers are a few KiB; this bounds memory on garbage.

@@ -283,16 +283,19 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
     }
 
     let axes = layout::to_3d(path, &sizes, &[]);
+    // The header's spacing, unless --spacing replaces it (then its values do not matter).
+    let header_spacing = |axes: &layout::Axes3| -> Result<Option<[f64; 3]>, InputError> {
+        match per_axis.as_ref().filter(|_| ov.spacing.is_none()) {
+            None => Ok(None),
+            Some(s) => layout::spacing_3d(axes, s)
+                .map(Some)
+                .map_err(|m| herr(spacing_f.map_or(0, |(f, _)| f.line), m)),
+        }
+    };
     let (dims, header_spacing) = match (ov.dims, axes) {
-        (Some(d), Ok(axes)) => (
-            d,
-            per_axis.as_ref().and_then(|s| layout::spacing_3d(&axes, s)),
-        ),
+        (Some(d), Ok(axes)) => (d, header_spacing(&axes)?),
         (Some(d), Err(_)) => (d, None),
-        (None, Ok(axes)) => (
-            axes.dims,
-            per_axis.as_ref().and_then(|s| layout::spacing_3d(&axes, s)),
-        ),
+        (None, Ok(axes)) => (axes.dims, header_spacing(&axes)?),
         (None, Err(e)) => return Err(e),
     };
     let origin = origin.and_then(|(_, o)| match o.as_slice() {

@@ -385,16 +385,23 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
         })
         .collect();
     let axes = layout::to_3d(path, &sizes, &nonspatial);
+    // The header's spacing, unless --spacing replaces it (then its values do not matter).
+    let spacing_line = spacings
+        .as_ref()
+        .map(|s| s.0)
+        .or(directions.as_ref().map(|d| d.0));
+    let header_spacing = |axes: &layout::Axes3| -> Result<Option<[f64; 3]>, InputError> {
+        match per_axis_spacing(&spacings, &directions).filter(|_| ov.spacing.is_none()) {
+            None => Ok(None),
+            Some(s) => layout::spacing_3d(axes, &s)
+                .map(Some)
+                .map_err(|m| herr(spacing_line.unwrap_or(0), m)),
+        }
+    };
     let (dims, header_spacing) = match (ov.dims, axes) {
-        (Some(d), Ok(axes)) => (
-            d,
-            per_axis_spacing(&spacings, &directions).and_then(|s| layout::spacing_3d(&axes, &s)),
-        ),
+        (Some(d), Ok(axes)) => (d, header_spacing(&axes)?),
         (Some(d), Err(_)) => (d, None),
-        (None, Ok(axes)) => (
-            axes.dims,
-            per_axis_spacing(&spacings, &directions).and_then(|s| layout::spacing_3d(&axes, &s)),
-        ),
+        (None, Ok(axes)) => (axes.dims, header_spacing(&axes)?),
         (None, Err(e)) => return Err(e),
     };
     let origin = origin.and_then(|o| match o.as_slice() {

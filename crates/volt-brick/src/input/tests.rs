@@ -629,6 +629,44 @@ fn data_file_lists_in_both_formats() {
 }
 
 #[test]
+fn header_spacings_unknown_zero_and_infinite() {
+    // NaN (the headers' "unknown") is 1 on that axis alone; zero or an infinity is refused
+    // with the header line, unless --spacing replaces the header's spacing.
+    let dir = tmpdir();
+    write(dir.path(), "v.raw", &[0u8; 2 * 3 * 4]);
+    let nrrd = |sp: &str| {
+        format!("NRRD0004\ntype: uchar\ndimension: 3\nsizes: 2 3 4\nspacings: {sp}\nencoding: raw\ndata file: v.raw\n")
+    };
+    let mhd = |sp: &str| {
+        format!("NDims = 3\nDimSize = 2 3 4\nElementType = MET_UCHAR\nElementSpacing = {sp}\nElementDataFile = v.raw\n")
+    };
+    for (name, header) in [("a.nhdr", nrrd("2 nan -4")), ("a.mhd", mhd("2 nan -4"))] {
+        let p = write(dir.path(), name, header.as_bytes());
+        assert_eq!(
+            open_ok(&p, &Overrides::default()).desc().spacing,
+            Some([2.0, 1.0, 4.0])
+        );
+    }
+    for (name, header, line) in [
+        ("z.nhdr", nrrd("2 0 4"), "line 5"),
+        ("i.nhdr", nrrd("2 inf 4"), "line 5"),
+        ("z.mhd", mhd("2 0 4"), "line 4"),
+    ] {
+        let p = write(dir.path(), name, header.as_bytes());
+        let m = open_err(&p, &Overrides::default()).to_string();
+        assert!(
+            m.contains(name) && m.contains(line) && m.contains("--spacing"),
+            "{m}"
+        );
+        let ov = Overrides {
+            spacing: Some([1.0, 2.0, 3.0]),
+            ..Default::default()
+        };
+        assert_eq!(open_ok(&p, &ov).desc().spacing, Some([1.0, 2.0, 3.0]));
+    }
+}
+
+#[test]
 fn nrrd_detected_by_content() {
     let dir = tmpdir();
     let bytes = fs::read(data("pynrrd_ball/BallBinary30x30x30_gz.nrrd")).unwrap();
