@@ -401,3 +401,35 @@ fn golden_images_of_shared_volumes() {
     }
     assert!(failures.is_empty(), "{failures:#?}");
 }
+
+/// A size within the limits that the host cannot hold fails with a message saying how much
+/// memory it needs (exit 1, no abort). The address space is capped (`ulimit -v`, 8 GiB) so
+/// that the 64 GiB image cannot fit on any host.
+#[test]
+fn an_image_too_large_for_memory_is_an_error_not_an_abort() {
+    let dir = tempfile::tempdir().unwrap();
+    let v = small_spheres(dir.path(), "s.volt", &[]);
+    let out = dir.path().join("big.png");
+    let o = Command::new("sh")
+        .arg("-c")
+        .arg("ulimit -v 8388608 && exec \"$0\" \"$@\"")
+        .arg(bin("volt-render"))
+        .args([
+            s(&v),
+            "-o",
+            s(&out),
+            "--backend",
+            "cpu",
+            "--size",
+            "65536x65536",
+        ])
+        .output()
+        .unwrap();
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{e}");
+    assert!(
+        e.contains("65536x65536") && e.contains("80.0 GiB") && !e.contains("panicked"),
+        "{e}"
+    );
+    assert!(!out.exists());
+}

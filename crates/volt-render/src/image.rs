@@ -30,6 +30,19 @@ impl Image {
         Image::filled(width, height, [0.0; 4])
     }
 
+    /// A transparent black image, or an error saying how much memory it needs when that
+    /// cannot be allocated. The sizes a scene allows (65536² pixels, 64 GiB of `f32` RGBA)
+    /// are more than many hosts have, and an infallible allocation would abort the process.
+    pub fn try_new(width: u32, height: u32) -> Result<Image, ImageMemoryError> {
+        let mut rgba = try_buffer(width, height, 4 * 4)?;
+        rgba.resize(width as usize * height as usize * 4, 0.0f32);
+        Ok(Image {
+            width,
+            height,
+            rgba,
+        })
+    }
+
     /// An image of one colour.
     pub fn filled(width: u32, height: u32, rgba: [f32; 4]) -> Image {
         let n = width as usize * height as usize;
@@ -181,6 +194,67 @@ impl Image {
     }
 }
 
+/// An image buffer that could not be allocated.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error(
+    "a {width}x{height} image needs {} of memory ({bytes_per_pixel} bytes a pixel), which \
+     cannot be allocated: use a smaller size",
+    gib(*.bytes)
+)]
+pub struct ImageMemoryError {
+    /// Width in pixels.
+    pub width: u32,
+    /// Height in pixels.
+    pub height: u32,
+    /// Bytes a pixel of the buffer that failed.
+    pub bytes_per_pixel: u64,
+    /// Bytes asked for.
+    pub bytes: u64,
+}
+
+fn gib(bytes: u64) -> String {
+    if bytes >= 1 << 30 {
+        format!("{:.1} GiB", bytes as f64 / (1u64 << 30) as f64)
+    } else {
+        format!("{:.1} MiB", bytes as f64 / (1u64 << 20) as f64)
+    }
+}
+
+/// An empty vector with room for a `width`×`height` buffer of `bytes_per_pixel` bytes a
+/// pixel (of `T`), reserved fallibly.
+fn try_buffer<T>(
+    width: u32,
+    height: u32,
+    bytes_per_pixel: u64,
+) -> Result<Vec<T>, ImageMemoryError> {
+    let pixels = u64::from(width) * u64::from(height);
+    let bytes = pixels.saturating_mul(bytes_per_pixel);
+    let err = || ImageMemoryError {
+        width,
+        height,
+        bytes_per_pixel,
+        bytes,
+    };
+    let n = usize::try_from(bytes / std::mem::size_of::<T>() as u64).map_err(|_| err())?;
+    let mut v = Vec::new();
+    v.try_reserve_exact(n).map_err(|_| err())?;
+    Ok(v)
+}
+
+/// Checks up front that a frame of `width`×`height` can be rendered and written in this
+/// process's memory: the `f32` RGBA image (16 bytes a pixel) and the 8-bit copy a PNG is
+/// encoded from (4 bytes a pixel), plus, with `float_output`, the `.npy` bytes (16 more).
+/// The memory is reserved and given back at once, so that a size that cannot fit fails
+/// with a message before any work rather than aborting mid-frame.
+pub fn check_frame_memory(
+    width: u32,
+    height: u32,
+    float_output: bool,
+) -> Result<(), ImageMemoryError> {
+    let per_pixel = 16 + 4 + if float_output { 16 } else { 0 };
+    try_buffer::<u8>(width, height, per_pixel).map(drop)
+}
+
 /// The `.npy` version-1 header of a `(h, w, 4)` little-endian `f32` array, padded with spaces
 /// so that the data starts at a multiple of 64 bytes.
 fn npy_header(h: u32, w: u32) -> Vec<u8> {
@@ -315,6 +389,25 @@ mod tests {
             .write_png(&dir.path().join("no/such/dir.png"))
             .unwrap_err();
         assert!(e.to_string().contains("dir.png"), "{e}");
+    }
+
+    #[test]
+    fn images_too_large_for_memory_are_errors_not_aborts() {
+        // u32::MAX² pixels cannot be addressed, let alone allocated
+        let e = Image::try_new(u32::MAX, u32::MAX).unwrap_err();
+        assert_eq!(e.bytes_per_pixel, 16);
+        let msg = e.to_string();
+        assert!(
+            msg.contains("4294967295x4294967295") && msg.contains("GiB"),
+            "{msg}"
+        );
+        let e = check_frame_memory(u32::MAX, u32::MAX, true).unwrap_err();
+        assert_eq!(e.bytes_per_pixel, 36);
+        // a small one is fine, and zeroed
+        let im = Image::try_new(3, 2).unwrap();
+        assert_eq!(im, Image::new(3, 2));
+        check_frame_memory(64, 64, true).unwrap();
+        assert_eq!(gib(64 << 30), "64.0 GiB");
     }
 
     #[test]

@@ -84,7 +84,8 @@ where
     let ctx = Context::new(params, pt, dg, store);
     let (w, h) = (params.width as usize, params.height as usize);
     let tile = params.tile as usize;
-    let mut image = Image::new(params.width, params.height);
+    // Fallible: an image too large for the host is an error, not an abort.
+    let mut image = Image::try_new(params.width, params.height)?;
     let stats = image
         .rgba
         .par_chunks_mut(w * 4 * tile)

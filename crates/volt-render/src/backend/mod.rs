@@ -283,6 +283,9 @@ pub enum RenderError {
         /// Brick edge of the geometry.
         geometry: u32,
     },
+    /// The image could not be allocated.
+    #[error(transparent)]
+    Memory(#[from] crate::image::ImageMemoryError),
 }
 
 /// The ray `o + t·d` (`d` of any non-zero length) clipped to the box `[0, dims]`, as the

@@ -201,6 +201,13 @@ impl Render {
             .volume
             .world_bbox(meta.dims, meta.spacing, meta.origin);
         let resolved = scene.resolve(data_range, bbox)?;
+        // Before any work: a size within the limits (65536²) may still need more memory
+        // than the host can give, which would otherwise abort mid-frame.
+        volt_render::image::check_frame_memory(
+            resolved.width,
+            resolved.height,
+            float_pattern.is_some(),
+        )?;
         let total = resolved.camera.frames();
         let range = match &self.frames {
             Some(s) => frames::parse_range(s, total)?,
