@@ -628,6 +628,11 @@ impl CameraSpec {
                 return Err(bad("camera.keyframes", "needs at least one keyframe"));
             }
             let ortho0 = ks[0].orthographic.is_some();
+            // Omitted fields repeat the previous keyframe's: the position and look_at in
+            // effect, with the keyframe that gave each, so that a position equal to an
+            // inherited look_at (or the reverse) is caught like an explicit one.
+            let mut position: Option<([f64; 3], usize)> = None;
+            let mut look_at: Option<([f64; 3], usize)> = None;
             for (i, k) in ks.iter().enumerate() {
                 let f = |name: &str| format!("camera.keyframes[{i}].{name}");
                 if k.frames == Some(0) {
@@ -647,6 +652,24 @@ impl CameraSpec {
                         return Err(bad(
                             f("look_at"),
                             "equals position: the view direction is undefined",
+                        ));
+                    }
+                }
+                position = k.position.map(|p| (p, i)).or(position);
+                look_at = k.look_at.map(|l| (l, i)).or(look_at);
+                if let (Some((p, pi)), Some((l, li))) = (position, look_at) {
+                    if p == l {
+                        let (field, from) = if pi == i {
+                            (f("position"), format!("the look_at of keyframe {li}"))
+                        } else {
+                            (f("look_at"), format!("the position of keyframe {pi}"))
+                        };
+                        return Err(bad(
+                            field,
+                            format!(
+                                "{p:?} equals {from}, which this keyframe inherits: the view \
+                                 direction is undefined"
+                            ),
                         ));
                     }
                 }
@@ -1024,6 +1047,17 @@ impl Scene {
                     .position
                     .or(prev.map(|c| c.position))
                     .unwrap_or_else(|| default_position(look_at, fov_y_deg));
+                if position == look_at {
+                    // Only reachable through the default look_at (the volume centre), which
+                    // validation cannot know.
+                    return Err(bad(
+                        format!("camera.keyframes[{i}].position"),
+                        format!(
+                            "{position:?} is the point looked at (the volume centre unless \
+                             look_at is given): the view direction is undefined"
+                        ),
+                    ));
+                }
                 let last = i + 1 == ks.len();
                 out.push(Keyframe {
                     camera: Camera {
@@ -1053,6 +1087,15 @@ impl Scene {
         }
         let fov_y_deg = spec.fov_y_deg.unwrap_or(camera::DEFAULT_FOV_Y_DEG);
         let look_at = spec.look_at.unwrap_or(centre);
+        if spec.position == Some(look_at) {
+            return Err(bad(
+                "camera.position",
+                format!(
+                    "{look_at:?} is the point looked at (the volume centre unless look_at is \
+                     given): the view direction is undefined"
+                ),
+            ));
+        }
         Ok(CameraPath::Fixed(Camera {
             position: spec
                 .position
@@ -1474,6 +1517,37 @@ mod tests {
             assert_eq!(e.line(), Some(1), "{text}: {e}");
             assert!(e.column().unwrap() > 1, "{text}: {e}");
         }
+    }
+
+    #[test]
+    fn a_position_equal_to_an_inherited_look_at_is_refused_at_the_keyframe() {
+        // the reviewer's case: keyframe 1 moves onto the look_at it inherits from keyframe 0
+        let text = "{\"camera\":{\"keyframes\":[{\"position\":[1,2,3],\"look_at\":[5,5,5]},\n  {\"position\":[5,5,5]}]}}";
+        let e = err(text);
+        assert_eq!(e.field(), Some("camera.keyframes[1].position"), "{e}");
+        assert_eq!((e.line(), e.column()), (Some(2), Some(4)), "{e}");
+        let msg = e.to_string();
+        assert!(
+            msg.contains("look_at of keyframe 0") && msg.contains("undefined"),
+            "{msg}"
+        );
+        // the reverse: a look_at onto the inherited position
+        let e = err(
+            r#"{"camera":{"keyframes":[{"position":[1,2,3]},{"look_at":[1,2,3]},{"frames":2}]}}"#,
+        );
+        assert_eq!(e.field(), Some("camera.keyframes[1].look_at"), "{e}");
+        assert!(e.to_string().contains("position of keyframe 0"), "{e}");
+        // moving away again is fine
+        parse(r#"{"camera":{"keyframes":[{"position":[1,2,3],"look_at":[5,5,5]},{"position":[6,5,5]}]}}"#)
+            .unwrap();
+        // a position at the default look_at, the volume centre: refused when resolved
+        let s = parse(r#"{"camera":{"keyframes":[{"position":[0,0,0]},{"position":[50,40,10]}]}}"#)
+            .unwrap();
+        let e = s.resolve((0.0, 1.0), BBOX).unwrap_err();
+        assert_eq!(e.field(), Some("camera.keyframes[1].position"), "{e}");
+        let s = parse(r#"{"camera":{"position":[50,40,10]}}"#).unwrap();
+        let e = s.resolve((0.0, 1.0), BBOX).unwrap_err();
+        assert_eq!(e.field(), Some("camera.position"), "{e}");
     }
 
     #[test]
