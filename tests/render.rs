@@ -433,3 +433,42 @@ fn an_image_too_large_for_memory_is_an_error_not_an_abort() {
     );
     assert!(!out.exists());
 }
+
+/// A step too fine to finish is refused, named as the flag or the scene field it came from;
+/// so are other quality flags (`--cache 0` is not "<scene>: quality.cache_mib").
+#[test]
+fn tiny_steps_and_bad_quality_flags_are_named_as_given() {
+    let dir = tempfile::tempdir().unwrap();
+    let v = small_spheres(dir.path(), "s.volt", &[]);
+    let out = dir.path().join("o.png");
+    let o = s(&out);
+    let e = render_err(&[s(&v), "-o", o, "--backend", "cpu", "--step", "1e-9"]);
+    assert!(
+        e.contains("--step 0.000000001") && e.contains("at least 1/1024") && !e.contains("<scene>"),
+        "{e}"
+    );
+    let sc = dir.path().join("fine.json");
+    std::fs::write(&sc, "{\"quality\": {\n  \"step\": 1e-9}}").unwrap();
+    let e = render_err(&[s(&v), "-o", o, "--backend", "cpu", "--scene", s(&sc)]);
+    assert!(
+        e.contains("fine.json:2:3: quality.step") && e.contains("1/1024"),
+        "{e}"
+    );
+    let e = render_err(&[s(&v), "-o", o, "--backend", "cpu", "--cache", "0"]);
+    assert!(
+        e.contains("--cache 0: must be at least 1") && !e.contains("quality."),
+        "{e}"
+    );
+    let e = render_err(&[s(&v), "-o", o, "--backend", "cpu", "--pixel-error=-1"]);
+    assert!(e.contains("--pixel-error -1: must be positive"), "{e}");
+    let e = render_err(&[
+        "trade",
+        s(&v),
+        "--out",
+        s(&dir.path().join("t")),
+        "--knob",
+        "step=1e-9",
+    ]);
+    assert!(e.contains("step") && e.contains("1/1024"), "{e}");
+    assert!(!out.exists());
+}

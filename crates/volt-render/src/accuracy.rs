@@ -430,6 +430,8 @@ impl KnobSweep {
                 .map_err(|_| bad(format!("--knob {name}: {v:?} is not a number")))?;
             let ok = match knob {
                 Knob::EarlyTermination => (0.0..=1.0).contains(&x),
+                // as the scene's quality.step: finer steps never finish (scene::MIN_STEP)
+                Knob::Step => x.is_finite() && x >= crate::scene::MIN_STEP,
                 _ => x.is_finite() && x > 0.0,
             };
             if !ok {
@@ -437,6 +439,8 @@ impl KnobSweep {
                     "--knob {name}: {v} is out of range ({})",
                     if knob == Knob::EarlyTermination {
                         "0..=1 or off"
+                    } else if knob == Knob::Step {
+                        "at least 1/1024 voxel"
                     } else {
                         "finite and > 0"
                     }

@@ -28,6 +28,12 @@ pub const DEFAULT_KEYFRAME_FRAMES: usize = 30;
 pub const DEFAULT_ORBIT_FRAMES: usize = 120;
 /// Uploads per frame in `capped` mode when the scene does not say.
 pub const DEFAULT_CAPPED_UPLOADS: u32 = 256;
+/// Smallest accepted ray step, voxels of the sampled level. A step sets the work per ray
+/// (samples = length / step): at 1/1024 a ray through a 4096-voxel level takes about four
+/// million samples, hours a frame, and finer steps stop adding accuracy because ray
+/// positions are `f32` (an ulp is about 1/2048 voxel at 4096 voxels from the origin). The
+/// project's finest use is the 1/8-voxel reference of docs/ACCURACY.md, far above this.
+pub const MIN_STEP: f64 = 1.0 / 1024.0;
 /// Default early ray termination: stop once accumulated opacity reaches this.
 pub const DEFAULT_EARLY_TERMINATION: f64 = 0.99;
 
@@ -870,6 +876,17 @@ impl Scene {
         let q = &self.quality;
         check_positive("quality.pixel_error", q.pixel_error, " (pixels)")?;
         check_positive("quality.step", q.step, " (in voxels of the sampled level)")?;
+        if q.step < MIN_STEP {
+            // A tiny step is not wrong but practically never finishes (see MIN_STEP).
+            return Err(bad(
+                "quality.step",
+                format!(
+                    "must be at least 1/1024 = {MIN_STEP} voxel (finer steps take hours a frame \
+                     and add no accuracy), got {}",
+                    q.step
+                ),
+            ));
+        }
         if let Some(e) = q.early_termination {
             if !(e > 0.0 && e <= 1.0) {
                 return Err(bad(
@@ -1450,6 +1467,11 @@ mod tests {
                 "lo < hi",
             ),
             (r#"{"quality": {"step": -0.5}}"#, "quality.step", "positive"),
+            (
+                r#"{"quality": {"step": 1e-9}}"#,
+                "quality.step",
+                "at least 1/1024",
+            ),
             (
                 r#"{"camera": {"orbit": {}, "fov_y_deg": 20}}"#,
                 "camera.fov_y_deg",

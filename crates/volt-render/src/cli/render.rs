@@ -8,7 +8,7 @@ use volt_render::backend::cuda;
 use volt_render::frames::{self, OutputPattern, Shard};
 
 use super::scene_args::SceneArgs;
-use volt_render::scene::{RefinementMode, Scene};
+use volt_render::scene::{RefinementMode, Scene, SceneError};
 use volt_render::session::{render_params, CpuBackend, Session, SessionOptions, Volume};
 
 /// When to draw a progress bar.
@@ -70,7 +70,7 @@ pub struct Render {
     /// Do not refine voxels that project under this many pixels.
     #[arg(long)]
     pub pixel_error: Option<f64>,
-    /// Sample step in voxels of the sampled level.
+    /// Sample step in voxels of the sampled level (at least 1/1024).
     #[arg(long)]
     pub step: Option<f64>,
     /// Early ray termination: stop a ray once its opacity exceeds this (default 0.99, i.e. 1 %
@@ -152,7 +152,39 @@ fn build_scene(r: &Render) -> anyhow::Result<Scene> {
     if r.capped_ops.is_some() {
         q.mode = RefinementMode::Capped;
     }
-    scene.validate()?;
+    // A value that came from a flag is reported as the flag, not as the scene field it
+    // overrides (`--cache 0`, not `<scene>: quality.cache_mib`).
+    let flags: [(&str, &str, Option<String>); 5] = [
+        (
+            "quality.pixel_error",
+            "--pixel-error",
+            r.pixel_error.map(|v| v.to_string()),
+        ),
+        ("quality.step", "--step", r.step.map(|v| v.to_string())),
+        (
+            "quality.early_termination",
+            "--early-termination",
+            r.early_termination.clone(),
+        ),
+        (
+            "quality.cache_mib",
+            "--cache",
+            r.cache.map(|v| v.to_string()),
+        ),
+        (
+            "quality.uploads_per_frame",
+            "--uploads",
+            r.uploads.map(|v| v.to_string()),
+        ),
+    ];
+    if let Err(e) = scene.validate() {
+        if let SceneError::Invalid { field, message, .. } = &e {
+            if let Some((_, flag, Some(v))) = flags.iter().find(|(f, _, _)| f == field) {
+                bail!("{flag} {v}: {message}");
+            }
+        }
+        return Err(e.into());
+    }
     Ok(scene)
 }
 

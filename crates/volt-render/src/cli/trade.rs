@@ -4,7 +4,7 @@
 
 use std::path::PathBuf;
 
-use anyhow::Context;
+use anyhow::{bail, Context};
 use volt_render::accuracy::{self, KnobSweep, TradeConfig};
 use volt_render::frames;
 
@@ -92,6 +92,13 @@ impl Trade {
             _ => accuracy::TradeBackend::Cpu,
         };
         cfg.repeat = (*repeat).max(1);
+        if let Some(st) = reference_step {
+            // Half the finest step a sweep may hold; below that a reference never finishes.
+            let min = volt_render::scene::MIN_STEP / 2.0;
+            if !(st.is_finite() && *st >= min) {
+                bail!("--reference-step must be at least 1/2048 = {min} voxel, got {st}");
+            }
+        }
         cfg.reference_step = *reference_step;
         cfg.work_dir = Some(out.clone());
         if *images {
