@@ -726,6 +726,24 @@ impl Scene {
 
     fn parse(text: &str, base_dir: &Path, path: Option<&Path>) -> Result<Scene, SceneError> {
         let path_buf = path.map(Path::to_path_buf);
+        // serde reads a struct from a JSON array too (its elements as the fields in order):
+        // the scene is one object, so anything else at the top level is refused where it is.
+        let start = text.len() - text.trim_start().len();
+        if let Some(c) = text[start..].chars().next().filter(|&c| c != '{') {
+            let before = &text[..start];
+            let line_start = before.rfind('\n').map_or(0, |i| i + 1);
+            let what = match c {
+                '[' => "an array",
+                '"' => "a string",
+                _ => "not an object",
+            };
+            return Err(SceneError::Json {
+                path: path_buf,
+                line: before.matches('\n').count() + 1,
+                column: text[line_start..start].chars().count() + 1,
+                message: format!("a scene is one JSON object {{ … }}, this is {what}"),
+            });
+        }
         let mut scene: Scene = serde_json::from_str(text).map_err(|e| SceneError::Json {
             path: path_buf.clone(),
             line: e.line(),
@@ -1431,6 +1449,20 @@ mod tests {
         assert!(matches!(e, SceneError::Json { line: 1, .. }), "{e}");
         let e = err("");
         assert!(matches!(e, SceneError::Json { .. }), "{e}");
+        // Not an object at the top level (serde would take an array as the fields in order).
+        for (text, pos) in [
+            ("[]", (1, 1)),
+            ("\n  [{\"width\": 7}]", (2, 3)),
+            ("7", (1, 1)),
+        ] {
+            let e = err(text);
+            assert_eq!(
+                (e.line(), e.column()),
+                (Some(pos.0), Some(pos.1)),
+                "{text}: {e}"
+            );
+            assert!(e.to_string().contains("one JSON object"), "{text}: {e}");
+        }
         // Wrong enum value.
         let e = err(r#"{"camera": {"keyframes": [{}], "interpolation": "cubic"}}"#);
         assert!(e.to_string().contains("catmull-rom"), "{e}");
