@@ -472,3 +472,46 @@ fn tiny_steps_and_bad_quality_flags_are_named_as_given() {
     assert!(e.contains("step") && e.contains("1/1024"), "{e}");
     assert!(!out.exists());
 }
+
+/// An output whose name says another format is refused: PNG (and .npy) is what is written.
+#[test]
+fn outputs_must_be_named_for_what_is_written() {
+    let dir = tempfile::tempdir().unwrap();
+    let v = small_spheres(dir.path(), "s.volt", &[]);
+    for name in ["a.jpg", "a", "f_%02d.tif"] {
+        let out = dir.path().join(name);
+        let e = render_err(&[s(&v), "-o", s(&out), "--backend", "cpu", "--size", "8x8"]);
+        assert!(
+            e.contains(name.trim_end_matches("%02d.tif")) && e.contains("PNG"),
+            "{e}"
+        );
+        assert!(!out.exists(), "{name}");
+    }
+    let npy = dir.path().join("f.pfm");
+    let e = render_err(&[
+        s(&v),
+        "-o",
+        s(&dir.path().join("a.png")),
+        "--float-output",
+        s(&npy),
+        "--backend",
+        "cpu",
+        "--size",
+        "8x8",
+    ]);
+    assert!(e.contains("f.pfm") && e.contains(".npy"), "{e}");
+    // any case is fine
+    render_ok(&[
+        s(&v),
+        "-o",
+        s(&dir.path().join("A.PNG")),
+        "--float-output",
+        s(&dir.path().join("A.Npy")),
+        "--backend",
+        "cpu",
+        "--size",
+        "8x8",
+        "--progress",
+        "never",
+    ]);
+}

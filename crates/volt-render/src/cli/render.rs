@@ -188,6 +188,21 @@ fn build_scene(r: &Render) -> anyhow::Result<Scene> {
     Ok(scene)
 }
 
+/// Refuses an output path whose extension is not `.ext` (any case).
+fn check_extension(path: &Path, flag: &str, ext: &str, format: &str) -> anyhow::Result<()> {
+    let ok = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .is_some_and(|e| e.eq_ignore_ascii_case(ext));
+    if !ok {
+        bail!(
+            "{flag} {}: the file name must end in .{ext} ({format} is what is written)",
+            path.display()
+        );
+    }
+    Ok(())
+}
+
 fn progress_bar(mode: ProgressMode, n: u64) -> Option<indicatif::ProgressBar> {
     let on = match mode {
         ProgressMode::Always => true,
@@ -225,6 +240,12 @@ impl Render {
             .as_deref()
             .map(OutputPattern::parse)
             .transpose()?;
+        // The writers pick no format from the name: a frame is PNG and a float image .npy
+        // whatever the path says, so a path that names another format would mislabel it.
+        check_extension(&pattern.path(0), "-o", "png", "PNG")?;
+        if let Some(fp) = &float_pattern {
+            check_extension(&fp.path(0), "--float-output", "npy", "NumPy .npy")?;
+        }
         let scene = build_scene(self)?;
         let vol = Volume::open(file)?;
         let meta = &vol.index.meta;
