@@ -515,3 +515,28 @@ fn outputs_must_be_named_for_what_is_written() {
         "never",
     ]);
 }
+
+/// `selftest --require-gpu` without a GPU fails with an error on stderr; without the flag
+/// the skip says that nothing was tested.
+#[test]
+fn selftest_without_a_gpu() {
+    if std::env::var_os("VOLT_EXPECT_GPU").is_some() {
+        return; // a GPU host runs the self-test for real (tests/… of the CUDA backend)
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let st = dir.path().join("st");
+    let o = render(&["selftest", "--require-gpu", "--dir", s(&st)]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("selftest: error: no GPU usable") && err.contains("--require-gpu"),
+        "{err}"
+    );
+    let o = render(&["selftest", "--dir", s(&st)]);
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert_eq!(o.status.code(), Some(0), "{out}");
+    assert!(
+        out.contains("skipped") && out.contains("nothing was tested"),
+        "{out}"
+    );
+}

@@ -552,8 +552,17 @@ impl Selftest {
                 | cuda::CudaError::NoNvrtc
                 | cuda::CudaError::NoDevice { .. }),
             ) => {
-                println!("selftest: skipped: no CUDA device ({e})");
-                !self.require_gpu
+                if self.require_gpu {
+                    // The failure goes to stderr, where a job log shows errors; stdout alone
+                    // said "skipped", which reads like success.
+                    eprintln!("selftest: error: no GPU usable ({e}), and --require-gpu was given");
+                    return Ok(1);
+                }
+                println!(
+                    "selftest: skipped: no CUDA device ({e}); nothing was tested (pass \
+                     --require-gpu to make this an error)"
+                );
+                true
             }
             Err(e) => return Err(e.into()),
         };
