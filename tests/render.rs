@@ -540,3 +540,58 @@ fn selftest_without_a_gpu() {
         "{out}"
     );
 }
+
+/// `--resume` keeps only whole frames of this run's size (and float output), and refuses to
+/// mix in frames of other settings when the earlier run's provenance says so.
+#[test]
+fn resume_trusts_only_whole_frames_of_the_same_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let v = small_spheres(dir.path(), "s.volt", &[]);
+    let pat = dir.path().join("r/f_%02d.png");
+    let npy = dir.path().join("r/f_%02d.npy");
+    let f = |i: usize, ext: &str| dir.path().join(format!("r/f_{i:02}.{ext}"));
+    let run = |size: &str, orbit: &str, extra: &[&str]| {
+        let mut a = vec![s(&v), "-o", s(&pat), "--orbit", orbit, "--size", size];
+        a.extend_from_slice(&["--backend", "cpu", "--progress", "never"]);
+        a.extend_from_slice(extra);
+        render(&a)
+    };
+    let o = run("24x16", "3", &["--float-output", s(&npy)]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let good = std::fs::read(f(0, "png")).unwrap();
+    // a truncated PNG, garbage, and a missing float image are rendered again
+    std::fs::write(f(0, "png"), &good[..100]).unwrap();
+    std::fs::write(f(1, "png"), b"not a png").unwrap();
+    std::fs::remove_file(f(2, "npy")).unwrap();
+    let o = run("24x16", "3", &["--float-output", s(&npy), "--resume"]);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        o.status.success() && e.contains("3 of 3 frames written"),
+        "{e}"
+    );
+    assert_eq!(std::fs::read(f(0, "png")).unwrap(), good);
+    assert_eq!(png_rgba(&f(1, "png")).0, 24);
+    assert!(f(2, "npy").exists());
+    // another size: refused, naming the setting, and nothing is replaced
+    let o = run("32x16", "3", &["--float-output", s(&npy), "--resume"]);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{e}");
+    assert!(
+        e.contains("--resume") && e.contains("size: [24,16] then, [32,16] now"),
+        "{e}"
+    );
+    assert_eq!(std::fs::read(f(0, "png")).unwrap(), good);
+    // another camera path: refused too
+    let o = run("24x16", "3:60", &["--float-output", s(&npy), "--resume"]);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{e}");
+    assert!(
+        e.contains("scene_content") && e.contains("elevation_deg"),
+        "{e}"
+    );
+    // without the sidecar, a frame of another size is still not taken as done
+    std::fs::remove_file(dir.path().join("r/volt-render-provenance-0of1.json")).unwrap();
+    let o = run("32x16", "3", &["--resume"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(png_rgba(&f(0, "png")).0, 32);
+}

@@ -277,12 +277,33 @@ pub fn parse_devices(s: &str, visible: usize) -> Result<Vec<usize>, FramesError>
     Ok(out)
 }
 
-/// Whether frame output `p` is complete: frames are written under a temporary name and
-/// renamed, so an existing non-empty file is a complete frame.
-pub fn is_complete(p: &Path) -> bool {
-    std::fs::metadata(p)
-        .map(|m| m.is_file() && m.len() > 0)
-        .unwrap_or(false)
+/// Whether `p` is a complete PNG frame of `width`×`height`: it decodes to the end (every
+/// chunk's CRC, the image data and IEND). Frames are written under a temporary name and
+/// renamed, but a file at the path may still come from elsewhere (a copy cut short, another
+/// run's size), and `--resume` must not keep such a file as a frame.
+pub fn is_complete_png(p: &Path, width: u32, height: u32) -> bool {
+    let decode = || -> Option<bool> {
+        let f = std::fs::File::open(p).ok()?;
+        let mut r = png::Decoder::new(std::io::BufReader::new(f))
+            .read_info()
+            .ok()?;
+        let info = r.info();
+        if (info.width, info.height) != (width, height) {
+            return Some(false);
+        }
+        let mut buf = vec![0; r.output_buffer_size()];
+        r.next_frame(&mut buf).ok()?;
+        r.finish().ok()?;
+        Some(true)
+    };
+    std::fs::metadata(p).is_ok_and(|m| m.is_file()) && decode() == Some(true)
+}
+
+/// Whether `p` is a complete float image as [`crate::image::Image::write_npy`] writes for a
+/// `width`×`height` frame: a regular file of exactly the header plus `width·height·16` bytes.
+pub fn is_complete_npy(p: &Path, width: u32, height: u32) -> bool {
+    let want = crate::image::npy_len(width, height);
+    std::fs::metadata(p).is_ok_and(|m| m.is_file() && m.len() == want)
 }
 
 #[cfg(test)]
@@ -375,6 +396,32 @@ mod tests {
             count(2)
         );
         assert_eq!(q.next(), None);
+    }
+
+    #[test]
+    fn only_whole_frames_of_the_size_count_as_complete() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("f.png");
+        assert!(!is_complete_png(&p, 6, 4), "absent");
+        let im = crate::image::Image::filled(6, 4, [0.5, 0.25, 0.0, 1.0]);
+        im.write_png(&p).unwrap();
+        assert!(is_complete_png(&p, 6, 4));
+        assert!(!is_complete_png(&p, 4, 6), "another size");
+        let bytes = std::fs::read(&p).unwrap();
+        for cut in [0, 8, 40, bytes.len() - 12, bytes.len() - 1] {
+            std::fs::write(&p, &bytes[..cut]).unwrap();
+            assert!(!is_complete_png(&p, 6, 4), "cut to {cut} bytes");
+        }
+        std::fs::write(&p, b"garbage, not a PNG at all").unwrap();
+        assert!(!is_complete_png(&p, 6, 4));
+        let q = dir.path().join("f.npy");
+        assert!(!is_complete_npy(&q, 6, 4));
+        im.write_npy(&q).unwrap();
+        assert!(is_complete_npy(&q, 6, 4));
+        assert!(!is_complete_npy(&q, 6, 5));
+        let bytes = std::fs::read(&q).unwrap();
+        std::fs::write(&q, &bytes[..bytes.len() - 1]).unwrap();
+        assert!(!is_complete_npy(&q, 6, 4));
     }
 
     #[test]

@@ -255,6 +255,11 @@ pub fn check_frame_memory(
     try_buffer::<u8>(width, height, per_pixel).map(drop)
 }
 
+/// Bytes of the `.npy` file [`Image::write_npy`] writes for a `width`×`height` image.
+pub fn npy_len(width: u32, height: u32) -> u64 {
+    npy_header(height, width).len() as u64 + u64::from(width) * u64::from(height) * 16
+}
+
 /// The `.npy` version-1 header of a `(h, w, 4)` little-endian `f32` array, padded with spaces
 /// so that the data starts at a multiple of 64 bytes.
 fn npy_header(h: u32, w: u32) -> Vec<u8> {

@@ -86,7 +86,9 @@ pub struct Render {
     /// Per-frame statistics as JSON lines (appended with --resume, else the file is replaced).
     #[arg(long)]
     pub stats: Option<PathBuf>,
-    /// Skip frames whose output already exists (complete: frames are written atomically).
+    /// Skip frames already complete: a PNG that decodes whole at this run's size (and, with
+    /// --float-output, its whole float image). Refused when the earlier run's provenance
+    /// sidecar records other settings (size, camera path, scene, input…).
     #[arg(long)]
     pub resume: bool,
     /// Replace existing frames (without it, existing frames are an error unless --resume).
@@ -229,7 +231,57 @@ fn write_text(path: &Path, text: &str) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The provenance settings whose change changes the frames: those that differ between an
+/// earlier run's sidecar `old` and this run's `new`, as `name: old then, new now`. Settings
+/// that leave frames byte-identical (backend, prefetch, overlap, cache size) and which frames
+/// are selected may change; a key absent from either sidecar (an older version's) is skipped.
+fn resume_conflicts(old: &serde_json::Value, new: &serde_json::Value) -> Vec<String> {
+    const SAME_FRAMES: [&str; 4] = ["backend", "prefetch", "overlap", "cache_bytes"];
+    let mut out = Vec::new();
+    let mut cmp = |name: String, a: Option<&serde_json::Value>, b: Option<&serde_json::Value>| {
+        if let (Some(a), Some(b)) = (a, b) {
+            if a != b {
+                out.push(format!("{name}: {a} then, {b} now"));
+            }
+        }
+    };
+    for k in ["bytes", "tables_checksum"] {
+        cmp(
+            format!("input {k}"),
+            old["input"].get(k),
+            new["input"].get(k),
+        );
+    }
+    // Not the scene file's or the output's name: the content and the frames' paths count.
+    for k in ["scene_content", "float_output"] {
+        cmp(k.to_string(), old.get(k), new.get(k));
+    }
+    if let (Some(a), Some(b)) = (old["settings"].as_object(), new["settings"].as_object()) {
+        for (k, v) in b {
+            if !SAME_FRAMES.contains(&k.as_str()) {
+                cmp(k.clone(), a.get(k), Some(v));
+            }
+        }
+    }
+    out
+}
+
 impl Render {
+    /// Whether frame `f` is complete for `--resume`: its PNG decodes whole at this run's size
+    /// and, with a float output, that file is there whole too.
+    fn frame_complete(
+        &self,
+        pattern: &OutputPattern,
+        float_pattern: &Option<OutputPattern>,
+        r: &volt_render::scene::ResolvedScene,
+        f: usize,
+    ) -> bool {
+        frames::is_complete_png(&pattern.path(f), r.width, r.height)
+            && float_pattern
+                .as_ref()
+                .is_none_or(|fp| frames::is_complete_npy(&fp.path(f), r.width, r.height))
+    }
+
     /// Runs the render; returns the exit code (1 when any frame failed).
     pub fn run(&self) -> anyhow::Result<i32> {
         let file = self.file.as_ref().context("a .volt file is required")?;
@@ -283,7 +335,9 @@ impl Render {
         let todo: Vec<usize> = mine
             .iter()
             .copied()
-            .filter(|&f| !(self.resume && frames::is_complete(&pattern.path(f))))
+            .filter(|&f| {
+                !(self.resume && self.frame_complete(&pattern, &float_pattern, &resolved, f))
+            })
             .collect();
         if !self.resume && !self.force {
             if let Some(f) = todo.iter().find(|&&f| pattern.path(f).exists()) {
@@ -329,6 +383,9 @@ impl Render {
             capped_ops: self.capped_ops.unwrap_or(64),
             reference: self.reference,
         };
+        // The scene as rendered (file and flags); the cache size leaves frames unchanged.
+        let mut scene_content = serde_json::to_value(&scene)?;
+        scene_content["quality"]["cache_mib"] = serde_json::Value::Null;
         let provenance = serde_json::json!({
             "tool": format!("volt-render {}", env!("CARGO_PKG_VERSION")),
             "input": {
@@ -347,6 +404,9 @@ impl Render {
                 "overlap": self.overlap == Toggle::On,
             },
             "jitter": "none",
+            // what the frames look like beyond the settings above, so that --resume can tell
+            // a run of another camera path or transfer function (see resume_conflicts)
+            "scene_content": scene_content, "float_output": self.float_output,
         });
         let dir0 = pattern.path(mine.first().copied().unwrap_or(0));
         let prov_path = match dir0.parent().filter(|d| !d.as_os_str().is_empty()) {
@@ -359,6 +419,26 @@ impl Render {
                 shard.index, shard.count
             )),
         };
+        if self.resume {
+            // Frames of another run's settings must not be mixed in: refuse, naming them.
+            if let Ok(text) = std::fs::read_to_string(&prov_path) {
+                let old: serde_json::Value = serde_json::from_str(&text).with_context(|| {
+                    format!(
+                        "--resume: reading the earlier run's {}",
+                        prov_path.display()
+                    )
+                })?;
+                let diff = resume_conflicts(&old, &provenance);
+                if !diff.is_empty() {
+                    bail!(
+                        "--resume: the frames beside {} were rendered with other settings ({}); \
+                         rerun with those, or use --force (without --resume) to replace them",
+                        prov_path.display(),
+                        diff.join("; ")
+                    );
+                }
+            }
+        }
         write_text(&prov_path, &serde_json::to_string_pretty(&provenance)?)?;
 
         let mut stats_out = match &self.stats {
