@@ -595,3 +595,42 @@ fn resume_trusts_only_whole_frames_of_the_same_run() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert_eq!(png_rgba(&f(0, "png")).0, 32);
 }
+
+/// Error chains say each cause once: a missing scene or preset file, a bad preset.
+#[test]
+fn errors_say_each_cause_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let v = small_spheres(dir.path(), "s.volt", &[]);
+    let o = dir.path().join("o.png");
+    let os = "No such file or directory";
+    let once = |e: &str, needle: &str| {
+        assert_eq!(e.matches(needle).count(), 1, "{needle:?} once in: {e}");
+    };
+    let absent = dir.path().join("absent.json");
+    let e = render_err(&[
+        s(&v),
+        "-o",
+        s(&o),
+        "--backend",
+        "cpu",
+        "--scene",
+        s(&absent),
+    ]);
+    once(&e, os);
+    once(&e, "absent.json");
+    let e = render_err(&[s(&v), "-o", s(&o), "--backend", "cpu", "--tf", s(&absent)]);
+    once(&e, os);
+    once(&e, "cannot read preset file");
+    once(&e, "absent.json");
+    let sc = dir.path().join("p.json");
+    std::fs::write(&sc, r#"{"transfer_function":{"preset":"nope.json"}}"#).unwrap();
+    let e = render_err(&[s(&v), "-o", s(&o), "--backend", "cpu", "--scene", s(&sc)]);
+    once(&e, os);
+    once(&e, "cannot read preset file");
+    once(&e, "nope.json");
+    let bad = dir.path().join("bad.json");
+    std::fs::write(&bad, r#"[{"Name": "x"}]"#).unwrap();
+    std::fs::write(&sc, r#"{"transfer_function":{"preset":"bad.json"}}"#).unwrap();
+    let e = render_err(&[s(&v), "-o", s(&o), "--backend", "cpu", "--scene", s(&sc)]);
+    once(&e, "RGBPoints");
+}

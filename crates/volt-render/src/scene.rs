@@ -384,13 +384,14 @@ pub struct ResolvedScene {
 #[derive(Debug, thiserror::Error)]
 pub enum SceneError {
     /// The scene file could not be read.
-    #[error("{}: cannot read scene file: {source}", .path.display())]
+    // The causes below are in the messages and not also `source`s: a chain printed whole
+    // (anyhow's `{:#}`) would say them twice.
+    #[error("{}: cannot read scene file: {error}", .path.display())]
     Io {
         /// The file.
         path: PathBuf,
         /// What the OS said.
-        #[source]
-        source: std::io::Error,
+        error: std::io::Error,
     },
     /// Malformed JSON, an unknown field or a value of the wrong type (serde_json's message).
     #[error("{}:{line}:{column}: {message}", origin(.path))]
@@ -419,7 +420,7 @@ pub enum SceneError {
         message: String,
     },
     /// The colour map or preset could not be used.
-    #[error("{}: {field}: {source}", place(.path, *.line, *.column))]
+    #[error("{}: {field}: {error}", place(.path, *.line, *.column))]
     Transfer {
         /// The scene file.
         path: Option<PathBuf>,
@@ -430,8 +431,7 @@ pub enum SceneError {
         /// Dotted path of the field.
         field: String,
         /// The underlying error (which carries the preset's own path, line and column).
-        #[source]
-        source: Box<TransferError>,
+        error: Box<TransferError>,
     },
 }
 
@@ -713,9 +713,9 @@ impl Scene {
     /// it are resolved against its directory.
     pub fn load(path: impl AsRef<Path>) -> Result<Scene, SceneError> {
         let path = path.as_ref();
-        let text = std::fs::read_to_string(path).map_err(|source| SceneError::Io {
+        let text = std::fs::read_to_string(path).map_err(|error| SceneError::Io {
             path: path.to_path_buf(),
-            source,
+            error,
         })?;
         let base = path
             .parent()
@@ -1171,7 +1171,7 @@ fn scene_error(p: Problem, path: Option<PathBuf>, pos: Option<(usize, usize)>) -
             line,
             column,
             field,
-            source: Box::new(source),
+            error: Box::new(source),
         },
     }
 }

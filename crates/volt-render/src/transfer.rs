@@ -110,13 +110,14 @@ pub struct Colormap {
 #[derive(Debug, thiserror::Error)]
 pub enum TransferError {
     /// A preset file could not be read.
-    #[error("{}: cannot read preset file: {source}", .path.display())]
+    // The OS error is in the message and not also a `source`: a chain printed whole
+    // (anyhow's `{:#}`) would say it twice.
+    #[error("{}: cannot read preset file: {error}", .path.display())]
     Io {
         /// The file.
         path: PathBuf,
         /// What the OS said.
-        #[source]
-        source: std::io::Error,
+        error: std::io::Error,
     },
     /// A preset file is not valid JSON or not a ParaView colour-map preset.
     #[error("{}:{line}:{column}: {message}", origin(.path))]
@@ -1061,9 +1062,9 @@ fn select_impl(
 
 /// Read a ParaView preset file and take the preset called `name`, or the first one.
 pub fn load_paraview_preset(path: &Path, name: Option<&str>) -> Result<Colormap, TransferError> {
-    let text = std::fs::read_to_string(path).map_err(|source| TransferError::Io {
+    let text = std::fs::read_to_string(path).map_err(|error| TransferError::Io {
         path: path.to_path_buf(),
-        source,
+        error,
     })?;
     let presets = parse_presets_impl(&text, Some(path))?;
     select_impl(presets, name, Some(path))

@@ -111,8 +111,7 @@ impl SceneArgs {
             t.preset = None;
         }
         if let Some(p) = tf {
-            transfer::load_paraview_preset(p, None)
-                .with_context(|| format!("--tf {}", p.display()))?;
+            transfer::load_paraview_preset(p, None).context("--tf")?; // the error names the file
             t.preset = Some(std::fs::canonicalize(p).unwrap_or_else(|_| p.clone()));
             t.colormap = None;
         }
