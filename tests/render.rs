@@ -401,3 +401,236 @@ fn golden_images_of_shared_volumes() {
     }
     assert!(failures.is_empty(), "{failures:#?}");
 }
+
+/// A size within the limits that the host cannot hold fails with a message saying how much
+/// memory it needs (exit 1, no abort). The address space is capped (`ulimit -v`, 8 GiB) so
+/// that the 64 GiB image cannot fit on any host.
+#[test]
+fn an_image_too_large_for_memory_is_an_error_not_an_abort() {
+    let dir = tempfile::tempdir().unwrap();
+    let v = small_spheres(dir.path(), "s.volt", &[]);
+    let out = dir.path().join("big.png");
+    let o = Command::new("sh")
+        .arg("-c")
+        .arg("ulimit -v 8388608 && exec \"$0\" \"$@\"")
+        .arg(bin("volt-render"))
+        .args([
+            s(&v),
+            "-o",
+            s(&out),
+            "--backend",
+            "cpu",
+            "--size",
+            "65536x65536",
+        ])
+        .output()
+        .unwrap();
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{e}");
+    assert!(
+        e.contains("65536x65536") && e.contains("80.0 GiB") && !e.contains("panicked"),
+        "{e}"
+    );
+    assert!(!out.exists());
+}
+
+/// A step too fine to finish is refused, named as the flag or the scene field it came from;
+/// so are other quality flags (`--cache 0` is not "<scene>: quality.cache_mib").
+#[test]
+fn tiny_steps_and_bad_quality_flags_are_named_as_given() {
+    let dir = tempfile::tempdir().unwrap();
+    let v = small_spheres(dir.path(), "s.volt", &[]);
+    let out = dir.path().join("o.png");
+    let o = s(&out);
+    let e = render_err(&[s(&v), "-o", o, "--backend", "cpu", "--step", "1e-9"]);
+    assert!(
+        e.contains("--step 0.000000001") && e.contains("at least 1/1024") && !e.contains("<scene>"),
+        "{e}"
+    );
+    let sc = dir.path().join("fine.json");
+    std::fs::write(&sc, "{\"quality\": {\n  \"step\": 1e-9}}").unwrap();
+    let e = render_err(&[s(&v), "-o", o, "--backend", "cpu", "--scene", s(&sc)]);
+    assert!(
+        e.contains("fine.json:2:3: quality.step") && e.contains("1/1024"),
+        "{e}"
+    );
+    let e = render_err(&[s(&v), "-o", o, "--backend", "cpu", "--cache", "0"]);
+    assert!(
+        e.contains("--cache 0: must be at least 1") && !e.contains("quality."),
+        "{e}"
+    );
+    let e = render_err(&[s(&v), "-o", o, "--backend", "cpu", "--pixel-error=-1"]);
+    assert!(e.contains("--pixel-error -1: must be positive"), "{e}");
+    let e = render_err(&[
+        "trade",
+        s(&v),
+        "--out",
+        s(&dir.path().join("t")),
+        "--knob",
+        "step=1e-9",
+    ]);
+    assert!(e.contains("step") && e.contains("1/1024"), "{e}");
+    assert!(!out.exists());
+}
+
+/// An output whose name says another format is refused: PNG (and .npy) is what is written.
+#[test]
+fn outputs_must_be_named_for_what_is_written() {
+    let dir = tempfile::tempdir().unwrap();
+    let v = small_spheres(dir.path(), "s.volt", &[]);
+    for name in ["a.jpg", "a", "f_%02d.tif"] {
+        let out = dir.path().join(name);
+        let e = render_err(&[s(&v), "-o", s(&out), "--backend", "cpu", "--size", "8x8"]);
+        assert!(
+            e.contains(name.trim_end_matches("%02d.tif")) && e.contains("PNG"),
+            "{e}"
+        );
+        assert!(!out.exists(), "{name}");
+    }
+    let npy = dir.path().join("f.pfm");
+    let e = render_err(&[
+        s(&v),
+        "-o",
+        s(&dir.path().join("a.png")),
+        "--float-output",
+        s(&npy),
+        "--backend",
+        "cpu",
+        "--size",
+        "8x8",
+    ]);
+    assert!(e.contains("f.pfm") && e.contains(".npy"), "{e}");
+    // any case is fine
+    render_ok(&[
+        s(&v),
+        "-o",
+        s(&dir.path().join("A.PNG")),
+        "--float-output",
+        s(&dir.path().join("A.Npy")),
+        "--backend",
+        "cpu",
+        "--size",
+        "8x8",
+        "--progress",
+        "never",
+    ]);
+}
+
+/// `selftest --require-gpu` without a GPU fails with an error on stderr; without the flag
+/// the skip says that nothing was tested.
+#[test]
+fn selftest_without_a_gpu() {
+    if std::env::var_os("VOLT_EXPECT_GPU").is_some() {
+        return; // a GPU host runs the self-test for real (tests/… of the CUDA backend)
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let st = dir.path().join("st");
+    let o = render(&["selftest", "--require-gpu", "--dir", s(&st)]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("selftest: error: no GPU usable") && err.contains("--require-gpu"),
+        "{err}"
+    );
+    let o = render(&["selftest", "--dir", s(&st)]);
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert_eq!(o.status.code(), Some(0), "{out}");
+    assert!(
+        out.contains("skipped") && out.contains("nothing was tested"),
+        "{out}"
+    );
+}
+
+/// `--resume` keeps only whole frames of this run's size (and float output), and refuses to
+/// mix in frames of other settings when the earlier run's provenance says so.
+#[test]
+fn resume_trusts_only_whole_frames_of_the_same_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let v = small_spheres(dir.path(), "s.volt", &[]);
+    let pat = dir.path().join("r/f_%02d.png");
+    let npy = dir.path().join("r/f_%02d.npy");
+    let f = |i: usize, ext: &str| dir.path().join(format!("r/f_{i:02}.{ext}"));
+    let run = |size: &str, orbit: &str, extra: &[&str]| {
+        let mut a = vec![s(&v), "-o", s(&pat), "--orbit", orbit, "--size", size];
+        a.extend_from_slice(&["--backend", "cpu", "--progress", "never"]);
+        a.extend_from_slice(extra);
+        render(&a)
+    };
+    let o = run("24x16", "3", &["--float-output", s(&npy)]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let good = std::fs::read(f(0, "png")).unwrap();
+    // a truncated PNG, garbage, and a missing float image are rendered again
+    std::fs::write(f(0, "png"), &good[..100]).unwrap();
+    std::fs::write(f(1, "png"), b"not a png").unwrap();
+    std::fs::remove_file(f(2, "npy")).unwrap();
+    let o = run("24x16", "3", &["--float-output", s(&npy), "--resume"]);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        o.status.success() && e.contains("3 of 3 frames written"),
+        "{e}"
+    );
+    assert_eq!(std::fs::read(f(0, "png")).unwrap(), good);
+    assert_eq!(png_rgba(&f(1, "png")).0, 24);
+    assert!(f(2, "npy").exists());
+    // another size: refused, naming the setting, and nothing is replaced
+    let o = run("32x16", "3", &["--float-output", s(&npy), "--resume"]);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{e}");
+    assert!(
+        e.contains("--resume") && e.contains("size: [24,16] then, [32,16] now"),
+        "{e}"
+    );
+    assert_eq!(std::fs::read(f(0, "png")).unwrap(), good);
+    // another camera path: refused too
+    let o = run("24x16", "3:60", &["--float-output", s(&npy), "--resume"]);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{e}");
+    assert!(
+        e.contains("scene_content") && e.contains("elevation_deg"),
+        "{e}"
+    );
+    // without the sidecar, a frame of another size is still not taken as done
+    std::fs::remove_file(dir.path().join("r/volt-render-provenance-0of1.json")).unwrap();
+    let o = run("32x16", "3", &["--resume"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(png_rgba(&f(0, "png")).0, 32);
+}
+
+/// Error chains say each cause once: a missing scene or preset file, a bad preset.
+#[test]
+fn errors_say_each_cause_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let v = small_spheres(dir.path(), "s.volt", &[]);
+    let o = dir.path().join("o.png");
+    let os = "No such file or directory";
+    let once = |e: &str, needle: &str| {
+        assert_eq!(e.matches(needle).count(), 1, "{needle:?} once in: {e}");
+    };
+    let absent = dir.path().join("absent.json");
+    let e = render_err(&[
+        s(&v),
+        "-o",
+        s(&o),
+        "--backend",
+        "cpu",
+        "--scene",
+        s(&absent),
+    ]);
+    once(&e, os);
+    once(&e, "absent.json");
+    let e = render_err(&[s(&v), "-o", s(&o), "--backend", "cpu", "--tf", s(&absent)]);
+    once(&e, os);
+    once(&e, "cannot read preset file");
+    once(&e, "absent.json");
+    let sc = dir.path().join("p.json");
+    std::fs::write(&sc, r#"{"transfer_function":{"preset":"nope.json"}}"#).unwrap();
+    let e = render_err(&[s(&v), "-o", s(&o), "--backend", "cpu", "--scene", s(&sc)]);
+    once(&e, os);
+    once(&e, "cannot read preset file");
+    once(&e, "nope.json");
+    let bad = dir.path().join("bad.json");
+    std::fs::write(&bad, r#"[{"Name": "x"}]"#).unwrap();
+    std::fs::write(&sc, r#"{"transfer_function":{"preset":"bad.json"}}"#).unwrap();
+    let e = render_err(&[s(&v), "-o", s(&o), "--backend", "cpu", "--scene", s(&sc)]);
+    once(&e, "RGBPoints");
+}

@@ -28,6 +28,12 @@ pub const DEFAULT_KEYFRAME_FRAMES: usize = 30;
 pub const DEFAULT_ORBIT_FRAMES: usize = 120;
 /// Uploads per frame in `capped` mode when the scene does not say.
 pub const DEFAULT_CAPPED_UPLOADS: u32 = 256;
+/// Smallest accepted ray step, voxels of the sampled level. A step sets the work per ray
+/// (samples = length / step): at 1/1024 a ray through a 4096-voxel level takes about four
+/// million samples, hours a frame, and finer steps stop adding accuracy because ray
+/// positions are `f32` (an ulp is about 1/2048 voxel at 4096 voxels from the origin). The
+/// project's finest use is the 1/8-voxel reference of docs/ACCURACY.md, far above this.
+pub const MIN_STEP: f64 = 1.0 / 1024.0;
 /// Default early ray termination: stop once accumulated opacity reaches this.
 pub const DEFAULT_EARLY_TERMINATION: f64 = 0.99;
 
@@ -378,13 +384,14 @@ pub struct ResolvedScene {
 #[derive(Debug, thiserror::Error)]
 pub enum SceneError {
     /// The scene file could not be read.
-    #[error("{}: cannot read scene file: {source}", .path.display())]
+    // The causes below are in the messages and not also `source`s: a chain printed whole
+    // (anyhow's `{:#}`) would say them twice.
+    #[error("{}: cannot read scene file: {error}", .path.display())]
     Io {
         /// The file.
         path: PathBuf,
         /// What the OS said.
-        #[source]
-        source: std::io::Error,
+        error: std::io::Error,
     },
     /// Malformed JSON, an unknown field or a value of the wrong type (serde_json's message).
     #[error("{}:{line}:{column}: {message}", origin(.path))]
@@ -413,7 +420,7 @@ pub enum SceneError {
         message: String,
     },
     /// The colour map or preset could not be used.
-    #[error("{}: {field}: {source}", place(.path, *.line, *.column))]
+    #[error("{}: {field}: {error}", place(.path, *.line, *.column))]
     Transfer {
         /// The scene file.
         path: Option<PathBuf>,
@@ -424,8 +431,7 @@ pub enum SceneError {
         /// Dotted path of the field.
         field: String,
         /// The underlying error (which carries the preset's own path, line and column).
-        #[source]
-        source: Box<TransferError>,
+        error: Box<TransferError>,
     },
 }
 
@@ -628,6 +634,11 @@ impl CameraSpec {
                 return Err(bad("camera.keyframes", "needs at least one keyframe"));
             }
             let ortho0 = ks[0].orthographic.is_some();
+            // Omitted fields repeat the previous keyframe's: the position and look_at in
+            // effect, with the keyframe that gave each, so that a position equal to an
+            // inherited look_at (or the reverse) is caught like an explicit one.
+            let mut position: Option<([f64; 3], usize)> = None;
+            let mut look_at: Option<([f64; 3], usize)> = None;
             for (i, k) in ks.iter().enumerate() {
                 let f = |name: &str| format!("camera.keyframes[{i}].{name}");
                 if k.frames == Some(0) {
@@ -647,6 +658,24 @@ impl CameraSpec {
                         return Err(bad(
                             f("look_at"),
                             "equals position: the view direction is undefined",
+                        ));
+                    }
+                }
+                position = k.position.map(|p| (p, i)).or(position);
+                look_at = k.look_at.map(|l| (l, i)).or(look_at);
+                if let (Some((p, pi)), Some((l, li))) = (position, look_at) {
+                    if p == l {
+                        let (field, from) = if pi == i {
+                            (f("position"), format!("the look_at of keyframe {li}"))
+                        } else {
+                            (f("look_at"), format!("the position of keyframe {pi}"))
+                        };
+                        return Err(bad(
+                            field,
+                            format!(
+                                "{p:?} equals {from}, which this keyframe inherits: the view \
+                                 direction is undefined"
+                            ),
                         ));
                     }
                 }
@@ -684,9 +713,9 @@ impl Scene {
     /// it are resolved against its directory.
     pub fn load(path: impl AsRef<Path>) -> Result<Scene, SceneError> {
         let path = path.as_ref();
-        let text = std::fs::read_to_string(path).map_err(|source| SceneError::Io {
+        let text = std::fs::read_to_string(path).map_err(|error| SceneError::Io {
             path: path.to_path_buf(),
-            source,
+            error,
         })?;
         let base = path
             .parent()
@@ -697,6 +726,24 @@ impl Scene {
 
     fn parse(text: &str, base_dir: &Path, path: Option<&Path>) -> Result<Scene, SceneError> {
         let path_buf = path.map(Path::to_path_buf);
+        // serde reads a struct from a JSON array too (its elements as the fields in order):
+        // the scene is one object, so anything else at the top level is refused where it is.
+        let start = text.len() - text.trim_start().len();
+        if let Some(c) = text[start..].chars().next().filter(|&c| c != '{') {
+            let before = &text[..start];
+            let line_start = before.rfind('\n').map_or(0, |i| i + 1);
+            let what = match c {
+                '[' => "an array",
+                '"' => "a string",
+                _ => "not an object",
+            };
+            return Err(SceneError::Json {
+                path: path_buf,
+                line: before.matches('\n').count() + 1,
+                column: text[line_start..start].chars().count() + 1,
+                message: format!("a scene is one JSON object {{ … }}, this is {what}"),
+            });
+        }
         let mut scene: Scene = serde_json::from_str(text).map_err(|e| SceneError::Json {
             path: path_buf.clone(),
             line: e.line(),
@@ -847,6 +894,17 @@ impl Scene {
         let q = &self.quality;
         check_positive("quality.pixel_error", q.pixel_error, " (pixels)")?;
         check_positive("quality.step", q.step, " (in voxels of the sampled level)")?;
+        if q.step < MIN_STEP {
+            // A tiny step is not wrong but practically never finishes (see MIN_STEP).
+            return Err(bad(
+                "quality.step",
+                format!(
+                    "must be at least 1/1024 = {MIN_STEP} voxel (finer steps take hours a frame \
+                     and add no accuracy), got {}",
+                    q.step
+                ),
+            ));
+        }
         if let Some(e) = q.early_termination {
             if !(e > 0.0 && e <= 1.0) {
                 return Err(bad(
@@ -1024,6 +1082,17 @@ impl Scene {
                     .position
                     .or(prev.map(|c| c.position))
                     .unwrap_or_else(|| default_position(look_at, fov_y_deg));
+                if position == look_at {
+                    // Only reachable through the default look_at (the volume centre), which
+                    // validation cannot know.
+                    return Err(bad(
+                        format!("camera.keyframes[{i}].position"),
+                        format!(
+                            "{position:?} is the point looked at (the volume centre unless \
+                             look_at is given): the view direction is undefined"
+                        ),
+                    ));
+                }
                 let last = i + 1 == ks.len();
                 out.push(Keyframe {
                     camera: Camera {
@@ -1053,6 +1122,15 @@ impl Scene {
         }
         let fov_y_deg = spec.fov_y_deg.unwrap_or(camera::DEFAULT_FOV_Y_DEG);
         let look_at = spec.look_at.unwrap_or(centre);
+        if spec.position == Some(look_at) {
+            return Err(bad(
+                "camera.position",
+                format!(
+                    "{look_at:?} is the point looked at (the volume centre unless look_at is \
+                     given): the view direction is undefined"
+                ),
+            ));
+        }
         Ok(CameraPath::Fixed(Camera {
             position: spec
                 .position
@@ -1093,7 +1171,7 @@ fn scene_error(p: Problem, path: Option<PathBuf>, pos: Option<(usize, usize)>) -
             line,
             column,
             field,
-            source: Box::new(source),
+            error: Box::new(source),
         },
     }
 }
@@ -1371,6 +1449,20 @@ mod tests {
         assert!(matches!(e, SceneError::Json { line: 1, .. }), "{e}");
         let e = err("");
         assert!(matches!(e, SceneError::Json { .. }), "{e}");
+        // Not an object at the top level (serde would take an array as the fields in order).
+        for (text, pos) in [
+            ("[]", (1, 1)),
+            ("\n  [{\"width\": 7}]", (2, 3)),
+            ("7", (1, 1)),
+        ] {
+            let e = err(text);
+            assert_eq!(
+                (e.line(), e.column()),
+                (Some(pos.0), Some(pos.1)),
+                "{text}: {e}"
+            );
+            assert!(e.to_string().contains("one JSON object"), "{text}: {e}");
+        }
         // Wrong enum value.
         let e = err(r#"{"camera": {"keyframes": [{}], "interpolation": "cubic"}}"#);
         assert!(e.to_string().contains("catmull-rom"), "{e}");
@@ -1407,6 +1499,11 @@ mod tests {
                 "lo < hi",
             ),
             (r#"{"quality": {"step": -0.5}}"#, "quality.step", "positive"),
+            (
+                r#"{"quality": {"step": 1e-9}}"#,
+                "quality.step",
+                "at least 1/1024",
+            ),
             (
                 r#"{"camera": {"orbit": {}, "fov_y_deg": 20}}"#,
                 "camera.fov_y_deg",
@@ -1474,6 +1571,37 @@ mod tests {
             assert_eq!(e.line(), Some(1), "{text}: {e}");
             assert!(e.column().unwrap() > 1, "{text}: {e}");
         }
+    }
+
+    #[test]
+    fn a_position_equal_to_an_inherited_look_at_is_refused_at_the_keyframe() {
+        // the reviewer's case: keyframe 1 moves onto the look_at it inherits from keyframe 0
+        let text = "{\"camera\":{\"keyframes\":[{\"position\":[1,2,3],\"look_at\":[5,5,5]},\n  {\"position\":[5,5,5]}]}}";
+        let e = err(text);
+        assert_eq!(e.field(), Some("camera.keyframes[1].position"), "{e}");
+        assert_eq!((e.line(), e.column()), (Some(2), Some(4)), "{e}");
+        let msg = e.to_string();
+        assert!(
+            msg.contains("look_at of keyframe 0") && msg.contains("undefined"),
+            "{msg}"
+        );
+        // the reverse: a look_at onto the inherited position
+        let e = err(
+            r#"{"camera":{"keyframes":[{"position":[1,2,3]},{"look_at":[1,2,3]},{"frames":2}]}}"#,
+        );
+        assert_eq!(e.field(), Some("camera.keyframes[1].look_at"), "{e}");
+        assert!(e.to_string().contains("position of keyframe 0"), "{e}");
+        // moving away again is fine
+        parse(r#"{"camera":{"keyframes":[{"position":[1,2,3],"look_at":[5,5,5]},{"position":[6,5,5]}]}}"#)
+            .unwrap();
+        // a position at the default look_at, the volume centre: refused when resolved
+        let s = parse(r#"{"camera":{"keyframes":[{"position":[0,0,0]},{"position":[50,40,10]}]}}"#)
+            .unwrap();
+        let e = s.resolve((0.0, 1.0), BBOX).unwrap_err();
+        assert_eq!(e.field(), Some("camera.keyframes[1].position"), "{e}");
+        let s = parse(r#"{"camera":{"position":[50,40,10]}}"#).unwrap();
+        let e = s.resolve((0.0, 1.0), BBOX).unwrap_err();
+        assert_eq!(e.field(), Some("camera.position"), "{e}");
     }
 
     #[test]

@@ -1,7 +1,7 @@
 //! `volt-render FILE -o PATTERN`: the frame loop with outputs, stats, resume and shards.
 
 use std::io::{IsTerminal, Write};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context};
 use volt_format::Output;
@@ -9,7 +9,7 @@ use volt_render::backend::cuda;
 use volt_render::frames::{self, OutputPattern, Shard};
 
 use super::scene_args::SceneArgs;
-use volt_render::scene::{RefinementMode, Scene};
+use volt_render::scene::{RefinementMode, Scene, SceneError};
 use volt_render::session::{render_params, CpuBackend, Session, SessionOptions, Volume};
 
 /// When to draw a progress bar.
@@ -71,7 +71,7 @@ pub struct Render {
     /// Do not refine voxels that project under this many pixels.
     #[arg(long)]
     pub pixel_error: Option<f64>,
-    /// Sample step in voxels of the sampled level.
+    /// Sample step in voxels of the sampled level (at least 1/1024).
     #[arg(long)]
     pub step: Option<f64>,
     /// Early ray termination: stop a ray once its opacity exceeds this (default 0.99, i.e. 1 %
@@ -87,7 +87,9 @@ pub struct Render {
     /// Per-frame statistics as JSON lines (appended with --resume, else the file is replaced).
     #[arg(long)]
     pub stats: Option<PathBuf>,
-    /// Skip frames whose output already exists (complete: frames are written atomically).
+    /// Skip frames already complete: a PNG that decodes whole at this run's size (and, with
+    /// --float-output, its whole float image). Refused when the earlier run's provenance
+    /// sidecar records other settings (size, camera path, scene, input…).
     #[arg(long)]
     pub resume: bool,
     /// Replace existing frames (without it, existing frames are an error unless --resume).
@@ -153,8 +155,55 @@ fn build_scene(r: &Render) -> anyhow::Result<Scene> {
     if r.capped_ops.is_some() {
         q.mode = RefinementMode::Capped;
     }
-    scene.validate()?;
+    // A value that came from a flag is reported as the flag, not as the scene field it
+    // overrides (`--cache 0`, not `<scene>: quality.cache_mib`).
+    let flags: [(&str, &str, Option<String>); 5] = [
+        (
+            "quality.pixel_error",
+            "--pixel-error",
+            r.pixel_error.map(|v| v.to_string()),
+        ),
+        ("quality.step", "--step", r.step.map(|v| v.to_string())),
+        (
+            "quality.early_termination",
+            "--early-termination",
+            r.early_termination.clone(),
+        ),
+        (
+            "quality.cache_mib",
+            "--cache",
+            r.cache.map(|v| v.to_string()),
+        ),
+        (
+            "quality.uploads_per_frame",
+            "--uploads",
+            r.uploads.map(|v| v.to_string()),
+        ),
+    ];
+    if let Err(e) = scene.validate() {
+        if let SceneError::Invalid { field, message, .. } = &e {
+            if let Some((_, flag, Some(v))) = flags.iter().find(|(f, _, _)| f == field) {
+                bail!("{flag} {v}: {message}");
+            }
+        }
+        return Err(e.into());
+    }
     Ok(scene)
+}
+
+/// Refuses an output path whose extension is not `.ext` (any case).
+fn check_extension(path: &Path, flag: &str, ext: &str, format: &str) -> anyhow::Result<()> {
+    let ok = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .is_some_and(|e| e.eq_ignore_ascii_case(ext));
+    if !ok {
+        bail!(
+            "{flag} {}: the file name must end in .{ext} ({format} is what is written)",
+            path.display()
+        );
+    }
+    Ok(())
 }
 
 fn progress_bar(mode: ProgressMode, n: u64) -> Option<indicatif::ProgressBar> {
@@ -175,7 +224,57 @@ fn progress_bar(mode: ProgressMode, n: u64) -> Option<indicatif::ProgressBar> {
     })
 }
 
+/// The provenance settings whose change changes the frames: those that differ between an
+/// earlier run's sidecar `old` and this run's `new`, as `name: old then, new now`. Settings
+/// that leave frames byte-identical (backend, prefetch, overlap, cache size) and which frames
+/// are selected may change; a key absent from either sidecar (an older version's) is skipped.
+fn resume_conflicts(old: &serde_json::Value, new: &serde_json::Value) -> Vec<String> {
+    const SAME_FRAMES: [&str; 4] = ["backend", "prefetch", "overlap", "cache_bytes"];
+    let mut out = Vec::new();
+    let mut cmp = |name: String, a: Option<&serde_json::Value>, b: Option<&serde_json::Value>| {
+        if let (Some(a), Some(b)) = (a, b) {
+            if a != b {
+                out.push(format!("{name}: {a} then, {b} now"));
+            }
+        }
+    };
+    for k in ["bytes", "tables_checksum"] {
+        cmp(
+            format!("input {k}"),
+            old["input"].get(k),
+            new["input"].get(k),
+        );
+    }
+    // Not the scene file's or the output's name: the content and the frames' paths count.
+    for k in ["scene_content", "float_output"] {
+        cmp(k.to_string(), old.get(k), new.get(k));
+    }
+    if let (Some(a), Some(b)) = (old["settings"].as_object(), new["settings"].as_object()) {
+        for (k, v) in b {
+            if !SAME_FRAMES.contains(&k.as_str()) {
+                cmp(k.clone(), a.get(k), Some(v));
+            }
+        }
+    }
+    out
+}
+
 impl Render {
+    /// Whether frame `f` is complete for `--resume`: its PNG decodes whole at this run's size
+    /// and, with a float output, that file is there whole too.
+    fn frame_complete(
+        &self,
+        pattern: &OutputPattern,
+        float_pattern: &Option<OutputPattern>,
+        r: &volt_render::scene::ResolvedScene,
+        f: usize,
+    ) -> bool {
+        frames::is_complete_png(&pattern.path(f), r.width, r.height)
+            && float_pattern
+                .as_ref()
+                .is_none_or(|fp| frames::is_complete_npy(&fp.path(f), r.width, r.height))
+    }
+
     /// Runs the render; returns the exit code (1 when any frame failed).
     pub fn run(&self) -> anyhow::Result<i32> {
         let file = self.file.as_ref().context("a .volt file is required")?;
@@ -186,6 +285,12 @@ impl Render {
             .as_deref()
             .map(OutputPattern::parse)
             .transpose()?;
+        // The writers pick no format from the name: a frame is PNG and a float image .npy
+        // whatever the path says, so a path that names another format would mislabel it.
+        check_extension(&pattern.path(0), "-o", "png", "PNG")?;
+        if let Some(fp) = &float_pattern {
+            check_extension(&fp.path(0), "--float-output", "npy", "NumPy .npy")?;
+        }
         let scene = build_scene(self)?;
         let vol = Volume::open(file)?;
         let meta = &vol.index.meta;
@@ -194,6 +299,13 @@ impl Render {
             .volume
             .world_bbox(meta.dims, meta.spacing, meta.origin);
         let resolved = scene.resolve(data_range, bbox)?;
+        // Before any work: a size within the limits (65536²) may still need more memory
+        // than the host can give, which would otherwise abort mid-frame.
+        volt_render::image::check_frame_memory(
+            resolved.width,
+            resolved.height,
+            float_pattern.is_some(),
+        )?;
         let total = resolved.camera.frames();
         let range = match &self.frames {
             Some(s) => frames::parse_range(s, total)?,
@@ -216,7 +328,9 @@ impl Render {
         let todo: Vec<usize> = mine
             .iter()
             .copied()
-            .filter(|&f| !(self.resume && frames::is_complete(&pattern.path(f))))
+            .filter(|&f| {
+                !(self.resume && self.frame_complete(&pattern, &float_pattern, &resolved, f))
+            })
             .collect();
         if !self.resume && !self.force {
             if let Some(f) = todo.iter().find(|&&f| pattern.path(f).exists()) {
@@ -275,6 +389,9 @@ impl Render {
             capped_ops: self.capped_ops.unwrap_or(64),
             reference: self.reference,
         };
+        // The scene as rendered (file and flags); the cache size leaves frames unchanged.
+        let mut scene_content = serde_json::to_value(&scene)?;
+        scene_content["quality"]["cache_mib"] = serde_json::Value::Null;
         let provenance = serde_json::json!({
             "tool": format!("volt-render {}", env!("CARGO_PKG_VERSION")),
             "input": {
@@ -293,6 +410,9 @@ impl Render {
                 "overlap": self.overlap == Toggle::On,
             },
             "jitter": "none",
+            // what the frames look like beyond the settings above, so that --resume can tell
+            // a run of another camera path or transfer function (see resume_conflicts)
+            "scene_content": scene_content, "float_output": self.float_output,
         });
         let dir0 = pattern.path(mine.first().copied().unwrap_or(0));
         let prov_path = match dir0.parent().filter(|d| !d.as_os_str().is_empty()) {
@@ -305,6 +425,26 @@ impl Render {
                 shard.index, shard.count
             )),
         };
+        if self.resume {
+            // Frames of another run's settings must not be mixed in: refuse, naming them.
+            if let Ok(text) = std::fs::read_to_string(&prov_path) {
+                let old: serde_json::Value = serde_json::from_str(&text).with_context(|| {
+                    format!(
+                        "--resume: reading the earlier run's {}",
+                        prov_path.display()
+                    )
+                })?;
+                let diff = resume_conflicts(&old, &provenance);
+                if !diff.is_empty() {
+                    bail!(
+                        "--resume: the frames beside {} were rendered with other settings ({}); \
+                         rerun with those, or use --force (without --resume) to replace them",
+                        prov_path.display(),
+                        diff.join("; ")
+                    );
+                }
+            }
+        }
         let text = serde_json::to_string_pretty(&provenance)?;
         volt_render::image::write_atomic(&prov_path, |w| w.write_all(text.as_bytes()))?;
 
@@ -499,8 +639,17 @@ impl Selftest {
                 | cuda::CudaError::NoNvrtc
                 | cuda::CudaError::NoDevice { .. }),
             ) => {
-                println!("selftest: skipped: no CUDA device ({e})");
-                !self.require_gpu
+                if self.require_gpu {
+                    // The failure goes to stderr, where a job log shows errors; stdout alone
+                    // said "skipped", which reads like success.
+                    eprintln!("selftest: error: no GPU usable ({e}), and --require-gpu was given");
+                    return Ok(1);
+                }
+                println!(
+                    "selftest: skipped: no CUDA device ({e}); nothing was tested (pass \
+                     --require-gpu to make this an error)"
+                );
+                true
             }
             Err(e) => return Err(e.into()),
         };
