@@ -1038,3 +1038,33 @@ fn extract_checks_brick_checksums() {
     assert!(!out.exists());
     brick_ok(&["extract", s(&v), "-o", s(&out)]);
 }
+
+#[test]
+fn fill_values_an_integer_input_cannot_hold_are_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let raw = dir.path().join("v.raw");
+    std::fs::write(&raw, [0u8, 1, 2, 3, 4, 5, 6, 7]).unwrap();
+    let out = dir.path().join("v.volt");
+    let o = brick_ok(&[
+        "ingest",
+        s(&raw),
+        "--dims",
+        "2,2,2",
+        "--dtype",
+        "u8",
+        "--missing",
+        "300,0.5,7",
+        "-o",
+        s(&out),
+        "--progress",
+        "never",
+    ]);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        e.contains("--missing 300") && e.contains("--missing 0.5"),
+        "{e}"
+    );
+    assert!(!e.contains("--missing 7:"), "7 is a u8 value: {e}");
+    // 7 does mark a voxel.
+    assert!(info(&out)["missing_fraction"].as_f64().unwrap() > 0.0);
+}

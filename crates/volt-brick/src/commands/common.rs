@@ -214,6 +214,16 @@ pub fn run_ingest(
             .map_err(anyhow::Error::msg)?,
     };
     guard_output(out, args.force, inputs)?;
+    // A fill value the input's type cannot hold never matches a voxel: most likely a typo or
+    // the fill of another file, so say so rather than ingest as if none were given.
+    let dt = src.desc().dtype;
+    for f in &opts.fill_values {
+        if volt_brick::ingest::normalise_fills(dt, &[*f]).is_empty() {
+            eprintln!(
+                "volt-brick: warning: --missing {f}: a {dt} input holds no such value; it marks nothing"
+            );
+        }
+    }
     let unit = src.desc().dtype.size() as u64;
     let progress = Progress::new(args.progress, "bricking");
     let pool = rayon::ThreadPoolBuilder::new()
