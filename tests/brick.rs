@@ -1068,3 +1068,52 @@ fn fill_values_an_integer_input_cannot_hold_are_named() {
     // 7 does mark a voxel.
     assert!(info(&out)["missing_fraction"].as_f64().unwrap() > 0.0);
 }
+
+#[test]
+fn directories_and_pipes_as_inputs_are_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let sub = dir.path().join("sub");
+    std::fs::create_dir(&sub).unwrap();
+    let out = dir.path().join("v.volt");
+    let e = brick_err(&[
+        "ingest",
+        s(&sub),
+        "--dims",
+        "2,2,2",
+        "--dtype",
+        "u8",
+        "-o",
+        s(&out),
+    ]);
+    assert!(e.contains("sub") && e.contains("is a directory"), "{e}");
+    let fifo = dir.path().join("fifo");
+    assert!(Command::new("mkfifo")
+        .arg(&fifo)
+        .status()
+        .unwrap()
+        .success());
+    let e = brick_err(&[
+        "ingest",
+        s(&fifo),
+        "--dims",
+        "2,2,2",
+        "--dtype",
+        "u8",
+        "-o",
+        s(&out),
+    ]);
+    assert!(e.contains("not a regular file"), "{e}");
+    for cmd in ["info", "verify"] {
+        let e = brick_err(&[cmd, s(&sub)]);
+        assert!(e.contains("is a directory"), "{cmd}: {e}");
+    }
+    let e = render_err(&[
+        s(&sub),
+        "-o",
+        s(&dir.path().join("a.png")),
+        "--backend",
+        "cpu",
+    ]);
+    assert!(e.contains("is a directory"), "{e}");
+    assert!(!out.exists());
+}

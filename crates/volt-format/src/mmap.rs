@@ -20,7 +20,18 @@ impl MappedFile {
     /// Maps `path`. An empty file maps to an empty slice (mmap of length 0 is an error).
     pub fn open(path: &Path) -> Result<MappedFile> {
         let f = File::open(path).map_err(|e| FormatError::io(path, e))?;
-        let len = f.metadata().map_err(|e| FormatError::io(path, e))?.len();
+        let meta = f.metadata().map_err(|e| FormatError::io(path, e))?;
+        // Only a regular file can be mapped: a directory would fail with "No such device", a
+        // pipe or device would map nothing or block.
+        if !meta.is_file() {
+            let what = if meta.is_dir() {
+                "is a directory, not a file"
+            } else {
+                "is not a regular file (a device, FIFO or socket)"
+            };
+            return Err(FormatError::io(path, std::io::Error::other(what)));
+        }
+        let len = meta.len();
         let map = if len == 0 {
             None
         } else {

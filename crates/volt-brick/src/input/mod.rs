@@ -344,6 +344,22 @@ pub fn open_with(
     ov: &Overrides,
     opts: &OpenOptions,
 ) -> Result<Box<dyn VolumeSource>, InputError> {
+    // Sizes are checked against the dims and inputs read in slabs from offsets, so only a
+    // regular file will do; a directory or pipe would otherwise give a puzzling size mismatch.
+    if let Ok(m) = std::fs::metadata(path) {
+        if !m.is_file() {
+            return Err(InputError::Invalid {
+                path: path.to_path_buf(),
+                message: if m.is_dir() {
+                    "is a directory, not a volume file".into()
+                } else {
+                    "is not a regular file (a pipe, device or socket): the input is read by \
+                     offset, so write it to a file first"
+                        .into()
+                },
+            });
+        }
+    }
     let layout = match detect(path) {
         Format::Nrrd => nrrd::parse(path, ov)?,
         Format::MetaImage => metaimage::parse(path, ov)?,

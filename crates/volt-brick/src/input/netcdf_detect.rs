@@ -62,6 +62,10 @@ pub fn is_netcdf(path: &Path) -> bool {
 pub(crate) fn file_format(path: &Path) -> Option<&'static str> {
     use std::io::Read;
     let mut magic = [0u8; 8];
+    // Only regular files: opening a FIFO to peek at it would block until a writer comes.
+    if !std::fs::metadata(path).is_ok_and(|m| m.is_file()) {
+        return None;
+    }
     let f = std::fs::File::open(path).ok()?;
     f.take(8).read_exact(&mut magic).ok()?;
     match &magic {
