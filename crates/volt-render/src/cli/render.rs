@@ -64,7 +64,7 @@ pub struct Render {
     pub cache: Option<u64>,
     /// Uploads per frame (M).
     #[arg(long)]
-    pub uploads: Option<usize>,
+    pub uploads: Option<u32>,
     /// Refinement: converged per frame, or capped operations per frame.
     #[arg(long)]
     pub capped_ops: Option<usize>,
@@ -150,7 +150,7 @@ fn build_scene(r: &Render) -> anyhow::Result<Scene> {
         q.cache_mib = Some(c);
     }
     if let Some(u) = r.uploads {
-        q.uploads_per_frame = Some(u as u32);
+        q.uploads_per_frame = Some(u);
     }
     if r.capped_ops.is_some() {
         q.mode = RefinementMode::Capped;
