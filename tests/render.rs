@@ -70,10 +70,7 @@ fn single_frame_and_sequences() {
         assert_eq!(l["complete"], true);
         assert!(l["resident"].as_u64().unwrap() <= l["blocks"].as_u64().unwrap());
     }
-    assert!(dir
-        .path()
-        .join("seq/volt-render-provenance-0of1.json")
-        .exists());
+    assert!(dir.path().join("seq/f.provenance-0of1.json").exists());
     // existing frames are not overwritten by accident
     let e = render_err(&[
         s(&v),
@@ -590,7 +587,7 @@ fn resume_trusts_only_whole_frames_of_the_same_run() {
         "{e}"
     );
     // without the sidecar, a frame of another size is still not taken as done
-    std::fs::remove_file(dir.path().join("r/volt-render-provenance-0of1.json")).unwrap();
+    std::fs::remove_file(dir.path().join("r/f.provenance-0of1.json")).unwrap();
     let o = run("32x16", "3", &["--resume"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert_eq!(png_rgba(&f(0, "png")).0, 32);

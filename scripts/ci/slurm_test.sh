@@ -274,8 +274,8 @@ if wait_job "$id"; then
   check "render array: every frame byte-identical to the single-process render" \
     frames_identical "$work/run1" "$work/ref1" 12
   check "render array: a provenance file per shard" \
-    test -f "$work/run1/volt-render-provenance-0of4.json" -a -f "$work/run1/volt-render-provenance-1of4.json" \
-    -a -f "$work/run1/volt-render-provenance-2of4.json" -a -f "$work/run1/volt-render-provenance-3of4.json"
+    test -f "$work/run1/frame.provenance-0of4.json" -a -f "$work/run1/frame.provenance-1of4.json" \
+    -a -f "$work/run1/frame.provenance-2of4.json" -a -f "$work/run1/frame.provenance-3of4.json"
   shards_ok() {
     local t
     for t in 0 1 2 3; do

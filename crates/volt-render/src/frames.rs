@@ -277,6 +277,28 @@ pub fn parse_devices(s: &str, visible: usize) -> Result<Vec<usize>, FramesError>
     Ok(out)
 }
 
+/// The file name of the provenance sidecar of shard `index` of `count` for the frames of
+/// `pattern` (`-o`): `<name>.provenance-<i>of<N>.json`, where `<name>` is the frame file
+/// name up to its frame number (`frame_%04d.png` → `frame`), or its stem for one frame
+/// (`view.png` → `view`), so that renders of other patterns into one folder keep their own
+/// records; `volt-render` when that leaves nothing (`%04d.png`).
+pub fn provenance_file(pattern: &str, index: usize, count: usize) -> String {
+    let file = Path::new(pattern)
+        .file_name()
+        .map(|f| f.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let name = match file.find('%') {
+        Some(i) => &file[..i],
+        None => Path::new(&file)
+            .file_stem()
+            .and_then(|s| s.to_str())
+            .unwrap_or(""),
+    };
+    let name = name.trim_end_matches(['_', '-', '.', ' ']);
+    let name = if name.is_empty() { "volt-render" } else { name };
+    format!("{name}.provenance-{index}of{count}.json")
+}
+
 /// Whether `p` is a complete PNG frame of `width`×`height`: it decodes to the end (every
 /// chunk's CRC, the image data and IEND). Frames are written under a temporary name and
 /// renamed, but a file at the path may still come from elsewhere (a copy cut short, another
@@ -396,6 +418,30 @@ mod tests {
             count(2)
         );
         assert_eq!(q.next(), None);
+    }
+
+    #[test]
+    fn provenance_files_are_named_after_the_frames() {
+        assert_eq!(
+            provenance_file("out/frame_%04d.png", 0, 1),
+            "frame.provenance-0of1.json"
+        );
+        assert_eq!(
+            provenance_file("f-%03d.png", 2, 4),
+            "f.provenance-2of4.json"
+        );
+        assert_eq!(
+            provenance_file("view.png", 0, 1),
+            "view.provenance-0of1.json"
+        );
+        assert_eq!(
+            provenance_file("a/%04d.png", 0, 1),
+            "volt-render.provenance-0of1.json"
+        );
+        assert_ne!(
+            provenance_file("a_%04d.png", 0, 1),
+            provenance_file("b_%04d.png", 0, 1)
+        );
     }
 
     #[test]

@@ -415,15 +415,10 @@ impl Render {
             "scene_content": scene_content, "float_output": self.float_output,
         });
         let dir0 = pattern.path(mine.first().copied().unwrap_or(0));
+        let prov_name = frames::provenance_file(output, shard.index, shard.count);
         let prov_path = match dir0.parent().filter(|d| !d.as_os_str().is_empty()) {
-            Some(d) => d.join(format!(
-                "volt-render-provenance-{}of{}.json",
-                shard.index, shard.count
-            )),
-            None => PathBuf::from(format!(
-                "volt-render-provenance-{}of{}.json",
-                shard.index, shard.count
-            )),
+            Some(d) => d.join(&prov_name),
+            None => PathBuf::from(&prov_name),
         };
         if self.resume {
             // Frames of another run's settings must not be mixed in: refuse, naming them.
