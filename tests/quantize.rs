@@ -416,3 +416,37 @@ fn out_of_range_missing_code_is_refused() {
     std::fs::write(&same, with_missing_code_text(&bytes, "65535", "65535")).unwrap();
     brick_ok(&["verify", s(&same)]);
 }
+
+#[test]
+fn a_quantize_range_that_clamps_voxels_says_how_many() {
+    // A ramp 1.5 ..= 46.5 (voxel centres, x + y + z) quantised into [10, 20]: what lies
+    // outside is clamped, and the ingest says how much, where before only `info` showed it.
+    let dir = tempfile::tempdir().unwrap();
+    let f = dir.path().join("r.volt");
+    let run = |range: &str| {
+        brick_ok(&[
+            "synth",
+            "ramp",
+            "--dims",
+            "16,16,16",
+            "--dtype",
+            "f32",
+            "--quantize",
+            "u8",
+            "--quantize-range",
+            range,
+            "-o",
+            s(&f),
+            "--progress",
+            "never",
+            "--force",
+        ])
+    };
+    let e = String::from_utf8_lossy(&run("10,20").stderr).into_owned();
+    assert!(
+        e.contains("clamped") && e.contains("--quantize-range"),
+        "{e}"
+    );
+    let e = String::from_utf8_lossy(&run("0,50").stderr).into_owned();
+    assert!(!e.contains("clamped"), "nothing lies outside [0, 50]: {e}");
+}

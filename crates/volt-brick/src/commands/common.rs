@@ -236,6 +236,17 @@ pub fn run_ingest(
         })
         .with_context(|| format!("writing {}", out.display()))?;
     progress.finish();
+    // Clamping is what --quantize-range asks for, but a range that cuts off much of the data
+    // is usually a mistake that only `info` would reveal later.
+    let clamped = rep.meta.provenance.options["quantize"]["clamped_voxels"].as_u64();
+    if let Some(n) = clamped.filter(|&n| n > 0) {
+        let total: u64 = rep.meta.dims.iter().product();
+        eprintln!(
+            "volt-brick: warning: {n} voxels ({:.2} % of level 0) lay outside --quantize-range \
+             and were clamped to it",
+            100.0 * n as f64 / total.max(1) as f64
+        );
+    }
     let t = &rep.totals;
     eprintln!(
         "volt-brick: wrote {} ({}, {} levels, {} bricks: {} data, {} empty, {} constant) in {:.2} s",
