@@ -1106,6 +1106,9 @@ fn directories_and_pipes_as_inputs_are_named() {
     for cmd in ["info", "verify"] {
         let e = brick_err(&[cmd, s(&sub)]);
         assert!(e.contains("is a directory"), "{cmd}: {e}");
+        // Opening a FIFO would block until a writer came: refused before that.
+        let e = brick_err(&[cmd, s(&fifo)]);
+        assert!(e.contains("not a regular file"), "{cmd}: {e}");
     }
     let e = render_err(&[
         s(&sub),

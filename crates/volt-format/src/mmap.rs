@@ -19,10 +19,10 @@ pub struct MappedFile {
 impl MappedFile {
     /// Maps `path`. An empty file maps to an empty slice (mmap of length 0 is an error).
     pub fn open(path: &Path) -> Result<MappedFile> {
-        let f = File::open(path).map_err(|e| FormatError::io(path, e))?;
-        let meta = f.metadata().map_err(|e| FormatError::io(path, e))?;
         // Only a regular file can be mapped: a directory would fail with "No such device", a
-        // pipe or device would map nothing or block.
+        // pipe or device would map nothing, and opening a FIFO blocks until a writer comes, so
+        // this is asked before opening.
+        let meta = std::fs::metadata(path).map_err(|e| FormatError::io(path, e))?;
         if !meta.is_file() {
             let what = if meta.is_dir() {
                 "is a directory, not a file"
@@ -31,7 +31,8 @@ impl MappedFile {
             };
             return Err(FormatError::io(path, std::io::Error::other(what)));
         }
-        let len = meta.len();
+        let f = File::open(path).map_err(|e| FormatError::io(path, e))?;
+        let len = f.metadata().map_err(|e| FormatError::io(path, e))?.len();
         let map = if len == 0 {
             None
         } else {
