@@ -934,17 +934,20 @@ fn outputs_that_exist_are_inputs_links_or_not_files_are_handled() {
     std::fs::hard_link(&v, &hard).unwrap();
     let e = brick_err(&["extract", s(&v), "-o", s(&hard), "--force"]);
     assert!(e.contains("is the input"), "{e}");
-    let e = brick_err(&[
-        "ingest",
-        s(&raw),
-        "--dims",
-        "8,8,8",
-        "--dtype",
-        "f32",
-        "-o",
-        s(&raw),
-        "--force",
-    ]);
+    let ingest_into = |out: &Path| {
+        brick_err(&[
+            "ingest",
+            s(&raw),
+            "--dims",
+            "8,8,8",
+            "--dtype",
+            "f32",
+            "-o",
+            s(out),
+            "--force",
+        ])
+    };
+    let e = ingest_into(&raw);
     assert!(e.contains("is the input"), "{e}");
     assert_eq!(std::fs::read(&v).unwrap(), want);
     assert_eq!(std::fs::read(&raw).unwrap(), l0);
@@ -982,17 +985,7 @@ fn outputs_that_exist_are_inputs_links_or_not_files_are_handled() {
         .is_fifo());
     let sub = d.join("sub");
     std::fs::create_dir(&sub).unwrap();
-    let e = brick_err(&[
-        "ingest",
-        s(&raw),
-        "--dims",
-        "8,8,8",
-        "--dtype",
-        "f32",
-        "-o",
-        s(&sub),
-        "--force",
-    ]);
+    let e = ingest_into(&sub);
     assert!(e.contains("is a directory"), "{e}");
     let e = brick_err(&["synth", "ramp", "--dims", "8,8,8", "-o", s(&sub)]);
     assert!(e.contains("is a directory"), "{e}");

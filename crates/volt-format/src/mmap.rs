@@ -32,6 +32,8 @@ impl MappedFile {
             return Err(FormatError::io(path, std::io::Error::other(what)));
         }
         let f = File::open(path).map_err(|e| FormatError::io(path, e))?;
+        // The length of the file opened, not of the path asked about above: a rename in
+        // between must not make the mapping longer than the file.
         let len = f.metadata().map_err(|e| FormatError::io(path, e))?.len();
         let map = if len == 0 {
             None

@@ -32,7 +32,6 @@ struct State {
 /// Writes one `.volt` file under a temporary name; removed on drop unless finished.
 pub struct VoltWriter {
     file: File,
-    tmp: PathBuf,
     /// The path as given, for messages.
     path: PathBuf,
     out: Output,
@@ -63,18 +62,17 @@ impl VoltWriter {
     /// ([`Output::prepare`]).
     pub fn create(path: &Path, geometry: Geometry, stored: DType, overwrite: bool) -> Result<Self> {
         let out = Output::prepare(path, overwrite, &[])?;
-        let tmp = out.temp().to_path_buf();
+        let tmp = out.temp();
         let file = OpenOptions::new()
             .read(true)
             .write(true)
             .create(true)
             .truncate(true)
-            .open(&tmp)
-            .map_err(|e| FormatError::io(&tmp, e))?;
+            .open(tmp)
+            .map_err(|e| FormatError::io(tmp, e))?;
         let n = geometry.nodes.len();
         Ok(VoltWriter {
             file,
-            tmp,
             path: path.to_path_buf(),
             out,
             overwrite,
@@ -109,7 +107,7 @@ impl VoltWriter {
 
     /// The temporary path being written.
     pub fn temp_path(&self) -> &Path {
-        &self.tmp
+        self.out.temp()
     }
 
     /// Records brick `node`. `payload` holds the stored bytes for [`BrickKind::Data`]
@@ -207,7 +205,7 @@ impl VoltWriter {
                 let mut st = self.state.lock().expect("writer lock");
                 st.entries[node as usize] = None;
                 st.bytes_written -= len as u64;
-                return Err(FormatError::io(&self.tmp, e));
+                return Err(FormatError::io(self.out.temp(), e));
             }
         }
         Ok(())
@@ -298,7 +296,7 @@ impl VoltWriter {
         };
         let payload_bytes = st.bytes_written;
         drop(st);
-        let io = |e| FormatError::io(&self.tmp, e);
+        let io = |e| FormatError::io(self.out.temp(), e);
         // Padding between sections is written explicitly so that every byte is defined.
         let mut tail = vec![0u8; (file_len - payload_end) as usize];
         let put = |buf: &mut Vec<u8>, at: u64, b: &[u8]| {
@@ -337,7 +335,7 @@ impl VoltWriter {
 impl Drop for VoltWriter {
     fn drop(&mut self) {
         if !self.done {
-            let _ = std::fs::remove_file(&self.tmp);
+            let _ = std::fs::remove_file(self.out.temp());
         }
     }
 }

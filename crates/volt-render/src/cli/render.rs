@@ -340,23 +340,19 @@ impl Render {
                 );
             }
         }
-        for p in todo.iter().map(|&f| pattern.path(f)) {
+        let patterns: Vec<&OutputPattern> = std::iter::once(&pattern)
+            .chain(float_pattern.as_ref())
+            .collect();
+        for p in todo
+            .iter()
+            .flat_map(|&f| patterns.iter().map(move |pat| pat.path(f)))
+        {
             if let Some(dir) = p.parent().filter(|d| !d.as_os_str().is_empty()) {
                 std::fs::create_dir_all(dir)
                     .with_context(|| format!("creating output folder {}", dir.display()))?;
             }
             // A frame path that cannot be written (a directory, a device, the input) is an
             // error now, not after the first frame has rendered.
-            Output::prepare(&p, true, &[file.as_path()])?;
-        }
-        for p in todo
-            .iter()
-            .filter_map(|&f| float_pattern.as_ref().map(|fp| fp.path(f)))
-        {
-            if let Some(dir) = p.parent().filter(|d| !d.as_os_str().is_empty()) {
-                std::fs::create_dir_all(dir)
-                    .with_context(|| format!("creating output folder {}", dir.display()))?;
-            }
             Output::prepare(&p, true, &[file.as_path()])?;
         }
         let q = &resolved.quality;
