@@ -25,6 +25,17 @@ __device__ __forceinline__ float volt_below(float x) {
 // top of its fixed-point coordinates; 1/128 covers both with room.
 #define VOLT_WEIGHT_ZONE (1.0f / 128.0f)
 
+// Bits of the template parameter V of the sample path and of the segments march: variants
+// that the benchmark times against each other (RenderKernel); 0 everywhere else.
+// VOLT_V_NEAR: volt_sample's test for a sample near a texel plane as the distance to the nearest
+// texel centre, |c − rint(c)| < zone (one compare an axis; the cell's centre only on the rare
+// refetch) rather than fr < zone or fr > 1 − zone with fr = c − ⌊c⌋. The same decisions: both
+// differences are exact in f32 at these magnitudes, and 1 − fr < zone ⟺ fr > 1 − zone.
+// VOLT_V_PREFETCH: the march asks the L2 for a ray's next segment when it takes a leaf, so
+// the next take does not wait for DRAM while the whole warp waits on it.
+#define VOLT_V_NEAR 1u
+#define VOLT_V_PREFETCH 2u
+
 // The brick cache filtered at texel coordinate x, missing (NaN) when any corner of the sample's
 // interpolation cell is missing: the CPU's rule (cpu.rs `trilinear`: any NaN corner makes the
 // result NaN, whatever its weight). The texture unit drops a corner whose 8-bit weight is 0
@@ -36,10 +47,22 @@ __device__ __forceinline__ float volt_below(float x) {
 //
 // Whether the second fetch is needed depends on the coordinates only, not on the first fetch's
 // value (a NaN value stays NaN either way), so both can be in flight together.
+template <unsigned V = 0>
 __device__ __forceinline__ float volt_sample(bool check, cudaTextureObject_t bricks, float x,
                                              float y, float z) {
     const float v = tex3D<float>(bricks, x, y, z);
     if (!check) return v;
+    if (V & VOLT_V_NEAR) {
+        const float c[3] = {x - 0.5f, y - 0.5f, z - 0.5f};  // texel centres at integers
+        bool n[3];
+#pragma unroll
+        for (int a = 0; a < 3; ++a) n[a] = fabsf(c[a] - rintf(c[a])) < VOLT_WEIGHT_ZONE;
+        if (!(n[0] | n[1] | n[2])) return v;
+        const float px = n[0] ? floorf(c[0]) + 1.0f : x;
+        const float py = n[1] ? floorf(c[1]) + 1.0f : y;
+        const float pz = n[2] ? floorf(c[2]) + 1.0f : z;
+        return isnan(tex3D<float>(bricks, px, py, pz)) ? __int_as_float(0x7fc00000) : v;
+    }
     float p[3] = {x, y, z};
     bool near = false;
 #pragma unroll
@@ -142,6 +165,7 @@ __device__ __forceinline__ void volt_leaf_pos(const VoltLeafMarch& m, double kk,
 }
 
 // Sample kk of leaf m (one step of March::leaf). Returns true when the ray is finished.
+template <unsigned V = 0>
 __device__ __forceinline__ bool volt_leaf_sample(const VoltFrame& f, cudaTextureObject_t bricks,
                                                  cudaTextureObject_t lut, const float dir[3],
                                                  float dir_world, const VoltLeafMarch& m,
@@ -153,7 +177,7 @@ __device__ __forceinline__ bool volt_leaf_sample(const VoltFrame& f, cudaTexture
     float x[3];
     volt_leaf_pos(m, kk, x);
     volt_count(st, VOLT_STAT_SAMPLES);
-    const float v = volt_sample(m.check, bricks, x[0], x[1], x[2]);
+    const float v = volt_sample<V>(m.check, bricks, x[0], x[1], x[2]);
     float rgba[4];
     bool is_missing;
     if (isnan(v)) {
@@ -177,14 +201,14 @@ __device__ __forceinline__ bool volt_leaf_sample(const VoltFrame& f, cudaTexture
     if ((f.flags & VOLT_FLAG_SHADING) && !is_missing) {
         // ±1 voxel of the leaf's level; per level-0 voxel that is 2·2^s apart.
         const unsigned int level = m.level;
-        const float gx = (volt_sample(m.check, bricks, x[0] + 1.0f, x[1], x[2]) -
-                          volt_sample(m.check, bricks, x[0] - 1.0f, x[1], x[2])) *
+        const float gx = (volt_sample<V>(m.check, bricks, x[0] + 1.0f, x[1], x[2]) -
+                          volt_sample<V>(m.check, bricks, x[0] - 1.0f, x[1], x[2])) *
                          (float)(0.5 * f.inv_scale[level][0]);
-        const float gy = (volt_sample(m.check, bricks, x[0], x[1] + 1.0f, x[2]) -
-                          volt_sample(m.check, bricks, x[0], x[1] - 1.0f, x[2])) *
+        const float gy = (volt_sample<V>(m.check, bricks, x[0], x[1] + 1.0f, x[2]) -
+                          volt_sample<V>(m.check, bricks, x[0], x[1] - 1.0f, x[2])) *
                          (float)(0.5 * f.inv_scale[level][1]);
-        const float gz = (volt_sample(m.check, bricks, x[0], x[1], x[2] + 1.0f) -
-                          volt_sample(m.check, bricks, x[0], x[1], x[2] - 1.0f)) *
+        const float gz = (volt_sample<V>(m.check, bricks, x[0], x[1], x[2] + 1.0f) -
+                          volt_sample<V>(m.check, bricks, x[0], x[1], x[2] - 1.0f)) *
                          (float)(0.5 * f.inv_scale[level][2]);
         const float grad[3] = {gx, gy, gz};
         volt_shade(f, grad, dir, dir_world, rgb);
@@ -343,6 +367,16 @@ __device__ __forceinline__ unsigned int volt_warp_min(unsigned int v) {
 #else
     (void)v;
     return 0u;
+#endif
+}
+
+// Asks the L2 for the 32-byte sector at p (a hint: no register waits for it). Nothing in the
+// host emulation.
+__device__ __forceinline__ void volt_prefetch_l2(const void* p) {
+#ifdef VOLT_HOST_EMULATION
+    (void)p;
+#else
+    asm volatile("prefetch.global.L2 [%0];" ::"l"(p));
 #endif
 }
 
@@ -794,6 +828,7 @@ __device__ __forceinline__ void volt_seg_take(const VoltFrame& f, const VoltRay&
 // Registers are what this kernel is for, so what is needed only at the ray's end is read
 // again there rather than carried: the tail's counts, and the counts of the segment the ray
 // ended in.
+template <unsigned V>
 __device__ bool volt_cast_segments(const VoltFrame& f, cudaTextureObject_t bricks,
                                    cudaTextureObject_t lut, double o[3], double d[3],
                                    const VoltSeg* __restrict__ seg,
@@ -816,6 +851,7 @@ __device__ bool volt_cast_segments(const VoltFrame& f, cudaTextureObject_t brick
         count_level = level;
         volt_seg_take(f, r, o, seg[0], count, count_level, acc, m);
         next = 1;
+        if ((V & VOLT_V_PREFETCH) && n_segs > 1) volt_prefetch_l2(seg + stride);
     }
     while (!walked) {
         if (!(m.k < m.k_hi)) {
@@ -825,6 +861,7 @@ __device__ bool volt_cast_segments(const VoltFrame& f, cudaTextureObject_t brick
             }
             volt_seg_take(f, r, o, seg[(size_t)next * stride], count, count_level, acc, m);
             next += 1;
+            if ((V & VOLT_V_PREFETCH) && next < n_segs) volt_prefetch_l2(seg + (size_t)next * stride);
         }
         // Samples left: at least one (k_hi − k < 2^32: both are u32 in the segment). The
         // warp's minimum is at least one too on the GPU; the host emulation's may be 0
@@ -835,7 +872,7 @@ __device__ bool volt_cast_segments(const VoltFrame& f, cudaTextureObject_t brick
         for (unsigned int i = 0; i < n; ++i) {
             const double kk = m.k;
             m.k += 1.0;
-            if (volt_leaf_sample(f, bricks, lut, r.dir, r.dir_world, m, kk, acc, st)) {
+            if (volt_leaf_sample<V>(f, bricks, lut, r.dir, r.dir_world, m, kk, acc, st)) {
                 done = true;
                 break;
             }
@@ -857,6 +894,7 @@ __device__ bool volt_cast_segments(const VoltFrame& f, cudaTextureObject_t brick
 }
 
 // The march of the rays the walk wrote segments for; the others are left to volt_seg_fallback.
+template <unsigned V>
 __device__ __forceinline__ void volt_seg_march_body(
     const VoltFrame* __restrict__ frame, cudaTextureObject_t bricks, cudaTextureObject_t lut,
     const VoltSeg* __restrict__ segs, const VoltSegTail* __restrict__ tails,
@@ -877,7 +915,7 @@ __device__ __forceinline__ void volt_seg_march_body(
             VoltAccum acc;
             volt_accum_init(acc, 0.0);
             const bool hit =
-                volt_cast_segments(f, bricks, lut, o, d, segs + ray, tails + ray, rays, n_segs, acc, st);
+                volt_cast_segments<V>(f, bricks, lut, o, d, segs + ray, tails + ray, rays, n_segs, acc, st);
             out[ray] = volt_finish(f, acc, hit, st);
         }
     }
@@ -891,10 +929,20 @@ __device__ __forceinline__ void volt_seg_march_body(
         const VoltSeg *__restrict__ segs, const VoltSegTail *__restrict__ tails,               \
         float4 *__restrict__ out, unsigned long long *__restrict__ stats
 extern "C" __global__ void __launch_bounds__(128) volt_seg_march(VOLT_SEG_MARCH_ARGS) {
-    volt_seg_march_body(frame, bricks, lut, segs, tails, out, stats);
+    volt_seg_march_body<0>(frame, bricks, lut, segs, tails, out, stats);
 }
 extern "C" __global__ void __launch_bounds__(128, 6) volt_seg_march_r80(VOLT_SEG_MARCH_ARGS) {
-    volt_seg_march_body(frame, bricks, lut, segs, tails, out, stats);
+    volt_seg_march_body<0>(frame, bricks, lut, segs, tails, out, stats);
+}
+// volt_seg_march_r80 with the variants of VOLT_V_NEAR and VOLT_V_PREFETCH.
+extern "C" __global__ void __launch_bounds__(128, 6) volt_seg_march_r80_near(VOLT_SEG_MARCH_ARGS) {
+    volt_seg_march_body<VOLT_V_NEAR>(frame, bricks, lut, segs, tails, out, stats);
+}
+extern "C" __global__ void __launch_bounds__(128, 6) volt_seg_march_r80_pf(VOLT_SEG_MARCH_ARGS) {
+    volt_seg_march_body<VOLT_V_PREFETCH>(frame, bricks, lut, segs, tails, out, stats);
+}
+extern "C" __global__ void __launch_bounds__(128, 6) volt_seg_march_r80_near_pf(VOLT_SEG_MARCH_ARGS) {
+    volt_seg_march_body<VOLT_V_NEAR | VOLT_V_PREFETCH>(frame, bricks, lut, segs, tails, out, stats);
 }
 
 // The rays listed in fallback[0 .. *fallback_n) by the walk, with volt_cast_ahead (8 leaves
@@ -1006,14 +1054,15 @@ extern "C" __global__ void volt_find_leaves(const VoltFrame* __restrict__ frame,
 }
 
 // Self-test probe of the texture unit: the brick cache filtered at n texel coordinates, by
-// the texture unit alone (out[2i]) and as the renderer samples it (out[2i + 1]: volt_sample
-// with the missing-voxel check on).
+// the texture unit alone (out[3i]) and as the renderer samples it (volt_sample with the
+// missing-voxel check on: out[3i + 1], and with VOLT_V_NEAR's test, out[3i + 2]).
 extern "C" __global__ void volt_probe_texture(cudaTextureObject_t tex,
                                               const float* __restrict__ coords, unsigned int n,
                                               float* __restrict__ out) {
     const unsigned int i = blockIdx.x * blockDim.x + threadIdx.x;
     if (i >= n) return;
     const float x = coords[3 * i], y = coords[3 * i + 1], z = coords[3 * i + 2];
-    out[2 * i] = tex3D<float>(tex, x, y, z);
-    out[2 * i + 1] = volt_sample(true, tex, x, y, z);
+    out[3 * i] = tex3D<float>(tex, x, y, z);
+    out[3 * i + 1] = volt_sample(true, tex, x, y, z);
+    out[3 * i + 2] = volt_sample<VOLT_V_NEAR>(true, tex, x, y, z);
 }
