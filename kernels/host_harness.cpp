@@ -10,7 +10,7 @@
 // image.bin (width·height float4) and stats.bin (VOLT_NUM_STATS u64). pager reads
 // staging.bin and queue.bin and writes array.bin (the ax·ay·az array after paging into zeros).
 // `probe ax ay az n eight_bit` reads volume.bin and coords.bin (n texel coordinates) and
-// writes probe.bin (volt_probe_texture's 3n floats). `leaves 0 0 0 n 0` reads frame.bin, pt.bin
+// writes probe.bin (volt_probe_texture's 2n floats). `leaves 0 0 0 n 0` reads frame.bin, pt.bin
 // and points.bin (n level-0 points) and writes leaves.bin (volt_find_leaves' 2n uint4).
 #include "host_emu.h"
 
@@ -119,7 +119,7 @@ int main(int argc, char** argv) {
         std::vector<float> coords = load<float>(dir + "/coords.bin");
         if (coords.size() != 3 * (size_t)n) return 8;
         const cudaTextureObject_t vtex = emu_register(volume.data(), ax, ay, az, 1);
-        std::vector<float> out(3 * (size_t)n);
+        std::vector<float> out(2 * (size_t)n);
         blockDim = {1, 1, 1};
         threadIdx = {0, 0, 0};
         for (unsigned i = 0; i < n; ++i) {
@@ -145,7 +145,7 @@ int main(int argc, char** argv) {
     const cudaTextureObject_t ltex = emu_register(lut.data(), a4, 1, 1, 4);
     std::vector<unsigned> pt;
     const bool segments =
-        k == "render_segments" || k == "render_segments3" || k == "render_segments_near_pf";
+        k == "render_segments" || k == "render_segments3" || k == "render_segments_flat_pf";
     if (k == "render" || k == "render_ahead_run" || k == "render_ahead4_run" ||
         k == "render_split" || segments)
         pt = load<unsigned>(dir + "/pt.bin");
@@ -179,8 +179,8 @@ int main(int argc, char** argv) {
                           &fallback_n, cap);
         });
         each_thread([&] {
-            if (k == "render_segments_near_pf")
-                volt_seg_march_r80_near_pf(&frame, vtex, ltex, segs.data(), tails.data(),
+            if (k == "render_segments_flat_pf")
+                volt_seg_march_r80_flat_pf(&frame, vtex, ltex, segs.data(), tails.data(),
                                            out.data(), stats);
             else
                 volt_seg_march(&frame, vtex, ltex, segs.data(), tails.data(), out.data(), stats);

@@ -25,17 +25,6 @@ __device__ __forceinline__ float volt_below(float x) {
 // top of its fixed-point coordinates; 1/128 covers both with room.
 #define VOLT_WEIGHT_ZONE (1.0f / 128.0f)
 
-// Bits of the template parameter V of the sample path and of the segments march: variants
-// that the benchmark times against each other (RenderKernel); 0 everywhere else.
-// VOLT_V_NEAR: volt_sample's test for a sample near a texel plane as the distance to the nearest
-// texel centre, |c − rint(c)| < zone (one compare an axis; the cell's centre only on the rare
-// refetch) rather than fr < zone or fr > 1 − zone with fr = c − ⌊c⌋. The same decisions: both
-// differences are exact in f32 at these magnitudes, and 1 − fr < zone ⟺ fr > 1 − zone.
-// VOLT_V_PREFETCH: the march asks the L2 for a ray's next segment when it takes a leaf, so
-// the next take does not wait for DRAM while the whole warp waits on it.
-#define VOLT_V_NEAR 1u
-#define VOLT_V_PREFETCH 2u
-
 // The brick cache filtered at texel coordinate x, missing (NaN) when any corner of the sample's
 // interpolation cell is missing: the CPU's rule (cpu.rs `trilinear`: any NaN corner makes the
 // result NaN, whatever its weight). The texture unit drops a corner whose 8-bit weight is 0
@@ -47,22 +36,10 @@ __device__ __forceinline__ float volt_below(float x) {
 //
 // Whether the second fetch is needed depends on the coordinates only, not on the first fetch's
 // value (a NaN value stays NaN either way), so both can be in flight together.
-template <unsigned V = 0>
 __device__ __forceinline__ float volt_sample(bool check, cudaTextureObject_t bricks, float x,
                                              float y, float z) {
     const float v = tex3D<float>(bricks, x, y, z);
     if (!check) return v;
-    if (V & VOLT_V_NEAR) {
-        const float c[3] = {x - 0.5f, y - 0.5f, z - 0.5f};  // texel centres at integers
-        bool n[3];
-#pragma unroll
-        for (int a = 0; a < 3; ++a) n[a] = fabsf(c[a] - rintf(c[a])) < VOLT_WEIGHT_ZONE;
-        if (!(n[0] | n[1] | n[2])) return v;
-        const float px = n[0] ? floorf(c[0]) + 1.0f : x;
-        const float py = n[1] ? floorf(c[1]) + 1.0f : y;
-        const float pz = n[2] ? floorf(c[2]) + 1.0f : z;
-        return isnan(tex3D<float>(bricks, px, py, pz)) ? __int_as_float(0x7fc00000) : v;
-    }
     float p[3] = {x, y, z};
     bool near = false;
 #pragma unroll
@@ -165,7 +142,6 @@ __device__ __forceinline__ void volt_leaf_pos(const VoltLeafMarch& m, double kk,
 }
 
 // Sample kk of leaf m (one step of March::leaf). Returns true when the ray is finished.
-template <unsigned V = 0>
 __device__ __forceinline__ bool volt_leaf_sample(const VoltFrame& f, cudaTextureObject_t bricks,
                                                  cudaTextureObject_t lut, const float dir[3],
                                                  float dir_world, const VoltLeafMarch& m,
@@ -177,7 +153,7 @@ __device__ __forceinline__ bool volt_leaf_sample(const VoltFrame& f, cudaTexture
     float x[3];
     volt_leaf_pos(m, kk, x);
     volt_count(st, VOLT_STAT_SAMPLES);
-    const float v = volt_sample<V>(m.check, bricks, x[0], x[1], x[2]);
+    const float v = volt_sample(m.check, bricks, x[0], x[1], x[2]);
     float rgba[4];
     bool is_missing;
     if (isnan(v)) {
@@ -201,14 +177,14 @@ __device__ __forceinline__ bool volt_leaf_sample(const VoltFrame& f, cudaTexture
     if ((f.flags & VOLT_FLAG_SHADING) && !is_missing) {
         // ±1 voxel of the leaf's level; per level-0 voxel that is 2·2^s apart.
         const unsigned int level = m.level;
-        const float gx = (volt_sample<V>(m.check, bricks, x[0] + 1.0f, x[1], x[2]) -
-                          volt_sample<V>(m.check, bricks, x[0] - 1.0f, x[1], x[2])) *
+        const float gx = (volt_sample(m.check, bricks, x[0] + 1.0f, x[1], x[2]) -
+                          volt_sample(m.check, bricks, x[0] - 1.0f, x[1], x[2])) *
                          (float)(0.5 * f.inv_scale[level][0]);
-        const float gy = (volt_sample<V>(m.check, bricks, x[0], x[1] + 1.0f, x[2]) -
-                          volt_sample<V>(m.check, bricks, x[0], x[1] - 1.0f, x[2])) *
+        const float gy = (volt_sample(m.check, bricks, x[0], x[1] + 1.0f, x[2]) -
+                          volt_sample(m.check, bricks, x[0], x[1] - 1.0f, x[2])) *
                          (float)(0.5 * f.inv_scale[level][1]);
-        const float gz = (volt_sample<V>(m.check, bricks, x[0], x[1], x[2] + 1.0f) -
-                          volt_sample<V>(m.check, bricks, x[0], x[1], x[2] - 1.0f)) *
+        const float gz = (volt_sample(m.check, bricks, x[0], x[1], x[2] + 1.0f) -
+                          volt_sample(m.check, bricks, x[0], x[1], x[2] - 1.0f)) *
                          (float)(0.5 * f.inv_scale[level][2]);
         const float grad[3] = {gx, gy, gz};
         volt_shade(f, grad, dir, dir_world, rgb);
@@ -819,6 +795,16 @@ __device__ __forceinline__ void volt_seg_take(const VoltFrame& f, const VoltRay&
     volt_leaf_base(f, o, leaf, m.base);
 }
 
+// Bits of the segments march's template parameter V: variants that the benchmark times
+// against each other (RenderKernel); the same pixels and counts with any of them.
+// VOLT_V_PREFETCH: a take asks the L2 for the ray's segment after the one it takes, so that the
+// next take, which the whole warp waits for, does not wait on DRAM.
+// VOLT_V_FLAT: one sample an iteration, each lane taking its next leaf where its own ends,
+// instead of runs of the warp's minimum of samples left (where any lane's leaf end cuts every
+// lane's run, and leaves that end at different samples make runs of one or two).
+#define VOLT_V_PREFETCH 1u
+#define VOLT_V_FLAT 2u
+
 // volt_cast_ahead's march over the segments the walk wrote (`seg` = segs + ray, `stride` =
 // rays): a used-up leaf takes the next segment instead of the next queue entry, and there is
 // no refill. So every lane that goes on past the take has samples left, and each iteration is
@@ -867,12 +853,12 @@ __device__ bool volt_cast_segments(const VoltFrame& f, cudaTextureObject_t brick
         // warp's minimum is at least one too on the GPU; the host emulation's may be 0
         // (volt_warp_min), and then this lane takes one.
         const unsigned int left = (unsigned int)(m.k_hi - m.k);
-        const unsigned int n = max(volt_warp_min(left), 1u);
+        const unsigned int n = (V & VOLT_V_FLAT) ? 1u : max(volt_warp_min(left), 1u);
         bool done = false;
         for (unsigned int i = 0; i < n; ++i) {
             const double kk = m.k;
             m.k += 1.0;
-            if (volt_leaf_sample<V>(f, bricks, lut, r.dir, r.dir_world, m, kk, acc, st)) {
+            if (volt_leaf_sample(f, bricks, lut, r.dir, r.dir_world, m, kk, acc, st)) {
                 done = true;
                 break;
             }
@@ -934,15 +920,15 @@ extern "C" __global__ void __launch_bounds__(128) volt_seg_march(VOLT_SEG_MARCH_
 extern "C" __global__ void __launch_bounds__(128, 6) volt_seg_march_r80(VOLT_SEG_MARCH_ARGS) {
     volt_seg_march_body<0>(frame, bricks, lut, segs, tails, out, stats);
 }
-// volt_seg_march_r80 with the variants of VOLT_V_NEAR and VOLT_V_PREFETCH.
-extern "C" __global__ void __launch_bounds__(128, 6) volt_seg_march_r80_near(VOLT_SEG_MARCH_ARGS) {
-    volt_seg_march_body<VOLT_V_NEAR>(frame, bricks, lut, segs, tails, out, stats);
-}
+// volt_seg_march_r80 with the variants of VOLT_V_PREFETCH and VOLT_V_FLAT.
 extern "C" __global__ void __launch_bounds__(128, 6) volt_seg_march_r80_pf(VOLT_SEG_MARCH_ARGS) {
     volt_seg_march_body<VOLT_V_PREFETCH>(frame, bricks, lut, segs, tails, out, stats);
 }
-extern "C" __global__ void __launch_bounds__(128, 6) volt_seg_march_r80_near_pf(VOLT_SEG_MARCH_ARGS) {
-    volt_seg_march_body<VOLT_V_NEAR | VOLT_V_PREFETCH>(frame, bricks, lut, segs, tails, out, stats);
+extern "C" __global__ void __launch_bounds__(128, 6) volt_seg_march_r80_flat(VOLT_SEG_MARCH_ARGS) {
+    volt_seg_march_body<VOLT_V_FLAT>(frame, bricks, lut, segs, tails, out, stats);
+}
+extern "C" __global__ void __launch_bounds__(128, 6) volt_seg_march_r80_flat_pf(VOLT_SEG_MARCH_ARGS) {
+    volt_seg_march_body<VOLT_V_FLAT | VOLT_V_PREFETCH>(frame, bricks, lut, segs, tails, out, stats);
 }
 
 // The rays listed in fallback[0 .. *fallback_n) by the walk, with volt_cast_ahead (8 leaves
@@ -1054,15 +1040,14 @@ extern "C" __global__ void volt_find_leaves(const VoltFrame* __restrict__ frame,
 }
 
 // Self-test probe of the texture unit: the brick cache filtered at n texel coordinates, by
-// the texture unit alone (out[3i]) and as the renderer samples it (volt_sample with the
-// missing-voxel check on: out[3i + 1], and with VOLT_V_NEAR's test, out[3i + 2]).
+// the texture unit alone (out[2i]) and as the renderer samples it (out[2i + 1]: volt_sample
+// with the missing-voxel check on).
 extern "C" __global__ void volt_probe_texture(cudaTextureObject_t tex,
                                               const float* __restrict__ coords, unsigned int n,
                                               float* __restrict__ out) {
     const unsigned int i = blockIdx.x * blockDim.x + threadIdx.x;
     if (i >= n) return;
     const float x = coords[3 * i], y = coords[3 * i + 1], z = coords[3 * i + 2];
-    out[3 * i] = tex3D<float>(tex, x, y, z);
-    out[3 * i + 1] = volt_sample(true, tex, x, y, z);
-    out[3 * i + 2] = volt_sample<VOLT_V_NEAR>(true, tex, x, y, z);
+    out[2 * i] = tex3D<float>(tex, x, y, z);
+    out[2 * i + 1] = volt_sample(true, tex, x, y, z);
 }

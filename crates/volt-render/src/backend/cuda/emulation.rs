@@ -207,9 +207,9 @@ mod tests {
         )
     }
 
-    /// Emulated `volt_probe_texture`: (texture unit alone, renderer's `volt_sample`, the same
-    /// with `VOLT_V_NEAR`) per texel coordinate of an `ext` array.
-    fn probe(exe: &Path, array: &[f32], ext: [u32; 3], coords: &[[f32; 3]]) -> Vec<[f32; 3]> {
+    /// Emulated `volt_probe_texture`: (texture unit alone, renderer's `volt_sample`) per
+    /// texel coordinate of an `ext` array.
+    fn probe(exe: &Path, array: &[f32], ext: [u32; 3], coords: &[[f32; 3]]) -> Vec<[f32; 2]> {
         let dir = tempfile::tempdir().unwrap();
         let d = dir.path();
         write(d, "volume.bin", bytemuck::cast_slice(array));
@@ -227,8 +227,8 @@ mod tests {
         .unwrap();
         run(exe, d);
         f32s(&std::fs::read(d.join("probe.bin")).unwrap())
-            .chunks_exact(3)
-            .map(|p| [p[0], p[1], p[2]])
+            .chunks_exact(2)
+            .map(|p| [p[0], p[1]])
             .collect()
     }
 
@@ -261,81 +261,12 @@ mod tests {
         let got = probe(exe, &a, ext, &coords);
         for ((u, cpu), g) in cases.iter().zip(&got) {
             assert_eq!(g[1].is_nan(), *cpu, "volt_sample at u = {u:?}: {g:?}");
-            assert_eq!(
-                g[2].to_bits(),
-                g[1].to_bits(),
-                "VOLT_V_NEAR at u = {u:?}: {g:?}"
-            );
             if !cpu {
                 assert_eq!(g[0], g[1], "no change where the cell has no NaN: {u:?}");
             }
         }
         // the texture unit alone drops the zero-weight corner at the voxel centre
         assert!(!got[0][0].is_nan() && !got[1][0].is_nan() && got[3][0].is_nan());
-    }
-
-    /// `VOLT_V_NEAR`'s test (distance to the nearest texel centre) decides as `volt_sample`'s
-    /// (fraction below the zone or above 1 − zone): the same result at texel centres, half-way
-    /// between them, within 8-bit weight rounding of either corner (where a test of one side
-    /// only, or of the wrong axis, misses a NaN corner) and within float steps of the zone's
-    /// edges, over an array with scattered NaNs.
-    #[test]
-    fn emulated_near_test_decides_as_the_fraction_test() {
-        let exe = need_harness!();
-        let ext = [9u32, 7, 5];
-        let n = (ext[0] * ext[1] * ext[2]) as usize;
-        let a: Vec<f32> = (0..n)
-            .map(|i| {
-                if i % 7 == 3 {
-                    f32::NAN
-                } else {
-                    (i as f32 * 0.37).sin()
-                }
-            })
-            .collect();
-        let zone = 1.0f32 / 128.0;
-        // texel centres, half-way, and within 8-bit weight rounding of either corner (where
-        // the texture alone drops a NaN corner)
-        let mut offsets = vec![
-            0.0f32,
-            0.5,
-            0.25,
-            1e-3,
-            1.0 / 300.0,
-            0.999,
-            1.0 - 1.0 / 300.0,
-        ];
-        for e in [zone, 1.0 - zone] {
-            let mut x = e;
-            for _ in 0..3 {
-                x = f32::from_bits(x.to_bits() - 1);
-            }
-            for _ in 0..7 {
-                offsets.push(x);
-                x = f32::from_bits(x.to_bits() + 1);
-            }
-        }
-        let mut coords = Vec::new();
-        for (i, &f) in offsets.iter().enumerate() {
-            for cell in [0u32, 3, 5] {
-                // texel centres at c = x − 0.5 integer: fraction f of cell `cell` on one axis
-                let c = cell as f32 + f + 0.5;
-                let other = 1.0 + 0.5 + 0.13 * (i % 5) as f32;
-                coords.push([c, other, 2.5]);
-                coords.push([other, c.min(6.9), 1.7]);
-                coords.push([3.2, 2.6, c.min(4.9)]);
-                coords.push([c, c.min(6.9), c.min(4.9)]);
-            }
-        }
-        let got = probe(exe, &a, ext, &coords);
-        let mut refetched = 0;
-        for (x, g) in coords.iter().zip(&got) {
-            let same = (g[1].is_nan() && g[2].is_nan()) || g[1].to_bits() == g[2].to_bits();
-            assert!(same, "VOLT_V_NEAR differs at {x:?}: {g:?}");
-            refetched += usize::from(g[1].is_nan() != g[0].is_nan());
-        }
-        // the refetch path ran (a NaN corner that the texture alone dropped), so it is compared
-        assert!(refetched > 0, "no probe took the refetch");
     }
 
     const MAX_GRID: [u32; 3] = [256, 256, MAX_BLOCKS[2]];
@@ -349,15 +280,15 @@ mod tests {
     /// default's.
     /// `render_segments` is the walk and the march in two kernels (every ray here within its
     /// cap), `render_segments3` the same with 3 segments a ray, so that many rays take its
-    /// fallback kernel (the tests that run it fail if none does); `render_segments_near_pf`
-    /// the march with both of its variant bits (`VOLT_V_NEAR`, `VOLT_V_PREFETCH`).
+    /// fallback kernel (the tests that run it fail if none does); `render_segments_flat_pf`
+    /// the march with both of its variant bits (`VOLT_V_FLAT`, `VOLT_V_PREFETCH`).
     const VARIANTS: [&str; 6] = [
         "render_ahead_run",
         "render_ahead4_run",
         "render_split",
         "render_segments",
         "render_segments3",
-        "render_segments_near_pf",
+        "render_segments_flat_pf",
     ];
 
     /// Every parity scene of the self-test: exact filter weights must match the CPU to float

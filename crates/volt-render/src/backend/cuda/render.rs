@@ -388,14 +388,14 @@ pub enum RenderKernel {
     Segments,
     /// `Segments` with the march at most 80 registers (`volt_seg_march_r80`).
     SegmentsRegs80,
-    /// `SegmentsRegs80` with the missing-voxel check's near-plane test as one compare an axis
-    /// (kernels/render.cu `VOLT_V_NEAR`; the same decisions) (`volt_seg_march_r80_near`).
-    SegmentsNear,
     /// `SegmentsRegs80` asking the L2 for a ray's next segment as it takes a leaf
-    /// (`VOLT_V_PREFETCH`) (`volt_seg_march_r80_pf`).
+    /// (kernels/render.cu `VOLT_V_PREFETCH`) (`volt_seg_march_r80_pf`).
     SegmentsPrefetch,
-    /// Both (`volt_seg_march_r80_near_pf`).
-    SegmentsNearPrefetch,
+    /// `SegmentsRegs80` with one sample an iteration, each lane taking its next leaf where
+    /// its own ends, instead of warp-wide runs (`VOLT_V_FLAT`) (`volt_seg_march_r80_flat`).
+    SegmentsFlat,
+    /// Both (`volt_seg_march_r80_flat_pf`).
+    SegmentsFlatPrefetch,
 }
 
 /// The device time (ms) of each of `repeats` calls of `launch`, between events on the render
@@ -440,9 +440,9 @@ impl RenderKernel {
         RenderKernel::SplitRegs96,
         RenderKernel::SplitRegs80,
         RenderKernel::Segments,
-        RenderKernel::SegmentsNear,
         RenderKernel::SegmentsPrefetch,
-        RenderKernel::SegmentsNearPrefetch,
+        RenderKernel::SegmentsFlat,
+        RenderKernel::SegmentsFlatPrefetch,
     ];
 
     /// The variant used unless `VOLT_RENDER_KERNEL` names another: the fastest kernel in every
@@ -463,9 +463,9 @@ impl RenderKernel {
             RenderKernel::SplitRegs80 => "split-r80",
             RenderKernel::Segments => "segments",
             RenderKernel::SegmentsRegs80 => "segments-r80",
-            RenderKernel::SegmentsNear => "segments-near",
             RenderKernel::SegmentsPrefetch => "segments-pf",
-            RenderKernel::SegmentsNearPrefetch => "segments-near-pf",
+            RenderKernel::SegmentsFlat => "segments-flat",
+            RenderKernel::SegmentsFlatPrefetch => "segments-flat-pf",
         }
     }
 
@@ -480,9 +480,9 @@ impl RenderKernel {
             RenderKernel::SplitRegs80 => "volt_render_split_r80",
             RenderKernel::Segments => "volt_seg_march",
             RenderKernel::SegmentsRegs80 => "volt_seg_march_r80",
-            RenderKernel::SegmentsNear => "volt_seg_march_r80_near",
             RenderKernel::SegmentsPrefetch => "volt_seg_march_r80_pf",
-            RenderKernel::SegmentsNearPrefetch => "volt_seg_march_r80_near_pf",
+            RenderKernel::SegmentsFlat => "volt_seg_march_r80_flat",
+            RenderKernel::SegmentsFlatPrefetch => "volt_seg_march_r80_flat_pf",
         }
     }
 
@@ -492,9 +492,9 @@ impl RenderKernel {
             self,
             RenderKernel::Segments
                 | RenderKernel::SegmentsRegs80
-                | RenderKernel::SegmentsNear
                 | RenderKernel::SegmentsPrefetch
-                | RenderKernel::SegmentsNearPrefetch
+                | RenderKernel::SegmentsFlat
+                | RenderKernel::SegmentsFlatPrefetch
         )
     }
 
@@ -1211,13 +1211,11 @@ impl Renderer {
 
 /// Samples the brick cache's texture at texel coordinates `coords` (hardware trilinear): the
 /// self-test's check of the filtering against the CPU's interpolation and of NaN propagation.
-/// Per coordinate: the texture unit alone, `volt_sample` with the missing-voxel check, and
-/// the same with kernels/render.cu's `VOLT_V_NEAR` test.
 pub fn probe_texture(
     gpu: &Gpu,
     cache: &BrickCache,
     coords: &[[f32; 3]],
-) -> Result<Vec<[f32; 3]>, CudaError> {
+) -> Result<Vec<[f32; 2]>, CudaError> {
     let flat: Vec<f32> = coords.iter().flatten().copied().collect();
     let c = gpu
         .stream
@@ -1225,14 +1223,14 @@ pub fn probe_texture(
         .map_err(|e| driver_err("uploading coordinates", e))?;
     let mut out = gpu
         .stream
-        .alloc_zeros::<f32>(3 * coords.len().max(1))
+        .alloc_zeros::<f32>(2 * coords.len().max(1))
         .map_err(|e| driver_err("allocating probes", e))?;
     let n = coords.len() as u32;
     let tex = cache.texture();
     let mut l = gpu.stream.launch_builder(&gpu.kernels.probe_texture);
     l.arg(&tex).arg(&c).arg(&n).arg(&mut out);
     // SAFETY: arguments match `volt_probe_texture(cudaTextureObject_t, const float*,
-    // unsigned, float*)`; `c` holds 3n floats and `out` 3n.
+    // unsigned, float*)`; `c` holds 3n floats and `out` 2n.
     unsafe { l.launch(LaunchConfig::for_num_elems(n.max(1))) }
         .map_err(|e| launch_err("volt_probe_texture", e))?;
     let v = gpu
@@ -1240,9 +1238,9 @@ pub fn probe_texture(
         .clone_dtoh(&out)
         .map_err(|e| driver_err("reading probes", e))?;
     gpu.synchronize()?;
-    Ok(v.chunks_exact(3)
+    Ok(v.chunks_exact(2)
         .take(coords.len())
-        .map(|p| [p[0], p[1], p[2]])
+        .map(|p| [p[0], p[1]])
         .collect())
 }
 
