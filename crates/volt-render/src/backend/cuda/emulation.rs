@@ -80,13 +80,15 @@ mod tests {
     }
 
     thread_local! {
-        /// Rays `render_segments3` left to its fallback kernel in this test's emulations (the
-        /// harness's fallback.bin), so that a test can check both paths ran.
-        static FALLBACK_RAYS: std::cell::Cell<u64> = const { std::cell::Cell::new(0) };
+        /// Rays `render_segments3` and `render_fused3` left to their fallback kernel in this
+        /// test's emulations (the harness's fallback.bin), so that a test can check that both
+        /// paths ran with each.
+        static FALLBACK_RAYS: std::cell::Cell<[u64; 2]> = const { std::cell::Cell::new([0; 2]) };
     }
 
+    /// The fewer of the two kinds' fallback rays.
     fn fallback_rays() -> u64 {
-        FALLBACK_RAYS.with(|c| c.get())
+        FALLBACK_RAYS.with(|c| c.get().into_iter().min().unwrap_or(0))
     }
 
     fn run(exe: &Path, dir: &Path) {
@@ -172,10 +174,17 @@ mod tests {
         )
         .unwrap();
         run(exe, d);
-        if kind == "render_segments3" {
+        if let Some(i) = ["render_segments3", "render_fused3"]
+            .iter()
+            .position(|&k| k == kind)
+        {
             let b = std::fs::read(d.join("fallback.bin")).unwrap();
             let n = u32::from_le_bytes(b[..4].try_into().unwrap());
-            FALLBACK_RAYS.with(|c| c.set(c.get() + u64::from(n)));
+            FALLBACK_RAYS.with(|c| {
+                let mut v = c.get();
+                v[i] += u64::from(n);
+                c.set(v);
+            });
         }
         let px = f32s(&std::fs::read(d.join("image.bin")).unwrap());
         let st: Vec<u64> = std::fs::read(d.join("stats.bin"))
@@ -281,14 +290,16 @@ mod tests {
     /// `render_segments` is the walk and the march in two kernels (every ray here within its
     /// cap), `render_segments3` the same with 3 segments a ray, so that many rays take its
     /// fallback kernel (the tests that run it fail if none does); `render_segments_flat_pf`
-    /// the march with both of its variant bits (`VOLT_V_FLAT`, `VOLT_V_PREFETCH`).
-    const VARIANTS: [&str; 6] = [
+    /// the march with both of its variant bits (`VOLT_V_FLAT`, `VOLT_V_PREFETCH`);
+    /// `render_fused3` the walk and that march in one kernel, 3 segments a ray.
+    const VARIANTS: [&str; 7] = [
         "render_ahead_run",
         "render_ahead4_run",
         "render_split",
         "render_segments",
         "render_segments3",
         "render_segments_flat_pf",
+        "render_fused3",
     ];
 
     /// Every parity scene of the self-test: exact filter weights must match the CPU to float
@@ -432,7 +443,7 @@ mod tests {
         assert!(failures.is_empty(), "{failures:#?}");
         assert!(
             fallback_rays() > 0,
-            "no ray took render_segments3's fallback"
+            "no ray took the fallback of render_segments3 or of render_fused3"
         );
     }
 
@@ -519,7 +530,7 @@ mod tests {
         assert!(empty > 0, "no empty leaves met");
         assert!(
             fallback_rays() > 0,
-            "no ray took render_segments3's fallback"
+            "no ray took the fallback of render_segments3 or of render_fused3"
         );
     }
 
