@@ -144,9 +144,8 @@ int main(int argc, char** argv) {
     const cudaTextureObject_t vtex = emu_register(volume.data(), ax, ay, az, 1);
     const cudaTextureObject_t ltex = emu_register(lut.data(), a4, 1, 1, 4);
     std::vector<unsigned> pt;
-    const bool fused = k == "render_fused3";
-    const bool segments = k == "render_segments" || k == "render_segments3" ||
-                          k == "render_segments_flat_pf" || fused;
+    const bool segments =
+        k == "render_segments" || k == "render_segments3" || k == "render_segments_flat_pf";
     if (k == "render" || k == "render_ahead_run" || k == "render_ahead4_run" ||
         k == "render_split" || segments)
         pt = load<unsigned>(dir + "/pt.bin");
@@ -166,36 +165,26 @@ int main(int argc, char** argv) {
             }
     };
     if (segments) {
-        // The walk over every pixel, then the march (or both in one kernel), then the fallback
-        // for the rays with more than `cap` segments (3: many rays here, so that both paths
-        // run; fallback.bin says how many took it).
-        const unsigned cap = k == "render_segments3" || fused ? 3 : 64;
+        // The walk over every pixel, then the march, then the fallback for the rays with more
+        // than `cap` segments (3: many rays here, so that both paths run; fallback.bin says
+        // how many took it).
+        const unsigned cap = k == "render_segments3" ? 3 : 64;
         const size_t rays = (size_t)frame.width * frame.height;
         std::vector<VoltSeg> segs(rays * cap);
         std::vector<VoltSegTail> tails(rays);
         std::vector<unsigned> fallback(rays);
         unsigned fallback_n = 0;
-        if (fused) {
-            // walk and march in one kernel, each thread its own ray
-            each_thread([&] {
-                volt_seg_fused_r80_flat_pf(&frame, pt.data(), vtex, ltex, segs.data(),
-                                           tails.data(), fallback.data(), &fallback_n, cap,
+        each_thread([&] {
+            volt_seg_walk(&frame, pt.data(), segs.data(), tails.data(), fallback.data(),
+                          &fallback_n, cap);
+        });
+        each_thread([&] {
+            if (k == "render_segments_flat_pf")
+                volt_seg_march_r80_flat_pf(&frame, vtex, ltex, segs.data(), tails.data(),
                                            out.data(), stats);
-            });
-        } else {
-            each_thread([&] {
-                volt_seg_walk(&frame, pt.data(), segs.data(), tails.data(), fallback.data(),
-                              &fallback_n, cap);
-            });
-            each_thread([&] {
-                if (k == "render_segments_flat_pf")
-                    volt_seg_march_r80_flat_pf(&frame, vtex, ltex, segs.data(), tails.data(),
-                                               out.data(), stats);
-                else
-                    volt_seg_march(&frame, vtex, ltex, segs.data(), tails.data(), out.data(),
-                                   stats);
-            });
-        }
+            else
+                volt_seg_march(&frame, vtex, ltex, segs.data(), tails.data(), out.data(), stats);
+        });
         dump(dir + "/fallback.bin", &fallback_n, sizeof fallback_n);
         blockDim = {128, 1, 1};
         gridDim = {2, 1, 1};

@@ -679,13 +679,17 @@ struct VoltSegTail {
 static_assert(sizeof(VoltSegTail) == 32, "VoltSegTail is 32 bytes (render.rs sizes its buffer so)");
 #define VOLT_SEG_FALLBACK 0xffffffffu
 
-// The walk of volt_cast_ahead's refills for the ray of pixel (px, py), to the ray's end,
-// writing segment i of ray `ray` at segs[i · rays + ray] (neighbouring lanes write
-// neighbouring sectors), its tail, and the ray to the fallback list if its segments do not fit.
-__device__ __forceinline__ void volt_seg_walk_ray(
-    const VoltFrame& f, const unsigned int* __restrict__ pt, VoltSeg* segs, VoltSegTail* tails,
-    unsigned int* __restrict__ fallback,
-    unsigned int* __restrict__ fallback_n, unsigned int cap, unsigned int px, unsigned int py) {
+// The walk of volt_cast_ahead's refills, to the ray's end, writing segment i of ray `ray` at
+// segs[i · rays + ray] (neighbouring lanes write neighbouring sectors).
+extern "C" __global__ void __launch_bounds__(128) volt_seg_walk(
+    const VoltFrame* __restrict__ frame, const unsigned int* __restrict__ pt,
+    VoltSeg* __restrict__ segs, VoltSegTail* __restrict__ tails,
+    unsigned int* __restrict__ fallback, unsigned int* __restrict__ fallback_n,
+    unsigned int cap) {
+    const VoltFrame& f = *frame;
+    const unsigned int px = blockIdx.x * blockDim.x + threadIdx.x;
+    const unsigned int py = blockIdx.y * blockDim.y + threadIdx.y;
+    if (px >= f.width || py >= f.height) return;
     const size_t rays = (size_t)f.width * f.height;
     const unsigned int ray = py * f.width + px;
     VoltAheadWalk s;
@@ -757,18 +761,6 @@ __device__ __forceinline__ void volt_seg_walk_ray(
     tails[ray] = tail;
 }
 
-extern "C" __global__ void __launch_bounds__(128) volt_seg_walk(
-    const VoltFrame* __restrict__ frame, const unsigned int* __restrict__ pt,
-    VoltSeg* __restrict__ segs, VoltSegTail* __restrict__ tails,
-    unsigned int* __restrict__ fallback, unsigned int* __restrict__ fallback_n,
-    unsigned int cap) {
-    const VoltFrame& f = *frame;
-    const unsigned int px = blockIdx.x * blockDim.x + threadIdx.x;
-    const unsigned int py = blockIdx.y * blockDim.y + threadIdx.y;
-    if (px >= f.width || py >= f.height) return;
-    volt_seg_walk_ray(f, pt, segs, tails, fallback, fallback_n, cap, px, py);
-}
-
 // Takes segment g as the leaf to march (VoltAhead's take in volt_cast_ahead, with the slope
 // and grid count kept while the level stays). The slope of another level is the current one
 // times a power of two, exactly `d · inv_scale[level]` (volt_leaf_setup's): so after the first
@@ -825,7 +817,8 @@ __device__ __forceinline__ void volt_seg_take(const VoltFrame& f, const VoltRay&
 template <unsigned V>
 __device__ bool volt_cast_segments(const VoltFrame& f, cudaTextureObject_t bricks,
                                    cudaTextureObject_t lut, double o[3], double d[3],
-                                   const VoltSeg* seg, const VoltSegTail* tail, size_t stride,
+                                   const VoltSeg* __restrict__ seg,
+                                   const VoltSegTail* __restrict__ tail, size_t stride,
                                    unsigned int n_segs, VoltAccum& acc, VoltCounters& st) {
     VoltRay r;
     if (!volt_ray_setup(f, o, d, r, acc, st)) return false;
@@ -890,7 +883,7 @@ __device__ bool volt_cast_segments(const VoltFrame& f, cudaTextureObject_t brick
 template <unsigned V>
 __device__ __forceinline__ void volt_seg_march_body(
     const VoltFrame* __restrict__ frame, cudaTextureObject_t bricks, cudaTextureObject_t lut,
-    const VoltSeg* segs, const VoltSegTail* tails,
+    const VoltSeg* __restrict__ segs, const VoltSegTail* __restrict__ tails,
     float4* __restrict__ out, unsigned long long* __restrict__ stats) {
     const VoltFrame& f = *frame;
     const unsigned int px = blockIdx.x * blockDim.x + threadIdx.x;
@@ -936,46 +929,6 @@ extern "C" __global__ void __launch_bounds__(128, 6) volt_seg_march_r80_flat(VOL
 }
 extern "C" __global__ void __launch_bounds__(128, 6) volt_seg_march_r80_flat_pf(VOLT_SEG_MARCH_ARGS) {
     volt_seg_march_body<VOLT_V_FLAT | VOLT_V_PREFETCH>(frame, bricks, lut, segs, tails, out, stats);
-}
-
-// The walk and the march in one kernel (`fused` variants): each thread walks its ray, writing
-// its segments as volt_seg_walk does, then marches them as volt_seg_march does. So a warp
-// starts marching as soon as its own walks are done, beside other warps' walks and marches
-// rather than after the whole image's (no kernel boundary, no tail), and reads back segments
-// it wrote a moment ago (from the L2, where the separate march reads what the whole image's
-// walk left, most of it in DRAM). Rays that do not fit go to volt_seg_fallback, launched after
-// this kernel (the list is complete only when every walk is). Bounded to 80 registers: the
-// walk's 90 spill a little, the march's none (the walk's state is dead once it is done).
-#define VOLT_SEG_FUSED_ARGS                                                                   \
-    const VoltFrame *__restrict__ frame, const unsigned int *__restrict__ pt,                  \
-        cudaTextureObject_t bricks, cudaTextureObject_t lut, VoltSeg *segs, VoltSegTail *tails, \
-        unsigned int *__restrict__ fallback,                                                   \
-        unsigned int *__restrict__ fallback_n, unsigned int cap, float4 *__restrict__ out,     \
-        unsigned long long *__restrict__ stats
-template <unsigned V>
-__device__ __forceinline__ void volt_seg_fused_body(VOLT_SEG_FUSED_ARGS) {
-    const VoltFrame& f = *frame;
-    const unsigned int px = blockIdx.x * blockDim.x + threadIdx.x;
-    const unsigned int py = blockIdx.y * blockDim.y + threadIdx.y;
-    if (px < f.width && py < f.height)
-        volt_seg_walk_ray(f, pt, segs, tails, fallback, fallback_n, cap, px, py);
-    // The march reads what this thread wrote: `segs` and `tails` carry no __restrict__ here
-    // (nor in the march's functions), so the compiler neither moves those reads above the
-    // writes nor sends them through the non-coherent read-only path.
-    // Every lane of the warp reaches the march (its counters' flush needs them all).
-    volt_seg_march_body<V>(frame, bricks, lut, segs, tails, out, stats);
-}
-extern "C" __global__ void __launch_bounds__(128, 6) volt_seg_fused_r80(VOLT_SEG_FUSED_ARGS) {
-    volt_seg_fused_body<0>(frame, pt, bricks, lut, segs, tails, fallback, fallback_n, cap, out,
-                           stats);
-}
-extern "C" __global__ void __launch_bounds__(128, 6) volt_seg_fused_r80_flat(VOLT_SEG_FUSED_ARGS) {
-    volt_seg_fused_body<VOLT_V_FLAT>(frame, pt, bricks, lut, segs, tails, fallback, fallback_n,
-                                     cap, out, stats);
-}
-extern "C" __global__ void __launch_bounds__(128, 6) volt_seg_fused_r80_flat_pf(VOLT_SEG_FUSED_ARGS) {
-    volt_seg_fused_body<VOLT_V_FLAT | VOLT_V_PREFETCH>(frame, pt, bricks, lut, segs, tails,
-                                                       fallback, fallback_n, cap, out, stats);
 }
 
 // The rays listed in fallback[0 .. *fallback_n) by the walk, with volt_cast_ahead (8 leaves

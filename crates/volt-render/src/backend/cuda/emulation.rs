@@ -80,15 +80,13 @@ mod tests {
     }
 
     thread_local! {
-        /// Rays `render_segments3` and `render_fused3` left to their fallback kernel in this
-        /// test's emulations (the harness's fallback.bin), so that a test can check that both
-        /// paths ran with each.
-        static FALLBACK_RAYS: std::cell::Cell<[u64; 2]> = const { std::cell::Cell::new([0; 2]) };
+        /// Rays `render_segments3` left to its fallback kernel in this test's emulations (the
+        /// harness's fallback.bin), so that a test can check both paths ran.
+        static FALLBACK_RAYS: std::cell::Cell<u64> = const { std::cell::Cell::new(0) };
     }
 
-    /// The fewer of the two kinds' fallback rays.
     fn fallback_rays() -> u64 {
-        FALLBACK_RAYS.with(|c| c.get().into_iter().min().unwrap_or(0))
+        FALLBACK_RAYS.with(|c| c.get())
     }
 
     fn run(exe: &Path, dir: &Path) {
@@ -174,17 +172,10 @@ mod tests {
         )
         .unwrap();
         run(exe, d);
-        if let Some(i) = ["render_segments3", "render_fused3"]
-            .iter()
-            .position(|&k| k == kind)
-        {
+        if kind == "render_segments3" {
             let b = std::fs::read(d.join("fallback.bin")).unwrap();
             let n = u32::from_le_bytes(b[..4].try_into().unwrap());
-            FALLBACK_RAYS.with(|c| {
-                let mut v = c.get();
-                v[i] += u64::from(n);
-                c.set(v);
-            });
+            FALLBACK_RAYS.with(|c| c.set(c.get() + u64::from(n)));
         }
         let px = f32s(&std::fs::read(d.join("image.bin")).unwrap());
         let st: Vec<u64> = std::fs::read(d.join("stats.bin"))
@@ -290,16 +281,14 @@ mod tests {
     /// `render_segments` is the walk and the march in two kernels (every ray here within its
     /// cap), `render_segments3` the same with 3 segments a ray, so that many rays take its
     /// fallback kernel (the tests that run it fail if none does); `render_segments_flat_pf`
-    /// the march with both of its variant bits (`VOLT_V_FLAT`, `VOLT_V_PREFETCH`);
-    /// `render_fused3` the walk and that march in one kernel, 3 segments a ray.
-    const VARIANTS: [&str; 7] = [
+    /// the march with both of its variant bits (`VOLT_V_FLAT`, `VOLT_V_PREFETCH`).
+    const VARIANTS: [&str; 6] = [
         "render_ahead_run",
         "render_ahead4_run",
         "render_split",
         "render_segments",
         "render_segments3",
         "render_segments_flat_pf",
-        "render_fused3",
     ];
 
     /// Every parity scene of the self-test: exact filter weights must match the CPU to float
@@ -443,7 +432,7 @@ mod tests {
         assert!(failures.is_empty(), "{failures:#?}");
         assert!(
             fallback_rays() > 0,
-            "no ray took the fallback of render_segments3 or of render_fused3"
+            "no ray took render_segments3's fallback"
         );
     }
 
@@ -530,7 +519,7 @@ mod tests {
         assert!(empty > 0, "no empty leaves met");
         assert!(
             fallback_rays() > 0,
-            "no ray took the fallback of render_segments3 or of render_fused3"
+            "no ray took render_segments3's fallback"
         );
     }
 

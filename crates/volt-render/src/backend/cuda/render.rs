@@ -396,13 +396,6 @@ pub enum RenderKernel {
     SegmentsFlat,
     /// Both (`volt_seg_march_r80_flat_pf`).
     SegmentsFlatPrefetch,
-    /// The walk and the march of `SegmentsRegs80` in one kernel, each thread marching the
-    /// segments it has just written (`volt_seg_fused_r80`), then `volt_seg_fallback`.
-    Fused,
-    /// `Fused` with `SegmentsFlat`'s march (`volt_seg_fused_r80_flat`).
-    FusedFlat,
-    /// `Fused` with `SegmentsFlatPrefetch`'s march (`volt_seg_fused_r80_flat_pf`).
-    FusedFlatPrefetch,
 }
 
 /// The device time (ms) of each of `repeats` calls of `launch`, between events on the render
@@ -438,7 +431,7 @@ pub fn seg_cap(rays: usize, crossing: u32) -> u32 {
 
 impl RenderKernel {
     /// Every variant, for benchmarks.
-    pub const ALL: [RenderKernel; 14] = [
+    pub const ALL: [RenderKernel; 11] = [
         RenderKernel::SegmentsRegs80,
         RenderKernel::AheadRun,
         RenderKernel::Compiler,
@@ -450,9 +443,6 @@ impl RenderKernel {
         RenderKernel::SegmentsPrefetch,
         RenderKernel::SegmentsFlat,
         RenderKernel::SegmentsFlatPrefetch,
-        RenderKernel::Fused,
-        RenderKernel::FusedFlat,
-        RenderKernel::FusedFlatPrefetch,
     ];
 
     /// The variant used unless `VOLT_RENDER_KERNEL` names another: the fastest kernel in every
@@ -476,9 +466,6 @@ impl RenderKernel {
             RenderKernel::SegmentsPrefetch => "segments-pf",
             RenderKernel::SegmentsFlat => "segments-flat",
             RenderKernel::SegmentsFlatPrefetch => "segments-flat-pf",
-            RenderKernel::Fused => "fused",
-            RenderKernel::FusedFlat => "fused-flat",
-            RenderKernel::FusedFlatPrefetch => "fused-flat-pf",
         }
     }
 
@@ -496,9 +483,6 @@ impl RenderKernel {
             RenderKernel::SegmentsPrefetch => "volt_seg_march_r80_pf",
             RenderKernel::SegmentsFlat => "volt_seg_march_r80_flat",
             RenderKernel::SegmentsFlatPrefetch => "volt_seg_march_r80_flat_pf",
-            RenderKernel::Fused => "volt_seg_fused_r80",
-            RenderKernel::FusedFlat => "volt_seg_fused_r80_flat",
-            RenderKernel::FusedFlatPrefetch => "volt_seg_fused_r80_flat_pf",
         }
     }
 
@@ -511,17 +495,6 @@ impl RenderKernel {
                 | RenderKernel::SegmentsPrefetch
                 | RenderKernel::SegmentsFlat
                 | RenderKernel::SegmentsFlatPrefetch
-                | RenderKernel::Fused
-                | RenderKernel::FusedFlat
-                | RenderKernel::FusedFlatPrefetch
-        )
-    }
-
-    /// Whether this `segments` variant walks and marches in one kernel (no `volt_seg_walk`).
-    pub fn fused(self) -> bool {
-        matches!(
-            self,
-            RenderKernel::Fused | RenderKernel::FusedFlat | RenderKernel::FusedFlatPrefetch
         )
     }
 
@@ -963,8 +936,7 @@ impl Renderer {
         Ok(())
     }
 
-    /// The `Segments` variants' launches: walk and march (or the two in one kernel, for the
-    /// `fused` variants), then the fallback (see [`RenderKernel`]).
+    /// The `Segments` variants' three launches: walk, march, fallback (see [`RenderKernel`]).
     fn launch_segments(
         &mut self,
         gpu: &Gpu,
@@ -1041,71 +1013,6 @@ impl Renderer {
             .memset_zeros(&mut b.fallback_n)
             .map_err(|e| driver_err("clearing the fallback count", e))?;
         let k = &gpu.kernels;
-        if self.kernel.fused() {
-            let fused = self.kernel.function();
-            let mut l = gpu.stream.launch_builder(&k.render[self.kernel.index()]);
-            l.arg(&self.frame)
-                .arg(&self.pt)
-                .arg(&tex)
-                .arg(&lut)
-                .arg(&mut b.segs)
-                .arg(&mut b.tails)
-                .arg(&mut b.fallback)
-                .arg(&mut b.fallback_n)
-                .arg(&b.held)
-                .arg(&mut self.out)
-                .arg(&mut self.stats);
-            // SAFETY: the arguments are volt_seg_fused_r80's, in order: volt_seg_walk's
-            // (buffers sized above) with the texture, LUT, `out` and `stats` of the march.
-            unsafe { l.launch(cfg) }.map_err(|e| launch_err(fused, e))?;
-            // The fallback list is complete only when every walk is: after the whole kernel.
-            let fork = |e| driver_err("ordering the fallback kernel after the fused kernel", e);
-            b.side.join(&gpu.stream).map_err(fork)?;
-        } else {
-            self.launch_walk_and_march(gpu, tex, lut, cfg)?;
-        }
-        let b = self.seg.as_mut().expect("allocated above");
-        // At most as many threads as the device keeps resident at 4 blocks an SM: the list
-        // is usually empty or short, and the kernel strides over it.
-        let blocks = (gpu.info().multiprocessors.max(1) as usize * 4).min(rays.div_ceil(128));
-        let fb = LaunchConfig {
-            grid_dim: (blocks.max(1) as u32, 1, 1),
-            block_dim: (128, 1, 1),
-            shared_mem_bytes: 0,
-        };
-        let mut l = b.side.launch_builder(&k.seg_fallback);
-        l.arg(&self.frame)
-            .arg(&self.pt)
-            .arg(&tex)
-            .arg(&lut)
-            .arg(&mut self.out)
-            .arg(&mut self.stats)
-            .arg(&b.fallback)
-            .arg(&b.fallback_n);
-        // SAFETY: volt_seg_fallback's arguments in order; it reads `fallback_n` entries of
-        // `fallback` (at most one per ray, written by the walk, which its stream waits for)
-        // and writes their pixels, which the march leaves alone; counters are atomic adds.
-        unsafe { l.launch(fb) }.map_err(|e| launch_err("volt_seg_fallback", e))?;
-        // Whatever follows on the render stream (the image's download, the next frame's
-        // walk, which rewrites the list) waits for it.
-        gpu.stream
-            .join(&b.side)
-            .map_err(|e| driver_err("ordering the frame after the fallback kernel", e))?;
-        Ok(())
-    }
-
-    /// The walk kernel, then the march kernel of the separate `Segments` variants, on the
-    /// render stream; the side stream is joined to it between the two, so that the fallback
-    /// kernel launched there next runs beside the march.
-    fn launch_walk_and_march(
-        &mut self,
-        gpu: &Gpu,
-        tex: sys::CUtexObject,
-        lut: sys::CUtexObject,
-        cfg: LaunchConfig,
-    ) -> Result<(), CudaError> {
-        let b = self.seg.as_mut().expect("allocated by launch_segments");
-        let k = &gpu.kernels;
         let mut l = gpu.stream.launch_builder(&k.seg_walk);
         l.arg(&self.frame)
             .arg(&self.pt)
@@ -1132,6 +1039,32 @@ impl Renderer {
         // SAFETY: volt_seg_march's arguments in order, over the buffers the walk just wrote
         // (same stream, so after it); `out` and `stats` as for the render kernels.
         unsafe { l.launch(cfg) }.map_err(|e| launch_err(march, e))?;
+        // At most as many threads as the device keeps resident at 4 blocks an SM: the list
+        // is usually empty or short, and the kernel strides over it.
+        let blocks = (gpu.info().multiprocessors.max(1) as usize * 4).min(rays.div_ceil(128));
+        let fb = LaunchConfig {
+            grid_dim: (blocks.max(1) as u32, 1, 1),
+            block_dim: (128, 1, 1),
+            shared_mem_bytes: 0,
+        };
+        let mut l = b.side.launch_builder(&k.seg_fallback);
+        l.arg(&self.frame)
+            .arg(&self.pt)
+            .arg(&tex)
+            .arg(&lut)
+            .arg(&mut self.out)
+            .arg(&mut self.stats)
+            .arg(&b.fallback)
+            .arg(&b.fallback_n);
+        // SAFETY: volt_seg_fallback's arguments in order; it reads `fallback_n` entries of
+        // `fallback` (at most one per ray, written by the walk, which its stream waits for)
+        // and writes their pixels, which the march leaves alone; counters are atomic adds.
+        unsafe { l.launch(fb) }.map_err(|e| launch_err("volt_seg_fallback", e))?;
+        // Whatever follows on the render stream (the image's download, the next frame's
+        // walk, which rewrites the list) waits for it.
+        gpu.stream
+            .join(&b.side)
+            .map_err(|e| driver_err("ordering the frame after the fallback kernel", e))?;
         Ok(())
     }
 
