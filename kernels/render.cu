@@ -679,17 +679,13 @@ struct VoltSegTail {
 static_assert(sizeof(VoltSegTail) == 32, "VoltSegTail is 32 bytes (render.rs sizes its buffer so)");
 #define VOLT_SEG_FALLBACK 0xffffffffu
 
-// The walk of volt_cast_ahead's refills, to the ray's end, writing segment i of ray `ray` at
-// segs[i · rays + ray] (neighbouring lanes write neighbouring sectors).
-extern "C" __global__ void __launch_bounds__(128) volt_seg_walk(
-    const VoltFrame* __restrict__ frame, const unsigned int* __restrict__ pt,
-    VoltSeg* __restrict__ segs, VoltSegTail* __restrict__ tails,
-    unsigned int* __restrict__ fallback, unsigned int* __restrict__ fallback_n,
-    unsigned int cap) {
-    const VoltFrame& f = *frame;
-    const unsigned int px = blockIdx.x * blockDim.x + threadIdx.x;
-    const unsigned int py = blockIdx.y * blockDim.y + threadIdx.y;
-    if (px >= f.width || py >= f.height) return;
+// The walk of volt_cast_ahead's refills for the ray of pixel (px, py), to the ray's end,
+// writing segment i of ray `ray` at segs[i · rays + ray] (neighbouring lanes write
+// neighbouring sectors), its tail, and the ray to the fallback list if its segments do not fit.
+__device__ __forceinline__ void volt_seg_walk_ray(
+    const VoltFrame& f, const unsigned int* __restrict__ pt, VoltSeg* __restrict__ segs,
+    VoltSegTail* __restrict__ tails, unsigned int* __restrict__ fallback,
+    unsigned int* __restrict__ fallback_n, unsigned int cap, unsigned int px, unsigned int py) {
     const size_t rays = (size_t)f.width * f.height;
     const unsigned int ray = py * f.width + px;
     VoltAheadWalk s;
@@ -759,6 +755,31 @@ extern "C" __global__ void __launch_bounds__(128) volt_seg_walk(
         if (!fits) fallback[atomicAdd(fallback_n, 1u)] = ray;
     }
     tails[ray] = tail;
+}
+
+// The walk kernel: with the compiler's register choice (90 on sm_90: 5 blocks of 128 threads an
+// SM), and bounded to 72 and 64 registers (7 and 8 blocks: the walk waits on its page-table
+// reads, which more resident warps hide better; VOLT_SEG_WALK picks, for benchmarks).
+#define VOLT_SEG_WALK_ARGS                                                                    \
+    const VoltFrame *__restrict__ frame, const unsigned int *__restrict__ pt,                  \
+        VoltSeg *__restrict__ segs, VoltSegTail *__restrict__ tails,                           \
+        unsigned int *__restrict__ fallback, unsigned int *__restrict__ fallback_n,            \
+        unsigned int cap
+__device__ __forceinline__ void volt_seg_walk_body(VOLT_SEG_WALK_ARGS) {
+    const VoltFrame& f = *frame;
+    const unsigned int px = blockIdx.x * blockDim.x + threadIdx.x;
+    const unsigned int py = blockIdx.y * blockDim.y + threadIdx.y;
+    if (px >= f.width || py >= f.height) return;
+    volt_seg_walk_ray(f, pt, segs, tails, fallback, fallback_n, cap, px, py);
+}
+extern "C" __global__ void __launch_bounds__(128) volt_seg_walk(VOLT_SEG_WALK_ARGS) {
+    volt_seg_walk_body(frame, pt, segs, tails, fallback, fallback_n, cap);
+}
+extern "C" __global__ void __launch_bounds__(128, 7) volt_seg_walk_r72(VOLT_SEG_WALK_ARGS) {
+    volt_seg_walk_body(frame, pt, segs, tails, fallback, fallback_n, cap);
+}
+extern "C" __global__ void __launch_bounds__(128, 8) volt_seg_walk_r64(VOLT_SEG_WALK_ARGS) {
+    volt_seg_walk_body(frame, pt, segs, tails, fallback, fallback_n, cap);
 }
 
 // Takes segment g as the leaf to march (VoltAhead's take in volt_cast_ahead, with the slope

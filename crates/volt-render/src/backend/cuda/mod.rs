@@ -391,8 +391,9 @@ pub(crate) struct Kernels {
     /// The paging kernel for raw integer bricks (converted to f32 as it writes them).
     pub(crate) pager_typed: CudaFunction,
     pub(crate) incore: CudaFunction,
-    /// The walk and the fallback of the `Segments` variants (their march is in `render`).
-    pub(crate) seg_walk: CudaFunction,
+    /// The walks and the fallback of the `Segments` variants (their march is in `render`),
+    /// the walks in the order of [`render::SEG_WALKS`].
+    pub(crate) seg_walk: Vec<CudaFunction>,
     pub(crate) seg_fallback: CudaFunction,
     _modules: Vec<Arc<CudaModule>>,
 }
@@ -640,7 +641,10 @@ impl Gpu {
             pager: f(&pager_m, "volt_pager")?,
             pager_typed: f(&pager_m, "volt_pager_typed")?,
             incore: f(&incore_m, "volt_incore")?,
-            seg_walk: f(&render_m, "volt_seg_walk")?,
+            seg_walk: render::SEG_WALKS
+                .iter()
+                .map(|&(_, name)| f(&render_m, name))
+                .collect::<Result<_, _>>()?,
             seg_fallback: f(&render_m, "volt_seg_fallback")?,
             _modules: modules,
         };
@@ -690,9 +694,9 @@ impl Gpu {
                 ("volt_pager", &k.pager),
                 ("volt_pager_typed", &k.pager_typed),
                 ("volt_incore", &k.incore),
-                ("volt_seg_walk", &k.seg_walk),
                 ("volt_seg_fallback", &k.seg_fallback),
             ])
+            .chain(render::SEG_WALKS.iter().map(|&(_, n)| n).zip(&k.seg_walk))
             .map(|(n, f)| {
                 (
                     n.to_string(),

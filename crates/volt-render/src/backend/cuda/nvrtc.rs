@@ -48,6 +48,8 @@ pub const RENDER: KernelSource = KernelSource {
         "volt_render_split_r96",
         "volt_render_split_r80",
         "volt_seg_walk",
+        "volt_seg_walk_r72",
+        "volt_seg_walk_r64",
         "volt_seg_march",
         "volt_seg_march_r80",
         "volt_seg_march_r80_pf",

@@ -313,6 +313,8 @@ pub struct Renderer {
     seg_crossing: u32,
     /// `VOLT_SEG_CAP`, read once by [`Renderer::new`]: leaves a ray instead of [`seg_cap`].
     seg_cap_override: Option<u32>,
+    /// `VOLT_SEG_WALK`, read once by [`Renderer::new`]: the walk kernel ([`SEG_WALKS`]).
+    seg_walk: usize,
 }
 
 /// The buffers of the `Segments` kernels (kernels/render.cu `VoltSeg`, `VoltSegTail`).
@@ -415,6 +417,26 @@ fn timed(
     Ok(times)
 }
 
+/// The walk kernels of the `Segments` variants: (`VOLT_SEG_WALK` value, kernels/render.cu
+/// function), the default first: the compiler's register choice, and bounded to 72 and 64
+/// registers (more resident warps to hide the page-table reads, some spills).
+pub const SEG_WALKS: [(&str, &str); 3] = [
+    ("", "volt_seg_walk"),
+    ("r72", "volt_seg_walk_r72"),
+    ("r64", "volt_seg_walk_r64"),
+];
+
+/// Index in [`SEG_WALKS`] of the walk `VOLT_SEG_WALK` names (unset or empty: the default);
+/// an error naming the known ones otherwise.
+fn seg_walk_from_env() -> Result<usize, CudaError> {
+    let v = std::env::var("VOLT_SEG_WALK").unwrap_or_default();
+    SEG_WALKS.iter().position(|&(n, _)| n == v).ok_or_else(|| {
+        CudaError::Misuse(format!(
+            "VOLT_SEG_WALK={v}: no such walk kernel (known: r72, r64, or empty for the default)"
+        ))
+    })
+}
+
 /// Device memory the `Segments` kernels' leaf buffer may take (rays × cap × 32 bytes).
 pub const SEG_BUDGET_BYTES: usize = 2 << 30;
 
@@ -432,6 +454,7 @@ pub fn seg_cap(rays: usize, crossing: u32) -> u32 {
 impl RenderKernel {
     /// Every variant, for benchmarks.
     pub const ALL: [RenderKernel; 11] = [
+        RenderKernel::SegmentsFlat,
         RenderKernel::SegmentsRegs80,
         RenderKernel::AheadRun,
         RenderKernel::Compiler,
@@ -441,15 +464,14 @@ impl RenderKernel {
         RenderKernel::SplitRegs80,
         RenderKernel::Segments,
         RenderKernel::SegmentsPrefetch,
-        RenderKernel::SegmentsFlat,
         RenderKernel::SegmentsFlatPrefetch,
     ];
 
-    /// The variant used unless `VOLT_RENDER_KERNEL` names another: the fastest kernel in every
-    /// scene measured (docs/BENCHMARKS.md, GPU run 39: 7–19 % less kernel time than `ahead-run`
-    /// in the four 1280×720 benchmarks, 16 % and 11 % less at 1920×1080 on 1024³ and 2560³).
-    /// It needs a leaf buffer of up to 2 GiB; `AheadRun` needs none.
-    pub const DEFAULT: RenderKernel = RenderKernel::SegmentsRegs80;
+    /// The variant used unless `VOLT_RENDER_KERNEL` names another (docs/BENCHMARKS.md, GPU
+    /// runs 42–44): `SegmentsRegs80`'s walk and march with one sample an iteration, 4 % and
+    /// 6 % less kernel time than it on the ocean and the u8 spheres, within 1 % on the 512³
+    /// scenes. Like it, it needs a leaf buffer of up to 2 GiB; `AheadRun` needs none.
+    pub const DEFAULT: RenderKernel = RenderKernel::SegmentsFlat;
 
     /// Short name: `compiler`, `ahead-run`, `ahead4-run`, `split`, `split-r96`, `split-r80`
     /// (what `VOLT_RENDER_KERNEL` takes).
@@ -581,6 +603,7 @@ impl Renderer {
                 }
                 _ => None,
             },
+            seg_walk: seg_walk_from_env()?,
         })
     }
 
@@ -1013,7 +1036,8 @@ impl Renderer {
             .memset_zeros(&mut b.fallback_n)
             .map_err(|e| driver_err("clearing the fallback count", e))?;
         let k = &gpu.kernels;
-        let mut l = gpu.stream.launch_builder(&k.seg_walk);
+        let walk = SEG_WALKS[self.seg_walk].1;
+        let mut l = gpu.stream.launch_builder(&k.seg_walk[self.seg_walk]);
         l.arg(&self.frame)
             .arg(&self.pt)
             .arg(&mut b.segs)
@@ -1024,7 +1048,7 @@ impl Renderer {
         // SAFETY: the arguments are volt_seg_walk's, in order: frame constants and page table
         // as for the render kernels; `segs` holds held · rays segments and `tails`, `fallback`
         // one entry per ray of this launch's grid (sized above), `fallback_n` one counter.
-        unsafe { l.launch(cfg) }.map_err(|e| launch_err("volt_seg_walk", e))?;
+        unsafe { l.launch(cfg) }.map_err(|e| launch_err(walk, e))?;
         let fork = |e| driver_err("ordering the fallback kernel after the walk", e);
         b.side.join(&gpu.stream).map_err(fork)?;
         let march = self.kernel.function();
