@@ -434,6 +434,9 @@ pub struct IncoreBench {
 pub struct BlockTiming {
     /// `WxH` threads.
     pub block: String,
+    /// The renderer's default kernel ([`RenderKernel::DEFAULT`] unless `VOLT_RENDER_KERNEL`
+    /// names another), ms.
+    pub default_ms: Summary,
     /// [`RenderKernel::Compiler`] (nested loops), ms.
     pub nested_ms: Summary,
     /// [`RenderKernel::SplitRegs96`], ms.
@@ -542,7 +545,11 @@ pub fn bench_incore_vs_paged(
         for shape in BLOCK_SHAPES {
             renderer.block = shape;
             let mut t = Vec::new();
-            for k in [RenderKernel::Compiler, RenderKernel::SplitRegs96] {
+            for k in [
+                default_kernel,
+                RenderKernel::Compiler,
+                RenderKernel::SplitRegs96,
+            ] {
                 renderer.kernel = k;
                 t.push(timed(&mut renderer)?.1);
             }
@@ -551,8 +558,9 @@ pub fn bench_incore_vs_paged(
             let incore = Summary::of(&renderer.time_incore(gpu, &p, &volume, opts.repeats)?);
             blocks.push(BlockTiming {
                 block: format!("{}x{}", shape.0, shape.1),
-                nested_ms: t[0],
-                split_ms: t[1],
+                default_ms: t[0],
+                nested_ms: t[1],
+                split_ms: t[2],
                 incore_ms: incore,
             });
         }

@@ -208,8 +208,12 @@ mod tests {
                 .iter()
                 .map(|b| {
                     format!(
-                        "{} nested {:.3} / split-r96 {:.3} / in-core {:.3} ms",
-                        b.block, b.nested_ms.median, b.split_ms.median, b.incore_ms.median
+                        "{} default {:.3} / nested {:.3} / split-r96 {:.3} / in-core {:.3} ms",
+                        b.block,
+                        b.default_ms.median,
+                        b.nested_ms.median,
+                        b.split_ms.median,
+                        b.incore_ms.median
                     )
                 })
                 .collect();
