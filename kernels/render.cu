@@ -829,8 +829,9 @@ __device__ __forceinline__ void volt_seg_take(const VoltFrame& f, const VoltRay&
 // volt_cast_ahead's march over the segments the walk wrote (`seg` = segs + ray, `stride` =
 // rays): a used-up leaf takes the next segment instead of the next queue entry, and there is
 // no refill. So every lane that goes on past the take has samples left, and each iteration is
-// one warp-wide run (volt_warp_run's), of at least one sample: the sample path is compiled
-// once, not also for a per-iteration sample as in volt_cast_ahead.
+// one warp-wide run (volt_warp_run's), of at least one sample, or with VOLT_V_FLAT (the
+// default kernel) exactly one: the sample path is compiled once, not also for a
+// per-iteration sample as in volt_cast_ahead.
 //
 // Registers are what this kernel is for, so what is needed only at the ray's end is read
 // again there rather than carried: the tail's counts, and the counts of the segment the ray

@@ -429,7 +429,10 @@ pub const SEG_WALKS: [(&str, &str); 3] = [
 /// Index in [`SEG_WALKS`] of the walk `VOLT_SEG_WALK` names (unset or empty: the default);
 /// an error naming the known ones otherwise.
 fn seg_walk_from_env() -> Result<usize, CudaError> {
-    let v = std::env::var("VOLT_SEG_WALK").unwrap_or_default();
+    seg_walk_parse(&std::env::var("VOLT_SEG_WALK").unwrap_or_default())
+}
+
+fn seg_walk_parse(v: &str) -> Result<usize, CudaError> {
     SEG_WALKS.iter().position(|&(n, _)| n == v).ok_or_else(|| {
         CudaError::Misuse(format!(
             "VOLT_SEG_WALK={v}: no such walk kernel (known: r72, r64, or empty for the default)"
@@ -468,13 +471,13 @@ impl RenderKernel {
     ];
 
     /// The variant used unless `VOLT_RENDER_KERNEL` names another (docs/BENCHMARKS.md, GPU
-    /// runs 42–44): `SegmentsRegs80`'s walk and march with one sample an iteration, 4 % and
+    /// runs 43–46): `SegmentsRegs80`'s walk and march with one sample an iteration, 4 % and
     /// 6 % less kernel time than it on the ocean and the u8 spheres, within 1 % on the 512³
     /// scenes. Like it, it needs a leaf buffer of up to 2 GiB; `AheadRun` needs none.
     pub const DEFAULT: RenderKernel = RenderKernel::SegmentsFlat;
 
-    /// Short name: `compiler`, `ahead-run`, `ahead4-run`, `split`, `split-r96`, `split-r80`
-    /// (what `VOLT_RENDER_KERNEL` takes).
+    /// Short name: `segments-flat`, `segments-r80`, `compiler`, `ahead-run`, … (what
+    /// `VOLT_RENDER_KERNEL` takes; every one in [`RenderKernel::ALL`]).
     pub fn name(self) -> &'static str {
         match self {
             RenderKernel::Compiler => "compiler",
@@ -1313,6 +1316,20 @@ mod tests {
             e.contains("VOLT_RENDER_KERNEL=flat") && e.contains("split-r80"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn walk_kernels_parse_and_name_their_functions() {
+        assert_eq!(seg_walk_parse("").unwrap(), 0);
+        assert_eq!(
+            SEG_WALKS[seg_walk_parse("r64").unwrap()].1,
+            "volt_seg_walk_r64"
+        );
+        let e = seg_walk_parse("r80").unwrap_err().to_string();
+        assert!(e.contains("VOLT_SEG_WALK=r80") && e.contains("r72"), "{e}");
+        for (_, f) in SEG_WALKS {
+            assert!(super::super::nvrtc::RENDER.kernels.contains(&f), "{f}");
+        }
     }
 
     #[test]
