@@ -144,8 +144,8 @@ int main(int argc, char** argv) {
     const cudaTextureObject_t vtex = emu_register(volume.data(), ax, ay, az, 1);
     const cudaTextureObject_t ltex = emu_register(lut.data(), a4, 1, 1, 4);
     std::vector<unsigned> pt;
-    const bool segments = k == "render_segments" || k == "render_segments3" ||
-                          k == "render_segments_flat_pf" || k == "render_segments_tight";
+    const bool segments =
+        k == "render_segments" || k == "render_segments3" || k == "render_segments_flat_pf";
     if (k == "render" || k == "render_ahead_run" || k == "render_ahead4_run" ||
         k == "render_split" || segments)
         pt = load<unsigned>(dir + "/pt.bin");
@@ -182,9 +182,6 @@ int main(int argc, char** argv) {
             if (k == "render_segments_flat_pf")
                 volt_seg_march_r80_flat_pf(&frame, vtex, ltex, segs.data(), tails.data(),
                                            out.data(), stats);
-            else if (k == "render_segments_tight")
-                volt_seg_march_r80_tight(&frame, vtex, ltex, segs.data(), tails.data(),
-                                         out.data(), stats);
             else
                 volt_seg_march(&frame, vtex, ltex, segs.data(), tails.data(), out.data(), stats);
         });

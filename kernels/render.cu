@@ -141,56 +141,17 @@ __device__ __forceinline__ void volt_leaf_pos(const VoltLeafMarch& m, double kk,
     for (int a = 0; a < 3; ++a) x[a] = (float)(m.base[a] + t * m.slope[a]);
 }
 
-// Bits of the segments march's template parameter V: variants that the benchmark times
-// against each other (RenderKernel); the same pixels and counts with any of them.
-// VOLT_V_PREFETCH: a take asks the L2 for the ray's segment after the one it takes, so that the
-// next take, which the whole warp waits for, does not wait on DRAM.
-// VOLT_V_FLAT: one sample an iteration, each lane taking its next leaf where its own ends,
-// instead of runs of the warp's minimum of samples left (where any lane's leaf end cuts every
-// lane's run, and leaves that end at different samples make runs of one or two).
-#define VOLT_V_PREFETCH 1u
-// VOLT_V_TIGHT (with VOLT_V_FLAT): the flat march as one loop with no inner loop of n = 1, and
-// the ray's last sample (whose position and end differ: volt_grid_pos, volt_grid_end) out of
-// line, where the compiler otherwise computes its position every sample and selects.
-#define VOLT_V_FLAT 2u
-#define VOLT_V_TIGHT 4u
-
-// The end and the position of sample k of grid g when it is the ray's last (k ≥ count − 1):
-// out of line, so that the sample path does not compute them for every sample.
-__device__ __noinline__ void volt_grid_last(const VoltGrid& g, double k, double& end,
-                                            double& pos) {
-    end = volt_grid_end(g, k);
-    pos = volt_grid_pos(g, k);
-}
-
 // Sample kk of leaf m (one step of March::leaf). Returns true when the ray is finished.
-template <unsigned V = 0>
 __device__ __forceinline__ bool volt_leaf_sample(const VoltFrame& f, cudaTextureObject_t bricks,
                                                  cudaTextureObject_t lut, const float dir[3],
                                                  float dir_world, const VoltLeafMarch& m,
                                                  double kk, VoltAccum& acc, VoltCounters& st) {
-    double end, t = 0.0;
-    if (V & VOLT_V_TIGHT) {
-        // volt_grid_end's and volt_grid_pos's expressions, the last sample's out of line
-        if (kk < m.grid.count - 1.0) {
-            end = m.grid.t0 + (kk + 1.0) * m.grid.delta;
-            t = m.grid.t0 + (kk + 0.5) * m.grid.delta;
-        } else {
-            volt_grid_last(m.grid, kk, end, t);
-        }
-    } else {
-        end = volt_grid_end(m.grid, kk);
-    }
+    const double end = volt_grid_end(m.grid, kk);
     const double w = end - acc.covered;
     if (w <= 0.0) return false;
     acc.covered = end;
     float x[3];
-    if (V & VOLT_V_TIGHT) {
-#pragma unroll
-        for (int a = 0; a < 3; ++a) x[a] = (float)(m.base[a] + t * m.slope[a]);  // volt_leaf_pos
-    } else {
-        volt_leaf_pos(m, kk, x);
-    }
+    volt_leaf_pos(m, kk, x);
     volt_count(st, VOLT_STAT_SAMPLES);
     const float v = volt_sample(m.check, bricks, x[0], x[1], x[2]);
     float rgba[4];
@@ -855,6 +816,16 @@ __device__ __forceinline__ void volt_seg_take(const VoltFrame& f, const VoltRay&
     volt_leaf_base(f, o, leaf, m.base);
 }
 
+// Bits of the segments march's template parameter V: variants that the benchmark times
+// against each other (RenderKernel); the same pixels and counts with any of them.
+// VOLT_V_PREFETCH: a take asks the L2 for the ray's segment after the one it takes, so that the
+// next take, which the whole warp waits for, does not wait on DRAM.
+// VOLT_V_FLAT: one sample an iteration, each lane taking its next leaf where its own ends,
+// instead of runs of the warp's minimum of samples left (where any lane's leaf end cuts every
+// lane's run, and leaves that end at different samples make runs of one or two).
+#define VOLT_V_PREFETCH 1u
+#define VOLT_V_FLAT 2u
+
 // volt_cast_ahead's march over the segments the walk wrote (`seg` = segs + ray, `stride` =
 // rays): a used-up leaf takes the next segment instead of the next queue entry, and there is
 // no refill. So every lane that goes on past the take has samples left, and each iteration is
@@ -890,21 +861,7 @@ __device__ bool volt_cast_segments(const VoltFrame& f, cudaTextureObject_t brick
         next = 1;
         if ((V & VOLT_V_PREFETCH) && n_segs > 1) volt_prefetch_l2(seg + stride);
     }
-    while ((V & VOLT_V_TIGHT) && !walked) {
-        if (!(m.k < m.k_hi)) {
-            if (next == n_segs) {
-                walked = true;
-                break;
-            }
-            volt_seg_take(f, r, o, seg[(size_t)next * stride], count, count_level, acc, m);
-            next += 1;
-            if ((V & VOLT_V_PREFETCH) && next < n_segs) volt_prefetch_l2(seg + (size_t)next * stride);
-        }
-        const double kk = m.k;
-        m.k += 1.0;
-        if (volt_leaf_sample<V>(f, bricks, lut, r.dir, r.dir_world, m, kk, acc, st)) break;
-    }
-    while (!(V & VOLT_V_TIGHT) && !walked) {
+    while (!walked) {
         if (!(m.k < m.k_hi)) {
             if (next == n_segs) {
                 walked = true;
@@ -923,7 +880,7 @@ __device__ bool volt_cast_segments(const VoltFrame& f, cudaTextureObject_t brick
         for (unsigned int i = 0; i < n; ++i) {
             const double kk = m.k;
             m.k += 1.0;
-            if (volt_leaf_sample<V>(f, bricks, lut, r.dir, r.dir_world, m, kk, acc, st)) {
+            if (volt_leaf_sample(f, bricks, lut, r.dir, r.dir_world, m, kk, acc, st)) {
                 done = true;
                 break;
             }
@@ -994,9 +951,6 @@ extern "C" __global__ void __launch_bounds__(128, 6) volt_seg_march_r80_flat(VOL
 }
 extern "C" __global__ void __launch_bounds__(128, 6) volt_seg_march_r80_flat_pf(VOLT_SEG_MARCH_ARGS) {
     volt_seg_march_body<VOLT_V_FLAT | VOLT_V_PREFETCH>(frame, bricks, lut, segs, tails, out, stats);
-}
-extern "C" __global__ void __launch_bounds__(128, 6) volt_seg_march_r80_tight(VOLT_SEG_MARCH_ARGS) {
-    volt_seg_march_body<VOLT_V_FLAT | VOLT_V_TIGHT>(frame, bricks, lut, segs, tails, out, stats);
 }
 
 // The rays listed in fallback[0 .. *fallback_n) by the walk, with volt_cast_ahead (8 leaves

@@ -398,9 +398,6 @@ pub enum RenderKernel {
     SegmentsFlat,
     /// Both (`volt_seg_march_r80_flat_pf`).
     SegmentsFlatPrefetch,
-    /// `SegmentsFlat` as one loop, the ray's last sample out of line (`VOLT_V_TIGHT`)
-    /// (`volt_seg_march_r80_tight`).
-    SegmentsTight,
 }
 
 /// The device time (ms) of each of `repeats` calls of `launch`, between events on the render
@@ -459,7 +456,7 @@ pub fn seg_cap(rays: usize, crossing: u32) -> u32 {
 
 impl RenderKernel {
     /// Every variant, for benchmarks.
-    pub const ALL: [RenderKernel; 12] = [
+    pub const ALL: [RenderKernel; 11] = [
         RenderKernel::SegmentsFlat,
         RenderKernel::SegmentsRegs80,
         RenderKernel::AheadRun,
@@ -471,7 +468,6 @@ impl RenderKernel {
         RenderKernel::Segments,
         RenderKernel::SegmentsPrefetch,
         RenderKernel::SegmentsFlatPrefetch,
-        RenderKernel::SegmentsTight,
     ];
 
     /// The variant used unless `VOLT_RENDER_KERNEL` names another (docs/BENCHMARKS.md, GPU
@@ -495,7 +491,6 @@ impl RenderKernel {
             RenderKernel::SegmentsPrefetch => "segments-pf",
             RenderKernel::SegmentsFlat => "segments-flat",
             RenderKernel::SegmentsFlatPrefetch => "segments-flat-pf",
-            RenderKernel::SegmentsTight => "segments-tight",
         }
     }
 
@@ -513,7 +508,6 @@ impl RenderKernel {
             RenderKernel::SegmentsPrefetch => "volt_seg_march_r80_pf",
             RenderKernel::SegmentsFlat => "volt_seg_march_r80_flat",
             RenderKernel::SegmentsFlatPrefetch => "volt_seg_march_r80_flat_pf",
-            RenderKernel::SegmentsTight => "volt_seg_march_r80_tight",
         }
     }
 
@@ -526,7 +520,6 @@ impl RenderKernel {
                 | RenderKernel::SegmentsPrefetch
                 | RenderKernel::SegmentsFlat
                 | RenderKernel::SegmentsFlatPrefetch
-                | RenderKernel::SegmentsTight
         )
     }
 
