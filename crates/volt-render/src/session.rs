@@ -651,9 +651,17 @@ pub fn render_params(scene: &ResolvedScene, spacing: [f64; 3], reference: bool) 
 /// Cache grid for `blocks` blocks within the encoding's limits and `max` (device limits).
 pub fn cache_grid(blocks: u64, max: [u32; 3]) -> Result<[u32; 3], SessionError> {
     let cap = blocks.min(u32::MAX as u64) as u32;
-    BlockPool::grid_for(cap, max).ok_or_else(|| {
+    let fits = (blocks <= u32::MAX as u64)
+        .then(|| BlockPool::grid_for(cap, max))
+        .flatten();
+    fits.ok_or_else(|| {
+        let m = [0, 1, 2].map(|a| max[a].min(volt_format::page_table::MAX_BLOCKS[a]));
+        let most = m.iter().map(|&v| v as u64).product::<u64>();
         SessionError::Budget(format!(
-            "no cache grid of {blocks} blocks fits the limits {max:?}"
+            "a cache of {blocks} bricks is more than a cache grid can hold: at most {most} \
+             ({} × {} × {}: the page table's block coordinates within the backend's limits); \
+             lower the budget (--cache)",
+            m[0], m[1], m[2]
         ))
     })
 }
@@ -1108,5 +1116,34 @@ impl<B: Backend> Session<B> {
             ..Default::default()
         };
         Ok((stats, loads))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A budget of more bricks than any grid holds is refused naming the most one holds
+    /// (before: "no cache grid of N blocks fits the limits [..]"); the most itself fits, and a
+    /// count beyond u32 does not wrap into one that fits.
+    #[test]
+    fn cache_grid_names_the_most_a_grid_holds() {
+        let max = [16384 / 64; 3]; // a 16384³ texture limit in 64³ bricks; z capped at 128
+        let most = 256u64 * 256 * 128;
+        let g = cache_grid(most, max).unwrap();
+        assert!(
+            g.iter().map(|&v| v as u64).product::<u64>() >= most,
+            "{g:?}"
+        );
+        for blocks in [most + 1, (1u64 << 32) + 5, u64::MAX] {
+            let e = cache_grid(blocks, max).unwrap_err().to_string();
+            assert!(
+                e.contains(&format!("a cache of {blocks} bricks"))
+                    && e.contains("at most 8388608 (256 × 256 × 128")
+                    && e.contains("--cache"),
+                "{e}"
+            );
+        }
+        assert_eq!(cache_grid(1, max).unwrap(), [1, 1, 1]);
     }
 }
