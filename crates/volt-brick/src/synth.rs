@@ -128,6 +128,7 @@ impl Synth {
                 format: "synth",
                 source_name: format!("synth:{} seed={seed}", kind.name()),
                 source_size: 0,
+                notes: Vec::new(),
             },
             spheres,
         })

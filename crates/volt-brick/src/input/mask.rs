@@ -59,6 +59,7 @@ pub fn apply_mask(
     }
     let mut desc = src.desc().clone();
     desc.dtype = masked_dtype(desc.dtype);
+    desc.notes.extend(mask.desc().notes.iter().cloned());
     Ok(Box::new(MaskedSource {
         per_layer: m[2] == 1,
         src,
@@ -163,6 +164,7 @@ mod tests {
                     format: "raw",
                     source_name: "mem".into(),
                     source_size: 0,
+                    notes: Vec::new(),
                 },
                 data,
             })

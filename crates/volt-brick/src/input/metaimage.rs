@@ -349,6 +349,37 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
         }
     };
 
+    // MetaIO's direction cosines, under any of its three names. Only the identity describes
+    // what volt makes of the file (voxels in file order, spacing along x, y, z).
+    let mut notes = Vec::new();
+    for (key, shown) in [
+        ("transformmatrix", "TransformMatrix"),
+        ("rotation", "Rotation"),
+        ("orientation", "Orientation"),
+    ] {
+        if let Some(f) = fields.get(key) {
+            let v: Vec<f64> = f
+                .value
+                .split_whitespace()
+                .map(|s| s.parse::<f64>().unwrap_or(f64::NAN))
+                .collect();
+            let identity = v.len() == ndims * ndims
+                && v.iter().enumerate().all(|(i, &c)| {
+                    let want = if i / ndims == i % ndims { 1.0 } else { 0.0 };
+                    (c - want).abs() <= 1e-9
+                });
+            if !identity {
+                notes.push(format!(
+                    "{}: line {}: `{shown}` is not the {ndims} × {ndims} identity (a rotated or \
+                     flipped grid): it is not applied; the voxels keep the file's order, so the \
+                     volume is not rotated",
+                    path.display(),
+                    f.line
+                ));
+            }
+        }
+    }
+
     Ok(Layout {
         desc: VolumeDesc {
             dims,
@@ -359,6 +390,7 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
             format: "metaimage",
             source_name: path.display().to_string(),
             source_size: 0,
+            notes,
         },
         encoding,
         pieces,

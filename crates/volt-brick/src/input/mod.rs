@@ -105,6 +105,9 @@ pub struct VolumeDesc {
     pub source_name: String,
     /// Bytes of the data file(s) on disk (for attached headers, the whole file).
     pub source_size: u64,
+    /// What the reader took from the header only in part, for the user: e.g. rotated axes of
+    /// which only the lengths became the spacing. The tools print them as warnings.
+    pub notes: Vec<String>,
 }
 
 impl VolumeDesc {

@@ -1128,6 +1128,7 @@ pub fn open(
         format: "netcdf",
         source_name: path.display().to_string(),
         source_size: meta.len(),
+        notes: Vec::new(),
     };
     let total = desc.voxel_count();
     let bytes = total.checked_mul(desc.dtype.size() as u64);

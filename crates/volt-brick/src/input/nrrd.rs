@@ -447,6 +447,19 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
         }
     };
 
+    let mut notes = Vec::new();
+    if let Some((line, d)) = &directions {
+        let spatial: Vec<&Vec<f64>> = d.iter().flatten().collect();
+        if !along_axes(&spatial) {
+            notes.push(format!(
+                "{}: line {line}: `space directions` are not along the axes (a rotated, flipped \
+                 or sheared grid): only their lengths are used, as the spacing, and the voxels \
+                 keep the file's order, so the volume is not rotated",
+                path.display()
+            ));
+        }
+    }
+
     Ok(Layout {
         desc: VolumeDesc {
             dims,
@@ -457,11 +470,28 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
             format: "nrrd",
             source_name: path.display().to_string(),
             source_size: 0,
+            notes,
         },
         encoding,
         pieces,
         header: path.to_path_buf(),
         exact_size: ov.dims.is_some() || ov.dtype.is_some(),
+    })
+}
+
+/// Whether spatial axis k's direction (`vectors[k]`) points along +k alone: what the spacing
+/// from their lengths describes. Components below 1e-9 of the vector's length count as 0
+/// (writers print rounded cosines).
+pub(crate) fn along_axes(vectors: &[&Vec<f64>]) -> bool {
+    vectors.iter().enumerate().all(|(k, v)| {
+        let len = v.iter().map(|c| c * c).sum::<f64>().sqrt();
+        v.iter().enumerate().all(|(j, &c)| {
+            if j == k {
+                c > 0.0
+            } else {
+                c.abs() <= 1e-9 * len
+            }
+        })
     })
 }
 

@@ -37,6 +37,7 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
             format: "raw",
             source_name: path.display().to_string(),
             source_size: 0,
+            notes: Vec::new(),
         },
         encoding: Encoding::Raw,
         pieces: vec![PieceSpec {

@@ -1071,3 +1071,68 @@ fn only_uncompressed_sources_are_random_access() {
     let p = write(dir.path(), "text.nrrd", text.as_bytes());
     assert!(!open_ok(&p, &Overrides::default()).random_access());
 }
+
+/// Direction cosines that volt does not apply (it keeps the file's voxel order and takes only
+/// the axes' lengths) are noted for the user, naming the header line; axis-aligned ones, a
+/// non-spatial `none` axis and identity matrices are not.
+#[test]
+fn rotated_or_flipped_axes_are_noted() {
+    let dir = tmpdir();
+    let nrrd = |name: &str, dirs: &str, dims: &str, sizes: &str| {
+        let h = format!(
+            "NRRD0004\ntype: uchar\ndimension: {dims}\nsizes: {sizes}\nencoding: raw\nspace directions: {dirs}\n\n"
+        );
+        let n: usize = sizes
+            .split(' ')
+            .map(|s| s.parse::<usize>().unwrap())
+            .product();
+        let mut b = h.into_bytes();
+        b.extend(std::iter::repeat_n(7u8, n));
+        open_ok(&write(dir.path(), name, &b), &Overrides::default())
+            .desc()
+            .notes
+            .clone()
+    };
+    assert!(nrrd("a.nrrd", "(1.5,0,0) (0,2,0) (0,0,1)", "3", "2 2 2").is_empty());
+    assert!(nrrd("n.nrrd", "none (1,0,0) (0,1,0) (0,0,1)", "4", "1 2 2 2").is_empty());
+    // rounded cosines of an axis-aligned grid
+    assert!(nrrd("r.nrrd", "(1,1e-12,0) (0,1,0) (0,0,1)", "3", "2 2 2").is_empty());
+    for (name, dirs) in [
+        ("rot.nrrd", "(0.7071,0.7071,0) (-0.7071,0.7071,0) (0,0,1)"),
+        ("flip.nrrd", "(-1,0,0) (0,1,0) (0,0,1)"),
+        ("perm.nrrd", "(0,1,0) (1,0,0) (0,0,1)"),
+    ] {
+        let notes = nrrd(name, dirs, "3", "2 2 2");
+        assert!(
+            notes.len() == 1
+                && notes[0].contains(name)
+                && notes[0].contains("line 6")
+                && notes[0].contains("not rotated"),
+            "{name}: {notes:?}"
+        );
+    }
+    let mhd = |name: &str, matrix: &str| {
+        let h = format!(
+            "NDims = 3\nDimSize = 2 2 2\nElementType = MET_UCHAR\n{matrix}ElementDataFile = LOCAL\n"
+        );
+        let mut b = h.into_bytes();
+        b.extend([7u8; 8]);
+        open_ok(&write(dir.path(), name, &b), &Overrides::default())
+            .desc()
+            .notes
+            .clone()
+    };
+    assert!(mhd("i.mhd", "TransformMatrix = 1 0 0 0 1 0 0 0 1\n").is_empty());
+    assert!(mhd("none.mhd", "").is_empty());
+    for (name, m) in [
+        ("t.mhd", "TransformMatrix = 1 0 0 0 -1 0 0 0 1\n"),
+        ("o.mhd", "Orientation = 0 1 0 1 0 0 0 0 1\n"),
+        ("short.mhd", "Rotation = 1 0 0 1\n"),
+    ] {
+        let notes = mhd(name, m);
+        assert!(
+            notes.len() == 1 && notes[0].contains(name) && notes[0].contains("line 4"),
+            "{name}: {notes:?}"
+        );
+    }
+}
