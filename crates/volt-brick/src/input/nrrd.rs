@@ -481,8 +481,8 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
 
 /// Whether spatial axis k's direction (`vectors[k]`) points along +k alone: what the spacing
 /// from their lengths describes. Components below 1e-9 of the vector's length count as 0
-/// (writers print rounded cosines).
-pub(crate) fn along_axes(vectors: &[&Vec<f64>]) -> bool {
+/// (the round-off of computed cosines; a real tilt is far larger).
+fn along_axes(vectors: &[&Vec<f64>]) -> bool {
     vectors.iter().enumerate().all(|(k, v)| {
         let len = v.iter().map(|c| c * c).sum::<f64>().sqrt();
         v.iter().enumerate().all(|(j, &c)| {
