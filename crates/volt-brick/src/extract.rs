@@ -9,9 +9,10 @@ use volt_format::{FormatError, Output, VoltIndex};
 /// Writes `region` (level voxels, `[lo, hi)` per axis) of level `level` to `out` as raw
 /// little-endian voxels of the stored type, x fastest; written to `out`'s temporary name and
 /// renamed over its target when complete. Every brick read is checked against its checksum
-/// first, so that a corrupt file gives an error rather than wrong voxels. Values are as stored: quantised files give their codes (not
-/// dequantised), missing voxels as NaN in float files and as `quantization.missing_code`
-/// in integer files (empty bricks included, see `VoltIndex::decode_brick`).
+/// first, so that a corrupt file gives an error rather than wrong voxels. Values are as
+/// stored: quantised files give their codes (not dequantised), missing voxels as NaN in
+/// float files and as `quantization.missing_code` in integer files (empty bricks included,
+/// see `VoltIndex::decode_brick`).
 pub fn extract(
     bytes: &[u8],
     idx: &VoltIndex,

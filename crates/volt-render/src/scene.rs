@@ -497,6 +497,18 @@ fn bad(field: impl Into<String>, message: impl Into<String>) -> Problem {
     }
 }
 
+/// A camera at `position` that is also the point it looks at (the volume centre unless
+/// look_at is given): no view direction.
+fn looks_at_itself(field: String, position: [f64; 3]) -> Problem {
+    bad(
+        field,
+        format!(
+            "{position:?} is the point looked at (the volume centre unless look_at is given): \
+             the view direction is undefined"
+        ),
+    )
+}
+
 fn check_finite3(field: &str, v: &[f64; 3]) -> Result<(), Problem> {
     if v.iter().all(|c| c.is_finite()) {
         Ok(())
@@ -1085,12 +1097,9 @@ impl Scene {
                 if position == look_at {
                     // Only reachable through the default look_at (the volume centre), which
                     // validation cannot know.
-                    return Err(bad(
+                    return Err(looks_at_itself(
                         format!("camera.keyframes[{i}].position"),
-                        format!(
-                            "{position:?} is the point looked at (the volume centre unless \
-                             look_at is given): the view direction is undefined"
-                        ),
+                        position,
                     ));
                 }
                 let last = i + 1 == ks.len();
@@ -1123,13 +1132,7 @@ impl Scene {
         let fov_y_deg = spec.fov_y_deg.unwrap_or(camera::DEFAULT_FOV_Y_DEG);
         let look_at = spec.look_at.unwrap_or(centre);
         if spec.position == Some(look_at) {
-            return Err(bad(
-                "camera.position",
-                format!(
-                    "{look_at:?} is the point looked at (the volume centre unless look_at is \
-                     given): the view direction is undefined"
-                ),
-            ));
+            return Err(looks_at_itself("camera.position".into(), look_at));
         }
         Ok(CameraPath::Fixed(Camera {
             position: spec

@@ -650,10 +650,9 @@ pub fn render_params(scene: &ResolvedScene, spacing: [f64; 3], reference: bool) 
 
 /// Cache grid for `blocks` blocks within the encoding's limits and `max` (device limits).
 pub fn cache_grid(blocks: u64, max: [u32; 3]) -> Result<[u32; 3], SessionError> {
-    let cap = blocks.min(u32::MAX as u64) as u32;
-    let fits = (blocks <= u32::MAX as u64)
-        .then(|| BlockPool::grid_for(cap, max))
-        .flatten();
+    let fits = u32::try_from(blocks)
+        .ok()
+        .and_then(|n| BlockPool::grid_for(n, max));
     fits.ok_or_else(|| {
         let m = [0, 1, 2].map(|a| max[a].min(volt_format::page_table::MAX_BLOCKS[a]));
         let most = m.iter().map(|&v| v as u64).product::<u64>();

@@ -214,11 +214,11 @@ pub fn run_ingest(
             .map_err(anyhow::Error::msg)?,
     };
     guard_output(out, args.force, inputs)?;
-    // A fill value the input's type cannot hold never matches a voxel: most likely a typo or
-    // the fill of another file, so say so rather than ingest as if none were given.
     for n in &src.desc().notes {
         eprintln!("volt-brick: warning: {n}");
     }
+    // A fill value the input's type cannot hold never matches a voxel: most likely a typo or
+    // the fill of another file, so say so rather than ingest as if none were given.
     let dt = src.desc().dtype;
     for f in &opts.fill_values {
         if volt_brick::ingest::normalise_fills(dt, &[*f]).is_empty() {
