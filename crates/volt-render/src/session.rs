@@ -249,6 +249,11 @@ pub trait Backend {
     fn device_times(&self) -> Option<DeviceTimes> {
         None
     }
+    /// What the backend had to give up since the last call, once each (e.g. a GPU without
+    /// the room for the fast render kernel's buffers): same pixels, but slower than asked for.
+    fn take_warnings(&mut self) -> Vec<String> {
+        Vec::new()
+    }
 }
 
 /// The CPU backend: a [`crate::store::BrickStore`] and [`crate::backend::cpu::render`].
@@ -393,6 +398,9 @@ pub struct FrameStats {
     pub prefetch_wait_ms: f64,
     /// Ray-caster counts.
     pub render: RenderStatsJson,
+    /// What the backend gave up for this frame and said so once ([`Backend::take_warnings`]).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub warnings: Vec<String>,
 }
 
 /// [`RenderStats`] as JSON.
@@ -1043,6 +1051,7 @@ impl<B: Backend> Session<B> {
             table_ms: ms(t2, t3),
             render_ms: ms(t3, t4),
             device_times: self.backend.device_times(),
+            warnings: self.backend.take_warnings(),
             wall_ms: ms(t_start, t4),
             paged_ahead,
             cut_per_level: cut_stats.cut_per_level.clone(),

@@ -471,6 +471,9 @@ impl Render {
         )>| {
             let res = res.and_then(|(img, mut st)| {
                 st.device = device;
+                for w in &st.warnings {
+                    eprintln!("volt-render: warning: frame {f}: {w}");
+                }
                 if st.render.rays_hit == 0 {
                     eprintln!("volt-render: warning: frame {f}: the camera sees no part of the volume (background only)");
                 }

@@ -55,6 +55,7 @@ pub const RENDER: KernelSource = KernelSource {
         "volt_seg_march_r80_pf",
         "volt_seg_march_r80_flat",
         "volt_seg_march_r80_flat_pf",
+        "volt_seg_march_r80_late",
         "volt_seg_fallback",
         "volt_find_leaves",
         "volt_probe_texture",
@@ -418,6 +419,13 @@ mod tests {
             let c = compile_with(&src, SM_90, &["--ptxas-options=--verbose"])
                 .unwrap_or_else(|e| panic!("{e}"));
             assert!(c.cubin.starts_with(b"\x7fELF"), "{}: not a CUBIN", src.file);
+            // For reading the SASS without a GPU: `nvdisasm` (PyPI nvidia-cuda-nvdisasm) on
+            // the CUBINs written here.
+            if let Some(dir) = std::env::var_os("VOLT_CUBIN_DIR") {
+                let path = std::path::Path::new(&dir).join(format!("{}.cubin", src.file));
+                std::fs::write(&path, &c.cubin)
+                    .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+            }
             for k in src.kernels {
                 let found = c.cubin.windows(k.len()).any(|w| w == k.as_bytes());
                 assert!(found, "{}: kernel {k} missing from the CUBIN", src.file);

@@ -276,6 +276,10 @@ impl Backend for CudaBackend {
     fn device_times(&self) -> Option<DeviceTimes> {
         self.times
     }
+
+    fn take_warnings(&mut self) -> Vec<String> {
+        self.renderer.take_warnings()
+    }
 }
 
 impl CudaBackend {
