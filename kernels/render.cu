@@ -791,21 +791,19 @@ extern "C" __global__ void __launch_bounds__(128, 8) volt_seg_walk_r64(VOLT_SEG_
 // and grid kept while the level stays). The slope of another level is the current one
 // times a power of two, exactly `d · inv_scale[level]` (volt_leaf_setup's): so after the first
 // take the march needs no `d`, and does not hold its registers. The grid, its count and its
-// last sample's position (VoltLeafMarch::last) are computed only when the level changes:
-// m.level is ~0u before the first take.
+// last sample's position (VoltLeafMarch::last) are computed only when the level changes.
+// Before the first take m.level is ~0u and the slope is the first leaf's, from `d`.
 __device__ __forceinline__ void volt_seg_take(const VoltFrame& f, const VoltRay& r,
                                               const double o[3], const VoltSeg& g,
-                                              unsigned int& slope_level, VoltAccum& acc,
-                                              VoltLeafMarch& m) {
+                                              VoltAccum& acc, VoltLeafMarch& m) {
     acc.covered = fmax(acc.covered, g.cover);
     const unsigned int level = (g.meta >> 16) & 0xffu;
-    if (level != slope_level) {
-#pragma unroll
-        for (int a = 0; a < 3; ++a)
-            m.slope[a] = m.slope[a] * (f.inv_scale[level][a] / f.inv_scale[slope_level][a]);
-        slope_level = level;
-    }
     if (level != m.level) {
+        if (m.level != ~0u) {
+#pragma unroll
+            for (int a = 0; a < 3; ++a)
+                m.slope[a] = m.slope[a] * (f.inv_scale[level][a] / f.inv_scale[m.level][a]);
+        }
         // volt_ahead_setup's volt_grid(r.t0, r.t1, delta): the same operands.
         m.grid = volt_grid(r.t0, r.t1, f.level_delta[level]);
         m.last = volt_grid_last(m.grid);
@@ -858,15 +856,13 @@ __device__ bool volt_cast_segments(const VoltFrame& f, cudaTextureObject_t brick
     VoltLeafMarch m;
     volt_march_init(m);
     unsigned int next = 0;
-    unsigned int slope_level = ~0u;
     bool walked = n_segs == 0;  // ended at the walk's end rather than in a segment
     if (!walked) {
         // The first take, with the slope from `d` (volt_leaf_setup's product).
         const unsigned int level = (seg[0].meta >> 16) & 0xffu;
 #pragma unroll
         for (int a = 0; a < 3; ++a) m.slope[a] = d[a] * f.inv_scale[level][a];
-        slope_level = level;
-        volt_seg_take(f, r, o, seg[0], slope_level, acc, m);
+        volt_seg_take(f, r, o, seg[0], acc, m);
         next = 1;
         if ((V & VOLT_V_PREFETCH) && n_segs > 1) volt_prefetch_l2(seg + stride);
     }
@@ -880,7 +876,7 @@ __device__ bool volt_cast_segments(const VoltFrame& f, cudaTextureObject_t brick
                 walked = true;
                 break;
             }
-            volt_seg_take(f, r, o, seg[(size_t)next * stride], slope_level, acc, m);
+            volt_seg_take(f, r, o, seg[(size_t)next * stride], acc, m);
             next += 1;
             if ((V & VOLT_V_PREFETCH) && next < n_segs) volt_prefetch_l2(seg + (size_t)next * stride);
         }
@@ -891,7 +887,7 @@ __device__ bool volt_cast_segments(const VoltFrame& f, cudaTextureObject_t brick
                 walked = true;
                 break;
             }
-            volt_seg_take(f, r, o, seg[(size_t)next * stride], slope_level, acc, m);
+            volt_seg_take(f, r, o, seg[(size_t)next * stride], acc, m);
             next += 1;
             if ((V & VOLT_V_PREFETCH) && next < n_segs) volt_prefetch_l2(seg + (size_t)next * stride);
         }
