@@ -73,15 +73,6 @@ const _: () = assert!(
     std::mem::size_of::<FrameConst>()
         == 800 + 176 + 24 + 192 + 576 + 576 + 8 + 16 + 16 + 16 + 16 + 16 + 16 + 16
 );
-// Passed by value (a `__grid_constant__` kernel parameter): the kernels read it from the
-// constant bank, with no register for its address and no load through the L1 per sample
-// (GPU run 49). A launch's parameters may take 4 KiB in all; the other arguments are a few
-// pointers and handles.
-const _: () = assert!(std::mem::size_of::<FrameConst>() <= 4096 - 256);
-// SAFETY: FrameConst is #[repr(C)] plain data (Pod) whose layout is VoltFrame's
-// (kernels/volt_march.h; the size is asserted on both sides): the driver copies its bytes into
-// the kernel's parameter space.
-unsafe impl cudarc::driver::DeviceRepr for FrameConst {}
 
 impl FrameConst {
     /// The frame constants for `params` — each value computed exactly as `backend/cpu.rs`
@@ -278,11 +269,10 @@ fn valid_block((w, h): (u32, u32)) -> bool {
     w > 0 && h > 0 && w.checked_mul(h).is_some_and(|n| n <= 128 && n % 32 == 0)
 }
 
-/// The frame constants (a kernel argument) and device buffers reused from frame to frame:
-/// page table, output image, counters, and the LUT texture (rebuilt only when the table
-/// changes).
+/// Device buffers reused from frame to frame: frame constants, page table, output image,
+/// counters, and the LUT texture (rebuilt only when the table changes).
 pub struct Renderer {
-    frame: FrameConst,
+    frame: CudaSlice<u8>,
     /// What the renderer gave up since [`Renderer::take_warnings`] last ran.
     warnings: Vec<String>,
     pt: CudaSlice<u32>,
@@ -410,9 +400,6 @@ pub enum RenderKernel {
     SegmentsFlat,
     /// Both (`volt_seg_march_r80_flat_pf`).
     SegmentsFlatPrefetch,
-    /// `SegmentsFlat` taking the next leaf after the sample that uses one up, not before each
-    /// sample (`VOLT_V_LATE`) (`volt_seg_march_r80_late`).
-    SegmentsLate,
 }
 
 /// The device time (ms) of each of `repeats` calls of `launch`, between events on the render
@@ -460,7 +447,9 @@ fn seg_walk_parse(v: &str) -> Result<usize, CudaError> {
 fn leaf_buffer_warning(held: u32, cap: u32, rays: usize) -> String {
     let mib = |n: u32| (rays as u64 * u64::from(n) * 32) as f64 / (1u64 << 20) as f64;
     format!(
-        "the GPU had room for {held} of the {cap} leaves a ray the segments render kernel keeps          ({:.0} of {:.0} MiB); rays crossing more leaves are rendered by its slower fallback          kernel (the same pixels); a smaller --cache or less else on the GPU gives the room back",
+        "the GPU had room for {held} of the {cap} leaves a ray the segments render kernel keeps \
+         ({:.0} of {:.0} MiB); rays crossing more leaves are rendered by its slower fallback \
+         kernel (the same pixels); a smaller --cache or less else on the GPU gives the room back",
         mib(held),
         mib(cap)
     )
@@ -482,7 +471,7 @@ pub fn seg_cap(rays: usize, crossing: u32) -> u32 {
 
 impl RenderKernel {
     /// Every variant, for benchmarks.
-    pub const ALL: [RenderKernel; 12] = [
+    pub const ALL: [RenderKernel; 11] = [
         RenderKernel::SegmentsFlat,
         RenderKernel::SegmentsRegs80,
         RenderKernel::AheadRun,
@@ -494,7 +483,6 @@ impl RenderKernel {
         RenderKernel::Segments,
         RenderKernel::SegmentsPrefetch,
         RenderKernel::SegmentsFlatPrefetch,
-        RenderKernel::SegmentsLate,
     ];
 
     /// The variant used unless `VOLT_RENDER_KERNEL` names another (docs/BENCHMARKS.md, GPU
@@ -518,7 +506,6 @@ impl RenderKernel {
             RenderKernel::SegmentsPrefetch => "segments-pf",
             RenderKernel::SegmentsFlat => "segments-flat",
             RenderKernel::SegmentsFlatPrefetch => "segments-flat-pf",
-            RenderKernel::SegmentsLate => "segments-late",
         }
     }
 
@@ -536,7 +523,6 @@ impl RenderKernel {
             RenderKernel::SegmentsPrefetch => "volt_seg_march_r80_pf",
             RenderKernel::SegmentsFlat => "volt_seg_march_r80_flat",
             RenderKernel::SegmentsFlatPrefetch => "volt_seg_march_r80_flat_pf",
-            RenderKernel::SegmentsLate => "volt_seg_march_r80_late",
         }
     }
 
@@ -549,7 +535,6 @@ impl RenderKernel {
                 | RenderKernel::SegmentsPrefetch
                 | RenderKernel::SegmentsFlat
                 | RenderKernel::SegmentsFlatPrefetch
-                | RenderKernel::SegmentsLate
         )
     }
 
@@ -606,7 +591,9 @@ impl Renderer {
         let s = &gpu.stream;
         let alloc = |what: &str, e| super::alloc_err(&gpu.ctx, what, 0, e);
         Ok(Renderer {
-            frame: bytemuck::Zeroable::zeroed(),
+            frame: s
+                .alloc_zeros::<u8>(std::mem::size_of::<FrameConst>())
+                .map_err(|e| alloc("frame constants", e))?,
             warnings: Vec::new(),
             pt: s
                 .alloc_zeros::<u32>(1)
@@ -771,7 +758,9 @@ impl Renderer {
             })?;
             fc.cache_grid = cache.grid();
         }
-        self.frame = fc;
+        gpu.stream
+            .memcpy_htod(bytemuck::bytes_of(&fc), &mut self.frame)
+            .map_err(|e| driver_err("uploading the frame constants", e))?;
         if self.lut.as_ref().map(|l| l.table.as_slice()) != Some(params.lut.as_slice()) {
             // The old texture may still be read by a queued render.
             if self.lut.is_some() {
@@ -1199,7 +1188,7 @@ impl Renderer {
             .arg(&lut)
             .arg(&mut self.out)
             .arg(&mut self.stats);
-        // SAFETY: arguments match `volt_incore(VoltFrame, cudaTextureObject_t,
+        // SAFETY: arguments match `volt_incore(const VoltFrame*, cudaTextureObject_t,
         // cudaTextureObject_t, float4*, unsigned long long*)`; buffers as in `launch`.
         unsafe { l.launch(cfg) }.map_err(|e| launch_err("volt_incore", e))?;
         Ok(())
@@ -1233,6 +1222,9 @@ impl Renderer {
         }
         let mut fc: FrameConst = bytemuck::Zeroable::zeroed();
         fc.geo = *dg;
+        gpu.stream
+            .memcpy_htod(bytemuck::bytes_of(&fc), &mut self.frame)
+            .map_err(|e| driver_err("uploading the geometry", e))?;
         let flat: Vec<f32> = points.iter().flatten().copied().collect();
         let pts = gpu
             .stream
@@ -1244,8 +1236,12 @@ impl Renderer {
             .map_err(|e| driver_err("allocating leaves", e))?;
         let n = points.len() as u32;
         let mut l = gpu.stream.launch_builder(&gpu.kernels.find_leaves);
-        l.arg(&fc).arg(&self.pt).arg(&pts).arg(&n).arg(&mut out);
-        // SAFETY: arguments match `volt_find_leaves(VoltFrame, const unsigned*, const
+        l.arg(&self.frame)
+            .arg(&self.pt)
+            .arg(&pts)
+            .arg(&n)
+            .arg(&mut out);
+        // SAFETY: arguments match `volt_find_leaves(const VoltFrame*, const unsigned*, const
         // float*, unsigned, uint4*)`; `pts` holds 3n floats, `out` 2n uint4.
         unsafe { l.launch(LaunchConfig::for_num_elems(n.max(1))) }
             .map_err(|e| launch_err("volt_find_leaves", e))?;
