@@ -418,8 +418,8 @@ mod tests {
             let c = compile_with(&src, SM_90, &["--ptxas-options=--verbose"])
                 .unwrap_or_else(|e| panic!("{e}"));
             assert!(c.cubin.starts_with(b"\x7fELF"), "{}: not a CUBIN", src.file);
-            // For reading the SASS without a GPU: `nvdisasm` (PyPI nvidia-cuda-nvdisasm) on
-            // the CUBINs written here.
+            // For reading the SASS without a GPU: scripts/gpu/sass.sh runs cuobjdump on the
+            // CUBINs written here.
             if let Some(dir) = std::env::var_os("VOLT_CUBIN_DIR") {
                 let path = std::path::Path::new(&dir).join(format!("{}.cubin", src.file));
                 std::fs::write(&path, &c.cubin)
