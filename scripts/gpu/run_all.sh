@@ -20,12 +20,9 @@
 # beside it); scale.sh, session.sh and ncu_source.sh take it too.
 set -uo pipefail
 cd "$(dirname "$0")/../.." || exit 2
-OUT=${OUT:-$PWD/target/gpu-out}
-mkdir -p "$OUT"
+# shellcheck source=scripts/gpu/env.sh
+. scripts/gpu/env.sh
 exec > >(tee -a "$OUT/run_all.log") 2>&1
-bin=${VOLT_GPU_BIN:-$PWD/.dev/bin}
-work=${VOLT_GPU_WORK:-/tmp/volt-gpu-work}
-mkdir -p "$work"
 export VOLT_GPU_OUT=$OUT VOLT_GPU_WORK=$work VOLT_KERNEL_CACHE=$work/kernel-cache
 export RUST_BACKTRACE=1
 
@@ -38,25 +35,9 @@ if [ ! -x "$bin/volt-render-lib-tests" ]; then
   exit 2
 fi
 
-# NVRTC (libnvrtc.so.13): the toolkit's, else a pip wheel's (PyTorch brings nvidia-cuda-nvrtc).
-nvrtc_dir=""
-for d in /usr/local/cuda/lib64 /usr/local/cuda/targets/x86_64-linux/lib /usr/local/cuda-13*/lib64; do
-  if [ -e "$d/libnvrtc.so.13" ]; then nvrtc_dir=$d; break; fi
-done
-if [ -z "$nvrtc_dir" ]; then
-  for py in python3 python; do
-    d=$("$py" -c 'import nvidia, os; print(os.path.dirname(list(nvidia.__path__)[0]))' 2>/dev/null) || continue
-    f=$(find "$d" -name 'libnvrtc.so.13*' 2>/dev/null | head -n1)
-    if [ -n "$f" ]; then nvrtc_dir=$(dirname "$f"); break; fi
-  done
-fi
-if [ -z "$nvrtc_dir" ]; then
-  f=$(ldconfig -p 2>/dev/null | grep -o '/[^ ]*libnvrtc.so.13[^ ]*' | head -n1)
-  [ -n "$f" ] && nvrtc_dir=$(dirname "$f")
-fi
+# NVRTC, found by env.sh.
 if [ -n "$nvrtc_dir" ]; then
   echo "NVRTC: $nvrtc_dir"
-  export LD_LIBRARY_PATH="$nvrtc_dir${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
 else
   echo "NVRTC: libnvrtc.so.13 not found; the kernels cannot be compiled (the self-test will say so)"
 fi

@@ -23,11 +23,8 @@
 # commit's build carried beside .dev/bin) and checks its frames equal the default's.
 set -uo pipefail
 cd "$(dirname "$0")/../.." || exit 2
-OUT=${OUT:-$PWD/target/gpu-out}
-mkdir -p "$OUT"
-bin=${VOLT_GPU_BIN:-$PWD/.dev/bin}
-work=${VOLT_GPU_WORK:-/tmp/volt-gpu-work}
-mkdir -p "$work"
+# shellcheck source=scripts/gpu/env.sh
+. scripts/gpu/env.sh
 sizes=${1:-512 1024 2048 2560}
 # shellcheck source=scripts/gpu/variants.sh
 . scripts/gpu/variants.sh

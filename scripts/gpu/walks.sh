@@ -8,14 +8,9 @@
 #   scripts/gpu/walks.sh [WALKS]     (default "r72 r64")
 set -uo pipefail
 cd "$(dirname "$0")/../.." || exit 2
-OUT=${OUT:-$PWD/target/gpu-out}
-mkdir -p "$OUT"
-bin=${VOLT_GPU_BIN:-$PWD/.dev/bin}
-work=${VOLT_GPU_WORK:-/tmp/volt-gpu-work}
+# shellcheck source=scripts/gpu/env.sh
+. scripts/gpu/env.sh
 export VOLT_GPU_OUT=$OUT VOLT_GPU_WORK=$work VOLT_KERNEL_CACHE=$work/kernel-cache
-for d in /usr/local/cuda/lib64 /usr/local/cuda/targets/x86_64-linux/lib; do
-  [ -e "$d/libnvrtc.so.13" ] && export LD_LIBRARY_PATH="$d${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}" && break
-done
 tests=$bin/volt-render-lib-tests
 for w in ${1:-r72 r64}; do
   echo "== walk $w: self-test"

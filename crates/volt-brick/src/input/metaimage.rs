@@ -363,12 +363,8 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
                 .split_whitespace()
                 .map(|s| s.parse::<f64>().unwrap_or(f64::NAN))
                 .collect();
-            let identity = v.len() == ndims * ndims
-                && v.iter().enumerate().all(|(i, &c)| {
-                    let want = if i / ndims == i % ndims { 1.0 } else { 0.0 };
-                    (c - want).abs() <= 1e-9
-                });
-            if !identity {
+            let rows: Vec<&[f64]> = v.chunks(ndims).collect();
+            if v.len() != ndims * ndims || !super::along_axes(&rows) {
                 notes.push(format!(
                     "{}: line {}: `{shown}` is not the {ndims} × {ndims} identity (a rotated or \
                      flipped grid): it is not applied; the voxels keep the file's order, so the \

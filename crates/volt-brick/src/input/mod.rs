@@ -380,6 +380,24 @@ enum Format {
     Netcdf,
 }
 
+/// Whether spatial axis k's direction (`vectors[k]`) points along +k alone: a grid that volt
+/// shows as it is, with its voxels in file order (NRRD `space directions`, whose lengths are the
+/// spacing; MetaImage direction cosines). Components below 1e-9 of the vector's length count as 0
+/// (the round-off of computed cosines; a real tilt is far larger).
+pub(crate) fn along_axes<V: AsRef<[f64]>>(vectors: &[V]) -> bool {
+    vectors.iter().enumerate().all(|(k, v)| {
+        let v = v.as_ref();
+        let len = v.iter().map(|c| c * c).sum::<f64>().sqrt();
+        v.iter().enumerate().all(|(j, &c)| {
+            if j == k {
+                c > 0.0
+            } else {
+                c.abs() <= 1e-9 * len
+            }
+        })
+    })
+}
+
 fn detect(path: &Path) -> Format {
     let ext = path
         .extension()

@@ -450,7 +450,7 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
     let mut notes = Vec::new();
     if let Some((line, d)) = &directions {
         let spatial: Vec<&Vec<f64>> = d.iter().flatten().collect();
-        if !along_axes(&spatial) {
+        if !super::along_axes(&spatial) {
             notes.push(format!(
                 "{}: line {line}: `space directions` are not along the axes (a rotated, flipped \
                  or sheared grid): only their lengths are used, as the spacing, and the voxels \
@@ -476,22 +476,6 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
         pieces,
         header: path.to_path_buf(),
         exact_size: ov.dims.is_some() || ov.dtype.is_some(),
-    })
-}
-
-/// Whether spatial axis k's direction (`vectors[k]`) points along +k alone: what the spacing
-/// from their lengths describes. Components below 1e-9 of the vector's length count as 0
-/// (the round-off of computed cosines; a real tilt is far larger).
-fn along_axes(vectors: &[&Vec<f64>]) -> bool {
-    vectors.iter().enumerate().all(|(k, v)| {
-        let len = v.iter().map(|c| c * c).sum::<f64>().sqrt();
-        v.iter().enumerate().all(|(j, &c)| {
-            if j == k {
-                c > 0.0
-            } else {
-                c.abs() <= 1e-9 * len
-            }
-        })
     })
 }
 
