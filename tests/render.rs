@@ -631,3 +631,94 @@ fn errors_say_each_cause_once() {
     let e = render_err(&[s(&v), "-o", s(&o), "--backend", "cpu", "--scene", s(&sc)]);
     once(&e, "RGBPoints");
 }
+
+/// A volume whose voxels are far longer along one axis (NetCDF degrees against metres) warns
+/// and names the flags that fix it; the flags change the picture and their bad values are named.
+#[test]
+fn anisotropic_voxels_warn_and_the_geometry_flags_fix_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let raw = dir.path().join("s.raw");
+    brick_ok(&[
+        "synth",
+        "spheres",
+        "--dims",
+        "32,24,20",
+        "--raw",
+        "-o",
+        s(&raw),
+        "--progress",
+        "never",
+    ]);
+    let v = dir.path().join("needle.volt");
+    brick_ok(&[
+        "ingest",
+        s(&raw),
+        "--dims",
+        "32,24,20",
+        "--dtype",
+        "f32",
+        "--spacing",
+        "1,1,40",
+        "--brick",
+        "16",
+        "-o",
+        s(&v),
+        "--progress",
+        "never",
+    ]);
+    let png = |name: &str| dir.path().join(name);
+    let base = ["--backend", "cpu", "--size", "48x32"];
+    let run = |out: &Path, extra: &[&str]| {
+        let mut a = vec![s(&v), "-o", s(out)];
+        a.extend_from_slice(&base);
+        a.extend_from_slice(extra);
+        String::from_utf8_lossy(&render_ok(&a).stderr).into_owned()
+    };
+    let e = run(&png("plain.png"), &[]);
+    assert!(
+        e.contains("warning") && e.contains("40× longer along z than along x"),
+        "{e}"
+    );
+    assert!(
+        e.contains("--spacing 1,1,1") && e.contains("--exaggeration"),
+        "{e}"
+    );
+    // Cubes: no warning, and another picture.
+    let e = run(&png("cubes.png"), &["--spacing", "1,1,1"]);
+    assert!(!e.contains("longer along"), "{e}");
+    // An exaggeration below 1 undoes the file's: 1 × 1 × 2 is no needle.
+    let e = run(&png("flat.png"), &["--exaggeration", "0.05"]);
+    assert!(!e.contains("longer along"), "{e}");
+    let (_, _, plain) = png_rgba(&png("plain.png"));
+    let (_, _, cubes) = png_rgba(&png("cubes.png"));
+    let (_, _, flat) = png_rgba(&png("flat.png"));
+    assert_ne!(plain, cubes);
+    assert_ne!(cubes, flat);
+    // Bad values are named as given; nothing is written.
+    let bad = png("bad.png");
+    for (flag, val, says) in [
+        (
+            "--spacing",
+            "1,1",
+            "--spacing must be three positive numbers X,Y,Z, got \"1,1\"",
+        ),
+        ("--spacing", "1,0,1", "got \"1,0,1\""),
+        (
+            "--spacing",
+            "1,x,1",
+            "--spacing must be X,Y,Z, got \"1,x,1\"",
+        ),
+        (
+            "--exaggeration",
+            "-2",
+            "--exaggeration must be a positive number, got -2",
+        ),
+        ("--exaggeration", "inf", "got inf"),
+    ] {
+        let mut a = vec![s(&v), "-o", s(&bad), flag, val];
+        a.extend_from_slice(&base);
+        let e = render_err(&a);
+        assert!(e.contains(says), "{flag} {val}: {e}");
+    }
+    assert!(!bad.exists());
+}

@@ -276,6 +276,17 @@ impl Volume {
         [s[0], s[1], s[2] * self.vertical_exaggeration]
     }
 
+    /// How many times longer a voxel is along its longest world axis than along its shortest,
+    /// with the axes `(longest, shortest)` (0 = x). Far above 1 the file's axes are usually in
+    /// different units (NetCDF coordinates in degrees of longitude and metres of depth), and
+    /// the picture is a needle or a sheet.
+    pub fn anisotropy(&self, file_spacing: [f64; 3]) -> (f64, usize, usize) {
+        let s = self.world_scale(file_spacing);
+        let long = (0..3).fold(0, |m, a| if s[a] > s[m] { a } else { m });
+        let short = (0..3).fold(0, |m, a| if s[a] < s[m] { a } else { m });
+        (s[long] / s[short], long, short)
+    }
+
     /// World position of a level-0 voxel index-space point `p` (voxel `i` spans `[i, i+1)`):
     /// `(origin + p·spacing)`, then z times the exaggeration.
     pub fn world_point(&self, p: [f64; 3], file_spacing: [f64; 3], origin: [f64; 3]) -> [f64; 3] {
@@ -1740,6 +1751,16 @@ mod tests {
         let (lo, hi) = v.world_bbox([3602, 2394, 80], [10.0, 10.0, 0.5], [0.0, 0.0, -40.0]);
         assert_eq!(lo, [0.0, 0.0, -4000.0]);
         assert_eq!(hi, [36020.0, 23940.0, 0.0]);
+        // 10 × 10 × 50 after the exaggeration: z the longest axis, x (the first of the two
+        // shortest) the shortest.
+        assert_eq!(v.anisotropy([10.0, 10.0, 0.5]), (5.0, 2, 0));
+        // Degrees of longitude and latitude against metres of depth (a NetCDF ocean).
+        let plain = Volume::default();
+        assert_eq!(plain.anisotropy([2.8125, 1.40625, 230.0]).1, 2);
+        assert_eq!(plain.anisotropy([2.8125, 1.40625, 230.0]).2, 1);
+        assert!((plain.anisotropy([2.8125, 1.40625, 230.0]).0 - 163.555).abs() < 1e-3);
+        assert_eq!(plain.anisotropy([0.5, 2.0, 1.0]), (4.0, 1, 0));
+        assert_eq!(plain.anisotropy([1.0; 3]), (1.0, 0, 0));
     }
 
     #[test]

@@ -12,6 +12,11 @@ use super::scene_args::SceneArgs;
 use volt_render::scene::{RefinementMode, Scene, SceneError};
 use volt_render::session::{render_params, CpuBackend, Session, SessionOptions, Volume};
 
+/// Longest over shortest world voxel edge above which a render warns that the axes'
+/// units probably differ: well above the anisotropy of CT and microscopy stacks (slices up
+/// to ~10× the pixel size), well below that of degrees against metres (~100).
+const ANISOTROPY_WARNING: f64 = 20.0;
+
 /// When to draw a progress bar.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum ProgressMode {
@@ -298,6 +303,33 @@ impl Render {
         let bbox = scene
             .volume
             .world_bbox(meta.dims, meta.spacing, meta.origin);
+        // Axes in different units (NetCDF degrees against metres) draw a needle or a sheet;
+        // say so, unless the scene or the flags chose the geometry.
+        let (ratio, long, short) = scene.volume.anisotropy(meta.spacing);
+        if ratio > ANISOTROPY_WARNING && scene.volume == volt_render::scene::Volume::default() {
+            let axis = |a: usize| ["x", "y", "z"][a];
+            // The source's units where ingest recorded them (NetCDF coordinates).
+            let unit = |a: usize| {
+                meta.axes
+                    .as_ref()
+                    .and_then(|x| x[axis(a)]["units"].as_str())
+                    .map_or(String::new(), |u| format!(" {u}"))
+            };
+            eprintln!(
+                "volt-render: warning: {} has voxels {ratio:.0}× longer along {} than along {} \
+                 (spacing {}{} against {}{}), as when axes are in different units (degrees, \
+                 metres): the picture may be a needle or a sheet. --spacing 1,1,1 draws voxels \
+                 as cubes; --exaggeration Z stretches z (scene: volume.spacing_override, \
+                 volume.vertical_exaggeration)",
+                file.display(),
+                axis(long),
+                axis(short),
+                meta.spacing[long],
+                unit(long),
+                meta.spacing[short],
+                unit(short),
+            );
+        }
         let resolved = scene.resolve(data_range, bbox)?;
         // Before any work: a size within the limits (65536²) may still need more memory
         // than the host can give, which would otherwise abort mid-frame.

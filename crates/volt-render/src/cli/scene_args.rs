@@ -34,6 +34,13 @@ pub struct SceneArgs {
     /// Gradient shading on.
     #[arg(long)]
     pub shading: bool,
+    /// Voxel spacing X,Y,Z to draw with instead of the file's (world units per voxel;
+    /// `1,1,1` draws voxels as cubes).
+    #[arg(long)]
+    pub spacing: Option<String>,
+    /// Vertical exaggeration: multiplies world z (e.g. 100 for an ocean in metres).
+    #[arg(long, allow_hyphen_values = true)]
+    pub exaggeration: Option<f64>,
 }
 
 /// Parses `WxH`.
@@ -68,6 +75,8 @@ impl SceneArgs {
             opacity,
             range,
             shading,
+            spacing,
+            exaggeration,
         } = self;
         let mut sc = match scene {
             Some(p) => Scene::load(p)?,
@@ -131,6 +140,25 @@ impl SceneArgs {
         }
         if *shading {
             sc.shading.enabled = true;
+        }
+        if let Some(sp) = spacing {
+            let v: Vec<f64> = sp
+                .split(',')
+                .map(|x| x.trim().parse::<f64>())
+                .collect::<Result<_, _>>()
+                .with_context(|| format!("--spacing must be X,Y,Z, got {sp:?}"))?;
+            match v[..] {
+                [x, y, z] if [x, y, z].iter().all(|c| c.is_finite() && *c > 0.0) => {
+                    sc.volume.spacing_override = Some([x, y, z]);
+                }
+                _ => bail!("--spacing must be three positive numbers X,Y,Z, got {sp:?}"),
+            }
+        }
+        if let Some(e) = *exaggeration {
+            if !(e.is_finite() && e > 0.0) {
+                bail!("--exaggeration must be a positive number, got {e}");
+            }
+            sc.volume.vertical_exaggeration = e;
         }
         Ok(sc)
     }
