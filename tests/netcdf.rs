@@ -368,6 +368,51 @@ fn mitgcm_land_mask_file() {
         90 * 40 * 15 - 1285 * 15
     );
     assert_eq!(inf["provenance"]["options"]["mask"]["dims"], "90,40");
+    // Month 4 by --time: the file is 12 whole volumes one after another.
+    let mut f = vec!["--dims", "90,40,15", "--time", "3"];
+    f.extend_from_slice(&common);
+    let (got, inf) = ingest_extract(dir.path(), &lev, &f, "month4");
+    let vol = 90 * 40 * 15;
+    assert_same(&got, &want[3 * vol..4 * vol], "lev_t month 4 by --time 3");
+    assert_eq!(inf["provenance"]["options"]["time"], 3);
+    // Without --time the size error says what the file is and which flag picks a month; past
+    // the last month, or with a header that leaves no whole months, the error says so.
+    let x = dir.path().join("x.volt");
+    let one = |extra: &[&str]| {
+        let mut a = vec![
+            "ingest",
+            s(&lev),
+            "-o",
+            s(&x),
+            "--dims",
+            "90,40,15",
+            "--dtype",
+            "f32",
+            "--progress",
+            "never",
+        ];
+        a.extend_from_slice(extra);
+        brick_err(&a)
+    };
+    let e = one(&[]);
+    assert!(
+        e.contains("expected 216000 bytes")
+            && e.contains("found 2592000 bytes")
+            && e.contains("12 such volumes")
+            && e.contains("--time 0..11"),
+        "{e}"
+    );
+    let e = one(&["--time", "12"]);
+    assert!(
+        e.contains("--time 12: the file holds 12 volumes of 90x40x15 f32"),
+        "{e}"
+    );
+    let e = one(&["--time", "0", "--header-bytes", "4"]);
+    assert!(
+        e.contains("2591996 bytes after the 4-byte header are not a multiple of the 216000"),
+        "{e}"
+    );
+    assert!(!x.exists());
     // All 12 months stacked along z, the same 2-D mask on every layer.
     let mut f = vec!["--dims", "90,40,180"];
     f.extend_from_slice(&common);
@@ -478,7 +523,18 @@ fn netcdf_bad_input_is_refused_with_a_clear_message() {
         &data("scivis/bucky/Bucky.raw"),
         &["--dims", "32,32,32", "--dtype", "u8", "--var", "x"],
     );
-    assert!(e.contains("--var") && e.contains("only to NetCDF"), "{e}");
+    assert!(e.contains("--var applies only to NetCDF"), "{e}");
+    // --time picks a raw file's volume, not a NRRD's or a MetaImage's.
+    for f in [
+        "pynrrd_ball/BallBinary30x30x30.nrrd",
+        "vtk_headmr/HeadMRVolume.mhd",
+    ] {
+        let e = ingest(&data(f), &["--time", "0"]);
+        assert!(
+            e.contains("--time applies to NetCDF input and to raw files"),
+            "{f}: {e}"
+        );
+    }
     // Unsupported types.
     let text = text_variables_file(dir.path());
     for (var, ty) in [("label", "char"), ("name", "string")] {

@@ -52,7 +52,8 @@ pub struct NetcdfArgs {
     /// The variable to ingest (default: the only data variable of 2 or more dimensions).
     #[arg(long)]
     pub var: Option<String>,
-    /// Index along the time dimension.
+    /// Index along the time dimension; of a raw file holding several volumes one after
+    /// another (time steps, Fortran records), which one (from 0).
     #[arg(long)]
     pub time: Option<u64>,
     /// Fix other dimensions at an index, DIM=INDEX (comma-separated or repeated).
@@ -210,6 +211,8 @@ impl Ingest {
             endian,
             header_bytes: *header_bytes,
             spacing,
+            // NetCDF takes --time through its options.
+            record: if input::is_netcdf(input) { None } else { *time },
         };
         let oo = input::OpenOptions {
             allow_trailing_bytes: *allow_trailing_bytes,
@@ -236,7 +239,6 @@ impl Ingest {
             let mut nc_flags = Vec::new();
             for (flag, set) in [
                 ("--var", var.is_some()),
-                ("--time", time.is_some()),
                 ("--select", !select.is_empty()),
                 ("--level-axis", level_axis.is_some()),
                 ("--positive", positive.is_some()),
@@ -248,9 +250,10 @@ impl Ingest {
             }
             if !nc_flags.is_empty() {
                 bail!(
-                    "{}: {} apply only to NetCDF input (.nc)",
+                    "{}: {} appl{} only to NetCDF input (.nc)",
                     input.display(),
-                    nc_flags.join(", ")
+                    nc_flags.join(", "),
+                    if nc_flags.len() == 1 { "ies" } else { "y" }
                 );
             }
             input::open_with(input, &ov, &oo)?
@@ -311,6 +314,10 @@ impl Ingest {
             "dims": dims, "dtype": dtype.map(|d| d.name()), "endian": self.endian,
             "header_bytes": header_bytes, "spacing": spacing,
         });
+        if let (Some(o), Some(t), false) = (recorded.as_object_mut(), time, input::is_netcdf(input))
+        {
+            o.insert("time".into(), serde_json::json!(t));
+        }
         if let Some(o) = recorded.as_object_mut() {
             if input::is_netcdf(input) {
                 o.insert(

@@ -208,11 +208,24 @@ pub(crate) fn build_with_cache(
                         Skip::FromEnd => format!("at least {} (byte skip -1)", parts.join(" + ")),
                         Skip::Bytes(_) => parts.join(" + "),
                     };
-                    let detail = if n == 1 {
+                    let mut detail = if n == 1 {
                         format!("{detail}: {}", shape(&desc))
                     } else {
                         detail
                     };
+                    // A raw file of several whole volumes is a time series (or Fortran
+                    // records), not a wrong --dims: name the flag that picks one.
+                    let k = size.saturating_sub(start) / piece_len.max(1);
+                    if desc.format == "raw"
+                        && k > 1
+                        && size.saturating_sub(start) % piece_len.max(1) == 0
+                    {
+                        detail.push_str(&format!(
+                            "; the file is {k} such volumes one after another (time steps?): \
+                             pick one with --time 0..{}",
+                            k - 1
+                        ));
+                    }
                     return Err(InputError::SizeMismatch {
                         path: spec.path.clone(),
                         expected: expected.unwrap_or(u64::MAX),

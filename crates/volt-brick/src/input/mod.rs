@@ -133,6 +133,10 @@ pub struct Overrides {
     pub header_bytes: Option<u64>,
     /// `--spacing X,Y,Z`.
     pub spacing: Option<[f64; 3]>,
+    /// `--time N` of a raw file holding several volumes one after another (time steps or
+    /// Fortran records, each x fastest): the N-th, from 0. NetCDF takes `--time` through
+    /// `NetcdfOptions`.
+    pub record: Option<u64>,
 }
 
 /// Options that are not header fields.
@@ -363,7 +367,16 @@ pub fn open_with(
             });
         }
     }
-    let layout = match detect(path) {
+    let format = detect(path);
+    if ov.record.is_some() && matches!(format, Format::Nrrd | Format::MetaImage) {
+        return Err(InputError::Invalid {
+            path: path.to_path_buf(),
+            message: "--time applies to NetCDF input and to raw files of several volumes, not \
+                      to NRRD or MetaImage"
+                .into(),
+        });
+    }
+    let layout = match format {
         Format::Nrrd => nrrd::parse(path, ov)?,
         Format::MetaImage => metaimage::parse(path, ov)?,
         Format::Raw => raw::parse(path, ov)?,

@@ -27,6 +27,49 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
         (Some(_), None) => return Err(missing("--dtype")),
         (None, None) => return Err(missing("--dims and --dtype")),
     };
+    let header = ov.header_bytes.unwrap_or(0);
+    let (base, exact_size) = match records(path, dims, dtype, header)? {
+        // The file is a whole number of volumes (checked), so the bytes after the chosen
+        // one are the later volumes, not a sign of wrong flags.
+        Some((k, vol)) => match ov.record {
+            Some(t) if t < k => (header + t * vol, false),
+            Some(t) => {
+                return Err(InputError::Invalid {
+                    path: path.to_path_buf(),
+                    message: format!(
+                    "--time {t}: the file holds {k} volume{} of {}x{}x{} {dtype} (--time 0..{})",
+                    if k == 1 { "" } else { "s" },
+                    dims[0],
+                    dims[1],
+                    dims[2],
+                    k - 1
+                ),
+                })
+            }
+            None => (header, true),
+        },
+        None if ov.record.is_some() => {
+            let size = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
+            let vol = super::layout::data_bytes(path, dims, dtype)?;
+            return Err(InputError::Invalid {
+                path: path.to_path_buf(),
+                message: format!(
+                    "--time needs a file of whole volumes one after another: {} bytes{} are not \
+                     a multiple of the {vol} bytes of {}x{}x{} {dtype}",
+                    size.saturating_sub(header),
+                    if header > 0 {
+                        format!(" after the {header}-byte header")
+                    } else {
+                        String::new()
+                    },
+                    dims[0],
+                    dims[1],
+                    dims[2],
+                ),
+            });
+        }
+        None => (header, true),
+    };
     Ok(Layout {
         desc: VolumeDesc {
             dims,
@@ -44,12 +87,31 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
             path: path.to_path_buf(),
             // The header bytes of a raw file are its "attached header", so error messages
             // call them that.
-            base: ov.header_bytes.unwrap_or(0),
+            base,
             line_skip: 0,
             skip: Skip::Bytes(0),
         }],
         header: path.to_path_buf(),
-        exact_size: true,
+        exact_size,
+    })
+}
+
+/// `Some((k, volume bytes))` when the file is `header` bytes and then exactly `k ≥ 1` volumes
+/// of `dims` × `dtype`; `None` otherwise, or when its size cannot be read (the size check
+/// that follows reports that).
+fn records(
+    path: &Path,
+    dims: [u64; 3],
+    dtype: super::DType,
+    header: u64,
+) -> Result<Option<(u64, u64)>, InputError> {
+    let vol = super::layout::data_bytes(path, dims, dtype)?;
+    let Ok(size) = std::fs::metadata(path).map(|m| m.len()) else {
+        return Ok(None);
+    };
+    Ok(match size.checked_sub(header) {
+        Some(d) if d > 0 && d % vol == 0 => Some((d / vol, vol)),
+        _ => None,
     })
 }
 
