@@ -243,6 +243,13 @@ fn netcdf_spacing_origin_and_axis_metadata() {
         i["provenance"]["options"]["netcdf"]["var"],
         serde_json::Value::Null
     );
+    // The text summary says which variable and which time step the volume is.
+    let text = String::from_utf8(brick_ok(&["info", s(&foam)]).stdout).unwrap();
+    assert!(
+        text.contains("variable    V (Meridional current component, m/s)")
+            && text.contains("selected    time = 0 of 1 (359670.0 days since 0000-01-01"),
+        "{text}"
+    );
     let m = meta(&foam);
     let a = m.axes.expect(
         "metadata.axes is empty: ingest must record the source's axes (VolumeSource::axes) in \

@@ -166,6 +166,36 @@ impl Info {
             format_bytes(m.provenance.source_size),
             m.provenance.tool
         )?;
+        // NetCDF: which variable and which slice of the other dimensions the volume is.
+        if let Some(var) = m.axes.as_ref().map(|a| &a["variable"]) {
+            if let Some(name) = var["name"].as_str() {
+                let about: Vec<&str> = [&var["long_name"], &var["units"]]
+                    .into_iter()
+                    .filter_map(|v| v.as_str())
+                    .collect();
+                if about.is_empty() {
+                    writeln!(out, "  variable    {name}")?;
+                } else {
+                    writeln!(out, "  variable    {name} ({})", about.join(", "))?;
+                }
+            }
+        }
+        if let Some(sel) = m.axes.as_ref().and_then(|a| a["selected"].as_array()) {
+            for s in sel {
+                let value = match (&s["value"], s["units"].as_str()) {
+                    (v, Some(u)) if !v.is_null() => format!(" ({v} {u})"),
+                    (v, None) if !v.is_null() => format!(" ({v})"),
+                    _ => String::new(),
+                };
+                writeln!(
+                    out,
+                    "  selected    {} = {} of {}{value}",
+                    s["dim"].as_str().unwrap_or("?"),
+                    s["index"],
+                    s["size"]
+                )?;
+            }
+        }
         Ok(())
     }
 }
