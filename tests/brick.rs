@@ -157,10 +157,13 @@ fn metaimage_round_trip() {
 }
 
 #[test]
-fn legacy_vtk_as_raw_with_header_bytes() {
+fn legacy_vtk_from_its_header_and_with_flags() {
     let p = data("vtk_ironprot/ironProt.vtk");
     let bytes = std::fs::read(&p).unwrap();
     let body = &bytes[209..209 + 68 * 68 * 68];
+    // STRUCTURED_POINTS read from the header alone.
+    round_trip(&p, &[], "32", body);
+    // Flags replace the header's fields, and then the length is checked exactly.
     round_trip(
         &p,
         &[

@@ -8,10 +8,11 @@ use volt_format::DType;
 
 use super::common::{parse_triple, run_ingest, BrickArgs};
 
-/// Brick a raw, NRRD, MetaImage or NetCDF volume into a .volt file.
+/// Brick a raw, NRRD, MetaImage, legacy VTK or NetCDF volume into a .volt file.
 #[derive(clap::Args, Debug)]
 pub struct Ingest {
-    /// Input volume: raw (describe it with --dims/--dtype), .nrrd, .nhdr, .mhd or .nc (NetCDF).
+    /// Input volume: raw (describe it with --dims/--dtype), .nrrd, .nhdr, .mhd, .vtk
+    /// (STRUCTURED_POINTS) or .nc (NetCDF).
     pub input: PathBuf,
     /// Output .volt file.
     #[arg(short, long)]
@@ -74,7 +75,7 @@ pub struct NetcdfArgs {
 #[derive(clap::Args, Debug)]
 #[command(next_help_heading = "Mask")]
 pub struct MaskArgs {
-    /// Mask volume: voxels where it is 0 (or NaN) become missing. Raw unless .nrrd/.nhdr/.mhd.
+    /// Mask volume: voxels where it is 0 (or NaN) become missing. Raw unless .nrrd/.nhdr/.mhd/.vtk.
     #[arg(long)]
     pub mask: Option<PathBuf>,
     /// Mask dimensions X,Y (applied to every z layer) or X,Y,Z.
@@ -286,7 +287,7 @@ impl Ingest {
                         .and_then(|e| e.to_str())
                         .map(str::to_ascii_lowercase)
                         .as_deref(),
-                    Some("nrrd" | "nhdr" | "mhd" | "mha")
+                    Some("nrrd" | "nhdr" | "mhd" | "mha" | "vtk")
                 );
                 if !header && (mdims.is_none() || mdtype.is_none()) {
                     bail!(

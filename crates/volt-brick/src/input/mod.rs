@@ -1,4 +1,4 @@
-//! Input readers: open a raw, NRRD or MetaImage volume and stream voxels out of it.
+//! Input readers: open a raw, NRRD, MetaImage, legacy VTK or NetCDF volume and stream voxels out of it.
 //!
 //! [`open`] reads the header (if any), applies command-line [`Overrides`], validates what can
 //! be validated without decoding (dimensions, sizes of uncompressed data files, presence of
@@ -12,6 +12,8 @@
 //!   encodings raw, gzip, bzip2 and text (ascii); `line skip`, `byte skip` (including -1);
 //! * `.mhd` / `.mha` MetaImage: `ElementDataFile` a file, `LOCAL`, `LIST` or a numbered
 //!   pattern; `CompressedData` (zlib, or gzip by magic); `HeaderSize` (including -1);
+//! * `.vtk`, or any file starting with `# vtk DataFile`: legacy VTK `STRUCTURED_POINTS`, the
+//!   point data's first `SCALARS` array, `BINARY` (big-endian) or `ASCII`;
 //! * `.nc` / `.nc4` / `.cdf`, or a file with a NetCDF-3 or HDF5 signature: NetCDF, see
 //!   [`netcdf`] (options in [`NetcdfOptions`], through [`open_netcdf`]);
 //! * anything else is headerless raw, described entirely by [`Overrides`] (`--dims` and
@@ -19,8 +21,8 @@
 //!
 //! Conventions worth knowing:
 //! * Length checks. Headerless raw files must be exactly header + voxels long: the length
-//!   is the only check that the flags are right (so `ironProt.vtk` read as raw, which ends
-//!   in one stray newline, is refused unless [`OpenOptions::allow_trailing_bytes`]). Header
+//!   is the only check that the flags are right (so `ironProt.vtk` read as raw, with
+//!   `--header-bytes 209`, is refused for its one stray newline at the end unless [`OpenOptions::allow_trailing_bytes`]). Header
 //!   formats, like teem and MetaIO, ignore bytes after the voxels, unless `--dims` or
 //!   `--dtype` replaced the header's, which makes the check exact again. Compressed and text
 //!   streams must hold exactly skip + voxels decoded bytes; this is checked when the last
@@ -50,6 +52,7 @@ mod raw;
 mod stream;
 #[cfg(test)]
 mod tests;
+mod vtk;
 
 use std::io;
 use std::ops::Range;
@@ -368,17 +371,18 @@ pub fn open_with(
         }
     }
     let format = detect(path);
-    if ov.record.is_some() && matches!(format, Format::Nrrd | Format::MetaImage) {
+    if ov.record.is_some() && matches!(format, Format::Nrrd | Format::MetaImage | Format::Vtk) {
         return Err(InputError::Invalid {
             path: path.to_path_buf(),
             message: "--time applies to NetCDF input and to raw files of several volumes, not \
-                      to NRRD or MetaImage"
+                      to NRRD, MetaImage or VTK"
                 .into(),
         });
     }
     let layout = match format {
         Format::Nrrd => nrrd::parse(path, ov)?,
         Format::MetaImage => metaimage::parse(path, ov)?,
+        Format::Vtk => vtk::parse(path, ov)?,
         Format::Raw => raw::parse(path, ov)?,
         Format::Netcdf => return netcdf::open(path, ov, &NetcdfOptions::default()),
     };
@@ -390,6 +394,7 @@ enum Format {
     Raw,
     Nrrd,
     MetaImage,
+    Vtk,
     Netcdf,
 }
 
@@ -419,6 +424,7 @@ fn detect(path: &Path) -> Format {
     match ext.as_deref() {
         Some("nrrd" | "nhdr") => return Format::Nrrd,
         Some("mhd" | "mha") => return Format::MetaImage,
+        Some("vtk") => return Format::Vtk,
         _ => {}
     }
     if netcdf::is_netcdf(path) {
@@ -426,11 +432,16 @@ fn detect(path: &Path) -> Format {
     }
     // NRRD files are often renamed; the magic is unambiguous. Failing to read the magic is not
     // an error here: the raw reader will report the file problem itself.
-    let mut magic = [0u8; 7];
+    let mut magic = Vec::with_capacity(14);
     if let Ok(f) = std::fs::File::open(path) {
         use std::io::Read;
-        if f.take(7).read_exact(&mut magic).is_ok() && &magic == b"NRRD000" {
-            return Format::Nrrd;
+        if f.take(14).read_to_end(&mut magic).is_ok() {
+            if magic.starts_with(b"NRRD000") {
+                return Format::Nrrd;
+            }
+            if vtk::has_magic(&magic) {
+                return Format::Vtk;
+            }
         }
     }
     Format::Raw

@@ -373,14 +373,216 @@ fn vtk_frogtissue_zlib_metaimage() {
 }
 
 #[test]
+fn vtk_ironprot_from_its_header() {
+    let p = data("vtk_ironprot/ironProt.vtk");
+    let mut src = open_ok(&p, &Overrides::default());
+    let d = src.desc().clone();
+    assert_eq!(d.format, "vtk");
+    assert_eq!((d.dims, d.dtype), ([68, 68, 68], DType::U8));
+    // ASPECT_RATIO (the version-1 name of SPACING) and ORIGIN.
+    assert_eq!(d.spacing, Some([1.0, 1.0, 1.0]));
+    assert_eq!(d.origin, Some([0.0, 0.0, 0.0]));
+    // The data follows `LOOKUP_TABLE default`, at byte 209; the trailing newline is ignored.
+    let bytes = fs::read(&p).unwrap();
+    assert!(read_all(&mut *src)[..] == bytes[209..209 + 314_432]);
+}
+
+/// A legacy VTK file of `body` after the header lines `head` (joined by newlines).
+fn vtk_file(dir: &Path, name: &str, head: &[&str], body: &[u8]) -> PathBuf {
+    let mut b = head.join("\n").into_bytes();
+    b.push(b'\n');
+    b.extend_from_slice(body);
+    write(dir, name, &b)
+}
+
+#[test]
+fn vtk_binary_ascii_and_header_variants() {
+    let dir = tmpdir();
+    let vals: Vec<f32> = (0..5 * 4 * 3).map(|i| i as f32 * 0.5 - 7.25).collect();
+    let be: Vec<u8> = vals.iter().flat_map(|v| v.to_be_bytes()).collect();
+    let ne: Vec<u8> = vals.iter().flat_map(|v| v.to_ne_bytes()).collect();
+    let head = [
+        "# vtk DataFile Version 3.0",
+        "BINARY",
+        "binary",
+        "DATASET STRUCTURED_POINTS",
+        "ORIGIN -1 2.5 3",
+        "DIMENSIONS 5 4 3",
+        "SPACING 0.5 2 4",
+        "POINT_DATA 60",
+        "SCALARS temperature float 1",
+        "LOOKUP_TABLE default",
+    ];
+    // A title that reads BINARY, keywords in another order, lower case, and a second array
+    // after the first (ignored).
+    let mut body = be.clone();
+    body.extend_from_slice(b"\nSCALARS other float\nLOOKUP_TABLE default\n");
+    body.extend_from_slice(&be);
+    let p = vtk_file(dir.path(), "f.vtk", &head, &body);
+    let mut src = open_ok(&p, &Overrides::default());
+    let d = src.desc().clone();
+    assert_eq!(
+        (d.dims, d.dtype, d.endian),
+        ([5, 4, 3], DType::F32, Endian::Big)
+    );
+    assert_eq!(d.spacing, Some([0.5, 2.0, 4.0]));
+    assert_eq!(d.origin, Some([-1.0, 2.5, 3.0]));
+    assert!(read_all(&mut *src) == ne);
+    // No LOOKUP_TABLE line: the data starts after SCALARS.
+    let p = vtk_file(dir.path(), "nolut.vtk", &head[..9], &be);
+    assert!(read_all(&mut *open_ok(&p, &Overrides::default())) == ne);
+    // A renamed file is recognised by its first line.
+    let p = vtk_file(dir.path(), "renamed.dat", &head, &be);
+    assert_eq!(open_ok(&p, &Overrides::default()).desc().format, "vtk");
+    // ASCII short, values spread over lines as writers do.
+    let shorts: Vec<i16> = (0..60).map(|i| (i * 37 % 101 - 50) as i16).collect();
+    let text: String = shorts
+        .chunks(9)
+        .map(|c| {
+            c.iter()
+                .map(|v| v.to_string())
+                .collect::<Vec<_>>()
+                .join(" ")
+                + "\n"
+        })
+        .collect();
+    let mut h = head;
+    h[2] = "ASCII";
+    h[8] = "SCALARS s short";
+    let p = vtk_file(dir.path(), "a.vtk", &h, text.as_bytes());
+    let mut src = open_ok(&p, &Overrides::default());
+    assert_eq!(src.desc().dtype, DType::I16);
+    let want: Vec<u8> = shorts.iter().flat_map(|v| v.to_ne_bytes()).collect();
+    assert!(read_all(&mut *src) == want);
+}
+
+#[test]
+fn vtk_files_that_are_not_volumes_are_named() {
+    let dir = tmpdir();
+    let base = [
+        "# vtk DataFile Version 3.0",
+        "t",
+        "BINARY",
+        "DATASET STRUCTURED_POINTS",
+        "DIMENSIONS 2 2 2",
+        "POINT_DATA 8",
+        "SCALARS s unsigned_char",
+        "LOOKUP_TABLE default",
+    ];
+    let body = [7u8; 8];
+    let cases: &[(usize, &str, &str)] = &[
+        (3, "DATASET RECTILINEAR_GRID", "(line 4)"),
+        (3, "DATASET RECTILINEAR_GRID", "only STRUCTURED_POINTS"),
+        (
+            5,
+            "POINT_DATA 9",
+            "POINT_DATA 9 is not the 8 points of DIMENSIONS 2 2 2",
+        ),
+        (5, "CELL_DATA 1", "CELL_DATA: only point data"),
+        (6, "SCALARS s float 3", "3 components"),
+        (6, "SCALARS s int", "int"),
+        (6, "VECTORS v float", "VECTORS before any SCALARS"),
+        (4, "DIMENSIONS 2 2", "DIMENSIONS needs three integers"),
+        (4, "SPACING 1 -1 1", "must be positive"),
+        (2, "BINARYX", "expected ASCII or BINARY"),
+        (0, "# vtk Data", "expected `# vtk DataFile Version"),
+    ];
+    for (i, &(at, line, says)) in cases.iter().enumerate() {
+        let mut h = base.to_vec();
+        h[at] = line;
+        let p = vtk_file(dir.path(), &format!("bad{i}.vtk"), &h, &body);
+        let e = open_err(&p, &Overrides::default()).to_string();
+        assert!(
+            e.contains(says) && e.contains(&format!("bad{i}.vtk")),
+            "{line}: {e}"
+        );
+    }
+    let e = open_err(
+        &vtk_file(
+            dir.path(),
+            "int.vtk",
+            &{
+                let mut h = base.to_vec();
+                h[6] = "SCALARS s int";
+                h
+            },
+            &body,
+        ),
+        &Overrides::default(),
+    )
+    .to_string();
+    assert!(
+        e.contains("unsigned_short (u16)"),
+        "the supported types are listed: {e}"
+    );
+    // No DIMENSIONS; the data one byte short.
+    let mut h = base.to_vec();
+    h.remove(4);
+    let e = open_err(
+        &vtk_file(dir.path(), "nodims.vtk", &h, &body),
+        &Overrides::default(),
+    );
+    assert!(e.to_string().contains("missing `DIMENSIONS`"), "{e}");
+    let e = open_err(
+        &vtk_file(dir.path(), "short.vtk", &base, &body[..7]),
+        &Overrides::default(),
+    );
+    assert!(matches!(e, InputError::SizeMismatch { .. }), "{e}");
+}
+
+/// Every truncation of a VTK file, and every header byte replaced by a few others, opens
+/// or fails with an error, and what opens reads or fails with an error: no panic.
+#[test]
+fn vtk_header_damage_is_an_error_not_a_panic() {
+    let dir = tmpdir();
+    let head = [
+        "# vtk DataFile Version 3.0",
+        "t",
+        "BINARY",
+        "DATASET STRUCTURED_POINTS",
+        "DIMENSIONS 3 2 2",
+        "SPACING 1 1 2",
+        "ORIGIN 0 0 0",
+        "POINT_DATA 12",
+        "SCALARS s unsigned_short",
+        "LOOKUP_TABLE default",
+    ];
+    let body: Vec<u8> = (0..24u8).collect();
+    let good = fs::read(vtk_file(dir.path(), "good.vtk", &head, &body)).unwrap();
+    let header_len = good.len() - body.len();
+    let p = dir.path().join("damaged.vtk");
+    let try_open = |bytes: &[u8]| {
+        fs::write(&p, bytes).unwrap();
+        if let Ok(mut src) = open_with(&p, &Overrides::default(), &OpenOptions::default()) {
+            let d = src.desc().clone();
+            let n = d.dims.iter().product::<u64>() as usize * d.dtype.size();
+            if n <= 1 << 20 {
+                let mut out = vec![0u8; n];
+                let _ = src.read_box(0..d.dims[2], 0..d.dims[1], 0..d.dims[0], &mut out);
+            }
+        }
+    };
+    for cut in 0..good.len() {
+        try_open(&good[..cut]);
+    }
+    for i in 0..header_len {
+        for b in [b'\n', b' ', b'9', b'X', b'-', 0xff] {
+            let mut bad = good.clone();
+            bad[i] = b;
+            try_open(&bad);
+        }
+    }
+}
+
+#[test]
 fn vtk_ironprot_trailing_byte() {
     let p = data("vtk_ironprot/ironProt.vtk");
     let ov = Overrides {
         header_bytes: Some(209),
         ..raw_ov([68, 68, 68], DType::U8)
     };
-    // 209 + 68^3 = 314641 but the file has one more byte (a trailing newline): by default a
-    // size mismatch, since for raw input the length is the only check of the flags.
+    // 209 + 68^3 = 314641 but the file has one more byte (a trailing newline): with --dims and
+    // --dtype replacing the header's, the length is checked exactly, as for raw input.
     let e = open_err(&p, &ov);
     assert!(
         matches!(
