@@ -80,6 +80,37 @@ fn raw_scivis_volumes_round_trip() {
         let b = if i % 2 == 0 { "32" } else { "16" };
         round_trip(&p, &["--dims", dims, "--dtype", "u8"], b, &bytes);
     }
+    // The Open SciVis names carry dims and type: no flags needed, and the ingest says so.
+    let dir = tempfile::tempdir().unwrap();
+    let blunt = data("scivis/blunt_fin/blunt_fin_256x128x64_uint8.raw");
+    round_trip(&blunt, &[], "32", &std::fs::read(&blunt).unwrap());
+    let out = dir.path().join("b.volt");
+    let o = brick_ok(&["ingest", s(&blunt), "-o", s(&out), "--progress", "never"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("read as 256x128x64 u8, as its name says"),
+        "{err}"
+    );
+    assert_eq!(info(&out)["dims"], serde_json::json!([256, 128, 64]));
+    // A flag replaces the name's field; a name that disagrees with the size is named.
+    let wrong = dir.path().join("fuel_64x64x32_uint8.raw");
+    std::fs::copy(data("scivis/fuel/fuel_64x64x64_uint8.raw"), &wrong).unwrap();
+    let x = dir.path().join("x.volt");
+    let e = brick_err(&["ingest", s(&wrong), "-o", s(&x)]);
+    assert!(
+        e.contains("its name says 64x64x32 u8 (131072 bytes), but it has 262144 bytes"),
+        "{e}"
+    );
+    brick_ok(&["ingest", s(&wrong), "-o", s(&x), "--dims", "64,64,64"]);
+    assert_eq!(info(&x)["dims"], serde_json::json!([64, 64, 64]));
+    let e = brick_err(&[
+        "ingest",
+        s(&data("scivis/bucky/Bucky.raw")),
+        "-o",
+        s(&out),
+        "--force",
+    ]);
+    assert!(e.contains("needs --dims and --dtype"), "{e}");
 }
 
 #[test]

@@ -11,23 +11,54 @@ use std::path::{Path, PathBuf};
 use super::layout::{Encoding, Layout, Piece, PieceSpec, Skip};
 use super::{alloc, check_box, to_native, Endian, InputError, Overrides, VolumeDesc, VolumeSource};
 
-/// Describes a raw file entirely from the flags.
+/// Describes a raw file from the flags, or, for what they leave out, from a file name in
+/// the Open SciVis style (`name_256x128x64_uint8.raw`).
 pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
     let missing = |what: &str| {
         InputError::Invalid {
         path: path.to_path_buf(),
         message: format!(
-            "not a NRRD or MetaImage file, so it is read as raw, which needs {what} (e.g. --dims 256,256,128 --dtype u16)"
+            "not a NRRD, MetaImage, VTK or NetCDF file, so it is read as raw, which needs {what} (e.g. --dims 256,256,128 --dtype u16)"
         ),
     }
     };
-    let (dims, dtype) = match (ov.dims, ov.dtype) {
-        (Some(d), Some(t)) => (d, t),
-        (None, Some(_)) => return Err(missing("--dims")),
-        (Some(_), None) => return Err(missing("--dtype")),
-        (None, None) => return Err(missing("--dims and --dtype")),
+    let named = dims_from_name(path);
+    let mut notes = Vec::new();
+    let (dims, dtype) = match (ov.dims, ov.dtype, named) {
+        (Some(d), Some(t), _) => (d, t),
+        (d, t, Some((nd, nt))) => {
+            let (d, t) = (d.unwrap_or(nd), t.unwrap_or(nt));
+            notes.push(format!(
+                "{}: read as {}x{}x{} {t}, as its name says (give --dims and --dtype if it \
+                 is not)",
+                path.display(),
+                d[0],
+                d[1],
+                d[2]
+            ));
+            (d, t)
+        }
+        (None, Some(_), None) => return Err(missing("--dims")),
+        (Some(_), None, None) => return Err(missing("--dtype")),
+        (None, None, None) => return Err(missing("--dims and --dtype")),
     };
     let header = ov.header_bytes.unwrap_or(0);
+    if !notes.is_empty() && ov.record.is_none() {
+        // Dims from a name are a guess: a wrong one is said to be the name's.
+        let want = super::layout::data_bytes(path, dims, dtype)?.saturating_add(header);
+        if let Ok(size) = std::fs::metadata(path).map(|m| m.len()) {
+            if size != want {
+                return Err(InputError::Invalid {
+                    path: path.to_path_buf(),
+                    message: format!(
+                        "its name says {}x{}x{} {dtype} ({want} bytes), but it has {size} \
+                         bytes: give --dims and --dtype",
+                        dims[0], dims[1], dims[2]
+                    ),
+                });
+            }
+        }
+    }
     let (base, exact_size) = match records(path, dims, dtype, header)? {
         // The file is a whole number of volumes (checked), so the bytes after the chosen
         // one are the later volumes, not a sign of wrong flags.
@@ -80,7 +111,7 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
             format: "raw",
             source_name: path.display().to_string(),
             source_size: 0,
-            notes: Vec::new(),
+            notes,
         },
         encoding: Encoding::Raw,
         pieces: vec![PieceSpec {
@@ -93,6 +124,34 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
         }],
         header: path.to_path_buf(),
         exact_size,
+    })
+}
+
+/// Dims and type from a file name holding `_NXxNYxNZ_TYPE` (the Open SciVis data sets:
+/// `blunt_fin_256x128x64_uint8.raw`); `TYPE` one of uint8, uint16, int16, uint32, float32,
+/// float64 or volt's own names.
+fn dims_from_name(path: &Path) -> Option<([u64; 3], super::DType)> {
+    use super::DType;
+    let stem = path.file_stem()?.to_str()?;
+    let words: Vec<&str> = stem.split('_').collect();
+    words.windows(2).find_map(|w| {
+        let d: Vec<u64> = w[0]
+            .split('x')
+            .map(|n| n.parse::<u64>().ok().filter(|&n| n > 0))
+            .collect::<Option<_>>()?;
+        let t = match w[1].to_ascii_lowercase().as_str() {
+            "uint8" | "u8" => DType::U8,
+            "uint16" | "u16" => DType::U16,
+            "int16" | "i16" => DType::I16,
+            "uint32" | "u32" => DType::U32,
+            "float32" | "f32" => DType::F32,
+            "float64" | "f64" => DType::F64,
+            _ => return None,
+        };
+        match d[..] {
+            [x, y, z] => Some(([x, y, z], t)),
+            _ => None,
+        }
     })
 }
 
