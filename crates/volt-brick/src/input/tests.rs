@@ -933,7 +933,8 @@ fn raw_size_mismatch_names_both_sizes() {
 
 #[test]
 fn raw_needs_dims_and_dtype() {
-    let p = data("scivis/nucleon/nucleon_41x41x41_uint8.raw");
+    // A name without dims and type: both flags are needed.
+    let p = data("scivis/bucky/Bucky.raw");
     let e = open_err(&p, &Overrides::default());
     assert!(
         matches!(e, InputError::Invalid { .. }) && e.to_string().contains("--dims"),
@@ -942,11 +943,56 @@ fn raw_needs_dims_and_dtype() {
     let e = open_err(
         &p,
         &Overrides {
-            dims: Some([41, 41, 41]),
+            dims: Some([32, 32, 32]),
             ..Default::default()
         },
     );
     assert!(e.to_string().contains("--dtype"), "{e}");
+    // An Open SciVis name gives both, a flag replaces either, and the warning says so.
+    let p = data("scivis/nucleon/nucleon_41x41x41_uint8.raw");
+    let src = open_ok(&p, &Overrides::default());
+    assert_eq!(
+        (src.desc().dims, src.desc().dtype),
+        ([41, 41, 41], DType::U8)
+    );
+    assert!(src.desc().notes[0].contains("as its name says"));
+    let ov = Overrides {
+        dims: Some([41, 41, 41]),
+        ..Default::default()
+    };
+    assert_eq!(open_ok(&p, &ov).desc().dtype, DType::U8);
+    assert!(open_ok(&p, &raw_ov([41, 41, 41], DType::U8))
+        .desc()
+        .notes
+        .is_empty());
+    let dir = tmpdir();
+    for (name, want) in [
+        ("a_3x4x5_float32.raw", Some(([3, 4, 5], DType::F32))),
+        (
+            "ct_scan_512x512x300_INT16.bin",
+            Some(([512, 512, 300], DType::I16)),
+        ),
+        ("x_2x2x2_u16_v2.raw", Some(([2, 2, 2], DType::U16))),
+        ("a_3x4_float32.raw", None),
+        ("a_3x0x5_float32.raw", None),
+        ("a_3x4x5_int8.raw", None),
+        ("3x4x5_float64", Some(([3, 4, 5], DType::F64))),
+    ] {
+        let bytes = want.map_or(8, |(d, t): ([u64; 3], DType)| {
+            d.iter().product::<u64>() as usize * t.size()
+        });
+        let p = write(dir.path(), name, &vec![0; bytes]);
+        match want {
+            Some((d, t)) => {
+                let src = open_ok(&p, &Overrides::default());
+                assert_eq!((src.desc().dims, src.desc().dtype), (d, t), "{name}");
+            }
+            None => {
+                let e = open_err(&p, &Overrides::default()).to_string();
+                assert!(e.contains("needs --dims and --dtype"), "{name}: {e}");
+            }
+        }
+    }
 }
 
 #[test]
