@@ -624,6 +624,15 @@ pub(crate) fn spacing_3d(axes: &Axes3, per_axis: &[f64]) -> Result<[f64; 3], Str
 /// Most header bytes we read: real headers are a few KiB; this bounds memory on garbage.
 pub(crate) const HEADER_CAP: usize = 1 << 20;
 
+/// `herr(line, message)`: the error of header line `line` of `path`.
+pub(crate) fn header_error(path: &Path) -> impl Fn(usize, String) -> InputError + '_ {
+    move |line, message| InputError::Header {
+        path: path.to_path_buf(),
+        line,
+        message,
+    }
+}
+
 /// Reads the first `HEADER_CAP + 1` bytes of a header file (the extra byte tells a header
 /// that fills the cap from one that ends exactly there).
 pub(crate) fn read_head(path: &Path) -> Result<Vec<u8>, InputError> {

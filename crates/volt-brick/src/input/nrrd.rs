@@ -58,11 +58,7 @@ struct Field {
 /// Parses a NRRD header into a layout.
 pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
     let head = layout::read_head(path)?;
-    let herr = |line: usize, message: String| InputError::Header {
-        path: path.to_path_buf(),
-        line,
-        message,
-    };
+    let herr = layout::header_error(path);
     let mut lines = layout::lines(&head);
 
     let magic = lines

@@ -30,11 +30,7 @@ pub(crate) fn has_magic(head: &[u8]) -> bool {
 /// Parses a legacy VTK header into a layout.
 pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
     let head = layout::read_head(path)?;
-    let herr = |line: usize, message: String| InputError::Header {
-        path: path.to_path_buf(),
-        line,
-        message,
-    };
+    let herr = layout::header_error(path);
     let unsupported = |line: usize, what: String| InputError::Unsupported {
         path: path.to_path_buf(),
         message: format!("{what} (line {line})"),
