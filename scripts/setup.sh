@@ -3,7 +3,7 @@
 #   libnetcdf-dev, libhdf5-dev, pkg-config   NetCDF-3/4 input (the netcdf crate links libnetcdf)
 # With --tests also what the tests use:
 #   util-linux (mount: a small tmpfs is a real full disk), python3 netCDF4 + numpy (the
-#   independent reader the NetCDF tests compare against)
+#   independent reader the NetCDF tests compare against) and h5py (writes plain HDF5 files)
 # With --cluster also slurm-wlm and munge (the one-node cluster of the Slurm test).
 set -euo pipefail
 want=(libnetcdf-dev libhdf5-dev pkg-config)
@@ -28,7 +28,7 @@ if [ ${#missing[@]} -gt 0 ]; then
   apt-get update -qq
   DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${missing[@]}" >/dev/null
 fi
-if $tests && ! python3 -c "import netCDF4, numpy" 2>/dev/null; then
-  echo "setup.sh: installing python netCDF4 and numpy" >&2
-  python3 -m pip install -q --disable-pip-version-check --root-user-action=ignore netCDF4 numpy
+if $tests && ! python3 -c "import netCDF4, numpy, h5py" 2>/dev/null; then
+  echo "setup.sh: installing python netCDF4, numpy and h5py" >&2
+  python3 -m pip install -q --disable-pip-version-check --root-user-action=ignore netCDF4 numpy h5py
 fi

@@ -574,3 +574,62 @@ fn netcdf_bad_input_is_refused_with_a_clear_message() {
     let e = ingest(&junk, &[]);
     assert!(e.contains("cannot be opened as NetCDF"), "{e}");
 }
+
+/// Plain HDF5 files (h5py, no NetCDF conventions: dimensions without names or coordinates)
+/// are read through libnetcdf, with variables in groups named by path.
+#[test]
+fn plain_hdf5_files_and_groups() {
+    require_python();
+    let dir = tempfile::tempdir().unwrap();
+    let h5 = dir.path().join("plain.h5");
+    let root = dir.path().join("root.f32");
+    let deep = dir.path().join("deep.f32");
+    let py = format!(
+        "import h5py, numpy as np\n\
+         a = (np.arange(4 * 5 * 6, dtype='<f4') * 0.25 - 3).reshape(4, 5, 6)\n\
+         a[1, 2, 3] = np.nan\n\
+         b = (np.arange(3 * 7 * 9) % 251).astype('<u2').reshape(3, 7, 9)\n\
+         with h5py.File({h5:?}, 'w') as f:\n\
+         \x20   f.create_dataset('density', data=a)\n\
+         \x20   f.create_dataset('run1/fields/count', data=b)\n\
+         \x20   f.create_dataset('label', data=np.arange(3))\n\
+         a.tofile({root:?})\n\
+         b.astype('<f4').tofile({deep:?})\n",
+        h5 = s(&h5),
+        root = s(&root),
+        deep = s(&deep),
+    );
+    let o = Command::new("python3").args(["-c", &py]).output().unwrap();
+    assert!(
+        o.status.success(),
+        "h5py (pip install h5py; scripts/setup.sh --tests installs it): {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    // Two data variables, one in a group: both are listed, by path.
+    let out = dir.path().join("x.volt");
+    let e = brick_err(&["ingest", s(&h5), "-o", s(&out), "--progress", "never"]);
+    assert!(
+        e.contains("several data variables (density, run1/fields/count)"),
+        "{e}"
+    );
+    let e = brick_err(&["ingest", s(&h5), "-o", s(&out), "--var", "nope"]);
+    assert!(
+        e.contains("density(phony_dim_") && e.contains("run1/fields/count(phony_dim_"),
+        "{e}"
+    );
+    assert!(!out.exists());
+    let (got, inf) = ingest_extract(dir.path(), &h5, &["--var", "density"], "root");
+    assert_same(&got, &read_f32(&root), "root dataset");
+    assert_eq!(inf["dims"], serde_json::json!([6, 5, 4]));
+    let (got, inf) = ingest_extract(
+        dir.path(),
+        &h5,
+        &["--var", "run1/fields/count", "--brick", "16"],
+        "deep",
+    );
+    assert_same(&got, &read_f32(&deep), "dataset in a group");
+    assert_eq!(inf["dims"], serde_json::json!([9, 7, 3]));
+    let text =
+        String::from_utf8(brick_ok(&["info", s(&dir.path().join("deep.volt"))]).stdout).unwrap();
+    assert!(text.contains("variable    run1/fields/count"), "{text}");
+}

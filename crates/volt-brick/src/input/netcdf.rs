@@ -720,14 +720,38 @@ fn coord_values(var: &nc::Variable, path: &Path) -> Result<Option<(Vec<f64>, boo
     Ok(Some((vals, raw == Raw::F32 || raw.bits() < 32)))
 }
 
-/// Lists the variables of a file for error messages: `name(dim, …) type`.
+/// Every variable of the file with its path (`name` in the root group, `group/sub/name` in
+/// NetCDF-4 and HDF5 groups, the form `--var` takes), root first, groups depth first.
+fn all_variables(file: &nc::File) -> Vec<(String, nc::Variable<'_>)> {
+    fn walk(g: &nc::Group<'_>, prefix: &str, out: &mut Vec<String>) {
+        let p = format!("{prefix}{}/", g.name());
+        out.extend(g.variables().map(|v| format!("{p}{}", v.name())));
+        for s in g.groups() {
+            walk(&s, &p, out);
+        }
+    }
+    let mut paths: Vec<String> = file.variables().map(|v| v.name()).collect();
+    // A NetCDF-3 file has no groups (the call fails there).
+    if let Ok(groups) = file.groups() {
+        for g in groups {
+            walk(&g, "", &mut paths);
+        }
+    }
+    // Variables borrow their group: look each up by path from the file.
+    paths
+        .into_iter()
+        .filter_map(|p| file.variable(&p).map(|v| (p, v)))
+        .collect()
+}
+
+/// Lists the variables of a file for error messages: `path(dim, …) type`.
 fn list_variables(file: &nc::File) -> String {
     let mut out = Vec::new();
-    for v in file.variables() {
+    for (name, v) in all_variables(file) {
         let dims: Vec<String> = v.dimensions().iter().map(|d| d.name()).collect();
         out.push(format!(
             "{}({}) {}",
-            v.name(),
+            name,
             dims.join(", "),
             type_name(&v.vartype())
         ));
@@ -739,11 +763,12 @@ fn list_variables(file: &nc::File) -> String {
     }
 }
 
-/// The data variables: numeric, two or more dimensions, not a coordinate, bounds or auxiliary
-/// coordinate variable of another.
+/// The data variables (paths, groups included): numeric, two or more dimensions, not a
+/// coordinate, bounds or auxiliary coordinate variable of another.
 fn data_variables(file: &nc::File) -> Vec<String> {
     let mut referenced = Vec::new();
-    for v in file.variables() {
+    let all = all_variables(file);
+    for (_, v) in &all {
         for a in [
             "bounds",
             "coordinates",
@@ -751,7 +776,7 @@ fn data_variables(file: &nc::File) -> Vec<String> {
             "ancillary_variables",
             "grid_mapping",
         ] {
-            if let Some(s) = attr_str(&v, a) {
+            if let Some(s) = attr_str(v, a) {
                 referenced.extend(
                     s.split_whitespace()
                         .filter(|w| !w.ends_with(':'))
@@ -760,10 +785,10 @@ fn data_variables(file: &nc::File) -> Vec<String> {
             }
         }
     }
-    file.variables()
-        .filter(|v| v.dimensions().len() >= 2 && Raw::of(&v.vartype()).is_some())
-        .map(|v| v.name())
-        .filter(|n| !referenced.contains(n))
+    all.into_iter()
+        .filter(|(_, v)| v.dimensions().len() >= 2 && Raw::of(&v.vartype()).is_some())
+        .filter(|(_, v)| !referenced.contains(&v.name()))
+        .map(|(n, _)| n)
         .collect()
 }
 
@@ -1251,7 +1276,13 @@ fn analyse(file: &nc::File, path: &Path, opts: &NetcdfOptions) -> Result<Analysi
             positive: None,
             role: None,
         };
-        if let Some(c) = file.variable(dn) {
+        // The coordinate variable of a dimension: in the data variable's group first, where
+        // a grouped file defines its dimensions, then in the root group.
+        let group = name.rfind('/').map(|i| &name[..=i]);
+        let coord = group
+            .and_then(|g| file.variable(&format!("{g}{dn}")))
+            .or_else(|| file.variable(dn));
+        if let Some(c) = coord {
             let cd = c.dimensions();
             if cd.len() == 1 && cd[0].name() == *dn {
                 if let Some((v, single)) = coord_values(&c, path)? {
