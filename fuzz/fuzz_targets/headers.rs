@@ -1,0 +1,69 @@
+//! Opens arbitrary bytes as a volt-brick input file (NRRD, MetaImage, legacy VTK or raw,
+//! chosen by the first byte) and, when that succeeds, reads the volume's first and last
+//! layers. Nothing may panic, abort, overflow, or allocate past the RSS limit: every header
+//! problem must be an `InputError`.
+//!
+//! The bytes go through a real file (the readers take paths: detached data files, byte skips
+//! and sizes are file properties), one per fuzzing process, rewritten for each input.
+
+#![no_main]
+
+use std::path::PathBuf;
+use std::sync::OnceLock;
+
+use libfuzzer_sys::fuzz_target;
+use volt_brick::input::{open_with, OpenOptions, Overrides};
+
+/// Voxel bytes read per input at most (a header may claim a huge volume over a tiny file).
+const READ_BUDGET: u64 = 16 << 20;
+
+fn dir() -> &'static PathBuf {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let d = std::env::temp_dir().join(format!("volt-fuzz-headers-{}", std::process::id()));
+        std::fs::create_dir_all(&d).expect("temp dir");
+        d
+    })
+}
+
+fuzz_target!(|data: &[u8]| {
+    let Some((&kind, body)) = data.split_first() else {
+        return;
+    };
+    let ext = ["nrrd", "nhdr", "mhd", "mha", "vtk", "raw"][kind as usize % 6];
+    let path = dir().join(format!("input.{ext}"));
+    if std::fs::write(&path, body).is_err() {
+        return;
+    }
+    // Raw needs its description from the flags: take it from the second byte.
+    let ov = if ext == "raw" {
+        let d = body.first().map_or(1, |&b| u64::from(b % 8) + 1);
+        Overrides {
+            dims: Some([d, d, d]),
+            dtype: Some(volt_brick::input::DType::U8),
+            ..Overrides::default()
+        }
+    } else {
+        Overrides::default()
+    };
+    let opts = OpenOptions {
+        allow_trailing_bytes: kind & 0x80 != 0,
+    };
+    let Ok(mut src) = open_with(&path, &ov, &opts) else {
+        return;
+    };
+    let d = src.desc().clone();
+    let [nx, ny, nz] = d.dims;
+    if nz == 0 {
+        return;
+    }
+    let layer = nx
+        .checked_mul(ny)
+        .and_then(|a| a.checked_mul(d.dtype.size() as u64));
+    let Some(layer) = layer.filter(|&l| l <= READ_BUDGET) else {
+        return;
+    };
+    let mut out = vec![0u8; layer as usize];
+    let _ = src.read_box(0..1, 0..ny, 0..nx, &mut out);
+    let _ = src.read_box(nz - 1..nz, 0..ny, 0..nx, &mut out);
+});
