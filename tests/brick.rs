@@ -187,6 +187,96 @@ fn metaimage_round_trip() {
     );
 }
 
+/// `--time` picks a step of a 4-D NRRD (raw and gzip) or MetaImage whose last axis is a time
+/// series; without it the error names the flag; bad steps and unsupported layouts are named.
+#[test]
+fn four_d_headers_time_series() {
+    use std::io::Write;
+    let dir = tempfile::tempdir().unwrap();
+    let (nx, ny, nz, nt) = (7usize, 5, 4, 3);
+    let vol = nx * ny * nz;
+    let vals: Vec<f32> = (0..vol * nt).map(|i| (i as f32).sin() * 100.0).collect();
+    let le: Vec<u8> = vals.iter().flat_map(|v| v.to_le_bytes()).collect();
+    let be: Vec<u8> = vals.iter().flat_map(|v| v.to_be_bytes()).collect();
+    let head = |enc: &str, endian: &str| {
+        format!(
+            "NRRD0004\ntype: float\ndimension: 4\nsizes: {nx} {ny} {nz} {nt}\n\
+             kinds: domain domain domain time\nspacings: 1 2 3 NaN\nendian: {endian}\n\
+             encoding: {enc}\n\n"
+        )
+        .into_bytes()
+    };
+    let raw = dir.path().join("series.nrrd");
+    std::fs::write(&raw, [head("raw", "big"), be.clone()].concat()).unwrap();
+    let gz = dir.path().join("series_gz.nrrd");
+    let mut enc = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::fast());
+    enc.write_all(&le).unwrap();
+    std::fs::write(
+        &gz,
+        [head("gzip", "little"), enc.finish().unwrap()].concat(),
+    )
+    .unwrap();
+    let mha = dir.path().join("series.mha");
+    let mhead = format!(
+        "NDims = 4\nDimSize = {nx} {ny} {nz} {nt}\nElementSpacing = 1 2 3 1\n\
+         ElementType = MET_FLOAT\nElementDataFile = LOCAL\n"
+    );
+    std::fs::write(&mha, [mhead.into_bytes(), le.clone()].concat()).unwrap();
+    for f in [&raw, &gz, &mha] {
+        for step in 0..nt {
+            let want: Vec<u8> = vals[step * vol..(step + 1) * vol]
+                .iter()
+                .flat_map(|v| v.to_le_bytes())
+                .collect();
+            round_trip(f, &["--time", &step.to_string()], "16", &want);
+        }
+        let out = dir.path().join("x.volt");
+        let e = brick_err(&["ingest", s(f), "-o", s(&out)]);
+        assert!(
+            e.contains("4-D data is not a scalar 3-D volume") && e.contains("--time 0..2"),
+            "{}: {e}",
+            f.display()
+        );
+        let e = brick_err(&["ingest", s(f), "-o", s(&out), "--time", "3"]);
+        assert!(e.contains("--time 3: the last axis holds 3 steps"), "{e}");
+        assert!(!out.exists());
+    }
+    let out = dir.path().join("s.volt");
+    brick_ok(&[
+        "ingest",
+        s(&raw),
+        "-o",
+        s(&out),
+        "--time",
+        "1",
+        "--progress",
+        "never",
+    ]);
+    let i = info(&out);
+    assert_eq!(i["dims"], serde_json::json!([nx, ny, nz]));
+    assert_eq!(i["spacing"], serde_json::json!([1.0, 2.0, 3.0]));
+    assert_eq!(i["provenance"]["options"]["time"], 1);
+    // The steps in files of their own (a LIST): refused rather than guessed at.
+    for k in 0..nt {
+        std::fs::write(
+            dir.path().join(format!("step{k}.raw")),
+            &le[k * vol * 4..(k + 1) * vol * 4],
+        )
+        .unwrap();
+    }
+    let list = dir.path().join("list.nhdr");
+    std::fs::write(
+        &list,
+        format!(
+            "NRRD0004\ntype: float\ndimension: 4\nsizes: {nx} {ny} {nz} {nt}\n\
+             endian: little\nencoding: raw\ndata file: LIST\nstep0.raw\nstep1.raw\nstep2.raw\n"
+        ),
+    )
+    .unwrap();
+    let e = brick_err(&["ingest", s(&list), "-o", s(&out), "--force", "--time", "0"]);
+    assert!(e.contains("--time with the data in several files"), "{e}");
+}
+
 #[test]
 fn legacy_vtk_from_its_header_and_with_flags() {
     let p = data("vtk_ironprot/ironProt.vtk");

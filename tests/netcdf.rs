@@ -531,17 +531,20 @@ fn netcdf_bad_input_is_refused_with_a_clear_message() {
         &["--dims", "32,32,32", "--dtype", "u8", "--var", "x"],
     );
     assert!(e.contains("--var applies only to NetCDF"), "{e}");
-    // --time picks a raw file's volume, not a NRRD's or a MetaImage's.
+    // --time picks a step of a 4-D NRRD or MetaImage (tests/brick.rs), not of a 3-D one, nor
+    // of a VTK file.
     for f in [
         "pynrrd_ball/BallBinary30x30x30.nrrd",
         "vtk_headmr/HeadMRVolume.mhd",
     ] {
         let e = ingest(&data(f), &["--time", "0"]);
         assert!(
-            e.contains("--time applies to NetCDF input and to raw files"),
+            e.contains("--time needs a fourth axis") && e.contains("3-D"),
             "{f}: {e}"
         );
     }
+    let e = ingest(&data("vtk_ironprot/ironProt.vtk"), &["--time", "0"]);
+    assert!(e.contains("not to VTK"), "{e}");
     // Unsupported types.
     let text = text_variables_file(dir.path());
     for (var, ty) in [("label", "char"), ("name", "string")] {

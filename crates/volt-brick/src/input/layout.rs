@@ -70,6 +70,9 @@ pub(crate) struct Layout {
     /// as in teem and MetaIO, bytes after the voxels are ignored (pynrrd's own
     /// test_simple4d_raw.nrrd ends with a stray newline) unless flags replaced dims or type.
     pub exact_size: bool,
+    /// More data follows the volume's in the stream (the later steps of a time series that
+    /// `--time` picked from): a compressed stream need not end after the voxels.
+    pub series: bool,
 }
 
 /// One validated data file: voxel bytes `len` at `offset` (raw: in the file; compressed:
@@ -80,6 +83,8 @@ pub(crate) struct Piece {
     pub offset: u64,
     pub skip: u64,
     pub len: u64,
+    /// A compressed or text stream must end after the voxels (not so in a time series).
+    pub ends: bool,
 }
 
 /// Total voxel bytes of `dims` x `dtype`, with checked arithmetic.
@@ -118,6 +123,7 @@ pub(crate) fn build_with_cache(
         pieces,
         header,
         exact_size,
+        series,
     } = layout;
     let trailing_ok = opts.allow_trailing_bytes || !exact_size;
     let total = data_bytes(&header, desc.dims, desc.dtype)?;
@@ -238,6 +244,7 @@ pub(crate) fn build_with_cache(
                     offset: offset.unwrap_or(0),
                     skip: 0,
                     len: piece_len,
+                    ends: !series,
                 }
             }
             Encoding::Text => {
@@ -259,6 +266,7 @@ pub(crate) fn build_with_cache(
                     offset,
                     skip: 0,
                     len: piece_len,
+                    ends: !series,
                 }
             }
             Encoding::Gzip | Encoding::Bzip2 | Encoding::Zlib => {
@@ -295,6 +303,7 @@ pub(crate) fn build_with_cache(
                     offset: start,
                     skip,
                     len: piece_len,
+                    ends: !series,
                 }
             }
         };
@@ -584,10 +593,19 @@ pub(crate) fn to_3d(path: &Path, sizes: &[u64], nonspatial: &[bool]) -> Result<A
                 keep.remove(p);
             }
             None => {
+                let last = sizes[sizes.len() - 1];
+                let hint = if last > 1 {
+                    format!(
+                        "; if its last axis ({last} long) is time, pick a step with --time 0..{}",
+                        last - 1
+                    )
+                } else {
+                    String::new()
+                };
                 return Err(bad(format!(
-                    "{}-D data is not a scalar 3-D volume (only size-1 axes can be dropped)",
+                    "{}-D data is not a scalar 3-D volume (only size-1 axes can be dropped){hint}",
                     sizes.len()
-                )))
+                )));
             }
         }
     }
@@ -598,6 +616,86 @@ pub(crate) fn to_3d(path: &Path, sizes: &[u64], nonspatial: &[bool]) -> Result<A
         from[i] = Some(a);
     }
     Ok(Axes3 { dims, from })
+}
+
+/// [`to_3d`] of a header's axes with `--time`: `record` (when given) is an index along the
+/// last (slowest) of four or more axes, a time series of volumes, whose other axes make the
+/// volume. Returns the
+/// axes and how many voxels of the stream come before the chosen step.
+pub(crate) fn series_to_3d(
+    path: &Path,
+    sizes: &[u64],
+    nonspatial: &[bool],
+    record: Option<u64>,
+) -> Result<(Axes3, u64), InputError> {
+    let Some(t) = record else {
+        return Ok((to_3d(path, sizes, nonspatial)?, 0));
+    };
+    let n = sizes.len();
+    let steps = sizes[n.saturating_sub(1)..].first().copied().unwrap_or(0);
+    if n < 4 || t >= steps {
+        return Err(InputError::BadDims {
+            path: path.to_path_buf(),
+            dims: sizes.to_vec(),
+            reason: if n < 4 {
+                format!(
+                    "--time needs a fourth axis after the volume's three (the last, slowest \
+                     one), and this is {n}-D"
+                )
+            } else {
+                format!(
+                    "--time {t}: the last axis holds {steps} steps (--time 0..{})",
+                    steps.saturating_sub(1)
+                )
+            },
+        });
+    }
+    let axes = to_3d(
+        path,
+        &sizes[..n - 1],
+        &nonspatial[..nonspatial.len().min(n - 1)],
+    )?;
+    let before = sizes[..n - 1]
+        .iter()
+        .try_fold(t, |a, &s| a.checked_mul(s))
+        .ok_or_else(|| InputError::BadDims {
+            path: path.to_path_buf(),
+            dims: sizes.to_vec(),
+            reason: "voxel count overflows 64 bits".into(),
+        })?;
+    Ok((axes, before))
+}
+
+/// Moves a header's single data file past the `before` voxels of the time steps ahead of the
+/// one `--time` chose (for compressed data, in the decoded stream, as NRRD's `byte skip`).
+pub(crate) fn skip_steps(
+    path: &Path,
+    pieces: &mut [PieceSpec],
+    before: u64,
+    dtype: DType,
+) -> Result<(), InputError> {
+    let unsupported = |message: &str| InputError::Unsupported {
+        path: path.to_path_buf(),
+        message: message.into(),
+    };
+    let [piece] = pieces else {
+        return Err(unsupported("--time with the data in several files"));
+    };
+    let bytes = before
+        .checked_mul(dtype.size() as u64)
+        .ok_or_else(|| unsupported("--time: the step's offset overflows 64 bits"))?;
+    piece.skip = match piece.skip {
+        Skip::Bytes(b) => Skip::Bytes(
+            b.checked_add(bytes)
+                .ok_or_else(|| unsupported("--time: the step's offset overflows 64 bits"))?,
+        ),
+        Skip::FromEnd => {
+            return Err(unsupported(
+                "--time with a byte skip of -1 (the data's start is counted from its end)",
+            ))
+        }
+    };
+    Ok(())
 }
 
 /// The three spatial axes' spacings from a header's per-axis values (`axes.from` picks them):

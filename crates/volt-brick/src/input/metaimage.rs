@@ -278,7 +278,12 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
         }
     }
 
-    let axes = layout::to_3d(path, &sizes, &[]);
+    // With --time the last axis is a series of volumes: its errors stand even with --dims.
+    let (axes, before) = match layout::series_to_3d(path, &sizes, &[], ov.record) {
+        Ok((a, b)) => (Ok(a), b),
+        Err(e) if ov.record.is_some() => return Err(e),
+        Err(e) => (Err(e), 0),
+    };
     // The header's spacing, unless --spacing replaces it (then its values do not matter).
     let header_spacing = |axes: &layout::Axes3| -> Result<Option<[f64; 3]>, InputError> {
         match per_axis.as_ref().filter(|_| ov.spacing.is_none()) {
@@ -333,7 +338,7 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
         line_skip: 0,
         skip,
     };
-    let pieces = match files {
+    let mut pieces = match files {
         DataFiles::Attached => vec![piece(path.to_path_buf(), data_offset)],
         DataFiles::Single(name) => vec![piece(layout::resolve(path, &name), 0)],
         DataFiles::Many { names, subdim } => {
@@ -347,6 +352,9 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
 
     // MetaIO's direction cosines, under any of its three names. Only the identity describes
     // what volt makes of the file (voxels in file order, spacing along x, y, z).
+    if ov.record.is_some() {
+        layout::skip_steps(path, &mut pieces, before, dtype)?;
+    }
     let mut notes = Vec::new();
     for (key, shown) in [
         ("transformmatrix", "TransformMatrix"),
@@ -387,6 +395,8 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
         encoding,
         pieces,
         header: path.to_path_buf(),
-        exact_size: ov.dims.is_some() || ov.dtype.is_some(),
+        // The later time steps follow the chosen one.
+        exact_size: (ov.dims.is_some() || ov.dtype.is_some()) && ov.record.is_none(),
+        series: ov.record.is_some(),
     })
 }

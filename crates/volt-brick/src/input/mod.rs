@@ -33,7 +33,8 @@
 //!   `byte skip` applies to the decoded stream, and -1 means "the last N decoded bytes"
 //!   (pynrrd's reading), found by decoding once at open.
 //! * Fewer than three axes are padded with size-1 axes; more than three are reduced by
-//!   dropping size-1 axes (non-spatial ones first, then leading ones); otherwise an error.
+//!   dropping size-1 axes (non-spatial ones first, then leading ones); otherwise an error,
+//!   unless `--time` ([`Overrides::record`]) picks a step along the last of four or more.
 //! * MetaImage `CompressedDataSize` is ignored: the zlib stream marks its own end, and
 //!   writers get it wrong.
 
@@ -136,9 +137,9 @@ pub struct Overrides {
     pub header_bytes: Option<u64>,
     /// `--spacing X,Y,Z`.
     pub spacing: Option<[f64; 3]>,
-    /// `--time N` of a raw file holding several volumes one after another (time steps or
-    /// Fortran records, each x fastest): the N-th, from 0. NetCDF takes `--time` through
-    /// `NetcdfOptions`.
+    /// `--time N`: of a raw file holding several volumes one after another (time steps or
+    /// Fortran records, each x fastest), the N-th, from 0; of a NRRD or MetaImage header, the
+    /// index along its last (slowest) axis. NetCDF takes `--time` through `NetcdfOptions`.
     pub record: Option<u64>,
 }
 
@@ -371,11 +372,11 @@ pub fn open_with(
         }
     }
     let format = detect(path);
-    if ov.record.is_some() && matches!(format, Format::Nrrd | Format::MetaImage | Format::Vtk) {
+    if ov.record.is_some() && format == Format::Vtk {
         return Err(InputError::Invalid {
             path: path.to_path_buf(),
-            message: "--time applies to NetCDF input and to raw files of several volumes, not \
-                      to NRRD, MetaImage or VTK"
+            message: "--time applies to NetCDF, NRRD and MetaImage input and to raw files of \
+                      several volumes, not to VTK"
                 .into(),
         });
     }

@@ -380,7 +380,12 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
             no_dir || odd_kind
         })
         .collect();
-    let axes = layout::to_3d(path, &sizes, &nonspatial);
+    // With --time the last axis is a series of volumes: its errors stand even with --dims.
+    let (axes, before) = match layout::series_to_3d(path, &sizes, &nonspatial, ov.record) {
+        Ok((a, b)) => (Ok(a), b),
+        Err(e) if ov.record.is_some() => return Err(e),
+        Err(e) => (Err(e), 0),
+    };
     // The header's spacing, unless --spacing replaces it (then its values do not matter).
     let spacing_line = spacings
         .as_ref()
@@ -423,7 +428,7 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
         line_skip,
         skip,
     };
-    let pieces = match files {
+    let mut pieces = match files {
         DataFiles::Attached => {
             let base = data_offset.ok_or_else(|| InputError::Invalid {
                 path: path.to_path_buf(),
@@ -443,6 +448,9 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
         }
     };
 
+    if ov.record.is_some() {
+        layout::skip_steps(path, &mut pieces, before, dtype)?;
+    }
     let mut notes = Vec::new();
     if let Some((line, d)) = &directions {
         let spatial: Vec<&Vec<f64>> = d.iter().flatten().collect();
@@ -471,7 +479,9 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
         encoding,
         pieces,
         header: path.to_path_buf(),
-        exact_size: ov.dims.is_some() || ov.dtype.is_some(),
+        // The later time steps follow the chosen one.
+        exact_size: (ov.dims.is_some() || ov.dtype.is_some()) && ov.record.is_none(),
+        series: ov.record.is_some(),
     })
 }
 

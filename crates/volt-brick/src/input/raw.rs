@@ -124,6 +124,7 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
         }],
         header: path.to_path_buf(),
         exact_size,
+        series: false,
     })
 }
 

@@ -187,7 +187,9 @@ impl StreamSource {
                 piece.skip.saturating_add(c.pos),
             )?;
             c.pos += n as u64;
-            if c.pos == piece.len {
+            // (A time series step is followed by the later steps: nothing to check there
+            // short of decoding them all.)
+            if c.pos == piece.len && piece.ends {
                 check_end(&mut *c.reader, piece, enc)?;
             }
             self.cursor = Some(c);

@@ -246,5 +246,6 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
         header: path.to_path_buf(),
         // Writers end the data with a newline, and later arrays may follow the first.
         exact_size: ov.dims.is_some() || ov.dtype.is_some(),
+        series: false,
     })
 }
