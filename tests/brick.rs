@@ -92,16 +92,59 @@ fn raw_scivis_volumes_round_trip() {
         "{err}"
     );
     assert_eq!(info(&out)["dims"], serde_json::json!([256, 128, 64]));
-    // A flag replaces the name's field; a name that disagrees with the size is named.
-    let wrong = dir.path().join("fuel_64x64x32_uint8.raw");
-    std::fs::copy(data("scivis/fuel/fuel_64x64x64_uint8.raw"), &wrong).unwrap();
+    // A name that disagrees with the size is named as the dims' source: a file too short
+    // for it, and one twice as long (then also read as two volumes, --time); the flags,
+    // given together, replace the name.
+    let fuel = data("scivis/fuel/fuel_64x64x64_uint8.raw");
+    let short = dir.path().join("fuel_64x64x128_uint8.raw");
+    std::fs::copy(&fuel, &short).unwrap();
     let x = dir.path().join("x.volt");
-    let e = brick_err(&["ingest", s(&wrong), "-o", s(&x)]);
+    let e = brick_err(&["ingest", s(&short), "-o", s(&x)]);
     assert!(
-        e.contains("its name says 64x64x32 u8 (131072 bytes), but it has 262144 bytes"),
+        e.contains("its name says 64x64x128 u8 (524288 bytes), but it has 262144 bytes"),
         "{e}"
     );
-    brick_ok(&["ingest", s(&wrong), "-o", s(&x), "--dims", "64,64,64"]);
+    let long = dir.path().join("fuel_64x64x32_uint8.raw");
+    std::fs::copy(&fuel, &long).unwrap();
+    let e = brick_err(&["ingest", s(&long), "-o", s(&x)]);
+    assert!(
+        e.contains("expected 131072 bytes")
+            && e.contains("the dims and type are the file name's")
+            && e.contains("--time 0..1"),
+        "{e}"
+    );
+    brick_ok(&[
+        "ingest",
+        s(&long),
+        "-o",
+        s(&x),
+        "--time",
+        "1",
+        "--progress",
+        "never",
+    ]);
+    assert_eq!(info(&x)["dims"], serde_json::json!([64, 64, 32]));
+    let e = brick_err(&[
+        "ingest",
+        s(&long),
+        "-o",
+        s(&x),
+        "--force",
+        "--dims",
+        "64,64,64",
+    ]);
+    assert!(e.contains("needs --dtype"), "{e}");
+    std::fs::remove_file(&x).unwrap();
+    brick_ok(&[
+        "ingest",
+        s(&long),
+        "-o",
+        s(&x),
+        "--dims",
+        "64,64,64",
+        "--dtype",
+        "u8",
+    ]);
     assert_eq!(info(&x)["dims"], serde_json::json!([64, 64, 64]));
     let e = brick_err(&[
         "ingest",
@@ -256,6 +299,58 @@ fn four_d_headers_time_series() {
     assert_eq!(i["dims"], serde_json::json!([nx, ny, nz]));
     assert_eq!(i["spacing"], serde_json::json!([1.0, 2.0, 3.0]));
     assert_eq!(i["provenance"]["options"]["time"], 1);
+    // Text data (its skip is in file bytes), and a component axis among the volume's, are
+    // refused; the last step of a gzip stream still has the stream's end checked.
+    let text = dir.path().join("text.nrrd");
+    let numbers: Vec<String> = vals.iter().map(|v| v.to_string()).collect();
+    std::fs::write(
+        &text,
+        [head("text", "little"), numbers.join(" ").into_bytes()].concat(),
+    )
+    .unwrap();
+    let e = brick_err(&["ingest", s(&text), "-o", s(&out), "--force", "--time", "1"]);
+    assert!(e.contains("--time with text (ASCII) data"), "{e}");
+    let comp = dir.path().join("components.nrrd");
+    std::fs::write(
+        &comp,
+        [
+            format!(
+                "NRRD0004\ntype: float\ndimension: 4\nsizes: 3 {nx} {ny} {nz}\n\
+                 kinds: vector domain domain domain\nendian: little\nencoding: raw\n\n"
+            )
+            .into_bytes(),
+            le[..3 * vol * 4].to_vec(),
+        ]
+        .concat(),
+    )
+    .unwrap();
+    let e = brick_err(&["ingest", s(&comp), "-o", s(&out), "--force", "--time", "0"]);
+    assert!(e.contains("axis 0 (3 long) is not a space axis"), "{e}");
+    let e = brick_err(&["ingest", s(&comp), "-o", s(&out), "--force"]);
+    assert!(
+        !e.contains("--time 0.."),
+        "no --time hint for a component axis: {e}"
+    );
+    let mut long_gz = std::fs::read(&gz).unwrap();
+    let mut enc = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::fast());
+    enc.write_all(&[le.clone(), vec![0; 8]].concat()).unwrap();
+    long_gz.truncate(head("gzip", "little").len());
+    long_gz.extend(enc.finish().unwrap());
+    let lg = dir.path().join("long_gz.nrrd");
+    std::fs::write(&lg, long_gz).unwrap();
+    brick_ok(&[
+        "ingest",
+        s(&lg),
+        "-o",
+        s(&out),
+        "--force",
+        "--time",
+        "0",
+        "--progress",
+        "never",
+    ]);
+    let e = brick_err(&["ingest", s(&lg), "-o", s(&out), "--force", "--time", "2"]);
+    assert!(e.contains("holds more than the expected"), "{e}");
     // The steps in files of their own (a LIST): refused rather than guessed at.
     for k in 0..nt {
         std::fs::write(

@@ -608,13 +608,11 @@ fn plain_hdf5_files_and_groups() {
         "h5py (pip install h5py; scripts/setup.sh --tests installs it): {}",
         String::from_utf8_lossy(&o.stderr)
     );
-    // Two data variables, one in a group: both are listed, by path.
+    // The root group's one data variable is the default, whatever the groups hold.
     let out = dir.path().join("x.volt");
-    let e = brick_err(&["ingest", s(&h5), "-o", s(&out), "--progress", "never"]);
-    assert!(
-        e.contains("several data variables (density, run1/fields/count)"),
-        "{e}"
-    );
+    brick_ok(&["ingest", s(&h5), "-o", s(&out), "--progress", "never"]);
+    assert_eq!(info(&out)["dims"], serde_json::json!([6, 5, 4]));
+    std::fs::remove_file(&out).unwrap();
     let e = brick_err(&["ingest", s(&h5), "-o", s(&out), "--var", "nope"]);
     assert!(
         e.contains("density(phony_dim_") && e.contains("run1/fields/count(phony_dim_"),
@@ -635,4 +633,30 @@ fn plain_hdf5_files_and_groups() {
     let text =
         String::from_utf8(brick_ok(&["info", s(&dir.path().join("deep.volt"))]).stdout).unwrap();
     assert!(text.contains("variable    run1/fields/count"), "{text}");
+    // Only grouped data variables: with two, both are listed by path. A group's own dimension
+    // `x` (10 long) is not described by the root's `x` coordinate (5 long).
+    let nc = dir.path().join("groups.nc");
+    let py = format!(
+        "import netCDF4, numpy as np\n\
+         f = netCDF4.Dataset({nc:?}, 'w')\n\
+         f.createDimension('x', 5)\n\
+         f.createVariable('x', 'f8', ('x',))[:] = np.arange(5) * 100.0\n\
+         for name in ('a', 'b'):\n\
+         \x20   g = f.createGroup(name)\n\
+         \x20   g.createDimension('x', 10); g.createDimension('y', 3)\n\
+         \x20   g.createVariable('v', 'f4', ('y', 'x'))[:] = np.arange(30).reshape(3, 10)\n\
+         f.close()\n",
+        nc = s(&nc),
+    );
+    let o = Command::new("python3").args(["-c", &py]).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let e = brick_err(&["ingest", s(&nc), "-o", s(&out)]);
+    assert!(e.contains("several data variables (a/v, b/v)"), "{e}");
+    let (got, inf) = ingest_extract(dir.path(), &nc, &["--var", "a/v"], "av");
+    assert_eq!(got, (0..30).map(|v| v as f32).collect::<Vec<_>>());
+    assert_eq!(inf["dims"], serde_json::json!([10, 3, 1]));
+    assert_eq!(
+        inf["spacing"][0], 1.0,
+        "the root's x (step 100) is another axis"
+    );
 }

@@ -686,7 +686,7 @@ fn anisotropic_voxels_warn_and_the_geometry_flags_fix_them() {
     // Cubes: no warning, and another picture.
     let e = run(&png("cubes.png"), &["--spacing", "1,1,1"]);
     assert!(!e.contains("longer along"), "{e}");
-    // An exaggeration below 1 undoes the file's: 1 × 1 × 2 is no needle.
+    // Geometry chosen on the command line is the user's: no warning.
     let e = run(&png("flat.png"), &["--exaggeration", "0.05"]);
     assert!(!e.contains("longer along"), "{e}");
     let (_, _, plain) = png_rgba(&png("plain.png"));

@@ -1,6 +1,6 @@
 //! Opens arbitrary bytes as a volt-brick input file (NRRD, MetaImage, legacy VTK or raw,
-//! chosen by the first byte) and, when that succeeds, reads the volume's first and last
-//! layers. Nothing may panic, abort, overflow, or allocate past the RSS limit: every header
+//! chosen by the first byte, which also sets `--time` or a raw file's dims from its name) and,
+//! when that succeeds, reads the volume's first and last layers. Nothing may panic, abort, overflow, or allocate past the RSS limit: every header
 //! problem must be an `InputError`.
 //!
 //! The bytes go through a real file (the readers take paths: detached data files, byte skips
@@ -31,12 +31,20 @@ fuzz_target!(|data: &[u8]| {
         return;
     };
     let ext = ["nrrd", "nhdr", "mhd", "mha", "vtk", "raw"][kind as usize % 6];
-    let path = dir().join(format!("input.{ext}"));
+    // Bit 3 of the kind byte: --time (a step from bits 4–6); for raw, dims and type from an
+    // Open SciVis name instead of the flags.
+    let time = (kind & 0x08 != 0).then_some(u64::from((kind >> 4) & 7));
+    let name = if ext == "raw" && time.is_some() {
+        "input_2x3x2_uint16.raw".to_string()
+    } else {
+        format!("input.{ext}")
+    };
+    let path = dir().join(name);
     if std::fs::write(&path, body).is_err() {
         return;
     }
-    // Raw needs its description from the flags: take it from the second byte.
-    let ov = if ext == "raw" {
+    let ov = if ext == "raw" && time.is_none() {
+        // Raw needs its description from the flags: take it from the second byte.
         let d = body.first().map_or(1, |&b| u64::from(b % 8) + 1);
         Overrides {
             dims: Some([d, d, d]),
@@ -44,7 +52,10 @@ fuzz_target!(|data: &[u8]| {
             ..Overrides::default()
         }
     } else {
-        Overrides::default()
+        Overrides {
+            record: time.filter(|_| ext != "raw"),
+            ..Overrides::default()
+        }
     };
     let opts = OpenOptions {
         allow_trailing_bytes: kind & 0x80 != 0,

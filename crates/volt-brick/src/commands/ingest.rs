@@ -55,7 +55,7 @@ pub struct NetcdfArgs {
     pub var: Option<String>,
     /// Index along the time dimension (NetCDF); along the last axis of a 4-D NRRD or
     /// MetaImage; of a raw file holding several volumes one after another (time steps,
-    /// Fortran records), which one (from 0).
+    /// direct-access Fortran records without markers), which one (from 0).
     #[arg(long)]
     pub time: Option<u64>,
     /// Fix other dimensions at an index, DIM=INDEX (comma-separated or repeated).

@@ -219,8 +219,11 @@ pub(crate) fn build_with_cache(
                     } else {
                         detail
                     };
-                    // A raw file of several whole volumes is a time series (or Fortran
-                    // records), not a wrong --dims: name the flag that picks one.
+                    if desc.format == "raw" && !desc.notes.is_empty() {
+                        detail.push_str("; the dims and type are the file name's");
+                    }
+                    // A raw file of several whole volumes is a time series (or direct-access
+                    // Fortran records), not a wrong --dims: name the flag that picks one.
                     let k = size.saturating_sub(start) / piece_len.max(1);
                     if desc.format == "raw"
                         && k > 1
@@ -571,6 +574,16 @@ pub(crate) struct Axes3 {
 /// (non-spatial ones first, then the leading ones). Dropping a size-1 axis leaves the byte
 /// layout unchanged, so only the description changes.
 pub(crate) fn to_3d(path: &Path, sizes: &[u64], nonspatial: &[bool]) -> Result<Axes3, InputError> {
+    to_3d_hint(path, sizes, nonspatial, true)
+}
+
+/// [`to_3d`]; `hint`: whether its error suggests `--time` (not when it was given).
+fn to_3d_hint(
+    path: &Path,
+    sizes: &[u64],
+    nonspatial: &[bool],
+    hint: bool,
+) -> Result<Axes3, InputError> {
     let bad = |reason: String| InputError::BadDims {
         path: path.to_path_buf(),
         dims: sizes.to_vec(),
@@ -594,7 +607,8 @@ pub(crate) fn to_3d(path: &Path, sizes: &[u64], nonspatial: &[bool]) -> Result<A
             }
             None => {
                 let last = sizes[sizes.len() - 1];
-                let hint = if last > 1 {
+                let components = nonspatial.iter().take(sizes.len() - 1).any(|&x| x);
+                let hint = if hint && last > 1 && !components {
                     format!(
                         "; if its last axis ({last} long) is time, pick a step with --time 0..{}",
                         last - 1
@@ -650,10 +664,25 @@ pub(crate) fn series_to_3d(
             },
         });
     }
-    let axes = to_3d(
+    // A component axis (a NRRD `list` or `vector` kind, say) among the volume's axes would be
+    // read as space: the last axis is the series only when the others are the volume's.
+    let odd = (0..n - 1).find(|&a| sizes[a] > 1 && nonspatial.get(a).copied().unwrap_or(false));
+    if let Some(a) = odd {
+        return Err(InputError::BadDims {
+            path: path.to_path_buf(),
+            dims: sizes.to_vec(),
+            reason: format!(
+                "--time takes the last axis as time, but axis {a} ({} long) is not a space \
+                 axis either: only scalar volumes can be ingested",
+                sizes[a]
+            ),
+        });
+    }
+    let axes = to_3d_hint(
         path,
         &sizes[..n - 1],
         &nonspatial[..nonspatial.len().min(n - 1)],
+        false,
     )?;
     let before = sizes[..n - 1]
         .iter()
@@ -670,6 +699,7 @@ pub(crate) fn series_to_3d(
 /// one `--time` chose (for compressed data, in the decoded stream, as NRRD's `byte skip`).
 pub(crate) fn skip_steps(
     path: &Path,
+    encoding: Encoding,
     pieces: &mut [PieceSpec],
     before: u64,
     dtype: DType,
@@ -678,6 +708,10 @@ pub(crate) fn skip_steps(
         path: path.to_path_buf(),
         message: message.into(),
     };
+    if encoding == Encoding::Text {
+        // Text's skip counts file bytes, and a step's values have no fixed length there.
+        return Err(unsupported("--time with text (ASCII) data"));
+    }
     let [piece] = pieces else {
         return Err(unsupported("--time with the data in several files"));
     };

@@ -13,7 +13,9 @@
 //! * `.mhd` / `.mha` MetaImage: `ElementDataFile` a file, `LOCAL`, `LIST` or a numbered
 //!   pattern; `CompressedData` (zlib, or gzip by magic); `HeaderSize` (including -1);
 //! * `.vtk`, or any file starting with `# vtk DataFile`: legacy VTK `STRUCTURED_POINTS`, the
-//!   point data's first `SCALARS` array, `BINARY` (big-endian) or `ASCII`;
+//!   point data's first `SCALARS` array, `BINARY` (big-endian) or `ASCII`; with `--dims`,
+//!   `--dtype` and `--header-bytes` all given, read as raw instead (little-endian unless
+//!   `--endian`);
 //! * `.nc` / `.nc4` / `.cdf`, or a file with a NetCDF-3 or HDF5 signature: NetCDF, see
 //!   [`netcdf`] (options in [`NetcdfOptions`], through [`open_netcdf`]);
 //! * anything else is headerless raw, described entirely by [`Overrides`] (`--dims` and
@@ -137,9 +139,10 @@ pub struct Overrides {
     pub header_bytes: Option<u64>,
     /// `--spacing X,Y,Z`.
     pub spacing: Option<[f64; 3]>,
-    /// `--time N`: of a raw file holding several volumes one after another (time steps or
-    /// Fortran records, each x fastest), the N-th, from 0; of a NRRD or MetaImage header, the
-    /// index along its last (slowest) axis. NetCDF takes `--time` through `NetcdfOptions`.
+    /// `--time N`: of a raw file holding several volumes one after another (time steps, or
+    /// direct-access Fortran records without record markers; each x fastest), the N-th, from
+    /// 0; of a 4-D NRRD or MetaImage header, the index along its last (slowest) axis. NetCDF
+    /// takes `--time` through `NetcdfOptions`.
     pub record: Option<u64>,
 }
 
@@ -371,7 +374,14 @@ pub fn open_with(
             });
         }
     }
-    let format = detect(path);
+    let format = match detect(path) {
+        // All three flags describe the data fully: read it as raw, past whatever header the
+        // VTK reader would refuse (RECTILINEAR_GRID, FIELD data, CELL_DATA first).
+        Format::Vtk if ov.dims.is_some() && ov.dtype.is_some() && ov.header_bytes.is_some() => {
+            Format::Raw
+        }
+        f => f,
+    };
     if ov.record.is_some() && format == Format::Vtk {
         return Err(InputError::Invalid {
             path: path.to_path_buf(),

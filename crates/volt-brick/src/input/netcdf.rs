@@ -1205,21 +1205,27 @@ fn analyse(file: &nc::File, path: &Path, opts: &NetcdfOptions) -> Result<Analysi
     let name = match &opts.var {
         Some(v) => v.clone(),
         None => {
+            // A single data variable of the root group is the file's, whatever its groups
+            // hold (files that ingested without --var before groups were read still do).
             let cands = data_variables(file);
-            match cands.as_slice() {
-                [one] => one.clone(),
-                [] => {
-                    return Err(invalid(format!(
-                        "no variable with two or more numeric dimensions; variables: {}",
-                        list_variables(file)
-                    )))
-                }
-                many => {
-                    return Err(invalid(format!(
-                        "several data variables ({}): choose one with --var",
-                        many.join(", ")
-                    )))
-                }
+            let root: Vec<&String> = cands.iter().filter(|n| !n.contains('/')).collect();
+            match (root.as_slice(), cands.as_slice()) {
+                ([one], _) => (*one).clone(),
+                (_, [one]) => one.clone(),
+                (_, cands) => match cands {
+                    [] => {
+                        return Err(invalid(format!(
+                            "no variable with two or more numeric dimensions; variables: {}",
+                            list_variables(file)
+                        )))
+                    }
+                    many => {
+                        return Err(invalid(format!(
+                            "several data variables ({}): choose one with --var",
+                            many.join(", ")
+                        )))
+                    }
+                },
             }
         }
     };
@@ -1284,7 +1290,9 @@ fn analyse(file: &nc::File, path: &Path, opts: &NetcdfOptions) -> Result<Analysi
             .or_else(|| file.variable(dn));
         if let Some(c) = coord {
             let cd = c.dimensions();
-            if cd.len() == 1 && cd[0].name() == *dn {
+            // The length too: a group's own dimension may share its name with a root one
+            // (whose coordinates then describe another axis).
+            if cd.len() == 1 && cd[0].name() == *dn && cd[0].len() == *len {
                 if let Some((v, single)) = coord_values(&c, path)? {
                     d.values = Some(v);
                     d.single = single;

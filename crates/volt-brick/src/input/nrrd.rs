@@ -449,7 +449,7 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
     };
 
     if ov.record.is_some() {
-        layout::skip_steps(path, &mut pieces, before, dtype)?;
+        layout::skip_steps(path, encoding, &mut pieces, before, dtype)?;
     }
     let mut notes = Vec::new();
     if let Some((line, d)) = &directions {
@@ -481,7 +481,10 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
         header: path.to_path_buf(),
         // The later time steps follow the chosen one.
         exact_size: (ov.dims.is_some() || ov.dtype.is_some()) && ov.record.is_none(),
-        series: ov.record.is_some(),
+        // Later steps follow the chosen one, unless it is the last (then the stream ends).
+        series: ov
+            .record
+            .is_some_and(|t| t + 1 < sizes.last().copied().unwrap_or(0)),
     })
 }
 

@@ -11,8 +11,8 @@ use std::path::{Path, PathBuf};
 use super::layout::{Encoding, Layout, Piece, PieceSpec, Skip};
 use super::{alloc, check_box, to_native, Endian, InputError, Overrides, VolumeDesc, VolumeSource};
 
-/// Describes a raw file from the flags, or, for what they leave out, from a file name in
-/// the Open SciVis style (`name_256x128x64_uint8.raw`).
+/// Describes a raw file from the flags, or, when neither `--dims` nor `--dtype` is given, from
+/// a file name in the Open SciVis style (`name_256x128x64_uint8.raw`).
 pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
     let missing = |what: &str| {
         InputError::Invalid {
@@ -22,12 +22,13 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
         ),
     }
     };
-    let named = dims_from_name(path);
     let mut notes = Vec::new();
-    let (dims, dtype) = match (ov.dims, ov.dtype, named) {
-        (Some(d), Some(t), _) => (d, t),
-        (d, t, Some((nd, nt))) => {
-            let (d, t) = (d.unwrap_or(nd), t.unwrap_or(nt));
+    let (dims, dtype) = match (ov.dims, ov.dtype) {
+        (Some(d), Some(t)) => (d, t),
+        (None, Some(_)) => return Err(missing("--dims")),
+        (Some(_), None) => return Err(missing("--dtype")),
+        (None, None) => {
+            let (d, t) = dims_from_name(path).ok_or_else(|| missing("--dims and --dtype"))?;
             notes.push(format!(
                 "{}: read as {}x{}x{} {t}, as its name says (give --dims and --dtype if it \
                  is not)",
@@ -38,16 +39,14 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
             ));
             (d, t)
         }
-        (None, Some(_), None) => return Err(missing("--dims")),
-        (Some(_), None, None) => return Err(missing("--dtype")),
-        (None, None, None) => return Err(missing("--dims and --dtype")),
     };
     let header = ov.header_bytes.unwrap_or(0);
-    if !notes.is_empty() && ov.record.is_none() {
-        // Dims from a name are a guess: a wrong one is said to be the name's.
+    if !notes.is_empty() {
+        // Dims from a name are a guess: a file too short for them is said to be the name's
+        // fault (a longer one gets the size check's message, and its hints, below).
         let want = super::layout::data_bytes(path, dims, dtype)?.saturating_add(header);
         if let Ok(size) = std::fs::metadata(path).map(|m| m.len()) {
-            if size != want {
+            if size < want {
                 return Err(InputError::Invalid {
                     path: path.to_path_buf(),
                     message: format!(

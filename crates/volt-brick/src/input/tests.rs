@@ -449,6 +449,8 @@ fn vtk_binary_ascii_and_header_variants() {
     let mut h = head;
     h[2] = "ASCII";
     h[8] = "SCALARS s short";
+    // A second array after the first, as VTK writes them.
+    let text = format!("{text}SCALARS other short\nLOOKUP_TABLE default\n{text}");
     let p = vtk_file(dir.path(), "a.vtk", &h, text.as_bytes());
     let mut src = open_ok(&p, &Overrides::default());
     assert_eq!(src.desc().dtype, DType::I16);
@@ -948,7 +950,8 @@ fn raw_needs_dims_and_dtype() {
         },
     );
     assert!(e.to_string().contains("--dtype"), "{e}");
-    // An Open SciVis name gives both, a flag replaces either, and the warning says so.
+    // An Open SciVis name gives both, and the warning says so; the flags replace the name
+    // only together (one alone would mix the name's guess with the flag's).
     let p = data("scivis/nucleon/nucleon_41x41x41_uint8.raw");
     let src = open_ok(&p, &Overrides::default());
     assert_eq!(
@@ -960,7 +963,7 @@ fn raw_needs_dims_and_dtype() {
         dims: Some([41, 41, 41]),
         ..Default::default()
     };
-    assert_eq!(open_ok(&p, &ov).desc().dtype, DType::U8);
+    assert!(open_err(&p, &ov).to_string().contains("needs --dtype"));
     assert!(open_ok(&p, &raw_ov([41, 41, 41], DType::U8))
         .desc()
         .notes

@@ -244,8 +244,9 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
             skip: Skip::Bytes(0),
         }],
         header: path.to_path_buf(),
-        // Writers end the data with a newline, and later arrays may follow the first.
+        // Writers end the data with a newline, and later arrays may follow the first (also
+        // in ASCII files, whose stream then goes on after the voxels).
         exact_size: ov.dims.is_some() || ov.dtype.is_some(),
-        series: false,
+        series: true,
     })
 }
