@@ -81,6 +81,15 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
         None if ov.record.is_some() => {
             let size = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
             let vol = super::layout::data_bytes(path, dims, dtype)?;
+            if size <= header {
+                return Err(InputError::Invalid {
+                    path: path.to_path_buf(),
+                    message: format!(
+                        "the file ({size} bytes) ends within the {header}-byte header: no volume \
+                         for --time to pick"
+                    ),
+                });
+            }
             return Err(InputError::Invalid {
                 path: path.to_path_buf(),
                 message: format!(

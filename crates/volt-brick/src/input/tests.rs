@@ -950,6 +950,19 @@ fn raw_needs_dims_and_dtype() {
         },
     );
     assert!(e.to_string().contains("--dtype"), "{e}");
+    // --time with a header as long as the file.
+    let e = open_err(
+        &p,
+        &Overrides {
+            header_bytes: Some(32768),
+            record: Some(0),
+            ..raw_ov([32, 32, 32], DType::U8)
+        },
+    );
+    assert!(
+        e.to_string().contains("ends within the 32768-byte header"),
+        "{e}"
+    );
     // An Open SciVis name gives both, and the warning says so; the flags replace the name
     // only together (one alone would mix the name's guess with the flag's).
     let p = data("scivis/nucleon/nucleon_41x41x41_uint8.raw");
