@@ -379,7 +379,8 @@ fn legacy_vtk_from_its_header_and_with_flags() {
     let body = &bytes[209..209 + 68 * 68 * 68];
     // STRUCTURED_POINTS read from the header alone.
     round_trip(&p, &[], "32", body);
-    // Flags replace the header's fields, and then the length is checked exactly.
+    // With --dims, --dtype and --header-bytes all given the file is read as raw, and then the
+    // length is checked exactly.
     round_trip(
         &p,
         &[

@@ -53,7 +53,8 @@ fuzz_target!(|data: &[u8]| {
         }
     } else {
         Overrides {
-            record: time.filter(|_| ext != "raw"),
+            // (VTK refuses --time before parsing: leave it to the parser.)
+            record: time.filter(|_| ext != "raw" && ext != "vtk"),
             ..Overrides::default()
         }
     };

@@ -50,7 +50,8 @@ pub struct Ingest {
 #[derive(clap::Args, Debug)]
 #[command(next_help_heading = "NetCDF input")]
 pub struct NetcdfArgs {
-    /// The variable to ingest (default: the only data variable of 2 or more dimensions).
+    /// The variable to ingest, `group/name` in a group (default: the only data variable of 2
+    /// or more dimensions of the root group, else of the file).
     #[arg(long)]
     pub var: Option<String>,
     /// Index along the time dimension (NetCDF); along the last axis of a 4-D NRRD or

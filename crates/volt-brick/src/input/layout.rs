@@ -70,8 +70,9 @@ pub(crate) struct Layout {
     /// as in teem and MetaIO, bytes after the voxels are ignored (pynrrd's own
     /// test_simple4d_raw.nrrd ends with a stray newline) unless flags replaced dims or type.
     pub exact_size: bool,
-    /// More data follows the volume's in the stream (the later steps of a time series that
-    /// `--time` picked from): a compressed stream need not end after the voxels.
+    /// More data may follow the volume's in the stream (the later steps of a time series that
+    /// `--time` picked from, a VTK file's later arrays): a compressed or text stream need not
+    /// end after the voxels.
     pub series: bool,
 }
 
@@ -607,7 +608,8 @@ fn to_3d_hint(
             }
             None => {
                 let last = sizes[sizes.len() - 1];
-                let components = nonspatial.iter().take(sizes.len() - 1).any(|&x| x);
+                let components = (0..sizes.len() - 1)
+                    .any(|a| sizes[a] > 1 && nonspatial.get(a).copied().unwrap_or(false));
                 let hint = if hint && last > 1 && !components {
                     format!(
                         "; if its last axis ({last} long) is time, pick a step with --time 0..{}",

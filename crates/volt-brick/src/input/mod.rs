@@ -14,8 +14,9 @@
 //!   pattern; `CompressedData` (zlib, or gzip by magic); `HeaderSize` (including -1);
 //! * `.vtk`, or any file starting with `# vtk DataFile`: legacy VTK `STRUCTURED_POINTS`, the
 //!   point data's first `SCALARS` array, `BINARY` (big-endian) or `ASCII`; with `--dims`,
-//!   `--dtype` and `--header-bytes` all given, read as raw instead (little-endian unless
-//!   `--endian`);
+//!   `--dtype` and `--header-bytes` all given, read as raw instead, as before this reader
+//!   existed (little-endian unless `--endian big`, the byte order of VTK's binary data; ASCII
+//!   data is then read as bytes);
 //! * `.nc` / `.nc4` / `.cdf`, or a file with a NetCDF-3 or HDF5 signature: NetCDF, see
 //!   [`netcdf`] (options in [`NetcdfOptions`], through [`open_netcdf`]);
 //! * anything else is headerless raw, described entirely by [`Overrides`] (`--dims` and

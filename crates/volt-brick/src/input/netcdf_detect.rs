@@ -28,7 +28,8 @@ impl Positive {
 /// `--positive`, `--keep-order`).
 #[derive(Clone, Debug, Default)]
 pub struct NetcdfOptions {
-    /// The variable to read. `None`: the only data variable with two or more dimensions.
+    /// The variable to read (`group/name` in a group). `None`: the only data variable with two
+    /// or more dimensions of the root group, else of the whole file.
     pub var: Option<String>,
     /// Index along the time dimension.
     pub time: Option<u64>,

@@ -84,10 +84,14 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
             if size <= header {
                 return Err(InputError::Invalid {
                     path: path.to_path_buf(),
-                    message: format!(
-                        "the file ({size} bytes) ends within the {header}-byte header: no volume \
-                         for --time to pick"
-                    ),
+                    message: if header == 0 {
+                        "the file is empty: no volume for --time to pick".into()
+                    } else {
+                        format!(
+                            "the file ({size} bytes) ends within the {header}-byte header: no \
+                             volume for --time to pick"
+                        )
+                    },
                 });
             }
             return Err(InputError::Invalid {

@@ -187,8 +187,8 @@ impl StreamSource {
                 piece.skip.saturating_add(c.pos),
             )?;
             c.pos += n as u64;
-            // (A time series step is followed by the later steps: nothing to check there
-            // short of decoding them all.)
+            // (A time series step is followed by the later steps, a VTK array by the later
+            // arrays: nothing to check there short of decoding them all.)
             if c.pos == piece.len && piece.ends {
                 check_end(&mut *c.reader, piece, enc)?;
             }
