@@ -189,6 +189,8 @@ impl Ingest {
             mask_dtype,
             mask_endian,
         } = &**mask;
+        // (It may read the file's first bytes: once.)
+        let netcdf = input::is_netcdf(input);
         let dims = dims
             .as_deref()
             .map(|d| parse_triple::<u64>(d, "--dims"))
@@ -215,7 +217,7 @@ impl Ingest {
             header_bytes: *header_bytes,
             spacing,
             // NetCDF takes --time through its options.
-            record: if input::is_netcdf(input) { None } else { *time },
+            record: if netcdf { None } else { *time },
         };
         let oo = input::OpenOptions {
             allow_trailing_bytes: *allow_trailing_bytes,
@@ -236,7 +238,7 @@ impl Ingest {
             keep_order: *keep_order,
         };
         // The input errors name the path already.
-        let src = if input::is_netcdf(input) {
+        let src = if netcdf {
             input::open_netcdf(input, &ov, &nco)?
         } else {
             let mut nc_flags = Vec::new();
@@ -317,12 +319,11 @@ impl Ingest {
             "dims": dims, "dtype": dtype.map(|d| d.name()), "endian": self.endian,
             "header_bytes": header_bytes, "spacing": spacing,
         });
-        if let (Some(o), Some(t), false) = (recorded.as_object_mut(), time, input::is_netcdf(input))
-        {
+        if let (Some(o), Some(t), false) = (recorded.as_object_mut(), time, netcdf) {
             o.insert("time".into(), serde_json::json!(t));
         }
         if let Some(o) = recorded.as_object_mut() {
-            if input::is_netcdf(input) {
+            if netcdf {
                 o.insert(
                     "netcdf".into(),
                     serde_json::json!({

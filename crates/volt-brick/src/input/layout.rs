@@ -634,18 +634,26 @@ fn to_3d_hint(
     Ok(Axes3 { dims, from })
 }
 
+/// The time step that `--time` chose of a header's series of volumes.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Step {
+    /// Voxels of the stream before the step's.
+    pub before: u64,
+    /// Whether later steps follow it in the stream.
+    pub later: bool,
+}
+
 /// [`to_3d`] of a header's axes with `--time`: `record` (when given) is an index along the
 /// last (slowest) of four or more axes, a time series of volumes, whose other axes make the
-/// volume. Returns the
-/// axes and how many voxels of the stream come before the chosen step.
+/// volume. Returns the axes and the step.
 pub(crate) fn series_to_3d(
     path: &Path,
     sizes: &[u64],
     nonspatial: &[bool],
     record: Option<u64>,
-) -> Result<(Axes3, u64), InputError> {
+) -> Result<(Axes3, Option<Step>), InputError> {
     let Some(t) = record else {
-        return Ok((to_3d(path, sizes, nonspatial)?, 0));
+        return Ok((to_3d(path, sizes, nonspatial)?, None));
     };
     let n = sizes.len();
     let steps = sizes[n.saturating_sub(1)..].first().copied().unwrap_or(0);
@@ -694,16 +702,17 @@ pub(crate) fn series_to_3d(
             dims: sizes.to_vec(),
             reason: "voxel count overflows 64 bits".into(),
         })?;
-    Ok((axes, before))
+    let later = t + 1 < steps;
+    Ok((axes, Some(Step { before, later })))
 }
 
-/// Moves a header's single data file past the `before` voxels of the time steps ahead of the
-/// one `--time` chose (for compressed data, in the decoded stream, as NRRD's `byte skip`).
+/// Moves a header's single data file past the voxels of the time steps ahead of the one
+/// `--time` chose (for compressed data, in the decoded stream, as NRRD's `byte skip`).
 pub(crate) fn skip_steps(
     path: &Path,
     encoding: Encoding,
     pieces: &mut [PieceSpec],
-    before: u64,
+    step: Step,
     dtype: DType,
 ) -> Result<(), InputError> {
     let unsupported = |message: &str| InputError::Unsupported {
@@ -717,7 +726,8 @@ pub(crate) fn skip_steps(
     let [piece] = pieces else {
         return Err(unsupported("--time with the data in several files"));
     };
-    let bytes = before
+    let bytes = step
+        .before
         .checked_mul(dtype.size() as u64)
         .ok_or_else(|| unsupported("--time: the step's offset overflows 64 bits"))?;
     piece.skip = match piece.skip {

@@ -279,10 +279,10 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
     }
 
     // With --time the last axis is a series of volumes: its errors stand even with --dims.
-    let (axes, before) = match layout::series_to_3d(path, &sizes, &[], ov.record) {
-        Ok((a, b)) => (Ok(a), b),
+    let (axes, step) = match layout::series_to_3d(path, &sizes, &[], ov.record) {
+        Ok((a, s)) => (Ok(a), s),
         Err(e) if ov.record.is_some() => return Err(e),
-        Err(e) => (Err(e), 0),
+        Err(e) => (Err(e), None),
     };
     // The header's spacing, unless --spacing replaces it (then its values do not matter).
     let header_spacing = |axes: &layout::Axes3| -> Result<Option<[f64; 3]>, InputError> {
@@ -352,8 +352,8 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
 
     // MetaIO's direction cosines, under any of its three names. Only the identity describes
     // what volt makes of the file (voxels in file order, spacing along x, y, z).
-    if ov.record.is_some() {
-        layout::skip_steps(path, encoding, &mut pieces, before, dtype)?;
+    if let Some(s) = step {
+        layout::skip_steps(path, encoding, &mut pieces, s, dtype)?;
     }
     let mut notes = Vec::new();
     for (key, shown) in [
@@ -396,10 +396,8 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
         pieces,
         header: path.to_path_buf(),
         // The later time steps follow the chosen one.
-        exact_size: (ov.dims.is_some() || ov.dtype.is_some()) && ov.record.is_none(),
+        exact_size: (ov.dims.is_some() || ov.dtype.is_some()) && step.is_none(),
         // Later steps follow the chosen one, unless it is the last (then the stream ends).
-        series: ov
-            .record
-            .is_some_and(|t| t + 1 < sizes.last().copied().unwrap_or(0)),
+        series: step.is_some_and(|s| s.later),
     })
 }

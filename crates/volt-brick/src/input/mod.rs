@@ -1,4 +1,5 @@
-//! Input readers: open a raw, NRRD, MetaImage, legacy VTK or NetCDF volume and stream voxels out of it.
+//! Input readers: open a raw, NRRD, MetaImage, legacy VTK or NetCDF volume and stream voxels
+//! out of it.
 //!
 //! [`open`] reads the header (if any), applies command-line [`Overrides`], validates what can
 //! be validated without decoding (dimensions, sizes of uncompressed data files, presence of
@@ -25,9 +26,10 @@
 //! Conventions worth knowing:
 //! * Length checks. Headerless raw files must be exactly header + voxels long: the length
 //!   is the only check that the flags are right (so `ironProt.vtk` read as raw, with
-//!   `--header-bytes 209`, is refused for its one stray newline at the end unless [`OpenOptions::allow_trailing_bytes`]). Header
-//!   formats, like teem and MetaIO, ignore bytes after the voxels, unless `--dims` or
-//!   `--dtype` replaced the header's, which makes the check exact again. Compressed and text
+//!   `--header-bytes 209`, is refused for its one stray newline at the end unless
+//!   [`OpenOptions::allow_trailing_bytes`]). Header formats, like teem and MetaIO, ignore
+//!   bytes after the voxels, unless `--dims` or `--dtype` replaced the header's, which makes
+//!   the check exact again. Compressed and text
 //!   streams must hold exactly skip + voxels decoded bytes; this is checked when the last
 //!   voxel is read, since it cannot be known without decoding.
 //! * NRRD `key:=value` lines are key/value pairs and never fields, as the spec says, even
@@ -383,14 +385,6 @@ pub fn open_with(
         }
         f => f,
     };
-    if ov.record.is_some() && format == Format::Vtk {
-        return Err(InputError::Invalid {
-            path: path.to_path_buf(),
-            message: "--time applies to NetCDF, NRRD and MetaImage input and to raw files of \
-                      several volumes, not to VTK"
-                .into(),
-        });
-    }
     let layout = match format {
         Format::Nrrd => nrrd::parse(path, ov)?,
         Format::MetaImage => metaimage::parse(path, ov)?,

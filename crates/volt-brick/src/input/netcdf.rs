@@ -3,8 +3,9 @@
 //! Files are read through libnetcdf (the `netcdf` crate), so every format libnetcdf reads works:
 //! classic, 64-bit offset, CDF-5 and NetCDF-4/HDF5 with any of its compression filters. One
 //! variable is chosen ([`NetcdfOptions::var`]; if absent, the only data variable of two or more
-//! dimensions, of the root group first, then of the whole file). Nothing is read in full: every [`VolumeSource::read_box`] reads the hyperslab it
-//! needs, so memory is bounded as for raw input.
+//! dimensions, of the root group first, then of the whole file). Nothing is read in full:
+//! every [`VolumeSource::read_box`] reads the hyperslab it needs, so memory is bounded as for
+//! raw input.
 //!
 //! What the source hands out is always floating point (`f32`, or `f64` for `double`, 32- and
 //! 64-bit integer variables), already unpacked and with CF missing values already NaN:

@@ -381,10 +381,10 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
         })
         .collect();
     // With --time the last axis is a series of volumes: its errors stand even with --dims.
-    let (axes, before) = match layout::series_to_3d(path, &sizes, &nonspatial, ov.record) {
-        Ok((a, b)) => (Ok(a), b),
+    let (axes, step) = match layout::series_to_3d(path, &sizes, &nonspatial, ov.record) {
+        Ok((a, s)) => (Ok(a), s),
         Err(e) if ov.record.is_some() => return Err(e),
-        Err(e) => (Err(e), 0),
+        Err(e) => (Err(e), None),
     };
     // The header's spacing, unless --spacing replaces it (then its values do not matter).
     let spacing_line = spacings
@@ -448,8 +448,8 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
         }
     };
 
-    if ov.record.is_some() {
-        layout::skip_steps(path, encoding, &mut pieces, before, dtype)?;
+    if let Some(s) = step {
+        layout::skip_steps(path, encoding, &mut pieces, s, dtype)?;
     }
     let mut notes = Vec::new();
     if let Some((line, d)) = &directions {
@@ -480,11 +480,9 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
         pieces,
         header: path.to_path_buf(),
         // The later time steps follow the chosen one.
-        exact_size: (ov.dims.is_some() || ov.dtype.is_some()) && ov.record.is_none(),
+        exact_size: (ov.dims.is_some() || ov.dtype.is_some()) && step.is_none(),
         // Later steps follow the chosen one, unless it is the last (then the stream ends).
-        series: ov
-            .record
-            .is_some_and(|t| t + 1 < sizes.last().copied().unwrap_or(0)),
+        series: step.is_some_and(|s| s.later),
     })
 }
 

@@ -41,32 +41,39 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
         }
     };
     let header = ov.header_bytes.unwrap_or(0);
-    if !notes.is_empty() {
+    let vol = super::layout::data_bytes(path, dims, dtype)?;
+    // The file's length where it can be read (if not, the size check in `layout::build`
+    // reports why).
+    let size = std::fs::metadata(path).ok().map(|m| m.len());
+    if let (false, Some(size)) = (notes.is_empty(), size) {
         // Dims from a name are a guess: a file too short for them is said to be the name's
-        // fault (a longer one gets the size check's message, and its hints, below).
-        let want = super::layout::data_bytes(path, dims, dtype)?.saturating_add(header);
-        if let Ok(size) = std::fs::metadata(path).map(|m| m.len()) {
-            if size < want {
-                return Err(InputError::Invalid {
-                    path: path.to_path_buf(),
-                    message: format!(
-                        "its name says {}x{}x{} {dtype} ({want} bytes), but it has {size} \
-                         bytes: give --dims and --dtype",
-                        dims[0], dims[1], dims[2]
-                    ),
-                });
-            }
+        // fault (a longer one gets the size check's message, and its hints).
+        let want = vol.saturating_add(header);
+        if size < want {
+            return Err(InputError::Invalid {
+                path: path.to_path_buf(),
+                message: format!(
+                    "its name says {}x{}x{} {dtype} ({want} bytes), but it has {size} bytes: \
+                     give --dims and --dtype",
+                    dims[0], dims[1], dims[2]
+                ),
+            });
         }
     }
-    let (base, exact_size) = match records(path, dims, dtype, header)? {
-        // The file is a whole number of volumes (checked), so the bytes after the chosen
-        // one are the later volumes, not a sign of wrong flags.
-        Some((k, vol)) => match ov.record {
-            Some(t) if t < k => (header + t * vol, false),
-            Some(t) => {
-                return Err(InputError::Invalid {
-                    path: path.to_path_buf(),
-                    message: format!(
+    // How many whole volumes follow the header, when that is what the file is.
+    let volumes = size
+        .and_then(|s| s.checked_sub(header))
+        .filter(|&d| d > 0 && d % vol == 0)
+        .map(|d| d / vol);
+    let (base, exact_size) = match (volumes, ov.record) {
+        (_, None) => (header, true),
+        // The file is a whole number of volumes, so the bytes after the chosen one are the
+        // later volumes, not a sign of wrong flags.
+        (Some(k), Some(t)) if t < k => (header + t * vol, false),
+        (Some(k), Some(t)) => {
+            return Err(InputError::Invalid {
+                path: path.to_path_buf(),
+                message: format!(
                     "--time {t}: the file holds {k} volume{} of {}x{}x{} {dtype} (--time 0..{})",
                     if k == 1 { "" } else { "s" },
                     dims[0],
@@ -74,32 +81,22 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
                     dims[2],
                     k - 1
                 ),
-                })
-            }
-            None => (header, true),
-        },
-        None if ov.record.is_some() => {
-            let size = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
-            let vol = super::layout::data_bytes(path, dims, dtype)?;
-            if size <= header {
-                return Err(InputError::Invalid {
-                    path: path.to_path_buf(),
-                    message: if header == 0 {
-                        "the file is empty: no volume for --time to pick".into()
-                    } else {
-                        format!(
-                            "the file ({size} bytes) ends within the {header}-byte header: no \
-                             volume for --time to pick"
-                        )
-                    },
-                });
-            }
-            return Err(InputError::Invalid {
-                path: path.to_path_buf(),
-                message: format!(
+            })
+        }
+        (None, Some(_)) => {
+            let size = size.unwrap_or(0);
+            let message = if size <= header && header == 0 {
+                "the file is empty: no volume for --time to pick".into()
+            } else if size <= header {
+                format!(
+                    "the file ({size} bytes) ends within the {header}-byte header: no volume \
+                     for --time to pick"
+                )
+            } else {
+                format!(
                     "--time needs a file of whole volumes one after another: {} bytes{} are not \
                      a multiple of the {vol} bytes of {}x{}x{} {dtype}",
-                    size.saturating_sub(header),
+                    size - header,
                     if header > 0 {
                         format!(" after the {header}-byte header")
                     } else {
@@ -108,10 +105,13 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
                     dims[0],
                     dims[1],
                     dims[2],
-                ),
+                )
+            };
+            return Err(InputError::Invalid {
+                path: path.to_path_buf(),
+                message,
             });
         }
-        None => (header, true),
     };
     Ok(Layout {
         desc: VolumeDesc {
@@ -165,25 +165,6 @@ fn dims_from_name(path: &Path) -> Option<([u64; 3], super::DType)> {
             [x, y, z] => Some(([x, y, z], t)),
             _ => None,
         }
-    })
-}
-
-/// `Some((k, volume bytes))` when the file is `header` bytes and then exactly `k ≥ 1` volumes
-/// of `dims` × `dtype`; `None` otherwise, or when its size cannot be read (the size check
-/// that follows reports that).
-fn records(
-    path: &Path,
-    dims: [u64; 3],
-    dtype: super::DType,
-    header: u64,
-) -> Result<Option<(u64, u64)>, InputError> {
-    let vol = super::layout::data_bytes(path, dims, dtype)?;
-    let Ok(size) = std::fs::metadata(path).map(|m| m.len()) else {
-        return Ok(None);
-    };
-    Ok(match size.checked_sub(header) {
-        Some(d) if d > 0 && d % vol == 0 => Some((d / vol, vol)),
-        _ => None,
     })
 }
 

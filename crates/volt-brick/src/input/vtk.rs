@@ -29,6 +29,14 @@ pub(crate) fn has_magic(head: &[u8]) -> bool {
 
 /// Parses a legacy VTK header into a layout.
 pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
+    if ov.record.is_some() {
+        return Err(InputError::Invalid {
+            path: path.to_path_buf(),
+            message: "--time applies to NetCDF, NRRD and MetaImage input and to raw files of \
+                      several volumes, not to VTK"
+                .into(),
+        });
+    }
     let head = layout::read_head(path)?;
     let herr = layout::header_error(path);
     let unsupported = |line: usize, what: String| InputError::Unsupported {

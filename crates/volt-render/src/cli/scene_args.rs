@@ -43,6 +43,11 @@ pub struct SceneArgs {
     pub exaggeration: Option<f64>,
 }
 
+/// Parses a comma-separated list of numbers (`--range`, `--spacing`).
+fn numbers(s: &str) -> Result<Vec<f64>, std::num::ParseFloatError> {
+    s.split(',').map(|x| x.trim().parse::<f64>()).collect()
+}
+
 /// Parses `WxH`.
 pub fn parse_size(s: &str) -> anyhow::Result<(u32, u32)> {
     let (w, h) = s
@@ -128,11 +133,7 @@ impl SceneArgs {
             t.set_opacity_str(o)?;
         }
         if let Some(rg) = range {
-            let v: Vec<f64> = rg
-                .split(',')
-                .map(|x| x.trim().parse::<f64>())
-                .collect::<Result<_, _>>()
-                .with_context(|| format!("--range must be LO,HI, got {rg:?}"))?;
+            let v = numbers(rg).with_context(|| format!("--range must be LO,HI, got {rg:?}"))?;
             if v.len() != 2 || v[0].partial_cmp(&v[1]) != Some(std::cmp::Ordering::Less) {
                 bail!("--range must be LO,HI with LO < HI, got {rg:?}");
             }
@@ -142,11 +143,7 @@ impl SceneArgs {
             sc.shading.enabled = true;
         }
         if let Some(sp) = spacing {
-            let v: Vec<f64> = sp
-                .split(',')
-                .map(|x| x.trim().parse::<f64>())
-                .collect::<Result<_, _>>()
-                .with_context(|| format!("--spacing must be X,Y,Z, got {sp:?}"))?;
+            let v = numbers(sp).with_context(|| format!("--spacing must be X,Y,Z, got {sp:?}"))?;
             match v[..] {
                 [x, y, z] if [x, y, z].iter().all(|c| c.is_finite() && *c > 0.0) => {
                     sc.volume.spacing_override = Some([x, y, z]);
