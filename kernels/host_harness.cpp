@@ -107,7 +107,7 @@ int main(int argc, char** argv) {
         threadIdx = {0, 0, 0};
         for (unsigned i = 0; i < n; ++i) {
             blockIdx = {i, 0, 0};
-            volt_find_leaves(frame.data(), pt.data(), points.data(), n, out.data());
+            volt_find_leaves(frame[0], pt.data(), points.data(), n, out.data());
         }
         dump(dir + "/leaves.bin", out.data(), out.size() * sizeof(uint4));
         return 0;
@@ -146,7 +146,7 @@ int main(int argc, char** argv) {
     std::vector<unsigned> pt;
     const bool segments =
         k == "render_segments" || k == "render_segments3" || k == "render_segments_flat" ||
-        k == "render_segments_flat_pf";
+        k == "render_segments_flat_pf" || k == "render_segments_late";
     if (k == "render" || k == "render_ahead_run" || k == "render_ahead4_run" ||
         k == "render_split" || segments)
         pt = load<unsigned>(dir + "/pt.bin");
@@ -176,18 +176,21 @@ int main(int argc, char** argv) {
         std::vector<unsigned> fallback(rays);
         unsigned fallback_n = 0;
         each_thread([&] {
-            volt_seg_walk(&frame, pt.data(), segs.data(), tails.data(), fallback.data(),
+            volt_seg_walk(frame, pt.data(), segs.data(), tails.data(), fallback.data(),
                           &fallback_n, cap);
         });
         each_thread([&] {
             if (k == "render_segments_flat")
-                volt_seg_march_r80_flat(&frame, vtex, ltex, segs.data(), tails.data(), out.data(),
+                volt_seg_march_r80_flat(frame, vtex, ltex, segs.data(), tails.data(), out.data(),
                                         stats);
             else if (k == "render_segments_flat_pf")
-                volt_seg_march_r80_flat_pf(&frame, vtex, ltex, segs.data(), tails.data(),
+                volt_seg_march_r80_flat_pf(frame, vtex, ltex, segs.data(), tails.data(),
                                            out.data(), stats);
+            else if (k == "render_segments_late")
+                volt_seg_march_r80_late(frame, vtex, ltex, segs.data(), tails.data(), out.data(),
+                                        stats);
             else
-                volt_seg_march(&frame, vtex, ltex, segs.data(), tails.data(), out.data(), stats);
+                volt_seg_march(frame, vtex, ltex, segs.data(), tails.data(), out.data(), stats);
         });
         dump(dir + "/fallback.bin", &fallback_n, sizeof fallback_n);
         blockDim = {128, 1, 1};
@@ -196,7 +199,7 @@ int main(int argc, char** argv) {
             blockIdx = {b, 0, 0};
             for (unsigned x = 0; x < 128; ++x) {
                 threadIdx = {x, 0, 0};
-                volt_seg_fallback(&frame, pt.data(), vtex, ltex, out.data(), stats,
+                volt_seg_fallback(frame, pt.data(), vtex, ltex, out.data(), stats,
                                   fallback.data(), &fallback_n);
             }
         }
@@ -206,15 +209,15 @@ int main(int argc, char** argv) {
     }
     each_thread([&] {
         if (k == "render")
-            volt_render(&frame, pt.data(), vtex, ltex, out.data(), stats);
+            volt_render(frame, pt.data(), vtex, ltex, out.data(), stats);
         else if (k == "render_ahead_run")
-            volt_render_ahead_run(&frame, pt.data(), vtex, ltex, out.data(), stats);
+            volt_render_ahead_run(frame, pt.data(), vtex, ltex, out.data(), stats);
         else if (k == "render_ahead4_run")
-            volt_render_ahead4_run(&frame, pt.data(), vtex, ltex, out.data(), stats);
+            volt_render_ahead4_run(frame, pt.data(), vtex, ltex, out.data(), stats);
         else if (k == "render_split")
-            volt_render_split(&frame, pt.data(), vtex, ltex, out.data(), stats);
+            volt_render_split(frame, pt.data(), vtex, ltex, out.data(), stats);
         else
-            volt_incore(&frame, vtex, ltex, out.data(), stats);
+            volt_incore(frame, vtex, ltex, out.data(), stats);
     });
     dump(dir + "/image.bin", out.data(), out.size() * sizeof(float4));
     dump(dir + "/stats.bin", stats, sizeof stats);

@@ -8,11 +8,11 @@
 // voxel, which is what the bricks' ghosts do at the volume boundary.
 #include "volt_march.h"
 
-extern "C" __global__ void volt_incore(const VoltFrame* __restrict__ frame,
+extern "C" __global__ void volt_incore(const __grid_constant__ VoltFrame frame,
                                        cudaTextureObject_t volume, cudaTextureObject_t lut,
                                        float4* __restrict__ out,
                                        unsigned long long* __restrict__ stats) {
-    const VoltFrame& f = *frame;
+    const VoltFrame& f = frame;
     const unsigned int px = blockIdx.x * blockDim.x + threadIdx.x;
     const unsigned int py = blockIdx.y * blockDim.y + threadIdx.y;
     VoltCounters st;

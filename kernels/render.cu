@@ -75,6 +75,7 @@ __device__ __forceinline__ bool volt_block_check(const VoltFrame& f,
 // (the same values the divisions would give again).
 struct VoltLeafMarch {
     VoltGrid grid;
+    VoltGridLast last;  // volt_grid_last(grid), set with the grid
     double k, k_hi;
     double t_exit;  // where the ray leaves the leaf
     // The brick cache's texel coordinate of the sample at ray parameter t is base + t·slope:
@@ -119,6 +120,7 @@ __device__ __forceinline__ void volt_leaf_setup(const VoltFrame& f,
     const unsigned int level = leaf.level;
     if (level != m.level) {
         m.grid = volt_grid(t0, t1, f.level_delta[level]);
+        m.last = volt_grid_last(m.grid);
         m.k = volt_grid_first_at_or_after(m.grid, t_enter);
     } else if (t_enter == m.t_exit) {
         m.k = m.k_hi;  // volt_grid_first_at_or_after(m.grid, t_enter), computed last leaf
@@ -136,7 +138,7 @@ __device__ __forceinline__ void volt_leaf_setup(const VoltFrame& f,
 
 // Texel coordinates of sample kk of leaf m.
 __device__ __forceinline__ void volt_leaf_pos(const VoltLeafMarch& m, double kk, float x[3]) {
-    const double t = volt_grid_pos(m.grid, kk);
+    const double t = volt_grid_pos_at(m.grid, m.last, kk);
 #pragma unroll
     for (int a = 0; a < 3; ++a) x[a] = (float)(m.base[a] + t * m.slope[a]);
 }
@@ -146,7 +148,7 @@ __device__ __forceinline__ bool volt_leaf_sample(const VoltFrame& f, cudaTexture
                                                  cudaTextureObject_t lut, const float dir[3],
                                                  float dir_world, const VoltLeafMarch& m,
                                                  double kk, VoltAccum& acc, VoltCounters& st) {
-    const double end = volt_grid_end(m.grid, kk);
+    const double end = volt_grid_end_at(m.grid, m.last, kk);
     const double w = end - acc.covered;
     if (w <= 0.0) return false;
     acc.covered = end;
@@ -622,6 +624,7 @@ __device__ bool volt_cast_ahead(const VoltFrame& f, const unsigned int* __restri
                 m.grid.t1 = s.r.t1;
                 m.grid.delta = f.level_delta[level];
                 m.grid.count = e.count;
+                m.last = volt_grid_last(m.grid);
 #pragma unroll
                 for (int a = 0; a < 3; ++a) {
                     m.base[a] = e.base[a];
@@ -761,12 +764,14 @@ __device__ __forceinline__ void volt_seg_walk_ray(
 // SM), and bounded to 72 and 64 registers (7 and 8 blocks: the walk waits on its page-table
 // reads, which more resident warps hide better; VOLT_SEG_WALK picks, for benchmarks).
 #define VOLT_SEG_WALK_ARGS                                                                    \
-    const VoltFrame *__restrict__ frame, const unsigned int *__restrict__ pt,                  \
+    const __grid_constant__ VoltFrame frame, const unsigned int *__restrict__ pt,              \
         VoltSeg *__restrict__ segs, VoltSegTail *__restrict__ tails,                           \
         unsigned int *__restrict__ fallback, unsigned int *__restrict__ fallback_n,            \
         unsigned int cap
-__device__ __forceinline__ void volt_seg_walk_body(VOLT_SEG_WALK_ARGS) {
-    const VoltFrame& f = *frame;
+__device__ __forceinline__ void volt_seg_walk_body(
+    const VoltFrame& f, const unsigned int* __restrict__ pt, VoltSeg* __restrict__ segs,
+    VoltSegTail* __restrict__ tails, unsigned int* __restrict__ fallback,
+    unsigned int* __restrict__ fallback_n, unsigned int cap) {
     const unsigned int px = blockIdx.x * blockDim.x + threadIdx.x;
     const unsigned int py = blockIdx.y * blockDim.y + threadIdx.y;
     if (px >= f.width || py >= f.height) return;
@@ -783,31 +788,30 @@ extern "C" __global__ void __launch_bounds__(128, 8) volt_seg_walk_r64(VOLT_SEG_
 }
 
 // Takes segment g as the leaf to march (VoltAhead's take in volt_cast_ahead, with the slope
-// and grid count kept while the level stays). The slope of another level is the current one
+// and grid kept while the level stays). The slope of another level is the current one
 // times a power of two, exactly `d · inv_scale[level]` (volt_leaf_setup's): so after the first
-// take the march needs no `d`, and does not hold its registers.
+// take the march needs no `d`, and does not hold its registers. The grid, its count and its
+// last sample's position (VoltLeafMarch::last) are computed only when the level changes.
+// Before the first take m.level is ~0u and the slope is the first leaf's, from `d`.
 __device__ __forceinline__ void volt_seg_take(const VoltFrame& f, const VoltRay& r,
                                               const double o[3], const VoltSeg& g,
-                                              double& count, unsigned int& count_level,
                                               VoltAccum& acc, VoltLeafMarch& m) {
     acc.covered = fmax(acc.covered, g.cover);
     const unsigned int level = (g.meta >> 16) & 0xffu;
-    if (level != count_level) {
-        // volt_ahead_setup's volt_grid(r.t0, r.t1, delta): the same operands.
-        count = volt_grid(r.t0, r.t1, f.level_delta[level]).count;
+    if (level != m.level) {
+        if (m.level != ~0u) {
 #pragma unroll
-        for (int a = 0; a < 3; ++a)
-            m.slope[a] = m.slope[a] * (f.inv_scale[level][a] / f.inv_scale[count_level][a]);
-        count_level = level;
+            for (int a = 0; a < 3; ++a)
+                m.slope[a] = m.slope[a] * (f.inv_scale[level][a] / f.inv_scale[m.level][a]);
+        }
+        // volt_ahead_setup's volt_grid(r.t0, r.t1, delta): the same operands.
+        m.grid = volt_grid(r.t0, r.t1, f.level_delta[level]);
+        m.last = volt_grid_last(m.grid);
     }
     m.k = (double)g.k;
     m.k_hi = (double)g.k_hi;
     m.level = level;
     m.check = ((g.meta >> 24) & 1u) != 0;
-    m.grid.t0 = r.t0;
-    m.grid.t1 = r.t1;
-    m.grid.delta = f.level_delta[level];
-    m.grid.count = count;
     VoltLeaf leaf;
     leaf.entry = g.entry;
     leaf.index = 0;
@@ -825,6 +829,11 @@ __device__ __forceinline__ void volt_seg_take(const VoltFrame& f, const VoltRay&
 // lane's run, and leaves that end at different samples make runs of one or two).
 #define VOLT_V_PREFETCH 1u
 #define VOLT_V_FLAT 2u
+// VOLT_V_LATE (with VOLT_V_FLAT): the take after the sample that uses a leaf up rather than
+// before each sample, so that the loop's back edge is the only branch of a sample that neither
+// takes nor ends the ray (before: the compiler laid the take's address arithmetic and
+// register copies on every sample's path).
+#define VOLT_V_LATE 4u
 
 // volt_cast_ahead's march over the segments the walk wrote (`seg` = segs + ray, `stride` =
 // rays): a used-up leaf takes the next segment instead of the next queue entry, and there is
@@ -847,27 +856,38 @@ __device__ bool volt_cast_segments(const VoltFrame& f, cudaTextureObject_t brick
     VoltLeafMarch m;
     volt_march_init(m);
     unsigned int next = 0;
-    double count = 0.0;
-    unsigned int count_level = ~0u;
     bool walked = n_segs == 0;  // ended at the walk's end rather than in a segment
     if (!walked) {
         // The first take, with the slope from `d` (volt_leaf_setup's product).
         const unsigned int level = (seg[0].meta >> 16) & 0xffu;
 #pragma unroll
         for (int a = 0; a < 3; ++a) m.slope[a] = d[a] * f.inv_scale[level][a];
-        count = volt_grid(r.t0, r.t1, f.level_delta[level]).count;
-        count_level = level;
-        volt_seg_take(f, r, o, seg[0], count, count_level, acc, m);
+        volt_seg_take(f, r, o, seg[0], acc, m);
         next = 1;
         if ((V & VOLT_V_PREFETCH) && n_segs > 1) volt_prefetch_l2(seg + stride);
     }
-    while (!walked) {
+    while (!walked && (V & VOLT_V_LATE)) {
+        // Every leaf taken has samples left: sample, then take when the leaf is used up.
+        const double kk = m.k;
+        m.k += 1.0;
+        if (volt_leaf_sample(f, bricks, lut, r.dir, r.dir_world, m, kk, acc, st)) break;
         if (!(m.k < m.k_hi)) {
             if (next == n_segs) {
                 walked = true;
                 break;
             }
-            volt_seg_take(f, r, o, seg[(size_t)next * stride], count, count_level, acc, m);
+            volt_seg_take(f, r, o, seg[(size_t)next * stride], acc, m);
+            next += 1;
+            if ((V & VOLT_V_PREFETCH) && next < n_segs) volt_prefetch_l2(seg + (size_t)next * stride);
+        }
+    }
+    while (!walked && !(V & VOLT_V_LATE)) {
+        if (!(m.k < m.k_hi)) {
+            if (next == n_segs) {
+                walked = true;
+                break;
+            }
+            volt_seg_take(f, r, o, seg[(size_t)next * stride], acc, m);
             next += 1;
             if ((V & VOLT_V_PREFETCH) && next < n_segs) volt_prefetch_l2(seg + (size_t)next * stride);
         }
@@ -904,10 +924,9 @@ __device__ bool volt_cast_segments(const VoltFrame& f, cudaTextureObject_t brick
 // The march of the rays the walk wrote segments for; the others are left to volt_seg_fallback.
 template <unsigned V>
 __device__ __forceinline__ void volt_seg_march_body(
-    const VoltFrame* __restrict__ frame, cudaTextureObject_t bricks, cudaTextureObject_t lut,
+    const VoltFrame& f, cudaTextureObject_t bricks, cudaTextureObject_t lut,
     const VoltSeg* __restrict__ segs, const VoltSegTail* __restrict__ tails,
     float4* __restrict__ out, unsigned long long* __restrict__ stats) {
-    const VoltFrame& f = *frame;
     const unsigned int px = blockIdx.x * blockDim.x + threadIdx.x;
     const unsigned int py = blockIdx.y * blockDim.y + threadIdx.y;
     VoltCounters st;
@@ -933,7 +952,8 @@ __device__ __forceinline__ void volt_seg_march_body(
 // The march with the compiler's register choice (96 on sm_90, no spill: 5 blocks of 128
 // threads per SM), and bounded to 80 registers (6 blocks, as the in-core marcher's 77 give).
 #define VOLT_SEG_MARCH_ARGS                                                                   \
-    const VoltFrame *__restrict__ frame, cudaTextureObject_t bricks, cudaTextureObject_t lut,  \
+    const __grid_constant__ VoltFrame frame, cudaTextureObject_t bricks,                       \
+        cudaTextureObject_t lut,                                                               \
         const VoltSeg *__restrict__ segs, const VoltSegTail *__restrict__ tails,               \
         float4 *__restrict__ out, unsigned long long *__restrict__ stats
 extern "C" __global__ void __launch_bounds__(128) volt_seg_march(VOLT_SEG_MARCH_ARGS) {
@@ -942,7 +962,7 @@ extern "C" __global__ void __launch_bounds__(128) volt_seg_march(VOLT_SEG_MARCH_
 extern "C" __global__ void __launch_bounds__(128, 6) volt_seg_march_r80(VOLT_SEG_MARCH_ARGS) {
     volt_seg_march_body<0>(frame, bricks, lut, segs, tails, out, stats);
 }
-// volt_seg_march_r80 with the variants of VOLT_V_PREFETCH and VOLT_V_FLAT.
+// volt_seg_march_r80 with the variants of VOLT_V_PREFETCH, VOLT_V_FLAT and VOLT_V_LATE.
 extern "C" __global__ void __launch_bounds__(128, 6) volt_seg_march_r80_pf(VOLT_SEG_MARCH_ARGS) {
     volt_seg_march_body<VOLT_V_PREFETCH>(frame, bricks, lut, segs, tails, out, stats);
 }
@@ -952,15 +972,18 @@ extern "C" __global__ void __launch_bounds__(128, 6) volt_seg_march_r80_flat(VOL
 extern "C" __global__ void __launch_bounds__(128, 6) volt_seg_march_r80_flat_pf(VOLT_SEG_MARCH_ARGS) {
     volt_seg_march_body<VOLT_V_FLAT | VOLT_V_PREFETCH>(frame, bricks, lut, segs, tails, out, stats);
 }
+extern "C" __global__ void __launch_bounds__(128, 6) volt_seg_march_r80_late(VOLT_SEG_MARCH_ARGS) {
+    volt_seg_march_body<VOLT_V_FLAT | VOLT_V_LATE>(frame, bricks, lut, segs, tails, out, stats);
+}
 
 // The rays listed in fallback[0 .. *fallback_n) by the walk, with volt_cast_ahead (8 leaves
 // queued), in 1D blocks of 128 threads striding over the list.
 extern "C" __global__ void __launch_bounds__(128, 4) volt_seg_fallback(
-    const VoltFrame* __restrict__ frame, const unsigned int* __restrict__ pt,
+    const __grid_constant__ VoltFrame frame, const unsigned int* __restrict__ pt,
     cudaTextureObject_t bricks, cudaTextureObject_t lut, float4* __restrict__ out,
     unsigned long long* __restrict__ stats, const unsigned int* __restrict__ fallback,
     const unsigned int* __restrict__ fallback_n) {
-    const VoltFrame& f = *frame;
+    const VoltFrame& f = frame;
     const unsigned int n = *fallback_n;
     const unsigned int threads = gridDim.x * blockDim.x;
     // `first` is the same for every lane of a block, so whole warps run or leave together
@@ -990,13 +1013,12 @@ extern "C" __global__ void __launch_bounds__(128, 4) volt_seg_fallback(
 // row-major, top row first, premultiplied (crate::image::Image). `stats` may be null when
 // VOLT_FLAG_STATS is off.
 template <int LOOP>
-__device__ __forceinline__ void volt_render_body(const VoltFrame* __restrict__ frame,
+__device__ __forceinline__ void volt_render_body(const VoltFrame& f,
                                                  const unsigned int* __restrict__ pt,
                                                  cudaTextureObject_t bricks,
                                                  cudaTextureObject_t lut,
                                                  float4* __restrict__ out,
                                                  unsigned long long* __restrict__ stats) {
-    const VoltFrame& f = *frame;
     const unsigned int px = blockIdx.x * blockDim.x + threadIdx.x;
     const unsigned int py = blockIdx.y * blockDim.y + threadIdx.y;
     VoltCounters st;
@@ -1025,7 +1047,7 @@ __device__ __forceinline__ void volt_render_body(const VoltFrame* __restrict__ f
 // fetches ahead, queued lookups without set-ups, queued set-ups without warp-wide runs or with
 // every leaf queued, other register bounds) are in docs/BENCHMARKS.md, runs 5–19.
 #define VOLT_RENDER_ARGS                                                                      \
-    const VoltFrame *__restrict__ frame, const unsigned int *__restrict__ pt,                  \
+    const __grid_constant__ VoltFrame frame, const unsigned int *__restrict__ pt,              \
         cudaTextureObject_t bricks, cudaTextureObject_t lut, float4 *__restrict__ out,         \
         unsigned long long *__restrict__ stats
 extern "C" __global__ void volt_render(VOLT_RENDER_ARGS) {
@@ -1049,14 +1071,14 @@ extern "C" __global__ void __launch_bounds__(128, 6) volt_render_split_r80(VOLT_
 
 // Self-test probe of the traversal: find_leaf for n points (x, y, z), writing per point
 // (entry, index, level, coord.x, coord.y, coord.z, 0, 0).
-extern "C" __global__ void volt_find_leaves(const VoltFrame* __restrict__ frame,
+extern "C" __global__ void volt_find_leaves(const __grid_constant__ VoltFrame frame,
                                             const unsigned int* __restrict__ pt,
                                             const float* __restrict__ points, unsigned int n,
                                             uint4* __restrict__ out) {
     const unsigned int i = blockIdx.x * blockDim.x + threadIdx.x;
     if (i >= n) return;
     const float3 p = make_float3(points[3 * i], points[3 * i + 1], points[3 * i + 2]);
-    const VoltLeaf l = volt_find_leaf(pt, frame->geo, p);
+    const VoltLeaf l = volt_find_leaf(pt, frame.geo, p);
     out[2 * i] = make_uint4(l.entry, l.index, l.level, l.coord.x);
     out[2 * i + 1] = make_uint4(l.coord.y, l.coord.z, 0u, 0u);
 }

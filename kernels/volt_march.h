@@ -225,14 +225,39 @@ __device__ __forceinline__ VoltGrid volt_grid(double t0, double t1, double delta
     return g;
 }
 
+// The grid's last sample, count − 1, and its position (midway between its start and t1):
+// computed once by a marcher whose grid changes from leaf to leaf and kept with the grid,
+// rather than every sample (the in-core loop's grid never changes, and the compiler hoists
+// them there).
+struct VoltGridLast {
+    double k, pos;
+};
+
+__device__ __forceinline__ VoltGridLast volt_grid_last(const VoltGrid& g) {
+    VoltGridLast l;
+    l.k = g.count - 1.0;
+    l.pos = 0.5 * (g.t0 + l.k * g.delta + g.t1);
+    return l;
+}
+
+__device__ __forceinline__ double volt_grid_pos_at(const VoltGrid& g, const VoltGridLast& l,
+                                                   double k) {
+    if (k < l.k) return g.t0 + (k + 0.5) * g.delta;
+    return l.pos;
+}
+
+__device__ __forceinline__ double volt_grid_end_at(const VoltGrid& g, const VoltGridLast& l,
+                                                   double k) {
+    if (k < l.k) return g.t0 + (k + 1.0) * g.delta;
+    return g.t1;
+}
+
 __device__ __forceinline__ double volt_grid_pos(const VoltGrid& g, double k) {
-    if (k < g.count - 1.0) return g.t0 + (k + 0.5) * g.delta;
-    return 0.5 * (g.t0 + (g.count - 1.0) * g.delta + g.t1);
+    return volt_grid_pos_at(g, volt_grid_last(g), k);
 }
 
 __device__ __forceinline__ double volt_grid_end(const VoltGrid& g, double k) {
-    if (k < g.count - 1.0) return g.t0 + (k + 1.0) * g.delta;
-    return g.t1;
+    return volt_grid_end_at(g, volt_grid_last(g), k);
 }
 
 __device__ __forceinline__ double volt_grid_first_at_or_after(const VoltGrid& g, double t) {

@@ -281,8 +281,9 @@ mod tests {
     /// `render_segments` is the walk and the march in two kernels (every ray here within its
     /// cap), `render_segments3` the same with 3 segments a ray, so that many rays take its
     /// fallback kernel (the tests that run it fail if none does); `render_segments_flat` the
-    /// default march (`VOLT_V_FLAT`), `render_segments_flat_pf` with `VOLT_V_PREFETCH` too.
-    const VARIANTS: [&str; 7] = [
+    /// default march (`VOLT_V_FLAT`), `render_segments_flat_pf` with `VOLT_V_PREFETCH` too,
+    /// `render_segments_late` with `VOLT_V_LATE`.
+    const VARIANTS: [&str; 8] = [
         "render_ahead_run",
         "render_ahead4_run",
         "render_split",
@@ -290,6 +291,7 @@ mod tests {
         "render_segments3",
         "render_segments_flat",
         "render_segments_flat_pf",
+        "render_segments_late",
     ];
 
     /// Every parity scene of the self-test: exact filter weights must match the CPU to float

@@ -55,6 +55,7 @@ pub const RENDER: KernelSource = KernelSource {
         "volt_seg_march_r80_pf",
         "volt_seg_march_r80_flat",
         "volt_seg_march_r80_flat_pf",
+        "volt_seg_march_r80_late",
         "volt_seg_fallback",
         "volt_find_leaves",
         "volt_probe_texture",

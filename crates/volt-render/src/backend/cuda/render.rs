@@ -73,6 +73,15 @@ const _: () = assert!(
     std::mem::size_of::<FrameConst>()
         == 800 + 176 + 24 + 192 + 576 + 576 + 8 + 16 + 16 + 16 + 16 + 16 + 16 + 16
 );
+// Passed by value (a `__grid_constant__` kernel parameter): the kernels read it from the
+// constant bank, with no register for its address and no load through the L1 per sample
+// (GPU run 49). A launch's parameters may take 4 KiB in all; the other arguments are a few
+// pointers and handles.
+const _: () = assert!(std::mem::size_of::<FrameConst>() <= 4096 - 256);
+// SAFETY: FrameConst is #[repr(C)] plain data (Pod) whose layout is VoltFrame's
+// (kernels/volt_march.h; the size is asserted on both sides): the driver copies its bytes into
+// the kernel's parameter space.
+unsafe impl cudarc::driver::DeviceRepr for FrameConst {}
 
 impl FrameConst {
     /// The frame constants for `params` — each value computed exactly as `backend/cpu.rs`
@@ -269,10 +278,11 @@ fn valid_block((w, h): (u32, u32)) -> bool {
     w > 0 && h > 0 && w.checked_mul(h).is_some_and(|n| n <= 128 && n % 32 == 0)
 }
 
-/// Device buffers reused from frame to frame: frame constants, page table, output image,
-/// counters, and the LUT texture (rebuilt only when the table changes).
+/// The frame constants (a kernel argument) and device buffers reused from frame to frame:
+/// page table, output image, counters, and the LUT texture (rebuilt only when the table
+/// changes).
 pub struct Renderer {
-    frame: CudaSlice<u8>,
+    frame: FrameConst,
     /// What the renderer gave up since [`Renderer::take_warnings`] last ran.
     warnings: Vec<String>,
     pt: CudaSlice<u32>,
@@ -400,6 +410,9 @@ pub enum RenderKernel {
     SegmentsFlat,
     /// Both (`volt_seg_march_r80_flat_pf`).
     SegmentsFlatPrefetch,
+    /// `SegmentsFlat` taking the next leaf after the sample that uses one up, not before each
+    /// sample (`VOLT_V_LATE`) (`volt_seg_march_r80_late`).
+    SegmentsLate,
 }
 
 /// The device time (ms) of each of `repeats` calls of `launch`, between events on the render
@@ -447,9 +460,7 @@ fn seg_walk_parse(v: &str) -> Result<usize, CudaError> {
 fn leaf_buffer_warning(held: u32, cap: u32, rays: usize) -> String {
     let mib = |n: u32| (rays as u64 * u64::from(n) * 32) as f64 / (1u64 << 20) as f64;
     format!(
-        "the GPU had room for {held} of the {cap} leaves a ray the segments render kernel keeps \
-         ({:.0} of {:.0} MiB); rays crossing more leaves are rendered by its slower fallback \
-         kernel (the same pixels); a smaller --cache or less else on the GPU gives the room back",
+        "the GPU had room for {held} of the {cap} leaves a ray the segments render kernel keeps          ({:.0} of {:.0} MiB); rays crossing more leaves are rendered by its slower fallback          kernel (the same pixels); a smaller --cache or less else on the GPU gives the room back",
         mib(held),
         mib(cap)
     )
@@ -471,7 +482,7 @@ pub fn seg_cap(rays: usize, crossing: u32) -> u32 {
 
 impl RenderKernel {
     /// Every variant, for benchmarks.
-    pub const ALL: [RenderKernel; 11] = [
+    pub const ALL: [RenderKernel; 12] = [
         RenderKernel::SegmentsFlat,
         RenderKernel::SegmentsRegs80,
         RenderKernel::AheadRun,
@@ -483,6 +494,7 @@ impl RenderKernel {
         RenderKernel::Segments,
         RenderKernel::SegmentsPrefetch,
         RenderKernel::SegmentsFlatPrefetch,
+        RenderKernel::SegmentsLate,
     ];
 
     /// The variant used unless `VOLT_RENDER_KERNEL` names another (docs/BENCHMARKS.md, GPU
@@ -506,6 +518,7 @@ impl RenderKernel {
             RenderKernel::SegmentsPrefetch => "segments-pf",
             RenderKernel::SegmentsFlat => "segments-flat",
             RenderKernel::SegmentsFlatPrefetch => "segments-flat-pf",
+            RenderKernel::SegmentsLate => "segments-late",
         }
     }
 
@@ -523,6 +536,7 @@ impl RenderKernel {
             RenderKernel::SegmentsPrefetch => "volt_seg_march_r80_pf",
             RenderKernel::SegmentsFlat => "volt_seg_march_r80_flat",
             RenderKernel::SegmentsFlatPrefetch => "volt_seg_march_r80_flat_pf",
+            RenderKernel::SegmentsLate => "volt_seg_march_r80_late",
         }
     }
 
@@ -535,6 +549,7 @@ impl RenderKernel {
                 | RenderKernel::SegmentsPrefetch
                 | RenderKernel::SegmentsFlat
                 | RenderKernel::SegmentsFlatPrefetch
+                | RenderKernel::SegmentsLate
         )
     }
 
@@ -591,9 +606,7 @@ impl Renderer {
         let s = &gpu.stream;
         let alloc = |what: &str, e| super::alloc_err(&gpu.ctx, what, 0, e);
         Ok(Renderer {
-            frame: s
-                .alloc_zeros::<u8>(std::mem::size_of::<FrameConst>())
-                .map_err(|e| alloc("frame constants", e))?,
+            frame: bytemuck::Zeroable::zeroed(),
             warnings: Vec::new(),
             pt: s
                 .alloc_zeros::<u32>(1)
@@ -758,9 +771,7 @@ impl Renderer {
             })?;
             fc.cache_grid = cache.grid();
         }
-        gpu.stream
-            .memcpy_htod(bytemuck::bytes_of(&fc), &mut self.frame)
-            .map_err(|e| driver_err("uploading the frame constants", e))?;
+        self.frame = fc;
         if self.lut.as_ref().map(|l| l.table.as_slice()) != Some(params.lut.as_slice()) {
             // The old texture may still be read by a queued render.
             if self.lut.is_some() {
@@ -1188,7 +1199,7 @@ impl Renderer {
             .arg(&lut)
             .arg(&mut self.out)
             .arg(&mut self.stats);
-        // SAFETY: arguments match `volt_incore(const VoltFrame*, cudaTextureObject_t,
+        // SAFETY: arguments match `volt_incore(VoltFrame, cudaTextureObject_t,
         // cudaTextureObject_t, float4*, unsigned long long*)`; buffers as in `launch`.
         unsafe { l.launch(cfg) }.map_err(|e| launch_err("volt_incore", e))?;
         Ok(())
@@ -1222,9 +1233,6 @@ impl Renderer {
         }
         let mut fc: FrameConst = bytemuck::Zeroable::zeroed();
         fc.geo = *dg;
-        gpu.stream
-            .memcpy_htod(bytemuck::bytes_of(&fc), &mut self.frame)
-            .map_err(|e| driver_err("uploading the geometry", e))?;
         let flat: Vec<f32> = points.iter().flatten().copied().collect();
         let pts = gpu
             .stream
@@ -1236,12 +1244,8 @@ impl Renderer {
             .map_err(|e| driver_err("allocating leaves", e))?;
         let n = points.len() as u32;
         let mut l = gpu.stream.launch_builder(&gpu.kernels.find_leaves);
-        l.arg(&self.frame)
-            .arg(&self.pt)
-            .arg(&pts)
-            .arg(&n)
-            .arg(&mut out);
-        // SAFETY: arguments match `volt_find_leaves(const VoltFrame*, const unsigned*, const
+        l.arg(&fc).arg(&self.pt).arg(&pts).arg(&n).arg(&mut out);
+        // SAFETY: arguments match `volt_find_leaves(VoltFrame, const unsigned*, const
         // float*, unsigned, uint4*)`; `pts` holds 3n floats, `out` 2n uint4.
         unsafe { l.launch(LaunchConfig::for_num_elems(n.max(1))) }
             .map_err(|e| launch_err("volt_find_leaves", e))?;
