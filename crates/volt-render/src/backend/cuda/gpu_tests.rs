@@ -321,12 +321,27 @@ mod tests {
                 .unwrap_or_else(|e| panic!("{e}"));
                 let n = s.scene.camera.frames();
                 s.set_prefetch(prefetch, (0..n).collect()).unwrap();
-                let _hog = squeeze.then(|| {
-                    let (free, _) = ctx.mem_get_info().unwrap();
-                    ctx.default_stream()
-                        .alloc_zeros::<u8>(free.saturating_sub(24 << 20))
-                        .unwrap_or_else(|e| panic!("taking {free} bytes of device memory: {e}"))
-                });
+                // Allocations come from the device's stream-ordered pool, which keeps what was
+                // freed (by Session::new's set-up) until a synchronisation returns it: without
+                // one, `free` undercounts and the leaf buffer is served from the pool's cache.
+                // So synchronise and take again until only the 24 MiB are left.
+                let mut hog = Vec::new();
+                let mut left = 0;
+                if squeeze {
+                    for _ in 0..4 {
+                        ctx.synchronize().unwrap();
+                        let (free, _) = ctx.mem_get_info().unwrap();
+                        left = free;
+                        if free <= 26 << 20 {
+                            break;
+                        }
+                        hog.push(
+                            ctx.default_stream()
+                                .alloc_zeros::<u8>(free - (24 << 20))
+                                .unwrap_or_else(|e| panic!("taking {free} bytes of device memory: {e}")),
+                        );
+                    }
+                }
                 let mut out = Vec::new();
                 let mut paged_ahead = 0;
                 let mut warned = Vec::new();
@@ -354,12 +369,14 @@ mod tests {
                 if squeeze {
                     assert!(
                         warned.len() == 1 && warned[0].0 == 0 && warned[0].1.len() == 1,
-                        "one warning, on frame 0, for the shrunk leaf buffer: {warned:?}"
+                        "one warning, on frame 0, for the shrunk leaf buffer ({} MiB left free): {warned:?}",
+                        left >> 20
                     );
                     println!("overlap: squeezed: {}", warned[0].1[0]);
                 } else {
                     assert!(warned.is_empty(), "warnings with room to spare: {warned:?}");
                 }
+                drop(hog);
                 out
             };
         let run = |cache_mib, ahead, prefetch| run_with(cache_mib, ahead, prefetch, false);

@@ -483,6 +483,7 @@ pub fn seg_cap(rays: usize, crossing: u32) -> u32 {
 impl RenderKernel {
     /// Every variant, for benchmarks.
     pub const ALL: [RenderKernel; 12] = [
+        RenderKernel::SegmentsLate,
         RenderKernel::SegmentsFlat,
         RenderKernel::SegmentsRegs80,
         RenderKernel::AheadRun,
@@ -494,14 +495,14 @@ impl RenderKernel {
         RenderKernel::Segments,
         RenderKernel::SegmentsPrefetch,
         RenderKernel::SegmentsFlatPrefetch,
-        RenderKernel::SegmentsLate,
     ];
 
     /// The variant used unless `VOLT_RENDER_KERNEL` names another (docs/BENCHMARKS.md, GPU
-    /// runs 43–46): `SegmentsRegs80`'s walk and march with one sample an iteration, 4 % and
-    /// 6 % less kernel time than it on the ocean and the u8 spheres, within 1 % on the 512³
-    /// scenes. Like it, it needs a leaf buffer of up to 2 GiB; `AheadRun` needs none.
-    pub const DEFAULT: RenderKernel = RenderKernel::SegmentsFlat;
+    /// run 49): `SegmentsFlat` (`SegmentsRegs80`'s walk and march with one sample an
+    /// iteration, runs 43–46) with the take after the sample that uses a leaf up, 1–2 % less
+    /// kernel time than `SegmentsFlat` on all four benchmark volumes. Like it, it needs a leaf
+    /// buffer of up to 2 GiB; `AheadRun` needs none.
+    pub const DEFAULT: RenderKernel = RenderKernel::SegmentsLate;
 
     /// Short name: `segments-flat`, `segments-r80`, `compiler`, `ahead-run`, … (what
     /// `VOLT_RENDER_KERNEL` takes; every one in [`RenderKernel::ALL`]).
