@@ -372,6 +372,37 @@ fn four_d_headers_time_series() {
     assert!(e.contains("--time with the data in several files"), "{e}");
 }
 
+/// VTK XML image data written by VTK (crates/volt-brick/testdata/vti/make.py): the "temp"
+/// array, x + 10·y + 100·z over 4 with a NaN at (3, 2, 1), read in place (appended raw) and
+/// decoded (base64 zlib blocks, ASCII).
+#[test]
+fn vti_written_by_vtk_round_trips() {
+    let expected: Vec<u8> = (0..7 * 5 * 4usize)
+        .flat_map(|i| {
+            let (x, y, z) = (i % 7, (i / 7) % 5, i / 35);
+            let v = if (x, y, z) == (3, 2, 1) {
+                f32::NAN
+            } else {
+                (x + 10 * y + 100 * z) as f32 / 4.0
+            };
+            v.to_le_bytes()
+        })
+        .collect();
+    let fixtures = Path::new(env!("CARGO_MANIFEST_DIR")).join("crates/volt-brick/testdata/vti");
+    for name in ["appended-raw.vti", "appended-base64-zlib.vti", "ascii.vti"] {
+        round_trip(&fixtures.join(name), &[], "16", &expected);
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("v.volt");
+    let input = fixtures.join("appended-raw-zlib.vti");
+    brick_ok(&["ingest", s(&input), "-o", s(&out), "--progress", "never"]);
+    let info = String::from_utf8_lossy(&brick_ok(&["info", s(&out)]).stdout).into_owned();
+    assert!(
+        info.contains("spacing     [0.5, 1.0, 2.5]  origin [11.0, 20.0, 42.5]"),
+        "{info}"
+    );
+}
+
 #[test]
 fn legacy_vtk_from_its_header_and_with_flags() {
     let p = data("vtk_ironprot/ironProt.vtk");

@@ -1,4 +1,4 @@
-//! `volt-brick`: the ingest pipeline that turns a raw, NRRD, MetaImage or legacy VTK volume (or a
+//! `volt-brick`: the ingest pipeline that turns a raw, NRRD, MetaImage, VTK or NetCDF volume (or a
 //! procedural one) into a `.volt` file, and the tools that inspect, verify and extract it.
 //!
 //! - [`input`]: readers of source files, all behind [`input::VolumeSource`];

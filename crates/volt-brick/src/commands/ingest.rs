@@ -8,11 +8,12 @@ use volt_format::DType;
 
 use super::common::{parse_triple, run_ingest, BrickArgs};
 
-/// Brick a raw, NRRD, MetaImage, legacy VTK or NetCDF volume into a .volt file.
+/// Brick a raw, NRRD, MetaImage, VTK (legacy or XML image data) or NetCDF volume into a .volt
+/// file.
 #[derive(clap::Args, Debug)]
 pub struct Ingest {
     /// Input volume: raw (describe it with --dims/--dtype), .nrrd, .nhdr, .mhd, .vtk
-    /// (STRUCTURED_POINTS) or .nc (NetCDF).
+    /// (STRUCTURED_POINTS), .vti (VTK XML image data) or .nc (NetCDF).
     pub input: PathBuf,
     /// Output .volt file.
     #[arg(short, long)]

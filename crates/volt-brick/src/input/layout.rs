@@ -20,6 +20,8 @@ pub(crate) enum Encoding {
     Zlib,
     /// Whitespace-separated numbers.
     Text,
+    /// A VTK XML array in base64 or in zlib blocks (`vti::decoder`).
+    VtkXml(super::vti::VtkArray),
 }
 
 impl Encoding {
@@ -30,6 +32,7 @@ impl Encoding {
             Encoding::Bzip2 => "bzip2",
             Encoding::Zlib => "zlib",
             Encoding::Text => "text",
+            Encoding::VtkXml(a) => a.name(),
         }
     }
 }
@@ -273,7 +276,7 @@ pub(crate) fn build_with_cache(
                     ends: !series,
                 }
             }
-            Encoding::Gzip | Encoding::Bzip2 | Encoding::Zlib => {
+            Encoding::Gzip | Encoding::Bzip2 | Encoding::Zlib | Encoding::VtkXml(_) => {
                 let skip = match spec.skip {
                     Skip::Bytes(b) => b,
                     Skip::FromEnd => {

@@ -1,4 +1,4 @@
-//! Input readers: open a raw, NRRD, MetaImage, legacy VTK or NetCDF volume and stream voxels
+//! Input readers: open a raw, NRRD, MetaImage, VTK (legacy or XML image data) or NetCDF volume and stream voxels
 //! out of it.
 //!
 //! [`open`] reads the header (if any), applies command-line [`Overrides`], validates what can
@@ -18,6 +18,9 @@
 //!   `--dtype` and `--header-bytes` all given, read as raw instead, as before this reader
 //!   existed (little-endian unless `--endian big`, the byte order of VTK's binary data; ASCII
 //!   data is then read as bytes);
+//! * `.vti`, or any file starting with `<VTKFile` (after an XML declaration): VTK XML image
+//!   data, the point data's `Scalars` array (else its first), appended raw (read in place),
+//!   base64 or ASCII, uncompressed or zlib-compressed; see [`vti`];
 //! * `.nc` / `.nc4` / `.cdf`, or a file with a NetCDF-3 or HDF5 signature: NetCDF, see
 //!   [`netcdf`] (options in [`NetcdfOptions`], through [`open_netcdf`]);
 //! * anything else is headerless raw, described entirely by [`Overrides`] (`--dims` and
@@ -58,6 +61,7 @@ mod raw;
 mod stream;
 #[cfg(test)]
 mod tests;
+mod vti;
 mod vtk;
 
 use std::io;
@@ -389,6 +393,7 @@ pub fn open_with(
         Format::Nrrd => nrrd::parse(path, ov)?,
         Format::MetaImage => metaimage::parse(path, ov)?,
         Format::Vtk => vtk::parse(path, ov)?,
+        Format::Vti => vti::parse(path, ov)?,
         Format::Raw => raw::parse(path, ov)?,
         Format::Netcdf => return netcdf::open(path, ov, &NetcdfOptions::default()),
     };
@@ -401,6 +406,7 @@ enum Format {
     Nrrd,
     MetaImage,
     Vtk,
+    Vti,
     Netcdf,
 }
 
@@ -431,6 +437,7 @@ fn detect(path: &Path) -> Format {
         Some("nrrd" | "nhdr") => return Format::Nrrd,
         Some("mhd" | "mha") => return Format::MetaImage,
         Some("vtk") => return Format::Vtk,
+        Some("vti" | "pvti") => return Format::Vti,
         _ => {}
     }
     if netcdf::is_netcdf(path) {
@@ -438,15 +445,18 @@ fn detect(path: &Path) -> Format {
     }
     // NRRD files are often renamed; the magic is unambiguous. Failing to read the magic is not
     // an error here: the raw reader will report the file problem itself.
-    let mut magic = Vec::with_capacity(14);
+    let mut magic = Vec::with_capacity(512);
     if let Ok(f) = std::fs::File::open(path) {
         use std::io::Read;
-        if f.take(14).read_to_end(&mut magic).is_ok() {
+        if f.take(512).read_to_end(&mut magic).is_ok() {
             if magic.starts_with(b"NRRD000") {
                 return Format::Nrrd;
             }
             if vtk::has_magic(&magic) {
                 return Format::Vtk;
+            }
+            if vti::has_magic(&magic) {
+                return Format::Vti;
             }
         }
     }

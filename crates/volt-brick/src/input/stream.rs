@@ -1,4 +1,5 @@
-//! Sources that can only be decoded forward: gzip, bzip2, zlib and text data.
+//! Sources that can only be decoded forward: gzip, bzip2, zlib, text and VTK XML base64 or
+//! zlib-block data.
 
 use std::collections::VecDeque;
 use std::fs::File;
@@ -50,6 +51,7 @@ fn open_decoder(
             }
         }
         Encoding::Text => Box::new(TextDecoder::new(r, dtype, endian)),
+        Encoding::VtkXml(a) => super::vti::decoder(r, a),
         Encoding::Raw => Box::new(r),
     })
 }

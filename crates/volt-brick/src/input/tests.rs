@@ -1400,3 +1400,283 @@ fn rotated_or_flipped_axes_are_noted() {
         );
     }
 }
+
+/// The VTK XML image data files written by VTK itself (testdata/vti/make.py).
+fn vti_fixture(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("testdata/vti")
+        .join(name)
+}
+
+/// make.py's arrays, native order: "temp" (f32, NaN at (3, 2, 1)) and "count" (u16).
+fn vti_values() -> (Vec<f32>, Vec<u16>) {
+    let (nx, ny, nz) = (7usize, 5usize, 4usize);
+    let temp = (0..nx * ny * nz)
+        .map(|i| {
+            let (x, y, z) = (i % nx, (i / nx) % ny, i / (nx * ny));
+            if (x, y, z) == (3, 2, 1) {
+                f32::NAN
+            } else {
+                (x + 10 * y + 100 * z) as f32 / 4.0
+            }
+        })
+        .collect();
+    let count = (0..nx * ny * nz).map(|i| (7 * i % 65536) as u16).collect();
+    (temp, count)
+}
+
+#[test]
+fn vti_every_storage_mode_vtk_writes() {
+    let (temp, count) = vti_values();
+    let temp_bytes: Vec<u8> = temp.iter().flat_map(|v| v.to_ne_bytes()).collect();
+    let count_bytes: Vec<u8> = count.iter().flat_map(|v| v.to_ne_bytes()).collect();
+    for (name, dtype, want, in_place) in [
+        ("appended-raw.vti", DType::F32, &temp_bytes, true),
+        ("appended-raw-zlib.vti", DType::F32, &temp_bytes, false),
+        (
+            "appended-raw-zlib-uint64.vti",
+            DType::F32,
+            &temp_bytes,
+            false,
+        ),
+        ("appended-base64.vti", DType::F32, &temp_bytes, false),
+        ("appended-base64-zlib.vti", DType::F32, &temp_bytes, false),
+        ("binary.vti", DType::F32, &temp_bytes, false),
+        ("binary-zlib.vti", DType::F32, &temp_bytes, false),
+        ("ascii.vti", DType::F32, &temp_bytes, false),
+        ("big-endian-uint64.vti", DType::F32, &temp_bytes, true),
+        // no Scalars attribute: the first point array
+        ("no-scalars.vti", DType::U16, &count_bytes, false),
+    ] {
+        let p = vti_fixture(name);
+        let mut src = open_ok(&p, &Overrides::default());
+        let d = src.desc().clone();
+        assert_eq!(
+            (d.dims, d.dtype, d.format),
+            ([7, 5, 4], dtype, "vti"),
+            "{name}"
+        );
+        assert_eq!(d.spacing, Some([0.5, 1.0, 2.5]), "{name}");
+        // Origin plus the extent's first index times the spacing.
+        assert_eq!(d.origin, Some([11.0, 20.0, 42.5]), "{name}");
+        assert!(d.notes.is_empty(), "{name}: {:?}", d.notes);
+        let got = read_all(&mut *src);
+        assert!(&got == want, "{name}: voxels differ");
+        // Uncompressed appended arrays are read in place (by offset), the others decoded.
+        let l = vti::parse(&p, &Overrides::default()).unwrap();
+        assert_eq!(
+            l.encoding == layout::Encoding::Raw,
+            in_place,
+            "{name}: {:?}",
+            l.encoding
+        );
+        // Any box, in any order, decodes the same (the stream sources re-open and skip).
+        let b = read_box_vec(&mut *src, 1..3, 2..5, 3..7);
+        assert_eq!(b, slice(&got, &d, 1..3, 2..5, 3..7), "{name}");
+    }
+    // An XML declaration, a comment and a DOCTYPE before the root, and another extension:
+    // recognised by content, the offsets (relative to the appended data) unchanged.
+    let dir = tmpdir();
+    let mut b = b"\xef\xbb\xbf<?xml version=\"1.0\"?>\n<!-- by hand -->\n<!DOCTYPE x>\n".to_vec();
+    b.extend(fs::read(vti_fixture("appended-raw-zlib.vti")).unwrap());
+    let p = write(dir.path(), "renamed.xml", &b);
+    let mut src = open_ok(&p, &Overrides::default());
+    assert_eq!(src.desc().format, "vti");
+    assert!(read_all(&mut *src) == temp_bytes);
+}
+
+fn vti_variant(dir: &Path, from: &str, name: &str, edit: impl Fn(&mut Vec<u8>)) -> PathBuf {
+    let mut b = fs::read(vti_fixture(from)).unwrap();
+    edit(&mut b);
+    write(dir, name, &b)
+}
+
+fn replace(b: &mut Vec<u8>, from: &str, to: &str) {
+    let s = b
+        .windows(from.len())
+        .position(|w| w == from.as_bytes())
+        .unwrap_or_else(|| panic!("{from:?} not in the file"));
+    b.splice(s..s + from.len(), to.bytes());
+}
+
+#[test]
+fn vti_files_that_are_not_volumes_are_named() {
+    let dir = tmpdir();
+    let d = dir.path();
+    let cases: Vec<(PathBuf, &str)> = vec![
+        (
+            vti_variant(d, "appended-raw.vti", "p.pvti", |b| {
+                replace(b, r#"type="ImageData""#, r#"type="PImageData""#)
+            }),
+            "parallel image (.pvti)",
+        ),
+        (
+            vti_variant(d, "appended-raw.vti", "grid.vti", |b| {
+                replace(b, r#"type="ImageData""#, r#"type="RectilinearGrid""#)
+            }),
+            "only ImageData",
+        ),
+        (
+            vti_variant(d, "appended-raw-zlib.vti", "lz4.vti", |b| {
+                replace(b, "vtkZLibDataCompressor", "vtkLZ4DataCompressor")
+            }),
+            "vtkLZ4DataCompressor",
+        ),
+        (
+            vti_variant(d, "appended-raw.vti", "vec.vti", |b| {
+                replace(b, r#"Name="temp""#, r#"Name="temp" NumberOfComponents="3""#)
+            }),
+            "3 components",
+        ),
+        (
+            vti_variant(d, "appended-raw.vti", "int32.vti", |b| {
+                replace(b, r#"type="Float32""#, r#"type="Int32""#)
+            }),
+            "Int32",
+        ),
+        (
+            vti_variant(d, "appended-raw.vti", "scalars.vti", |b| {
+                replace(b, r#"Scalars="temp""#, r#"Scalars="salt""#)
+            }),
+            r#"Scalars="salt", but its arrays are "count", "temp""#,
+        ),
+        (
+            vti_variant(d, "appended-raw.vti", "cells.vti", |b| {
+                replace(b, "<PointData", "<CellData ");
+                replace(b, "</PointData>", "</CellData>  ");
+            }),
+            "only cell data",
+        ),
+        (
+            vti_variant(d, "appended-raw.vti", "extent.vti", |b| {
+                replace(
+                    b,
+                    r#"WholeExtent="2 8 0 4 5 8""#,
+                    r#"WholeExtent="2 8 0 4 5 9""#,
+                )
+            }),
+            "piece Extent",
+        ),
+        (
+            vti_variant(d, "appended-raw.vti", "short.vti", |b| {
+                replace(
+                    b,
+                    r#"WholeExtent="2 8 0 4 5 8""#,
+                    r#"WholeExtent="2 8 0 4 5 9""#,
+                );
+                replace(
+                    b,
+                    r#"<Piece Extent="2 8 0 4 5 8""#,
+                    r#"<Piece Extent="2 8 0 4 5 9""#,
+                );
+            }),
+            "holds 560 bytes by its header, the extent (line 2) and type need 700",
+        ),
+        (
+            vti_variant(d, "appended-raw.vti", "offset.vti", |b| {
+                replace(b, r#"offset="284""#, r#"offset="99999""#)
+            }),
+            "offset 99999 is past the end",
+        ),
+        (
+            vti_variant(d, "appended-raw.vti", "spacing.vti", |b| {
+                replace(b, r#"Spacing="0.5 1 2.5""#, r#"Spacing="0.5 -1 2.5""#)
+            }),
+            "a spacing must be positive",
+        ),
+        (
+            vti_variant(d, "appended-raw.vti", "noappended.vti", |b| {
+                replace(b, "<AppendedData", "<SomethingElse")
+            }),
+            "no <AppendedData>",
+        ),
+        (
+            write(d, "notxml.vti", b"NRRD0004 pretending\n"),
+            "no <VTKFile> element",
+        ),
+    ];
+    for (p, want) in cases {
+        let e = open_err(&p, &Overrides::default()).to_string();
+        assert!(e.contains(want), "{}: {e}", p.display());
+        assert!(
+            e.contains(&*p.file_name().unwrap().to_string_lossy()),
+            "{e}"
+        );
+    }
+    // Flags that do not apply.
+    let p = vti_fixture("appended-raw.vti");
+    for (ov, want) in [
+        (
+            Overrides {
+                record: Some(0),
+                ..Default::default()
+            },
+            "one time step",
+        ),
+        (
+            Overrides {
+                header_bytes: Some(10),
+                ..Default::default()
+            },
+            "says where its data is",
+        ),
+    ] {
+        let e = open_err(&p, &ov).to_string();
+        assert!(e.contains(want), "{e}");
+    }
+}
+
+#[test]
+fn vti_damage_is_an_error_not_a_panic() {
+    let dir = tmpdir();
+    let (temp, _) = vti_values();
+    let want: Vec<u8> = temp.iter().flat_map(|v| v.to_ne_bytes()).collect();
+    for name in [
+        "appended-raw.vti",
+        "appended-raw-zlib.vti",
+        "appended-base64-zlib.vti",
+        "binary-zlib.vti",
+        "ascii.vti",
+    ] {
+        let full = fs::read(vti_fixture(name)).unwrap();
+        // Every truncation: an error at open or at read, never a panic or wrong voxels.
+        for cut in (0..full.len()).step_by(7) {
+            let p = write(dir.path(), "cut.vti", &full[..cut]);
+            if let Ok(mut src) = open(&p, &Overrides::default()) {
+                let d = src.desc().clone();
+                let layer = (d.dims[0] * d.dims[1]) as usize * d.dtype.size();
+                let mut buf = vec![0u8; layer * d.dims[2] as usize];
+                let r = src.read_box(0..d.dims[2], 0..d.dims[1], 0..d.dims[0], &mut buf);
+                // A cut after the volume's array (in the later tags) leaves it whole.
+                assert!(
+                    r.is_err() || buf == want,
+                    "{name} cut at {cut}: wrong voxels"
+                );
+            }
+        }
+        // Every byte flipped in turn: whatever happens, no panic.
+        for i in (0..full.len()).step_by(3) {
+            let mut b = full.clone();
+            b[i] ^= 0x5a;
+            let p = write(dir.path(), "flip.vti", &b);
+            if let Ok(mut src) = open(&p, &Overrides::default()) {
+                let d = src.desc().clone();
+                if d.voxel_count() <= 1 << 20 {
+                    let n = d.voxel_count() as usize * d.dtype.size();
+                    let mut buf = vec![0u8; n];
+                    let _ = src.read_box(0..d.dims[2], 0..d.dims[1], 0..d.dims[0], &mut buf);
+                }
+            }
+        }
+    }
+    // A truncated zlib stream says so.
+    let full = fs::read(vti_fixture("appended-raw-zlib.vti")).unwrap();
+    let p = write(dir.path(), "half.vti", &full[..full.len() - 400]);
+    let mut src = open_ok(&p, &Overrides::default());
+    let mut buf = vec![0u8; want.len()];
+    let e = src
+        .read_box(0..4, 0..5, 0..7, &mut buf)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("(truncated?)"), "{e}");
+}

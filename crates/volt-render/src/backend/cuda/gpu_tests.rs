@@ -292,93 +292,98 @@ mod tests {
         // `squeeze`: after the cache is allocated, take all the free device memory but 24 MiB
         // (the leaf buffer wants 320·240 rays × 17 leaves × 32 bytes = 40 MiB; the rest of the
         // first frame's buffers are a few MiB).
-        let run_with =
-            |cache_mib: u64, ahead: bool, prefetch: usize, squeeze: bool| -> Vec<Vec<u32>> {
-                let vol = Volume::open(&path).unwrap();
-                let meta = &vol.index.meta;
-                let sc = Scene::from_json_str(scene, ".").unwrap();
-                let bbox = sc.volume.world_bbox(meta.dims, meta.spacing, meta.origin);
-                let resolved = sc.resolve((0.0, 255.0), bbox).unwrap();
-                let params = crate::session::render_params(&resolved, meta.spacing, false);
-                let _: &RenderParams = &params;
-                let opts = SessionOptions {
-                    cache_bytes: cache_mib << 20,
-                    uploads: None,
-                    capped_ops: 64,
-                    reference: false,
-                };
-                let gpu = Gpu::open(0).unwrap_or_else(|e| panic!("{e}"));
-                let ctx = gpu.ctx.clone();
-                let max = gpu.info().max_block_grid(vol.index.geometry.brick);
-                let mut s = Session::new(
-                    vol,
-                    resolved,
-                    params,
-                    &opts,
-                    |v, g| CudaBackend::new(gpu, v, g),
-                    max,
-                )
-                .unwrap_or_else(|e| panic!("{e}"));
-                let n = s.scene.camera.frames();
-                s.set_prefetch(prefetch, (0..n).collect()).unwrap();
-                // Allocations come from the device's stream-ordered pool, which keeps what was
-                // freed (by Session::new's set-up) until a synchronisation returns it: without
-                // one, `free` undercounts and the leaf buffer is served from the pool's cache.
-                // So synchronise and take again until only the 24 MiB are left.
-                let mut hog = Vec::new();
-                let mut left = 0;
-                if squeeze {
-                    for _ in 0..4 {
-                        ctx.synchronize().unwrap();
-                        let (free, _) = ctx.mem_get_info().unwrap();
-                        left = free;
-                        if free <= 26 << 20 {
-                            break;
-                        }
-                        hog.push(
-                            ctx.default_stream()
-                                .alloc_zeros::<u8>(free - (24 << 20))
-                                .unwrap_or_else(|e| panic!("taking {free} bytes of device memory: {e}")),
-                        );
+        let run_with = |cache_mib: u64,
+                        ahead: bool,
+                        prefetch: usize,
+                        squeeze: bool|
+         -> Vec<Vec<u32>> {
+            let vol = Volume::open(&path).unwrap();
+            let meta = &vol.index.meta;
+            let sc = Scene::from_json_str(scene, ".").unwrap();
+            let bbox = sc.volume.world_bbox(meta.dims, meta.spacing, meta.origin);
+            let resolved = sc.resolve((0.0, 255.0), bbox).unwrap();
+            let params = crate::session::render_params(&resolved, meta.spacing, false);
+            let _: &RenderParams = &params;
+            let opts = SessionOptions {
+                cache_bytes: cache_mib << 20,
+                uploads: None,
+                capped_ops: 64,
+                reference: false,
+            };
+            let gpu = Gpu::open(0).unwrap_or_else(|e| panic!("{e}"));
+            let ctx = gpu.ctx.clone();
+            let max = gpu.info().max_block_grid(vol.index.geometry.brick);
+            let mut s = Session::new(
+                vol,
+                resolved,
+                params,
+                &opts,
+                |v, g| CudaBackend::new(gpu, v, g),
+                max,
+            )
+            .unwrap_or_else(|e| panic!("{e}"));
+            let n = s.scene.camera.frames();
+            s.set_prefetch(prefetch, (0..n).collect()).unwrap();
+            // Allocations come from the device's stream-ordered pool, which keeps what was
+            // freed (by Session::new's set-up) until a synchronisation returns it: without
+            // one, `free` undercounts and the leaf buffer is served from the pool's cache.
+            // So synchronise and take again until only the 24 MiB are left.
+            let mut hog = Vec::new();
+            let mut left = 0;
+            if squeeze {
+                for _ in 0..4 {
+                    ctx.synchronize().unwrap();
+                    let (free, _) = ctx.mem_get_info().unwrap();
+                    left = free;
+                    if free <= 26 << 20 {
+                        break;
                     }
-                }
-                let mut out = Vec::new();
-                let mut paged_ahead = 0;
-                let mut warned = Vec::new();
-                for f in 0..n {
-                    let next = (ahead && f + 1 < n).then_some(f + 1);
-                    let (img, st) = s
-                        .frame_then(f, next)
-                        .unwrap_or_else(|e| panic!("frame {f}: {e}"));
-                    paged_ahead += st.paged_ahead as usize;
-                    if !st.warnings.is_empty() {
-                        warned.push((f, st.warnings.clone()));
-                    }
-                    // every CUDA frame reports its kernel's device time, within the host's
-                    let t = st
-                        .device_times
-                        .unwrap_or_else(|| panic!("frame {f}: no device times"));
-                    assert!(
-                        t.kernel_ms > 0.0 && t.wait_ms >= 0.0 && t.kernel_ms <= st.render_ms + 0.5,
-                        "frame {f}: {t:?} against render_ms {}",
-                        st.render_ms
+                    hog.push(
+                        ctx.default_stream()
+                            .alloc_zeros::<u8>(free - (24 << 20))
+                            .unwrap_or_else(|e| {
+                                panic!("taking {free} bytes of device memory: {e}")
+                            }),
                     );
-                    out.push(img.rgba.iter().map(|v| v.to_bits()).collect());
                 }
-                assert_eq!(paged_ahead, if ahead { n - 1 } else { 0 });
-                if squeeze {
-                    assert!(
+            }
+            let mut out = Vec::new();
+            let mut paged_ahead = 0;
+            let mut warned = Vec::new();
+            for f in 0..n {
+                let next = (ahead && f + 1 < n).then_some(f + 1);
+                let (img, st) = s
+                    .frame_then(f, next)
+                    .unwrap_or_else(|e| panic!("frame {f}: {e}"));
+                paged_ahead += st.paged_ahead as usize;
+                if !st.warnings.is_empty() {
+                    warned.push((f, st.warnings.clone()));
+                }
+                // every CUDA frame reports its kernel's device time, within the host's
+                let t = st
+                    .device_times
+                    .unwrap_or_else(|| panic!("frame {f}: no device times"));
+                assert!(
+                    t.kernel_ms > 0.0 && t.wait_ms >= 0.0 && t.kernel_ms <= st.render_ms + 0.5,
+                    "frame {f}: {t:?} against render_ms {}",
+                    st.render_ms
+                );
+                out.push(img.rgba.iter().map(|v| v.to_bits()).collect());
+            }
+            assert_eq!(paged_ahead, if ahead { n - 1 } else { 0 });
+            if squeeze {
+                assert!(
                         warned.len() == 1 && warned[0].0 == 0 && warned[0].1.len() == 1,
                         "one warning, on frame 0, for the shrunk leaf buffer ({} MiB left free): {warned:?}",
                         left >> 20
                     );
-                    println!("overlap: squeezed: {}", warned[0].1[0]);
-                } else {
-                    assert!(warned.is_empty(), "warnings with room to spare: {warned:?}");
-                }
-                drop(hog);
-                out
-            };
+                println!("overlap: squeezed: {}", warned[0].1[0]);
+            } else {
+                assert!(warned.is_empty(), "warnings with room to spare: {warned:?}");
+            }
+            drop(hog);
+            out
+        };
         let run = |cache_mib, ahead, prefetch| run_with(cache_mib, ahead, prefetch, false);
         for cache_mib in [64, 3] {
             let plain = run(cache_mib, false, 0);

@@ -1,0 +1,65 @@
+"""Writes the .vti files of volt-brick's VTK XML tests with VTK's own writer
+(vtkXMLImageDataWriter), one per storage mode. Run from this folder: python3 make.py
+(needs `pip install vtk numpy`; the files were written by VTK 9.7.2).
+
+The image: extent 2..8 × 0..4 × 5..8 (7×5×4 points), spacing 0.5 1 2.5, origin 10 20 30.
+Point arrays: "count" UInt16 = 7·i mod 65536 (i the point index, x fastest), then "temp"
+Float32 = x + 10·y + 100·z (the point's index along each axis) / 4, NaN at (3, 2, 1); the
+tests compute both the same way."""
+import numpy as np
+import vtk
+from vtk.util import numpy_support as ns
+
+nx, ny, nz = 7, 5, 4
+i = np.arange(nx * ny * nz)
+x, y, z = i % nx, (i // nx) % ny, i // (nx * ny)
+temp = ((x + 10 * y + 100 * z) / 4).astype(np.float32)
+temp[3 + nx * (2 + ny * 1)] = np.nan
+count = (7 * i % 65536).astype(np.uint16)
+
+
+def image(scalars="temp"):
+    im = vtk.vtkImageData()
+    im.SetExtent(2, 2 + nx - 1, 0, ny - 1, 5, 5 + nz - 1)
+    im.SetSpacing(0.5, 1.0, 2.5)
+    im.SetOrigin(10, 20, 30)
+    for name, a in (("count", count), ("temp", temp)):
+        va = ns.numpy_to_vtk(a, deep=1)
+        va.SetName(name)
+        im.GetPointData().AddArray(va)
+    if scalars:
+        im.GetPointData().SetActiveScalars(scalars)
+    return im
+
+
+def write(name, mode, zlib=False, encode=False, header64=False, big=False, scalars="temp"):
+    w = vtk.vtkXMLImageDataWriter()
+    w.SetFileName(name)
+    w.SetInputData(image(scalars))
+    {"appended": w.SetDataModeToAppended, "binary": w.SetDataModeToBinary,
+     "ascii": w.SetDataModeToAscii}[mode]()
+    w.SetEncodeAppendedData(1 if encode else 0)
+    if zlib:
+        w.SetCompressorTypeToZLib()
+        w.SetBlockSize(64)  # several blocks, the last one partial
+    else:
+        w.SetCompressorTypeToNone()
+    if header64:
+        w.SetHeaderTypeToUInt64()
+    else:
+        w.SetHeaderTypeToUInt32()
+    if big:
+        w.SetByteOrderToBigEndian()
+    assert w.Write() == 1
+
+
+write("appended-raw.vti", "appended")
+write("appended-raw-zlib.vti", "appended", zlib=True)
+write("appended-raw-zlib-uint64.vti", "appended", zlib=True, header64=True)
+write("appended-base64.vti", "appended", encode=True)
+write("appended-base64-zlib.vti", "appended", zlib=True, encode=True)
+write("binary.vti", "binary")
+write("binary-zlib.vti", "binary", zlib=True)
+write("ascii.vti", "ascii")
+write("big-endian-uint64.vti", "appended", header64=True, big=True)
+write("no-scalars.vti", "appended", zlib=True, scalars=None)

@@ -1,0 +1,72 @@
+#!/usr/bin/env bash
+# Ingest of VTK XML image data (.vti) against the same volume as a raw file: what the .vti
+# reader costs in time and memory (issue: volt-brick, inputs).
+#
+#   scripts/bench/vti_ingest.sh [N] [WORKDIR]     (default N = 512; VOLT_BRICK=PATH: that binary)
+#
+# Makes an N³ f32 raw volume (`volt-brick synth spheres --raw`), writes it with VTK's own writer
+# (python3 vtk, `pip install vtk numpy`) as an appended raw .vti and as an appended zlib .vti
+# (32 KiB blocks, VTK's default), warms the page cache, then times `ingest --codec none
+# --memory 256M` of each, three times, keeping the median; peak RSS from GNU time. The raw
+# .vti is read in place (by offset, as a raw file is), the zlib one inflated block by block.
+set -euo pipefail
+here=$(cd "$(dirname "$0")/../.." && pwd)
+n=${1:-512}
+work=${2:-$here/target/bench-vti}
+mkdir -p "$work"
+bin=${VOLT_BRICK:-$here/target/release/volt-brick}
+[ -x "$bin" ] || (cd "$here" && cargo build --release -p volt-brick)
+[ -x /usr/bin/time ] || { echo "needs GNU time (apt-get install time)"; exit 1; }
+python3 -c 'import vtk, numpy' 2>/dev/null || { echo "needs python3 vtk and numpy (pip install vtk numpy)"; exit 1; }
+
+raw=$work/spheres_${n}_f32.raw
+[ -f "$raw" ] || "$bin" synth spheres --dims "$n,$n,$n" --dtype f32 --raw -o "$raw" --progress never
+if [ ! -f "$work/appended-raw.vti" ] || [ ! -f "$work/appended-zlib.vti" ]; then
+  python3 - "$raw" "$n" "$work" <<'PY'
+import sys, numpy as np, vtk
+from vtk.util import numpy_support as ns
+raw, n, work = sys.argv[1], int(sys.argv[2]), sys.argv[3]
+v = np.fromfile(raw, np.float32)
+im = vtk.vtkImageData()
+im.SetDimensions(n, n, n)
+a = ns.numpy_to_vtk(v, deep=0)
+a.SetName("f")
+im.GetPointData().SetScalars(a)
+for name, zlib in (("appended-raw.vti", False), ("appended-zlib.vti", True)):
+    w = vtk.vtkXMLImageDataWriter()
+    w.SetFileName(f"{work}/{name}")
+    w.SetInputData(im)
+    w.SetDataModeToAppended()
+    w.SetEncodeAppendedData(0)
+    w.SetHeaderTypeToUInt64()
+    if zlib:
+        w.SetCompressorTypeToZLib()
+    else:
+        w.SetCompressorTypeToNone()
+    assert w.Write() == 1
+print("VTK", vtk.vtkVersion.GetVTKVersion())
+PY
+fi
+
+timed() {
+  /usr/bin/time -f '%e %M %U %S' -o "$work/t" "$@" >/dev/null 2>"$work/err" || { cat "$work/err"; exit 1; }
+  awk '{printf "%s %s %.2f\n", $1, $2, $3 + $4}' "$work/t"
+}
+echo "load average before: $(cut -d' ' -f1-3 /proc/loadavg); $(nproc) cores; $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2)"
+printf '%-22s %10s %8s %7s %10s\n' input size_MiB seconds cpu_s peak_rss
+for input in "$raw" "$work/appended-raw.vti" "$work/appended-zlib.vti"; do
+  args=(--codec none --memory 256M --progress never)
+  case $input in *.raw) args+=(--dims "$n,$n,$n" --dtype f32) ;; esac
+  cat "$input" >/dev/null
+  runs=()
+  for i in 1 2 3; do
+    rm -f "$work/out.volt"; sync
+    runs+=("$(timed "$bin" ingest "$input" -o "$work/out.volt" "${args[@]}")")
+  done
+  mid=$(printf '%s\n' "${runs[@]}" | sort -n | sed -n 2p)
+  read -r t _ cpu <<<"$mid"
+  m=$(printf '%s\n' "${runs[@]}" | cut -d' ' -f2 | sort -n | tail -1)
+  printf '%-22s %10d %8s %7s %6d MiB\n' "$(basename "$input")" $(($(stat -c %s "$input") / 1048576)) "$t" "$cpu" $((m / 1024))
+done
+rm -f "$work/out.volt"
+echo "load average after: $(cut -d' ' -f1-3 /proc/loadavg)"
