@@ -146,7 +146,8 @@ int main(int argc, char** argv) {
     std::vector<unsigned> pt;
     const bool segments =
         k == "render_segments" || k == "render_segments3" || k == "render_segments_flat" ||
-        k == "render_segments_flat_pf" || k == "render_segments_late";
+        k == "render_segments_flat_pf" || k == "render_segments_late" ||
+        k == "render_segments_last";
     if (k == "render" || k == "render_ahead_run" || k == "render_ahead4_run" ||
         k == "render_split" || segments)
         pt = load<unsigned>(dir + "/pt.bin");
@@ -188,6 +189,9 @@ int main(int argc, char** argv) {
                                            out.data(), stats);
             else if (k == "render_segments_late")
                 volt_seg_march_r80_late(frame, vtex, ltex, segs.data(), tails.data(), out.data(),
+                                        stats);
+            else if (k == "render_segments_last")
+                volt_seg_march_r80_last(frame, vtex, ltex, segs.data(), tails.data(), out.data(),
                                         stats);
             else
                 volt_seg_march(frame, vtex, ltex, segs.data(), tails.data(), out.data(), stats);

@@ -85,6 +85,7 @@ struct VoltLeafMarch {
     double base[3], slope[3];
     unsigned int level;  // ~0u before the first leaf
     bool check;          // volt_block_check of the leaf
+    bool final_seg;      // the ray's last segment (VOLT_V_LAST)
 };
 
 __device__ __forceinline__ void volt_march_init(VoltLeafMarch& m) {
@@ -93,6 +94,7 @@ __device__ __forceinline__ void volt_march_init(VoltLeafMarch& m) {
     m.t_exit = 0.0;
     m.level = ~0u;
     m.check = false;
+    m.final_seg = false;
 }
 
 // VoltLeafMarch::base of `leaf`.
@@ -667,7 +669,7 @@ struct VoltSeg {
     unsigned int entry;    // its page-table entry (the cache block)
     unsigned int coord;    // leaf.coord: x | y << 11 | z << 22
     unsigned int counts;   // VOLT_STAT_RETRIES | VOLT_STAT_EMPTY_LEAVES << 16, as VoltAhead
-    unsigned int meta;     // VOLT_STAT_DATA_LEAVES | level << 16 | check << 24
+    unsigned int meta;     // VOLT_STAT_DATA_LEAVES | level << 16 | check << 24 | last << 25
 };
 static_assert(sizeof(VoltSeg) == 32, "VoltSeg is one 32-byte sector");
 
@@ -750,6 +752,8 @@ __device__ __forceinline__ void volt_seg_walk_ray(
             s.cover = -VOLT_INF_D;
             n += 1;
         }
+        // The ray's last segment says so (VOLT_V_LAST: the march then needs no count).
+        if (fits && n > 0) segs[(size_t)(n - 1) * rays + ray].meta |= 1u << 25;
         tail.n = fits ? n : VOLT_SEG_FALLBACK;
         tail.retries = s.ah.retries;
         tail.empty_leaves = s.ah.empty_leaves;
@@ -812,6 +816,7 @@ __device__ __forceinline__ void volt_seg_take(const VoltFrame& f, const VoltRay&
     m.k_hi = (double)g.k_hi;
     m.level = level;
     m.check = ((g.meta >> 24) & 1u) != 0;
+    m.final_seg = ((g.meta >> 25) & 1u) != 0;
     VoltLeaf leaf;
     leaf.entry = g.entry;
     leaf.index = 0;
@@ -834,6 +839,10 @@ __device__ __forceinline__ void volt_seg_take(const VoltFrame& f, const VoltRay&
 // takes nor ends the ray (before: the compiler laid the take's address arithmetic and
 // register copies on every sample's path).
 #define VOLT_V_LATE 4u
+// VOLT_V_LAST (with VOLT_V_LATE): the ray ends after the segment the walk marked its last,
+// instead of when the count of segments (VoltSegTail::n, which ptxas reloads from memory at
+// every take for want of a register) is reached: one dependent global load less a take.
+#define VOLT_V_LAST 8u
 
 // volt_cast_ahead's march over the segments the walk wrote (`seg` = segs + ray, `stride` =
 // rays): a used-up leaf takes the next segment instead of the next queue entry, and there is
@@ -872,13 +881,14 @@ __device__ bool volt_cast_segments(const VoltFrame& f, cudaTextureObject_t brick
         m.k += 1.0;
         if (volt_leaf_sample(f, bricks, lut, r.dir, r.dir_world, m, kk, acc, st)) break;
         if (!(m.k < m.k_hi)) {
-            if (next == n_segs) {
+            if ((V & VOLT_V_LAST) ? m.final_seg : next == n_segs) {
                 walked = true;
                 break;
             }
             volt_seg_take(f, r, o, seg[(size_t)next * stride], acc, m);
             next += 1;
-            if ((V & VOLT_V_PREFETCH) && next < n_segs) volt_prefetch_l2(seg + (size_t)next * stride);
+            if ((V & VOLT_V_PREFETCH) && ((V & VOLT_V_LAST) ? !m.final_seg : next < n_segs))
+                volt_prefetch_l2(seg + (size_t)next * stride);
         }
     }
     while (!walked && !(V & VOLT_V_LATE)) {
@@ -962,7 +972,7 @@ extern "C" __global__ void __launch_bounds__(128) volt_seg_march(VOLT_SEG_MARCH_
 extern "C" __global__ void __launch_bounds__(128, 6) volt_seg_march_r80(VOLT_SEG_MARCH_ARGS) {
     volt_seg_march_body<0>(frame, bricks, lut, segs, tails, out, stats);
 }
-// volt_seg_march_r80 with the variants of VOLT_V_PREFETCH, VOLT_V_FLAT and VOLT_V_LATE.
+// volt_seg_march_r80 with the variants of VOLT_V_PREFETCH, VOLT_V_FLAT, VOLT_V_LATE and VOLT_V_LAST.
 extern "C" __global__ void __launch_bounds__(128, 6) volt_seg_march_r80_pf(VOLT_SEG_MARCH_ARGS) {
     volt_seg_march_body<VOLT_V_PREFETCH>(frame, bricks, lut, segs, tails, out, stats);
 }
@@ -974,6 +984,13 @@ extern "C" __global__ void __launch_bounds__(128, 6) volt_seg_march_r80_flat_pf(
 }
 extern "C" __global__ void __launch_bounds__(128, 6) volt_seg_march_r80_late(VOLT_SEG_MARCH_ARGS) {
     volt_seg_march_body<VOLT_V_FLAT | VOLT_V_LATE>(frame, bricks, lut, segs, tails, out, stats);
+}
+extern "C" __global__ void __launch_bounds__(128, 6) volt_seg_march_r80_last(VOLT_SEG_MARCH_ARGS) {
+    volt_seg_march_body<VOLT_V_FLAT | VOLT_V_LATE | VOLT_V_LAST>(frame, bricks, lut, segs, tails, out, stats);
+}
+extern "C" __global__ void __launch_bounds__(128, 6) volt_seg_march_r80_last_pf(VOLT_SEG_MARCH_ARGS) {
+    volt_seg_march_body<VOLT_V_FLAT | VOLT_V_LATE | VOLT_V_LAST | VOLT_V_PREFETCH>(frame, bricks, lut, segs,
+                                                                                 tails, out, stats);
 }
 
 // The rays listed in fallback[0 .. *fallback_n) by the walk, with volt_cast_ahead (8 leaves

@@ -3,7 +3,7 @@
 # in-core marcher in the texture cache (hit rate, sectors), in local memory (its leaf queue
 # lives there) or in occupancy?
 #
-#   scripts/gpu/ncu_memory.sh [KERNELS]     (default "volt_incore volt_render_ahead_run volt_seg_march_r80_late volt_seg_walk")
+#   scripts/gpu/ncu_memory.sh [KERNELS]     (default "volt_incore volt_render_ahead_run volt_seg_march_r80_last volt_seg_walk")
 #
 # One launch of each kernel in gpu_bench's 512³ scene (1280×720, step 0.5, early termination
 # on: the kernel's first launch there), with the SpeedOfLight, Occupancy, LaunchStats,
@@ -15,7 +15,7 @@ cd "$(dirname "$0")/../.." || exit 2
 NCU_RES=ncu-mem
 # shellcheck source=scripts/gpu/ncu_env.sh
 . scripts/gpu/ncu_env.sh
-for k in ${1:-volt_incore volt_render_ahead_run volt_seg_march_r80_late volt_seg_walk}; do
+for k in ${1:-volt_incore volt_render_ahead_run volt_seg_march_r80_last volt_seg_walk}; do
   s=$SECONDS
   ncu_bench ncu-mem "$res/$k.txt" --section SpeedOfLight --section Occupancy \
     --section LaunchStats --section MemoryWorkloadAnalysis \

@@ -2,7 +2,7 @@
 # Per-instruction Nsight Compute counters of the render kernels, to see where the paged
 # kernel's extra warp instructions go (docs/BENCHMARKS.md, paged vs in-core):
 #
-#   scripts/gpu/ncu_source.sh [KERNELS]     (default "volt_seg_march_r80_late volt_render_ahead_run volt_render volt_incore")
+#   scripts/gpu/ncu_source.sh [KERNELS]     (default "volt_seg_march_r80_last volt_render_ahead_run volt_render volt_incore")
 #
 # One launch of each kernel in gpu_bench's 512³ scene (ET on, the first launch of that kernel),
 # compiled with -lineinfo (VOLT_NVRTC_LINEINFO=1), profiled with the SourceCounters,
@@ -14,7 +14,7 @@ cd "$(dirname "$0")/../.." || exit 2
 NCU_RES=ncu-src
 # shellcheck source=scripts/gpu/ncu_env.sh
 . scripts/gpu/ncu_env.sh
-for k in ${1:-volt_seg_march_r80_late volt_render_ahead_run volt_render volt_incore}; do
+for k in ${1:-volt_seg_march_r80_last volt_render_ahead_run volt_render volt_incore}; do
   s=$SECONDS
   VOLT_NVRTC_LINEINFO=1 ncu_bench ncu-src "$res/$k.log" --section SourceCounters \
     --section InstructionStats --section WarpStateStats -k regex:"^$k\$" -c 1 -o "$res/$k" -f

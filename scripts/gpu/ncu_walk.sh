@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Where the default render kernel's time goes: device time of the walk (`volt_seg_walk`) and
-# of the march (`volt_seg_march_r80_late`), one launch each under Nsight Compute with the clocks as
+# of the march (`volt_seg_march_r80_last`), one launch each under Nsight Compute with the clocks as
 # they are (`--clock-control none`, so the durations compare with gpu_bench's timings of the
 # in-core marcher), in gpu_bench's scenes (1280×720, step 0.5, early termination on: the
 # default kernel's first launch there).
@@ -28,7 +28,7 @@ for v in "${vols[@]}"; do
   s=$SECONDS
   VOLT_BENCH_VOLT=$vol ncu_bench "ncu-walk-$name" "$res/$name.txt" --clock-control none \
     --section SpeedOfLight --section Occupancy --section LaunchStats \
-    -k regex:'^(volt_seg_walk|volt_seg_march_r80_late)$' -c 2
+    -k regex:'^(volt_seg_walk|volt_seg_march_r80_last)$' -c 2
   echo "== $name: ncu exit $? after $((SECONDS - s)) s"
   grep -E "^  volt_|Duration|Registers Per Thread|Achieved Occupancy" "$res/$name.txt" |
     sed 's/  */ /g' | head -n 30

@@ -33,7 +33,7 @@ awk '/Compiling entry function/ { k = $0; sub(/.*function .\x27?/, "", k); sub(/
      /bytes spill stores/ { sp = $0; sub(/ bytes spill stores.*/, "", sp); sub(/.*, /, "", sp) }
      /Used [0-9]+ registers/ && k != "" { r = $0; sub(/.*Used /, "", r); sub(/ registers.*/, "", r);
        printf "%-34s %4s registers %5s bytes spilled\n", k, r, sp; k = "" }' "$out/ptxas.log"
-[ $# -gt 0 ] || set -- volt_seg_march_r80_late volt_incore
+[ $# -gt 0 ] || set -- volt_seg_march_r80_last volt_incore
 for k in "$@"; do
   for c in "$out"/cubin/*.cubin; do
     if "$cuobjdump" -sass -fun "$k" "$c" >"$out/$k.sass" 2>/dev/null && grep -q "Function : $k" "$out/$k.sass"; then

@@ -63,8 +63,8 @@ if [ -n "$NCU" ] && [ "${VOLT_NCU:-1}" = 1 ] && [ "$(left)" -gt 250 ]; then
   mkdir -p "$res/ncu"
   # One launch of each kernel of the 512³ ET-on render (docs/BENCHMARKS.md, run 4): lanes
   # active per warp instruction, instruction counts, occupancy and stall state; the in-core
-  # marcher, the default paged kernel (`segments-late`: its walk and its march) and the nested loops.
-  for k in volt_incore volt_seg_walk volt_seg_march_r80_late volt_render; do
+  # marcher, the default paged kernel (`segments-last`: its walk and its march) and the nested loops.
+  for k in volt_incore volt_seg_walk volt_seg_march_r80_last volt_render; do
     VOLT_GPU_OUT=$res/ncu VOLT_BENCH_TAG=ncu timeout 120 "$NCU" --section SpeedOfLight \
       --section Occupancy --section WarpStateStats --section InstructionStats \
       --section SchedulerStats --section ComputeWorkloadAnalysis \

@@ -56,6 +56,8 @@ pub const RENDER: KernelSource = KernelSource {
         "volt_seg_march_r80_flat",
         "volt_seg_march_r80_flat_pf",
         "volt_seg_march_r80_late",
+        "volt_seg_march_r80_last",
+        "volt_seg_march_r80_last_pf",
         "volt_seg_fallback",
         "volt_find_leaves",
         "volt_probe_texture",

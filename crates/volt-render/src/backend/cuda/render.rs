@@ -413,6 +413,12 @@ pub enum RenderKernel {
     /// `SegmentsFlat` taking the next leaf after the sample that uses one up, not before each
     /// sample (`VOLT_V_LATE`) (`volt_seg_march_r80_late`).
     SegmentsLate,
+    /// `SegmentsLate` ending a ray at the segment the walk marked its last, rather than at a
+    /// count reloaded from memory at each take (`VOLT_V_LAST`) (`volt_seg_march_r80_last`).
+    SegmentsLast,
+    /// `SegmentsLast` asking the L2 for the next segment at each take
+    /// (`volt_seg_march_r80_last_pf`).
+    SegmentsLastPrefetch,
 }
 
 /// The device time (ms) of each of `repeats` calls of `launch`, between events on the render
@@ -482,7 +488,8 @@ pub fn seg_cap(rays: usize, crossing: u32) -> u32 {
 
 impl RenderKernel {
     /// Every variant, for benchmarks.
-    pub const ALL: [RenderKernel; 12] = [
+    pub const ALL: [RenderKernel; 14] = [
+        RenderKernel::SegmentsLast,
         RenderKernel::SegmentsLate,
         RenderKernel::SegmentsFlat,
         RenderKernel::SegmentsRegs80,
@@ -495,14 +502,15 @@ impl RenderKernel {
         RenderKernel::Segments,
         RenderKernel::SegmentsPrefetch,
         RenderKernel::SegmentsFlatPrefetch,
+        RenderKernel::SegmentsLastPrefetch,
     ];
 
     /// The variant used unless `VOLT_RENDER_KERNEL` names another (docs/BENCHMARKS.md, GPU
-    /// run 49): `SegmentsFlat` (`SegmentsRegs80`'s walk and march with one sample an
-    /// iteration, runs 43–46) with the take after the sample that uses a leaf up, 1–2 % less
-    /// kernel time than `SegmentsFlat` on all four benchmark volumes. Like it, it needs a leaf
-    /// buffer of up to 2 GiB; `AheadRun` needs none.
-    pub const DEFAULT: RenderKernel = RenderKernel::SegmentsLate;
+    /// run 51): `SegmentsLate` (`SegmentsFlat`, one sample an iteration, runs 43–46, with the
+    /// take after the sample that uses a leaf up, run 49) ending each ray at the segment the
+    /// walk marked its last: 2–5 % less kernel time than `SegmentsLate` on the four benchmark
+    /// volumes. Like it, it needs a leaf buffer of up to 2 GiB; `AheadRun` needs none.
+    pub const DEFAULT: RenderKernel = RenderKernel::SegmentsLast;
 
     /// Short name: `segments-flat`, `segments-r80`, `compiler`, `ahead-run`, … (what
     /// `VOLT_RENDER_KERNEL` takes; every one in [`RenderKernel::ALL`]).
@@ -520,6 +528,8 @@ impl RenderKernel {
             RenderKernel::SegmentsFlat => "segments-flat",
             RenderKernel::SegmentsFlatPrefetch => "segments-flat-pf",
             RenderKernel::SegmentsLate => "segments-late",
+            RenderKernel::SegmentsLast => "segments-last",
+            RenderKernel::SegmentsLastPrefetch => "segments-last-pf",
         }
     }
 
@@ -538,6 +548,8 @@ impl RenderKernel {
             RenderKernel::SegmentsFlat => "volt_seg_march_r80_flat",
             RenderKernel::SegmentsFlatPrefetch => "volt_seg_march_r80_flat_pf",
             RenderKernel::SegmentsLate => "volt_seg_march_r80_late",
+            RenderKernel::SegmentsLast => "volt_seg_march_r80_last",
+            RenderKernel::SegmentsLastPrefetch => "volt_seg_march_r80_last_pf",
         }
     }
 
@@ -551,6 +563,8 @@ impl RenderKernel {
                 | RenderKernel::SegmentsFlat
                 | RenderKernel::SegmentsFlatPrefetch
                 | RenderKernel::SegmentsLate
+                | RenderKernel::SegmentsLast
+                | RenderKernel::SegmentsLastPrefetch
         )
     }
 
