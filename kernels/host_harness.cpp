@@ -147,7 +147,7 @@ int main(int argc, char** argv) {
     const bool segments =
         k == "render_segments" || k == "render_segments3" || k == "render_segments_flat" ||
         k == "render_segments_flat_pf" || k == "render_segments_late" ||
-        k == "render_segments_last";
+        k == "render_segments_last" || k == "render_segments_last_pf";
     if (k == "render" || k == "render_ahead_run" || k == "render_ahead4_run" ||
         k == "render_split" || segments)
         pt = load<unsigned>(dir + "/pt.bin");
@@ -193,6 +193,9 @@ int main(int argc, char** argv) {
             else if (k == "render_segments_last")
                 volt_seg_march_r80_last(frame, vtex, ltex, segs.data(), tails.data(), out.data(),
                                         stats);
+            else if (k == "render_segments_last_pf")
+                volt_seg_march_r80_last_pf(frame, vtex, ltex, segs.data(), tails.data(),
+                                           out.data(), stats);
             else
                 volt_seg_march(frame, vtex, ltex, segs.data(), tails.data(), out.data(), stats);
         });

@@ -1445,6 +1445,13 @@ fn vti_every_storage_mode_vtk_writes() {
         ("binary-zlib.vti", DType::F32, &temp_bytes, false),
         ("ascii.vti", DType::F32, &temp_bytes, false),
         ("big-endian-uint64.vti", DType::F32, &temp_bytes, true),
+        // whole blocks (the table's last size 0), big-endian UInt64 table, base64
+        (
+            "base64-zlib-whole-blocks-be64.vti",
+            DType::F32,
+            &temp_bytes,
+            false,
+        ),
         // no Scalars attribute: the first point array
         ("no-scalars.vti", DType::U16, &count_bytes, false),
     ] {
@@ -1482,6 +1489,24 @@ fn vti_every_storage_mode_vtk_writes() {
     let p = write(dir.path(), "renamed.xml", &b);
     let mut src = open_ok(&p, &Overrides::default());
     assert_eq!(src.desc().format, "vti");
+    assert!(read_all(&mut *src) == temp_bytes);
+    // A piece of a larger image (as in a .pvti set): the piece's extent is the volume, placed
+    // by its corner, and a note says so.
+    let p = vti_variant(dir.path(), "appended-raw-zlib.vti", "piece.vti", |b| {
+        replace(
+            b,
+            r#"WholeExtent="2 8 0 4 5 8""#,
+            r#"WholeExtent="0 8 0 9 5 20""#,
+        )
+    });
+    let mut src = open_ok(&p, &Overrides::default());
+    let d = src.desc().clone();
+    assert_eq!((d.dims, d.origin), ([7, 5, 4], Some([11.0, 20.0, 42.5])));
+    assert!(
+        d.notes.len() == 1 && d.notes[0].contains("(a .pvti piece)"),
+        "{:?}",
+        d.notes
+    );
     assert!(read_all(&mut *src) == temp_bytes);
 }
 
@@ -1548,16 +1573,6 @@ fn vti_files_that_are_not_volumes_are_named() {
             "only cell data",
         ),
         (
-            vti_variant(d, "appended-raw.vti", "extent.vti", |b| {
-                replace(
-                    b,
-                    r#"WholeExtent="2 8 0 4 5 8""#,
-                    r#"WholeExtent="2 8 0 4 5 9""#,
-                )
-            }),
-            "piece Extent",
-        ),
-        (
             vti_variant(d, "appended-raw.vti", "short.vti", |b| {
                 replace(
                     b,
@@ -1570,7 +1585,7 @@ fn vti_files_that_are_not_volumes_are_named() {
                     r#"<Piece Extent="2 8 0 4 5 9""#,
                 );
             }),
-            "holds 560 bytes by its header, the extent (line 2) and type need 700",
+            "holds 560 bytes by its header, the extent (line 3) and type need 700",
         ),
         (
             vti_variant(d, "appended-raw.vti", "offset.vti", |b| {
@@ -1639,7 +1654,7 @@ fn vti_damage_is_an_error_not_a_panic() {
         "ascii.vti",
     ] {
         let full = fs::read(vti_fixture(name)).unwrap();
-        // Every truncation: an error at open or at read, never a panic or wrong voxels.
+        // Every 7th truncation: an error at open or at read, never a panic or wrong voxels.
         for cut in (0..full.len()).step_by(7) {
             let p = write(dir.path(), "cut.vti", &full[..cut]);
             if let Ok(mut src) = open(&p, &Overrides::default()) {
@@ -1654,7 +1669,7 @@ fn vti_damage_is_an_error_not_a_panic() {
                 );
             }
         }
-        // Every byte flipped in turn: whatever happens, no panic.
+        // Every 3rd byte flipped in turn: whatever happens, no panic.
         for i in (0..full.len()).step_by(3) {
             let mut b = full.clone();
             b[i] ^= 0x5a;

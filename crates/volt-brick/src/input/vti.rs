@@ -11,8 +11,10 @@
 //!   base64-encoded, the block table encoded on its own when compressed;
 //! * `format="ascii"`: numbers between the tags.
 //!
-//! Refused by name: other dataset types (`.pvti` names pieces in other files), several pieces,
-//! cell data only, vector arrays, LZ4/LZMA compression, and types volt does not store.
+//! A file of one piece of a larger image (a `.pvti` set's piece files) is read as the piece's own
+//! volume, placed by its extent. Refused by name: other dataset types (the `.pvti` itself names
+//! its pieces in other files), several pieces in one file, cell data only, vector arrays,
+//! LZ4/LZMA compression, and types volt does not store.
 
 use std::fs::File;
 use std::io::{self, BufRead, BufReader, Read, Seek, SeekFrom};
@@ -437,6 +439,7 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
     let mut origin: Option<[f64; 3]> = None;
     let mut direction: Option<[f64; 9]> = None;
     let mut pieces = 0usize;
+    let mut piece_of: Option<[i64; 6]> = None;
     let mut section = "";
     let mut scalars: Option<String> = None;
     let mut point_arrays: Vec<String> = Vec::new();
@@ -504,13 +507,13 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
                         )
                     })
                 });
-                if let (Some(e), Some(whole)) = (e.transpose()?, whole) {
-                    if e != whole {
-                        return Err(unsupported(
-                            tag.line,
-                            format!("piece Extent {e:?} is not the WholeExtent {whole:?}: only whole images are read"),
-                        ));
+                // The data is the piece's: a piece of a parallel image (.pvti) names the whole
+                // image's extent and its own part, which is read as a volume of its own.
+                if let Some(e) = e.transpose()? {
+                    if whole.is_some_and(|w| w != e) {
+                        piece_of = whole;
                     }
+                    extent = Some((tag.line, e));
                 }
             }
             "PointData" if !tag.empty => {
@@ -646,6 +649,13 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
         s => s.map(|(_, s)| s),
     };
     let mut notes = Vec::new();
+    if let Some(w) = piece_of {
+        notes.push(format!(
+            "{}: the file holds the piece {e:?} of the image {w:?} (a .pvti piece): ingested as \
+             a volume of its own, placed by its extent",
+            path.display()
+        ));
+    }
     if let Some(d) = direction {
         let rows = [&d[0..3], &d[3..6], &d[6..9]];
         // Direction is row-major, its columns the axes' directions.
@@ -930,6 +940,8 @@ impl BlockTable {
 
 /// zlib blocks behind their table, inflated one at a time.
 struct Blocks {
+    /// A read failed: the stream's position is lost, so every later read fails too.
+    failed: bool,
     r: Box<dyn Read + Send>,
     a: VtkArray,
     table: Option<BlockTable>,
@@ -943,6 +955,7 @@ struct Blocks {
 impl Blocks {
     fn new(r: Box<dyn Read + Send>, a: VtkArray) -> Blocks {
         Blocks {
+            failed: false,
             r,
             a,
             table: None,
@@ -1019,9 +1032,19 @@ impl Read for Blocks {
         if buf.is_empty() {
             return Ok(0);
         }
+        if self.failed {
+            return Err(invalid(
+                "read again after an error in the zlib blocks".into(),
+            ));
+        }
         while self.pos == self.out.len() {
-            if !self.refill()? {
-                return Ok(0);
+            match self.refill() {
+                Ok(true) => {}
+                Ok(false) => return Ok(0),
+                Err(e) => {
+                    self.failed = true;
+                    return Err(e);
+                }
             }
         }
         let n = buf.len().min(self.out.len() - self.pos);
@@ -1035,6 +1058,8 @@ impl Read for Blocks {
 /// encodes a compressed array's block table and its blocks separately), ending at `<` (the
 /// closing tag of an inline array) or the end of the file.
 struct Base64<R> {
+    /// A read failed (see `Blocks::failed`).
+    failed: bool,
     r: R,
     quad: [u8; 4],
     filled: usize,
@@ -1046,6 +1071,7 @@ struct Base64<R> {
 impl<R: BufRead> Base64<R> {
     fn new(r: R) -> Base64<R> {
         Base64 {
+            failed: false,
             r,
             quad: [0; 4],
             filled: 0,
@@ -1127,8 +1153,16 @@ impl<R: BufRead> Read for Base64<R> {
         if buf.is_empty() {
             return Ok(0);
         }
+        if self.failed {
+            return Err(invalid(
+                "read again after an error in the base64 data".into(),
+            ));
+        }
         if self.pos == self.out.len() {
-            self.refill()?;
+            if let Err(e) = self.refill() {
+                self.failed = true;
+                return Err(e);
+            }
         }
         let n = buf.len().min(self.out.len() - self.pos);
         buf[..n].copy_from_slice(&self.out[self.pos..self.pos + n]);

@@ -32,7 +32,8 @@ def image(scalars="temp"):
     return im
 
 
-def write(name, mode, zlib=False, encode=False, header64=False, big=False, scalars="temp"):
+def write(name, mode, zlib=False, encode=False, header64=False, big=False, scalars="temp",
+          block=64):
     w = vtk.vtkXMLImageDataWriter()
     w.SetFileName(name)
     w.SetInputData(image(scalars))
@@ -41,7 +42,7 @@ def write(name, mode, zlib=False, encode=False, header64=False, big=False, scala
     w.SetEncodeAppendedData(1 if encode else 0)
     if zlib:
         w.SetCompressorTypeToZLib()
-        w.SetBlockSize(64)  # several blocks, the last one partial
+        w.SetBlockSize(block)  # several blocks; 64: the last one partial, 56: all whole
     else:
         w.SetCompressorTypeToNone()
     if header64:
@@ -63,3 +64,7 @@ write("binary-zlib.vti", "binary", zlib=True)
 write("ascii.vti", "ascii")
 write("big-endian-uint64.vti", "appended", header64=True, big=True)
 write("no-scalars.vti", "appended", zlib=True, scalars=None)
+# whole blocks (the table's last size 0), big-endian UInt64 table, base64
+write("base64-zlib-whole-blocks-be64.vti", "appended", zlib=True, encode=True, header64=True,
+      big=True, block=56)
+

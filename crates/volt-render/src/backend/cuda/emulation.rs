@@ -282,9 +282,10 @@ mod tests {
     /// cap), `render_segments3` the same with 3 segments a ray, so that many rays take its
     /// fallback kernel (the tests that run it fail if none does); `render_segments_flat` the
     /// default march (`VOLT_V_FLAT`), `render_segments_flat_pf` with `VOLT_V_PREFETCH` too,
-    /// `render_segments_late` with `VOLT_V_LATE` (the default), `render_segments_last` with
-    /// `VOLT_V_LAST` too (the ray ends at the walk's last mark).
-    const VARIANTS: [&str; 9] = [
+    /// `render_segments_late` with `VOLT_V_LATE`, `render_segments_last` (the default) with
+    /// `VOLT_V_LAST` too (the ray ends at the walk's last mark), `render_segments_last_pf` with
+    /// `VOLT_V_PREFETCH` as well.
+    const VARIANTS: [&str; 10] = [
         "render_ahead_run",
         "render_ahead4_run",
         "render_split",
@@ -294,6 +295,7 @@ mod tests {
         "render_segments_flat_pf",
         "render_segments_late",
         "render_segments_last",
+        "render_segments_last_pf",
     ];
 
     /// Every parity scene of the self-test: exact filter weights must match the CPU to float
