@@ -25,7 +25,7 @@ use volt_format::{BrickKind, BrickStats, Codec, Geometry, VoltWriter};
 use crate::voxel::{RunStats, Voxel};
 
 /// Statistics of the level-0 voxels inside one coarse voxel. `Default` is
-/// [`FineStats::EMPTY`], the identity of the branch-free [`FineStats::merge`] (zeros would not
+/// [`FineStats::EMPTY`], the identity of the branch-free `FineStats::merge` (zeros would not
 /// be: min = max = 0).
 #[derive(Clone, Copy, Debug)]
 pub struct FineStats {
@@ -48,7 +48,7 @@ impl Default for FineStats {
 }
 
 impl FineStats {
-    /// No voxel: the identity of [`FineStats::merge`].
+    /// No voxel: the identity of `FineStats::merge`.
     pub const EMPTY: FineStats = FineStats {
         n: 0.0,
         mean: 0.0,

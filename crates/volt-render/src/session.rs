@@ -761,7 +761,7 @@ impl<B: Backend> Session<B> {
         })
     }
 
-    /// Prefetch (see [`Prefetcher`]) the bricks of the next `depth` frames of `order`, the
+    /// Prefetch (see `Prefetcher`) the bricks of the next `depth` frames of `order`, the
     /// order in which [`Session::frame`] will be called; `depth` 0 turns it off. Only converged
     /// refinement (batch) knows its next cuts in advance: otherwise this does nothing.
     pub fn set_prefetch(&mut self, depth: usize, order: Vec<usize>) -> Result<(), SessionError> {

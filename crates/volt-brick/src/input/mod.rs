@@ -20,7 +20,7 @@
 //!   data is then read as bytes);
 //! * `.vti`, or any file starting with `<VTKFile` (after an XML declaration): VTK XML image
 //!   data, the point data's `Scalars` array (else its first), appended raw (read in place),
-//!   base64 or ASCII, uncompressed or zlib-compressed; see [`vti`];
+//!   base64 or ASCII, uncompressed or zlib-compressed (`vti.rs`);
 //! * `.nc` / `.nc4` / `.cdf`, or a file with a NetCDF-3 or HDF5 signature: NetCDF, see
 //!   [`netcdf`] (options in [`NetcdfOptions`], through [`open_netcdf`]);
 //! * anything else is headerless raw, described entirely by [`Overrides`] (`--dims` and

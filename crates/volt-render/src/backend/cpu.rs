@@ -28,7 +28,7 @@
 //! stored voxels) whose value range the LUT maps to zero opacity (and that hold no missing
 //! voxel, unless missing samples are transparent too), found by a 3D DDA along the ray that
 //! jumps across boxes of transparent cells (each cell knows its Chebyshev distance to the
-//! nearest cell that may be visible, see [`Context::transparent`]). It is exact: the samples stepped over would have added nothing, and their stretch of the ray
+//! nearest cell that may be visible, see `Context::transparent`). It is exact: the samples stepped over would have added nothing, and their stretch of the ray
 //! is accounted for as if they had been taken, so every pixel is bit for bit what it is
 //! without skipping ([`RenderParams::cell_skipping`]); only [`RenderStats::samples`] drops.
 

@@ -417,7 +417,7 @@ pub struct IncoreBench {
     /// Whether the volume has missing voxels (`volt_sample` checks samples near texel planes).
     pub missing_check: bool,
     /// Of the volume's data bricks, those whose samples are checked (they, or the bricks their
-    /// ghosts copy, hold a missing voxel: [`super::cache::may_hold_missing`]).
+    /// ghosts copy, hold a missing voxel: `cache::may_hold_missing`).
     pub checked_bricks: (usize, usize),
     /// The default variant, without the missing-voxel check (what a volume without missing
     /// voxels costs), ms.

@@ -371,7 +371,7 @@ pub struct PagerStats {
     /// ([`Pager::register_source`]), not through staging.
     pub direct_bricks: u64,
     /// DMA copies those took: one per run of bricks adjacent in the file and in a chunk
-    /// ([`adjacent_runs`]); `direct_bricks / direct_copies` is the mean copy in bricks.
+    /// (`adjacent_runs`); `direct_bricks / direct_copies` is the mean copy in bricks.
     pub direct_copies: u64,
 }
 

@@ -14,8 +14,8 @@
 //! - [`render`]: [`RayGen`], [`Renderer`] (frame constants, page-table upload, LUT texture,
 //!   launch, read-back).
 //! - [`session`]: [`CudaBackend`], the session's `Backend` on the GPU.
-//! - [`selftest`]: CPU-vs-GPU parity and analytic checks, run on the device machine.
-//! - [`bench`]: paging, in-core vs paged, and per-frame timing.
+//! - [`selftest`](mod@selftest): CPU-vs-GPU parity and analytic checks, run on the device machine.
+//! - [`bench`](mod@bench): paging, in-core vs paged, and per-frame timing.
 //! - `emulation` (tests only): the kernels compiled as host C++ (`kernels/host_emu.h`)
 //!   against the CPU backend, on machines without a GPU.
 //! - `gpu_tests` (tests only): the self-test and benchmarks as `#[ignore]`d tests, so that
