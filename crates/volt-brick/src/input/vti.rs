@@ -692,16 +692,10 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
         endian: file_endian,
     };
     let what = format!("point array {:?} (line {})", c.name, c.line);
-    let (encoding, base, skip) = match c.format.as_str() {
-        "ascii" => (Encoding::Text, c.content, 0),
-        "binary" => {
-            let a = array(true);
-            (
-                Encoding::VtkXml(a),
-                c.content,
-                if compressed { 0 } else { a.header_bytes() },
-            )
-        }
+    // Where a binary array's header (byte count or block table) starts, and how it is stored.
+    let header = match c.format.as_str() {
+        "ascii" => None,
+        "binary" => Some((array(true), c.content)),
         "appended" => {
             let (_, base64, data) = appended.ok_or_else(|| {
                 refuse(&format!(
@@ -722,17 +716,7 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
                         "{what}: offset {offset} is past the end of the {size}-byte file"
                     ))
                 })?;
-            let a = array(base64);
-            if !base64 && !compressed {
-                // In place, by offset: the byte count, then the values.
-                (Encoding::Raw, at + a.header_bytes(), 0)
-            } else {
-                (
-                    Encoding::VtkXml(a),
-                    at,
-                    if compressed { 0 } else { a.header_bytes() },
-                )
-            }
+            Some((array(base64), at))
         }
         f => {
             return Err(herr(
@@ -741,27 +725,33 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
             ))
         }
     };
-    if c.format != "ascii" {
-        let a = array(c.format == "binary" || appended.is_some_and(|(_, b, _)| b));
-        let at = if encoding == Encoding::Raw {
-            base - a.header_bytes()
-        } else {
-            base
-        };
-        let stored = stored_bytes(path, at, a, size)?;
-        if stored != expected {
-            let shape = format!("{}x{}x{} {}", dims[0], dims[1], dims[2], dtype);
-            return Err(InputError::SizeMismatch {
-                path: path.to_path_buf(),
-                expected,
-                found: stored,
-                detail: format!(
-                    "{what} holds {stored} bytes by its header, the extent (line {extent_line}) \
-                     and type need {expected}: {shape}"
-                ),
-            });
+    let (encoding, base, skip) = match header {
+        None => (Encoding::Text, c.content, 0),
+        Some((a, at)) => {
+            // The scan's file, moved to the array's header.
+            let stored = stored_bytes(path, sc.r.into_inner(), at, a, size)?;
+            if stored != expected {
+                let shape = format!("{}x{}x{} {}", dims[0], dims[1], dims[2], dtype);
+                return Err(InputError::SizeMismatch {
+                    path: path.to_path_buf(),
+                    expected,
+                    found: stored,
+                    detail: format!(
+                        "{what} holds {stored} bytes by its header, the extent (line {extent_line}) \
+                         and type need {expected}: {shape}"
+                    ),
+                });
+            }
+            if !a.base64 && !a.compressed {
+                // In place, by offset: the byte count, then the values.
+                (Encoding::Raw, at + a.header_bytes(), 0)
+            } else {
+                // Uncompressed base64 decodes to the byte count, then the values.
+                let skip = if a.compressed { 0 } else { a.header_bytes() };
+                (Encoding::VtkXml(a), at, skip)
+            }
         }
-    }
+    };
     Ok(Layout {
         desc,
         encoding,
@@ -797,15 +787,19 @@ fn parse_extent(s: &str) -> Option<[i64; 6]> {
 
 /// The uncompressed byte count an array's header gives (for zlib blocks, from the block
 /// table), checking the table against the file's size.
-fn stored_bytes(path: &Path, at: u64, a: VtkArray, file_size: u64) -> Result<u64, InputError> {
-    let io_err = |action, source| InputError::Io {
-        path: path.to_path_buf(),
-        action,
-        source,
-    };
-    let mut f = File::open(path).map_err(|e| io_err("cannot open", e))?;
+fn stored_bytes(
+    path: &Path,
+    mut f: File,
+    at: u64,
+    a: VtkArray,
+    file_size: u64,
+) -> Result<u64, InputError> {
     f.seek(SeekFrom::Start(at))
-        .map_err(|e| io_err("cannot seek", e))?;
+        .map_err(|source| InputError::Io {
+            path: path.to_path_buf(),
+            action: "cannot seek",
+            source,
+        })?;
     let mut r = source(BufReader::new(f), a);
     let bad = |message: String| InputError::Invalid {
         path: path.to_path_buf(),
@@ -840,7 +834,7 @@ fn stored_bytes(path: &Path, at: u64, a: VtkArray, file_size: u64) -> Result<u64
 pub(crate) fn decoder<R: BufRead + Send + 'static>(r: R, a: VtkArray) -> Box<dyn Read + Send> {
     let r = source(r, a);
     if a.compressed {
-        Box::new(Blocks::new(r, a))
+        Box::new(Buffered::new(Blocks::new(r, a)))
     } else {
         r
     }
@@ -848,7 +842,7 @@ pub(crate) fn decoder<R: BufRead + Send + 'static>(r: R, a: VtkArray) -> Box<dyn
 
 fn source<R: BufRead + Send + 'static>(r: R, a: VtkArray) -> Box<dyn Read + Send> {
     if a.base64 {
-        Box::new(Base64::new(r))
+        Box::new(Buffered::new(Base64::new(r)))
     } else {
         Box::new(r)
     }
@@ -938,37 +932,88 @@ impl BlockTable {
     }
 }
 
+/// A decoder that produces its bytes a buffer at a time (`Blocks`, `Base64`).
+trait Refill {
+    /// Appends the next decoded bytes to the empty `out`; false (with nothing appended) at the
+    /// end of the stream.
+    fn refill(&mut self, out: &mut Vec<u8>) -> io::Result<bool>;
+}
+
+/// The `Read` of a `Refill` decoder. After an error the decoder's position in its stream is
+/// lost, so every later read fails too rather than resuming misaligned.
+struct Buffered<D> {
+    d: D,
+    out: Vec<u8>,
+    pos: usize,
+    failed: bool,
+}
+
+impl<D> Buffered<D> {
+    fn new(d: D) -> Buffered<D> {
+        Buffered {
+            d,
+            out: Vec::new(),
+            pos: 0,
+            failed: false,
+        }
+    }
+}
+
+impl<D: Refill> Read for Buffered<D> {
+    fn read(&mut self, buf: &mut [u8]) -> io::Result<usize> {
+        if buf.is_empty() {
+            return Ok(0);
+        }
+        if self.failed {
+            return Err(invalid(
+                "read again after an error in the array's data".into(),
+            ));
+        }
+        while self.pos == self.out.len() {
+            self.out.clear();
+            self.pos = 0;
+            match self.d.refill(&mut self.out) {
+                Ok(true) => {}
+                Ok(false) => return Ok(0),
+                Err(e) => {
+                    self.failed = true;
+                    return Err(e);
+                }
+            }
+        }
+        let n = buf.len().min(self.out.len() - self.pos);
+        buf[..n].copy_from_slice(&self.out[self.pos..self.pos + n]);
+        self.pos += n;
+        Ok(n)
+    }
+}
+
 /// zlib blocks behind their table, inflated one at a time.
 struct Blocks {
-    /// A read failed: the stream's position is lost, so every later read fails too.
-    failed: bool,
     r: Box<dyn Read + Send>,
     a: VtkArray,
     table: Option<BlockTable>,
     compressed: Vec<u64>,
     next: u64,
-    out: Vec<u8>,
-    pos: usize,
     input: Vec<u8>,
 }
 
 impl Blocks {
     fn new(r: Box<dyn Read + Send>, a: VtkArray) -> Blocks {
         Blocks {
-            failed: false,
             r,
             a,
             table: None,
             compressed: Vec::new(),
             next: 0,
-            out: Vec::new(),
-            pos: 0,
             input: Vec::new(),
         }
     }
+}
 
-    /// Inflates the next block into `out`; false after the last.
-    fn refill(&mut self) -> io::Result<bool> {
+impl Refill for Blocks {
+    /// Inflates the next block.
+    fn refill(&mut self, out: &mut Vec<u8>) -> io::Result<bool> {
         if self.table.is_none() {
             let cut = |e: io::Error| truncated(e, "the block table");
             let t = BlockTable::read_counts(&mut self.r, self.a).map_err(cut)?;
@@ -1004,16 +1049,15 @@ impl Blocks {
                 t.blocks
             )));
         }
-        self.out.clear();
-        self.out.reserve(want as usize);
+        out.reserve(want as usize);
         let mut z = flate2::Decompress::new(true);
         let status = z
-            .decompress_vec(&self.input, &mut self.out, flate2::FlushDecompress::Finish)
+            .decompress_vec(&self.input, out, flate2::FlushDecompress::Finish)
             .map_err(|e| invalid(format!("block {i}: {e}")))?;
-        if self.out.len() as u64 != want || status != flate2::Status::StreamEnd {
+        if out.len() as u64 != want || status != flate2::Status::StreamEnd {
             return Err(invalid(format!(
                 "block {i} inflates to {}{} bytes, the table says {want}",
-                self.out.len(),
+                out.len(),
                 if status == flate2::Status::StreamEnd {
                     ""
                 } else {
@@ -1021,36 +1065,8 @@ impl Blocks {
                 }
             )));
         }
-        self.pos = 0;
         self.next += 1;
         Ok(true)
-    }
-}
-
-impl Read for Blocks {
-    fn read(&mut self, buf: &mut [u8]) -> io::Result<usize> {
-        if buf.is_empty() {
-            return Ok(0);
-        }
-        if self.failed {
-            return Err(invalid(
-                "read again after an error in the zlib blocks".into(),
-            ));
-        }
-        while self.pos == self.out.len() {
-            match self.refill() {
-                Ok(true) => {}
-                Ok(false) => return Ok(0),
-                Err(e) => {
-                    self.failed = true;
-                    return Err(e);
-                }
-            }
-        }
-        let n = buf.len().min(self.out.len() - self.pos);
-        buf[..n].copy_from_slice(&self.out[self.pos..self.pos + n]);
-        self.pos += n;
-        Ok(n)
     }
 }
 
@@ -1058,25 +1074,18 @@ impl Read for Blocks {
 /// encodes a compressed array's block table and its blocks separately), ending at `<` (the
 /// closing tag of an inline array) or the end of the file.
 struct Base64<R> {
-    /// A read failed (see `Blocks::failed`).
-    failed: bool,
     r: R,
     quad: [u8; 4],
     filled: usize,
-    out: Vec<u8>,
-    pos: usize,
     done: bool,
 }
 
 impl<R: BufRead> Base64<R> {
     fn new(r: R) -> Base64<R> {
         Base64 {
-            failed: false,
             r,
             quad: [0; 4],
             filled: 0,
-            out: Vec::new(),
-            pos: 0,
             done: false,
         }
     }
@@ -1091,23 +1100,15 @@ impl<R: BufRead> Base64<R> {
             _ => return None,
         })
     }
+}
 
-    /// Decodes the next buffer of text into `out` (empty at the end).
-    fn refill(&mut self) -> io::Result<()> {
-        self.out.clear();
-        self.pos = 0;
-        while self.out.is_empty() && !self.done {
-            let Base64 {
-                r,
-                quad,
-                filled,
-                out,
-                done,
-                ..
-            } = self;
-            let text = r.fill_buf()?;
+impl<R: BufRead> Refill for Base64<R> {
+    /// Decodes the next buffer of text (however much of it is whitespace).
+    fn refill(&mut self, out: &mut Vec<u8>) -> io::Result<bool> {
+        while out.is_empty() && !self.done {
+            let text = self.r.fill_buf()?;
             if text.is_empty() {
-                *done = true;
+                self.done = true;
                 break;
             }
             let mut used = 0;
@@ -1117,56 +1118,34 @@ impl<R: BufRead> Base64<R> {
                     continue;
                 }
                 if c == b'<' {
-                    *done = true;
+                    self.done = true;
                     break;
                 }
                 if c != b'=' && Self::value(c).is_none() {
                     return Err(invalid(format!("byte {c:#04x} in base64 data")));
                 }
-                quad[*filled] = c;
-                *filled += 1;
-                if *filled == 4 {
-                    *filled = 0;
-                    let pad = quad.iter().rev().take_while(|&&c| c == b'=').count();
-                    if pad > 2 || quad[..4 - pad].contains(&b'=') {
+                self.quad[self.filled] = c;
+                self.filled += 1;
+                if self.filled == 4 {
+                    self.filled = 0;
+                    let q = self.quad;
+                    let pad = q.iter().rev().take_while(|&&c| c == b'=').count();
+                    if pad > 2 || q[..4 - pad].contains(&b'=') {
                         return Err(invalid("misplaced `=` in base64 data".into()));
                     }
                     let v: [u32; 4] =
-                        std::array::from_fn(|k| u32::from(Self::value(quad[k]).unwrap_or(0)));
+                        std::array::from_fn(|k| u32::from(Self::value(q[k]).unwrap_or(0)));
                     let bits = (v[0] << 18) | (v[1] << 12) | (v[2] << 6) | v[3];
                     let bytes = [(bits >> 16) as u8, (bits >> 8) as u8, bits as u8];
                     out.extend_from_slice(&bytes[..3 - pad]);
                 }
             }
-            r.consume(used);
+            self.r.consume(used);
         }
         if self.done && self.filled != 0 {
             self.filled = 0;
             return Err(invalid("base64 data ends inside a group of four".into()));
         }
-        Ok(())
-    }
-}
-
-impl<R: BufRead> Read for Base64<R> {
-    fn read(&mut self, buf: &mut [u8]) -> io::Result<usize> {
-        if buf.is_empty() {
-            return Ok(0);
-        }
-        if self.failed {
-            return Err(invalid(
-                "read again after an error in the base64 data".into(),
-            ));
-        }
-        if self.pos == self.out.len() {
-            if let Err(e) = self.refill() {
-                self.failed = true;
-                return Err(e);
-            }
-        }
-        let n = buf.len().min(self.out.len() - self.pos);
-        buf[..n].copy_from_slice(&self.out[self.pos..self.pos + n]);
-        self.pos += n;
-        Ok(n)
+        Ok(!out.is_empty())
     }
 }
