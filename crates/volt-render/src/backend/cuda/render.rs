@@ -336,7 +336,7 @@ struct SegBuffers {
     rays: usize,
     cap: u32,
     held: u32,
-    /// `held · rays` segments of 32 bytes, segment i of ray r at i · rays + r.
+    /// `held · rays` segments of [`SEG_BYTES`], segment i of ray r at i · rays + r.
     segs: CudaSlice<u8>,
     /// One 32-byte tail per ray.
     tails: CudaSlice<u8>,
@@ -464,25 +464,31 @@ fn seg_walk_parse(v: &str) -> Result<usize, CudaError> {
 /// What a user is told when the leaf buffer of `rays` rays holds `held` of the `cap` leaves a
 /// ray the scene wants: nothing is lost but speed, and what gets it back.
 fn leaf_buffer_warning(held: u32, cap: u32, rays: usize) -> String {
-    let mib = |n: u32| (rays as u64 * u64::from(n) * 32) as f64 / (1u64 << 20) as f64;
+    let mib = |n: u32| (rays as u64 * u64::from(n) * SEG_BYTES as u64) as f64 / (1u64 << 20) as f64;
     format!(
-        "the GPU had room for {held} of the {cap} leaves a ray the segments render kernel keeps          ({:.0} of {:.0} MiB); rays crossing more leaves are rendered by its slower fallback          kernel (the same pixels); a smaller --cache or less else on the GPU gives the room back",
+        "the GPU had room for {held} of the {cap} leaves a ray the segments render kernel keeps \
+         ({:.0} of {:.0} MiB); rays crossing more leaves are rendered by its slower fallback \
+         kernel (the same pixels); a smaller --cache or less else on the GPU gives the room back",
         mib(held),
         mib(cap)
     )
 }
 
-/// Device memory the `Segments` kernels' leaf buffer may take (rays × cap × 32 bytes).
+/// Bytes of one segment (kernels/render.cu `VoltSeg`): a data leaf with samples as the walk
+/// set it up.
+pub const SEG_BYTES: usize = 32;
+
+/// Device memory the `Segments` kernels' leaf buffer may take (rays × cap × [`SEG_BYTES`]).
 pub const SEG_BUDGET_BYTES: usize = 2 << 30;
 
-/// Data leaves with samples the `Segments` kernels keep per ray (32 bytes each) for `rays`
+/// Data leaves with samples the `Segments` kernels keep per ray ([`SEG_BYTES`] each) for `rays`
 /// rays over a geometry of `crossing` = bx + by + bz level-0 bricks: as many as a ray can
 /// cross (a straight line meets at most bx + by + bz − 2 cells of a grid, and a cut's leaves
 /// are unions of them), within [`SEG_BUDGET_BYTES`] but at least 4 (beyond the budget above
 /// 16 megapixels). A ray with more is rendered
 /// by `volt_seg_fallback`. `VOLT_SEG_CAP` overrides it (benchmarks).
 pub fn seg_cap(rays: usize, crossing: u32) -> u32 {
-    let budget = (SEG_BUDGET_BYTES / (rays.max(1) * 32)).min(u32::MAX as usize) as u32;
+    let budget = (SEG_BUDGET_BYTES / (rays.max(1) * SEG_BYTES)).min(u32::MAX as usize) as u32;
     crossing.min(budget.max(4)).max(1)
 }
 
@@ -1050,7 +1056,7 @@ impl Renderer {
             // ray: the rays with more go to the fallback kernel, slower but the same pixels.
             let mut held = cap;
             let segs = loop {
-                let seg_bytes = rays * held as usize * 32;
+                let seg_bytes = rays * held as usize * SEG_BYTES;
                 match s.alloc_zeros::<u8>(seg_bytes) {
                     Ok(b) => break b,
                     Err(e) if held > 1 && e.0 == sys::CUresult::CUDA_ERROR_OUT_OF_MEMORY => {
@@ -1400,6 +1406,8 @@ mod tests {
         assert!(w.contains("16 of the 64 leaves"), "{w}");
         // 1280·720 rays × 32 bytes = 28.125 MiB a leaf.
         assert!(w.contains("(450 of 1800 MiB)"), "{w}");
+        assert!(!w.contains("  "), "one space between words: {w}");
+        assert!(!w.contains("  "), "one space between words: {w}");
         assert!(w.contains("--cache"), "{w}");
     }
 
