@@ -1508,6 +1508,50 @@ fn vti_every_storage_mode_vtk_writes() {
         d.notes
     );
     assert!(read_all(&mut *src) == temp_bytes);
+    // A --spacing override places the points by it: the corner at index (2, 0, 5) moves too.
+    let ov = Overrides {
+        spacing: Some([2.0, 3.0, 4.0]),
+        ..Overrides::default()
+    };
+    let d = open_ok(&vti_fixture("appended-raw.vti"), &ov)
+        .desc()
+        .clone();
+    assert_eq!(
+        (d.spacing, d.origin),
+        (Some([2.0, 3.0, 4.0]), Some([14.0, 20.0, 50.0]))
+    );
+    // Information keys before an inline array's data (VTK writes an array's known range so),
+    // ASCII and base64 alike; anything else there is named.
+    let key = "\n<InformationKey name=\"L2_NORM_RANGE\" location=\"vtkDataArray\" length=\"2\">\n\
+               <Value index=\"0\">\n0\n</Value>\n<Value index=\"1\">\n86.5\n</Value>\n\
+               </InformationKey>\n<InformationKey name=\"X\" location=\"y\"/>";
+    for from in ["ascii.vti", "binary.vti", "binary-zlib.vti"] {
+        let open_tag = format!(
+            "<DataArray type=\"Float32\" Name=\"temp\" format=\"{}\" RangeMin=\"0\" RangeMax=\"86.5\">",
+            if from == "ascii.vti" { "ascii" } else { "binary" }
+        );
+        let p = vti_variant(dir.path(), from, "keys.vti", |b| {
+            replace(b, &open_tag, &format!("{open_tag}{key}"))
+        });
+        let mut src = open_ok(&p, &Overrides::default());
+        assert!(read_all(&mut *src) == temp_bytes, "{from}");
+        let p = vti_variant(dir.path(), from, "child.vti", |b| {
+            replace(b, &open_tag, &format!("{open_tag}<Value/>"))
+        });
+        let e = vti::parse(&p, &Overrides::default())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("<Value> where the data of DataArray \"temp\"") && e.contains("child.vti"),
+            "{from}: {e}"
+        );
+    }
+    // No Origin attribute: VTK's default, 0, shifted by the extent's corner.
+    let p = vti_variant(dir.path(), "appended-raw.vti", "no-origin.vti", |b| {
+        replace(b, r#" Origin="10 20 30""#, "")
+    });
+    let d = open_ok(&p, &Overrides::default()).desc().clone();
+    assert_eq!(d.origin, Some([1.0, 0.0, 12.5]));
 }
 
 fn vti_variant(dir: &Path, from: &str, name: &str, edit: impl Fn(&mut Vec<u8>)) -> PathBuf {

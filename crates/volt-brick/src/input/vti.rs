@@ -166,6 +166,33 @@ impl<'p> Scanner<'p> {
         Ok(Some(b))
     }
 
+    /// Skips whitespace and returns the byte after it, not consumed; None at the end.
+    fn peek_past_space(&mut self) -> Result<Option<u8>, InputError> {
+        loop {
+            let (used, found, lines) = {
+                let path = self.path;
+                let buf = self.r.fill_buf().map_err(|e| read_err(path, e))?;
+                if buf.is_empty() {
+                    return Ok(None);
+                }
+                match buf.iter().position(|b| !b.is_ascii_whitespace()) {
+                    Some(i) => (
+                        i,
+                        Some(buf[i]),
+                        buf[..i].iter().filter(|&&b| b == b'\n').count(),
+                    ),
+                    None => (buf.len(), None, buf.iter().filter(|&&b| b == b'\n').count()),
+                }
+            };
+            self.r.consume(used);
+            self.pos += used as u64;
+            self.line += lines;
+            if found.is_some() {
+                return Ok(found);
+            }
+        }
+    }
+
     /// Skips to just past the next `<`; false at the end of the file.
     fn skip_text(&mut self) -> Result<bool, InputError> {
         loop {
@@ -560,13 +587,45 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
                             format!("inline DataArray {name:?} holds no data"),
                         ));
                     }
+                    // VTK writes what it knows of an array (its range: `<InformationKey
+                    // name="L2_NORM_RANGE" …>` with `<Value>`s) as child elements before an
+                    // inline array's data.
+                    let mut content = tag.after;
+                    while inline && sc.peek_past_space()? == Some(b'<') {
+                        let child = sc.next_tag()?.ok_or_else(|| {
+                            herr(tag.line, format!("DataArray {name:?} ends the file"))
+                        })?;
+                        if child.name != "InformationKey" || child.closing {
+                            return Err(herr(
+                                child.line,
+                                format!(
+                                    "<{}{}> where the data of DataArray {name:?} (line {}) \
+                                     should begin",
+                                    if child.closing { "/" } else { "" },
+                                    child.name,
+                                    tag.line
+                                ),
+                            ));
+                        }
+                        if !child.empty {
+                            loop {
+                                let t = sc.next_tag()?.ok_or_else(|| {
+                                    herr(child.line, "<InformationKey> is not closed".into())
+                                })?;
+                                if t.closing && t.name == "InformationKey" {
+                                    break;
+                                }
+                            }
+                        }
+                        content = sc.pos;
+                    }
                     chosen = Some(Chosen {
                         name,
                         dtype_name,
                         line: tag.line,
                         format,
                         offset,
-                        content: tag.after,
+                        content,
                     });
                     if inline {
                         break;
@@ -670,14 +729,20 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
             ));
         }
     }
-    // World position of point (x0, y0, z0), the first voxel.
+    // World position of point (x0, y0, z0), the first voxel: VTK places point i at
+    // Origin + i·Spacing, with the spacing in effect (a --spacing override too: the points keep
+    // their indices, so a corner off index 0 moves with it) and Origin 0 where none is given.
+    let spacing = ov.spacing.or(spacing);
     let sp = spacing.unwrap_or([1.0; 3]);
-    let origin = origin.map(|o| std::array::from_fn(|a| o[a] + e[2 * a] as f64 * sp[a]));
+    let origin = (origin.is_some() || (0..3).any(|a| e[2 * a] != 0)).then(|| {
+        let o = origin.unwrap_or([0.0; 3]);
+        std::array::from_fn(|a| o[a] + e[2 * a] as f64 * sp[a])
+    });
     let desc = VolumeDesc {
         dims,
         dtype,
         endian: ov.endian.unwrap_or(file_endian),
-        spacing: ov.spacing.or(spacing),
+        spacing,
         origin,
         format: "vti",
         source_name: path.display().to_string(),
