@@ -9,6 +9,8 @@
 # (32 KiB blocks, VTK's default), warms the page cache, then times `ingest --codec none
 # --memory 256M` of each, three times, keeping the median; peak RSS from GNU time. The raw
 # .vti is read in place (by offset, as a raw file is), the zlib one inflated block by block.
+# The same volume as two parallel images (.pvti, vtkXMLPImageDataWriter, 8 pieces, raw and
+# zlib) is ingested the same way: one volume from its pieces.
 set -euo pipefail
 here=$(cd "$(dirname "$0")/../.." && pwd)
 n=${1:-512}
@@ -47,6 +49,29 @@ for name, zlib in (("appended-raw.vti", False), ("appended-zlib.vti", True)):
 print("VTK", vtk.vtkVersion.GetVTKVersion())
 PY
 fi
+if [ ! -f "$work/parallel-raw.pvti" ] || [ ! -f "$work/parallel-zlib.pvti" ]; then
+  python3 - "$work" <<'PY'
+import sys, vtk
+work = sys.argv[1]
+for name, zlib in (("parallel-raw.pvti", False), ("parallel-zlib.pvti", True)):
+    r = vtk.vtkXMLImageDataReader()  # hands the writer each piece's extent
+    r.SetFileName(f"{work}/appended-raw.vti")
+    w = vtk.vtkXMLPImageDataWriter()
+    w.SetFileName(f"{work}/{name}")
+    w.SetInputConnection(r.GetOutputPort())
+    w.SetNumberOfPieces(8)
+    w.SetStartPiece(0)
+    w.SetEndPiece(7)
+    w.SetDataModeToAppended()
+    w.SetEncodeAppendedData(0)
+    w.SetHeaderTypeToUInt64()
+    if zlib:
+        w.SetCompressorTypeToZLib()
+    else:
+        w.SetCompressorTypeToNone()
+    assert w.Write() == 1
+PY
+fi
 
 timed() {
   /usr/bin/time -f '%e %M %U %S' -o "$work/t" "$@" >/dev/null 2>"$work/err" || { cat "$work/err"; exit 1; }
@@ -54,10 +79,13 @@ timed() {
 }
 echo "load average before: $(cut -d' ' -f1-3 /proc/loadavg); $(nproc) cores; $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2)"
 printf '%-22s %10s %8s %7s %10s\n' input size_MiB seconds cpu_s peak_rss
-for input in "$raw" "$work/appended-raw.vti" "$work/appended-zlib.vti"; do
+for input in "$raw" "$work/appended-raw.vti" "$work/appended-zlib.vti" "$work/parallel-raw.pvti" \
+  "$work/parallel-zlib.pvti"; do
   args=(--codec none --memory 256M --progress never)
   case $input in *.raw) args+=(--dims "$n,$n,$n" --dtype f32) ;; esac
-  cat "$input" >/dev/null
+  files=("$input")
+  case $input in *.pvti) files+=("${input%.pvti}"_*.vti) ;; esac
+  cat "${files[@]}" >/dev/null
   runs=()
   for i in 1 2 3; do
     rm -f "$work/out.volt"; sync
@@ -66,7 +94,8 @@ for input in "$raw" "$work/appended-raw.vti" "$work/appended-zlib.vti"; do
   mid=$(printf '%s\n' "${runs[@]}" | sort -n | sed -n 2p)
   read -r t _ cpu <<<"$mid"
   m=$(printf '%s\n' "${runs[@]}" | cut -d' ' -f2 | sort -n | tail -1)
-  printf '%-22s %10d %8s %7s %6d MiB\n' "$(basename "$input")" $(($(stat -c %s "$input") / 1048576)) "$t" "$cpu" $((m / 1024))
+  size=$(cat "${files[@]}" | wc -c)
+  printf '%-22s %10d %8s %7s %6d MiB\n' "$(basename "$input")" $((size / 1048576)) "$t" "$cpu" $((m / 1024))
 done
 rm -f "$work/out.volt"
 echo "load average after: $(cut -d' ' -f1-3 /proc/loadavg)"

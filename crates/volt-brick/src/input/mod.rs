@@ -20,7 +20,9 @@
 //!   data is then read as bytes);
 //! * `.vti`, or any file starting with `<VTKFile` (after an XML declaration): VTK XML image
 //!   data, the point data's `Scalars` array (else its first), appended raw (read in place),
-//!   base64 or ASCII, uncompressed or zlib-compressed (`vti.rs`);
+//!   base64 or ASCII, uncompressed or zlib-compressed (`vti.rs`); `.pvti` (`<VTKFile
+//!   type="PImageData">`): the pieces of a parallel image, each a `.vti`, read as one volume
+//!   (`pvti.rs`);
 //! * `.nc` / `.nc4` / `.cdf`, or a file with a NetCDF-3 or HDF5 signature: NetCDF, see
 //!   [`netcdf`] (options in [`NetcdfOptions`], through [`open_netcdf`]);
 //! * anything else is headerless raw, described entirely by [`Overrides`] (`--dims` and
@@ -57,6 +59,7 @@ pub mod netcdf;
 pub mod netcdf;
 mod netcdf_detect;
 mod nrrd;
+mod pvti;
 mod raw;
 mod stream;
 #[cfg(test)]
@@ -393,7 +396,10 @@ pub fn open_with(
         Format::Nrrd => nrrd::parse(path, ov)?,
         Format::MetaImage => metaimage::parse(path, ov)?,
         Format::Vtk => vtk::parse(path, ov)?,
-        Format::Vti => vti::parse(path, ov)?,
+        Format::Vti => match vti::parse_any(path, ov)? {
+            vti::Parsed::Image(l) => l,
+            vti::Parsed::Parallel(spec) => return pvti::open(path, spec, ov, opts),
+        },
         Format::Raw => raw::parse(path, ov)?,
         Format::Netcdf => return netcdf::open(path, ov, &NetcdfOptions::default()),
     };

@@ -1554,6 +1554,155 @@ fn vti_every_storage_mode_vtk_writes() {
     assert_eq!(d.origin, Some([1.0, 0.0, 12.5]));
 }
 
+/// The fixtures' two parallel images (written by vtkXMLPImageDataWriter, testdata/vti/make.py):
+/// the same image as the .vti fixtures in 4 zlib pieces and in 3 uncompressed ones, neighbours
+/// sharing their common face's points.
+#[test]
+fn pvti_pieces_read_as_one_volume() {
+    let (temp, _) = vti_values();
+    let temp_bytes: Vec<u8> = temp.iter().flat_map(|v| v.to_ne_bytes()).collect();
+    for (name, random) in [("parallel-4.pvti", false), ("parallel-3.pvti", true)] {
+        let mut src = open_ok(&vti_fixture(name), &Overrides::default());
+        let d = src.desc().clone();
+        assert_eq!(
+            (d.dims, d.dtype, d.format, d.spacing, d.origin),
+            (
+                [7, 5, 4],
+                DType::F32,
+                "pvti",
+                Some([0.5, 1.0, 2.5]),
+                Some([11.0, 20.0, 42.5])
+            ),
+            "{name}"
+        );
+        assert!(d.notes.is_empty(), "{name}: {:?}", d.notes);
+        assert_eq!(src.random_access(), random, "{name}");
+        let got = read_all(&mut *src);
+        assert!(got == temp_bytes, "{name}: voxels differ");
+        // Boxes across the pieces' shared faces, within one piece (whole layers of the box, or
+        // whole rows), and single points.
+        for (z, y, x) in [
+            (1..3, 1..4, 2..6),
+            (0..4, 0..2, 0..3),
+            (2..3, 4..5, 6..7),
+            (0..4, 0..5, 3..4),
+            (0..4, 0..5, 0..3),
+        ] {
+            let b = read_box_vec(&mut *src, z.clone(), y.clone(), x.clone());
+            assert_eq!(b, slice(&got, &d, z, y, x), "{name}");
+        }
+    }
+    // The .pvti's array, whatever a piece's own Scalars says.
+    let dir = tmpdir();
+    let d = dir.path();
+    for f in [
+        "parallel-4_0.vti",
+        "parallel-4_1.vti",
+        "parallel-4_2.vti",
+        "parallel-4_3.vti",
+    ] {
+        fs::copy(vti_fixture(f), d.join(f)).unwrap();
+    }
+    let p = vti_variant(d, "parallel-4.pvti", "count.pvti", |b| {
+        replace(b, r#"Scalars="temp""#, r#"Scalars="count""#)
+    });
+    let mut src = open_ok(&p, &Overrides::default());
+    assert_eq!(src.desc().dtype, DType::U16);
+    let (_, count) = vti_values();
+    let want: Vec<u8> = count.iter().flat_map(|v| v.to_ne_bytes()).collect();
+    assert!(read_all(&mut *src) == want);
+}
+
+#[test]
+fn pvti_pieces_that_do_not_make_the_image_are_named() {
+    let dir = tmpdir();
+    let d = dir.path();
+    for f in [
+        "parallel-4_0.vti",
+        "parallel-4_1.vti",
+        "parallel-4_2.vti",
+        "parallel-4_3.vti",
+    ] {
+        fs::copy(vti_fixture(f), d.join(f)).unwrap();
+    }
+    let err = |name: &str, edit: &dyn Fn(&mut Vec<u8>)| {
+        let p = vti_variant(d, "parallel-4.pvti", name, edit);
+        let e = match open(&p, &Overrides::default()) {
+            Ok(_) => panic!("{name} opened"),
+            Err(e) => e.to_string(),
+        };
+        assert!(e.contains(name), "{name}: {e}");
+        e
+    };
+    // A piece file that is not there: its line and path.
+    let e = err("gone.pvti", &|b| {
+        replace(b, "parallel-4_2.vti", "parallel-4_9.vti")
+    });
+    assert!(
+        e.contains("piece on line 9") && e.contains("parallel-4_9.vti"),
+        "{e}"
+    );
+    // A piece left out: the first point no piece holds.
+    let e = err("hole.pvti", &|b| {
+        replace(
+            b,
+            r#"<Piece Extent="5 8 2 4 5 8" Source="parallel-4_3.vti"/>"#,
+            "",
+        )
+    });
+    assert!(e.contains("no piece holds point [6, 3, 5]"), "{e}");
+    // A piece whose file holds another size than its Extent says.
+    let e = err("size.pvti", &|b| {
+        replace(b, r#"Extent="5 8 0 2 5 8""#, r#"Extent="5 8 0 1 5 8""#)
+    });
+    assert!(e.contains("holds [4, 3, 4] points where its Extent"), "{e}");
+    // A piece outside the image.
+    let e = err("out.pvti", &|b| {
+        replace(b, r#"Extent="5 8 0 2 5 8""#, r#"Extent="5 9 0 2 5 8""#)
+    });
+    assert!(
+        e.contains("line 9") && e.contains("reaches outside the WholeExtent"),
+        "{e}"
+    );
+    // The .pvti's type against the pieces'.
+    let e = err("type.pvti", &|b| {
+        replace(
+            b,
+            r#"<PDataArray type="Float32" Name="temp"/>"#,
+            r#"<PDataArray type="Float64" Name="temp"/>"#,
+        )
+    });
+    assert!(
+        e.contains("holds f32 voxels where the .pvti's \"temp\" is f64"),
+        "{e}"
+    );
+    // No pieces; an array the pieces lack.
+    let e = err("none.pvti", &|b| {
+        let kept: String = std::str::from_utf8(b)
+            .unwrap()
+            .lines()
+            .filter(|l| !l.trim_start().starts_with("<Piece "))
+            .map(|l| format!("{l}\n"))
+            .collect();
+        *b = kept.into_bytes();
+    });
+    assert!(e.contains("no <Piece"), "{e}");
+    let e = err("array.pvti", &|b| {
+        replace(b, r#"Scalars="temp""#, r#"Scalars="salt""#)
+    });
+    assert!(e.contains("Scalars=\"salt\", but its arrays are"), "{e}");
+    // Flags that describe raw data.
+    let ov = Overrides {
+        dims: Some([7, 5, 4]),
+        ..Overrides::default()
+    };
+    let e = match open(&vti_fixture("parallel-3.pvti"), &ov) {
+        Ok(_) => panic!("--dims accepted"),
+        Err(e) => e.to_string(),
+    };
+    assert!(e.contains("--dims do not apply to a .pvti"), "{e}");
+}
+
 fn vti_variant(dir: &Path, from: &str, name: &str, edit: impl Fn(&mut Vec<u8>)) -> PathBuf {
     let mut b = fs::read(vti_fixture(from)).unwrap();
     edit(&mut b);
@@ -1577,7 +1726,8 @@ fn vti_files_that_are_not_volumes_are_named() {
             vti_variant(d, "appended-raw.vti", "p.pvti", |b| {
                 replace(b, r#"type="ImageData""#, r#"type="PImageData""#)
             }),
-            "parallel image (.pvti)",
+            // read as a parallel image, whose pieces name their files
+            "<Piece> without a Source file",
         ),
         (
             vti_variant(d, "appended-raw.vti", "grid.vti", |b| {

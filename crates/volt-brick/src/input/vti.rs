@@ -11,10 +11,11 @@
 //!   base64-encoded, the block table encoded on its own when compressed;
 //! * `format="ascii"`: numbers between the tags.
 //!
-//! A file of one piece of a larger image (a `.pvti` set's piece files) is read as the piece's own
-//! volume, placed by its extent. Refused by name: other dataset types (the `.pvti` itself names
-//! its pieces in other files), several pieces in one file, cell data only, vector arrays,
-//! LZ4/LZMA compression, and types volt does not store.
+//! A `.pvti` (`<VTKFile type="PImageData">`) is parsed here into its list of pieces
+//! ([`ParallelSpec`]), which pvti.rs reads as one volume; a file of one piece of a larger image
+//! (a `.pvti` set's piece files) opened alone is read as the piece's own volume, placed by its
+//! extent. Refused by name: other dataset types, several pieces in one file, cell data only,
+//! vector arrays, LZ4/LZMA compression, and types volt does not store.
 
 use std::fs::File;
 use std::io::{self, BufRead, BufReader, Read, Seek, SeekFrom};
@@ -358,8 +359,87 @@ struct Chosen {
     content: u64,
 }
 
-/// Parses a `.vti` file into a layout.
+/// A VTK XML image file: one image's layout, or a parallel image's list of piece files.
+pub(crate) enum Parsed {
+    Image(Layout),
+    Parallel(ParallelSpec),
+}
+
+/// What a `.pvti` (`<VTKFile type="PImageData">`) says: the whole image, its array, and the
+/// `.vti` files that hold its pieces (super::pvti reads them as one volume).
+#[derive(Clone, Debug)]
+pub(crate) struct ParallelSpec {
+    /// `WholeExtent`: the first and last point index along x, y, z.
+    pub whole: [i64; 6],
+    pub spacing: Option<[f64; 3]>,
+    pub origin: Option<[f64; 3]>,
+    pub dtype: DType,
+    /// The point array read from each piece (`Scalars`, else the first `PDataArray`).
+    pub array: String,
+    pub pieces: Vec<ParallelPiece>,
+}
+
+/// One `<Piece Extent=… Source=…/>` of a `.pvti`.
+#[derive(Clone, Debug)]
+pub(crate) struct ParallelPiece {
+    pub extent: [i64; 6],
+    /// `Source`, relative to the `.pvti`'s folder unless absolute.
+    pub source: std::path::PathBuf,
+    /// Its line in the `.pvti`.
+    pub line: usize,
+}
+
+/// Parses a `.vti` file into a layout (a `.pvti` is refused: see [`parse_any`]); the tests'
+/// way to look at a layout.
+#[cfg(test)]
 pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
+    match parse_any(path, ov)? {
+        Parsed::Image(l) => Ok(l),
+        Parsed::Parallel(_) => Err(InputError::Unsupported {
+            path: path.to_path_buf(),
+            message: "a parallel image (.pvti), where a .vti image was expected (a piece of a \
+                      .pvti that names a .pvti)"
+                .into(),
+        }),
+    }
+}
+
+/// A finite number list attribute of `n` values (`None` when absent).
+fn numbers(path: &Path, tag: &Tag, key: &str, n: usize) -> Result<Option<Vec<f64>>, InputError> {
+    let Some(v) = tag.attr(key) else {
+        return Ok(None);
+    };
+    let parsed: Option<Vec<f64>> = v
+        .split_ascii_whitespace()
+        .map(|s| s.parse::<f64>().ok().filter(|x| x.is_finite()))
+        .collect();
+    match parsed {
+        Some(p) if p.len() == n => Ok(Some(p)),
+        _ => Err(layout::header_error(path)(
+            tag.line,
+            format!("{key}=\"{v}\" is not {n} finite numbers"),
+        )),
+    }
+}
+
+/// Parses a `.vti` image or a `.pvti` parallel image.
+pub(crate) fn parse_any(path: &Path, ov: &Overrides) -> Result<Parsed, InputError> {
+    parse_file(path, ov, None)
+}
+
+/// A piece of a `.pvti`: the `.vti` at `path`, its point array `array` (the `.pvti`'s choice,
+/// whatever the piece's own `Scalars` says).
+pub(crate) fn parse_piece(path: &Path, array: &str) -> Result<Layout, InputError> {
+    match parse_file(path, &Overrides::default(), Some(array))? {
+        Parsed::Image(l) => Ok(l),
+        Parsed::Parallel(_) => Err(InputError::Unsupported {
+            path: path.to_path_buf(),
+            message: "a piece of a .pvti that is a .pvti itself".into(),
+        }),
+    }
+}
+
+fn parse_file(path: &Path, ov: &Overrides, array: Option<&str>) -> Result<Parsed, InputError> {
     let refuse = |message: &str| InputError::Invalid {
         path: path.to_path_buf(),
         message: message.to_string(),
@@ -411,14 +491,7 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
     }
     match root.attr("type") {
         Some("ImageData") => {}
-        Some("PImageData") => {
-            return Err(unsupported(
-                root.line,
-                "a parallel image (.pvti) names its pieces in other .vti files: ingest one \
-                 piece, or save the whole image as one .vti (ParaView: Merge Blocks, Save Data)"
-                    .into(),
-            ))
-        }
+        Some("PImageData") => return parse_parallel(&mut sc, path).map(Parsed::Parallel),
         Some(t) => {
             return Err(unsupported(
                 root.line,
@@ -473,22 +546,7 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
     let mut cell_arrays = 0usize;
     let mut chosen: Option<Chosen> = None;
     let mut appended: Option<(usize, bool, u64)> = None;
-    let numbers = |tag: &Tag, key: &str, n: usize| -> Result<Option<Vec<f64>>, InputError> {
-        let Some(v) = tag.attr(key) else {
-            return Ok(None);
-        };
-        let parsed: Option<Vec<f64>> = v
-            .split_ascii_whitespace()
-            .map(|s| s.parse::<f64>().ok().filter(|x| x.is_finite()))
-            .collect();
-        match parsed {
-            Some(p) if p.len() == n => Ok(Some(p)),
-            _ => Err(herr(
-                tag.line,
-                format!("{key}=\"{v}\" is not {n} finite numbers"),
-            )),
-        }
-    };
+    let numbers = |tag: &Tag, key: &str, n: usize| numbers(path, tag, key, n);
     while let Some(tag) = sc.next_tag()? {
         if tag.closing {
             if matches!(tag.name.as_str(), "PointData" | "CellData") {
@@ -545,10 +603,11 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
             }
             "PointData" if !tag.empty => {
                 section = "point";
-                scalars = tag
-                    .attr("Scalars")
-                    .filter(|s| !s.is_empty())
-                    .map(str::to_string);
+                scalars = array.map(str::to_string).or_else(|| {
+                    tag.attr("Scalars")
+                        .filter(|s| !s.is_empty())
+                        .map(str::to_string)
+                });
             }
             "CellData" if !tag.empty => section = "cell",
             "DataArray" if section == "cell" => cell_arrays += 1,
@@ -667,6 +726,14 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
         extent.ok_or_else(|| refuse("no <ImageData WholeExtent=…>: not an image data file"))?;
     let Some(c) = chosen else {
         let message = match (&scalars, point_arrays.is_empty(), cell_arrays) {
+            (Some(s), false, _) if array.is_some() => format!(
+                "no point array {s:?} (the .pvti's), only {}",
+                point_arrays
+                    .iter()
+                    .map(|a| format!("{a:?}"))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ),
             (Some(s), false, _) => format!(
                 "the point data names Scalars=\"{s}\", but its arrays are {}",
                 point_arrays
@@ -733,11 +800,7 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
     // Origin + i·Spacing, with the spacing in effect (a --spacing override too: the points keep
     // their indices, so a corner off index 0 moves with it) and Origin 0 where none is given.
     let spacing = ov.spacing.or(spacing);
-    let sp = spacing.unwrap_or([1.0; 3]);
-    let origin = (origin.is_some() || (0..3).any(|a| e[2 * a] != 0)).then(|| {
-        let o = origin.unwrap_or([0.0; 3]);
-        std::array::from_fn(|a| o[a] + e[2 * a] as f64 * sp[a])
-    });
+    let origin = first_point(origin, &e, spacing);
     let desc = VolumeDesc {
         dims,
         dtype,
@@ -817,7 +880,7 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
             }
         }
     };
-    Ok(Layout {
+    Ok(Parsed::Image(Layout {
         desc,
         encoding,
         pieces: vec![PieceSpec {
@@ -830,6 +893,164 @@ pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
         exact_size: false,
         // Other arrays and the closing tags follow the volume's.
         series: true,
+    }))
+}
+
+/// The rest of a `.pvti` after its `<VTKFile type="PImageData">`: `<PImageData WholeExtent
+/// Origin Spacing>`, the point data's `<PDataArray>`s, and a `<Piece Extent Source/>` per piece.
+fn parse_parallel(sc: &mut Scanner<'_>, path: &Path) -> Result<ParallelSpec, InputError> {
+    let herr = layout::header_error(path);
+    let extent_of = |tag: &Tag, key: &str| -> Result<Option<[i64; 6]>, InputError> {
+        tag.attr(key)
+            .map(|e| {
+                parse_extent(e).ok_or_else(|| {
+                    herr(
+                        tag.line,
+                        format!("{key}=\"{e}\" is not six integers, each pair low ≤ high"),
+                    )
+                })
+            })
+            .transpose()
+    };
+    let mut whole: Option<[i64; 6]> = None;
+    let mut spacing: Option<(usize, [f64; 3])> = None;
+    let mut origin: Option<[f64; 3]> = None;
+    let mut section = "";
+    let mut scalars: Option<String> = None;
+    let mut arrays: Vec<String> = Vec::new();
+    let mut chosen: Option<(String, DType)> = None;
+    let mut pieces = Vec::new();
+    let dir = path.parent().unwrap_or(Path::new(""));
+    while let Some(tag) = sc.next_tag()? {
+        if tag.closing {
+            if matches!(tag.name.as_str(), "PPointData" | "PCellData") {
+                section = "";
+            }
+            continue;
+        }
+        match tag.name.as_str() {
+            "PImageData" => {
+                whole = extent_of(&tag, "WholeExtent")?;
+                if let Some(v) = numbers(path, &tag, "Spacing", 3)? {
+                    spacing = Some((tag.line, [v[0], v[1], v[2]]));
+                }
+                origin = numbers(path, &tag, "Origin", 3)?.map(|o| [o[0], o[1], o[2]]);
+            }
+            "PPointData" if !tag.empty => {
+                section = "point";
+                scalars = tag
+                    .attr("Scalars")
+                    .filter(|s| !s.is_empty())
+                    .map(str::to_string);
+            }
+            "PCellData" if !tag.empty => section = "cell",
+            "PDataArray" if section == "point" => {
+                let name = tag.attr("Name").unwrap_or("").to_string();
+                arrays.push(name.clone());
+                if chosen.is_none() && scalars.as_ref().is_none_or(|s| *s == name) {
+                    let comps = tag.attr("NumberOfComponents").unwrap_or("1");
+                    if comps.trim() != "1" {
+                        return Err(InputError::Unsupported {
+                            path: path.to_path_buf(),
+                            message: format!(
+                                "point array {name:?} has {comps} components; only scalar \
+                                 volumes can be ingested (line {})",
+                                tag.line
+                            ),
+                        });
+                    }
+                    let t = tag.attr("type").ok_or_else(|| {
+                        herr(tag.line, format!("PDataArray {name:?} without a type"))
+                    })?;
+                    let dtype = vti_type(t).ok_or_else(|| InputError::UnsupportedType {
+                        path: path.to_path_buf(),
+                        name: t.to_string(),
+                        line: Some(tag.line),
+                        supported: SUPPORTED_TYPES,
+                    })?;
+                    chosen = Some((name, dtype));
+                }
+            }
+            "Piece" => {
+                let extent = extent_of(&tag, "Extent")?
+                    .ok_or_else(|| herr(tag.line, "<Piece> without an Extent".into()))?;
+                let source = tag
+                    .attr("Source")
+                    .filter(|s| !s.trim().is_empty())
+                    .ok_or_else(|| herr(tag.line, "<Piece> without a Source file".into()))?;
+                pieces.push(ParallelPiece {
+                    extent,
+                    source: dir.join(source.trim()),
+                    line: tag.line,
+                });
+            }
+            _ => {}
+        }
+    }
+    let refuse = |message: String| InputError::Invalid {
+        path: path.to_path_buf(),
+        message,
+    };
+    let whole = whole.ok_or_else(|| {
+        refuse("no <PImageData WholeExtent=…>: not a parallel image data file".into())
+    })?;
+    let (array, dtype) = chosen.ok_or_else(|| match (&scalars, arrays.is_empty()) {
+        (Some(s), false) => refuse(format!(
+            "the point data names Scalars=\"{s}\", but its arrays are {arrays:?}"
+        )),
+        _ => refuse("no point data array (<PPointData><PDataArray …/>)".into()),
+    })?;
+    if pieces.is_empty() {
+        return Err(refuse(
+            "no <Piece Extent=… Source=…/>: the image has no data".into(),
+        ));
+    }
+    for p in &pieces {
+        let inside = (0..3)
+            .all(|a| p.extent[2 * a] >= whole[2 * a] && p.extent[2 * a + 1] <= whole[2 * a + 1]);
+        if !inside {
+            return Err(herr(
+                p.line,
+                format!(
+                    "piece extent {:?} reaches outside the WholeExtent {whole:?}",
+                    p.extent
+                ),
+            ));
+        }
+    }
+    let spacing = match spacing {
+        Some((line, s)) if s.iter().any(|v| *v <= 0.0) => {
+            return Err(InputError::Unsupported {
+                path: path.to_path_buf(),
+                message: format!(
+                    "Spacing {s:?}: a spacing must be positive (flipped axes are not read) \
+                     (line {line})"
+                ),
+            })
+        }
+        s => s.map(|(_, s)| s),
+    };
+    Ok(ParallelSpec {
+        whole,
+        spacing,
+        origin,
+        dtype,
+        array,
+        pieces,
+    })
+}
+
+/// World position of an extent's first point: VTK places point i at Origin + i·Spacing (Origin
+/// 0 where none is given); `None` for the default origin at index 0.
+pub(crate) fn first_point(
+    origin: Option<[f64; 3]>,
+    extent: &[i64; 6],
+    spacing: Option<[f64; 3]>,
+) -> Option<[f64; 3]> {
+    let sp = spacing.unwrap_or([1.0; 3]);
+    (origin.is_some() || (0..3).any(|a| extent[2 * a] != 0)).then(|| {
+        let o = origin.unwrap_or([0.0; 3]);
+        std::array::from_fn(|a| o[a] + extent[2 * a] as f64 * sp[a])
     })
 }
 

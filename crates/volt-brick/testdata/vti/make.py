@@ -1,5 +1,6 @@
 """Writes the .vti files of volt-brick's VTK XML tests with VTK's own writer
-(vtkXMLImageDataWriter), one per storage mode. Run from this folder: python3 make.py
+(vtkXMLImageDataWriter), one per storage mode, and two parallel images (.pvti, by
+vtkXMLPImageDataWriter) of the same image in 4 and 3 pieces. Run from this folder: python3 make.py
 (needs `pip install vtk numpy`; the files were written by VTK 9.7.2).
 
 The image: extent 2..8 × 0..4 × 5..8 (7×5×4 points), spacing 0.5 1 2.5, origin 10 20 30.
@@ -68,3 +69,29 @@ write("no-scalars.vti", "appended", zlib=True, scalars=None)
 write("base64-zlib-whole-blocks-be64.vti", "appended", zlib=True, encode=True, header64=True,
       big=True, block=56)
 
+
+
+def write_parallel(name, pieces, zlib):
+    """A parallel image (.pvti) of `pieces` pieces, each in its own .vti (NAME_i.vti), by
+    vtkXMLPImageDataWriter from a reader of appended-raw.vti (written above), which hands the
+    writer each piece's extent of the image (a trivial producer of the image in memory would
+    hand it the whole image for every piece)."""
+    r = vtk.vtkXMLImageDataReader()
+    r.SetFileName("appended-raw.vti")
+    w = vtk.vtkXMLPImageDataWriter()
+    w.SetFileName(name)
+    w.SetInputConnection(r.GetOutputPort())
+    w.SetNumberOfPieces(pieces)
+    w.SetStartPiece(0)
+    w.SetEndPiece(pieces - 1)
+    w.SetDataModeToAppended()
+    w.SetEncodeAppendedData(0)
+    if zlib:
+        w.SetCompressorTypeToZLib()
+    else:
+        w.SetCompressorTypeToNone()
+    assert w.Write() == 1
+
+
+write_parallel("parallel-4.pvti", 4, zlib=True)
+write_parallel("parallel-3.pvti", 3, zlib=False)
