@@ -389,14 +389,15 @@ fn vti_written_by_vtk_round_trips() {
         })
         .collect();
     let fixtures = Path::new(env!("CARGO_MANIFEST_DIR")).join("crates/volt-brick/testdata/vti");
-    // The .pvti sets: the same image in 4 zlib and 3 uncompressed pieces (ParaView's parallel
-    // output), ingested as one volume.
+    // The .pvti sets: the same image in 4 zlib, 3 uncompressed and 6 base64 pieces (ParaView's
+    // parallel output), ingested as one volume.
     for name in [
         "appended-raw.vti",
         "appended-base64-zlib.vti",
         "ascii.vti",
         "parallel-4.pvti",
         "parallel-3.pvti",
+        "parallel-6.pvti",
     ] {
         round_trip(&fixtures.join(name), &[], "16", &expected);
     }

@@ -397,7 +397,7 @@ pub fn open_with(
         Format::MetaImage => metaimage::parse(path, ov)?,
         Format::Vtk => vtk::parse(path, ov)?,
         Format::Vti => match vti::parse_any(path, ov)? {
-            vti::Parsed::Image(l) => l,
+            vti::Parsed::Image(l, _) => l,
             vti::Parsed::Parallel(spec) => return pvti::open(path, spec, ov, opts),
         },
         Format::Raw => raw::parse(path, ov)?,

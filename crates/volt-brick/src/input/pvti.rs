@@ -5,9 +5,10 @@
 //! face (VTK writes each such point in both). Read as one volume: each box comes from the
 //! pieces it meets, each piece read as its own `.vti` (vti.rs), in any of its storage modes.
 //!
-//! Checked at open: every piece file is a `.vti` of the `.pvti`'s type and of its extent's
-//! size, and the pieces together cover the whole extent (the first point no piece holds is
-//! named). Pieces are opened again as reads need them, at most [`OPEN_CAP`] at a time.
+//! Checked at open, from the extents alone: the pieces together cover the whole extent (the
+//! first point no piece holds is named), and hold it at most [`OVERLAP_CAP`] times over; then
+//! every piece file is a `.vti` of the `.pvti`'s type and of the extent it says. Pieces are
+//! opened again as reads need them, a bounded number at a time (`OPEN_MIN`, `OPEN_MAX`).
 
 use std::collections::VecDeque;
 use std::ops::Range;
@@ -18,10 +19,22 @@ use super::{
     check_box, layout, stream, Endian, InputError, OpenOptions, Overrides, VolumeDesc, VolumeSource,
 };
 
-/// Piece files kept open at once (each holds a file handle and, compressed, a few decoded
-/// layers, within an equal share of the one-source cache budget `stream::CACHE_BYTES`); the
-/// others are reopened when a read needs them.
-pub(crate) const OPEN_CAP: usize = 64;
+/// Piece files kept open at once at least and at most: twice as many as meet one z-plane of the
+/// image (a slab read in z order meets the pieces of at most two such planes), so that pieces
+/// that decode forward (compressed, base64, text) are not reopened, and decoded again from
+/// their start, within a slab. Each holds a file handle and, compressed, a few decoded layers
+/// within an equal share of the one-source cache budget `stream::CACHE_BYTES`; the others are
+/// reopened when a read needs them.
+const OPEN_MIN: usize = 64;
+const OPEN_MAX: usize = 512;
+
+/// Pieces a `.pvti` may list (a run on a quarter of a million ranks).
+const MAX_PIECES: usize = 1 << 18;
+
+/// How many times the image's points the pieces may hold together: they share faces and may
+/// carry ghost layers (GhostLevel), but a list that names the same file over and over would
+/// otherwise be read as often.
+const OVERLAP_CAP: u128 = 16;
 
 /// Elementary cells of the pieces' grid beyond which the coverage check refuses the layout
 /// (pieces in a grid of P make about 8·P; one bit each).
@@ -30,7 +43,9 @@ const COVER_CAP: u64 = 1 << 26;
 struct Piece {
     /// Its box of the volume (point indices from the whole extent's first point), half-open.
     boxes: [Range<u64>; 3],
-    spec: vti::ParallelPiece,
+    extent: [i64; 6],
+    source: std::path::PathBuf,
+    line: usize,
     src: Option<Box<dyn VolumeSource>>,
 }
 
@@ -39,8 +54,9 @@ pub(crate) struct ParallelSource {
     desc: VolumeDesc,
     pieces: Vec<Piece>,
     opts: OpenOptions,
-    /// Open pieces, least recently used first.
+    /// Open pieces, least recently used first, and how many may be.
     lru: VecDeque<usize>,
+    open_cap: usize,
     /// The point array each piece is read for.
     array: String,
     random: bool,
@@ -53,6 +69,17 @@ pub(crate) fn open(
     spec: ParallelSpec,
     ov: &Overrides,
     opts: &OpenOptions,
+) -> Result<Box<dyn VolumeSource>, InputError> {
+    open_capped(path, spec, ov, opts, None)
+}
+
+/// [`open`] with at most `cap` pieces open at once (tests: the reopening path).
+pub(crate) fn open_capped(
+    path: &Path,
+    spec: ParallelSpec,
+    ov: &Overrides,
+    opts: &OpenOptions,
+    cap: Option<usize>,
 ) -> Result<Box<dyn VolumeSource>, InputError> {
     let refuse = |message: String| InputError::Invalid {
         path: path.to_path_buf(),
@@ -72,31 +99,49 @@ pub(crate) fn open(
             given.join(", ")
         )));
     }
+    if spec.pieces.len() > MAX_PIECES {
+        return Err(refuse(format!(
+            "{} pieces: more than the {MAX_PIECES} a .pvti may name",
+            spec.pieces.len()
+        )));
+    }
     let w = spec.whole;
     let dims: [u64; 3] = std::array::from_fn(|a| (w[2 * a + 1] - w[2 * a]) as u64 + 1);
     layout::data_bytes(path, dims, spec.dtype)?;
-    let mut pieces = Vec::with_capacity(spec.pieces.len());
-    let mut notes: Vec<String> = Vec::new();
-    let mut random = true;
-    let mut source_size = 0u64;
-    for p in &spec.pieces {
-        let boxes: [Range<u64>; 3] = std::array::from_fn(|a| {
-            (p.extent[2 * a] - w[2 * a]) as u64..(p.extent[2 * a + 1] - w[2 * a]) as u64 + 1
-        });
-        let src = open_piece(path, &spec, p, &boxes, opts)?;
-        random &= src.random_access();
-        source_size = source_size.saturating_add(src.desc().source_size);
-        for n in &src.desc().notes {
-            // Each piece file names its part of the whole image: expected here.
-            if !n.contains("(a .pvti piece)") && !notes.contains(n) {
-                notes.push(n.clone());
-            }
-        }
-        pieces.push(Piece {
-            boxes,
-            spec: p.clone(),
+    let ParallelSpec {
+        pieces: listed,
+        array,
+        ..
+    } = spec.clone();
+    let pieces: Vec<Piece> = listed
+        .into_iter()
+        .map(|p| Piece {
+            boxes: std::array::from_fn(|a| {
+                (p.extent[2 * a] - w[2 * a]) as u64..(p.extent[2 * a + 1] - w[2 * a]) as u64 + 1
+            }),
+            extent: p.extent,
+            source: p.source,
+            line: p.line,
             src: None,
-        });
+        })
+        .collect();
+    // From the extents alone, before any piece file is opened.
+    let held: u128 = pieces
+        .iter()
+        .map(|p| {
+            p.boxes
+                .iter()
+                .map(|r| u128::from(r.end - r.start))
+                .product::<u128>()
+        })
+        .sum();
+    let points: u128 = dims.iter().map(|&d| u128::from(d)).product();
+    if held > OVERLAP_CAP * points {
+        return Err(refuse(format!(
+            "the {} pieces hold {held} points of an image of {points}: more than {OVERLAP_CAP} \
+             times over (pieces listed again and again?)",
+            pieces.len()
+        )));
     }
     if let Some(at) = uncovered(dims, &pieces).map_err(refuse)? {
         return Err(refuse(format!(
@@ -104,6 +149,20 @@ pub(crate) fn open(
              do not cover the image",
             std::array::from_fn::<i64, 3, _>(|a| w[2 * a] + at[a] as i64)
         )));
+    }
+    let mut notes: Vec<String> = Vec::new();
+    let mut random = true;
+    let mut sizes: std::collections::HashMap<std::path::PathBuf, u64> = Default::default();
+    for p in &pieces {
+        let src = open_piece(path, &spec, p, opts)?;
+        random &= src.random_access();
+        sizes.insert(p.source.clone(), src.desc().source_size);
+        for n in &src.desc().notes {
+            // Each piece file names its part of the whole image: expected here.
+            if !n.contains("(a .pvti piece)") && !notes.contains(n) {
+                notes.push(n.clone());
+            }
+        }
     }
     let spacing = ov.spacing.or(spec.spacing);
     let desc = VolumeDesc {
@@ -114,26 +173,43 @@ pub(crate) fn open(
         origin: vti::first_point(spec.origin, &w, spacing),
         format: "pvti",
         source_name: path.display().to_string(),
-        source_size,
+        source_size: sizes.values().fold(0u64, |a, &b| a.saturating_add(b)),
         notes,
     };
+    let open_cap = cap.unwrap_or_else(|| (2 * plane_width(&pieces)).clamp(OPEN_MIN, OPEN_MAX));
     Ok(Box::new(ParallelSource {
         desc,
         pieces,
         opts: *opts,
         lru: VecDeque::new(),
-        array: spec.array.clone(),
+        open_cap: open_cap.max(1),
+        array,
         random,
         scratch: Vec::new(),
     }))
+}
+
+/// The most pieces that meet one z-plane of the image.
+fn plane_width(pieces: &[Piece]) -> usize {
+    // +1 at a piece's first plane, −1 past its last; ends before starts at the same plane.
+    let mut events: Vec<(u64, i64)> = pieces
+        .iter()
+        .flat_map(|p| [(p.boxes[2].start, 1), (p.boxes[2].end, -1)])
+        .collect();
+    events.sort_unstable();
+    let (mut now, mut most) = (0i64, 0i64);
+    for (_, d) in events {
+        now += d;
+        most = most.max(now);
+    }
+    most as usize
 }
 
 /// Piece `p` opened as a `.vti` and checked against what the `.pvti` says of it.
 fn open_piece(
     path: &Path,
     spec: &ParallelSpec,
-    p: &vti::ParallelPiece,
-    boxes: &[Range<u64>; 3],
+    p: &Piece,
     opts: &OpenOptions,
 ) -> Result<Box<dyn VolumeSource>, InputError> {
     let bad = |message: String| InputError::Invalid {
@@ -144,20 +220,20 @@ fn open_piece(
             p.source.display()
         ),
     };
-    let layout = vti::parse_piece(&p.source, &spec.array).map_err(|e| bad(e.to_string()))?;
+    let (layout, extent) =
+        vti::parse_piece(&p.source, &spec.array).map_err(|e| bad(e.to_string()))?;
     let src = layout::build(layout, opts).map_err(|e| bad(e.to_string()))?;
     let d = src.desc();
-    let want: [u64; 3] = std::array::from_fn(|a| boxes[a].end - boxes[a].start);
     if d.dtype != spec.dtype {
         return Err(bad(format!(
             "holds {} voxels where the .pvti's {:?} is {}",
             d.dtype, spec.array, spec.dtype
         )));
     }
-    if d.dims != want {
+    if extent != p.extent {
         return Err(bad(format!(
-            "holds {:?} points where its Extent {:?} has {want:?}",
-            d.dims, p.extent
+            "holds the extent {extent:?} where the .pvti says {:?}",
+            p.extent
         )));
     }
     Ok(src)
@@ -210,20 +286,20 @@ fn uncovered(dims: [u64; 3], pieces: &[Piece]) -> Result<Option<[u64; 3]>, Strin
 
 impl ParallelSource {
     /// Piece i's source, reopened if it was closed (closing the least recently used beyond
-    /// [`OPEN_CAP`]).
+    /// `open_cap`).
     fn piece(&mut self, i: usize) -> Result<&mut Box<dyn VolumeSource>, InputError> {
         if self.pieces[i].src.is_some() {
             if let Some(pos) = self.lru.iter().position(|&j| j == i) {
                 self.lru.remove(pos);
             }
         } else {
-            if self.lru.len() >= OPEN_CAP {
+            if self.lru.len() >= self.open_cap {
                 if let Some(old) = self.lru.pop_front() {
                     self.pieces[old].src = None;
                 }
             }
-            let layout = vti::parse_piece(&self.pieces[i].spec.source, &self.array)?;
-            let cache = stream::CACHE_BYTES / self.pieces.len().clamp(1, OPEN_CAP) as u64;
+            let (layout, _) = vti::parse_piece(&self.pieces[i].source, &self.array)?;
+            let cache = stream::CACHE_BYTES / self.pieces.len().clamp(1, self.open_cap) as u64;
             self.pieces[i].src = Some(layout::build_with_cache(layout, &self.opts, cache)?);
         }
         self.lru.push_back(i);

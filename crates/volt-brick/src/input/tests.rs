@@ -1554,15 +1554,39 @@ fn vti_every_storage_mode_vtk_writes() {
     assert_eq!(d.origin, Some([1.0, 0.0, 12.5]));
 }
 
-/// The fixtures' two parallel images (written by vtkXMLPImageDataWriter, testdata/vti/make.py):
-/// the same image as the .vti fixtures in 4 zlib pieces and in 3 uncompressed ones, neighbours
-/// sharing their common face's points.
+/// The fixtures' parallel images (written by vtkXMLPImageDataWriter, testdata/vti/make.py): the
+/// same image as the .vti fixtures in 4 zlib pieces, 3 uncompressed ones and 6 base64 ones
+/// (split along z too), neighbours sharing their common face's points; each also with one
+/// piece open at a time (every read reopening one).
 #[test]
 fn pvti_pieces_read_as_one_volume() {
     let (temp, _) = vti_values();
     let temp_bytes: Vec<u8> = temp.iter().flat_map(|v| v.to_ne_bytes()).collect();
-    for (name, random) in [("parallel-4.pvti", false), ("parallel-3.pvti", true)] {
-        let mut src = open_ok(&vti_fixture(name), &Overrides::default());
+    let opened = [
+        ("parallel-4.pvti", false),
+        ("parallel-3.pvti", true),
+        ("parallel-6.pvti", false),
+    ]
+    .into_iter()
+    .flat_map(|(name, random)| {
+        let p = vti_fixture(name);
+        let capped = match vti::parse_any(&p, &Overrides::default()).unwrap() {
+            vti::Parsed::Parallel(spec) => pvti::open_capped(
+                &p,
+                spec,
+                &Overrides::default(),
+                &OpenOptions::default(),
+                Some(1),
+            )
+            .unwrap(),
+            vti::Parsed::Image(..) => panic!("{name}: not parallel"),
+        };
+        [
+            (name, random, open_ok(&p, &Overrides::default())),
+            (name, random, capped),
+        ]
+    });
+    for (name, random, mut src) in opened {
         let d = src.desc().clone();
         assert_eq!(
             (d.dims, d.dtype, d.format, d.spacing, d.origin),
@@ -1655,7 +1679,10 @@ fn pvti_pieces_that_do_not_make_the_image_are_named() {
     let e = err("size.pvti", &|b| {
         replace(b, r#"Extent="5 8 0 2 5 8""#, r#"Extent="5 8 0 1 5 8""#)
     });
-    assert!(e.contains("holds [4, 3, 4] points where its Extent"), "{e}");
+    assert!(
+        e.contains("holds the extent [5, 8, 0, 2, 5, 8] where the .pvti says [5, 8, 0, 1, 5, 8]"),
+        "{e}"
+    );
     // A piece outside the image.
     let e = err("out.pvti", &|b| {
         replace(b, r#"Extent="5 8 0 2 5 8""#, r#"Extent="5 9 0 2 5 8""#)
@@ -1691,6 +1718,43 @@ fn pvti_pieces_that_do_not_make_the_image_are_named() {
         replace(b, r#"Scalars="temp""#, r#"Scalars="salt""#)
     });
     assert!(e.contains("Scalars=\"salt\", but its arrays are"), "{e}");
+    // Piece files that are not .vti files: a folder, something else.
+    let e = err("folder.pvti", &|b| replace(b, "parallel-4_2.vti", "."));
+    assert!(e.contains("is not a regular file"), "{e}");
+    write(d, "junk.vti", b"0123456789 no markup here");
+    let e = err("junk.pvti", &|b| replace(b, "parallel-4_2.vti", "junk.vti"));
+    assert!(e.contains("does not start like a VTK XML file"), "{e}");
+    // Refused from the extents alone, before any piece file is opened (none of these exist):
+    // one piece listed over and over, and more boundaries than the coverage check takes.
+    let list = |name: &str, whole: &str, pieces: &[String]| {
+        let mut t = format!(
+            "<VTKFile type=\"PImageData\" version=\"0.1\">\n<PImageData WholeExtent=\"{whole}\">\n\
+             <PPointData><PDataArray type=\"UInt8\" Name=\"v\"/></PPointData>\n"
+        );
+        for p in pieces {
+            t += &format!("<Piece Extent=\"{p}\" Source=\"absent.vti\"/>\n");
+        }
+        t += "</PImageData>\n</VTKFile>\n";
+        let p = write(d, name, t.as_bytes());
+        match open(&p, &Overrides::default()) {
+            Ok(_) => panic!("{name} opened"),
+            Err(e) => e.to_string(),
+        }
+    };
+    let e = list(
+        "again.pvti",
+        "0 9 0 9 0 9",
+        &vec!["0 9 0 9 0 9".to_string(); 17],
+    );
+    assert!(e.contains("more than 16 times over"), "{e}");
+    let steps: Vec<String> = (0..450)
+        .map(|k| {
+            let (a, b) = (2 * k, 2 * k + 1);
+            format!("{a} {b} {a} {b} {a} {b}")
+        })
+        .collect();
+    let e = list("cuts.pvti", "0 999 0 999 0 999", &steps);
+    assert!(e.contains("too many to check that they cover"), "{e}");
     // Flags that describe raw data.
     let ov = Overrides {
         dims: Some([7, 5, 4]),

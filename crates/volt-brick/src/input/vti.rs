@@ -361,7 +361,8 @@ struct Chosen {
 
 /// A VTK XML image file: one image's layout, or a parallel image's list of piece files.
 pub(crate) enum Parsed {
-    Image(Layout),
+    /// The image and its extent (the piece's, where the file holds a piece of a larger one).
+    Image(Layout, [i64; 6]),
     Parallel(ParallelSpec),
 }
 
@@ -394,7 +395,7 @@ pub(crate) struct ParallelPiece {
 #[cfg(test)]
 pub(crate) fn parse(path: &Path, ov: &Overrides) -> Result<Layout, InputError> {
     match parse_any(path, ov)? {
-        Parsed::Image(l) => Ok(l),
+        Parsed::Image(l, _) => Ok(l),
         Parsed::Parallel(_) => Err(InputError::Unsupported {
             path: path.to_path_buf(),
             message: "a parallel image (.pvti), where a .vti image was expected (a piece of a \
@@ -428,10 +429,35 @@ pub(crate) fn parse_any(path: &Path, ov: &Overrides) -> Result<Parsed, InputErro
 }
 
 /// A piece of a `.pvti`: the `.vti` at `path`, its point array `array` (the `.pvti`'s choice,
-/// whatever the piece's own `Scalars` says).
-pub(crate) fn parse_piece(path: &Path, array: &str) -> Result<Layout, InputError> {
+/// whatever the piece's own `Scalars` says), and its extent. The file must be a regular file
+/// that starts like VTK XML: a piece's name comes from inside a file, and a device, a pipe or
+/// a huge file of something else must not keep the reader waiting or scanning.
+pub(crate) fn parse_piece(path: &Path, array: &str) -> Result<(Layout, [i64; 6]), InputError> {
+    let refuse = |message: &str| InputError::Invalid {
+        path: path.to_path_buf(),
+        message: message.to_string(),
+    };
+    let meta = std::fs::metadata(path).map_err(|source| InputError::Io {
+        path: path.to_path_buf(),
+        action: "cannot open",
+        source,
+    })?;
+    if !meta.is_file() {
+        return Err(refuse("is not a regular file: a piece must be a .vti file"));
+    }
+    let mut head = Vec::with_capacity(512);
+    File::open(path)
+        .and_then(|f| f.take(512).read_to_end(&mut head))
+        .map_err(|source| InputError::Io {
+            path: path.to_path_buf(),
+            action: "cannot read",
+            source,
+        })?;
+    if !has_magic(&head) {
+        return Err(refuse("does not start like a VTK XML file (<VTKFile …>)"));
+    }
     match parse_file(path, &Overrides::default(), Some(array))? {
-        Parsed::Image(l) => Ok(l),
+        Parsed::Image(l, e) => Ok((l, e)),
         Parsed::Parallel(_) => Err(InputError::Unsupported {
             path: path.to_path_buf(),
             message: "a piece of a .pvti that is a .pvti itself".into(),
@@ -880,20 +906,23 @@ fn parse_file(path: &Path, ov: &Overrides, array: Option<&str>) -> Result<Parsed
             }
         }
     };
-    Ok(Parsed::Image(Layout {
-        desc,
-        encoding,
-        pieces: vec![PieceSpec {
-            path: path.to_path_buf(),
-            base,
-            line_skip: 0,
-            skip: Skip::Bytes(skip),
-        }],
-        header: path.to_path_buf(),
-        exact_size: false,
-        // Other arrays and the closing tags follow the volume's.
-        series: true,
-    }))
+    Ok(Parsed::Image(
+        Layout {
+            desc,
+            encoding,
+            pieces: vec![PieceSpec {
+                path: path.to_path_buf(),
+                base,
+                line_skip: 0,
+                skip: Skip::Bytes(skip),
+            }],
+            header: path.to_path_buf(),
+            exact_size: false,
+            // Other arrays and the closing tags follow the volume's.
+            series: true,
+        },
+        e,
+    ))
 }
 
 /// The rest of a `.pvti` after its `<VTKFile type="PImageData">`: `<PImageData WholeExtent
