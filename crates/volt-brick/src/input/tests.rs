@@ -1619,14 +1619,7 @@ fn pvti_pieces_read_as_one_volume() {
     // The .pvti's array, whatever a piece's own Scalars says.
     let dir = tmpdir();
     let d = dir.path();
-    for f in [
-        "parallel-4_0.vti",
-        "parallel-4_1.vti",
-        "parallel-4_2.vti",
-        "parallel-4_3.vti",
-    ] {
-        fs::copy(vti_fixture(f), d.join(f)).unwrap();
-    }
+    copy_pieces(d, "parallel-4", 4);
     let p = vti_variant(d, "parallel-4.pvti", "count.pvti", |b| {
         replace(b, r#"Scalars="temp""#, r#"Scalars="count""#)
     });
@@ -1637,18 +1630,19 @@ fn pvti_pieces_read_as_one_volume() {
     assert!(read_all(&mut *src) == want);
 }
 
+/// Copies the piece files NAME_0.vti … of a fixture set into `dir`, beside edited .pvti files.
+fn copy_pieces(dir: &Path, name: &str, n: usize) {
+    for i in 0..n {
+        let f = format!("{name}_{i}.vti");
+        fs::copy(vti_fixture(&f), dir.join(&f)).unwrap();
+    }
+}
+
 #[test]
 fn pvti_pieces_that_do_not_make_the_image_are_named() {
     let dir = tmpdir();
     let d = dir.path();
-    for f in [
-        "parallel-4_0.vti",
-        "parallel-4_1.vti",
-        "parallel-4_2.vti",
-        "parallel-4_3.vti",
-    ] {
-        fs::copy(vti_fixture(f), d.join(f)).unwrap();
-    }
+    copy_pieces(d, "parallel-4", 4);
     let err = |name: &str, edit: &dyn Fn(&mut Vec<u8>)| {
         let p = vti_variant(d, "parallel-4.pvti", name, edit);
         let e = match open(&p, &Overrides::default()) {
