@@ -2,19 +2,23 @@
 # Ingest of VTK XML image data (.vti) against the same volume as a raw file: what the .vti
 # reader costs in time and memory (issue: volt-brick, inputs).
 #
-#   scripts/bench/vti_ingest.sh [N] [WORKDIR]     (default N = 512; VOLT_BRICK=PATH: that binary)
+#   scripts/bench/vti_ingest.sh [N] [WORKDIR]     (default N = 512; VOLT_BRICK=PATH: that binary;
+#                                                  PIECES=P: the .pvti sets' pieces, default 8;
+#                                                  MEMORY=SIZE: --memory, default 256M)
 #
 # Makes an N³ f32 raw volume (`volt-brick synth spheres --raw`), writes it with VTK's own writer
 # (python3 vtk, `pip install vtk numpy`) as an appended raw .vti and as an appended zlib .vti
 # (32 KiB blocks, VTK's default), warms the page cache, then times `ingest --codec none
-# --memory 256M` of each, three times, keeping the median; peak RSS from GNU time. The raw
+# --memory MEMORY` of each, three times, keeping the median; peak RSS from GNU time. The raw
 # .vti is read in place (by offset, as a raw file is), the zlib one inflated block by block.
-# The same volume as two parallel images (.pvti, vtkXMLPImageDataWriter, 8 pieces, raw and
-# zlib) is ingested the same way: one volume from its pieces.
+# The same volume as two parallel images (.pvti, vtkXMLPImageDataWriter, PIECES pieces, raw
+# and zlib) is ingested the same way: one volume from its pieces.
 set -euo pipefail
 here=$(cd "$(dirname "$0")/../.." && pwd)
 n=${1:-512}
 work=${2:-$here/target/bench-vti}
+pieces=${PIECES:-8}
+memory=${MEMORY:-256M}
 mkdir -p "$work"
 bin=${VOLT_BRICK:-$here/target/release/volt-brick}
 [ -x "$bin" ] || (cd "$here" && cargo build --release -p volt-brick)
@@ -49,19 +53,20 @@ for name, zlib in (("appended-raw.vti", False), ("appended-zlib.vti", True)):
 print("VTK", vtk.vtkVersion.GetVTKVersion())
 PY
 fi
-if [ ! -f "$work/parallel-raw.pvti" ] || [ ! -f "$work/parallel-zlib.pvti" ]; then
-  python3 - "$work" <<'PY'
+if [ "$(cat "$work/pieces" 2>/dev/null)" != "$pieces" ]; then
+  rm -f "$work"/parallel-*
+  python3 - "$work" "$pieces" <<'PY'
 import sys, vtk
-work = sys.argv[1]
+work, pieces = sys.argv[1], int(sys.argv[2])
 for name, zlib in (("parallel-raw.pvti", False), ("parallel-zlib.pvti", True)):
     r = vtk.vtkXMLImageDataReader()  # hands the writer each piece's extent
     r.SetFileName(f"{work}/appended-raw.vti")
     w = vtk.vtkXMLPImageDataWriter()
     w.SetFileName(f"{work}/{name}")
     w.SetInputConnection(r.GetOutputPort())
-    w.SetNumberOfPieces(8)
+    w.SetNumberOfPieces(pieces)
     w.SetStartPiece(0)
-    w.SetEndPiece(7)
+    w.SetEndPiece(pieces - 1)
     w.SetDataModeToAppended()
     w.SetEncodeAppendedData(0)
     w.SetHeaderTypeToUInt64()
@@ -71,6 +76,7 @@ for name, zlib in (("parallel-raw.pvti", False), ("parallel-zlib.pvti", True)):
         w.SetCompressorTypeToNone()
     assert w.Write() == 1
 PY
+  echo "$pieces" >"$work/pieces"
 fi
 
 timed() {
@@ -81,7 +87,7 @@ echo "load average before: $(cut -d' ' -f1-3 /proc/loadavg); $(nproc) cores; $(g
 printf '%-22s %10s %8s %7s %10s\n' input size_MiB seconds cpu_s peak_rss
 for input in "$raw" "$work/appended-raw.vti" "$work/appended-zlib.vti" "$work/parallel-raw.pvti" \
   "$work/parallel-zlib.pvti"; do
-  args=(--codec none --memory 256M --progress never)
+  args=(--codec none --memory "$memory" --progress never)
   case $input in *.raw) args+=(--dims "$n,$n,$n" --dtype f32) ;; esac
   files=("$input")
   case $input in *.pvti) files+=("${input%.pvti}"_*.vti) ;; esac

@@ -111,15 +111,15 @@ pub(crate) fn build(
     layout: Layout,
     opts: &OpenOptions,
 ) -> Result<Box<dyn VolumeSource>, InputError> {
-    build_with_cache(layout, opts, stream::CACHE_BYTES)
+    build_with_budget(layout, opts, stream::Budget::DEFAULT)
 }
 
-/// [`build`] with the decoded-layer cache budget of stream sources given (tests use 0 to
-/// exercise the uncached path).
-pub(crate) fn build_with_cache(
+/// [`build`] with what a stream source may hold given (tests use a cache of 0 to exercise
+/// the uncached path; the pieces of a `.pvti` share one source's budget).
+pub(crate) fn build_with_budget(
     layout: Layout,
     opts: &OpenOptions,
-    cache_bytes: u64,
+    budget: stream::Budget,
 ) -> Result<Box<dyn VolumeSource>, InputError> {
     let Layout {
         mut desc,
@@ -319,7 +319,7 @@ pub(crate) fn build_with_cache(
     desc.source_size = source_size;
     Ok(match encoding {
         Encoding::Raw => Box::new(PreadSource::new(desc, out)),
-        _ => Box::new(StreamSource::new(desc, encoding, out, cache_bytes)),
+        _ => Box::new(StreamSource::new(desc, encoding, out, budget)),
     })
 }
 

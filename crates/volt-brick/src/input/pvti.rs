@@ -28,6 +28,12 @@ use super::{
 const OPEN_MIN: usize = 64;
 const OPEN_MAX: usize = 512;
 
+/// A piece's read buffer (a single input's is `stream::READ_BUFFER`, 256 KiB): what an open
+/// piece that decodes forward holds, with its decoder's own state, is what many open pieces
+/// add to the memory the ingest budget does not see (measured: about 0.6 MB a piece with the
+/// single input's buffer, docs/BENCHMARKS.md).
+const PIECE_READ_BUFFER: usize = 32 * 1024;
+
 /// Pieces a `.pvti` may list (a run on a quarter of a million ranks).
 const MAX_PIECES: usize = 1 << 18;
 
@@ -299,8 +305,11 @@ impl ParallelSource {
                 }
             }
             let (layout, _) = vti::parse_piece(&self.pieces[i].source, &self.array)?;
-            let cache = stream::CACHE_BYTES / self.pieces.len().clamp(1, self.open_cap) as u64;
-            self.pieces[i].src = Some(layout::build_with_cache(layout, &self.opts, cache)?);
+            let budget = stream::Budget {
+                cache_bytes: stream::CACHE_BYTES / self.pieces.len().clamp(1, self.open_cap) as u64,
+                read_buffer: PIECE_READ_BUFFER,
+            };
+            self.pieces[i].src = Some(layout::build_with_budget(layout, &self.opts, budget)?);
         }
         self.lru.push_back(i);
         Ok(self.pieces[i].src.as_mut().expect("opened above"))

@@ -14,6 +14,24 @@ use super::{alloc, check_box, to_native, DType, Endian, InputError, VolumeDesc, 
 pub(crate) const CACHE_BYTES: u64 = 256 << 20;
 /// At most this many layers are cached, however small.
 const CACHE_LAYERS: u64 = 4;
+/// Bytes read from the file at a time by a decoder.
+pub(crate) const READ_BUFFER: usize = 256 * 1024;
+
+/// What one stream source may hold: its cache of decoded layers, and its read buffer (with
+/// its buffer for skipping decoded bytes, at most [`DISCARD_CHUNK`]). The defaults are a
+/// single input's; the pieces of a `.pvti`, many open at once, share them.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Budget {
+    pub cache_bytes: u64,
+    pub read_buffer: usize,
+}
+
+impl Budget {
+    pub(crate) const DEFAULT: Budget = Budget {
+        cache_bytes: CACHE_BYTES,
+        read_buffer: READ_BUFFER,
+    };
+}
 /// Chunk used to throw away decoded bytes we skip over.
 const DISCARD_CHUNK: usize = 64 * 1024;
 
@@ -26,6 +44,7 @@ fn open_decoder(
     offset: u64,
     dtype: DType,
     endian: Endian,
+    read_buffer: usize,
 ) -> Result<Decoder, InputError> {
     let io_err = |action, source| InputError::Io {
         path: path.to_path_buf(),
@@ -35,7 +54,7 @@ fn open_decoder(
     let mut file = File::open(path).map_err(|e| io_err("cannot open", e))?;
     file.seek(SeekFrom::Start(offset))
         .map_err(|e| io_err("cannot seek", e))?;
-    let mut r = BufReader::with_capacity(256 * 1024, file);
+    let mut r = BufReader::with_capacity(read_buffer, file);
     Ok(match encoding {
         // Multi-member decoders: concatenated gzip/bzip2 members (pigz, pbzip2, `cat a.gz b.gz`)
         // are one logical stream, as zlib's gzread and teem treat them.
@@ -64,7 +83,7 @@ pub(crate) fn count_decoded(
     dtype: DType,
     endian: Endian,
 ) -> Result<u64, InputError> {
-    let mut r = open_decoder(path, encoding, offset, dtype, endian)?;
+    let mut r = open_decoder(path, encoding, offset, dtype, endian, READ_BUFFER)?;
     let mut buf = vec![0u8; DISCARD_CHUNK];
     let mut total = 0u64;
     loop {
@@ -103,6 +122,7 @@ pub(crate) struct StreamSource {
     cache: VecDeque<(u64, Vec<u8>)>,
     cache_cap: usize,
     discard: Vec<u8>,
+    read_buffer: usize,
 }
 
 impl StreamSource {
@@ -110,7 +130,7 @@ impl StreamSource {
         desc: VolumeDesc,
         encoding: Encoding,
         pieces: Vec<Piece>,
-        cache_bytes: u64,
+        budget: Budget,
     ) -> StreamSource {
         let starts = pieces
             .iter()
@@ -121,7 +141,7 @@ impl StreamSource {
             })
             .collect();
         let layer = desc.dims[0] * desc.dims[1] * desc.dtype.size() as u64;
-        let cache_cap = (cache_bytes / layer.max(1)).min(CACHE_LAYERS) as usize;
+        let cache_cap = (budget.cache_bytes / layer.max(1)).min(CACHE_LAYERS) as usize;
         StreamSource {
             desc,
             encoding,
@@ -131,6 +151,7 @@ impl StreamSource {
             cache: VecDeque::new(),
             cache_cap,
             discard: Vec::new(),
+            read_buffer: budget.read_buffer.max(1),
         }
     }
 
@@ -139,7 +160,7 @@ impl StreamSource {
     /// behind it.
     fn read_stream(&mut self, mut off: u64, mut buf: &mut [u8]) -> Result<(), InputError> {
         if self.discard.is_empty() {
-            self.discard = vec![0u8; DISCARD_CHUNK];
+            self.discard = vec![0u8; DISCARD_CHUNK.min(self.read_buffer)];
         }
         let enc = self.encoding;
         while !buf.is_empty() {
@@ -159,6 +180,7 @@ impl StreamSource {
                         piece.offset,
                         self.desc.dtype,
                         self.desc.endian,
+                        self.read_buffer,
                     )?;
                     skip_decoded(&mut *reader, piece, enc, 0, piece.skip, &mut self.discard)?;
                     Cursor {

@@ -677,7 +677,11 @@ fn uncached_stream_path_matches() {
         .flat_map(|v| v.to_ne_bytes())
         .collect();
     let lay = nrrd::parse(&p, &Overrides::default()).unwrap();
-    let mut src = layout::build_with_cache(lay, &OpenOptions::default(), 0).unwrap();
+    let budget = stream::Budget {
+        cache_bytes: 0,
+        ..stream::Budget::DEFAULT
+    };
+    let mut src = layout::build_with_budget(lay, &OpenOptions::default(), budget).unwrap();
     check_sub_boxes(&mut *src, &reference);
 }
 
