@@ -35,7 +35,7 @@ const OPEN_MAX: usize = 512;
 const PIECE_READ_BUFFER: usize = 32 * 1024;
 
 /// Pieces a `.pvti` may list (a run on a quarter of a million ranks).
-const MAX_PIECES: usize = 1 << 18;
+pub(crate) const MAX_PIECES: usize = 1 << 18;
 
 /// How many times the image's points the pieces may hold together: they share faces and may
 /// carry ghost layers (GhostLevel), but a list that names the same file over and over would

@@ -1753,6 +1753,10 @@ fn pvti_pieces_that_do_not_make_the_image_are_named() {
         .collect();
     let e = list("cuts.pvti", "0 999 0 999 0 999", &steps);
     assert!(e.contains("too many to check that they cover"), "{e}");
+    // A list longer than a .pvti may name, refused while it is read.
+    let many = vec!["0 0 0 0 0 0".to_string(); pvti::MAX_PIECES + 1];
+    let e = list("many.pvti", "0 0 0 0 0 0", &many);
+    assert!(e.contains("more than 262144 pieces"), "{e}");
     // Flags that describe raw data.
     let ov = Overrides {
         dims: Some([7, 5, 4]),

@@ -1001,6 +1001,16 @@ fn parse_parallel(sc: &mut Scanner<'_>, path: &Path) -> Result<ParallelSpec, Inp
                 }
             }
             "Piece" => {
+                // Refused while reading, before a hostile list fills memory.
+                if pieces.len() == super::pvti::MAX_PIECES {
+                    return Err(herr(
+                        tag.line,
+                        format!(
+                            "more than {} pieces: more than a .pvti may name",
+                            super::pvti::MAX_PIECES
+                        ),
+                    ));
+                }
                 let extent = extent_of(&tag, "Extent")?
                     .ok_or_else(|| herr(tag.line, "<Piece> without an Extent".into()))?;
                 let source = tag
