@@ -43,8 +43,9 @@ pub(crate) const MAX_PIECES: usize = 1 << 18;
 const OVERLAP_CAP: u128 = 16;
 
 /// Elementary cells of the pieces' grid beyond which the coverage check refuses the layout
-/// (pieces in a grid of P make about 8·P; one bit each).
-const COVER_CAP: u64 = 1 << 26;
+/// (pieces in a grid of P make about 8·P, far below this for any P up to MAX_PIECES; one byte
+/// each, for the check only).
+const COVER_CAP: u64 = 1 << 24;
 
 struct Piece {
     /// Its box of the volume (point indices from the whole extent's first point), half-open.
