@@ -398,6 +398,7 @@ fn vti_written_by_vtk_round_trips() {
         "parallel-4.pvti",
         "parallel-3.pvti",
         "parallel-6.pvti",
+        "parallel-ghost.pvti",
     ] {
         round_trip(&fixtures.join(name), &[], "16", &expected);
     }

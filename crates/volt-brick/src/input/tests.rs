@@ -1560,7 +1560,8 @@ fn vti_every_storage_mode_vtk_writes() {
 
 /// The fixtures' parallel images (written by vtkXMLPImageDataWriter, testdata/vti/make.py): the
 /// same image as the .vti fixtures in 4 zlib pieces, 3 uncompressed ones and 6 base64 ones
-/// (split along z too), neighbours sharing their common face's points; each also with one
+/// (split along z too), neighbours sharing their common face's points, and 4 pieces with a
+/// ghost layer each (GhostLevel 1, a vtkGhostType array beside); each also with one
 /// piece open at a time (every read reopening one).
 #[test]
 fn pvti_pieces_read_as_one_volume() {
@@ -1570,6 +1571,7 @@ fn pvti_pieces_read_as_one_volume() {
         ("parallel-4.pvti", false),
         ("parallel-3.pvti", true),
         ("parallel-6.pvti", false),
+        ("parallel-ghost.pvti", false),
     ]
     .into_iter()
     .flat_map(|(name, random)| {

@@ -1,6 +1,6 @@
 """Writes the .vti files of volt-brick's VTK XML tests with VTK's own writer
 (vtkXMLImageDataWriter), one per storage mode, and two parallel images (.pvti, by
-vtkXMLPImageDataWriter) of the same image in 4, 3 and 6 pieces. Run from this folder: python3 make.py
+vtkXMLPImageDataWriter) of the same image in 4, 3 and 6 pieces, and in 4 with ghost layers. Run from this folder: python3 make.py
 (needs `pip install vtk numpy`; the files were written by VTK 9.7.2).
 
 The image: extent 2..8 × 0..4 × 5..8 (7×5×4 points), spacing 0.5 1 2.5, origin 10 20 30.
@@ -71,7 +71,7 @@ write("base64-zlib-whole-blocks-be64.vti", "appended", zlib=True, encode=True, h
 
 
 
-def write_parallel(name, pieces, zlib, mode="appended"):
+def write_parallel(name, pieces, zlib, mode="appended", ghosts=0):
     """A parallel image (.pvti) of `pieces` pieces, each in its own .vti (NAME_i.vti), by
     vtkXMLPImageDataWriter from a reader of appended-raw.vti (written above), which hands the
     writer each piece's extent of the image (a trivial producer of the image in memory would
@@ -84,6 +84,7 @@ def write_parallel(name, pieces, zlib, mode="appended"):
     w.SetNumberOfPieces(pieces)
     w.SetStartPiece(0)
     w.SetEndPiece(pieces - 1)
+    w.SetGhostLevel(ghosts)
     {"appended": w.SetDataModeToAppended, "binary": w.SetDataModeToBinary}[mode]()
     w.SetEncodeAppendedData(0)
     if zlib:
@@ -97,3 +98,6 @@ write_parallel("parallel-4.pvti", 4, zlib=True)
 write_parallel("parallel-3.pvti", 3, zlib=False)
 # split along z too, base64 inline
 write_parallel("parallel-6.pvti", 6, zlib=False, mode="binary")
+# a ghost layer around each piece (overlapping its neighbours by more than a face), and a
+# vtkGhostType point array beside the others
+write_parallel("parallel-ghost.pvti", 4, zlib=True, ghosts=1)
