@@ -25,11 +25,8 @@ cube=$work/noise_1024_u8.raw
 [ -f "$ocean" ] || "$bin" synth ocean --dims 1801,1197,80 --dtype f32 --raw -o "$ocean" --progress never
 [ -f "$cube" ] || "$bin" synth noise --dims 1024,1024,1024 --dtype u8 --raw -o "$cube" --progress never
 
-# runs "$@" under GNU time; prints "seconds maxrss_kib cpu_seconds"
-timed() {
-  /usr/bin/time -f '%e %M %U %S' -o "$work/t" "$@" >/dev/null 2>"$work/err" || { cat "$work/err"; exit 1; }
-  awk '{printf "%s %s %.2f\n", $1, $2, $3 + $4}' "$work/t"
-}
+# shellcheck source=scripts/bench/timing.sh
+. "$here/scripts/bench/timing.sh"
 
 echo "load average before: $(cut -d' ' -f1-3 /proc/loadavg)"
 printf '%-24s %-22s %8s %6s %6s %6s %6s %10s\n' input run seconds cpu_s cp_s cp_cpu ratio peak_rss
@@ -40,21 +37,14 @@ for input in "$ocean" "$cube"; do
     *) args=(--dims 1024,1024,1024 --dtype u8) ;;
   esac
   cat "$input" >/dev/null
-  cps=(); for i in 1 2 3; do rm -f "$work/copy"; sync; cps+=("$(timed cp "$input" "$work/copy")"); done
-  rm -f "$work/copy"
   # the median run by wall time, with its CPU time
-  cp_run=$(printf '%s\n' "${cps[@]}" | sort -n | sed -n 2p)
-  cp_s=${cp_run%% *}
-  cp_cpu=${cp_run##* }
+  r=$(median3 "$work/copy" cp "$input" "$work/copy")
+  read -r cp_s cp_cpu _ <<<"$r"
+  rm -f "$work/copy"
   for codec in none zstd; do
-    runs=()
-    for i in 1 2 3; do
-      rm -f "$work/out.volt"; sync
-      runs+=("$(timed "$bin" ingest "$input" -o "$work/out.volt" "${args[@]}" --codec $codec --progress never)")
-    done
-    mid=$(printf '%s\n' "${runs[@]}" | sort -n | sed -n 2p)
-    read -r t _ cpu <<<"$mid"
-    m=$(printf '%s\n' "${runs[@]}" | cut -d' ' -f2 | sort -n | tail -1)
+    r=$(median3 "$work/out.volt" "$bin" ingest "$input" -o "$work/out.volt" "${args[@]}" --codec $codec \
+      --progress never)
+    read -r t cpu m <<<"$r"
     size=$(stat -c %s "$work/out.volt")
     printf '%-24s %-22s %8s %6s %6s %6s %6.2f %6d MiB  (out %d MiB)\n' "$name" "ingest --codec $codec" "$t" "$cpu" \
       "$cp_s" "$cp_cpu" "$(echo "$t / $cp_s" | bc -l)" $((m / 1024)) $((size / 1048576))
@@ -62,9 +52,9 @@ for input in "$ocean" "$cube"; do
       # The floor: writing the output's bytes alone, from memory (dd from /dev/zero), to the
       # same disk; no ingest can take less.
       mib=$(((size + 1048575) / 1048576))
-      fl=(); for i in 1 2 3; do rm -f "$work/floor"; sync; fl+=("$(timed dd if=/dev/zero of="$work/floor" bs=1M count=$mib status=none)"); done
+      r=$(median3 "$work/floor" dd if=/dev/zero of="$work/floor" bs=1M count=$mib status=none)
+      read -r fl_s _ <<<"$r"
       rm -f "$work/floor"
-      fl_s=$(printf '%s\n' "${fl[@]}" | sort -n | sed -n 2p | cut -d' ' -f1)
       printf '%-24s %-22s %8s %6s %6s %6s %6.2f   (writing %d MiB of zeros: the output alone)\n' "$name" "floor: write output" "$fl_s" "" \
         "$cp_s" "$cp_cpu" "$(echo "$fl_s / $cp_s" | bc -l)" "$mib"
     fi

@@ -27,62 +27,55 @@ python3 -c 'import vtk, numpy' 2>/dev/null || { echo "needs python3 vtk and nump
 
 raw=$work/spheres_${n}_f32.raw
 [ -f "$raw" ] || "$bin" synth spheres --dims "$n,$n,$n" --dtype f32 --raw -o "$raw" --progress never
-if [ ! -f "$work/appended-raw.vti" ] || [ ! -f "$work/appended-zlib.vti" ]; then
-  python3 - "$raw" "$n" "$work" <<'PY'
-import sys, numpy as np, vtk
+# The .vti files once, the .pvti sets again when PIECES changes (VTK's own writers).
+python3 - "$raw" "$n" "$work" "$pieces" <<'PY'
+import glob, os, sys, numpy as np, vtk
 from vtk.util import numpy_support as ns
-raw, n, work = sys.argv[1], int(sys.argv[2]), sys.argv[3]
-v = np.fromfile(raw, np.float32)
-im = vtk.vtkImageData()
-im.SetDimensions(n, n, n)
-a = ns.numpy_to_vtk(v, deep=0)
-a.SetName("f")
-im.GetPointData().SetScalars(a)
-for name, zlib in (("appended-raw.vti", False), ("appended-zlib.vti", True)):
-    w = vtk.vtkXMLImageDataWriter()
-    w.SetFileName(f"{work}/{name}")
-    w.SetInputData(im)
-    w.SetDataModeToAppended()
-    w.SetEncodeAppendedData(0)
-    w.SetHeaderTypeToUInt64()
-    if zlib:
-        w.SetCompressorTypeToZLib()
-    else:
-        w.SetCompressorTypeToNone()
-    assert w.Write() == 1
-print("VTK", vtk.vtkVersion.GetVTKVersion())
-PY
-fi
-if [ "$(cat "$work/pieces" 2>/dev/null)" != "$pieces" ]; then
-  rm -f "$work"/parallel-*
-  python3 - "$work" "$pieces" <<'PY'
-import sys, vtk
-work, pieces = sys.argv[1], int(sys.argv[2])
-for name, zlib in (("parallel-raw.pvti", False), ("parallel-zlib.pvti", True)):
-    r = vtk.vtkXMLImageDataReader()  # hands the writer each piece's extent
-    r.SetFileName(f"{work}/appended-raw.vti")
-    w = vtk.vtkXMLPImageDataWriter()
-    w.SetFileName(f"{work}/{name}")
-    w.SetInputConnection(r.GetOutputPort())
-    w.SetNumberOfPieces(pieces)
-    w.SetStartPiece(0)
-    w.SetEndPiece(pieces - 1)
-    w.SetDataModeToAppended()
-    w.SetEncodeAppendedData(0)
-    w.SetHeaderTypeToUInt64()
-    if zlib:
-        w.SetCompressorTypeToZLib()
-    else:
-        w.SetCompressorTypeToNone()
-    assert w.Write() == 1
-PY
-  echo "$pieces" >"$work/pieces"
-fi
+raw, n, work, pieces = sys.argv[1], int(sys.argv[2]), sys.argv[3], int(sys.argv[4])
 
-timed() {
-  /usr/bin/time -f '%e %M %U %S' -o "$work/t" "$@" >/dev/null 2>"$work/err" || { cat "$work/err"; exit 1; }
-  awk '{printf "%s %s %.2f\n", $1, $2, $3 + $4}' "$work/t"
-}
+
+def storage(w, zlib):
+    w.SetDataModeToAppended()
+    w.SetEncodeAppendedData(0)
+    w.SetHeaderTypeToUInt64()
+    (w.SetCompressorTypeToZLib if zlib else w.SetCompressorTypeToNone)()
+
+
+kinds = (("raw", False), ("zlib", True))
+if not all(os.path.exists(f"{work}/appended-{k}.vti") for k, _ in kinds):
+    v = np.fromfile(raw, np.float32)
+    im = vtk.vtkImageData()
+    im.SetDimensions(n, n, n)
+    a = ns.numpy_to_vtk(v, deep=0)
+    a.SetName("f")
+    im.GetPointData().SetScalars(a)
+    for k, zlib in kinds:
+        w = vtk.vtkXMLImageDataWriter()
+        w.SetFileName(f"{work}/appended-{k}.vti")
+        w.SetInputData(im)
+        storage(w, zlib)
+        assert w.Write() == 1
+    print("VTK", vtk.vtkVersion.GetVTKVersion())
+marker = f"{work}/pieces"
+if not os.path.exists(marker) or open(marker).read().strip() != str(pieces):
+    for f in glob.glob(f"{work}/parallel-*"):
+        os.remove(f)
+    for k, zlib in kinds:
+        r = vtk.vtkXMLImageDataReader()  # hands the writer each piece's extent
+        r.SetFileName(f"{work}/appended-raw.vti")
+        w = vtk.vtkXMLPImageDataWriter()
+        w.SetFileName(f"{work}/parallel-{k}.pvti")
+        w.SetInputConnection(r.GetOutputPort())
+        w.SetNumberOfPieces(pieces)
+        w.SetStartPiece(0)
+        w.SetEndPiece(pieces - 1)
+        storage(w, zlib)
+        assert w.Write() == 1
+    open(marker, "w").write(f"{pieces}\n")
+PY
+
+# shellcheck source=scripts/bench/timing.sh
+. "$here/scripts/bench/timing.sh"
 echo "load average before: $(cut -d' ' -f1-3 /proc/loadavg); $(nproc) cores; $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2)"
 printf '%-22s %10s %8s %7s %10s\n' input size_MiB seconds cpu_s peak_rss
 for input in "$raw" "$work/appended-raw.vti" "$work/appended-zlib.vti" "$work/parallel-raw.pvti" \
@@ -92,14 +85,8 @@ for input in "$raw" "$work/appended-raw.vti" "$work/appended-zlib.vti" "$work/pa
   files=("$input")
   case $input in *.pvti) files+=("${input%.pvti}"_*.vti) ;; esac
   cat "${files[@]}" >/dev/null
-  runs=()
-  for i in 1 2 3; do
-    rm -f "$work/out.volt"; sync
-    runs+=("$(timed "$bin" ingest "$input" -o "$work/out.volt" "${args[@]}")")
-  done
-  mid=$(printf '%s\n' "${runs[@]}" | sort -n | sed -n 2p)
-  read -r t _ cpu <<<"$mid"
-  m=$(printf '%s\n' "${runs[@]}" | cut -d' ' -f2 | sort -n | tail -1)
+  r=$(median3 "$work/out.volt" "$bin" ingest "$input" -o "$work/out.volt" "${args[@]}")
+  read -r t cpu m <<<"$r"
   size=$(cat "${files[@]}" | wc -c)
   printf '%-22s %10d %8s %7s %6d MiB\n' "$(basename "$input")" $((size / 1048576)) "$t" "$cpu" $((m / 1024))
 done
