@@ -13,7 +13,8 @@ use super::common::{parse_triple, run_ingest, BrickArgs};
 #[derive(clap::Args, Debug)]
 pub struct Ingest {
     /// Input volume: raw (describe it with --dims/--dtype), .nrrd, .nhdr, .mhd, .vtk
-    /// (STRUCTURED_POINTS), .vti (VTK XML image data) or .nc (NetCDF).
+    /// (STRUCTURED_POINTS), .vti (VTK XML image data), .pvti (its parallel pieces, read as one
+    /// volume) or .nc (NetCDF).
     pub input: PathBuf,
     /// Output .volt file.
     #[arg(short, long)]
