@@ -270,6 +270,7 @@ mod tests {
         use crate::backend::RenderParams;
         use crate::scene::Scene;
         use crate::session::{Session, SessionOptions, Volume};
+        use cudarc::driver::sys;
         let work = env_path("VOLT_GPU_WORK")
             .unwrap_or_else(std::env::temp_dir)
             .join("overlap");
@@ -327,24 +328,35 @@ mod tests {
             // Allocations come from the device's stream-ordered pool, which keeps what was
             // freed (by Session::new's set-up) until a synchronisation returns it: without
             // one, `free` undercounts and the leaf buffer is served from the pool's cache.
-            // So synchronise and take again until only the 24 MiB are left.
+            // So synchronise and take again until only the 24 MiB are left. Near the end the
+            // free figure can exceed what one allocation gets (the driver's granularity, run
+            // 59 on an H200: 33 MiB refused with 57 MiB free): then half as much is asked.
             let mut hog = Vec::new();
             let mut left = 0;
             if squeeze {
-                for _ in 0..4 {
+                for _ in 0..16 {
                     ctx.synchronize().unwrap();
                     let (free, _) = ctx.mem_get_info().unwrap();
                     left = free;
                     if free <= 26 << 20 {
                         break;
                     }
-                    hog.push(
-                        ctx.default_stream()
-                            .alloc_zeros::<u8>(free - (24 << 20))
-                            .unwrap_or_else(|e| {
-                                panic!("taking {free} bytes of device memory: {e}")
-                            }),
-                    );
+                    let mut want = free - (24 << 20);
+                    loop {
+                        match ctx.default_stream().alloc_zeros::<u8>(want) {
+                            Ok(b) => {
+                                hog.push(b);
+                                break;
+                            }
+                            Err(e)
+                                if e.0 == sys::CUresult::CUDA_ERROR_OUT_OF_MEMORY
+                                    && want > 1 << 20 =>
+                            {
+                                want /= 2;
+                            }
+                            Err(e) => panic!("taking {want} of {free} free bytes: {e}"),
+                        }
+                    }
                 }
             }
             let mut out = Vec::new();
