@@ -413,6 +413,49 @@ fn vti_written_by_vtk_round_trips() {
     );
 }
 
+/// TIFF stacks written by tifffile (crates/volt-brick/testdata/tiff/make.py): "count"
+/// (7·i mod 65536, u16) over 40×30×24 in several bricks and levels, LZW with a predictor and
+/// uncompressed; a folder of slices; an OME-TIFF time step.
+#[test]
+fn tiff_stacks_and_folders_round_trip() {
+    let count = |n: usize, add: u16| -> Vec<u8> {
+        (0..n)
+            .flat_map(|i| ((7 * i % 65536) as u16 + add).to_le_bytes())
+            .collect()
+    };
+    let fixtures = Path::new(env!("CARGO_MANIFEST_DIR")).join("crates/volt-brick/testdata/tiff");
+    for name in ["stack-lzw.tif", "stack-plain.tif"] {
+        round_trip(&fixtures.join(name), &[], "16", &count(40 * 30 * 24, 0));
+    }
+    round_trip(&fixtures.join("series"), &[], "8", &count(7 * 5 * 11, 0));
+    round_trip(
+        &fixtures.join("ome-u16.ome.tif"),
+        &["--time", "1"],
+        "8",
+        &count(7 * 5 * 4, 1000),
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("v.volt");
+    let e = brick_err(&[
+        "ingest",
+        s(&fixtures.join("ome-u16.ome.tif")),
+        "-o",
+        s(&out),
+    ]);
+    assert!(e.contains("2 time steps") && e.contains("--time"), "{e}");
+    assert!(!out.exists());
+    brick_ok(&[
+        "ingest",
+        s(&fixtures.join("imagej-f32.tif")),
+        "-o",
+        s(&out),
+        "--progress",
+        "never",
+    ]);
+    let info = String::from_utf8_lossy(&brick_ok(&["info", s(&out)]).stdout).into_owned();
+    assert!(info.contains("spacing     [0.5, 1.0, 2.5]"), "{info}");
+}
+
 #[test]
 fn legacy_vtk_from_its_header_and_with_flags() {
     let p = data("vtk_ironprot/ironProt.vtk");

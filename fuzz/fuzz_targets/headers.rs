@@ -1,5 +1,5 @@
 //! Opens arbitrary bytes as a volt-brick input file (NRRD, MetaImage, legacy VTK, VTK XML image
-//! data or raw, chosen by the first byte, which also sets `--time` or a raw file's dims from its name) and,
+//! data, TIFF or raw, chosen by the first byte, which also sets `--time` or a raw file's dims from its name) and,
 //! when that succeeds, reads the volume's first and last layers. Nothing may panic, abort, overflow, or allocate past the RSS limit: every header
 //! problem must be an `InputError`.
 //!
@@ -30,15 +30,20 @@ fuzz_target!(|data: &[u8]| {
     let Some((&kind, body)) = data.split_first() else {
         return;
     };
-    // Bit 7: VTK XML image data (kind bytes below 128 keep the mapping of the first seeds).
-    let ext = if kind & 0x80 != 0 {
+    // Bit 7: VTK XML image data, with bit 6 TIFF (kind bytes below 128 keep the mapping of
+    // the first seeds).
+    let ext = if kind & 0xc0 == 0xc0 {
+        "tif"
+    } else if kind & 0x80 != 0 {
         "vti"
     } else {
         ["nrrd", "nhdr", "mhd", "mha", "vtk", "raw"][kind as usize % 6]
     };
     // Bit 3 of the kind byte: --time (a step from bits 4–6); for raw, dims and type from an
     // Open SciVis name instead of the flags.
-    let time = (kind & 0x08 != 0).then_some(u64::from((kind >> 4) & 7));
+    // (TIFF: bits 4–5, bit 6 being its own)
+    let step_bits = if ext == "tif" { 3 } else { 7 };
+    let time = (kind & 0x08 != 0).then_some(u64::from((kind >> 4) & step_bits));
     let name = if ext == "raw" && time.is_some() {
         "input_2x3x2_uint16.raw".to_string()
     } else {

@@ -8,13 +8,14 @@ use volt_format::DType;
 
 use super::common::{parse_triple, run_ingest, BrickArgs};
 
-/// Brick a raw, NRRD, MetaImage, VTK (legacy or XML image data) or NetCDF volume into a .volt
-/// file.
+/// Brick a raw, NRRD, MetaImage, VTK (legacy or XML image data), TIFF or NetCDF volume into a
+/// .volt file.
 #[derive(clap::Args, Debug)]
 pub struct Ingest {
     /// Input volume: raw (describe it with --dims/--dtype), .nrrd, .nhdr, .mhd, .vtk
     /// (STRUCTURED_POINTS), .vti (VTK XML image data), .pvti (its parallel pieces, read as one
-    /// volume) or .nc (NetCDF).
+    /// volume), .tif/.tiff (a stack: every page a z layer; ImageJ, OME-TIFF, BigTIFF), a folder
+    /// of .tif slices (natural name order) or .nc (NetCDF).
     pub input: PathBuf,
     /// Output .volt file.
     #[arg(short, long)]
@@ -57,7 +58,7 @@ pub struct NetcdfArgs {
     #[arg(long)]
     pub var: Option<String>,
     /// Index along the time dimension (NetCDF); along the last axis of a 4-D NRRD or
-    /// MetaImage; of a raw file holding several volumes one after another (time steps,
+    /// MetaImage; the time step of an ImageJ or OME-TIFF stack; of a raw file holding several volumes one after another (time steps,
     /// direct-access Fortran records without markers), which one (from 0).
     #[arg(long)]
     pub time: Option<u64>,

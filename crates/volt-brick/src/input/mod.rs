@@ -23,6 +23,9 @@
 //!   base64 or ASCII, uncompressed or zlib-compressed (`vti.rs`); `.pvti` (`<VTKFile
 //!   type="PImageData">`): the pieces of a parallel image, each a `.vti`, read as one volume
 //!   (`pvti.rs`);
+//! * `.tif` / `.tiff` (and `.btf`, `.tf8`), or a file starting like a TIFF or BigTIFF, and
+//!   folders of such files: TIFF stacks, every page (or every file of a folder, in natural
+//!   order of the names) a z layer, with ImageJ and OME-TIFF metadata (`tiff.rs`);
 //! * `.nc` / `.nc4` / `.cdf`, or a file with a NetCDF-3 or HDF5 signature: NetCDF, see
 //!   [`netcdf`] (options in [`NetcdfOptions`], through [`open_netcdf`]);
 //! * anything else is headerless raw, described entirely by [`Overrides`] (`--dims` and
@@ -64,6 +67,7 @@ mod raw;
 mod stream;
 #[cfg(test)]
 mod tests;
+mod tiff;
 mod vti;
 mod vtk;
 
@@ -371,16 +375,16 @@ pub fn open_with(
     // Sizes are checked against the dims and inputs read in slabs from offsets, so only a
     // regular file will do; a directory or pipe would otherwise give a puzzling size mismatch.
     if let Ok(m) = std::fs::metadata(path) {
+        // a folder of TIFF slices (tiff.rs says why any other folder is refused)
+        if m.is_dir() {
+            return tiff::open(path, ov);
+        }
         if !m.is_file() {
             return Err(InputError::Invalid {
                 path: path.to_path_buf(),
-                message: if m.is_dir() {
-                    "is a directory, not a volume file".into()
-                } else {
-                    "is not a regular file (a pipe, device or socket): the input is read by \
-                     offset, so write it to a file first"
-                        .into()
-                },
+                message: "is not a regular file (a pipe, device or socket): the input is read \
+                          by offset, so write it to a file first"
+                    .into(),
             });
         }
     }
@@ -401,6 +405,7 @@ pub fn open_with(
             vti::Parsed::Parallel(spec) => return pvti::open(path, spec, ov, opts),
         },
         Format::Raw => raw::parse(path, ov)?,
+        Format::Tiff => return tiff::open(path, ov),
         Format::Netcdf => return netcdf::open(path, ov, &NetcdfOptions::default()),
     };
     layout::build(layout, opts)
@@ -413,6 +418,7 @@ enum Format {
     MetaImage,
     Vtk,
     Vti,
+    Tiff,
     Netcdf,
 }
 
@@ -444,6 +450,7 @@ fn detect(path: &Path) -> Format {
         Some("mhd" | "mha") => return Format::MetaImage,
         Some("vtk") => return Format::Vtk,
         Some("vti" | "pvti") => return Format::Vti,
+        Some(e) if tiff::has_extension(e) => return Format::Tiff,
         _ => {}
     }
     if netcdf::is_netcdf(path) {
@@ -463,6 +470,10 @@ fn detect(path: &Path) -> Format {
             }
             if vti::has_magic(&magic) {
                 return Format::Vti;
+            }
+            // (not for `.raw`: four voxels may spell a TIFF's first bytes)
+            if tiff::has_magic(&magic) && ext.as_deref() != Some("raw") {
+                return Format::Tiff;
             }
         }
     }

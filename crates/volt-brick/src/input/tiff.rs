@@ -1,0 +1,1813 @@
+//! TIFF stacks, the way microscopes, Fiji/ImageJ, tifffile and OME write them: every page of
+//! a multi-page TIFF (classic or BigTIFF, either byte order) is one z layer; or a folder of
+//! TIFF files, one slice (or a few pages) each, in natural order of their names (`slice_2`
+//! before `slice_10`).
+//!
+//! Pages are single-sample greyscale (u8, u16, i16, u32, f32, f64), in strips or tiles,
+//! uncompressed, LZW, Deflate, PackBits or zstd, with or without a predictor (horizontal
+//! differencing, or the floating-point byte planes). Uncompressed pages are read in place
+//! (positioned reads of the rows asked for; a stack whose pages lie one after another in one
+//! file can be mapped as it is); compressed chunks are decoded row by row, so no page or strip
+//! is ever held whole.
+//!
+//! Metadata:
+//! * ImageJ (`ImageJ=` description): `images`, `slices`, `frames` (pick one with `--time`),
+//!   `channels` (refused: one value per voxel), `spacing` (z) with `XResolution`/
+//!   `YResolution` (pixels per unit, x and y). Stacks over 4 GiB, which ImageJ writes with
+//!   only the first page's IFD and the data of all `images` one after another, are read so.
+//! * OME-TIFF (OME-XML description): the first `Pixels` element's `SizeZ`, `SizeC` (1 only),
+//!   `SizeT` (`--time`), `DimensionOrder` and `PhysicalSizeX/Y/Z`; the planes in this file's
+//!   IFDs from the first.
+//! * Plain TIFF: no spacing (its resolution tags are print resolution, usually 72 dpi); pages
+//!   flagged as reduced-resolution copies or masks (`NewSubfileType`) are skipped.
+//!
+//! Everything is checked before it is used: IFD chains that loop, tables and chunks outside
+//! the file, pages of another shape or type than the first (named by number), and chunks that
+//! decode to fewer bytes than their rows.
+
+use std::collections::HashSet;
+use std::fs::File;
+use std::io::{self, BufRead, BufReader, Read};
+use std::ops::Range;
+use std::os::unix::fs::FileExt;
+use std::path::{Path, PathBuf};
+
+use rayon::prelude::*;
+
+use super::{
+    check_box, layout, to_native, DType, Endian, InputError, Overrides, VolumeDesc, VolumeSource,
+};
+
+/// Pages a volume may have (a z layer each), over all files of a series.
+pub(crate) const MAX_PAGES: usize = 1 << 22;
+/// Entries one IFD may have (real files have a few dozen).
+const MAX_TAGS: u64 = 4096;
+/// Strips or tiles one page may have; their table is read whole when the page is read.
+const MAX_CHUNKS: u64 = 1 << 22;
+/// Longest image description read (OME-XML of a large acquisition runs to a few MB).
+const MAX_DESCRIPTION: u64 = 16 << 20;
+/// Bytes read from a compressed chunk at a time.
+const CHUNK_BUFFER: usize = 64 * 1024;
+/// Pages whose chunk tables are compared at open to find a stack laid out in one piece
+/// (beyond that the stack is read page by page, which is as fast, only not mappable).
+const CONTIGUITY_CHECK_PAGES: usize = 1 << 16;
+
+/// File extensions read as TIFF.
+pub(crate) fn has_extension(ext: &str) -> bool {
+    matches!(ext, "tif" | "tiff" | "btf" | "tf8" | "tf2")
+}
+
+/// Whether `b` starts like a TIFF (classic `II*\0`/`MM\0*` or BigTIFF `II+\0`/`MM\0+`).
+pub(crate) fn has_magic(b: &[u8]) -> bool {
+    matches!(b.get(..4), Some(b"II*\0" | b"MM\0*" | b"II+\0" | b"MM\0+"))
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Compression {
+    None,
+    Lzw,
+    Deflate,
+    PackBits,
+    Zstd,
+}
+
+impl Compression {
+    fn name(self) -> &'static str {
+        match self {
+            Compression::None => "uncompressed",
+            Compression::Lzw => "LZW",
+            Compression::Deflate => "Deflate",
+            Compression::PackBits => "PackBits",
+            Compression::Zstd => "zstd",
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Predictor {
+    None,
+    /// Each sample stored as the difference to its left neighbour (integers, wrapping).
+    Horizontal,
+    /// A row's values split into byte planes (most significant first), each differenced.
+    Float,
+}
+
+/// One IFD entry as stored: the value field holds the value itself when it fits.
+#[derive(Clone, Copy, Debug)]
+struct Entry {
+    tag: u16,
+    kind: u16,
+    count: u64,
+    value: [u8; 8],
+}
+
+/// One TIFF file of the volume.
+#[derive(Clone, Debug)]
+struct TiffFile {
+    path: PathBuf,
+    size: u64,
+    little: bool,
+    big: bool,
+}
+
+/// Where a page's chunks lie.
+#[derive(Clone, Copy, Debug)]
+enum Table {
+    /// As the IFD lists them (byte counts may be absent for uncompressed strips).
+    Tags {
+        offsets: Entry,
+        counts: Option<Entry>,
+    },
+    /// One chunk of the whole page at this offset: a page of an ImageJ stack beyond 4 GiB,
+    /// which lists only the first page.
+    Contiguous(u64),
+}
+
+/// One z layer.
+#[derive(Clone, Debug)]
+struct Page {
+    file: usize,
+    /// Its place in its file (from 0) and its IFD's offset: named in errors.
+    number: u64,
+    ifd: u64,
+    width: u64,
+    height: u64,
+    dtype: DType,
+    compression: Compression,
+    predictor: Predictor,
+    /// Chunk width and height: strips are the page's width, `RowsPerStrip` high.
+    chunk: [u64; 2],
+    tiled: bool,
+    table: Table,
+}
+
+impl Page {
+    fn chunks_across(&self) -> u64 {
+        self.width.div_ceil(self.chunk[0])
+    }
+    fn chunk_count(&self) -> u64 {
+        self.chunks_across() * self.height.div_ceil(self.chunk[1])
+    }
+    /// Byte order of the samples once decoded: the floating-point predictor's byte planes are
+    /// most significant first whatever the file's order.
+    fn endian(&self, f: &TiffFile) -> Endian {
+        if self.predictor == Predictor::Float || !f.little {
+            Endian::Big
+        } else {
+            Endian::Little
+        }
+    }
+}
+
+/// What a description says about the pages.
+#[derive(Clone, Debug, Default)]
+struct Meta {
+    /// `"ImageJ"` or `"OME-TIFF"`, if either.
+    kind: Option<&'static str>,
+    /// Planes the description counts, and how page numbers step along z, channel and time.
+    images: Option<u64>,
+    sizes: [u64; 3],
+    strides: [u64; 3],
+    spacing: Option<[f64; 3]>,
+    notes: Vec<String>,
+}
+
+/// Reads one file's header and IFD chain.
+struct Scan<'a> {
+    f: &'a File,
+    info: &'a TiffFile,
+}
+
+impl Scan<'_> {
+    fn bad(&self, message: String) -> InputError {
+        InputError::Invalid {
+            path: self.info.path.clone(),
+            message,
+        }
+    }
+
+    fn read(&self, off: u64, buf: &mut [u8]) -> Result<(), InputError> {
+        let end = off.checked_add(buf.len() as u64);
+        if end.is_none_or(|e| e > self.info.size) {
+            return Err(self.bad(format!(
+                "{} bytes at offset {off} lie past the end of the file ({} bytes): truncated?",
+                buf.len(),
+                self.info.size
+            )));
+        }
+        self.f
+            .read_exact_at(buf, off)
+            .map_err(|e| io_error(&self.info.path, off, buf.len(), e))
+    }
+
+    fn u16(&self, b: &[u8]) -> u16 {
+        let a = [b[0], b[1]];
+        if self.info.little {
+            u16::from_le_bytes(a)
+        } else {
+            u16::from_be_bytes(a)
+        }
+    }
+    fn u32(&self, b: &[u8]) -> u32 {
+        let a = [b[0], b[1], b[2], b[3]];
+        if self.info.little {
+            u32::from_le_bytes(a)
+        } else {
+            u32::from_be_bytes(a)
+        }
+    }
+    fn u64(&self, b: &[u8]) -> u64 {
+        let a: [u8; 8] = b[..8].try_into().unwrap_or([0; 8]);
+        if self.info.little {
+            u64::from_le_bytes(a)
+        } else {
+            u64::from_be_bytes(a)
+        }
+    }
+    fn offset_size(&self) -> usize {
+        if self.info.big {
+            8
+        } else {
+            4
+        }
+    }
+    fn offset(&self, b: &[u8]) -> u64 {
+        if self.info.big {
+            self.u64(b)
+        } else {
+            u64::from(self.u32(b))
+        }
+    }
+
+    /// Reads the header into `info` (byte order, BigTIFF); returns the first IFD's offset.
+    fn header(f: &File, info: &mut TiffFile) -> Result<u64, InputError> {
+        let mut b = [0u8; 16];
+        let n = info.size.min(16) as usize;
+        f.read_exact_at(&mut b[..n], 0)
+            .map_err(|e| io_error(&info.path, 0, n, e))?;
+        let bad = |path: &Path, message: String| InputError::Invalid {
+            path: path.to_path_buf(),
+            message,
+        };
+        info.little = match &b[..2] {
+            b"II" => true,
+            b"MM" => false,
+            _ => {
+                return Err(bad(
+                    &info.path,
+                    "not a TIFF file (it does not start with II or MM)".into(),
+                ))
+            }
+        };
+        let s = Scan { f, info: &*info };
+        let (version, v4, v6) = (s.u16(&b[2..4]), s.u16(&b[4..6]), s.u16(&b[6..8]));
+        let (first32, first64) = (u64::from(s.u32(&b[4..8])), s.u64(&b[8..16]));
+        match (version, n) {
+            (42, 8..) => Ok(first32),
+            (43, 16) if v4 == 8 && v6 == 0 => {
+                info.big = true;
+                Ok(first64)
+            }
+            (42 | 43, _) => Err(bad(
+                &info.path,
+                format!("TIFF header cut short ({} bytes)", info.size),
+            )),
+            (m, _) => Err(bad(
+                &info.path,
+                format!("not a TIFF file (version {m}; 42 is TIFF, 43 BigTIFF)"),
+            )),
+        }
+    }
+
+    /// The entries of the IFD at `at` and the offset of the next (0: none).
+    fn ifd(&self, at: u64) -> Result<(Vec<Entry>, u64), InputError> {
+        let (count_len, entry_len) = if self.info.big { (8, 20) } else { (2, 12) };
+        let mut c = [0u8; 8];
+        self.read(at, &mut c[..count_len])?;
+        let n = if self.info.big {
+            self.u64(&c)
+        } else {
+            u64::from(self.u16(&c))
+        };
+        if n > MAX_TAGS {
+            return Err(self.bad(format!(
+                "the IFD at byte {at} has {n} entries (more than {MAX_TAGS}: not an IFD)"
+            )));
+        }
+        let len = n as usize * entry_len + self.offset_size();
+        let mut b = vec![0u8; len];
+        self.read(at + count_len as u64, &mut b)?;
+        let mut entries = Vec::with_capacity(n as usize);
+        for e in b[..n as usize * entry_len].chunks_exact(entry_len) {
+            let (count, value) = if self.info.big {
+                (self.u64(&e[4..12]), &e[12..20])
+            } else {
+                (u64::from(self.u32(&e[4..8])), &e[8..12])
+            };
+            let mut v = [0u8; 8];
+            v[..value.len()].copy_from_slice(value);
+            entries.push(Entry {
+                tag: self.u16(&e[0..2]),
+                kind: self.u16(&e[2..4]),
+                count,
+                value: v,
+            });
+        }
+        Ok((entries, self.offset(&b[n as usize * entry_len..])))
+    }
+
+    /// The bytes of an entry's values (in the value field when they fit, else at its offset),
+    /// at most `cap` of them.
+    fn bytes(&self, e: &Entry, cap: u64) -> Result<Vec<u8>, InputError> {
+        let size = type_size(e.kind)
+            .ok_or_else(|| self.bad(format!("tag {} has unknown field type {}", e.tag, e.kind)))?;
+        let len = e
+            .count
+            .checked_mul(size)
+            .filter(|&l| l <= cap)
+            .ok_or_else(|| {
+                self.bad(format!(
+                    "tag {} has {} values: more than this reader reads",
+                    e.tag, e.count
+                ))
+            })?;
+        if len <= self.offset_size() as u64 {
+            return Ok(e.value[..len as usize].to_vec());
+        }
+        let mut b = vec![0u8; len as usize];
+        self.read(self.offset(&e.value), &mut b)?;
+        Ok(b)
+    }
+
+    /// An entry's values as unsigned integers (BYTE, SHORT, LONG, LONG8 and the IFD types).
+    fn ints(&self, e: &Entry, cap: u64) -> Result<Vec<u64>, InputError> {
+        let size = match e.kind {
+            1 | 7 => 1,
+            3 => 2,
+            4 | 13 => 4,
+            16 | 18 => 8,
+            k => {
+                return Err(self.bad(format!(
+                    "tag {} has field type {k}, not an unsigned integer",
+                    e.tag
+                )))
+            }
+        };
+        let b = self.bytes(e, cap.saturating_mul(size))?;
+        Ok(b.chunks_exact(size as usize)
+            .map(|c| match size {
+                1 => u64::from(c[0]),
+                2 => u64::from(self.u16(c)),
+                4 => u64::from(self.u32(c)),
+                _ => self.u64(c),
+            })
+            .collect())
+    }
+
+    /// A single integer (every value of a per-sample tag must agree).
+    fn int(&self, e: &Entry) -> Result<u64, InputError> {
+        let v = self.ints(e, 64)?;
+        match v.split_first() {
+            Some((&a, rest)) if rest.iter().all(|&b| b == a) => Ok(a),
+            Some(_) => Err(self.bad(format!("tag {} differs between samples: {v:?}", e.tag))),
+            None => Err(self.bad(format!("tag {} has no value", e.tag))),
+        }
+    }
+
+    /// A RATIONAL (or FLOAT/DOUBLE) as f64.
+    fn real(&self, e: &Entry) -> Result<f64, InputError> {
+        let b = self.bytes(e, 64)?;
+        Ok(match (e.kind, b.len()) {
+            (5, 8..) => {
+                let (n, d) = (self.u32(&b[0..4]), self.u32(&b[4..8]));
+                f64::from(n) / f64::from(d)
+            }
+            (11, 4..) => f64::from(f32::from_bits(self.u32(&b))),
+            (12, 8..) => f64::from_bits(self.u64(&b)),
+            _ => f64::NAN,
+        })
+    }
+
+    fn text(&self, e: &Entry) -> Result<String, InputError> {
+        let b = self.bytes(e, MAX_DESCRIPTION)?;
+        let end = b.iter().position(|&c| c == 0).unwrap_or(b.len());
+        Ok(String::from_utf8_lossy(&b[..end]).into_owned())
+    }
+}
+
+fn type_size(kind: u16) -> Option<u64> {
+    Some(match kind {
+        1 | 2 | 6 | 7 => 1,
+        3 | 8 => 2,
+        4 | 9 | 11 | 13 => 4,
+        5 | 10 | 12 | 16 | 17 | 18 => 8,
+        _ => return None,
+    })
+}
+
+fn io_error(path: &Path, offset: u64, len: usize, e: io::Error) -> InputError {
+    if e.kind() == io::ErrorKind::UnexpectedEof {
+        InputError::Truncated {
+            path: path.to_path_buf(),
+            offset,
+            len,
+        }
+    } else {
+        InputError::Io {
+            path: path.to_path_buf(),
+            action: "cannot read",
+            source: e,
+        }
+    }
+}
+
+const NEW_SUBFILE_TYPE: u16 = 254;
+const WIDTH: u16 = 256;
+const HEIGHT: u16 = 257;
+const BITS: u16 = 258;
+const COMPRESSION: u16 = 259;
+const PHOTOMETRIC: u16 = 262;
+const DESCRIPTION: u16 = 270;
+const STRIP_OFFSETS: u16 = 273;
+const SAMPLES: u16 = 277;
+const ROWS_PER_STRIP: u16 = 278;
+const STRIP_COUNTS: u16 = 279;
+const X_RESOLUTION: u16 = 282;
+const Y_RESOLUTION: u16 = 283;
+const PREDICTOR: u16 = 317;
+const TILE_WIDTH: u16 = 322;
+const TILE_HEIGHT: u16 = 323;
+const TILE_OFFSETS: u16 = 324;
+const TILE_COUNTS: u16 = 325;
+const SAMPLE_FORMAT: u16 = 339;
+
+/// What one IFD describes, or why it is skipped.
+enum Described {
+    Page(Page),
+    /// A reduced-resolution copy or a mask.
+    Skipped,
+}
+
+/// A file's pages and the first page's description and resolution.
+struct Scanned {
+    pages: Vec<Page>,
+    notes: Vec<String>,
+    skipped: u64,
+    description: Option<String>,
+    resolution: [Option<f64>; 2],
+}
+
+fn scan_file(info: &mut TiffFile, index: usize, budget: usize) -> Result<Scanned, InputError> {
+    let f = File::open(&info.path).map_err(|source| InputError::Io {
+        path: info.path.clone(),
+        action: "cannot open",
+        source,
+    })?;
+    let first = Scan::header(&f, info)?;
+    let s = Scan {
+        f: &f,
+        info: &*info,
+    };
+    let mut out = Scanned {
+        pages: Vec::new(),
+        notes: Vec::new(),
+        skipped: 0,
+        description: None,
+        resolution: [None; 2],
+    };
+    let mut seen = HashSet::new();
+    let (mut at, mut number) = (first, 0u64);
+    while at != 0 {
+        if !seen.insert(at) {
+            return Err(s.bad(format!(
+                "the IFD chain loops back to byte {at} after {number} pages"
+            )));
+        }
+        if out.pages.len() >= budget {
+            return Err(s.bad(format!(
+                "more than {MAX_PAGES} pages: more than this reader takes as z layers"
+            )));
+        }
+        let (entries, next) = s.ifd(at)?;
+        let get = |tag| entries.iter().find(|e| e.tag == tag);
+        if number == 0 {
+            match get(DESCRIPTION) {
+                // (type sizes of ASCII and UNDEFINED are 1: the count is the length)
+                Some(e) if e.count > MAX_DESCRIPTION => out.notes.push(format!(
+                    "its image description ({} bytes) is longer than the {} MiB read: \
+                     ImageJ/OME metadata not used",
+                    e.count,
+                    MAX_DESCRIPTION >> 20
+                )),
+                Some(e) => out.description = Some(s.text(e)?),
+                None => {}
+            }
+            for (k, tag) in [X_RESOLUTION, Y_RESOLUTION].into_iter().enumerate() {
+                if let Some(e) = get(tag) {
+                    out.resolution[k] = Some(s.real(e)?).filter(|r| r.is_finite() && *r > 0.0);
+                }
+            }
+        }
+        let page = describe(&s, &entries, index, number, at).map_err(|e| match e {
+            InputError::Invalid { path, message } => InputError::Invalid {
+                path,
+                message: format!("page {number} (IFD at byte {at}): {message}"),
+            },
+            InputError::Unsupported { path, message } => InputError::Unsupported {
+                path,
+                message: format!("page {number}: {message}"),
+            },
+            e => e,
+        })?;
+        match page {
+            Described::Page(p) => out.pages.push(p),
+            Described::Skipped => out.skipped += 1,
+        }
+        at = next;
+        number += 1;
+    }
+    if out.pages.is_empty() {
+        return Err(s.bad(if number == 0 {
+            "the TIFF file has no pages".into()
+        } else {
+            format!("none of its {number} pages is a full-resolution image")
+        }));
+    }
+    Ok(out)
+}
+
+fn describe(
+    s: &Scan<'_>,
+    entries: &[Entry],
+    file: usize,
+    number: u64,
+    ifd: u64,
+) -> Result<Described, InputError> {
+    let get = |tag| entries.iter().find(|e| e.tag == tag);
+    let int_or = |tag, default| get(tag).map_or(Ok(default), |e| s.int(e));
+    let need = |tag, name: &str| get(tag).ok_or_else(|| s.bad(format!("no {name} tag")));
+    // bit 0: a reduced-resolution copy (a thumbnail or a pyramid level); bit 2: a mask
+    if int_or(NEW_SUBFILE_TYPE, 0)? & 0b101 != 0 {
+        return Ok(Described::Skipped);
+    }
+    let unsupported = |m: String| InputError::Unsupported {
+        path: s.info.path.clone(),
+        message: m,
+    };
+    let width = s.int(need(WIDTH, "ImageWidth")?)?;
+    let height = s.int(need(HEIGHT, "ImageLength")?)?;
+    if width == 0 || height == 0 || width > u64::from(u32::MAX) || height > u64::from(u32::MAX) {
+        return Err(s.bad(format!("page size {width}×{height}")));
+    }
+    let samples = int_or(SAMPLES, 1)?;
+    match int_or(PHOTOMETRIC, 1)? {
+        0 | 1 => {}
+        3 => {
+            return Err(unsupported(
+                "a palette (indexed colour) image: volt reads one measured value per voxel".into(),
+            ))
+        }
+        4 => return Ok(Described::Skipped),
+        2 if samples >= 3 => {}
+        p => {
+            return Err(unsupported(format!(
+            "photometric interpretation {p} (colour): volt reads greyscale (one value per voxel)"
+        )))
+        }
+    }
+    if samples != 1 {
+        return Err(unsupported(format!(
+            "{samples} samples per pixel (RGB or channels interleaved): volt reads one value per \
+             voxel; split the channels first (Fiji: Image › Color › Split Channels)"
+        )));
+    }
+    let bits = int_or(BITS, 1)?;
+    let format = int_or(SAMPLE_FORMAT, 1)?;
+    let dtype = match (bits, format) {
+        (8, 1) => DType::U8,
+        (16, 1) => DType::U16,
+        (16, 2) => DType::I16,
+        (32, 1) => DType::U32,
+        (32, 3) => DType::F32,
+        (64, 3) => DType::F64,
+        _ => {
+            let kind = match format {
+                1 => "uint",
+                2 => "int",
+                3 => "float",
+                _ => "sample format ",
+            };
+            return Err(InputError::UnsupportedType {
+                path: s.info.path.clone(),
+                name: if matches!(format, 1..=3) {
+                    format!("{kind}{bits} (page {number})")
+                } else {
+                    format!("{bits}-bit samples of sample format {format} (page {number})")
+                },
+                line: None,
+                supported: "uint8, uint16, int16, uint32, float32, float64",
+            });
+        }
+    };
+    let compression = match int_or(COMPRESSION, 1)? {
+        1 => Compression::None,
+        5 => Compression::Lzw,
+        8 | 32946 => Compression::Deflate,
+        32773 => Compression::PackBits,
+        50000 => Compression::Zstd,
+        c => {
+            let name = match c {
+                2 => " (CCITT RLE)",
+                3 => " (CCITT Group 3)",
+                4 => " (CCITT Group 4)",
+                6 => " (old-style JPEG)",
+                7 => " (JPEG)",
+                33003 | 33005 | 34712 => " (JPEG 2000)",
+                34887 => " (LERC)",
+                34925 => " (LZMA)",
+                50001 => " (WebP)",
+                50002 => " (JPEG XL)",
+                _ => "",
+            };
+            return Err(unsupported(format!(
+                "compression {c}{name}; volt reads uncompressed, LZW, Deflate, PackBits and zstd \
+                 TIFF (tifffile or ImageMagick can convert)"
+            )));
+        }
+    };
+    let predictor = match int_or(PREDICTOR, 1)? {
+        1 => Predictor::None,
+        2 if format != 3 => Predictor::Horizontal,
+        3 if format == 3 => Predictor::Float,
+        p => return Err(s.bad(format!("predictor {p} does not apply to {dtype} samples"))),
+    };
+    let tiled = get(TILE_WIDTH).is_some() || get(TILE_OFFSETS).is_some();
+    let (chunk, offsets, counts) = if tiled {
+        let tw = s.int(need(TILE_WIDTH, "TileWidth")?)?;
+        let th = s.int(need(TILE_HEIGHT, "TileLength")?)?;
+        if tw == 0 || th == 0 || tw > 1 << 20 || th > 1 << 20 {
+            return Err(s.bad(format!("tile size {tw}×{th}")));
+        }
+        (
+            [tw, th],
+            need(TILE_OFFSETS, "TileOffsets")?,
+            get(TILE_COUNTS),
+        )
+    } else {
+        let rows = int_or(ROWS_PER_STRIP, u64::from(u32::MAX))?;
+        if rows == 0 {
+            return Err(s.bad("RowsPerStrip is 0".into()));
+        }
+        (
+            [width, rows.min(height)],
+            need(STRIP_OFFSETS, "StripOffsets")?,
+            get(STRIP_COUNTS),
+        )
+    };
+    let page = Page {
+        file,
+        number,
+        ifd,
+        width,
+        height,
+        dtype,
+        compression,
+        predictor,
+        chunk,
+        tiled,
+        table: Table::Tags {
+            offsets: *offsets,
+            counts: counts.copied(),
+        },
+    };
+    let n = page.chunk_count();
+    let what = if tiled { "tiles" } else { "strips" };
+    if n > MAX_CHUNKS {
+        return Err(s.bad(format!(
+            "{n} {what}: more than the {MAX_CHUNKS} this reader takes"
+        )));
+    }
+    for e in std::iter::once(offsets).chain(counts) {
+        if e.count != n {
+            return Err(s.bad(format!(
+                "tag {} lists {} {what}; a {width}×{height} page in {}×{} chunks has {n}",
+                e.tag, e.count, chunk[0], chunk[1]
+            )));
+        }
+    }
+    if counts.is_none() && compression != Compression::None {
+        return Err(s.bad(format!(
+            "no byte counts for its {} {what}",
+            compression.name()
+        )));
+    }
+    Ok(Described::Page(page))
+}
+
+/// The chunk table of `page`: offsets and byte counts.
+fn load_table(s: &Scan<'_>, page: &Page) -> Result<(Vec<u64>, Vec<u64>), InputError> {
+    let row = page.chunk[0] * page.dtype.size() as u64;
+    let full = row * page.chunk[1];
+    match page.table {
+        Table::Contiguous(at) => Ok((vec![at], vec![full])),
+        Table::Tags { offsets, counts } => {
+            let o = s.ints(&offsets, MAX_CHUNKS)?;
+            let c = match counts {
+                Some(c) => s.ints(&c, MAX_CHUNKS)?,
+                // uncompressed chunks without byte counts: each holds its rows (tiles are
+                // padded to their full size)
+                None if page.tiled => vec![full; o.len()],
+                None => (0..o.len() as u64)
+                    .map(|k| row * page.chunk[1].min(page.height.saturating_sub(k * page.chunk[1])))
+                    .collect(),
+            };
+            Ok((o, c))
+        }
+    }
+}
+
+/// Natural order of names: runs of digits compare by value (`slice_2` before `slice_10`).
+fn natural_cmp(a: &str, b: &str) -> std::cmp::Ordering {
+    fn runs(s: &str) -> Vec<(bool, &str)> {
+        let mut out = Vec::new();
+        let mut start = 0;
+        let bytes = s.as_bytes();
+        for i in 1..=bytes.len() {
+            if i == bytes.len() || bytes[i].is_ascii_digit() != bytes[start].is_ascii_digit() {
+                out.push((bytes[start].is_ascii_digit(), &s[start..i]));
+                start = i;
+            }
+        }
+        out
+    }
+    let (ra, rb) = (runs(a), runs(b));
+    for ((da, sa), (db, sb)) in ra.iter().zip(rb.iter()) {
+        let o = if *da && *db {
+            let (ta, tb) = (sa.trim_start_matches('0'), sb.trim_start_matches('0'));
+            ta.len()
+                .cmp(&tb.len())
+                .then(ta.cmp(tb))
+                .then(sa.len().cmp(&sb.len()))
+        } else {
+            sa.cmp(sb)
+        };
+        if o.is_ne() {
+            return o;
+        }
+    }
+    ra.len().cmp(&rb.len()).then(a.cmp(b))
+}
+
+/// The `key=value` lines of an ImageJ description.
+fn imagej_value<'a>(d: &'a str, key: &str) -> Option<&'a str> {
+    d.lines()
+        .filter_map(|l| l.split_once('='))
+        .find(|(k, _)| k.trim() == key)
+        .map(|(_, v)| v.trim())
+}
+
+/// An XML element's attribute (`name="value"` or with single quotes).
+fn xml_attr<'a>(elem: &'a str, name: &str) -> Option<&'a str> {
+    let mut rest = elem;
+    while let Some(i) = rest.find(name) {
+        let before = rest[..i].chars().next_back();
+        let after = &rest[i + name.len()..];
+        let after = after.trim_start();
+        if before.is_some_and(char::is_whitespace) {
+            if let Some(v) = after.strip_prefix('=') {
+                let v = v.trim_start();
+                if let Some(q) = v.chars().next().filter(|c| *c == '"' || *c == '\'') {
+                    let v = &v[1..];
+                    return v.find(q).map(|e| &v[..e]);
+                }
+            }
+        }
+        rest = &rest[i + name.len()..];
+    }
+    None
+}
+
+/// The first `<Pixels …>` start tag of an OME-XML document (any namespace prefix).
+fn ome_pixels(d: &str) -> Option<&str> {
+    let mut from = 0;
+    while let Some(i) = d[from..].find("Pixels") {
+        let at = from + i;
+        let head = &d[..at];
+        let open = head.rfind('<');
+        let name_ok = open.is_some_and(|o| {
+            let name = &d[o + 1..at];
+            name.is_empty() || (name.ends_with(':') && !name.contains(char::is_whitespace))
+        });
+        let next = d[at + 6..].chars().next();
+        if name_ok && next.is_some_and(|c| c.is_whitespace() || c == '>' || c == '/') {
+            let end = d[at..].find('>').map_or(d.len(), |e| at + e);
+            return Some(&d[at..end]);
+        }
+        from = at + 6;
+    }
+    None
+}
+
+fn positive(v: Option<&str>) -> Option<f64> {
+    v.and_then(|s| s.trim().parse::<f64>().ok())
+        .filter(|v| v.is_finite() && *v > 0.0)
+}
+
+fn count(v: Option<&str>) -> Result<Option<u64>, String> {
+    v.map(|s| {
+        s.trim()
+            .parse::<u64>()
+            .ok()
+            .filter(|&n| n >= 1)
+            .ok_or_else(|| format!("{s:?} is not a positive count"))
+    })
+    .transpose()
+}
+
+/// What the first page's description says (z, channel, time planes and spacing).
+fn meta(description: Option<&str>, resolution: [Option<f64>; 2]) -> Result<Meta, String> {
+    let mut m = Meta::default();
+    let Some(d) = description else {
+        return Ok(m);
+    };
+    if d.starts_with("ImageJ=") {
+        m.kind = Some("ImageJ");
+        let key = |k| count(imagej_value(d, k)).map_err(|e| format!("ImageJ {k}={e}"));
+        let (c, t) = (key("channels")?.unwrap_or(1), key("frames")?.unwrap_or(1));
+        let images = key("images")?;
+        let z = match key("slices")? {
+            Some(z) => z,
+            None => images.map_or(1, |n| (n / c.saturating_mul(t)).max(1)),
+        };
+        m.images = images;
+        // ImageJ's hyperstack order: channel fastest, then z, then time
+        m.sizes = [z, c, t];
+        m.strides = [c, 1, c.saturating_mul(z)];
+        // Uncalibrated stacks carry a resolution of 1 (pixels per pixel) and no spacing.
+        let sz = positive(imagej_value(d, "spacing"));
+        let res = resolution.map(|r| r.filter(|&r| r != 1.0));
+        if res.iter().any(Option::is_some) || sz.is_some() {
+            let sx = resolution[0].map_or(1.0, |r| 1.0 / r);
+            let sy = resolution[1].map_or(sx, |r| 1.0 / r);
+            m.spacing = Some([sx, sy, sz.unwrap_or(1.0)]);
+            if sz.is_none() {
+                m.notes.push(
+                    "the ImageJ description gives no z spacing (spacing=): taken as 1; pass \
+                     --spacing"
+                        .into(),
+                );
+            }
+        }
+    } else if d.trim_start().starts_with('<') && d.contains("OME") {
+        let Some(p) = ome_pixels(d) else {
+            return Ok(m);
+        };
+        m.kind = Some("OME-TIFF");
+        let size = |k: &str| -> Result<u64, String> {
+            Ok(count(xml_attr(p, k))
+                .map_err(|e| format!("OME {k}={e}"))?
+                .unwrap_or(1))
+        };
+        let (z, c, t) = (size("SizeZ")?, size("SizeC")?, size("SizeT")?);
+        let order = xml_attr(p, "DimensionOrder").unwrap_or("XYZCT");
+        let rest = order
+            .strip_prefix("XY")
+            .filter(|r| r.len() == 3 && ['Z', 'C', 'T'].iter().all(|a| r.contains(*a)));
+        let Some(rest) = rest else {
+            return Err(format!(
+                "OME DimensionOrder {order:?} is not XY followed by Z, C and T"
+            ));
+        };
+        let mut stride = 1u64;
+        let sizes = [z, c, t];
+        m.sizes = sizes;
+        for a in rest.chars() {
+            let k = match a {
+                'Z' => 0,
+                'C' => 1,
+                _ => 2,
+            };
+            m.strides[k] = stride;
+            stride = stride.saturating_mul(sizes[k]);
+        }
+        m.images = Some(stride);
+        let ps =
+            ["PhysicalSizeX", "PhysicalSizeY", "PhysicalSizeZ"].map(|k| positive(xml_attr(p, k)));
+        if ps.iter().any(Option::is_some) {
+            m.spacing = Some(ps.map(|v| v.unwrap_or(1.0)));
+            for (k, v) in ps.iter().enumerate() {
+                if v.is_none() {
+                    m.notes.push(format!(
+                        "the OME-XML gives no PhysicalSize{}: taken as 1; pass --spacing",
+                        ["X", "Y", "Z"][k]
+                    ));
+                }
+            }
+        }
+        let units: Vec<&str> = [
+            "PhysicalSizeXUnit",
+            "PhysicalSizeYUnit",
+            "PhysicalSizeZUnit",
+        ]
+        .iter()
+        .map(|k| xml_attr(p, k).unwrap_or("µm"))
+        .collect();
+        if m.spacing.is_some() && units.iter().any(|u| *u != units[0]) {
+            m.notes.push(format!(
+                "the OME-XML gives the voxel size in different units per axis ({}): the numbers are used as they are",
+                units.join(", ")
+            ));
+        }
+    }
+    Ok(m)
+}
+
+/// Opens a TIFF file (every page a z layer) or, for a folder, its `.tif`/`.tiff` files in
+/// natural order of their names.
+pub(crate) fn open(path: &Path, ov: &Overrides) -> Result<Box<dyn VolumeSource>, InputError> {
+    let refuse = |message: String| InputError::Invalid {
+        path: path.to_path_buf(),
+        message,
+    };
+    let folder = path.is_dir();
+    if folder && ov.record.is_some() {
+        return Err(refuse("--time does not apply to a folder of slices".into()));
+    }
+    let mut names = Vec::new();
+    let mut ignored = 0usize;
+    if folder {
+        let list = std::fs::read_dir(path).map_err(|source| InputError::Io {
+            path: path.to_path_buf(),
+            action: "cannot list",
+            source,
+        })?;
+        for e in list {
+            let e = e.map_err(|source| InputError::Io {
+                path: path.to_path_buf(),
+                action: "cannot list",
+                source,
+            })?;
+            let p = e.path();
+            let tiff = p
+                .extension()
+                .and_then(|x| x.to_str())
+                .is_some_and(|x| has_extension(&x.to_ascii_lowercase()));
+            // hidden files (macOS `._slice.tif` resource forks) are not slices
+            let hidden = e.file_name().to_string_lossy().starts_with('.');
+            if tiff && !hidden && p.is_file() {
+                names.push(p);
+            } else {
+                ignored += 1;
+            }
+        }
+        if names.is_empty() {
+            return Err(refuse(
+                "is a directory, not a volume file (a directory is read as a TIFF series, one \
+                 file per slice, only if it holds .tif/.tiff files)"
+                    .into(),
+            ));
+        }
+        if names.len() > MAX_PAGES {
+            return Err(refuse(format!(
+                "{} TIFF files: more than {MAX_PAGES} slices",
+                names.len()
+            )));
+        }
+        names.sort_by(|a, b| {
+            natural_cmp(
+                &a.file_name().unwrap_or_default().to_string_lossy(),
+                &b.file_name().unwrap_or_default().to_string_lossy(),
+            )
+        });
+    } else {
+        names.push(path.to_path_buf());
+    }
+    let given: Vec<&str> = [
+        (ov.dims.is_some(), "--dims"),
+        (ov.dtype.is_some(), "--dtype"),
+        (ov.endian.is_some(), "--endian"),
+        (ov.header_bytes.is_some(), "--header-bytes"),
+    ]
+    .into_iter()
+    .filter_map(|(on, flag)| on.then_some(flag))
+    .collect();
+    if !given.is_empty() {
+        return Err(refuse(format!(
+            "{} do not apply to TIFF input: its tags describe the data",
+            given.join(", ")
+        )));
+    }
+    let mut files = Vec::with_capacity(names.len());
+    let mut pages = Vec::new();
+    let mut notes = Vec::new();
+    let mut first_meta = None;
+    let mut skipped = 0;
+    for (i, name) in names.into_iter().enumerate() {
+        let size = std::fs::metadata(&name)
+            .map_err(|source| InputError::Io {
+                path: name.clone(),
+                action: "cannot open",
+                source,
+            })?
+            .len();
+        let mut info = TiffFile {
+            path: name,
+            size,
+            little: true,
+            big: false,
+        };
+        let mut scanned = scan_file(&mut info, i, MAX_PAGES - pages.len())?;
+        skipped += scanned.skipped;
+        let m = meta(scanned.description.as_deref(), scanned.resolution).map_err(|message| {
+            InputError::Invalid {
+                path: info.path.clone(),
+                message,
+            }
+        })?;
+        let expanded = expand_imagej(&info, &mut scanned.pages, &m)?;
+        let series_of = |what: &str| InputError::Unsupported {
+            path: info.path.clone(),
+            message: format!(
+                "{what} in a file of a folder series: a series is read as one slice after \
+                 another; ingest such a file on its own"
+            ),
+        };
+        let selected = if folder {
+            if m.sizes[1] > 1 || m.sizes[2] > 1 {
+                return Err(series_of("channels or time steps"));
+            }
+            scanned.pages
+        } else {
+            select(path, scanned.pages, &m, ov.record)?
+        };
+        if i == 0 {
+            if expanded {
+                notes.push(format!(
+                    "read as ImageJ writes stacks beyond 4 GiB: one IFD, {} images one after another",
+                    selected.len()
+                ));
+            }
+            notes.append(&mut scanned.notes);
+            notes.append(&mut m.notes.clone());
+            first_meta = Some(m);
+        }
+        pages.extend(selected);
+        files.push(info);
+    }
+    if skipped > 0 {
+        notes.push(format!(
+            "{skipped} reduced-resolution or mask page{} skipped",
+            if skipped == 1 { "" } else { "s" }
+        ));
+    }
+    if ignored > 0 {
+        notes.push(format!(
+            "{ignored} entr{} of the folder not .tif/.tiff, skipped",
+            if ignored == 1 { "y" } else { "ies" }
+        ));
+    }
+    // Checked above: at least one page per file.
+    let p0 = pages[0].clone();
+    for p in &pages {
+        if (p.width, p.height, p.dtype) != (p0.width, p0.height, p0.dtype) {
+            let name = |p: &Page| {
+                if folder {
+                    format!("{} page {}", files[p.file].path.display(), p.number)
+                } else {
+                    format!("page {}", p.number)
+                }
+            };
+            return Err(refuse(format!(
+                "{} is {}×{} {}, but {} is {}×{} {}: every page of a stack must be alike",
+                name(p),
+                p.width,
+                p.height,
+                p.dtype,
+                name(&p0),
+                p0.width,
+                p0.height,
+                p0.dtype
+            )));
+        }
+    }
+    let dims = [p0.width, p0.height, pages.len() as u64];
+    layout::data_bytes(path, dims, p0.dtype)?;
+    let meta = first_meta.unwrap_or_default();
+    let desc = VolumeDesc {
+        dims,
+        dtype: p0.dtype,
+        endian: p0.endian(&files[0]),
+        spacing: ov.spacing.or(meta.spacing),
+        origin: None,
+        format: match meta.kind {
+            Some("ImageJ") => "tiff (ImageJ)",
+            Some(_) => "tiff (OME)",
+            None => "tiff",
+        },
+        source_name: path.display().to_string(),
+        source_size: files.iter().map(|f| f.size).sum(),
+        notes,
+    };
+    let random = pages.iter().all(|p| p.compression == Compression::None);
+    let mut src = TiffSource {
+        desc,
+        files,
+        pages,
+        open: None,
+        cached: None,
+        random,
+        in_place: None,
+        row: Vec::new(),
+        scratch: Vec::new(),
+    };
+    src.in_place = src.contiguous()?;
+    Ok(Box::new(src))
+}
+
+/// Expands an ImageJ stack beyond 4 GiB (one IFD for `images` pages whose data follow each
+/// other) into its pages; returns whether it did.
+fn expand_imagej(info: &TiffFile, pages: &mut Vec<Page>, m: &Meta) -> Result<bool, InputError> {
+    let n = match m.images {
+        Some(n) if m.kind == Some("ImageJ") && n > pages.len() as u64 && pages.len() == 1 => n,
+        _ => return Ok(false),
+    };
+    let p = pages[0].clone();
+    let f = File::open(&info.path).map_err(|source| InputError::Io {
+        path: info.path.clone(),
+        action: "cannot open",
+        source,
+    })?;
+    let s = Scan { f: &f, info };
+    let bytes = p.width * p.height * p.dtype.size() as u64;
+    let (offsets, counts) = load_table(&s, &p)?;
+    let row = p.width * p.dtype.size() as u64;
+    let start = offsets[0];
+    let mut at = start;
+    for (k, (&o, &c)) in offsets.iter().zip(&counts).enumerate() {
+        let rows = p.chunk[1].min(p.height - k as u64 * p.chunk[1]);
+        if p.compression != Compression::None
+            || p.predictor != Predictor::None
+            || o != at
+            || c < rows * row
+        {
+            return Err(s.bad(format!(
+                "the ImageJ description counts {n} images but the file has one IFD whose data \
+                 are not one uncompressed block (as ImageJ writes stacks beyond 4 GiB)"
+            )));
+        }
+        at += rows * row;
+    }
+    let need = n.checked_mul(bytes).and_then(|b| b.checked_add(start));
+    if need.is_none_or(|e| e > info.size) {
+        return Err(InputError::SizeMismatch {
+            path: info.path.clone(),
+            expected: need.unwrap_or(u64::MAX),
+            found: info.size,
+            detail: format!(
+                "{n} images of {}×{} {} one after another from byte {start}, as the ImageJ \
+                 description says",
+                p.width, p.height, p.dtype
+            ),
+        });
+    }
+    *pages = (0..n)
+        .map(|k| Page {
+            number: k,
+            chunk: [p.width, p.height],
+            tiled: false,
+            table: Table::Contiguous(start + k * bytes),
+            ..p.clone()
+        })
+        .collect();
+    Ok(true)
+}
+
+/// The pages of one time step: all of them for a plain stack; `--time` picks a step where the
+/// description counts several.
+fn select(
+    path: &Path,
+    pages: Vec<Page>,
+    m: &Meta,
+    record: Option<u64>,
+) -> Result<Vec<Page>, InputError> {
+    let bad = |message: String| InputError::Invalid {
+        path: path.to_path_buf(),
+        message,
+    };
+    let Some(kind) = m.kind else {
+        return match record {
+            Some(_) => Err(bad(format!(
+                "--time: a plain TIFF has no time axis (its {} pages are z slices)",
+                pages.len()
+            ))),
+            None => Ok(pages),
+        };
+    };
+    let [z, c, t] = m.sizes;
+    let planes = z.saturating_mul(c).saturating_mul(t);
+    if planes != pages.len() as u64 {
+        return Err(bad(format!(
+            "the {kind} description counts {planes} planes ({z} z × {c} channels × {t} time \
+             steps) but the file has {} pages{}",
+            pages.len(),
+            if kind == "OME-TIFF" && planes > pages.len() as u64 {
+                " (planes in other files of a multi-file OME-TIFF are not read)"
+            } else {
+                ""
+            }
+        )));
+    }
+    if c > 1 {
+        return Err(InputError::Unsupported {
+            path: path.to_path_buf(),
+            message: format!(
+                "{c} channels: volt reads one value per voxel; split the channels first (Fiji: \
+                 Image › Color › Split Channels; tifffile: one file per channel)"
+            ),
+        });
+    }
+    let step = match (record, t) {
+        (Some(s), _) if s < t => s,
+        (Some(s), _) => {
+            return Err(bad(format!(
+                "--time {s}: the {kind} file has {t} time step{} (0..{})",
+                if t == 1 { "" } else { "s" },
+                t - 1
+            )))
+        }
+        (None, 1) => 0,
+        (None, _) => {
+            return Err(bad(format!(
+                "{t} time steps of {z} slices: pick one with --time N (0..{})",
+                t - 1
+            )))
+        }
+    };
+    let [sz, _, st] = m.strides;
+    Ok((0..z)
+        .map(|k| pages[(k * sz + step * st) as usize].clone())
+        .collect())
+}
+
+/// A TIFF stack (or a folder of them) as one volume.
+struct TiffSource {
+    desc: VolumeDesc,
+    files: Vec<TiffFile>,
+    pages: Vec<Page>,
+    /// The file last read.
+    open: Option<(usize, File)>,
+    /// The chunk table of the page last read.
+    cached: Option<(usize, Vec<u64>, Vec<u64>)>,
+    random: bool,
+    /// Where the whole voxel stream lies as it is, when it does: file and offset.
+    in_place: Option<(usize, u64)>,
+    /// A decoded chunk row, and the floating-point predictor's or a span read's buffer.
+    row: Vec<u8>,
+    scratch: Vec<u8>,
+}
+
+/// The open handle of file `i`, opening it (and closing the previous one) if needed.
+fn open_file<'a>(
+    open: &'a mut Option<(usize, File)>,
+    files: &[TiffFile],
+    i: usize,
+) -> Result<&'a File, InputError> {
+    if open.as_ref().is_none_or(|(k, _)| *k != i) {
+        let p = &files[i].path;
+        let f = File::open(p).map_err(|source| InputError::Io {
+            path: p.clone(),
+            action: "cannot open",
+            source,
+        })?;
+        *open = Some((i, f));
+    }
+    match open {
+        Some((_, f)) => Ok(f),
+        None => Err(InputError::Invalid {
+            path: files[i].path.clone(),
+            message: "internal error: file not open".into(),
+        }),
+    }
+}
+
+impl TiffSource {
+    /// The chunk table of page `p`: offsets and byte counts.
+    fn table(&mut self, p: usize) -> Result<(Vec<u64>, Vec<u64>), InputError> {
+        if let Some((k, o, c)) = self.cached.take() {
+            if k == p {
+                return Ok((o, c));
+            }
+        }
+        let page = &self.pages[p];
+        let f = open_file(&mut self.open, &self.files, page.file)?;
+        load_table(
+            &Scan {
+                f,
+                info: &self.files[page.file],
+            },
+            page,
+        )
+    }
+
+    /// The whole stack in one uncompressed, native-order block of one file, if it is: the
+    /// file and the first voxel's offset (then the pipeline may map it).
+    fn contiguous(&mut self) -> Result<Option<(usize, u64)>, InputError> {
+        let single = self.files.len() == 1
+            && self.pages.len() <= CONTIGUITY_CHECK_PAGES
+            && (self.desc.dtype.size() == 1 || self.desc.endian == Endian::NATIVE)
+            && self.pages.iter().all(|p| {
+                p.compression == Compression::None
+                    && p.predictor == Predictor::None
+                    && p.chunk[0] == p.width
+            });
+        if !single {
+            return Ok(None);
+        }
+        let bytes = self.desc.dims[0] * self.desc.dims[1] * self.desc.dtype.size() as u64;
+        let mut start = None;
+        for p in 0..self.pages.len() {
+            let (o, c) = self.table(p)?;
+            let page = &self.pages[p];
+            let row = page.width * page.dtype.size() as u64;
+            let base = *start.get_or_insert(o[0]);
+            let mut at = base + p as u64 * bytes;
+            for (k, (&o, &c)) in o.iter().zip(&c).enumerate() {
+                let rows = page.chunk[1].min(page.height - k as u64 * page.chunk[1]);
+                if o != at || c < rows * row {
+                    return Ok(None);
+                }
+                at += rows * row;
+            }
+            self.cached = Some((p, o, c));
+        }
+        let end = start.and_then(|s| s.checked_add(bytes * self.pages.len() as u64));
+        Ok(match (start, end) {
+            (Some(s), Some(e)) if e <= self.files[0].size => Some((0, s)),
+            _ => None,
+        })
+    }
+}
+
+/// The rows `band` of page `page` (those of one chunk row, `band.start / chunk height`) and
+/// columns `x` into `dst` (x fastest), in native order: one task of
+/// [`TiffSource::read_box`], which may run many at once.
+#[allow(clippy::too_many_arguments)]
+fn read_band(
+    f: &File,
+    info: &TiffFile,
+    page: &Page,
+    (offsets, counts): &(Vec<u64>, Vec<u64>),
+    band: Range<u64>,
+    x: &Range<u64>,
+    dst: &mut [u8],
+    (row, scratch): &mut (Vec<u8>, Vec<u8>),
+) -> Result<(), InputError> {
+    let bps = page.dtype.size() as u64;
+    let nx = x.end - x.start;
+    let [cw, ch] = page.chunk;
+    let across = page.chunks_across();
+    let crow = (cw * bps) as usize;
+    row.resize(crow, 0);
+    let cy = band.start / ch;
+    for cx in x.start / cw..x.end.div_ceil(cw) {
+        let k = (cy * across + cx) as usize;
+        let (off, len) = (offsets[k], counts[k]);
+        let (ox, oy) = (cx * cw, cy * ch);
+        // rows this chunk stores: strips end at the page; tiles are padded
+        let stored = if page.tiled {
+            ch
+        } else {
+            ch.min(page.height - oy)
+        };
+        let (r0, r1) = (band.start, band.end);
+        let (c0, c1) = (x.start.max(ox), x.end.min(ox + cw).min(page.width));
+        let chunk_err = |m: String| InputError::Invalid {
+            path: info.path.clone(),
+            message: format!(
+                "page {} (IFD at byte {}), {} {k}: {m}",
+                page.number,
+                page.ifd,
+                if page.tiled { "tile" } else { "strip" }
+            ),
+        };
+        if off.checked_add(len).is_none_or(|e| e > info.size) {
+            return Err(chunk_err(format!(
+                "its {len} bytes at offset {off} lie past the end of the file ({} \
+                 bytes): truncated?",
+                info.size
+            )));
+        }
+        let at = |r: u64, c: u64| (((r - band.start) * nx + (c - x.start)) * bps) as usize;
+        let seg = ((c1 - c0) * bps) as usize;
+        if page.compression == Compression::None {
+            let need = (r1 - oy) * cw * bps;
+            if len < need {
+                return Err(chunk_err(format!(
+                    "holds {len} bytes; its rows {oy}..{r1} need {need}"
+                )));
+            }
+            if page.predictor == Predictor::None && c0 == ox && c1 - c0 == cw && nx == cw {
+                // whole rows of the chunk are whole rows of the box: one read
+                let d = &mut dst[at(r0, c0)..at(r1, c0)];
+                let pos = off + (r0 - oy) * cw * bps;
+                f.read_exact_at(d, pos)
+                    .map_err(|e| io_error(&info.path, pos, d.len(), e))?;
+                continue;
+            }
+            let span = (r1 - r0 - 1) * cw * bps + seg as u64;
+            if page.predictor == Predictor::None
+                && r1 - r0 > 1
+                && span <= 4 * (r1 - r0) * seg as u64 + 64 * 1024
+            {
+                // Rows close together: one read of the span that covers them costs
+                // less than a read each (the span stays within a few times the box).
+                scratch.resize(span as usize, 0);
+                let pos = off + (r0 - oy) * cw * bps + (c0 - ox) * bps;
+                f.read_exact_at(scratch, pos)
+                    .map_err(|e| io_error(&info.path, pos, scratch.len(), e))?;
+                for r in r0..r1 {
+                    let from = ((r - r0) * cw * bps) as usize;
+                    dst[at(r, c0)..at(r, c0) + seg].copy_from_slice(&scratch[from..from + seg]);
+                }
+                continue;
+            }
+            for r in r0..r1 {
+                let pos = off + (r - oy) * cw * bps;
+                if page.predictor == Predictor::None {
+                    let d = &mut dst[at(r, c0)..at(r, c0) + seg];
+                    let pos = pos + (c0 - ox) * bps;
+                    f.read_exact_at(d, pos)
+                        .map_err(|e| io_error(&info.path, pos, seg, e))?;
+                } else {
+                    f.read_exact_at(row, pos)
+                        .map_err(|e| io_error(&info.path, pos, crow, e))?;
+                    unpredict(row, scratch, page.predictor, bps as usize, info.little);
+                    let from = ((c0 - ox) * bps) as usize;
+                    dst[at(r, c0)..at(r, c0) + seg].copy_from_slice(&row[from..from + seg]);
+                }
+            }
+            continue;
+        }
+        let mut dec = decoder(f, off, len, page.compression).map_err(|e| {
+            chunk_err(format!(
+                "cannot start {} decoding: {e}",
+                page.compression.name()
+            ))
+        })?;
+        for r in oy..r1 {
+            if let Err(e) = dec.read_exact(row) {
+                return Err(chunk_err(if e.kind() == io::ErrorKind::UnexpectedEof {
+                    format!(
+                        "{} data ends in row {} of the {stored} it stores",
+                        page.compression.name(),
+                        r - oy
+                    )
+                } else {
+                    format!("{} data is corrupt: {e}", page.compression.name())
+                }));
+            }
+            if r < r0 {
+                continue;
+            }
+            unpredict(row, scratch, page.predictor, bps as usize, info.little);
+            let from = ((c0 - ox) * bps) as usize;
+            dst[at(r, c0)..at(r, c0) + seg].copy_from_slice(&row[from..from + seg]);
+        }
+        // Decoded to its last row: read on to the stream's end, where a Deflate
+        // or zstd checksum is checked (bytes past the rows are ignored, as
+        // libtiff does).
+        if r1 == oy + stored {
+            if let Err(e) = dec.read(&mut [0u8; 1]) {
+                return Err(chunk_err(format!(
+                    "{} data is corrupt: {e}",
+                    page.compression.name()
+                )));
+            }
+        }
+    }
+    to_native(dst, page.dtype, page.endian(info));
+    Ok(())
+}
+
+/// A chunk's stored bytes, by positioned reads (so that many chunks of one file can be read
+/// at once).
+struct At<'a> {
+    f: &'a File,
+    pos: u64,
+    end: u64,
+}
+
+impl Read for At<'_> {
+    fn read(&mut self, buf: &mut [u8]) -> io::Result<usize> {
+        let n = (self.end - self.pos).min(buf.len() as u64) as usize;
+        if n == 0 {
+            return Ok(0);
+        }
+        // (a file that shrank since it was checked reads short: the decoder then reports the
+        // data cut short)
+        let got = self.f.read_at(&mut buf[..n], self.pos)?;
+        self.pos += got as u64;
+        Ok(got)
+    }
+}
+
+/// A reader of a chunk's decoded bytes.
+fn decoder(f: &File, off: u64, len: u64, c: Compression) -> io::Result<Box<dyn Read + '_>> {
+    let raw = BufReader::with_capacity(
+        CHUNK_BUFFER,
+        At {
+            f,
+            pos: off,
+            end: off + len,
+        },
+    );
+    Ok(match c {
+        Compression::None => Box::new(raw),
+        Compression::Lzw => Box::new(Lzw::new(raw)?),
+        Compression::Deflate => Box::new(flate2::bufread::ZlibDecoder::new(raw)),
+        Compression::PackBits => Box::new(PackBits {
+            inner: raw,
+            run: 0,
+            repeat: None,
+        }),
+        Compression::Zstd => Box::new(zstd::stream::read::Decoder::with_buffer(raw)?),
+    })
+}
+
+/// Undoes a predictor on one decoded row (samples of `bps` bytes in the file's byte order, or
+/// byte planes for the floating-point predictor, which come out most significant byte first).
+fn unpredict(row: &mut [u8], planes: &mut Vec<u8>, p: Predictor, bps: usize, little: bool) {
+    match p {
+        Predictor::None => {}
+        Predictor::Horizontal => {
+            macro_rules! acc {
+                ($t:ty) => {{
+                    const S: usize = std::mem::size_of::<$t>();
+                    let get = |c: &[u8]| {
+                        let a: [u8; S] = c.try_into().unwrap_or([0; S]);
+                        if little {
+                            <$t>::from_le_bytes(a)
+                        } else {
+                            <$t>::from_be_bytes(a)
+                        }
+                    };
+                    let mut prev: $t = 0;
+                    for c in row.chunks_exact_mut(S) {
+                        prev = prev.wrapping_add(get(c));
+                        c.copy_from_slice(&if little {
+                            prev.to_le_bytes()
+                        } else {
+                            prev.to_be_bytes()
+                        });
+                    }
+                }};
+            }
+            match bps {
+                1 => acc!(u8),
+                2 => acc!(u16),
+                4 => acc!(u32),
+                _ => acc!(u64),
+            }
+        }
+        Predictor::Float => {
+            // The running sum into the other buffer: summed in place, each byte's load waited
+            // on the store just before it in the same word (measured 4× slower).
+            planes.resize(row.len(), 0);
+            let mut acc = 0u8;
+            for (o, &b) in planes.iter_mut().zip(row.iter()) {
+                acc = acc.wrapping_add(b);
+                *o = acc;
+            }
+            match bps {
+                4 => interleave::<4>(planes, row),
+                _ => interleave::<8>(planes, row),
+            }
+        }
+    }
+}
+
+/// Byte planes (`B` of them, most significant first) back into `B`-byte big-endian values.
+fn interleave<const B: usize>(planes: &[u8], out: &mut [u8]) {
+    let n = planes.len() / B;
+    if n == 0 {
+        return;
+    }
+    for (b, plane) in planes.chunks_exact(n).enumerate() {
+        for (v, &byte) in out.chunks_exact_mut(B).zip(plane) {
+            v[b] = byte;
+        }
+    }
+}
+
+/// TIFF's LZW (most significant bit first, code width growing one code early), or the
+/// pre-6.0 variant (least significant bit first) that libtiff still reads.
+struct Lzw<R: BufRead> {
+    inner: R,
+    dec: weezl::decode::Decoder,
+    done: bool,
+}
+
+impl<R: BufRead> Lzw<R> {
+    fn new(mut inner: R) -> io::Result<Self> {
+        let head = inner.fill_buf()?;
+        // libtiff's test: the old coder's first code (a clear code, 256) leaves these bits
+        let old = head.len() >= 2 && head[0] == 0 && head[1] & 1 == 1;
+        let dec = if old {
+            weezl::decode::Decoder::new(weezl::BitOrder::Lsb, 8)
+        } else {
+            weezl::decode::Decoder::with_tiff_size_switch(weezl::BitOrder::Msb, 8)
+        };
+        Ok(Lzw {
+            inner,
+            dec,
+            done: false,
+        })
+    }
+}
+
+impl<R: BufRead> Read for Lzw<R> {
+    fn read(&mut self, out: &mut [u8]) -> io::Result<usize> {
+        if out.is_empty() || self.done {
+            return Ok(0);
+        }
+        loop {
+            let inp = self.inner.fill_buf()?;
+            let empty = inp.is_empty();
+            let r = self.dec.decode_bytes(inp, out);
+            self.inner.consume(r.consumed_in);
+            match r.status {
+                Ok(weezl::LzwStatus::Done) => {
+                    self.done = true;
+                    return Ok(r.consumed_out);
+                }
+                Ok(_) if r.consumed_out > 0 => return Ok(r.consumed_out),
+                // Out of input without an end code (many writers leave it out), or no progress
+                // possible: the end; a reader that needs more reports the data short.
+                Ok(_) if r.consumed_in == 0 || empty => return Ok(0),
+                Ok(_) => {}
+                Err(e) => return Err(io::Error::new(io::ErrorKind::InvalidData, e.to_string())),
+            }
+        }
+    }
+}
+
+/// PackBits: a header byte n, then n + 1 literal bytes (n ≥ 0) or one byte repeated 1 − n
+/// times (n < 0; −128 is a no-op).
+struct PackBits<R: BufRead> {
+    inner: R,
+    /// Bytes left in the current run, and the byte of a repeat run.
+    run: usize,
+    repeat: Option<u8>,
+}
+
+impl<R: BufRead> PackBits<R> {
+    fn byte(&mut self) -> io::Result<Option<u8>> {
+        let b = self.inner.fill_buf()?.first().copied();
+        if b.is_some() {
+            self.inner.consume(1);
+        }
+        Ok(b)
+    }
+}
+
+impl<R: BufRead> Read for PackBits<R> {
+    fn read(&mut self, out: &mut [u8]) -> io::Result<usize> {
+        while self.run == 0 {
+            let Some(n) = self.byte()? else {
+                return Ok(0);
+            };
+            let n = n as i8;
+            if n >= 0 {
+                self.run = n as usize + 1;
+                self.repeat = None;
+            } else if n != -128 {
+                let Some(v) = self.byte()? else {
+                    return Err(io::Error::new(
+                        io::ErrorKind::UnexpectedEof,
+                        "PackBits run without its byte",
+                    ));
+                };
+                self.run = 1 + n.unsigned_abs() as usize;
+                self.repeat = Some(v);
+            }
+        }
+        let k = self.run.min(out.len());
+        let got = match self.repeat {
+            Some(v) => {
+                out[..k].fill(v);
+                k
+            }
+            None => {
+                let got = self.inner.read(&mut out[..k])?;
+                if got == 0 {
+                    return Err(io::Error::new(
+                        io::ErrorKind::UnexpectedEof,
+                        "PackBits literal cut short",
+                    ));
+                }
+                got
+            }
+        };
+        self.run -= got;
+        Ok(got)
+    }
+}
+
+impl VolumeSource for TiffSource {
+    fn desc(&self) -> &VolumeDesc {
+        &self.desc
+    }
+
+    fn random_access(&self) -> bool {
+        self.random
+    }
+
+    fn in_place(&self, off: u64, len: u64) -> Option<(&Path, u64)> {
+        let (f, base) = self.in_place?;
+        let total = layout::data_bytes(Path::new(""), self.desc.dims, self.desc.dtype).ok()?;
+        (off.checked_add(len)? <= total).then(|| (self.files[f].path.as_path(), base + off))
+    }
+
+    fn read_box(
+        &mut self,
+        z: Range<u64>,
+        y: Range<u64>,
+        x: Range<u64>,
+        out: &mut [u8],
+    ) -> Result<(), InputError> {
+        let (_, ny, nx) = check_box(&self.desc, &z, &y, &x, out.len())?;
+        let bps = self.desc.dtype.size();
+        if ny * nx * bps == 0 {
+            return Ok(());
+        }
+        // The chunk tables of the box's pages, and its files open once each.
+        let mut tables = Vec::new();
+        let mut handles: Vec<(usize, File)> = self.open.take().into_iter().collect();
+        for p in z.start as usize..z.end as usize {
+            tables.push(self.table(p)?);
+            let fi = self.pages[p].file;
+            if !handles.iter().any(|(k, _)| *k == fi) {
+                let path = &self.files[fi].path;
+                let f = File::open(path).map_err(|source| InputError::Io {
+                    path: path.clone(),
+                    action: "cannot open",
+                    source,
+                })?;
+                handles.push((fi, f));
+            }
+        }
+        // One task per page and chunk row, each with its own rows of `out`, in order.
+        let mut tasks = Vec::new();
+        let mut rest = &mut out[..];
+        for (k, p) in (z.start as usize..z.end as usize).enumerate() {
+            let ch = self.pages[p].chunk[1];
+            for cy in y.start / ch..y.end.div_ceil(ch) {
+                let band = y.start.max(cy * ch)..y.end.min(cy * ch + ch);
+                let n = (band.end - band.start) as usize * nx * bps;
+                let (d, tail) = std::mem::take(&mut rest).split_at_mut(n);
+                rest = tail;
+                tasks.push((k, p, band, d));
+            }
+        }
+        let (pages, files) = (&self.pages, &self.files);
+        let run = |(k, p, band, d): (usize, usize, Range<u64>, &mut [u8]),
+                   bufs: &mut (Vec<u8>, Vec<u8>)| {
+            let page = &pages[p];
+            let f = handles
+                .iter()
+                .find(|(i, _)| *i == page.file)
+                .map(|(_, f)| f)
+                .ok_or_else(|| InputError::Invalid {
+                    path: files[page.file].path.clone(),
+                    message: "internal error: file not open".into(),
+                })?;
+            read_band(f, &files[page.file], page, &tables[k], band, &x, d, bufs)
+        };
+        // Compressed chunks decode in parallel: decoding, not reading, is their cost.
+        let result = if !self.random && tasks.len() > 1 {
+            let results: Vec<Result<(), InputError>> = tasks
+                .into_par_iter()
+                .map_init(|| (Vec::new(), Vec::new()), |bufs, t| run(t, bufs))
+                .collect();
+            results.into_iter().collect::<Result<(), InputError>>()
+        } else {
+            let mut bufs = (
+                std::mem::take(&mut self.row),
+                std::mem::take(&mut self.scratch),
+            );
+            let r = tasks.into_iter().try_for_each(|t| run(t, &mut bufs));
+            (self.row, self.scratch) = bufs;
+            r
+        };
+        let last = self.pages[z.end as usize - 1].file;
+        self.open = handles.into_iter().find(|(k, _)| *k == last);
+        if let Some(t) = tables.pop() {
+            self.cached = Some((z.end as usize - 1, t.0, t.1));
+        }
+        result
+    }
+}
+
+#[cfg(test)]
+#[path = "tiff_tests.rs"]
+mod tests;

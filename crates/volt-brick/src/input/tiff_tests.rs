@@ -1,0 +1,443 @@
+//! TIFF reader tests on files written by tifffile and Pillow (testdata/tiff/make.py).
+
+use std::path::{Path, PathBuf};
+
+use super::*;
+use crate::input::{open as open_any, Overrides};
+
+fn fixture(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("testdata/tiff")
+        .join(name)
+}
+
+const DIMS: [usize; 3] = [7, 5, 4];
+
+/// make.py's arrays as native-order bytes, for the volume of `nz` layers.
+fn values(name: &str, nz: usize) -> Vec<u8> {
+    let [nx, ny, _] = DIMS;
+    let n = nx * ny * nz;
+    let count = |i: usize| (7 * i % 65536) as u16;
+    let temp = |i: usize| {
+        let (x, y, z) = (i % nx, (i / nx) % ny, i / (nx * ny));
+        if (x, y, z) == (3, 2, 1) && nz > 1 {
+            f32::NAN
+        } else {
+            (x + 10 * y + 100 * z) as f32 / 4.0
+        }
+    };
+    let mut out = Vec::new();
+    for i in 0..n {
+        match name {
+            "count" => out.extend(count(i).to_ne_bytes()),
+            "count+1000" => out.extend((count(i) + 1000).to_ne_bytes()),
+            "temp" => out.extend(temp(i).to_ne_bytes()),
+            "byte" => out.push((count(i) % 251) as u8),
+            "u32" => out.extend((u32::from(count(i)) * 65537).to_ne_bytes()),
+            "f64" => out.extend(f64::from(temp(i)).to_ne_bytes()),
+            "i16" => out.extend(((i32::from(count(i)) - 20000) as i16).to_ne_bytes()),
+            _ => panic!("{name}"),
+        }
+    }
+    out
+}
+
+fn open(path: &Path, ov: &Overrides) -> Result<Box<dyn VolumeSource>, InputError> {
+    open_any(path, ov)
+}
+
+fn read_all(src: &mut dyn VolumeSource) -> Vec<u8> {
+    let d = src.desc().clone();
+    let [nx, ny, nz] = d.dims;
+    let mut out = vec![0u8; (nx * ny * nz) as usize * d.dtype.size()];
+    src.read_box(0..nz, 0..ny, 0..nx, &mut out).unwrap();
+    out
+}
+
+/// The box of a whole-volume byte array, x fastest.
+fn sub(
+    all: &[u8],
+    dims: [u64; 3],
+    size: usize,
+    z: Range<u64>,
+    y: Range<u64>,
+    x: Range<u64>,
+) -> Vec<u8> {
+    let mut out = Vec::new();
+    for k in z {
+        for j in y.clone() {
+            let at = ((k * dims[1] + j) * dims[0] + x.start) as usize * size;
+            out.extend_from_slice(&all[at..at + (x.end - x.start) as usize * size]);
+        }
+    }
+    out
+}
+
+const FIXTURES: [(&str, &str, DType, bool, bool); 13] = [
+    // name, values, type, random access (uncompressed), read in place (one native block)
+    ("plain-u16.tif", "count", DType::U16, true, true),
+    ("lzw-u16-be.tif", "count", DType::U16, false, false),
+    ("deflate-f32.tif", "temp", DType::F32, false, false),
+    ("packbits-u8.tif", "byte", DType::U8, false, false),
+    ("tiled-zstd-f32-big.tif", "temp", DType::F32, false, false),
+    ("tiled-u16.tif", "count", DType::U16, true, false),
+    ("imagej-f32.tif", "temp", DType::F32, true, true),
+    ("imagej-big.tif", "count", DType::U16, true, true),
+    ("pillow-lzw-u16.tif", "count", DType::U16, false, false),
+    ("lzw-u32-pred.tif", "u32", DType::U32, false, false),
+    ("deflate-f64-be.tif", "f64", DType::F64, false, false),
+    ("packbits-i16-be.tif", "i16", DType::I16, false, false),
+    ("ome-u16.ome.tif", "count", DType::U16, true, true),
+];
+
+#[test]
+fn tiff_every_writer_and_storage_reads_its_voxels() {
+    for (name, vals, dtype, random, in_place) in FIXTURES {
+        let ov = Overrides {
+            record: name.starts_with("ome").then_some(0),
+            ..Overrides::default()
+        };
+        let mut src = open(&fixture(name), &ov).unwrap_or_else(|e| panic!("{name}: {e}"));
+        let d = src.desc().clone();
+        assert_eq!(d.dims, [7, 5, 4], "{name}");
+        assert_eq!(d.dtype, dtype, "{name}");
+        let want = values(vals, 4);
+        let all = read_all(&mut *src);
+        assert!(all == want, "{name}: whole volume differs");
+        // boxes that cut strips, tiles and rows, in both orders of z
+        for (z, y, x) in [
+            (1..3, 1..4, 2..5),
+            (3..4, 0..5, 6..7),
+            (0..2, 4..5, 0..7),
+            (2..4, 2..3, 3..4),
+        ] {
+            let size = dtype.size();
+            let mut out = vec![
+                0u8;
+                ((z.end - z.start) * (y.end - y.start) * (x.end - x.start)) as usize
+                    * size
+            ];
+            src.read_box(z.clone(), y.clone(), x.clone(), &mut out)
+                .unwrap();
+            let w = sub(&want, d.dims, size, z.clone(), y.clone(), x.clone());
+            assert!(out == w, "{name}: box {z:?} {y:?} {x:?}");
+        }
+        // uncompressed stacks are random access, and mapped where they lie in one block
+        assert_eq!(src.random_access(), random, "{name}");
+        let total = want.len() as u64;
+        match src.in_place(0, total) {
+            Some((p, off)) => {
+                assert!(in_place, "{name} mapped");
+                let bytes = std::fs::read(p).unwrap();
+                assert_eq!(
+                    &bytes[off as usize..(off + total) as usize],
+                    &want[..],
+                    "{name}"
+                );
+                assert!(src.in_place(1, total).is_none(), "{name}: past the end");
+            }
+            None => assert!(!in_place, "{name}: not mapped"),
+        }
+    }
+}
+
+#[test]
+fn tiff_time_steps_of_imagej_and_ome_files() {
+    for name in ["imagej-frames-u16.tif", "ome-u16.ome.tif"] {
+        for (t, vals) in [(0, "count"), (1, "count+1000")] {
+            let ov = Overrides {
+                record: Some(t),
+                ..Overrides::default()
+            };
+            let mut src = open(&fixture(name), &ov).unwrap();
+            assert_eq!(src.desc().dims, [7, 5, 4], "{name}");
+            assert_eq!(read_all(&mut *src), values(vals, 4), "{name} --time {t}");
+        }
+        let e = open(&fixture(name), &Overrides::default())
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("2 time steps") && e.contains("--time"), "{e}");
+        let ov = Overrides {
+            record: Some(2),
+            ..Overrides::default()
+        };
+        let e = open(&fixture(name), &ov).err().unwrap().to_string();
+        assert!(e.contains("--time 2") && e.contains("0..1"), "{e}");
+    }
+}
+
+#[test]
+fn tiff_spacing_from_imagej_and_ome_metadata_only() {
+    let sp = |name: &str, ov: &Overrides| open(&fixture(name), ov).unwrap().desc().spacing;
+    let t0 = Overrides {
+        record: Some(0),
+        ..Overrides::default()
+    };
+    assert_eq!(sp("imagej-f32.tif", &t0), Some([0.5, 1.0, 2.5]));
+    assert_eq!(sp("ome-u16.ome.tif", &t0), Some([0.5, 1.0, 2.5]));
+    // a plain TIFF's resolution tags are print resolution; uncalibrated ImageJ has none
+    assert_eq!(sp("plain-u16.tif", &Overrides::default()), None);
+    assert_eq!(sp("imagej-big.tif", &Overrides::default()), None);
+    let ov = Overrides {
+        spacing: Some([2.0, 3.0, 4.0]),
+        record: Some(0),
+        ..Overrides::default()
+    };
+    assert_eq!(sp("imagej-f32.tif", &ov), Some([2.0, 3.0, 4.0]));
+    let src = open(&fixture("imagej-big.tif"), &Overrides::default()).unwrap();
+    assert!(
+        src.desc()
+            .notes
+            .iter()
+            .any(|n| n.contains("one IFD, 4 images")),
+        "{:?}",
+        src.desc().notes
+    );
+}
+
+#[test]
+fn tiff_folder_is_a_series_in_natural_order() {
+    let mut src = open(&fixture("series"), &Overrides::default()).unwrap();
+    let d = src.desc().clone();
+    assert_eq!(d.dims, [7, 5, 11]);
+    assert_eq!(d.dtype, DType::U16);
+    assert_eq!(read_all(&mut *src), values("count", 11));
+    assert!(
+        d.notes.iter().any(|n| n.contains("1 entry")),
+        "{:?}",
+        d.notes
+    );
+    // layer 10 of a box read alone: slice_10.tif, not slice_2 (a string sort's 3rd)
+    let mut out = vec![0u8; 7 * 5 * 2];
+    src.read_box(10..11, 0..5, 0..7, &mut out).unwrap();
+    assert_eq!(
+        out,
+        sub(&values("count", 11), d.dims, 2, 10..11, 0..5, 0..7)
+    );
+    let ov = Overrides {
+        record: Some(0),
+        ..Overrides::default()
+    };
+    let e = open(&fixture("series"), &ov).err().unwrap().to_string();
+    assert!(e.contains("--time") && e.contains("folder"), "{e}");
+    // an empty folder, and one with a slice of another size (named with its file)
+    let dir = tempfile::tempdir().unwrap();
+    let e = open(dir.path(), &Overrides::default())
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("is a directory") && e.contains(".tif"), "{e}");
+    for k in [0, 1, 10] {
+        std::fs::copy(
+            fixture(&format!("series/slice_{k}.tif")),
+            dir.path().join(format!("s{k}.TIF")),
+        )
+        .unwrap();
+    }
+    std::fs::copy(fixture("packbits-u8.tif"), dir.path().join("s5.tiff")).unwrap();
+    let e = open(dir.path(), &Overrides::default())
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        e.contains("s5.tiff page 0 is 7×5 u8") && e.contains("s0.TIF page 0 is 7×5 u16"),
+        "{e}"
+    );
+}
+
+#[test]
+fn tiff_what_volt_cannot_read_is_named() {
+    for (name, ov, says) in [
+        ("rgb.tif", Overrides::default(), "3 samples per pixel"),
+        ("int8.tif", Overrides::default(), "int8"),
+        ("jpeg.tif", Overrides::default(), "compression 7 (JPEG)"),
+        (
+            "shapes.tif",
+            Overrides::default(),
+            "page 1 is 7×3 u16, but page 0 is 7×5 u16",
+        ),
+        ("ome-channels.ome.tif", Overrides::default(), "2 channels"),
+        (
+            "plain-u16.tif",
+            Overrides {
+                record: Some(0),
+                ..Overrides::default()
+            },
+            "no time axis",
+        ),
+        (
+            "plain-u16.tif",
+            Overrides {
+                dims: Some([7, 5, 4]),
+                endian: Some(Endian::Big),
+                ..Overrides::default()
+            },
+            "--dims, --endian do not apply",
+        ),
+    ] {
+        let e = open(&fixture(name), &ov)
+            .err()
+            .unwrap_or_else(|| panic!("{name} opened"));
+        let e = e.to_string();
+        assert!(e.contains(name) && e.contains(says), "{name}: {e}");
+    }
+}
+
+/// Writes `bytes` as a `.tif` in `dir` and opens and reads it whole.
+fn open_bytes(dir: &Path, bytes: &[u8]) -> Result<Vec<u8>, InputError> {
+    let p = dir.join("x.tif");
+    std::fs::write(&p, bytes).unwrap();
+    let mut src = open(&p, &Overrides::default())?;
+    let d = src.desc().clone();
+    let [nx, ny, nz] = d.dims;
+    let n = nx * ny * nz * d.dtype.size() as u64;
+    if n > 1 << 24 {
+        return Ok(Vec::new());
+    }
+    let mut out = vec![0u8; n as usize];
+    src.read_box(0..nz, 0..ny, 0..nx, &mut out)?;
+    Ok(out)
+}
+
+#[test]
+fn tiff_damaged_files_give_errors_that_name_the_damage() {
+    let dir = tempfile::tempdir().unwrap();
+    let plain = std::fs::read(fixture("plain-u16.tif")).unwrap();
+    // cut inside the last page's data: the strip past the end is named
+    let e = open_bytes(dir.path(), &plain[..plain.len() - 40])
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("x.tif") && e.contains("past the end") && e.contains("truncated"),
+        "{e}"
+    );
+    // a compressed strip that stops short, and one that is garbage
+    let lzw = std::fs::read(fixture("deflate-f32.tif")).unwrap();
+    let mut bad = lzw.clone();
+    // the first strip's zlib stream (tifffile puts the data right after the first IFD's
+    // values; found as the zlib header 0x78)
+    let at = bad
+        .windows(2)
+        .position(|w| w[0] == 0x78 && (u16::from(w[0]) << 8 | u16::from(w[1])) % 31 == 0)
+        .unwrap();
+    for b in &mut bad[at + 2..at + 12] {
+        *b ^= 0x5a;
+    }
+    let e = open_bytes(dir.path(), &bad).unwrap_err().to_string();
+    assert!(e.contains("Deflate") && e.contains("strip 0"), "{e}");
+    // an IFD chain that loops: the first IFD's next pointer back to itself
+    let mut looped = plain.clone();
+    let first = u32::from_le_bytes(looped[4..8].try_into().unwrap()) as usize;
+    let n = u16::from_le_bytes(looped[first..first + 2].try_into().unwrap()) as usize;
+    let next = first + 2 + 12 * n;
+    looped[next..next + 4].copy_from_slice(&(first as u32).to_le_bytes());
+    let e = open_bytes(dir.path(), &looped).unwrap_err().to_string();
+    assert!(e.contains("loops back"), "{e}");
+    // not a TIFF at all, and a header cut short
+    let e = open_bytes(dir.path(), b"II*\0\x08")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("cut short"), "{e}");
+    let e = open_bytes(dir.path(), b"IIxx\x08\0\0\0")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("not a TIFF"), "{e}");
+}
+
+#[test]
+fn tiff_any_changed_byte_is_an_error_or_a_volume_never_a_panic() {
+    // Every byte of small files of each storage set to 0xff, then to 0x00, and one bit
+    // flipped: opening and reading must fail cleanly or succeed, never panic or hang.
+    let dir = tempfile::tempdir().unwrap();
+    for name in [
+        "lzw-u16-be.tif",
+        "tiled-zstd-f32-big.tif",
+        "packbits-i16-be.tif",
+        "deflate-f64-be.tif",
+        "imagej-big.tif",
+        "ome-u16.ome.tif",
+    ] {
+        let orig = std::fs::read(fixture(name)).unwrap();
+        let (mut ok, mut failed) = (0, 0);
+        for i in 0..orig.len() {
+            for v in [0xff, 0x00, orig[i] ^ 0x10] {
+                let mut b = orig.clone();
+                b[i] = v;
+                match open_bytes(dir.path(), &b) {
+                    Ok(_) => ok += 1,
+                    Err(_) => failed += 1,
+                }
+            }
+        }
+        // both outcomes happen: the sweep reaches the parser's checks and the data
+        assert!(ok > 0 && failed > 0, "{name}: {ok} read, {failed} refused");
+    }
+}
+
+#[test]
+fn natural_order_compares_numbers_by_value() {
+    let mut v = vec![
+        "s10.tif", "s2.tif", "s1.tif", "s02.tif", "a.tif", "s1b.tif", "s100.tif",
+    ];
+    v.sort_by(|a, b| natural_cmp(a, b));
+    assert_eq!(
+        v,
+        ["a.tif", "s1.tif", "s1b.tif", "s2.tif", "s02.tif", "s10.tif", "s100.tif"]
+    );
+}
+
+#[test]
+fn predictors_undo_what_writers_do() {
+    // horizontal differencing of u16 in both byte orders, wrapping
+    for little in [true, false] {
+        let vals: [u16; 4] = [65530, 3, 3, 100];
+        let mut diffs = Vec::new();
+        let mut prev = 0u16;
+        for v in vals {
+            let d = v.wrapping_sub(prev);
+            diffs.extend(if little {
+                d.to_le_bytes()
+            } else {
+                d.to_be_bytes()
+            });
+            prev = v;
+        }
+        unpredict(
+            &mut diffs,
+            &mut Vec::new(),
+            Predictor::Horizontal,
+            2,
+            little,
+        );
+        let got: Vec<u16> = diffs
+            .chunks_exact(2)
+            .map(|c| {
+                if little {
+                    u16::from_le_bytes([c[0], c[1]])
+                } else {
+                    u16::from_be_bytes([c[0], c[1]])
+                }
+            })
+            .collect();
+        assert_eq!(got, vals);
+    }
+    // floating point: byte planes, most significant first, each differenced
+    let vals = [1.5f32, -2.25, 1e-30, f32::MAX];
+    let n = vals.len();
+    let mut planes = vec![0u8; 4 * n];
+    for (i, v) in vals.iter().enumerate() {
+        for (b, byte) in v.to_be_bytes().iter().enumerate() {
+            planes[b * n + i] = *byte;
+        }
+    }
+    for i in (1..planes.len()).rev() {
+        planes[i] = planes[i].wrapping_sub(planes[i - 1]);
+    }
+    unpredict(&mut planes, &mut Vec::new(), Predictor::Float, 4, true);
+    let got: Vec<f32> = planes
+        .chunks_exact(4)
+        .map(|c| f32::from_be_bytes(c.try_into().unwrap()))
+        .collect();
+    assert_eq!(got, vals);
+}
