@@ -1367,6 +1367,22 @@ fn fill_values_an_integer_input_cannot_hold_are_named() {
 }
 
 #[test]
+fn a_missing_input_is_named_with_its_cause_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("v.volt");
+    for input in ["gone.raw", "gone.nrrd", "gone.tif"] {
+        let p = dir.path().join(input);
+        let mut args = vec!["ingest", s(&p), "-o", s(&out)];
+        if input.ends_with(".raw") {
+            args.extend(["--dims", "2,2,2", "--dtype", "u8"]);
+        }
+        let e = brick_err(&args);
+        assert!(e.contains(input), "{e}");
+        assert_eq!(e.matches("No such file or directory").count(), 1, "{e}");
+    }
+}
+
+#[test]
 fn directories_and_pipes_as_inputs_are_named() {
     let dir = tempfile::tempdir().unwrap();
     let sub = dir.path().join("sub");

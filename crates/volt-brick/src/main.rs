@@ -19,7 +19,23 @@ fn main() {
         }) {
             std::process::exit(0);
         }
-        eprintln!("volt-brick: error: {e:#}");
+        eprintln!("volt-brick: error: {}", chain(&e));
         std::process::exit(1);
     }
+}
+
+/// The error and its causes, `: `-separated like anyhow's `{:#}`, but each cause once: the
+/// input errors carry their OS or decoder error in their message and as their source, which
+/// `{:#}` printed twice ("cannot open: No such file or directory (os error 2): No such file or
+/// directory (os error 2)").
+fn chain(e: &anyhow::Error) -> String {
+    let mut msg = e.to_string();
+    for cause in e.chain().skip(1) {
+        let c = cause.to_string();
+        if !msg.ends_with(&c) {
+            msg.push_str(": ");
+            msg.push_str(&c);
+        }
+    }
+    msg
 }

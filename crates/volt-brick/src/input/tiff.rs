@@ -31,6 +31,7 @@ use std::io::{self, BufRead, BufReader, Read};
 use std::ops::Range;
 use std::os::unix::fs::FileExt;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use rayon::prelude::*;
 
@@ -39,15 +40,22 @@ use super::{
 };
 
 /// Pages a volume may have (a z layer each), over all files of a series.
-pub(crate) const MAX_PAGES: usize = 1 << 22;
+pub(crate) const MAX_PAGES: usize = 1 << 20;
 /// Entries one IFD may have (real files have a few dozen).
 const MAX_TAGS: u64 = 4096;
 /// Strips or tiles one page may have; their table is read whole when the page is read.
-const MAX_CHUNKS: u64 = 1 << 22;
+const MAX_CHUNKS: u64 = 1 << 20;
+/// Longest row of a chunk (one is buffered per decoding thread).
+const MAX_CHUNK_ROW: u64 = 64 << 20;
 /// Longest image description read (OME-XML of a large acquisition runs to a few MB).
 const MAX_DESCRIPTION: u64 = 16 << 20;
 /// Bytes read from a compressed chunk at a time.
 const CHUNK_BUFFER: usize = 64 * 1024;
+/// Chunks whose tables are kept between reads (16 bytes each), and the most that one read of a
+/// box holds at once beyond one page's.
+const TABLE_CACHE_ENTRIES: usize = 1 << 20;
+/// Files one read of a box holds open at once (a folder's slices are a file each).
+const OPEN_FILES: usize = 64;
 /// Pages whose chunk tables are compared at open to find a stack laid out in one piece
 /// (beyond that the stack is read page by page, which is as fast, only not mappable).
 const CONTIGUITY_CHECK_PAGES: usize = 1 << 16;
@@ -268,6 +276,10 @@ impl Scan<'_> {
                 info.big = true;
                 Ok(first64)
             }
+            (43, 16) => Err(bad(
+                &info.path,
+                format!("a BigTIFF header with offset size {v4} and {v6} (8 and 0 expected)"),
+            )),
             (42 | 43, _) => Err(bad(
                 &info.path,
                 format!("TIFF header cut short ({} bytes)", info.size),
@@ -483,9 +495,11 @@ fn scan_file(info: &mut TiffFile, index: usize, budget: usize) -> Result<Scanned
                 "the IFD chain loops back to byte {at} after {number} pages"
             )));
         }
-        if out.pages.len() >= budget {
+        // (every IFD counts, skipped ones too: each costs a read and a place in `seen`)
+        if out.pages.len() >= budget || number >= MAX_PAGES as u64 {
             return Err(s.bad(format!(
-                "more than {MAX_PAGES} pages: more than this reader takes as z layers"
+                "more than {MAX_PAGES} pages (in all, with the files before it): more than \
+                 this reader takes as z layers"
             )));
         }
         let (entries, next) = s.ifd(at)?;
@@ -559,6 +573,16 @@ fn describe(
     if width == 0 || height == 0 || width > u64::from(u32::MAX) || height > u64::from(u32::MAX) {
         return Err(s.bad(format!("page size {width}×{height}")));
     }
+    // (8 bytes a sample at most: every product of a page's sizes below fits u64)
+    if width
+        .checked_mul(height)
+        .and_then(|v| v.checked_mul(8))
+        .is_none()
+    {
+        return Err(s.bad(format!(
+            "a page of {width}×{height} samples does not fit 64 bits"
+        )));
+    }
     let samples = int_or(SAMPLES, 1)?;
     match int_or(PHOTOMETRIC, 1)? {
         0 | 1 => {}
@@ -582,7 +606,11 @@ fn describe(
         )));
     }
     let bits = int_or(BITS, 1)?;
-    let format = int_or(SAMPLE_FORMAT, 1)?;
+    // 4 ("undefined") is read as unsigned, as libtiff does
+    let format = match int_or(SAMPLE_FORMAT, 1)? {
+        4 => 1,
+        f => f,
+    };
     let dtype = match (bits, format) {
         (8, 1) => DType::U8,
         (16, 1) => DType::U16,
@@ -635,9 +663,17 @@ fn describe(
             )));
         }
     };
+    // libtiff applies the predictor inside the LZW, Deflate and zstd codecs only: it means
+    // nothing to uncompressed or PackBits data
+    let coded = matches!(
+        compression,
+        Compression::Lzw | Compression::Deflate | Compression::Zstd
+    );
     let predictor = match int_or(PREDICTOR, 1)? {
+        _ if !coded => Predictor::None,
         1 => Predictor::None,
-        2 if format != 3 => Predictor::Horizontal,
+        // (on floats: differences of their bit patterns, as libtiff does)
+        2 => Predictor::Horizontal,
         3 if format == 3 => Predictor::Float,
         p => return Err(s.bad(format!("predictor {p} does not apply to {dtype} samples"))),
     };
@@ -682,6 +718,13 @@ fn describe(
     };
     let n = page.chunk_count();
     let what = if tiled { "tiles" } else { "strips" };
+    let row = chunk[0].saturating_mul(dtype.size() as u64);
+    if row > MAX_CHUNK_ROW {
+        return Err(s.bad(format!(
+            "a chunk row of {row} bytes: more than the {} MiB this reader buffers",
+            MAX_CHUNK_ROW >> 20
+        )));
+    }
     if n > MAX_CHUNKS {
         return Err(s.bad(format!(
             "{n} {what}: more than the {MAX_CHUNKS} this reader takes"
@@ -789,21 +832,18 @@ fn xml_attr<'a>(elem: &'a str, name: &str) -> Option<&'a str> {
 
 /// The first `<Pixels …>` start tag of an OME-XML document (any namespace prefix).
 fn ome_pixels(d: &str) -> Option<&str> {
-    let mut from = 0;
-    while let Some(i) = d[from..].find("Pixels") {
-        let at = from + i;
-        let head = &d[..at];
-        let open = head.rfind('<');
-        let name_ok = open.is_some_and(|o| {
-            let name = &d[o + 1..at];
-            name.is_empty() || (name.ends_with(':') && !name.contains(char::is_whitespace))
-        });
-        let next = d[at + 6..].chars().next();
-        if name_ok && next.is_some_and(|c| c.is_whitespace() || c == '>' || c == '/') {
-            let end = d[at..].find('>').map_or(d.len(), |e| at + e);
-            return Some(&d[at..end]);
+    // one pass over the start tags, each `<` once (a search for "Pixels" that looked back
+    // for its `<` was quadratic on a description of many "Pixels")
+    for (o, _) in d.match_indices('<') {
+        let rest = &d[o + 1..];
+        let end = rest
+            .find(|c: char| c.is_whitespace() || c == '>' || c == '/')
+            .unwrap_or(rest.len());
+        let name = &rest[..end];
+        if name == "Pixels" || name.ends_with(":Pixels") {
+            let close = rest.find('>').unwrap_or(rest.len());
+            return Some(&rest[end - 6..close]);
         }
-        from = at + 6;
     }
     None
 }
@@ -1016,7 +1056,7 @@ pub(crate) fn open(path: &Path, ov: &Overrides) -> Result<Box<dyn VolumeSource>,
             little: true,
             big: false,
         };
-        let mut scanned = scan_file(&mut info, i, MAX_PAGES - pages.len())?;
+        let mut scanned = scan_file(&mut info, i, MAX_PAGES.saturating_sub(pages.len()))?;
         skipped += scanned.skipped;
         let m = meta(scanned.description.as_deref(), scanned.resolution).map_err(|message| {
             InputError::Invalid {
@@ -1024,7 +1064,12 @@ pub(crate) fn open(path: &Path, ov: &Overrides) -> Result<Box<dyn VolumeSource>,
                 message,
             }
         })?;
-        let expanded = expand_imagej(&info, &mut scanned.pages, &m)?;
+        let expanded = expand_imagej(
+            &info,
+            &mut scanned.pages,
+            &m,
+            MAX_PAGES.saturating_sub(pages.len()),
+        )?;
         let series_of = |what: &str| InputError::Unsupported {
             path: info.path.clone(),
             message: format!(
@@ -1114,7 +1159,7 @@ pub(crate) fn open(path: &Path, ov: &Overrides) -> Result<Box<dyn VolumeSource>,
         files,
         pages,
         open: None,
-        cached: None,
+        tables: TableCache::default(),
         random,
         in_place: None,
         row: Vec::new(),
@@ -1126,7 +1171,12 @@ pub(crate) fn open(path: &Path, ov: &Overrides) -> Result<Box<dyn VolumeSource>,
 
 /// Expands an ImageJ stack beyond 4 GiB (one IFD for `images` pages whose data follow each
 /// other) into its pages; returns whether it did.
-fn expand_imagej(info: &TiffFile, pages: &mut Vec<Page>, m: &Meta) -> Result<bool, InputError> {
+fn expand_imagej(
+    info: &TiffFile,
+    pages: &mut Vec<Page>,
+    m: &Meta,
+    budget: usize,
+) -> Result<bool, InputError> {
     let n = match m.images {
         Some(n) if m.kind == Some("ImageJ") && n > pages.len() as u64 && pages.len() == 1 => n,
         _ => return Ok(false),
@@ -1138,24 +1188,33 @@ fn expand_imagej(info: &TiffFile, pages: &mut Vec<Page>, m: &Meta) -> Result<boo
         source,
     })?;
     let s = Scan { f: &f, info };
+    if n > budget as u64 {
+        return Err(s.bad(format!(
+            "the ImageJ description counts {n} images: more than the {MAX_PAGES} pages this \
+             reader takes as z layers"
+        )));
+    }
+    let not_one_block = || {
+        s.bad(format!(
+            "the ImageJ description counts {n} images but the file has one IFD whose data are \
+             not one uncompressed block (as ImageJ writes stacks beyond 4 GiB)"
+        ))
+    };
+    if p.tiled || p.compression != Compression::None || p.predictor != Predictor::None {
+        return Err(not_one_block());
+    }
+    // (a page's bytes fit u64: checked when it was described)
     let bytes = p.width * p.height * p.dtype.size() as u64;
     let (offsets, counts) = load_table(&s, &p)?;
     let row = p.width * p.dtype.size() as u64;
     let start = offsets[0];
-    let mut at = start;
+    let mut at = Some(start);
     for (k, (&o, &c)) in offsets.iter().zip(&counts).enumerate() {
         let rows = p.chunk[1].min(p.height - k as u64 * p.chunk[1]);
-        if p.compression != Compression::None
-            || p.predictor != Predictor::None
-            || o != at
-            || c < rows * row
-        {
-            return Err(s.bad(format!(
-                "the ImageJ description counts {n} images but the file has one IFD whose data \
-                 are not one uncompressed block (as ImageJ writes stacks beyond 4 GiB)"
-            )));
+        if at != Some(o) || c < rows * row {
+            return Err(not_one_block());
         }
-        at += rows * row;
+        at = o.checked_add(rows * row);
     }
     let need = n.checked_mul(bytes).and_then(|b| b.checked_add(start));
     if need.is_none_or(|e| e > info.size) {
@@ -1249,6 +1308,37 @@ fn select(
         .collect())
 }
 
+/// A page's chunk offsets and byte counts.
+type ChunkTable = (Vec<u64>, Vec<u64>);
+
+/// The chunk tables of recently read pages, at most [`TABLE_CACHE_ENTRIES`] chunks (and always
+/// the last page's), so that reads of boxes across the same pages read them once.
+#[derive(Default)]
+struct TableCache {
+    tables: std::collections::VecDeque<(usize, Arc<ChunkTable>)>,
+    entries: usize,
+}
+
+impl TableCache {
+    fn get(&self, p: usize) -> Option<Arc<ChunkTable>> {
+        self.tables
+            .iter()
+            .find(|(k, _)| *k == p)
+            .map(|(_, t)| t.clone())
+    }
+    fn insert(&mut self, p: usize, t: ChunkTable) -> Arc<ChunkTable> {
+        let t = Arc::new(t);
+        self.entries += t.0.len();
+        self.tables.push_back((p, t.clone()));
+        while self.entries > TABLE_CACHE_ENTRIES && self.tables.len() > 1 {
+            if let Some((_, old)) = self.tables.pop_front() {
+                self.entries -= old.0.len();
+            }
+        }
+        t
+    }
+}
+
 /// A TIFF stack (or a folder of them) as one volume.
 struct TiffSource {
     desc: VolumeDesc,
@@ -1256,8 +1346,8 @@ struct TiffSource {
     pages: Vec<Page>,
     /// The file last read.
     open: Option<(usize, File)>,
-    /// The chunk table of the page last read.
-    cached: Option<(usize, Vec<u64>, Vec<u64>)>,
+    /// The chunk tables of the pages last read.
+    tables: TableCache,
     random: bool,
     /// Where the whole voxel stream lies as it is, when it does: file and offset.
     in_place: Option<(usize, u64)>,
@@ -1292,21 +1382,24 @@ fn open_file<'a>(
 
 impl TiffSource {
     /// The chunk table of page `p`: offsets and byte counts.
-    fn table(&mut self, p: usize) -> Result<(Vec<u64>, Vec<u64>), InputError> {
-        if let Some((k, o, c)) = self.cached.take() {
-            if k == p {
-                return Ok((o, c));
-            }
+    fn table(&mut self, p: usize) -> Result<Arc<ChunkTable>, InputError> {
+        if let Some(t) = self.tables.get(p) {
+            return Ok(t);
         }
         let page = &self.pages[p];
+        let info = &self.files[page.file];
         let f = open_file(&mut self.open, &self.files, page.file)?;
-        load_table(
-            &Scan {
-                f,
-                info: &self.files[page.file],
+        let t = load_table(&Scan { f, info }, page).map_err(|e| match e {
+            InputError::Invalid { path, message } => InputError::Invalid {
+                path,
+                message: format!(
+                    "page {} (IFD at byte {}), its chunk table: {message}",
+                    page.number, page.ifd
+                ),
             },
-            page,
-        )
+            e => e,
+        })?;
+        Ok(self.tables.insert(p, t))
     }
 
     /// The whole stack in one uncompressed, native-order block of one file, if it is: the
@@ -1323,24 +1416,27 @@ impl TiffSource {
         if !single {
             return Ok(None);
         }
+        // (page sizes were checked to fit u64 at open; offsets come from the file: checked)
         let bytes = self.desc.dims[0] * self.desc.dims[1] * self.desc.dtype.size() as u64;
         let mut start = None;
         for p in 0..self.pages.len() {
-            let (o, c) = self.table(p)?;
+            let t = self.table(p)?;
             let page = &self.pages[p];
             let row = page.width * page.dtype.size() as u64;
-            let base = *start.get_or_insert(o[0]);
-            let mut at = base + p as u64 * bytes;
-            for (k, (&o, &c)) in o.iter().zip(&c).enumerate() {
+            let base = *start.get_or_insert(t.0[0]);
+            let mut at = (p as u64)
+                .checked_mul(bytes)
+                .and_then(|o| o.checked_add(base));
+            for (k, (&o, &c)) in t.0.iter().zip(&t.1).enumerate() {
                 let rows = page.chunk[1].min(page.height - k as u64 * page.chunk[1]);
-                if o != at || c < rows * row {
+                if at != Some(o) || c < rows * row {
                     return Ok(None);
                 }
-                at += rows * row;
+                at = o.checked_add(rows * row);
             }
-            self.cached = Some((p, o, c));
         }
-        let end = start.and_then(|s| s.checked_add(bytes * self.pages.len() as u64));
+        let total = bytes.checked_mul(self.pages.len() as u64);
+        let end = start.zip(total).and_then(|(s, t)| s.checked_add(t));
         Ok(match (start, end) {
             (Some(s), Some(e)) if e <= self.files[0].size => Some((0, s)),
             _ => None,
@@ -1367,7 +1463,10 @@ fn read_band(
     let [cw, ch] = page.chunk;
     let across = page.chunks_across();
     let crow = (cw * bps) as usize;
-    row.resize(crow, 0);
+    // (a whole chunk row is buffered only where a predictor or a decoder needs it)
+    if page.compression != Compression::None || page.predictor != Predictor::None {
+        row.resize(crow, 0);
+    }
     let cy = band.start / ch;
     for cx in x.start / cw..x.end.div_ceil(cw) {
         let k = (cy * across + cx) as usize;
@@ -1399,6 +1498,14 @@ fn read_band(
         }
         let at = |r: u64, c: u64| (((r - band.start) * nx + (c - x.start)) * bps) as usize;
         let seg = ((c1 - c0) * bps) as usize;
+        if len == 0 {
+            // a sparse chunk (GDAL writes them: offset and byte count 0): zeros, as libtiff
+            // reads it
+            for r in r0..r1 {
+                dst[at(r, c0)..at(r, c0) + seg].fill(0);
+            }
+            continue;
+        }
         if page.compression == Compression::None {
             let need = (r1 - oy) * cw * bps;
             if len < need {
@@ -1473,15 +1580,14 @@ fn read_band(
             let from = ((c0 - ox) * bps) as usize;
             dst[at(r, c0)..at(r, c0) + seg].copy_from_slice(&row[from..from + seg]);
         }
-        // Decoded to its last row: read on to the stream's end, where a Deflate
-        // or zstd checksum is checked (bytes past the rows are ignored, as
-        // libtiff does).
-        if r1 == oy + stored {
+        // Decoded to its last row: read on to the stream's end, where a Deflate checksum
+        // is checked. Bytes past the rows, or a stream that ends before its checksum, are
+        // let be, as libtiff lets them be; a wrong checksum is not.
+        if r1 == oy + stored && page.compression == Compression::Deflate {
             if let Err(e) = dec.read(&mut [0u8; 1]) {
-                return Err(chunk_err(format!(
-                    "{} data is corrupt: {e}",
-                    page.compression.name()
-                )));
+                if e.kind() != io::ErrorKind::UnexpectedEof {
+                    return Err(chunk_err(format!("Deflate data is corrupt: {e}")));
+                }
             }
         }
     }
@@ -1514,7 +1620,7 @@ impl Read for At<'_> {
 /// A reader of a chunk's decoded bytes.
 fn decoder(f: &File, off: u64, len: u64, c: Compression) -> io::Result<Box<dyn Read + '_>> {
     let raw = BufReader::with_capacity(
-        CHUNK_BUFFER,
+        (len as usize).clamp(1, CHUNK_BUFFER),
         At {
             f,
             pos: off,
@@ -1735,18 +1841,37 @@ impl VolumeSource for TiffSource {
         x: Range<u64>,
         out: &mut [u8],
     ) -> Result<(), InputError> {
-        let (_, ny, nx) = check_box(&self.desc, &z, &y, &x, out.len())?;
+        let (_, _, nx) = check_box(&self.desc, &z, &y, &x, out.len())?;
         let bps = self.desc.dtype.size();
-        if ny * nx * bps == 0 {
+        if out.is_empty() {
             return Ok(());
         }
-        // The chunk tables of the box's pages, and its files open once each.
-        let mut tables = Vec::new();
-        let mut handles: Vec<(usize, File)> = self.open.take().into_iter().collect();
-        for p in z.start as usize..z.end as usize {
-            tables.push(self.table(p)?);
-            let fi = self.pages[p].file;
-            if !handles.iter().any(|(k, _)| *k == fi) {
+        // In groups of pages that together use at most OPEN_FILES files and about
+        // TABLE_CACHE_ENTRIES chunks: each group's chunk tables loaded and its files opened
+        // once, then one task per page and chunk row, each with its own rows of `out`.
+        let mut rest = &mut out[..];
+        let mut first = z.start as usize;
+        while first < z.end as usize {
+            let (mut end, mut files, mut chunks) = (first, Vec::new(), 0u64);
+            while end < z.end as usize {
+                let p = &self.pages[end];
+                let new_file = !files.contains(&p.file);
+                let over = (new_file && files.len() == OPEN_FILES)
+                    || chunks + p.chunk_count() > TABLE_CACHE_ENTRIES as u64;
+                if over && end > first {
+                    break;
+                }
+                if new_file {
+                    files.push(p.file);
+                }
+                chunks += p.chunk_count();
+                end += 1;
+            }
+            let tables = (first..end)
+                .map(|p| self.table(p))
+                .collect::<Result<Vec<_>, _>>()?;
+            let mut handles = Vec::with_capacity(files.len());
+            for &fi in &files {
                 let path = &self.files[fi].path;
                 let f = File::open(path).map_err(|source| InputError::Io {
                     path: path.clone(),
@@ -1755,56 +1880,50 @@ impl VolumeSource for TiffSource {
                 })?;
                 handles.push((fi, f));
             }
-        }
-        // One task per page and chunk row, each with its own rows of `out`, in order.
-        let mut tasks = Vec::new();
-        let mut rest = &mut out[..];
-        for (k, p) in (z.start as usize..z.end as usize).enumerate() {
-            let ch = self.pages[p].chunk[1];
-            for cy in y.start / ch..y.end.div_ceil(ch) {
-                let band = y.start.max(cy * ch)..y.end.min(cy * ch + ch);
-                let n = (band.end - band.start) as usize * nx * bps;
-                let (d, tail) = std::mem::take(&mut rest).split_at_mut(n);
-                rest = tail;
-                tasks.push((k, p, band, d));
+            let mut tasks = Vec::new();
+            for (k, p) in (first..end).enumerate() {
+                let ch = self.pages[p].chunk[1];
+                for cy in y.start / ch..y.end.div_ceil(ch) {
+                    let band = y.start.max(cy * ch)..y.end.min(cy * ch + ch);
+                    let n = (band.end - band.start) as usize * nx * bps;
+                    let (d, tail) = std::mem::take(&mut rest).split_at_mut(n);
+                    rest = tail;
+                    tasks.push((k, p, band, d));
+                }
             }
+            let (pages, infos) = (&self.pages, &self.files);
+            let run = |(k, p, band, d): (usize, usize, Range<u64>, &mut [u8]),
+                       bufs: &mut (Vec<u8>, Vec<u8>)| {
+                let page = &pages[p];
+                let f = handles
+                    .iter()
+                    .find(|(i, _)| *i == page.file)
+                    .map(|(_, f)| f)
+                    .ok_or_else(|| InputError::Invalid {
+                        path: infos[page.file].path.clone(),
+                        message: "internal error: file not open".into(),
+                    })?;
+                read_band(f, &infos[page.file], page, &tables[k], band, &x, d, bufs)
+            };
+            // Compressed chunks decode in parallel: decoding, not reading, is their cost.
+            if !self.random && tasks.len() > 1 {
+                let results: Vec<Result<(), InputError>> = tasks
+                    .into_par_iter()
+                    .map_init(|| (Vec::new(), Vec::new()), |bufs, t| run(t, bufs))
+                    .collect();
+                results.into_iter().collect::<Result<(), InputError>>()?;
+            } else {
+                let mut bufs = (
+                    std::mem::take(&mut self.row),
+                    std::mem::take(&mut self.scratch),
+                );
+                let r = tasks.into_iter().try_for_each(|t| run(t, &mut bufs));
+                (self.row, self.scratch) = bufs;
+                r?;
+            }
+            first = end;
         }
-        let (pages, files) = (&self.pages, &self.files);
-        let run = |(k, p, band, d): (usize, usize, Range<u64>, &mut [u8]),
-                   bufs: &mut (Vec<u8>, Vec<u8>)| {
-            let page = &pages[p];
-            let f = handles
-                .iter()
-                .find(|(i, _)| *i == page.file)
-                .map(|(_, f)| f)
-                .ok_or_else(|| InputError::Invalid {
-                    path: files[page.file].path.clone(),
-                    message: "internal error: file not open".into(),
-                })?;
-            read_band(f, &files[page.file], page, &tables[k], band, &x, d, bufs)
-        };
-        // Compressed chunks decode in parallel: decoding, not reading, is their cost.
-        let result = if !self.random && tasks.len() > 1 {
-            let results: Vec<Result<(), InputError>> = tasks
-                .into_par_iter()
-                .map_init(|| (Vec::new(), Vec::new()), |bufs, t| run(t, bufs))
-                .collect();
-            results.into_iter().collect::<Result<(), InputError>>()
-        } else {
-            let mut bufs = (
-                std::mem::take(&mut self.row),
-                std::mem::take(&mut self.scratch),
-            );
-            let r = tasks.into_iter().try_for_each(|t| run(t, &mut bufs));
-            (self.row, self.scratch) = bufs;
-            r
-        };
-        let last = self.pages[z.end as usize - 1].file;
-        self.open = handles.into_iter().find(|(k, _)| *k == last);
-        if let Some(t) = tables.pop() {
-            self.cached = Some((z.end as usize - 1, t.0, t.1));
-        }
-        result
+        Ok(())
     }
 }
 

@@ -73,7 +73,7 @@ fn sub(
     out
 }
 
-const FIXTURES: [(&str, &str, DType, bool, bool); 13] = [
+const FIXTURES: [(&str, &str, DType, bool, bool); 14] = [
     // name, values, type, random access (uncompressed), read in place (one native block)
     ("plain-u16.tif", "count", DType::U16, true, true),
     ("lzw-u16-be.tif", "count", DType::U16, false, false),
@@ -81,6 +81,7 @@ const FIXTURES: [(&str, &str, DType, bool, bool); 13] = [
     ("packbits-u8.tif", "byte", DType::U8, false, false),
     ("tiled-zstd-f32-big.tif", "temp", DType::F32, false, false),
     ("tiled-u16.tif", "count", DType::U16, true, false),
+    ("tiled-lzw-pred-u16.tif", "count", DType::U16, false, false),
     ("imagej-f32.tif", "temp", DType::F32, true, true),
     ("imagej-big.tif", "count", DType::U16, true, true),
     ("pillow-lzw-u16.tif", "count", DType::U16, false, false),
@@ -122,6 +123,9 @@ fn tiff_every_writer_and_storage_reads_its_voxels() {
             let w = sub(&want, d.dims, size, z.clone(), y.clone(), x.clone());
             assert!(out == w, "{name}: box {z:?} {y:?} {x:?}");
         }
+        // an empty box is nothing to read
+        src.read_box(2..2, 0..5, 0..7, &mut []).unwrap();
+        src.read_box(0..4, 3..3, 0..7, &mut []).unwrap();
         // uncompressed stacks are random access, and mapped where they lie in one block
         assert_eq!(src.random_access(), random, "{name}");
         let total = want.len() as u64;
@@ -373,6 +377,39 @@ fn tiff_any_changed_byte_is_an_error_or_a_volume_never_a_panic() {
         // both outcomes happen: the sweep reaches the parser's checks and the data
         assert!(ok > 0 && failed > 0, "{name}: {ok} read, {failed} refused");
     }
+}
+
+#[test]
+fn tiff_folders_of_more_files_than_one_read_opens() {
+    // more slices than OPEN_FILES: a box across all of them is read in groups of files
+    let dir = tempfile::tempdir().unwrap();
+    let n = OPEN_FILES + 7;
+    let slice = std::fs::read(fixture("series/slice_0.tif")).unwrap();
+    for k in 0..n {
+        std::fs::write(dir.path().join(format!("z{k}.tif")), &slice).unwrap();
+    }
+    let mut src = open(dir.path(), &Overrides::default()).unwrap();
+    assert_eq!(src.desc().dims, [7, 5, n as u64]);
+    let all = read_all(&mut *src);
+    let one = values("count", 1);
+    assert!(all.chunks_exact(one.len()).all(|l| l == one));
+    let mut out = vec![0u8; 3 * 2 * n * 2];
+    src.read_box(0..n as u64, 1..3, 2..5, &mut out).unwrap();
+    let want = sub(&one, [7, 5, 1], 2, 0..1, 1..3, 2..5);
+    assert!(out.chunks_exact(want.len()).all(|l| l == want));
+}
+
+#[test]
+fn ome_pixels_is_found_in_one_pass() {
+    let p = ome_pixels("<OME><Image><ome:Pixels SizeZ='3' DimensionOrder=\"XYZCT\"><Other/>");
+    assert_eq!(p, Some("Pixels SizeZ='3' DimensionOrder=\"XYZCT\""));
+    assert_eq!(xml_attr(p.unwrap(), "SizeZ"), Some("3"));
+    assert_eq!(ome_pixels("<OME><PixelsX a='1'/><Pixels>"), Some("Pixels"));
+    assert_eq!(ome_pixels("<OME>Pixels Pixels</OME>"), None);
+    // a description of 16 MiB of "Pixels" without a tag (the search that looked back for
+    // each one's `<` took minutes on it)
+    let d = format!("<OME{}", "Pixels".repeat((16 << 20) / 6));
+    assert_eq!(ome_pixels(&d), None);
 }
 
 #[test]

@@ -42,6 +42,8 @@ tifffile.imwrite("packbits-u8.tif", byte, compression="packbits", **mb)
 tifffile.imwrite("tiled-zstd-f32-big.tif", temp, bigtiff=True, byteorder=">", tile=(16, 16),
                  compression="zstd", **mb)
 tifffile.imwrite("tiled-u16.tif", count, tile=(16, 16), **mb)
+tifffile.imwrite("tiled-lzw-pred-u16.tif", count, tile=(16, 16), compression="lzw", predictor=2,
+                 **mb)
 # the wider predictor cases: 32-bit differencing, 64-bit float byte planes, both byte orders
 tifffile.imwrite("lzw-u32-pred.tif", count.astype(np.uint32) * 65537, compression="lzw",
                  predictor=2, rowsperstrip=3, **mb)
