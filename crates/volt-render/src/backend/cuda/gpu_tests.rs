@@ -325,38 +325,46 @@ mod tests {
             .unwrap_or_else(|e| panic!("{e}"));
             let n = s.scene.camera.frames();
             s.set_prefetch(prefetch, (0..n).collect()).unwrap();
-            // Allocations come from the device's stream-ordered pool, which keeps what was
-            // freed (by Session::new's set-up) until a synchronisation returns it: without
-            // one, `free` undercounts and the leaf buffer is served from the pool's cache.
-            // So synchronise and take again until only the 24 MiB are left. Near the end the
-            // free figure can exceed what one allocation gets (the driver's granularity, run
-            // 59 on an H200: 33 MiB refused with 57 MiB free): then half as much is asked.
+            // Leave about 24 MiB that can really be allocated. The free figure the driver
+            // reports is no guide: allocations come from the device's stream-ordered pool,
+            // which keeps what was freed until a synchronisation returns it, and near the end
+            // the driver refuses requests far below the figure (run 59 on an H200: 33 MiB
+            // refused with 57 MiB free; run 61: 0.6 MiB refused with 33 MiB free). So take
+            // everything the driver grants, in halving pieces down to 1 MiB, then give back
+            // the last pieces until 24 MiB are free again; they return to the pool the
+            // renderer allocates from.
             let mut hog = Vec::new();
             let mut left = 0;
             if squeeze {
-                for _ in 0..16 {
-                    ctx.synchronize().unwrap();
-                    let (free, _) = ctx.mem_get_info().unwrap();
-                    left = free;
-                    if free <= 26 << 20 {
-                        break;
+                ctx.synchronize().unwrap();
+                let (free, _) = ctx.mem_get_info().unwrap();
+                let mut want = free.next_power_of_two();
+                while want >= 1 << 20 {
+                    match ctx.default_stream().alloc_zeros::<u8>(want) {
+                        Ok(b) => hog.push((want, b)),
+                        Err(e) if e.0 == sys::CUresult::CUDA_ERROR_OUT_OF_MEMORY => want /= 2,
+                        Err(e) => panic!("taking {want} of {free} free bytes: {e}"),
                     }
-                    let mut want = free - (24 << 20);
-                    loop {
-                        match ctx.default_stream().alloc_zeros::<u8>(want) {
-                            Ok(b) => {
-                                hog.push(b);
-                                break;
-                            }
-                            Err(e)
-                                if e.0 == sys::CUresult::CUDA_ERROR_OUT_OF_MEMORY
-                                    && want > 1 << 20 =>
-                            {
-                                want /= 2;
-                            }
-                            Err(e) => panic!("taking {want} of {free} free bytes: {e}"),
+                }
+                while left < 24 << 20 {
+                    let Some((n, b)) = hog.pop() else {
+                        break;
+                    };
+                    drop(b);
+                    left += n;
+                }
+                ctx.synchronize().unwrap();
+                // (given back in powers of two: take the excess over 24 MiB again)
+                let mut want = 16 << 20;
+                while want >= 1 << 20 {
+                    if left >= (24 << 20) + want {
+                        if let Ok(b) = ctx.default_stream().alloc_zeros::<u8>(want) {
+                            hog.push((want, b));
+                            left -= want;
+                            continue;
                         }
                     }
+                    want /= 2;
                 }
             }
             let mut out = Vec::new();
