@@ -160,6 +160,27 @@ pub struct Overrides {
     pub record: Option<u64>,
 }
 
+/// Refuses the flags that describe the data (`--dims`, `--dtype`, `--endian`,
+/// `--header-bytes`) for a format whose files describe their data themselves (`why` says so).
+pub(crate) fn refuse_data_flags(path: &Path, ov: &Overrides, why: &str) -> Result<(), InputError> {
+    let given: Vec<&str> = [
+        (ov.dims.is_some(), "--dims"),
+        (ov.dtype.is_some(), "--dtype"),
+        (ov.endian.is_some(), "--endian"),
+        (ov.header_bytes.is_some(), "--header-bytes"),
+    ]
+    .into_iter()
+    .filter_map(|(on, flag)| on.then_some(flag))
+    .collect();
+    if given.is_empty() {
+        return Ok(());
+    }
+    Err(InputError::Invalid {
+        path: path.to_path_buf(),
+        message: format!("{} do not apply to {why}", given.join(", ")),
+    })
+}
+
 /// Options that are not header fields.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct OpenOptions {

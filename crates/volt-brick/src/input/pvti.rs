@@ -92,20 +92,7 @@ pub(crate) fn open_capped(
         path: path.to_path_buf(),
         message,
     };
-    let given: Vec<&str> = [
-        (ov.dims.is_some(), "--dims"),
-        (ov.dtype.is_some(), "--dtype"),
-        (ov.endian.is_some(), "--endian"),
-    ]
-    .into_iter()
-    .filter_map(|(on, flag)| on.then_some(flag))
-    .collect();
-    if !given.is_empty() {
-        return Err(refuse(format!(
-            "{} do not apply to a .pvti: its pieces describe their own data",
-            given.join(", ")
-        )));
-    }
+    super::refuse_data_flags(path, ov, "a .pvti: its pieces describe their own data")?;
     if spec.pieces.len() > MAX_PIECES {
         return Err(refuse(format!(
             "{} pieces: more than the {MAX_PIECES} a .pvti may name",

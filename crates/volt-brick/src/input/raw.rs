@@ -252,7 +252,8 @@ fn unreachable_err(path: &Path) -> InputError {
     }
 }
 
-fn read_error(path: &Path, offset: u64, len: usize, e: io::Error) -> InputError {
+/// A failed positioned read: the file ended (truncated while streaming) or another I/O error.
+pub(crate) fn read_error(path: &Path, offset: u64, len: usize, e: io::Error) -> InputError {
     if e.kind() == io::ErrorKind::UnexpectedEof {
         InputError::Truncated {
             path: path.to_path_buf(),

@@ -35,6 +35,7 @@ use std::sync::Arc;
 
 use rayon::prelude::*;
 
+use super::raw::read_error;
 use super::{
     check_box, layout, to_native, DType, Endian, InputError, Overrides, VolumeDesc, VolumeSource,
 };
@@ -205,7 +206,7 @@ impl Scan<'_> {
         }
         self.f
             .read_exact_at(buf, off)
-            .map_err(|e| io_error(&self.info.path, off, buf.len(), e))
+            .map_err(|e| read_error(&self.info.path, off, buf.len(), e))
     }
 
     fn u16(&self, b: &[u8]) -> u16 {
@@ -252,7 +253,7 @@ impl Scan<'_> {
         let mut b = [0u8; 16];
         let n = info.size.min(16) as usize;
         f.read_exact_at(&mut b[..n], 0)
-            .map_err(|e| io_error(&info.path, 0, n, e))?;
+            .map_err(|e| read_error(&info.path, 0, n, e))?;
         let bad = |path: &Path, message: String| InputError::Invalid {
             path: path.to_path_buf(),
             message,
@@ -415,22 +416,6 @@ fn type_size(kind: u16) -> Option<u64> {
         5 | 10 | 12 | 16 | 17 | 18 => 8,
         _ => return None,
     })
-}
-
-fn io_error(path: &Path, offset: u64, len: usize, e: io::Error) -> InputError {
-    if e.kind() == io::ErrorKind::UnexpectedEof {
-        InputError::Truncated {
-            path: path.to_path_buf(),
-            offset,
-            len,
-        }
-    } else {
-        InputError::Io {
-            path: path.to_path_buf(),
-            action: "cannot read",
-            source: e,
-        }
-    }
 }
 
 const NEW_SUBFILE_TYPE: u16 = 254;
@@ -1022,21 +1007,7 @@ pub(crate) fn open(path: &Path, ov: &Overrides) -> Result<Box<dyn VolumeSource>,
     } else {
         names.push(path.to_path_buf());
     }
-    let given: Vec<&str> = [
-        (ov.dims.is_some(), "--dims"),
-        (ov.dtype.is_some(), "--dtype"),
-        (ov.endian.is_some(), "--endian"),
-        (ov.header_bytes.is_some(), "--header-bytes"),
-    ]
-    .into_iter()
-    .filter_map(|(on, flag)| on.then_some(flag))
-    .collect();
-    if !given.is_empty() {
-        return Err(refuse(format!(
-            "{} do not apply to TIFF input: its tags describe the data",
-            given.join(", ")
-        )));
-    }
+    super::refuse_data_flags(path, ov, "TIFF input: its tags describe the data")?;
     let mut files = Vec::with_capacity(names.len());
     let mut pages = Vec::new();
     let mut notes = Vec::new();
@@ -1518,7 +1489,7 @@ fn read_band(
                 let d = &mut dst[at(r0, c0)..at(r1, c0)];
                 let pos = off + (r0 - oy) * cw * bps;
                 f.read_exact_at(d, pos)
-                    .map_err(|e| io_error(&info.path, pos, d.len(), e))?;
+                    .map_err(|e| read_error(&info.path, pos, d.len(), e))?;
                 continue;
             }
             let span = (r1 - r0 - 1) * cw * bps + seg as u64;
@@ -1531,7 +1502,7 @@ fn read_band(
                 scratch.resize(span as usize, 0);
                 let pos = off + (r0 - oy) * cw * bps + (c0 - ox) * bps;
                 f.read_exact_at(scratch, pos)
-                    .map_err(|e| io_error(&info.path, pos, scratch.len(), e))?;
+                    .map_err(|e| read_error(&info.path, pos, scratch.len(), e))?;
                 for r in r0..r1 {
                     let from = ((r - r0) * cw * bps) as usize;
                     dst[at(r, c0)..at(r, c0) + seg].copy_from_slice(&scratch[from..from + seg]);
@@ -1544,10 +1515,10 @@ fn read_band(
                     let d = &mut dst[at(r, c0)..at(r, c0) + seg];
                     let pos = pos + (c0 - ox) * bps;
                     f.read_exact_at(d, pos)
-                        .map_err(|e| io_error(&info.path, pos, seg, e))?;
+                        .map_err(|e| read_error(&info.path, pos, seg, e))?;
                 } else {
                     f.read_exact_at(row, pos)
-                        .map_err(|e| io_error(&info.path, pos, crow, e))?;
+                        .map_err(|e| read_error(&info.path, pos, crow, e))?;
                     unpredict(row, scratch, page.predictor, bps as usize, info.little);
                     let from = ((c0 - ox) * bps) as usize;
                     dst[at(r, c0)..at(r, c0) + seg].copy_from_slice(&row[from..from + seg]);
