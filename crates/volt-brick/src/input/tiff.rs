@@ -473,7 +473,7 @@ fn scan_file(info: &mut TiffFile, index: usize, budget: usize) -> Result<Scanned
         resolution: [None; 2],
     };
     let mut seen = HashSet::new();
-    let (mut at, mut number) = (first, 0u64);
+    let (mut at, mut number, mut entry_bytes) = (first, 0u64, 0u64);
     while at != 0 {
         if !seen.insert(at) {
             return Err(s.bad(format!(
@@ -488,6 +488,15 @@ fn scan_file(info: &mut TiffFile, index: usize, budget: usize) -> Result<Scanned
             )));
         }
         let (entries, next) = s.ifd(at)?;
+        // IFDs that overlap could make a small file cost a chain of 2^20 IFDs of 4096
+        // entries each: entries read beyond the file's size (plus slack) are refused
+        entry_bytes += entries.len() as u64 * if info.big { 20 } else { 12 };
+        if entry_bytes > info.size + (1 << 20) {
+            return Err(s.bad(format!(
+                "its IFDs hold more entries than the file has bytes for ({number} IFDs): \
+                 they overlap"
+            )));
+        }
         let get = |tag| entries.iter().find(|e| e.tag == tag);
         if number == 0 {
             match get(DESCRIPTION) {
@@ -704,7 +713,7 @@ fn describe(
     let n = page.chunk_count();
     let what = if tiled { "tiles" } else { "strips" };
     let row = chunk[0].saturating_mul(dtype.size() as u64);
-    if row > MAX_CHUNK_ROW {
+    if row > MAX_CHUNK_ROW && compression != Compression::None {
         return Err(s.bad(format!(
             "a chunk row of {row} bytes: more than the {} MiB this reader buffers",
             MAX_CHUNK_ROW >> 20
@@ -817,12 +826,13 @@ fn xml_attr<'a>(elem: &'a str, name: &str) -> Option<&'a str> {
 
 /// The first `<Pixels …>` start tag of an OME-XML document (any namespace prefix).
 fn ome_pixels(d: &str) -> Option<&str> {
-    // one pass over the start tags, each `<` once (a search for "Pixels" that looked back
-    // for its `<` was quadratic on a description of many "Pixels")
+    // One pass over the start tags: a name ends at the next `<` at the latest, so every byte
+    // is looked at about once (a search for "Pixels" that looked back for its `<` was
+    // quadratic on a description of many "Pixels", one for the name's end alone on many `<`).
     for (o, _) in d.match_indices('<') {
         let rest = &d[o + 1..];
         let end = rest
-            .find(|c: char| c.is_whitespace() || c == '>' || c == '/')
+            .find(|c: char| c.is_whitespace() || matches!(c, '>' | '/' | '<'))
             .unwrap_or(rest.len());
         let name = &rest[..end];
         if name == "Pixels" || name.ends_with(":Pixels") {
@@ -1282,28 +1292,36 @@ fn select(
 /// A page's chunk offsets and byte counts.
 type ChunkTable = (Vec<u64>, Vec<u64>);
 
-/// The chunk tables of recently read pages, at most [`TABLE_CACHE_ENTRIES`] chunks (and always
-/// the last page's), so that reads of boxes across the same pages read them once.
+/// The chunk tables of recently read pages, so that reads of boxes across the same pages read
+/// them once: at most [`TABLE_CACHE_ENTRIES`] chunks, each table charged
+/// [`TABLE_OVERHEAD`] more for its allocations (and always the last page's), first in first out.
 #[derive(Default)]
 struct TableCache {
-    tables: std::collections::VecDeque<(usize, Arc<ChunkTable>)>,
+    tables: std::collections::HashMap<usize, Arc<ChunkTable>>,
+    order: std::collections::VecDeque<usize>,
     entries: usize,
 }
 
+/// What a cached table costs beyond its chunks, in chunk entries (16 bytes): the `Arc`, two
+/// `Vec`s, their allocations and the map's slot.
+const TABLE_OVERHEAD: usize = 8;
+
 impl TableCache {
     fn get(&self, p: usize) -> Option<Arc<ChunkTable>> {
-        self.tables
-            .iter()
-            .find(|(k, _)| *k == p)
-            .map(|(_, t)| t.clone())
+        self.tables.get(&p).cloned()
     }
     fn insert(&mut self, p: usize, t: ChunkTable) -> Arc<ChunkTable> {
         let t = Arc::new(t);
-        self.entries += t.0.len();
-        self.tables.push_back((p, t.clone()));
-        while self.entries > TABLE_CACHE_ENTRIES && self.tables.len() > 1 {
-            if let Some((_, old)) = self.tables.pop_front() {
-                self.entries -= old.0.len();
+        let cost = |t: &ChunkTable| t.0.len() + TABLE_OVERHEAD;
+        self.entries += cost(&t);
+        if let Some(old) = self.tables.insert(p, t.clone()) {
+            self.entries -= cost(&old);
+        } else {
+            self.order.push_back(p);
+        }
+        while self.entries > TABLE_CACHE_ENTRIES && self.order.len() > 1 {
+            if let Some(old) = self.order.pop_front().and_then(|k| self.tables.remove(&k)) {
+                self.entries -= cost(&old);
             }
         }
         t
@@ -1434,8 +1452,8 @@ fn read_band(
     let [cw, ch] = page.chunk;
     let across = page.chunks_across();
     let crow = (cw * bps) as usize;
-    // (a whole chunk row is buffered only where a predictor or a decoder needs it)
-    if page.compression != Compression::None || page.predictor != Predictor::None {
+    // (a whole chunk row is buffered only where a decoder needs it)
+    if page.compression != Compression::None {
         row.resize(crow, 0);
     }
     let cy = band.start / ch;
@@ -1484,7 +1502,8 @@ fn read_band(
                     "holds {len} bytes; its rows {oy}..{r1} need {need}"
                 )));
             }
-            if page.predictor == Predictor::None && c0 == ox && c1 - c0 == cw && nx == cw {
+            // (no predictor here: `describe` keeps it for the codecs that apply it)
+            if c0 == ox && c1 - c0 == cw && nx == cw {
                 // whole rows of the chunk are whole rows of the box: one read
                 let d = &mut dst[at(r0, c0)..at(r1, c0)];
                 let pos = off + (r0 - oy) * cw * bps;
@@ -1493,10 +1512,7 @@ fn read_band(
                 continue;
             }
             let span = (r1 - r0 - 1) * cw * bps + seg as u64;
-            if page.predictor == Predictor::None
-                && r1 - r0 > 1
-                && span <= 4 * (r1 - r0) * seg as u64 + 64 * 1024
-            {
+            if r1 - r0 > 1 && span <= 4 * (r1 - r0) * seg as u64 + 64 * 1024 {
                 // Rows close together: one read of the span that covers them costs
                 // less than a read each (the span stays within a few times the box).
                 scratch.resize(span as usize, 0);
@@ -1510,19 +1526,10 @@ fn read_band(
                 continue;
             }
             for r in r0..r1 {
-                let pos = off + (r - oy) * cw * bps;
-                if page.predictor == Predictor::None {
-                    let d = &mut dst[at(r, c0)..at(r, c0) + seg];
-                    let pos = pos + (c0 - ox) * bps;
-                    f.read_exact_at(d, pos)
-                        .map_err(|e| read_error(&info.path, pos, seg, e))?;
-                } else {
-                    f.read_exact_at(row, pos)
-                        .map_err(|e| read_error(&info.path, pos, crow, e))?;
-                    unpredict(row, scratch, page.predictor, bps as usize, info.little);
-                    let from = ((c0 - ox) * bps) as usize;
-                    dst[at(r, c0)..at(r, c0) + seg].copy_from_slice(&row[from..from + seg]);
-                }
+                let d = &mut dst[at(r, c0)..at(r, c0) + seg];
+                let pos = off + (r - oy) * cw * bps + (c0 - ox) * bps;
+                f.read_exact_at(d, pos)
+                    .map_err(|e| read_error(&info.path, pos, seg, e))?;
             }
             continue;
         }
@@ -1828,14 +1835,15 @@ impl VolumeSource for TiffSource {
                 let p = &self.pages[end];
                 let new_file = !files.contains(&p.file);
                 let over = (new_file && files.len() == OPEN_FILES)
-                    || chunks + p.chunk_count() > TABLE_CACHE_ENTRIES as u64;
+                    || chunks + p.chunk_count() + TABLE_OVERHEAD as u64
+                        > TABLE_CACHE_ENTRIES as u64;
                 if over && end > first {
                     break;
                 }
                 if new_file {
                     files.push(p.file);
                 }
-                chunks += p.chunk_count();
+                chunks += p.chunk_count() + TABLE_OVERHEAD as u64;
                 end += 1;
             }
             let tables = (first..end)
@@ -1894,6 +1902,11 @@ impl VolumeSource for TiffSource {
             }
             first = end;
         }
+        debug_assert!(
+            rest.is_empty(),
+            "{} bytes of the box not assigned",
+            rest.len()
+        );
         Ok(())
     }
 }

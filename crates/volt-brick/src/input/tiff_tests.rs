@@ -410,6 +410,9 @@ fn ome_pixels_is_found_in_one_pass() {
     // each one's `<` took minutes on it)
     let d = format!("<OME{}", "Pixels".repeat((16 << 20) / 6));
     assert_eq!(ome_pixels(&d), None);
+    // and of 16 MiB of `<` (a name that ran to the next space, `>` or `/` only, did too)
+    let d = format!("{}OME", "<".repeat(16 << 20));
+    assert_eq!(ome_pixels(&d), None);
 }
 
 #[test]

@@ -338,7 +338,8 @@ mod tests {
             if squeeze {
                 ctx.synchronize().unwrap();
                 let (free, _) = ctx.mem_get_info().unwrap();
-                let mut want = free.next_power_of_two();
+                // (the largest power of two not above the free figure)
+                let mut want = (free / 2 + 1).next_power_of_two();
                 while want >= 1 << 20 {
                     match ctx.default_stream().alloc_zeros::<u8>(want) {
                         Ok(b) => hog.push((want, b)),
@@ -353,6 +354,10 @@ mod tests {
                     drop(b);
                     left += n;
                 }
+                assert!(
+                    left >= 24 << 20,
+                    "the driver granted only {left} bytes in all: no room for the squeeze"
+                );
                 ctx.synchronize().unwrap();
                 // (given back in powers of two: take the excess over 24 MiB again)
                 let mut want = 16 << 20;
