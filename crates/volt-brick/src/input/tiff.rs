@@ -507,12 +507,25 @@ fn scan_file(info: &mut TiffFile, index: usize, budget: usize) -> Result<Scanned
                     e.count,
                     MAX_DESCRIPTION >> 20
                 )),
-                Some(e) => out.description = Some(s.text(e)?),
+                // Metadata, not data: a description or resolution that cannot be read costs
+                // the spacing and time steps, with a note, not the volume.
+                Some(e) => match s.text(e) {
+                    Ok(d) => out.description = Some(d),
+                    Err(err) => out.notes.push(format!(
+                        "its image description cannot be read ({err}): ImageJ/OME metadata not used"
+                    )),
+                },
                 None => {}
             }
             for (k, tag) in [X_RESOLUTION, Y_RESOLUTION].into_iter().enumerate() {
                 if let Some(e) = get(tag) {
-                    out.resolution[k] = Some(s.real(e)?).filter(|r| r.is_finite() && *r > 0.0);
+                    match s.real(e) {
+                        Ok(r) => out.resolution[k] = Some(r).filter(|r| r.is_finite() && *r > 0.0),
+                        Err(err) => out.notes.push(format!(
+                            "its {} cannot be read ({err}): not used",
+                            ["XResolution", "YResolution"][k]
+                        )),
+                    }
                 }
             }
         }

@@ -338,6 +338,27 @@ fn tiff_damaged_files_give_errors_that_name_the_damage() {
     looped[next..next + 4].copy_from_slice(&(first as u32).to_le_bytes());
     let e = open_bytes(dir.path(), &looped).unwrap_err().to_string();
     assert!(e.contains("loops back"), "{e}");
+    // a description whose bytes lie past the end: the volume without its metadata, noted
+    let mut meta = std::fs::read(fixture("imagej-f32.tif")).unwrap();
+    let first = u32::from_le_bytes(meta[4..8].try_into().unwrap()) as usize;
+    let n = u16::from_le_bytes(meta[first..first + 2].try_into().unwrap()) as usize;
+    let e = (0..n)
+        .map(|k| first + 2 + 12 * k)
+        .find(|&e| u16::from_le_bytes([meta[e], meta[e + 1]]) == 270)
+        .unwrap();
+    meta[e + 8..e + 12].copy_from_slice(&u32::MAX.to_le_bytes());
+    let p = dir.path().join("meta.tif");
+    std::fs::write(&p, &meta).unwrap();
+    let src = open(&p, &Overrides::default()).unwrap();
+    assert_eq!((src.desc().dims, src.desc().spacing), ([7, 5, 4], None));
+    assert!(
+        src.desc()
+            .notes
+            .iter()
+            .any(|n| n.contains("description cannot be read")),
+        "{:?}",
+        src.desc().notes
+    );
     // not a TIFF at all, and a header cut short
     let e = open_bytes(dir.path(), b"II*\0\x08")
         .unwrap_err()
