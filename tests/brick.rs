@@ -434,6 +434,12 @@ fn tiff_stacks_and_folders_round_trip() {
         "8",
         &count(7 * 5 * 4, 1000),
     );
+    round_trip(
+        &fixtures.join("ome-channels.ome.tif"),
+        &["--channel", "1"],
+        "8",
+        &count(7 * 5 * 4, 0),
+    );
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("v.volt");
     let e = brick_err(&[

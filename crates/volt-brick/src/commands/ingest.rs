@@ -38,6 +38,10 @@ pub struct Ingest {
     /// Missing values: `nan` and/or fill values, comma separated (e.g. `-999` or `nan,1e20`).
     #[arg(long, allow_hyphen_values = true)]
     pub missing: Option<String>,
+    /// The channel of a multi-channel ImageJ or OME-TIFF stack, from 0 (channels stored as
+    /// pages of their own; one value per voxel is read).
+    #[arg(long)]
+    pub channel: Option<u64>,
     /// Accept a raw data file longer than header + voxels (e.g. a trailing newline).
     #[arg(long)]
     pub allow_trailing_bytes: bool,
@@ -174,6 +178,7 @@ impl Ingest {
             spacing,
             missing,
             allow_trailing_bytes,
+            channel,
             netcdf,
             mask,
             brick,
@@ -221,6 +226,7 @@ impl Ingest {
             spacing,
             // NetCDF takes --time through its options.
             record: if netcdf { None } else { *time },
+            channel: *channel,
         };
         let oo = input::OpenOptions {
             allow_trailing_bytes: *allow_trailing_bytes,
@@ -242,6 +248,12 @@ impl Ingest {
         };
         // The input errors name the path already.
         let src = if netcdf {
+            if channel.is_some() {
+                bail!(
+                    "{}: --channel applies to multi-channel TIFF stacks (ImageJ, OME-TIFF) only",
+                    input.display()
+                );
+            }
             input::open_netcdf(input, &ov, &nco)?
         } else {
             let mut nc_flags = Vec::new();
@@ -324,6 +336,9 @@ impl Ingest {
         });
         if let (Some(o), Some(t), false) = (recorded.as_object_mut(), time, netcdf) {
             o.insert("time".into(), serde_json::json!(t));
+        }
+        if let (Some(o), Some(c)) = (recorded.as_object_mut(), channel) {
+            o.insert("channel".into(), serde_json::json!(c));
         }
         if let Some(o) = recorded.as_object_mut() {
             if netcdf {

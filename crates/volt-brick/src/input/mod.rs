@@ -158,6 +158,9 @@ pub struct Overrides {
     /// 0; of a 4-D NRRD or MetaImage header, the index along its last (slowest) axis. NetCDF
     /// takes `--time` through `NetcdfOptions`.
     pub record: Option<u64>,
+    /// `--channel N`: of a multi-channel ImageJ or OME-TIFF stack (channels in pages of their
+    /// own), the N-th, from 0. Other formats refuse it.
+    pub channel: Option<u64>,
 }
 
 /// Refuses the flags that describe the data (`--dims`, `--dtype`, `--endian`,
@@ -417,6 +420,13 @@ pub fn open_with(
         }
         f => f,
     };
+    if ov.channel.is_some() && format != Format::Tiff {
+        return Err(InputError::Invalid {
+            path: path.to_path_buf(),
+            message: "--channel applies to multi-channel TIFF stacks (ImageJ, OME-TIFF) only"
+                .into(),
+        });
+    }
     let layout = match format {
         Format::Nrrd => nrrd::parse(path, ov)?,
         Format::MetaImage => metaimage::parse(path, ov)?,

@@ -12,10 +12,10 @@
 //!
 //! Metadata:
 //! * ImageJ (`ImageJ=` description): `images`, `slices`, `frames` (pick one with `--time`),
-//!   `channels` (refused: one value per voxel), `spacing` (z) with `XResolution`/
+//!   `channels` (pick one with `--channel`), `spacing` (z) with `XResolution`/
 //!   `YResolution` (pixels per unit, x and y). Stacks over 4 GiB, which ImageJ writes with
 //!   only the first page's IFD and the data of all `images` one after another, are read so.
-//! * OME-TIFF (OME-XML description): the first `Pixels` element's `SizeZ`, `SizeC` (1 only),
+//! * OME-TIFF (OME-XML description): the first `Pixels` element's `SizeZ`, `SizeC` (`--channel`),
 //!   `SizeT` (`--time`), `DimensionOrder` and `PhysicalSizeX/Y/Z`; the planes in this file's
 //!   IFDs from the first.
 //! * Plain TIFF: no spacing (its resolution tags are print resolution, usually 72 dpi); pages
@@ -978,8 +978,10 @@ pub(crate) fn open(path: &Path, ov: &Overrides) -> Result<Box<dyn VolumeSource>,
         message,
     };
     let folder = path.is_dir();
-    if folder && ov.record.is_some() {
-        return Err(refuse("--time does not apply to a folder of slices".into()));
+    if folder && (ov.record.is_some() || ov.channel.is_some()) {
+        return Err(refuse(
+            "--time and --channel do not apply to a folder of slices".into(),
+        ));
     }
     let mut names = Vec::new();
     let mut ignored = 0usize;
@@ -1077,7 +1079,7 @@ pub(crate) fn open(path: &Path, ov: &Overrides) -> Result<Box<dyn VolumeSource>,
             }
             scanned.pages
         } else {
-            select(path, scanned.pages, &m, ov.record)?
+            select(path, scanned.pages, &m, ov.record, ov.channel)?
         };
         if i == 0 {
             if expanded {
@@ -1235,25 +1237,30 @@ fn expand_imagej(
     Ok(true)
 }
 
-/// The pages of one time step: all of them for a plain stack; `--time` picks a step where the
-/// description counts several.
+/// The pages of one time step and channel: all of them for a plain stack; `--time` and
+/// `--channel` pick one where the description counts several.
 fn select(
     path: &Path,
     pages: Vec<Page>,
     m: &Meta,
     record: Option<u64>,
+    channel: Option<u64>,
 ) -> Result<Vec<Page>, InputError> {
     let bad = |message: String| InputError::Invalid {
         path: path.to_path_buf(),
         message,
     };
     let Some(kind) = m.kind else {
-        return match record {
-            Some(_) => Err(bad(format!(
+        return match (record, channel) {
+            (Some(_), _) => Err(bad(format!(
                 "--time: a plain TIFF has no time axis (its {} pages are z slices)",
                 pages.len()
             ))),
-            None => Ok(pages),
+            (_, Some(_)) => Err(bad(format!(
+                "--channel: a plain TIFF has no channel axis (its {} pages are z slices)",
+                pages.len()
+            ))),
+            (None, None) => Ok(pages),
         };
     };
     let [z, c, t] = m.sizes;
@@ -1270,15 +1277,23 @@ fn select(
             }
         )));
     }
-    if c > 1 {
-        return Err(InputError::Unsupported {
-            path: path.to_path_buf(),
-            message: format!(
-                "{c} channels: volt reads one value per voxel; split the channels first (Fiji: \
-                 Image › Color › Split Channels; tifffile: one file per channel)"
-            ),
-        });
-    }
+    let ch = match (channel, c) {
+        (Some(k), _) if k < c => k,
+        (Some(k), _) => {
+            return Err(bad(format!(
+                "--channel {k}: the {kind} file has {c} channel{} (0..{})",
+                if c == 1 { "" } else { "s" },
+                c - 1
+            )))
+        }
+        (None, 1) => 0,
+        (None, _) => {
+            return Err(bad(format!(
+                "{c} channels: pick one with --channel N (0..{}); volt reads one value per voxel",
+                c - 1
+            )))
+        }
+    };
     let step = match (record, t) {
         (Some(s), _) if s < t => s,
         (Some(s), _) => {
@@ -1296,9 +1311,9 @@ fn select(
             )))
         }
     };
-    let [sz, _, st] = m.strides;
+    let [sz, sc, st] = m.strides;
     Ok((0..z)
-        .map(|k| pages[(k * sz + step * st) as usize].clone())
+        .map(|k| pages[(k * sz + ch * sc + step * st) as usize].clone())
         .collect())
 }
 

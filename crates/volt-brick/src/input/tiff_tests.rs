@@ -172,6 +172,55 @@ fn tiff_time_steps_of_imagej_and_ome_files() {
 }
 
 #[test]
+fn tiff_channels_of_ome_and_imagej_files() {
+    // OME CZYX (make.py: both channels "count"; the ImageJ one made here: channel 1 = count
+    // + 1000, pages in ImageJ's order, channel fastest)
+    for c in 0..2 {
+        let ov = Overrides {
+            channel: Some(c),
+            ..Overrides::default()
+        };
+        let mut src = open(&fixture("ome-channels.ome.tif"), &ov).unwrap();
+        assert_eq!(read_all(&mut *src), values("count", 4), "OME channel {c}");
+    }
+    // an ImageJ hyperstack of 2 channels from the frames fixture: the same 8 pages, the
+    // description saying channels=2 slices=4 instead of slices=4 frames=2 (pages 0..4 are
+    // count, 4..8 count + 1000: with channel fastest, channel 0 is pages 0, 2, 4, 6)
+    let mut b = std::fs::read(fixture("imagej-frames-u16.tif")).unwrap();
+    let from = b"images=8\nslices=4\nframes=2\n";
+    let to = b"images=8\nchannels=2\nslices=4\n";
+    let at = b.windows(from.len()).position(|w| w == from).unwrap();
+    b[at..at + to.len()].copy_from_slice(to);
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("hyper.tif");
+    std::fs::write(&p, &b).unwrap();
+    let all = [values("count", 4), values("count+1000", 4)].concat();
+    let layer = 7 * 5 * 2;
+    for c in 0..2usize {
+        let ov = Overrides {
+            channel: Some(c as u64),
+            ..Overrides::default()
+        };
+        let mut src = open(&p, &ov).unwrap();
+        let want: Vec<u8> = (0..4)
+            .flat_map(|z| all[(2 * z + c) * layer..(2 * z + c + 1) * layer].to_vec())
+            .collect();
+        assert_eq!(read_all(&mut *src), want, "ImageJ channel {c}");
+    }
+    // other formats refuse the flag
+    let ov = Overrides {
+        channel: Some(0),
+        dims: Some([2, 2, 2]),
+        dtype: Some(DType::U8),
+        ..Overrides::default()
+    };
+    let raw = dir.path().join("v.raw");
+    std::fs::write(&raw, [0u8; 8]).unwrap();
+    let e = open(&raw, &ov).err().unwrap().to_string();
+    assert!(e.contains("--channel applies to multi-channel TIFF"), "{e}");
+}
+
+#[test]
 fn tiff_spacing_from_imagej_and_ome_metadata_only() {
     let sp = |name: &str, ov: &Overrides| open(&fixture(name), ov).unwrap().desc().spacing;
     let t0 = Overrides {
@@ -261,7 +310,27 @@ fn tiff_what_volt_cannot_read_is_named() {
             Overrides::default(),
             "page 1 is 7×3 u16, but page 0 is 7×5 u16",
         ),
-        ("ome-channels.ome.tif", Overrides::default(), "2 channels"),
+        (
+            "ome-channels.ome.tif",
+            Overrides::default(),
+            "2 channels: pick one with --channel",
+        ),
+        (
+            "ome-channels.ome.tif",
+            Overrides {
+                channel: Some(2),
+                ..Overrides::default()
+            },
+            "--channel 2: the OME-TIFF file has 2 channels (0..1)",
+        ),
+        (
+            "plain-u16.tif",
+            Overrides {
+                channel: Some(0),
+                ..Overrides::default()
+            },
+            "no channel axis",
+        ),
         (
             "plain-u16.tif",
             Overrides {
