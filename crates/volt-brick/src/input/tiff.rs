@@ -455,11 +455,7 @@ struct Scanned {
 }
 
 fn scan_file(info: &mut TiffFile, index: usize, budget: usize) -> Result<Scanned, InputError> {
-    let f = File::open(&info.path).map_err(|source| InputError::Io {
-        path: info.path.clone(),
-        action: "cannot open",
-        source,
-    })?;
+    let f = open_path(&info.path)?;
     let first = Scan::header(&f, info)?;
     let s = Scan {
         f: &f,
@@ -754,8 +750,23 @@ fn describe(
     Ok(Described::Page(page))
 }
 
+/// Where the uncompressed chunks of `page` (strips the page's width) end if they lie one after
+/// another from `start`, each holding its rows: the page is then one block of the file.
+fn block_end(page: &Page, (offsets, counts): &ChunkTable, start: u64) -> Option<u64> {
+    let row = page.width * page.dtype.size() as u64;
+    let mut at = Some(start);
+    for (k, (&o, &c)) in offsets.iter().zip(counts).enumerate() {
+        let rows = page.chunk[1].min(page.height - k as u64 * page.chunk[1]);
+        if at != Some(o) || c < rows * row {
+            return None;
+        }
+        at = o.checked_add(rows * row);
+    }
+    at
+}
+
 /// The chunk table of `page`: offsets and byte counts.
-fn load_table(s: &Scan<'_>, page: &Page) -> Result<(Vec<u64>, Vec<u64>), InputError> {
+fn load_table(s: &Scan<'_>, page: &Page) -> Result<ChunkTable, InputError> {
     let row = page.chunk[0] * page.dtype.size() as u64;
     let full = row * page.chunk[1];
     match page.table {
@@ -1154,7 +1165,6 @@ pub(crate) fn open(path: &Path, ov: &Overrides) -> Result<Box<dyn VolumeSource>,
         desc,
         files,
         pages,
-        open: None,
         tables: TableCache::default(),
         random,
         in_place: None,
@@ -1178,11 +1188,7 @@ fn expand_imagej(
         _ => return Ok(false),
     };
     let p = pages[0].clone();
-    let f = File::open(&info.path).map_err(|source| InputError::Io {
-        path: info.path.clone(),
-        action: "cannot open",
-        source,
-    })?;
+    let f = open_path(&info.path)?;
     let s = Scan { f: &f, info };
     if n > budget as u64 {
         return Err(s.bad(format!(
@@ -1201,16 +1207,10 @@ fn expand_imagej(
     }
     // (a page's bytes fit u64: checked when it was described)
     let bytes = p.width * p.height * p.dtype.size() as u64;
-    let (offsets, counts) = load_table(&s, &p)?;
-    let row = p.width * p.dtype.size() as u64;
-    let start = offsets[0];
-    let mut at = Some(start);
-    for (k, (&o, &c)) in offsets.iter().zip(&counts).enumerate() {
-        let rows = p.chunk[1].min(p.height - k as u64 * p.chunk[1]);
-        if at != Some(o) || c < rows * row {
-            return Err(not_one_block());
-        }
-        at = o.checked_add(rows * row);
+    let table = load_table(&s, &p)?;
+    let start = table.0[0];
+    if block_end(&p, &table, start).is_none() {
+        return Err(not_one_block());
     }
     let need = n.checked_mul(bytes).and_then(|b| b.checked_add(start));
     if need.is_none_or(|e| e > info.size) {
@@ -1361,8 +1361,6 @@ struct TiffSource {
     desc: VolumeDesc,
     files: Vec<TiffFile>,
     pages: Vec<Page>,
-    /// The file last read.
-    open: Option<(usize, File)>,
     /// The chunk tables of the pages last read.
     tables: TableCache,
     random: bool,
@@ -1373,39 +1371,14 @@ struct TiffSource {
     scratch: Vec<u8>,
 }
 
-/// The open handle of file `i`, opening it (and closing the previous one) if needed.
-fn open_file<'a>(
-    open: &'a mut Option<(usize, File)>,
-    files: &[TiffFile],
-    i: usize,
-) -> Result<&'a File, InputError> {
-    if open.as_ref().is_none_or(|(k, _)| *k != i) {
-        let p = &files[i].path;
-        let f = File::open(p).map_err(|source| InputError::Io {
-            path: p.clone(),
-            action: "cannot open",
-            source,
-        })?;
-        *open = Some((i, f));
-    }
-    match open {
-        Some((_, f)) => Ok(f),
-        None => Err(InputError::Invalid {
-            path: files[i].path.clone(),
-            message: "internal error: file not open".into(),
-        }),
-    }
-}
-
 impl TiffSource {
-    /// The chunk table of page `p`: offsets and byte counts.
-    fn table(&mut self, p: usize) -> Result<Arc<ChunkTable>, InputError> {
+    /// The chunk table of page `p` (offsets and byte counts), read from `f`, its file.
+    fn table(&mut self, p: usize, f: &File) -> Result<Arc<ChunkTable>, InputError> {
         if let Some(t) = self.tables.get(p) {
             return Ok(t);
         }
         let page = &self.pages[p];
         let info = &self.files[page.file];
-        let f = open_file(&mut self.open, &self.files, page.file)?;
         let t = load_table(&Scan { f, info }, page).map_err(|e| match e {
             InputError::Invalid { path, message } => InputError::Invalid {
                 path,
@@ -1435,21 +1408,19 @@ impl TiffSource {
         }
         // (page sizes were checked to fit u64 at open; offsets come from the file: checked)
         let bytes = self.desc.dims[0] * self.desc.dims[1] * self.desc.dtype.size() as u64;
+        let f = open_path(&self.files[0].path)?;
         let mut start = None;
         for p in 0..self.pages.len() {
-            let t = self.table(p)?;
-            let page = &self.pages[p];
-            let row = page.width * page.dtype.size() as u64;
+            let t = self.table(p, &f)?;
             let base = *start.get_or_insert(t.0[0]);
-            let mut at = (p as u64)
+            let at = (p as u64)
                 .checked_mul(bytes)
                 .and_then(|o| o.checked_add(base));
-            for (k, (&o, &c)) in t.0.iter().zip(&t.1).enumerate() {
-                let rows = page.chunk[1].min(page.height - k as u64 * page.chunk[1]);
-                if at != Some(o) || c < rows * row {
-                    return Ok(None);
-                }
-                at = o.checked_add(rows * row);
+            if at
+                .and_then(|at| block_end(&self.pages[p], &t, at))
+                .is_none()
+            {
+                return Ok(None);
             }
         }
         let total = bytes.checked_mul(self.pages.len() as u64);
@@ -1599,6 +1570,23 @@ fn read_band(
     }
     to_native(dst, page.dtype, page.endian(info));
     Ok(())
+}
+
+/// Opens a file of the stack.
+fn open_path(path: &Path) -> Result<File, InputError> {
+    File::open(path).map_err(|source| InputError::Io {
+        path: path.to_path_buf(),
+        action: "cannot open",
+        source,
+    })
+}
+
+/// A read's group opens every file its pages are in: one it did not is a bug, not the input's.
+fn not_open(path: &Path) -> InputError {
+    InputError::Invalid {
+        path: path.to_path_buf(),
+        message: "internal error: file not open".into(),
+    }
 }
 
 /// A chunk's stored bytes, by positioned reads (so that many chunks of one file can be read
@@ -1836,7 +1824,8 @@ impl VolumeSource for TiffSource {
 
     fn in_place(&self, off: u64, len: u64) -> Option<(&Path, u64)> {
         let (f, base) = self.in_place?;
-        let total = layout::data_bytes(Path::new(""), self.desc.dims, self.desc.dtype).ok()?;
+        // (the product fits u64: checked at open)
+        let total = self.desc.voxel_count() * self.desc.dtype.size() as u64;
         (off.checked_add(len)? <= total).then(|| (self.files[f].path.as_path(), base + off))
     }
 
@@ -1874,18 +1863,17 @@ impl VolumeSource for TiffSource {
                 chunks += p.chunk_count() + TABLE_OVERHEAD as u64;
                 end += 1;
             }
-            let tables = (first..end)
-                .map(|p| self.table(p))
-                .collect::<Result<Vec<_>, _>>()?;
-            let mut handles = Vec::with_capacity(files.len());
-            for &fi in &files {
-                let path = &self.files[fi].path;
-                let f = File::open(path).map_err(|source| InputError::Io {
-                    path: path.clone(),
-                    action: "cannot open",
-                    source,
-                })?;
-                handles.push((fi, f));
+            let handles = files
+                .iter()
+                .map(|&fi| Ok((fi, open_path(&self.files[fi].path)?)))
+                .collect::<Result<Vec<_>, InputError>>()?;
+            let handle = |fi: usize| handles.iter().find(|(i, _)| *i == fi).map(|(_, f)| f);
+            let mut tables = Vec::with_capacity(end - first);
+            for p in first..end {
+                match handle(self.pages[p].file) {
+                    Some(f) => tables.push(self.table(p, f)?),
+                    None => return Err(not_open(&self.files[self.pages[p].file].path)),
+                }
             }
             let mut tasks = Vec::new();
             for (k, p) in (first..end).enumerate() {
@@ -1902,14 +1890,7 @@ impl VolumeSource for TiffSource {
             let run = |(k, p, band, d): (usize, usize, Range<u64>, &mut [u8]),
                        bufs: &mut (Vec<u8>, Vec<u8>)| {
                 let page = &pages[p];
-                let f = handles
-                    .iter()
-                    .find(|(i, _)| *i == page.file)
-                    .map(|(_, f)| f)
-                    .ok_or_else(|| InputError::Invalid {
-                        path: infos[page.file].path.clone(),
-                        message: "internal error: file not open".into(),
-                    })?;
+                let f = handle(page.file).ok_or_else(|| not_open(&infos[page.file].path))?;
                 read_band(f, &infos[page.file], page, &tables[k], band, &x, d, bufs)
             };
             // Compressed chunks decode in parallel: decoding, not reading, is their cost.
