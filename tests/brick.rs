@@ -1146,9 +1146,10 @@ fn disk_full_leaves_nothing_behind() {
 /// `VOLT_INGEST_MAP=1` (level-0 layers used in place in the mapped input) writes the same
 /// file, byte for byte, as reading the input into buffers: an f32 volume with NaN land (whose
 /// NaNs are already the missing marker) and one with other NaN payloads and infinities (copied
-/// and marked), and u16 data.
+/// and marked), and u16 data. `--direct-io off` (the page cache) writes the same bytes as the
+/// default direct I/O.
 #[test]
-fn mapped_input_gives_the_same_file() {
+fn mapped_input_and_direct_io_give_the_same_file() {
     let dir = tempfile::tempdir().unwrap();
     let ocean = dir.path().join("ocean.raw");
     brick_ok(&[
@@ -1183,8 +1184,9 @@ fn mapped_input_gives_the_same_file() {
         (&u16_path, "90,50,20", "u16"),
     ] {
         let mut outs = Vec::new();
-        for map in ["0", "1"] {
-            let out = dir.path().join(format!("o{map}.volt"));
+        // Mapped or read, written directly (the default) or through the page cache.
+        for (map, direct_io) in [("0", "auto"), ("1", "auto"), ("0", "off")] {
+            let out = dir.path().join(format!("o{map}{direct_io}.volt"));
             let o = std::process::Command::new(bin("volt-brick"))
                 .args([
                     "ingest",
@@ -1204,6 +1206,8 @@ fn mapped_input_gives_the_same_file() {
                     "--progress",
                     "never",
                     "--force",
+                    "--direct-io",
+                    direct_io,
                 ])
                 .env("VOLT_INGEST_MAP", map)
                 .output()
@@ -1214,6 +1218,11 @@ fn mapped_input_gives_the_same_file() {
         assert!(
             outs[0] == outs[1],
             "{}: mapped input wrote another file",
+            input.display()
+        );
+        assert!(
+            outs[0] == outs[2],
+            "{}: direct I/O wrote another file than the page cache",
             input.display()
         );
     }

@@ -5,7 +5,9 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use rayon::prelude::*;
-use volt_format::{DType, Geometry, MappedFile, Metadata, MissingPolicy, Provenance, VoltWriter};
+use volt_format::{
+    DType, Geometry, MappedFile, Metadata, MissingPolicy, Provenance, VoltWriter, WriteIo,
+};
 
 use crate::input::{InputError, VolumeSource};
 use crate::pipeline::{
@@ -26,6 +28,8 @@ pub struct IngestOptions {
     pub memory: u64,
     /// Replace an existing output.
     pub overwrite: bool,
+    /// How the output's payloads are written (direct I/O where possible, by default).
+    pub io: WriteIo,
     /// Source values that mean "missing" (NaN always does for floats).
     pub fill_values: Vec<f64>,
     /// Voxel spacing (overrides the source's).
@@ -44,6 +48,7 @@ impl Default for IngestOptions {
             codec: CodecChoice::None,
             memory: 1 << 30,
             overwrite: false,
+            io: WriteIo::Auto,
             fill_values: Vec::new(),
             spacing: None,
             recorded: serde_json::Value::Null,
@@ -279,7 +284,7 @@ pub fn ingest(
     let fills = normalise_fills(desc.dtype, &opts.fill_values);
     let stored = stored_dtype(desc.dtype, !fills.is_empty());
     let plan = checked_plan(&geo, opts, stored, desc.dtype, src.random_access())?;
-    let writer = VoltWriter::create(out, geo.clone(), stored, opts.overwrite)?;
+    let writer = VoltWriter::create(out, geo.clone(), stored, opts.overwrite)?.with_io(opts.io);
     let sink = Sink::new(&geo, &writer, opts.codec);
     let mut conv = Convert {
         src,

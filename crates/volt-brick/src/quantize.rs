@@ -305,7 +305,7 @@ pub fn ingest_quantized(
     let map = Map::new(lo, hi, stored);
     let plan: Plan =
         crate::ingest::checked_plan(&geo, opts, stored, desc.dtype, src.random_access())?;
-    let writer = VoltWriter::create(out, geo.clone(), stored, opts.overwrite)?;
+    let writer = VoltWriter::create(out, geo.clone(), stored, opts.overwrite)?.with_io(opts.io);
     let writer = if coded {
         writer.with_missing_code(code)?
     } else {

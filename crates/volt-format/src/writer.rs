@@ -8,10 +8,23 @@
 //! the padding after the last payload, between and after the tables) is written explicitly
 //! as zeros. Every entry and the metadata are checked with the reader's own rules before they
 //! are written, so a file that `finish` produces is one the reader accepts.
+//!
+//! # Direct I/O
+//! An uncompressed file is several times larger than its input (ghost borders, coarser
+//! levels), and written through the page cache every one of its pages is allocated, zeroed
+//! and copied into by the kernel, then written back, and [`VoltWriter::finish`] waits for that
+//! writeback anyway (it syncs before the rename). On Linux, payloads that start and end on a
+//! page boundary (raw bricks whose byte size is a multiple of 4096, as it is for the usual
+//! brick sizes) therefore go to the disk directly (`O_DIRECT`, [`WriteIo::Auto`]), from an
+//! aligned buffer; everything else (zstd frames, odd-sized raw bricks, the header and tables)
+//! goes through the page cache, on pages the direct writes never touch. Where the file system
+//! refuses direct I/O (tmpfs, some network file systems) the writer falls back to buffered
+//! writes for the rest of the file, silently: the bytes are the same either way.
 
 use std::fs::{File, OpenOptions};
 use std::os::unix::fs::FileExt;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Mutex;
 
 use xxhash_rust::xxh3::{xxh3_64, Xxh3};
@@ -29,9 +42,100 @@ struct State {
     bytes_written: u64,
 }
 
+/// How [`VoltWriter`] writes payloads (see the module's "Direct I/O").
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum WriteIo {
+    /// Whole-page payloads by direct I/O where the OS and the file system allow it, the rest
+    /// through the page cache.
+    #[default]
+    Auto,
+    /// Everything through the page cache (the file stays cached for a reader that follows).
+    Buffered,
+}
+
+/// Offset, length and memory alignment of a direct write: the page, which every block
+/// device's logical block size divides.
+const DIRECT_ALIGN: usize = table::PAGE as usize;
+
+/// A second handle to the temporary file, opened for direct I/O.
+struct Direct {
+    file: File,
+    /// Set when the file system refused a direct write: the rest goes through the page cache.
+    refused: AtomicBool,
+    /// Payload bytes written directly.
+    written: AtomicU64,
+    /// Payloads not in page-aligned memory are copied here first.
+    bounce: Mutex<Vec<u8>>,
+}
+
+impl Direct {
+    #[cfg(target_os = "linux")]
+    fn open(path: &Path) -> Option<Direct> {
+        use std::os::unix::fs::OpenOptionsExt;
+        let file = OpenOptions::new()
+            .write(true)
+            .custom_flags(libc::O_DIRECT)
+            .open(path)
+            .ok()?;
+        Some(Direct {
+            file,
+            refused: AtomicBool::new(false),
+            written: AtomicU64::new(0),
+            bounce: Mutex::new(Vec::new()),
+        })
+    }
+
+    #[cfg(not(target_os = "linux"))]
+    fn open(_path: &Path) -> Option<Direct> {
+        None
+    }
+
+    /// Writes `payload` at `offset` directly if both are whole pages; `Ok(false)` when it was
+    /// not written (not whole pages, or direct I/O refused), for the caller to write buffered.
+    fn write(&self, payload: &[u8], offset: u64) -> std::io::Result<bool> {
+        let whole = offset % DIRECT_ALIGN as u64 == 0 && payload.len() % DIRECT_ALIGN == 0;
+        if !whole || payload.is_empty() || self.refused.load(Ordering::Relaxed) {
+            return Ok(false);
+        }
+        self.attempt(payload, offset)
+    }
+
+    /// The direct write itself, from page-aligned memory (`payload` or a copy of it).
+    fn attempt(&self, payload: &[u8], offset: u64) -> std::io::Result<bool> {
+        let result = if (payload.as_ptr() as usize) % DIRECT_ALIGN == 0 {
+            self.file.write_all_at(payload, offset)
+        } else {
+            let mut bounce = self.bounce.lock().expect("bounce buffer");
+            if bounce.len() < payload.len() + DIRECT_ALIGN {
+                bounce.resize(payload.len() + DIRECT_ALIGN, 0);
+            }
+            let skip = bounce.as_ptr().align_offset(DIRECT_ALIGN);
+            let aligned = &mut bounce[skip..skip + payload.len()];
+            aligned.copy_from_slice(payload);
+            self.file.write_all_at(aligned, offset)
+        };
+        match result {
+            Ok(()) => {
+                self.written
+                    .fetch_add(payload.len() as u64, Ordering::Relaxed);
+                Ok(true)
+            }
+            // EINVAL: the file system's alignment rules are stricter than a page, or it takes
+            // no direct writes at all; whatever part was written is written again buffered.
+            Err(e) if e.kind() == std::io::ErrorKind::InvalidInput => {
+                self.refused.store(true, Ordering::Relaxed);
+                Ok(false)
+            }
+            Err(e) => Err(e),
+        }
+    }
+}
+
 /// Writes one `.volt` file under a temporary name; removed on drop unless finished.
 pub struct VoltWriter {
     file: File,
+    /// Direct I/O to the same file, where available (see the module's "Direct I/O").
+    direct: Option<Direct>,
     /// The path as given, for messages.
     path: PathBuf,
     out: Output,
@@ -72,6 +176,7 @@ impl VoltWriter {
             .map_err(|e| FormatError::io(tmp, e))?;
         let n = geometry.nodes.len();
         Ok(VoltWriter {
+            direct: Direct::open(tmp),
             file,
             path: path.to_path_buf(),
             out,
@@ -98,6 +203,23 @@ impl VoltWriter {
         crate::meta::check_missing_code(self.stored, code)?;
         self.missing_code = Some(code);
         Ok(self)
+    }
+
+    /// Chooses how payloads are written ([`WriteIo::Auto`] unless told otherwise). Call
+    /// before the first [`VoltWriter::write_brick`].
+    pub fn with_io(mut self, io: WriteIo) -> Self {
+        if io == WriteIo::Buffered {
+            self.direct = None;
+        }
+        self
+    }
+
+    /// Payload bytes written so far by direct I/O (0 if it was not asked for, is not
+    /// available, or no payload was a whole number of pages).
+    pub fn direct_bytes(&self) -> u64 {
+        self.direct
+            .as_ref()
+            .map_or(0, |d| d.written.load(Ordering::Relaxed))
     }
 
     /// The geometry being written.
@@ -199,7 +321,17 @@ impl VoltWriter {
             off
         };
         if !payload.is_empty() {
-            if let Err(e) = self.file.write_all_at(payload, offset) {
+            let direct = match &self.direct {
+                Some(d) => d.write(payload, offset),
+                None => Ok(false),
+            };
+            let written = direct.and_then(|done| {
+                if !done {
+                    self.file.write_all_at(payload, offset)?;
+                }
+                Ok(())
+            });
+            if let Err(e) = written {
                 // Forget the entry, so that `finish` cannot seal a file with a hole where
                 // this payload should be.
                 let mut st = self.state.lock().expect("writer lock");
@@ -337,5 +469,43 @@ impl Drop for VoltWriter {
         if !self.done {
             let _ = std::fs::remove_file(self.out.temp());
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A direct write the file system refuses (here: an offset off the page) is reported as
+    /// not written and turns direct I/O off for the rest of the file, so that the caller
+    /// writes it, and every later payload, through the page cache.
+    #[test]
+    fn a_refused_direct_write_falls_back_to_buffered() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("f");
+        std::fs::write(&path, b"").unwrap();
+        let Some(d) = Direct::open(&path) else {
+            eprintln!("no direct I/O on {}: nothing to test", dir.path().display());
+            return;
+        };
+        let page = vec![7u8; 2 * DIRECT_ALIGN];
+        // Whole pages from unaligned memory go through the bounce buffer.
+        let at = page.as_ptr().align_offset(DIRECT_ALIGN) + 1;
+        assert!(
+            !d.write(&page[at..at + DIRECT_ALIGN - 1], 0).unwrap(),
+            "not a whole page"
+        );
+        let shifted = &page[1..1 + DIRECT_ALIGN];
+        assert!(
+            d.write(shifted, 0).unwrap(),
+            "whole page from unaligned memory"
+        );
+        assert!(!d.refused.load(Ordering::Relaxed));
+        assert_eq!(std::fs::read(&path).unwrap(), vec![7u8; DIRECT_ALIGN]);
+        // An offset the device cannot take: refused, and direct I/O is off from then on.
+        assert!(!d.attempt(shifted, 100).unwrap());
+        assert!(d.refused.load(Ordering::Relaxed));
+        assert!(!d.write(shifted, DIRECT_ALIGN as u64).unwrap());
+        assert_eq!(std::fs::metadata(&path).unwrap().len(), DIRECT_ALIGN as u64);
     }
 }

@@ -2,7 +2,9 @@
 
 use std::path::Path;
 
-use volt_format::{BrickKind, BrickStats, Codec, DType, FormatError, VoltIndex, VoltWriter};
+use volt_format::{
+    BrickKind, BrickStats, Codec, DType, FormatError, VoltIndex, VoltWriter, WriteIo,
+};
 
 use crate::util;
 
@@ -376,4 +378,113 @@ fn write_brick_refuses_what_the_reader_would() {
     assert!(e.to_string().contains("representable as u16"), "{e}");
     w.write_brick(1, BrickKind::Constant, Codec::None, constant(65535.0), &[])
         .unwrap();
+}
+
+/// Whether `dir`'s file system takes a direct write of one page: where it does, the writer
+/// must use it for whole-page payloads.
+fn takes_direct_io(dir: &Path) -> bool {
+    #[cfg(target_os = "linux")]
+    {
+        use std::os::unix::fs::{FileExt, OpenOptionsExt};
+        let path = dir.join("probe");
+        let Ok(f) = std::fs::OpenOptions::new()
+            .write(true)
+            .create(true)
+            .truncate(true)
+            .custom_flags(libc::O_DIRECT)
+            .open(&path)
+        else {
+            return false;
+        };
+        let buf = vec![0u8; 8192];
+        let at = buf.as_ptr().align_offset(4096);
+        let ok = f.write_all_at(&buf[at..at + 4096], 0).is_ok();
+        drop(f);
+        std::fs::remove_file(&path).unwrap();
+        ok
+    }
+    #[cfg(not(target_os = "linux"))]
+    {
+        let _ = dir;
+        false
+    }
+}
+
+/// Direct I/O changes how payloads reach the disk, not what is written: files written with
+/// [`WriteIo::Auto`] from page-aligned and from unaligned payload memory (the bounce buffer),
+/// in scrambled order, are byte for byte the buffered writer's, for bricks of whole pages
+/// (raw f32 and u8 bricks of 16³ are 4 and 1 pages) and of less (8³ f32, buffered either way).
+#[test]
+fn direct_and_buffered_writes_give_the_same_file() {
+    // On the build's own disk rather than in a temporary folder that may be a tmpfs.
+    let dir = tempfile::tempdir_in(env!("CARGO_TARGET_TMPDIR")).unwrap();
+    let direct_here = takes_direct_io(dir.path());
+    let specs = [
+        util::Spec {
+            dims: [40, 30, 20],
+            brick: 16,
+            ghost: 2,
+            dtype: DType::F32,
+        },
+        util::Spec {
+            dims: [30, 17, 25],
+            brick: 16,
+            ghost: 2,
+            dtype: DType::U8,
+        },
+        util::small_f32(),
+    ];
+    for (n, spec) in specs.into_iter().enumerate() {
+        let whole_pages = spec.brick == 16;
+        let s = util::sample(spec);
+        let write = |name: &str, io: WriteIo, shift: usize| {
+            let path = dir.path().join(format!("{n}-{name}.volt"));
+            let w = VoltWriter::create(&path, s.geometry.clone(), s.dtype, false)
+                .unwrap()
+                .with_io(io);
+            let count = s.bricks.len() as u32;
+            for k in 0..count {
+                let i = (k * 7 + 3) % count;
+                let i = if count % 7 == 0 { count - 1 - k } else { i };
+                let b = &s.bricks[i as usize];
+                let mut mem = vec![0u8; b.payload.len() + 8192];
+                let at = mem.as_ptr().align_offset(4096) + shift;
+                mem[at..at + b.payload.len()].copy_from_slice(&b.payload);
+                w.write_brick(i, b.kind, b.codec, b.stats, &mem[at..at + b.payload.len()])
+                    .unwrap();
+            }
+            let direct = w.direct_bytes();
+            w.finish(&s.meta).unwrap();
+            (std::fs::read(&path).unwrap(), direct)
+        };
+        // Every raw payload of whole pages goes direct where the file system takes it.
+        let raw: u64 = s
+            .bricks
+            .iter()
+            .filter(|b| b.kind == BrickKind::Data && b.codec == Codec::None)
+            .map(|b| b.payload.len() as u64)
+            .sum();
+        assert!(raw > 0, "spec {n} has raw bricks");
+        let expected = if direct_here && whole_pages { raw } else { 0 };
+        let (reference, direct) = write("buffered", WriteIo::Buffered, 0);
+        assert_eq!(direct, 0, "buffered means buffered");
+        VoltIndex::parse(&reference).unwrap();
+        for shift in [0, 1, 64] {
+            let (bytes, direct) = write(&format!("auto{shift}"), WriteIo::Auto, shift);
+            assert!(
+                bytes == reference,
+                "spec {n}, memory offset {shift}: files differ"
+            );
+            assert_eq!(
+                direct, expected,
+                "spec {n}, memory offset {shift}: direct bytes"
+            );
+        }
+    }
+    if !direct_here {
+        eprintln!(
+            "{}: no direct I/O here; only the buffered path was compared",
+            dir.path().display()
+        );
+    }
 }

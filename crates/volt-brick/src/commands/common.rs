@@ -11,7 +11,7 @@ use volt_brick::input::VolumeSource;
 use volt_brick::pipeline::CodecChoice;
 use volt_brick::quantize::QuantizeOptions;
 use volt_brick::units::{format_bytes, parse_bytes};
-use volt_format::Output;
+use volt_format::{Output, WriteIo};
 
 /// When to draw a progress bar.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -22,6 +22,15 @@ pub enum ProgressMode {
     Always,
     /// Nothing.
     Never,
+}
+
+/// `--direct-io`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum DirectIo {
+    /// Direct I/O where the OS and file system allow it.
+    Auto,
+    /// Through the page cache.
+    Off,
 }
 
 /// Bricking options common to `ingest` and `synth`.
@@ -45,6 +54,11 @@ pub struct BrickArgs {
     /// Replace an existing output file.
     #[arg(long)]
     pub force: bool,
+    /// Write whole-page payloads straight to the disk (O_DIRECT) where the file system allows
+    /// it, past the page cache, which an output larger than memory would only churn; `off`
+    /// writes through the page cache and leaves the file cached for a reader that follows.
+    #[arg(long, value_enum, default_value_t = DirectIo::Auto)]
+    pub direct_io: DirectIo,
     /// Store 16- or 8-bit codes with a scale and offset (u16, u8; docs/ACCURACY.md). Missing
     /// voxels become the top code (255, 65535), which the file marks as missing (format 1.1).
     #[arg(long)]
@@ -205,6 +219,10 @@ pub fn run_ingest(
         codec,
         memory,
         overwrite: args.force,
+        io: match args.direct_io {
+            DirectIo::Auto => WriteIo::Auto,
+            DirectIo::Off => WriteIo::Buffered,
+        },
         fill_values,
         spacing,
         recorded,
