@@ -445,10 +445,22 @@ impl<T: Voxel> LevelRun<T> {
         // core extent: the voxels inside the level's extent
         let ext = [0, 1, 2].map(|a| (self.dims[a] - coord[a] * core).min(core) as usize);
         // One pass: the whole brick (ghosts included) for min, max and the kind, its core
-        // for the valid count and mean.
+        // for the valid count and mean. Rows outside the level's extent (ghosts clamped to its
+        // edge, and the padding of a brick that the volume ends in: two thirds of the top
+        // bricks of an ocean's 80 layers in cores of 60) copy a row of the brick that lies
+        // inside, so they add nothing to min, max or "any missing" and are not scanned.
+        let repeats = |a: usize, k: usize| {
+            let at = (coord[a] * core) as i64 - g as i64 + k as i64;
+            at < 0 || at >= self.dims[a] as i64
+        };
         let (mut whole, mut cs) = (RunStats::EMPTY, RunStats::EMPTY);
+        let mut scanned = 0u64;
         for (ri, row) in vox.chunks_exact(b).enumerate() {
             let (kz, jy) = (ri / b, ri % b);
+            if repeats(2, kz) || repeats(1, jy) {
+                continue;
+            }
+            scanned += b as u64;
             if (g..g + ext[2]).contains(&kz) && (g..g + ext[1]).contains(&jy) {
                 let (lead, rest) = row.split_at(g);
                 let (mid, tail) = rest.split_at(ext[0]);
@@ -462,7 +474,7 @@ impl<T: Voxel> LevelRun<T> {
             }
         }
         let (min, max) = (whole.min, whole.max);
-        let any_missing = whole.valid < vox.len() as u64;
+        let any_missing = whole.valid < scanned;
         // every voxel valid and min = max: constant
         let all_equal = min == max;
         let (valid, sum, cmin, cmax) = (cs.valid, cs.sum, cs.min, cs.max);
