@@ -233,6 +233,25 @@ impl<T: Voxel> VoxelBuf for Vec<T> {
 /// zeroed by the kernel every time, which costs more than the averaging itself.
 type LayerPool<T> = Arc<Mutex<Vec<Vec<T>>>>;
 
+/// A recycled buffer resized to `n` when it holds `n` without growing (its pages are warm;
+/// columns of a plan differ in size at the volume's edges), else a fresh one of `fill`.
+fn reuse<T: Clone>(v: Option<Vec<T>>, n: usize, fill: T) -> Vec<T> {
+    match v {
+        Some(mut v) if v.capacity() >= n => {
+            v.resize(n, fill);
+            v
+        }
+        _ => vec![fill; n],
+    }
+}
+
+/// A pyramid's buffer pools per level, handed from one column's pyramid to the next, so
+/// that every column after the first works in warm buffers.
+struct Pools<T> {
+    layers: Vec<LayerPool<T>>,
+    stats: Vec<Vec<Vec<FineStats>>>,
+}
+
 /// A layer's voxels: owned, or level-0 voxels in place in a mapped input file (no copy, and
 /// no fresh pages for the kernel to zero: the page cache's pages are mapped).
 pub enum LayerBuf<T> {
@@ -692,6 +711,30 @@ impl<'s, 'a, T: Voxel> Pyramid<'s, 'a, T> {
         }
     }
 
+    /// Takes over `pools` (from the previous column's pyramid over the same levels).
+    fn with_pools(mut self, pools: Option<Pools<T>>) -> Self {
+        if let Some(p) = pools.filter(|p| p.layers.len() == self.levels.len()) {
+            for (lv, q) in self.levels.iter_mut().zip(p.layers) {
+                lv.pool = Some(q);
+            }
+            self.stats_pool = p.stats;
+        }
+        self
+    }
+
+    /// The pools, with whatever buffers came back to them, for the next column.
+    fn into_pools(self) -> Pools<T> {
+        let layers = self
+            .levels
+            .into_iter()
+            .map(|lv| lv.pool.unwrap_or_default())
+            .collect();
+        Pools {
+            layers,
+            stats: self.stats_pool,
+        }
+    }
+
     fn push(
         &mut self,
         i: usize,
@@ -771,14 +814,8 @@ impl<'s, 'a, T: Voxel> Pyramid<'s, 'a, T> {
             .as_ref()
             .and_then(|q| q.lock().expect("layer pool").pop());
         // Every element of both buffers is written below: recycled ones need no clearing.
-        let mut pv = match reuse_v {
-            Some(v) if v.len() == n => v,
-            _ => vec![T::missing(); n],
-        };
-        let mut ps = match self.stats_pool[i + 1].pop() {
-            Some(v) if v.len() == n => v,
-            _ => vec![FineStats::EMPTY; n],
-        };
+        let mut pv = reuse(reuse_v, n, T::missing());
+        let mut ps = reuse(self.stats_pool[i + 1].pop(), n, FineStats::EMPTY);
         // The parent region is the child region halved, so the first child of every parent
         // voxel exists; only the second can fall past the region's end.
         let x_base = (if hx { 2 * prx0 } else { prx0 } - crx.start) as usize;
@@ -1331,6 +1368,7 @@ fn run_columns<T: Voxel>(
     let whole = plan.top == top_all;
     let mut collector = (!whole).then(|| Collector::<T>::new(geo, plan.top));
     let mut done_voxels = 0u64;
+    let mut pools: Option<Pools<T>> = None;
     for col in &plan.columns {
         let (region, own) = if whole {
             (
@@ -1358,7 +1396,8 @@ fn run_columns<T: Voxel>(
             own,
             true,
             collector.as_mut(),
-        );
+        )
+        .with_pools(pools.take());
         // level-0 buffers are shared with the reader thread, across columns
         pyr.levels[0].pool = Some(pool.clone());
         let (nx, ny) = (
@@ -1403,10 +1442,7 @@ fn run_columns<T: Voxel>(
                     let mut r = Ok(());
                     for k in 0..n {
                         let reused = pool.lock().expect("layer pool").pop();
-                        let mut buf = match reused {
-                            Some(b) if b.len() == area => b,
-                            _ => vec![T::default(); area],
-                        };
+                        let mut buf = reuse(reused, area, T::default());
                         r = src.read(z + k..z + k + 1, reg[1].clone(), reg[0].clone(), &mut buf);
                         if r.is_err() {
                             break;
@@ -1440,7 +1476,10 @@ fn run_columns<T: Voxel>(
             Ok(())
         });
         res?;
+        pools = Some(pyr.into_pools());
     }
+    // The columns' buffers are not needed above them.
+    drop((pools, pool));
     if let Some(c) = collector {
         // The levels above the columns, from the collected level-`top` grid.
         let top = c.level;
