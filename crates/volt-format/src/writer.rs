@@ -481,7 +481,9 @@ mod tests {
     /// writes it, and every later payload, through the page cache.
     #[test]
     fn a_refused_direct_write_falls_back_to_buffered() {
-        let dir = tempfile::tempdir().unwrap();
+        // Beside the test binary, on the build's disk: a tmpfs takes any direct write.
+        let exe = std::env::current_exe().unwrap();
+        let dir = tempfile::tempdir_in(exe.parent().unwrap()).unwrap();
         let path = dir.path().join("f");
         std::fs::write(&path, b"").unwrap();
         let Some(d) = Direct::open(&path) else {
@@ -503,7 +505,13 @@ mod tests {
         assert!(!d.refused.load(Ordering::Relaxed));
         assert_eq!(std::fs::read(&path).unwrap(), vec![7u8; DIRECT_ALIGN]);
         // An offset the device cannot take: refused, and direct I/O is off from then on.
-        assert!(!d.attempt(shifted, 100).unwrap());
+        if d.attempt(shifted, 100).unwrap() {
+            eprintln!(
+                "{} takes unaligned direct writes: no refusal to test",
+                dir.path().display()
+            );
+            return;
+        }
         assert!(d.refused.load(Ordering::Relaxed));
         assert!(!d.write(shifted, DIRECT_ALIGN as u64).unwrap());
         assert_eq!(std::fs::metadata(&path).unwrap().len(), DIRECT_ALIGN as u64);

@@ -56,7 +56,9 @@ pub struct BrickArgs {
     pub force: bool,
     /// Write whole-page payloads straight to the disk (O_DIRECT) where the file system allows
     /// it, past the page cache, which an output larger than memory would only churn; `off`
-    /// writes through the page cache and leaves the file cached for a reader that follows.
+    /// writes through the page cache: the file stays cached for a reader that follows, and a
+    /// network file system whose direct writes are slow (one 1 MiB write at a time) may be
+    /// faster that way.
     #[arg(long, value_enum, default_value_t = DirectIo::Auto)]
     pub direct_io: DirectIo,
     /// Store 16- or 8-bit codes with a scale and offset (u16, u8; docs/ACCURACY.md). Missing
