@@ -847,6 +847,10 @@ impl<'s, 'a, T: Voxel> Pyramid<'s, 'a, T> {
                         level0_exact(kids, hx, vrow, srow);
                         return;
                     }
+                    if level0_children {
+                        level0_two_pass(kids, hx, vrow, srow);
+                        return;
+                    }
                     sum.clear();
                     sum.resize(pnx, -0.0f64);
                     cnt.clear();
@@ -861,13 +865,9 @@ impl<'s, 'a, T: Voxel> Pyramid<'s, 'a, T> {
                             T::from_f64(s / c as f64)
                         };
                     }
-                    if level0_children {
-                        level0_stats(kids, hx, sum, cnt, srow);
-                    } else {
-                        srow.fill(FineStats::EMPTY);
-                        for &(r, st) in kids {
-                            merge_children(r, st, hx, srow);
-                        }
+                    srow.fill(FineStats::EMPTY);
+                    for &(r, st) in kids {
+                        merge_children(r, st, hx, srow);
                     }
                 },
             );
@@ -918,47 +918,73 @@ fn sum_children<T: Voxel>(r: &[T], hx: bool, sum: &mut [f64], cnt: &mut [u32]) {
     }
 }
 
-/// Statistics of parents whose children are level-0 voxels: count, mean, M2 (a second pass
-/// over the children, as the two-pass formula is exact where `Σv² − n·mean²` is not), min, max.
-fn level0_stats<T: Voxel>(
+/// The children of parent `i` in a row of parents, in the order [`sum_children`] adds them:
+/// row by row (z, then y), `2i` then `2i + 1` along x with `hx` (the last parent may have
+/// only the first), child `i` without.
+#[inline(always)]
+fn each_child<T: Voxel>(
     kids: &[(&[T], Option<&[FineStats]>)],
     hx: bool,
-    sum: &[f64],
-    cnt: &[u32],
+    i: usize,
+    mut f: impl FnMut(T),
+) {
+    for (r, _) in kids {
+        if hx {
+            if let Some(&v) = r.get(2 * i) {
+                f(v);
+            }
+            if let Some(&v) = r.get(2 * i + 1) {
+                f(v);
+            }
+        } else if let Some(&v) = r.get(i) {
+            f(v);
+        }
+    }
+}
+
+/// Values and statistics of parents whose children are level-0 voxels that may be missing, or
+/// whose squares do not sum exactly (floats, u32, codes): per parent, in registers, the sum and
+/// count of its valid children (as [`sum_children`] adds them), the value and the mean, then M2
+/// about that mean (the two-pass formula, exact where `Σv² − n·mean²` is not), min and max, and
+/// one store. The children of a row of parents are at most four short rows, which stay in cache
+/// while the parents are walked; the same operations in the same order as summing row by row
+/// and then passing over the rows again, without writing and re-reading sums and statistics
+/// for each child row.
+fn level0_two_pass<T: Voxel>(
+    kids: &[(&[T], Option<&[FineStats]>)],
+    hx: bool,
+    vals: &mut [T],
     out: &mut [FineStats],
 ) {
-    for ((o, &s), &c) in out.iter_mut().zip(sum).zip(cnt) {
+    for (i, (o, v)) in out.iter_mut().zip(vals.iter_mut()).enumerate() {
+        // −0.0, the identity of f64 addition, for missing children (see `sum_children`)
+        let (mut s, mut c) = (-0.0f64, 0u32);
+        each_child(kids, hx, i, |x: T| {
+            let ok = !x.is_missing();
+            s += if ok { x.to_f64() } else { -0.0 };
+            c += ok as u32;
+        });
         let n = c as f64;
-        *o = FineStats {
+        *v = if c == 0 {
+            T::missing()
+        } else {
+            T::from_f64(s / n)
+        };
+        let mut st = FineStats {
             n,
             mean: if c > 0 { s / n } else { 0.0 },
             ..FineStats::EMPTY
         };
-    }
-    let add = |o: &mut FineStats, v: T| {
-        let ok = !v.is_missing();
-        let x = v.to_f64();
-        let d = x - o.mean;
-        o.m2 += if ok { d * d } else { 0.0 };
-        // a comparison with the NaN of a missing voxel is false: it leaves min and max alone
-        o.min = if x < o.min { x } else { o.min };
-        o.max = if x > o.max { x } else { o.max };
-    };
-    for (r, _) in kids {
-        if !hx {
-            for (o, &v) in out.iter_mut().zip(r.iter()) {
-                add(o, v);
-            }
-            continue;
-        }
-        let pairs = (r.len() / 2).min(out.len());
-        for (o, p) in out.iter_mut().zip(r.chunks_exact(2)) {
-            add(o, p[0]);
-            add(o, p[1]);
-        }
-        if pairs < out.len() {
-            add(&mut out[pairs], r[2 * pairs]);
-        }
+        each_child(kids, hx, i, |x: T| {
+            let ok = !x.is_missing();
+            let x = x.to_f64();
+            let d = x - st.mean;
+            st.m2 += if ok { d * d } else { 0.0 };
+            // a comparison with the NaN of a missing voxel is false: it leaves min and max alone
+            st.min = if x < st.min { x } else { st.min };
+            st.max = if x > st.max { x } else { st.max };
+        });
+        *o = st;
     }
 }
 
@@ -1616,6 +1642,50 @@ mod tests {
         });
     }
 
+    /// The row-by-row second pass that [`level0_two_pass`] replaced: its oracle, operation for
+    /// operation.
+    fn level0_stats<T: Voxel>(
+        kids: &[(&[T], Option<&[FineStats]>)],
+        hx: bool,
+        sum: &[f64],
+        cnt: &[u32],
+        out: &mut [FineStats],
+    ) {
+        for ((o, &s), &c) in out.iter_mut().zip(sum).zip(cnt) {
+            let n = c as f64;
+            *o = FineStats {
+                n,
+                mean: if c > 0 { s / n } else { 0.0 },
+                ..FineStats::EMPTY
+            };
+        }
+        let add = |o: &mut FineStats, v: T| {
+            let ok = !v.is_missing();
+            let x = v.to_f64();
+            let d = x - o.mean;
+            o.m2 += if ok { d * d } else { 0.0 };
+            // a comparison with the NaN of a missing voxel is false: it leaves min and max alone
+            o.min = if x < o.min { x } else { o.min };
+            o.max = if x > o.max { x } else { o.max };
+        };
+        for (r, _) in kids {
+            if !hx {
+                for (o, &v) in out.iter_mut().zip(r.iter()) {
+                    add(o, v);
+                }
+                continue;
+            }
+            let pairs = (r.len() / 2).min(out.len());
+            for (o, p) in out.iter_mut().zip(r.chunks_exact(2)) {
+                add(o, p[0]);
+                add(o, p[1]);
+            }
+            if pairs < out.len() {
+                add(&mut out[pairs], r[2 * pairs]);
+            }
+        }
+    }
+
     #[test]
     fn row_kernels_match_per_voxel_reference() {
         // odd row length: the last parent has one child in x
@@ -1685,6 +1755,73 @@ mod tests {
                     assert_eq!(vals[i], u16::from_f64(s / n));
                 }
             }
+        }
+    }
+
+    /// The per-parent two-pass kernel gives, bit for bit, what summing the child rows one by
+    /// one and passing over them again gives: float children with missing ones (NaN, and a
+    /// parent with none valid), huge and tiny values, odd widths, one, two and four rows, with
+    /// and without halving x; and u16 children.
+    #[test]
+    fn two_pass_kernel_equals_the_row_passes_bit_for_bit() {
+        fn check<T: Voxel>(rows: &[Vec<T>], w: usize) {
+            for hx in [true, false] {
+                for nk in [1, 2, 4] {
+                    let kids: Vec<(&[T], Option<&[FineStats]>)> =
+                        rows[..nk].iter().map(|r| (&r[..], None)).collect();
+                    let np = if hx { w.div_ceil(2) } else { w };
+                    let mut vals = vec![T::default(); np];
+                    let mut st = vec![FineStats::EMPTY; np];
+                    level0_two_pass(&kids, hx, &mut vals, &mut st);
+                    let (mut sum, mut cnt) = (vec![-0.0; np], vec![0u32; np]);
+                    for (r, _) in &kids {
+                        sum_children(r, hx, &mut sum, &mut cnt);
+                    }
+                    let mut want = vec![FineStats::EMPTY; np];
+                    level0_stats(&kids, hx, &sum, &cnt, &mut want);
+                    for i in 0..np {
+                        let bits =
+                            |o: &FineStats| [o.n, o.mean, o.m2, o.min, o.max].map(f64::to_bits);
+                        assert_eq!(
+                            bits(&st[i]),
+                            bits(&want[i]),
+                            "parent {i} (hx {hx}, {nk} rows)"
+                        );
+                        let v = if cnt[i] == 0 {
+                            T::missing()
+                        } else {
+                            T::from_f64(sum[i] / cnt[i] as f64)
+                        };
+                        assert_eq!(
+                            vals[i].to_f64().to_bits(),
+                            v.to_f64().to_bits(),
+                            "value of parent {i} (hx {hx}, {nk} rows)"
+                        );
+                    }
+                }
+            }
+        }
+        for w in [1usize, 2, 11, 64, 77] {
+            let ints = random_rows(7 + w as u64, w);
+            check(&ints, w);
+            let floats: Vec<Vec<f32>> = ints
+                .iter()
+                .enumerate()
+                .map(|(j, r)| {
+                    r.iter()
+                        .enumerate()
+                        .map(|(x, &v)| match (v % 7, x + j) {
+                            (0, _) => f32::NAN,
+                            // parent 2 (x 4, 5) has no valid child in any row
+                            (_, _) if x / 2 == 2 && w > 5 => f32::NAN,
+                            (1, _) => 3.0e38 * if v % 2 == 0 { 1.0 } else { -1.0 },
+                            (2, _) => f32::from_bits(1 + v as u32),
+                            _ => v as f32 * 0.37 - 9000.0,
+                        })
+                        .collect()
+                })
+                .collect();
+            check(&floats, w);
         }
     }
 
