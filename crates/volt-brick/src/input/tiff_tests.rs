@@ -571,3 +571,54 @@ fn predictors_undo_what_writers_do() {
         .collect();
     assert_eq!(got, vals);
 }
+
+/// A zstd chunk may not make its decoder allocate more window than the chunk's size or
+/// 8 MiB: a frame that declares zstd's largest window (128 MiB, no content size) for a small
+/// chunk is refused, while frames as writers make them (one-shot with the size, streamed
+/// without it at levels up to 19) decode.
+#[test]
+fn zstd_chunks_get_a_bounded_window() {
+    use std::io::Write;
+    let dir = tempfile::tempdir().unwrap();
+    let data: Vec<u8> = (0..65536u32).map(|i| (i * 7 % 251) as u8).collect();
+    let decode = |frame: &[u8]| -> io::Result<Vec<u8>> {
+        let p = dir.path().join("chunk.zst");
+        std::fs::write(&p, frame).unwrap();
+        let f = File::open(&p).unwrap();
+        let mut out = vec![0u8; data.len()];
+        decoder(
+            &f,
+            0,
+            frame.len() as u64,
+            Compression::Zstd,
+            data.len() as u64,
+        )?
+        .read_exact(&mut out)?;
+        Ok(out)
+    };
+    let streamed = |level: i32, window_log: Option<u32>| {
+        let mut e = zstd::stream::write::Encoder::new(Vec::new(), level).unwrap();
+        e.include_contentsize(false).unwrap();
+        if let Some(w) = window_log {
+            e.window_log(w).unwrap();
+        }
+        e.write_all(&data).unwrap();
+        e.finish().unwrap()
+    };
+    assert_eq!(
+        decode(&zstd::bulk::compress(&data, 9).unwrap()).unwrap(),
+        data
+    );
+    for level in [1, 3, 19] {
+        assert_eq!(
+            decode(&streamed(level, None)).unwrap(),
+            data,
+            "level {level}"
+        );
+    }
+    let e = decode(&streamed(3, Some(27))).unwrap_err();
+    assert!(e.to_string().contains("memory"), "{e}");
+    assert_eq!(zstd_window_log(1), 23);
+    assert_eq!(zstd_window_log(64 << 20), 26);
+    assert_eq!(zstd_window_log((64 << 20) + 1), 27);
+}
