@@ -1532,8 +1532,7 @@ fn read_band(
             }
             continue;
         }
-        let decoded = stored * crow as u64;
-        let mut dec = decoder(f, off, len, page.compression, decoded).map_err(|e| {
+        let mut dec = decoder(f, off, len, page.compression).map_err(|e| {
             chunk_err(format!(
                 "cannot start {} decoding: {e}",
                 page.compression.name()
@@ -1612,22 +1611,8 @@ impl Read for At<'_> {
     }
 }
 
-/// The largest zstd window (log₂ bytes) a chunk of `decoded` bytes may ask its decoder for:
-/// its own size, or 8 MiB (the window that levels up to 19 ask for when the writer did not
-/// declare the size), whichever is larger. Without it a crafted frame would have each decoding
-/// thread allocate zstd's default limit of 128 MiB, outside `--memory`.
-fn zstd_window_log(decoded: u64) -> u32 {
-    (u64::BITS - decoded.saturating_sub(1).leading_zeros()).clamp(23, 31)
-}
-
-/// A reader of a chunk's decoded bytes (`decoded` of them: the chunk's rows).
-fn decoder(
-    f: &File,
-    off: u64,
-    len: u64,
-    c: Compression,
-    decoded: u64,
-) -> io::Result<Box<dyn Read + '_>> {
+/// A reader of a chunk's decoded bytes.
+fn decoder(f: &File, off: u64, len: u64, c: Compression) -> io::Result<Box<dyn Read + '_>> {
     let raw = BufReader::with_capacity(
         (len as usize).clamp(1, CHUNK_BUFFER),
         At {
@@ -1645,11 +1630,7 @@ fn decoder(
             run: 0,
             repeat: None,
         }),
-        Compression::Zstd => {
-            let mut d = zstd::stream::read::Decoder::with_buffer(raw)?;
-            d.window_log_max(zstd_window_log(decoded))?;
-            Box::new(d)
-        }
+        Compression::Zstd => Box::new(zstd::stream::read::Decoder::with_buffer(raw)?),
     })
 }
 
