@@ -1150,7 +1150,8 @@ fn disk_full_leaves_nothing_behind() {
 /// default direct I/O.
 #[test]
 fn mapped_input_and_direct_io_give_the_same_file() {
-    let dir = tempfile::tempdir().unwrap();
+    // On the build's disk, which takes direct I/O, not in a temporary folder that may be a tmpfs.
+    let dir = tempfile::tempdir_in(env!("CARGO_TARGET_TMPDIR")).unwrap();
     let ocean = dir.path().join("ocean.raw");
     brick_ok(&[
         "synth",

@@ -36,4 +36,4 @@ pub use mmap::MappedFile;
 pub use output::{Output, OutputError};
 pub use reader::{Limits, VoltFile, VoltIndex};
 pub use table::{BrickEntry, BrickKind, BrickStats, Codec};
-pub use writer::{FinishReport, VoltWriter, WriteIo};
+pub use writer::{direct_io_granule, FinishReport, VoltWriter, WriteIo};

@@ -14,10 +14,11 @@
 //! levels), and written through the page cache every one of its pages is allocated, zeroed
 //! and copied into by the kernel, then written back, and [`VoltWriter::finish`] waits for that
 //! writeback anyway (it syncs before the rename). On Linux, payloads that start and end on a
-//! page boundary (raw bricks whose byte size is a multiple of 4096, as it is for the usual
-//! brick sizes) therefore go to the disk directly (`O_DIRECT`, [`WriteIo::Auto`]), from an
-//! aligned buffer; everything else (zstd frames, odd-sized raw bricks, the header and tables)
-//! goes through the page cache, on pages the direct writes never touch. Where the file system
+//! kernel page ([`direct_io_granule`]: raw bricks whose byte size is a multiple of 4096, as it
+//! is for the usual brick sizes, on a kernel of 4 KiB pages) therefore go to the disk directly
+//! (`O_DIRECT`, [`WriteIo::Auto`]), from an aligned buffer; everything else (zstd frames,
+//! odd-sized raw bricks, the header and tables) goes through the page cache, on pages the
+//! direct writes never touch. Where the file system
 //! refuses direct I/O (tmpfs, some network file systems) the writer falls back to buffered
 //! writes for the rest of the file, silently: the bytes are the same either way.
 
@@ -53,13 +54,39 @@ pub enum WriteIo {
     Buffered,
 }
 
-/// Offset, length and memory alignment of a direct write: the page, which every block
-/// device's logical block size divides.
-const DIRECT_ALIGN: usize = table::PAGE as usize;
+/// The granule of direct writes on this system (their offsets, lengths and memory): the
+/// kernel's page size, at least 4096 (every block device's logical block size divides it);
+/// `None` where there is no direct I/O (not Linux, or the page size cannot be read).
+///
+/// The page, not just the device's block: the page cache works in whole pages, and a page
+/// that both a direct write and a buffered one touch can be written back stale over the
+/// direct data. So on a kernel with 16 or 64 KiB pages only payloads on such pages go direct.
+pub fn direct_io_granule() -> Option<usize> {
+    #[cfg(target_os = "linux")]
+    {
+        // AT_PAGESZ of the auxiliary vector: pairs of native words, (type, value).
+        const AT_PAGESZ: usize = 6;
+        const W: usize = std::mem::size_of::<usize>();
+        let auxv = std::fs::read("/proc/self/auxv").ok()?;
+        let page = auxv.chunks_exact(2 * W).find_map(|e| {
+            let key = usize::from_ne_bytes(e[..W].try_into().ok()?);
+            let value = usize::from_ne_bytes(e[W..].try_into().ok()?);
+            (key == AT_PAGESZ).then_some(value)
+        })?;
+        page.is_power_of_two()
+            .then_some(page.max(table::PAGE as usize))
+    }
+    #[cfg(not(target_os = "linux"))]
+    {
+        None
+    }
+}
 
 /// A second handle to the temporary file, opened for direct I/O.
 struct Direct {
     file: File,
+    /// [`direct_io_granule`].
+    granule: usize,
     /// Set when the file system refused a direct write: the rest goes through the page cache.
     refused: AtomicBool,
     /// Payload bytes written directly.
@@ -72,6 +99,7 @@ impl Direct {
     #[cfg(target_os = "linux")]
     fn open(path: &Path) -> Option<Direct> {
         use std::os::unix::fs::OpenOptionsExt;
+        let granule = direct_io_granule()?;
         let file = OpenOptions::new()
             .write(true)
             .custom_flags(libc::O_DIRECT)
@@ -79,6 +107,7 @@ impl Direct {
             .ok()?;
         Some(Direct {
             file,
+            granule,
             refused: AtomicBool::new(false),
             written: AtomicU64::new(0),
             bounce: Mutex::new(Vec::new()),
@@ -93,7 +122,7 @@ impl Direct {
     /// Writes `payload` at `offset` directly if both are whole pages; `Ok(false)` when it was
     /// not written (not whole pages, or direct I/O refused), for the caller to write buffered.
     fn write(&self, payload: &[u8], offset: u64) -> std::io::Result<bool> {
-        let whole = offset % DIRECT_ALIGN as u64 == 0 && payload.len() % DIRECT_ALIGN == 0;
+        let whole = offset % self.granule as u64 == 0 && payload.len() % self.granule == 0;
         if !whole || payload.is_empty() || self.refused.load(Ordering::Relaxed) {
             return Ok(false);
         }
@@ -102,14 +131,14 @@ impl Direct {
 
     /// The direct write itself, from page-aligned memory (`payload` or a copy of it).
     fn attempt(&self, payload: &[u8], offset: u64) -> std::io::Result<bool> {
-        let result = if (payload.as_ptr() as usize) % DIRECT_ALIGN == 0 {
+        let result = if (payload.as_ptr() as usize) % self.granule == 0 {
             self.file.write_all_at(payload, offset)
         } else {
             let mut bounce = self.bounce.lock().expect("bounce buffer");
-            if bounce.len() < payload.len() + DIRECT_ALIGN {
-                bounce.resize(payload.len() + DIRECT_ALIGN, 0);
+            if bounce.len() < payload.len() + self.granule {
+                bounce.resize(payload.len() + self.granule, 0);
             }
-            let skip = bounce.as_ptr().align_offset(DIRECT_ALIGN);
+            let skip = bounce.as_ptr().align_offset(self.granule);
             let aligned = &mut bounce[skip..skip + payload.len()];
             aligned.copy_from_slice(payload);
             self.file.write_all_at(aligned, offset)
@@ -476,6 +505,13 @@ impl Drop for VoltWriter {
 mod tests {
     use super::*;
 
+    /// The auxiliary vector's page size is the one x86-64 Linux always has.
+    #[test]
+    #[cfg(all(target_os = "linux", target_arch = "x86_64"))]
+    fn the_granule_is_the_kernel_page() {
+        assert_eq!(direct_io_granule(), Some(4096));
+    }
+
     /// A direct write the file system refuses (here: an offset off the page) is reported as
     /// not written and turns direct I/O off for the rest of the file, so that the caller
     /// writes it, and every later payload, through the page cache.
@@ -490,20 +526,21 @@ mod tests {
             eprintln!("no direct I/O on {}: nothing to test", dir.path().display());
             return;
         };
-        let page = vec![7u8; 2 * DIRECT_ALIGN];
+        let g = d.granule;
+        let page = vec![7u8; 2 * g];
         // Whole pages from unaligned memory go through the bounce buffer.
-        let at = page.as_ptr().align_offset(DIRECT_ALIGN) + 1;
+        let at = page.as_ptr().align_offset(g) + 1;
         assert!(
-            !d.write(&page[at..at + DIRECT_ALIGN - 1], 0).unwrap(),
+            !d.write(&page[at..at + g - 1], 0).unwrap(),
             "not a whole page"
         );
-        let shifted = &page[1..1 + DIRECT_ALIGN];
+        let shifted = &page[1..1 + g];
         assert!(
             d.write(shifted, 0).unwrap(),
             "whole page from unaligned memory"
         );
         assert!(!d.refused.load(Ordering::Relaxed));
-        assert_eq!(std::fs::read(&path).unwrap(), vec![7u8; DIRECT_ALIGN]);
+        assert_eq!(std::fs::read(&path).unwrap(), vec![7u8; g]);
         // An offset the device cannot take: refused, and direct I/O is off from then on.
         if d.attempt(shifted, 100).unwrap() {
             eprintln!(
@@ -513,7 +550,7 @@ mod tests {
             return;
         }
         assert!(d.refused.load(Ordering::Relaxed));
-        assert!(!d.write(shifted, DIRECT_ALIGN as u64).unwrap());
-        assert_eq!(std::fs::metadata(&path).unwrap().len(), DIRECT_ALIGN as u64);
+        assert!(!d.write(shifted, g as u64).unwrap());
+        assert_eq!(std::fs::metadata(&path).unwrap().len(), g as u64);
     }
 }

@@ -465,7 +465,13 @@ fn direct_and_buffered_writes_give_the_same_file() {
             .map(|b| b.payload.len() as u64)
             .sum();
         assert!(raw > 0, "spec {n} has raw bricks");
-        let expected = if direct_here && whole_pages { raw } else { 0 };
+        // (on a kernel of larger pages only the payloads that happen to lie on them)
+        let granule = volt_format::direct_io_granule();
+        let expected = match granule {
+            Some(4096) if direct_here && whole_pages => Some(raw),
+            Some(_) if direct_here && whole_pages => None,
+            _ => Some(0),
+        };
         let (reference, direct) = write("buffered", WriteIo::Buffered, 0);
         assert_eq!(direct, 0, "buffered means buffered");
         VoltIndex::parse(&reference).unwrap();
@@ -475,10 +481,10 @@ fn direct_and_buffered_writes_give_the_same_file() {
                 bytes == reference,
                 "spec {n}, memory offset {shift}: files differ"
             );
-            assert_eq!(
-                direct, expected,
-                "spec {n}, memory offset {shift}: direct bytes"
-            );
+            match expected {
+                Some(e) => assert_eq!(direct, e, "spec {n}, memory offset {shift}: direct bytes"),
+                None => assert!(direct <= raw, "spec {n}: more direct bytes than raw ones"),
+            }
         }
     }
     if !direct_here {
