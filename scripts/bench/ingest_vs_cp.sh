@@ -31,6 +31,9 @@ cube=$work/noise_1024_u8.raw
 # shellcheck source=scripts/bench/timing.sh
 . "$here/scripts/bench/timing.sh"
 
+# ratios SECONDS: over this input's cp time, its durable cp time, and over that
+ratios() { printf '%6.2f %6s %7.2f' "$(echo "$1 / $cp_s" | bc -l)" "$cps_s" "$(echo "$1 / $cps_s" | bc -l)"; }
+
 echo "load average before: $(cut -d' ' -f1-3 /proc/loadavg)"
 printf '%-24s %-22s %8s %6s %6s %6s %6s %6s %7s %10s\n' input run seconds cpu_s cp_s cp_cpu ratio cps_s durable peak_rss
 for input in "$ocean" "$cube"; do
@@ -46,7 +49,6 @@ for input in "$ocean" "$cube"; do
   r=$(median3 "$work/copy" sh -c 'cp "$1" "$2" && sync "$2"' sh "$input" "$work/copy")
   read -r cps_s _ <<<"$r"
   rm -f "$work/copy"
-  ratios() { printf '%6.2f %6s %7.2f' "$(echo "$1 / $cp_s" | bc -l)" "$cps_s" "$(echo "$1 / $cps_s" | bc -l)"; }
   for codec in none zstd; do
     r=$(median3 "$work/out.volt" "$bin" ingest "$input" -o "$work/out.volt" "${args[@]}" --codec $codec \
       --progress never)

@@ -62,6 +62,12 @@ pub enum WriteIo {
 /// that both a direct write and a buffered one touch can be written back stale over the
 /// direct data. So on a kernel with 16 or 64 KiB pages only payloads on such pages go direct.
 pub fn direct_io_granule() -> Option<usize> {
+    // read once: every writer asks
+    static GRANULE: std::sync::OnceLock<Option<usize>> = std::sync::OnceLock::new();
+    *GRANULE.get_or_init(read_granule)
+}
+
+fn read_granule() -> Option<usize> {
     #[cfg(target_os = "linux")]
     {
         // AT_PAGESZ of the auxiliary vector: pairs of native words, (type, value).

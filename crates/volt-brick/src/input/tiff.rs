@@ -1237,6 +1237,28 @@ fn expand_imagej(
     Ok(true)
 }
 
+/// The index `asked` for with `flag` among `n` (a `unit` of a `kind` file), or 0 of a single
+/// one; `many` says what to do when there are several and none was asked for.
+fn pick(
+    asked: Option<u64>,
+    n: u64,
+    flag: &str,
+    unit: &str,
+    kind: &str,
+    many: impl FnOnce() -> String,
+) -> Result<u64, String> {
+    match (asked, n) {
+        (Some(k), _) if k < n => Ok(k),
+        (Some(k), _) => Err(format!(
+            "{flag} {k}: the {kind} file has {n} {unit}{} (0..{})",
+            if n == 1 { "" } else { "s" },
+            n - 1
+        )),
+        (None, 1) => Ok(0),
+        (None, _) => Err(many()),
+    }
+}
+
 /// The pages of one time step and channel: all of them for a plain stack; `--time` and
 /// `--channel` pick one where the description counts several.
 fn select(
@@ -1277,40 +1299,20 @@ fn select(
             }
         )));
     }
-    let ch = match (channel, c) {
-        (Some(k), _) if k < c => k,
-        (Some(k), _) => {
-            return Err(bad(format!(
-                "--channel {k}: the {kind} file has {c} channel{} (0..{})",
-                if c == 1 { "" } else { "s" },
-                c - 1
-            )))
-        }
-        (None, 1) => 0,
-        (None, _) => {
-            return Err(bad(format!(
-                "{c} channels: pick one with --channel N (0..{}); volt reads one value per voxel",
-                c - 1
-            )))
-        }
-    };
-    let step = match (record, t) {
-        (Some(s), _) if s < t => s,
-        (Some(s), _) => {
-            return Err(bad(format!(
-                "--time {s}: the {kind} file has {t} time step{} (0..{})",
-                if t == 1 { "" } else { "s" },
-                t - 1
-            )))
-        }
-        (None, 1) => 0,
-        (None, _) => {
-            return Err(bad(format!(
-                "{t} time steps of {z} slices: pick one with --time N (0..{})",
-                t - 1
-            )))
-        }
-    };
+    let ch = pick(channel, c, "--channel", "channel", kind, || {
+        format!(
+            "{c} channels: pick one with --channel N (0..{}); volt reads one value per voxel",
+            c - 1
+        )
+    })
+    .map_err(bad)?;
+    let step = pick(record, t, "--time", "time step", kind, || {
+        format!(
+            "{t} time steps of {z} slices: pick one with --time N (0..{})",
+            t - 1
+        )
+    })
+    .map_err(bad)?;
     let [sz, sc, st] = m.strides;
     Ok((0..z)
         .map(|k| pages[(k * sz + ch * sc + step * st) as usize].clone())
