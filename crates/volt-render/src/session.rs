@@ -259,6 +259,8 @@ pub trait Backend {
 /// The CPU backend: a [`crate::store::BrickStore`] and [`crate::backend::cpu::render`].
 pub struct CpuBackend {
     store: crate::store::BrickStore,
+    /// The march's marks of the store's blocks, kept between frames.
+    marks: crate::backend::cpu::MarchCache,
 }
 
 impl CpuBackend {
@@ -270,7 +272,10 @@ impl CpuBackend {
                 message: e.to_string(),
             }
         })?;
-        Ok(CpuBackend { store })
+        Ok(CpuBackend {
+            store,
+            marks: Default::default(),
+        })
     }
 }
 
@@ -326,9 +331,14 @@ impl Backend for CpuBackend {
         pt: &[u32],
         rays: &RayGen,
     ) -> Result<(Image, RenderStats), SessionError> {
-        crate::backend::cpu::render(params, pt, &vol.dg, &self.store, |x, y| {
-            rays.voxel_ray(x, y)
-        })
+        crate::backend::cpu::render_cached(
+            params,
+            pt,
+            &vol.dg,
+            &self.store,
+            &mut self.marks,
+            |x, y| rays.voxel_ray(x, y),
+        )
         .map_err(|e| SessionError::Backend {
             backend: "cpu",
             message: e.to_string(),

@@ -28,9 +28,20 @@
 //! stored voxels) whose value range the LUT maps to zero opacity (and that hold no missing
 //! voxel, unless missing samples are transparent too), found by a 3D DDA along the ray that
 //! jumps across boxes of transparent cells (each cell knows its Chebyshev distance to the
-//! nearest cell that may be visible, see `Context::transparent`). It is exact: the samples stepped over would have added nothing, and their stretch of the ray
-//! is accounted for as if they had been taken, so every pixel is bit for bit what it is
-//! without skipping ([`RenderParams::cell_skipping`]); only [`RenderStats::samples`] drops.
+//! nearest cell that may be visible, see `BlockMarks::distances`). Inside cells that may be
+//! visible, a batch of samples whose every sample's eight trilinear corners are clear voxel
+//! cubes (`clear_cubes`: no value between the corners reads an entry of non-zero opacity) is
+//! not interpolated. Both are exact: the samples stepped over would have added nothing, and
+//! their stretch of the ray is accounted for as if they had been taken, so every pixel is bit
+//! for bit what it is without skipping ([`RenderParams::cell_skipping`]); only
+//! [`RenderStats::samples`] drops (for the cells). These marks depend on the blocks and the
+//! transfer function only, so [`render_cached`] keeps them from frame to frame.
+//!
+//! # The fast path
+//! A batch of samples without shading, missing values or samples of partial weight (the
+//! common case) skips the general loop's per-sample tests and composites every sample,
+//! transparent ones included (exactly: they add `+0` and multiply by 1), without a branch;
+//! it computes what the general loop computes, bit for bit.
 
 use rayon::prelude::*;
 use volt_format::page_table::{DeviceGeometry, Entry, STATUS_DATA, STATUS_EMPTY, STATUS_SHIFT};
@@ -57,7 +68,23 @@ pub fn render<F>(
 where
     F: Fn(u32, u32) -> ([f64; 3], [f64; 3]) + Sync,
 {
-    render_with(params, pt, dg, store, rays, wide_available())
+    render_cached(params, pt, dg, store, &mut MarchCache::default(), rays)
+}
+
+/// [`render`], keeping what the march derives from each block and the transfer function in
+/// `cache` for the next frame (the caller keeps one per store).
+pub fn render_cached<F>(
+    params: &RenderParams,
+    pt: &[u32],
+    dg: &DeviceGeometry,
+    store: &BrickStore,
+    cache: &mut MarchCache,
+    rays: F,
+) -> Result<(Image, RenderStats), RenderError>
+where
+    F: Fn(u32, u32) -> ([f64; 3], [f64; 3]) + Sync,
+{
+    render_with(params, pt, dg, store, cache, rays, wide_available())
 }
 
 /// [`render`], with the AVX2 build of the march (`wide`, where the CPU has it) or the
@@ -67,6 +94,7 @@ fn render_with<F>(
     pt: &[u32],
     dg: &DeviceGeometry,
     store: &BrickStore,
+    cache: &mut MarchCache,
     rays: F,
     wide: bool,
 ) -> Result<(Image, RenderStats), RenderError>
@@ -81,7 +109,8 @@ where
         });
     }
     validate_table(pt, dg, store)?;
-    let ctx = Context::new(params, pt, dg, store);
+    cache.update(params, pt, store);
+    let ctx = Context::new(params, pt, dg, store, cache);
     let (w, h) = (params.width as usize, params.height as usize);
     let tile = params.tile as usize;
     // Fallible: an image too large for the host is an error, not an abort.
@@ -275,11 +304,9 @@ struct Context<'a> {
     resume: bool,
     /// Premultiplied background.
     background: [f32; 4],
-    /// Per store block (empty where not computed), per macro cell `i` (x fastest): 0 when
-    /// the cell may hold a visible sample, else its Chebyshev distance in cells to the
-    /// nearest such cell of the block (capped at 255): the cells within `d − 1` of a cell of
-    /// distance `d` are all transparent, so the march can jump across that box at once.
-    transparent: Vec<Vec<u8>>,
+    /// What the march knows of each block's clear space (empty unless
+    /// [`RenderParams::cell_skipping`]).
+    marks: &'a MarchCache,
     /// Macro cells per axis of a block.
     cells: usize,
     /// Per level, the LUT's opacities in the form the `f32` march composites with (see
@@ -300,11 +327,21 @@ struct Context<'a> {
 /// as transparent, and the sample counts, are the same. A sample whose weight is not the full
 /// step (the last one of a ray, the first after a change of level) takes `τ·w` through the
 /// exact `expm1` instead.
+///
+/// Each entry carries the LUT's colour too, `[r, g, b, α_Δ, τ, 0, 0, 0]`, 32-byte aligned, so
+/// that a sample reads everything it needs from two neighbouring entries with two loads; one
+/// entry past the LUT's end repeats its last, so that entry `⌊c⌋ + 1` needs no clamp (a lerp
+/// between equal values gives that value, exactly as the clamped read did).
 struct OpacityTable {
     /// Full sample weight `Δ` of the level, level-0 voxels.
     delta: f64,
-    entries: Vec<[f32; 2]>,
+    entries: Vec<LutEntry>,
 }
+
+/// One entry of an [`OpacityTable`]: red, green, blue, `α_Δ`, `τ`, three zeros.
+#[derive(Clone, Copy, Debug)]
+#[repr(C, align(32))]
+struct LutEntry([f32; 8]);
 
 /// The LUT in both precisions.
 struct Lut {
@@ -317,12 +354,33 @@ struct Lut {
     width: f64,
 }
 
+impl Lut {
+    fn new(params: &RenderParams) -> Lut {
+        let n = params.lut.len();
+        let (lo, hi) = params.lut_range;
+        let scale = if n >= 2 && hi > lo {
+            (n - 1) as f64 / (hi - lo)
+        } else {
+            0.0
+        };
+        Lut {
+            table: params.lut.clone(),
+            map: LutMapping::new(params.lut_range, n),
+            lo,
+            scale,
+            max_coord: if scale > 0.0 { (n - 1) as f64 } else { 0.0 },
+            width: hi - lo,
+        }
+    }
+}
+
 impl<'a> Context<'a> {
     fn new(
         params: &'a RenderParams,
         pt: &'a [u32],
         dg: &'a DeviceGeometry,
         store: &'a BrickStore,
+        marks: &'a MarchCache,
     ) -> Self {
         let levels = (0..dg.num_levels)
             .map(|l| {
@@ -333,13 +391,6 @@ impl<'a> Context<'a> {
                 }
             })
             .collect();
-        let n = params.lut.len();
-        let (lo, hi) = params.lut_range;
-        let scale = if n >= 2 && hi > lo {
-            (n - 1) as f64 / (hi - lo)
-        } else {
-            0.0
-        };
         let b = dg.levels[0].bricks;
         let bg = params.background;
         let mut ctx = Context {
@@ -349,18 +400,11 @@ impl<'a> Context<'a> {
             store,
             dims: [0, 1, 2].map(|a| dg.dims[a] as f64),
             levels,
-            lut: Lut {
-                table: params.lut.clone(),
-                map: LutMapping::new(params.lut_range, n),
-                lo,
-                scale,
-                max_coord: if scale > 0.0 { (n - 1) as f64 } else { 0.0 },
-                width: hi - lo,
-            },
+            lut: Lut::new(params),
             max_visits: 4 * (b[0] + b[1] + b[2]) + 64,
             resume: resume_exact(dg),
             background: [bg[0] * bg[3], bg[1] * bg[3], bg[2] * bg[3], bg[3]],
-            transparent: Vec::new(),
+            marks,
             cells: store.cells_per_axis() as usize,
             opacity: Vec::new(),
         };
@@ -371,26 +415,21 @@ impl<'a> Context<'a> {
                 .iter()
                 .map(|lc| {
                     let r = lc.delta / params.unit_length;
-                    let entries = params
+                    let mut entries: Vec<LutEntry> = params
                         .lut
                         .iter()
                         .map(|e| {
                             let tau = -(-(e[3] as f64)).ln_1p();
-                            [-(-tau * r).exp_m1() as f32, tau as f32]
+                            let alpha = -(-tau * r).exp_m1() as f32;
+                            LutEntry([e[0], e[1], e[2], alpha, tau as f32, 0.0, 0.0, 0.0])
                         })
                         .collect();
+                    entries.push(*entries.last().expect("validated: the LUT is not empty"));
                     OpacityTable {
                         delta: lc.delta,
                         entries,
                     }
                 })
-                .collect();
-        }
-        if params.cell_skipping {
-            let n = ctx.cells;
-            ctx.transparent = transparent_cells(params, &ctx.lut, pt, store)
-                .iter()
-                .map(|bits| clear_distances(bits, n))
                 .collect();
         }
         ctx
@@ -522,12 +561,18 @@ impl<'a> Context<'a> {
                         .store
                         .block(block)
                         .expect("validated: data leaves name resident blocks");
-                    let mask = self
-                        .transparent
+                    let marks = self
+                        .marks
+                        .blocks
                         .get(block as usize)
-                        .map(|m| m.as_slice())
+                        .and_then(Option::as_ref);
+                    let mask = marks
+                        .map(|m| m.distances.as_slice())
                         .filter(|m| !m.is_empty());
-                    if march.leaf(voxels, mask, leaf.level, leaf.coord, t_cur, t_exit, stats) {
+                    let cubes = marks.map(|m| m.cubes.as_slice()).filter(|m| !m.is_empty());
+                    if march.leaf(
+                        voxels, mask, cubes, leaf.level, leaf.coord, t_cur, t_exit, stats,
+                    ) {
                         break;
                     }
                 }
@@ -544,29 +589,157 @@ impl<'a> Context<'a> {
     }
 }
 
-/// For every block that a data leaf of `pt` names, which of its macro cells no sample can
-/// see: every LUT entry that a sample value there can read has zero opacity, and the cell
-/// holds no missing voxel unless missing samples are transparent too.
-///
-/// A cell whose voxels are all one value is read exactly (interpolating equal values gives
-/// that value, in either precision), which keeps the common case of a transparent background
-/// exact. Otherwise interpolation may round a little outside the voxels' range and the two
-/// precisions map values to slightly different coordinates, so the value range is widened by
-/// 2^-20 relative and the coordinate range by 10^-3 entries.
-fn transparent_cells(
-    params: &RenderParams,
-    lut: &Lut,
-    pt: &[u32],
-    store: &BrickStore,
-) -> Vec<Vec<u64>> {
-    let table = &lut.table;
-    // visible[i]: entries before i with non-zero opacity, for O(1) range queries
-    let mut visible = vec![0u32; table.len() + 1];
-    for (i, e) in table.iter().enumerate() {
-        visible[i + 1] = visible[i] + (e[3] > 0.0) as u32;
+/// What the march derives from the blocks and the transfer function to skip clear space
+/// (see the module documentation), kept from frame to frame: recomputed for a block only
+/// when it holds another brick, and for all when the transfer function's clear values or
+/// the store change.
+#[derive(Debug, Default)]
+pub struct MarchCache {
+    /// Fingerprint of what the marks depend on besides the blocks' contents.
+    key: Option<u64>,
+    /// Per store block.
+    blocks: Vec<Option<BlockMarks>>,
+}
+
+/// One block's marks.
+#[derive(Debug)]
+struct BlockMarks {
+    /// The node whose brick they describe.
+    node: u32,
+    /// Per macro cell `i` (x fastest): 0 when the cell may hold a visible sample, else its
+    /// Chebyshev distance in cells to the nearest such cell of the block (capped at 255):
+    /// the cells within `d − 1` of a cell of distance `d` are all transparent, so the march
+    /// can jump across that box at once. Empty when no cell is clear.
+    distances: Vec<u8>,
+    /// [`clear_cubes`]; empty when no voxel is clear.
+    cubes: Vec<u64>,
+}
+
+impl MarchCache {
+    /// Brings the marks of every block that `pt` names up to date (nothing unless
+    /// [`RenderParams::cell_skipping`]); new blocks are computed in parallel.
+    fn update(&mut self, params: &RenderParams, pt: &[u32], store: &BrickStore) {
+        if !params.cell_skipping {
+            self.key = None;
+            self.blocks.clear();
+            return;
+        }
+        let lut = Lut::new(params);
+        let test = ClearTest::new(params, &lut);
+        let key = {
+            use std::hash::{Hash, Hasher};
+            let mut h = std::collections::hash_map::DefaultHasher::new();
+            (store.brick(), store.capacity(), params.lut.len()).hash(&mut h);
+            (params.lut_range.0.to_bits(), params.lut_range.1.to_bits()).hash(&mut h);
+            test.visible.hash(&mut h);
+            test.missing_seen.hash(&mut h);
+            h.finish()
+        };
+        if self.key != Some(key) {
+            self.key = Some(key);
+            self.blocks.clear();
+        }
+        self.blocks.resize_with(store.capacity() as usize, || None);
+        let mut todo = Vec::new();
+        for &w in pt {
+            if w >> STATUS_SHIFT != STATUS_DATA {
+                continue;
+            }
+            let block = store.block_index(data_block(w));
+            let Some(node) = store.node_in(block) else {
+                continue;
+            };
+            let slot = &mut self.blocks[block as usize];
+            if slot.as_ref().is_some_and(|m| m.node == node) {
+                continue;
+            }
+            // Claimed now, so that a block named twice is computed once.
+            *slot = Some(BlockMarks {
+                node,
+                distances: Vec::new(),
+                cubes: Vec::new(),
+            });
+            todo.push(block);
+        }
+        let n = store.cells_per_axis() as usize;
+        let b = store.brick() as usize;
+        let done: Vec<(u32, Vec<u8>, Vec<u64>)> = todo
+            .par_iter()
+            .map(|&block| {
+                let cells = store.cell_ranges(block).expect("resident: checked above");
+                let voxels = store.block(block).expect("resident: checked above");
+                let distances = clear_distances(&cell_bits(&test, cells), n);
+                // Voxel by voxel only where some cell is clear: elsewhere no cube is.
+                let cubes = if distances.is_empty() {
+                    Vec::new()
+                } else {
+                    clear_cubes(&test, voxels, b)
+                };
+                (block, distances, cubes)
+            })
+            .collect();
+        for (block, distances, cubes) in done {
+            if let Some(m) = self.blocks[block as usize].as_mut() {
+                m.distances = distances;
+                m.cubes = cubes;
+            }
+        }
     }
-    let last = table.len() - 1;
-    let entries = |lo: f32, hi: f32| -> (usize, usize) {
+}
+
+/// Which macro cells of a block (`cells`, its ranges) no sample can see, one bit each: every
+/// LUT entry that a sample value there can read has zero opacity, and the cell holds no
+/// missing voxel unless missing samples are transparent too.
+fn cell_bits(test: &ClearTest, cells: &[crate::store::CellRange]) -> Vec<u64> {
+    let mut bits = vec![0u64; cells.len().div_ceil(64)];
+    for (i, c) in cells.iter().enumerate() {
+        let clear = if c.missing && test.missing_seen {
+            false
+        } else if c.min > c.max {
+            true
+        } else {
+            test.clear(c.min, c.max)
+        };
+        if clear {
+            bits[i / 64] |= 1 << (i % 64);
+        }
+    }
+    bits
+}
+
+/// Whether every LUT entry that an interpolated sample between two voxel values can read has
+/// zero opacity.
+///
+/// Values all equal are read exactly (interpolating equal values gives that value, in either
+/// precision), which keeps the common case of a transparent background exact. Otherwise
+/// interpolation may round a little outside the voxels' range and the two precisions map
+/// values to slightly different coordinates, so the value range is widened by 2^-20 relative
+/// and the coordinate range by 10^-3 entries.
+struct ClearTest<'l> {
+    lut: &'l Lut,
+    /// `visible[i]`: entries before `i` with non-zero opacity, for O(1) range queries.
+    visible: Vec<u32>,
+    /// Whether missing samples are drawn (then a missing voxel is never clear).
+    missing_seen: bool,
+}
+
+impl<'l> ClearTest<'l> {
+    fn new(params: &RenderParams, lut: &'l Lut) -> Self {
+        let mut visible = vec![0u32; lut.table.len() + 1];
+        for (i, e) in lut.table.iter().enumerate() {
+            visible[i + 1] = visible[i] + (e[3] > 0.0) as u32;
+        }
+        ClearTest {
+            lut,
+            visible,
+            missing_seen: params.missing_color[3] > 0.0,
+        }
+    }
+
+    /// For valid values `lo ≤ hi`.
+    fn clear(&self, lo: f32, hi: f32) -> bool {
+        let lut = self.lut;
+        let last = lut.table.len() - 1;
         let exact = lo == hi;
         let (lo, hi) = if exact {
             (lo, hi)
@@ -577,48 +750,93 @@ fn transparent_cells(
         let d = if exact { 0.0 } else { 1e-3 };
         let c_lo = (lut.map.coord(lo) as f64).min(<f64 as Real>::lut_coord(lut, lo as f64)) - d;
         let c_hi = (lut.map.coord(hi) as f64).max(<f64 as Real>::lut_coord(lut, hi as f64)) + d;
-        (
+        let (e_lo, e_hi) = (
             c_lo.max(0.0).floor() as usize,
             (c_hi.max(0.0).ceil() as usize).min(last),
-        )
+        );
+        self.visible[e_hi + 1] == self.visible[e_lo]
+    }
+}
+
+/// Per stored voxel `i` of a `b³` block (x fastest), one bit: set when no sample whose eight
+/// trilinear corners are the voxels `i + {0, 1}³` can be seen by the `f32` march (no corner
+/// missing, and every LUT entry that a value between the corners can read has zero
+/// opacity). A sample's corners are found as [`corners_batch`] finds them, so a batch whose
+/// every sample has a clear corner voxel adds nothing and need not be interpolated. Empty
+/// when no voxel is clear.
+///
+/// Each voxel's value is widened as [`ClearTest::clear`] widens a range (by 2^-20 of the
+/// block's largest magnitude, at least as much as the range's own, and by 10^-3 entries),
+/// mapped to the table entries it can read, and the cube's entries are the union of its
+/// corners' (integer minimum and maximum, separable), so that the test costs a few
+/// operations a voxel; it is never less conservative than [`ClearTest::clear`] on the
+/// corners' range.
+fn clear_cubes(test: &ClearTest, voxels: &[f32], b: usize) -> Vec<u64> {
+    const MISSING: u32 = u32::MAX;
+    let lut = test.lut;
+    let last = (lut.table.len() - 1) as u32;
+    let m = lut.map;
+    let coord = |v: f32| {
+        let c = (v - m.lo) * m.scale;
+        if c < 0.0 {
+            0.0
+        } else if c > m.max_coord {
+            m.max_coord
+        } else {
+            c
+        }
     };
-    let missing_seen = params.missing_color[3] > 0.0;
-    let mut out: Vec<Vec<u64>> = vec![Vec::new(); store.capacity() as usize];
-    for &w in pt {
-        if w >> STATUS_SHIFT != STATUS_DATA {
-            continue;
+    let big = voxels
+        .iter()
+        .filter(|v| v.is_finite())
+        .fold(0.0f32, |a, v| a.max(v.abs()));
+    let e = big * (1.0 / (1u32 << 20) as f32);
+    let mut lo: Vec<u32> = Vec::with_capacity(voxels.len());
+    let mut hi: Vec<u32> = Vec::with_capacity(voxels.len());
+    for &v in voxels {
+        if v.is_nan() {
+            lo.push(0);
+            hi.push(MISSING);
+        } else {
+            lo.push((coord(v - e) - 1e-3).max(0.0) as u32);
+            hi.push(((coord(v + e) + 1e-3).ceil() as u32).min(last));
         }
-        let block = store.block_index(data_block(w));
-        let Some(cells) = store.cell_ranges(block) else {
-            continue;
-        };
-        if !out[block as usize].is_empty() {
-            continue;
+    }
+    let (sy, sz) = (b, b * b);
+    for stride in [1, sy, sz] {
+        for i in 0..voxels.len() - stride {
+            lo[i] = lo[i].min(lo[i + stride]);
+            hi[i] = hi[i].max(hi[i + stride]);
         }
-        let mut bits = vec![0u64; cells.len().div_ceil(64)];
-        for (i, c) in cells.iter().enumerate() {
-            let clear = if c.missing && missing_seen {
-                false
-            } else if c.min > c.max {
-                true
-            } else {
-                let (lo, hi) = entries(c.min, c.max);
-                visible[hi + 1] == visible[lo]
-            };
-            if clear {
-                bits[i / 64] |= 1 << (i % 64);
+    }
+    let mut bits = vec![0u64; voxels.len().div_ceil(64)];
+    let mut any = false;
+    for z in 0..b - 1 {
+        for y in 0..b - 1 {
+            for x in 0..b - 1 {
+                let i = x + sy * y + sz * z;
+                let (l, h) = (lo[i] as usize, hi[i]);
+                if h != MISSING && test.visible[h as usize + 1] == test.visible[l] {
+                    bits[i / 64] |= 1 << (i % 64);
+                    any = true;
+                }
             }
         }
-        out[block as usize] = bits;
     }
-    out
+    if any {
+        bits
+    } else {
+        Vec::new()
+    }
 }
 
 /// Chebyshev distances (see [`Context::transparent`]) of the `n³` cells whose transparency
 /// bits are `bits` (empty for empty): the L∞ distance transform, separable into one pass per
 /// axis (`D_a(c) = min over c' on c's line along a of max(|c_a − c'_a|, D_{a−1}(c'))`).
+///
+/// A block without a clear cell gets none either: its march needs no DDA.
 fn clear_distances(bits: &[u64], n: usize) -> Vec<u8> {
-    if bits.is_empty() {
+    if bits.iter().all(|&b| b == 0) {
         return Vec::new();
     }
     const FAR: u32 = 255;
@@ -1102,6 +1320,7 @@ impl<'c, 'a, R: Real> March<'c, 'a, R> {
         &mut self,
         voxels: &[f32],
         transparent: Option<&[u8]>,
+        cubes: Option<&[u64]>,
         level: u32,
         coord: [u32; 3],
         t_enter: f64,
@@ -1138,6 +1357,8 @@ impl<'c, 'a, R: Real> March<'c, 'a, R> {
             R::of32(mc[3]),
         ];
         let shading = params.shading;
+        // Whether batches may take the fast path (see there).
+        let plain = shading.is_none();
         let table = &ctx.lut.table;
         let last = table.len() - 1;
         let opacity = ctx.opacity.get(level as usize);
@@ -1147,6 +1368,11 @@ impl<'c, 'a, R: Real> March<'c, 'a, R> {
         let full = opacity.map_or((0.0, 0.0), |o| {
             (o.delta * (1.0 - 1e-7), o.delta * (1.0 + 1e-7))
         });
+        // Such a sample's depth is `τ·Δ/unit_length`, as its `α_Δ` is `1 − exp(−τ·Δ/unit_length)`.
+        let tau_full = R::of(opacity.map_or(0.0, |o| o.delta) * inv_unit);
+        // Where every `t` of the ray is within 10⁶ steps of 0, the weights `end(k) − end(k−1)`
+        // differ from `Δ` by a few roundings of `t` (below 10⁻⁹·Δ): all are full, unchecked.
+        let near = grid.t0.abs().max(grid.t1.abs()) <= 1e6 * grid.delta;
         // Runs of macro cells along the ray, by a 3D DDA in stored-voxel space (cells are
         // boxes [m·CELL, (m+1)·CELL) of u): consecutive cells of one kind make one run.
         let cell = CELL as f64;
@@ -1298,7 +1524,24 @@ impl<'c, 'a, R: Real> March<'c, 'a, R> {
                         pos[a][j] = R::of(base[a] + ts[j] * slope[a]);
                     }
                 }
-                let val = trilinear_batch(voxels, b, &pos);
+                let (corner, frac) = corners_batch(b, &pos);
+                if let Some(cubes) = cubes.filter(|_| plain && opacity.is_some()) {
+                    // Every sample's corners clear (see `clear_cubes`): nothing to interpolate,
+                    // the batch adds nothing; the same as the all-clear batch below.
+                    if k + (n as f64) < grid.count && self.covered == grid.t0 + k * grid.delta {
+                        let mut clear = true;
+                        for &c in corner.iter().take(n) {
+                            clear &= (cubes[c as usize / 64] >> (c % 64)) & 1 == 1;
+                        }
+                        if clear {
+                            self.covered = grid.t0 + (k + n as f64) * grid.delta;
+                            samples += n as u64;
+                            k += n as f64;
+                            continue;
+                        }
+                    }
+                }
+                let val = interpolate_batch(voxels, b, &corner, &frac);
                 // The LUT read as `transfer::lut_sample` does (entries ⌊c⌋ and ⌊c⌋ + 1),
                 // opacity first: most samples are transparent and need no colour. A NaN
                 // (missing) value reads entry 0 here and is replaced below.
@@ -1311,14 +1554,89 @@ impl<'c, 'a, R: Real> March<'c, 'a, R> {
                     i0s[j] = i0;
                     fs[j] = c - R::of_index(i0 as usize);
                 }
+                // The common case, without the general loop's per-sample branches: no shading,
+                // no missing value, and every sample of the batch inside the ray (not its last)
+                // and of the level's full weight, the first following the previous sample
+                // (not a skip's or another level's end). The same arithmetic as the general
+                // loop below, sample for sample.
+                if let Some(op) = opacity.filter(|_| plain) {
+                    let e_prev = grid.t0 + k * grid.delta;
+                    let end = |j: usize| grid.t0 + (k + j as f64 + 1.0) * grid.delta;
+                    let mut ok = k + (n as f64) < grid.count && self.covered == e_prev;
+                    // `&` and `|`, not `&&` and `||`: one vectorised pass without branches.
+                    for (j, v) in val.iter().enumerate() {
+                        ok &= (j >= n) | !v.is_nan();
+                    }
+                    if ok && !near {
+                        let mut prev = e_prev;
+                        for j in 0..n {
+                            let w = end(j) - prev;
+                            ok &= (w >= full.0) & (w <= full.1);
+                            prev = end(j);
+                        }
+                    }
+                    if ok {
+                        // The compositing state in locals for the batch: through `self` it
+                        // was stored and reloaded every sample, on the loop-carried path.
+                        let mut st = Composite {
+                            color: self.color,
+                            tau: self.tau,
+                            tau_c: self.tau_c,
+                            tau_part: self.tau_part,
+                            pending: self.pending,
+                            transmittance: self.transmittance,
+                        };
+                        let mut hit = None;
+                        // Transparent samples are composited too, without a branch (which
+                        // mispredicts in the soft shells of features): with `α = 0` the
+                        // colour gains `T·0·rgb = +0`, `T` is multiplied by 1 and the depth
+                        // gains `w·τ = 0` (an entry of opacity 0 has depth 0, and a zero
+                        // interpolated opacity interpolates zero depths), all exactly; only
+                        // visible samples count towards the next flush.
+                        for j in 0..n {
+                            let i0 = i0s[j] as usize;
+                            let (e0, e1) = (&op.entries[i0].0, &op.entries[i0 + 1].0);
+                            let f = fs[j];
+                            // All of the entry at once (one vector operation).
+                            let mut e = [R::ZERO; 8];
+                            for c in 0..8 {
+                                e[c] = lerp(R::of32(e0[c]), R::of32(e1[c]), f);
+                            }
+                            let a = e[3];
+                            let rgb = [e[0], e[1], e[2]];
+                            let tau_k = tau_full * e[4];
+                            if st.add(rgb, a, R::ONE - a, tau_k, et, a > R::ZERO) {
+                                stats.early_terminated += 1;
+                                hit = Some(j);
+                                break;
+                            }
+                        }
+                        self.color = st.color;
+                        self.tau = st.tau;
+                        self.tau_c = st.tau_c;
+                        self.tau_part = st.tau_part;
+                        self.pending = st.pending;
+                        self.transmittance = st.transmittance;
+                        if let Some(j) = hit {
+                            self.covered = end(j);
+                            samples += j as u64 + 1;
+                            done = true;
+                            break 'cells;
+                        }
+                        self.covered = end(n - 1);
+                        samples += n as u64;
+                        k += n as f64;
+                        continue;
+                    }
+                }
                 let mut alpha = [R::ZERO; BATCH];
                 for j in 0..BATCH {
                     let i0 = i0s[j] as usize;
                     let i1 = (i0 + 1).min(last);
                     alpha[j] = match opacity {
                         Some(op) => lerp(
-                            R::of32(op.entries[i0][0]),
-                            R::of32(op.entries[i1][0]),
+                            R::of32(op.entries[i0].0[3]),
+                            R::of32(op.entries[i1].0[3]),
                             fs[j],
                         ),
                         None => lerp(R::of32(table[i0][3]), R::of32(table[i1][3]), fs[j]),
@@ -1370,9 +1688,15 @@ impl<'c, 'a, R: Real> March<'c, 'a, R> {
                             Some(s) => self.shade(voxels, b, u, lc, &s, rgb_at()),
                             None => rgb_at(),
                         };
-                        let (q0, q1) = (op.entries[i0], op.entries[i1]);
-                        let tau_k = R::of(w * inv_unit) * lerp(R::of32(q0[1]), R::of32(q1[1]), f);
-                        let (keep, alpha) = if w >= full.0 && w <= full.1 {
+                        let (q0, q1) = (op.entries[i0].0, op.entries[i1].0);
+                        let full_w = w >= full.0 && w <= full.1;
+                        let w_unit = if full_w {
+                            tau_full
+                        } else {
+                            R::of(w * inv_unit)
+                        };
+                        let tau_k = w_unit * lerp(R::of32(q0[4]), R::of32(q1[4]), f);
+                        let (keep, alpha) = if full_w {
                             (R::ONE - a, a)
                         } else {
                             let (keep, em) = R::exp_expm1(-tau_k);
@@ -1554,10 +1878,59 @@ fn trilinear<R: Real>(voxels: &[f32], b: usize, u: [R; 3]) -> R {
     lerp(c0, c1, f[2])
 }
 
+/// [`March`]'s compositing state, copied out for a batch (see [`March::leaf`]); [`Composite::add`]
+/// is [`March::composite`] on it.
+#[derive(Clone, Copy)]
+struct Composite<R: Real> {
+    color: [R; 3],
+    tau: R,
+    tau_c: R,
+    tau_part: R,
+    pending: u32,
+    transmittance: R,
+}
+
+impl<R: Real> Composite<R> {
+    /// [`March::composite`], without the early-termination count (the caller counts it);
+    /// a sample that is not `visible` (`alpha = 0`) does not count towards the next flush.
+    #[inline(always)]
+    fn add(
+        &mut self,
+        rgb: [R; 3],
+        alpha: R,
+        keep: R,
+        tau_k: R,
+        et: Option<R>,
+        visible: bool,
+    ) -> bool {
+        let tr = self.transmittance;
+        let contrib = tr * alpha;
+        self.color[0] = self.color[0] + contrib * rgb[0];
+        self.color[1] = self.color[1] + contrib * rgb[1];
+        self.color[2] = self.color[2] + contrib * rgb[2];
+        self.tau_part = self.tau_part + tau_k;
+        self.pending += visible as u32;
+        if self.pending >= R::FLUSH {
+            let y = self.tau_part - self.tau_c;
+            let s = self.tau + y;
+            self.tau_c = (s - self.tau) - y;
+            self.tau = s;
+            self.tau_part = R::ZERO;
+            self.pending = 0;
+            self.transmittance = R::exp_expm1(-self.tau).0;
+        } else {
+            self.transmittance = tr * keep;
+        }
+        matches!(et, Some(th) if self.transmittance < th)
+    }
+}
+
 /// [`trilinear`] for a batch of positions (`u[axis][lane]`), lane by lane the same
-/// arithmetic, written as loops over the lanes so that they vectorise.
+/// arithmetic, written as loops over the lanes so that they vectorise, in two halves: this
+/// one gives per lane the index of the lowest of the eight corner voxels and the fractions
+/// along each axis, [`interpolate_batch`] the values.
 #[inline(always)]
-fn trilinear_batch<R: Real>(voxels: &[f32], b: usize, u: &[[R; BATCH]; 3]) -> [R; BATCH] {
+fn corners_batch<R: Real>(b: usize, u: &[[R; BATCH]; 3]) -> ([u32; BATCH], [[R; BATCH]; 3]) {
     let top = R::of_index(b - 1);
     let mut f = [[R::ZERO; BATCH]; 3];
     let mut base = [0u32; BATCH];
@@ -1577,6 +1950,18 @@ fn trilinear_batch<R: Real>(voxels: &[f32], b: usize, u: &[[R; BATCH]; 3]) -> [R
             base[j] += fl * stride[a];
         }
     }
+    (base, f)
+}
+
+/// The second half of [`corners_batch`].
+#[inline(always)]
+fn interpolate_batch<R: Real>(
+    voxels: &[f32],
+    b: usize,
+    base: &[u32; BATCH],
+    f: &[[R; BATCH]; 3],
+) -> [R; BATCH] {
+    let (sy, sz) = (b, b * b);
     let mut c = [[R::ZERO; BATCH]; 4];
     for j in 0..BATCH {
         let i = base[j] as usize;
@@ -2321,6 +2706,136 @@ mod tests {
         }
     }
 
+    /// No sample inside a cube that `clear_cubes` marks can read an entry of non-zero
+    /// opacity or a missing voxel, and the marks are never bolder than `ClearTest::clear` on
+    /// the corners' range; a constant block and a block without clear cube are handled.
+    #[test]
+    fn clear_cubes_hide_only_invisible_samples() {
+        let b = 12usize;
+        let mut seed = 99u64;
+        let mut rnd = move || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (seed >> 40) as f32 / (1u64 << 24) as f32
+        };
+        // Opacity zero below 0.6 and in a gap [0.75, 0.8]: two clear value intervals.
+        let lut: Vec<[f32; 4]> = sparse_lut()
+            .into_iter()
+            .enumerate()
+            .map(|(i, mut e)| {
+                if (191..=204).contains(&i) {
+                    e[3] = 0.0;
+                }
+                e
+            })
+            .collect();
+        for missing_alpha in [0.0f32, 0.5] {
+            let params = RenderParams {
+                missing_color: [1.0, 0.0, 0.0, missing_alpha],
+                ..super::super::RenderParams::new(8, 8, lut.clone(), (0.0, 1.0))
+            };
+            let l = Lut::new(&params);
+            let test = ClearTest::new(&params, &l);
+            let voxels: Vec<f32> = (0..b * b * b)
+                .map(|i| {
+                    let (x, z) = ((i % b) as f32, (i / (b * b)) as f32);
+                    if i % 97 == 5 {
+                        f32::NAN
+                    } else {
+                        (0.3 + 0.035 * x + 0.015 * z + 0.03 * rnd()).min(1.0)
+                    }
+                })
+                .collect();
+            let cubes = clear_cubes(&test, &voxels, b);
+            let (mut clear, mut visible) = (0, 0);
+            for z in 0..b - 1 {
+                for y in 0..b - 1 {
+                    for x in 0..b - 1 {
+                        let i = x + b * y + b * b * z;
+                        let corners: Vec<f32> = (0..8)
+                            .map(|c| voxels[i + (c & 1) + b * ((c >> 1) & 1) + b * b * (c >> 2)])
+                            .collect();
+                        let marked = !cubes.is_empty() && (cubes[i / 64] >> (i % 64)) & 1 == 1;
+                        if !marked {
+                            visible += 1;
+                            continue;
+                        }
+                        clear += 1;
+                        assert!(
+                            corners.iter().all(|v| !v.is_nan()),
+                            "cube {i} holds a missing voxel"
+                        );
+                        let lo = corners.iter().fold(f32::INFINITY, |a, &v| a.min(v));
+                        let hi = corners.iter().fold(f32::NEG_INFINITY, |a, &v| a.max(v));
+                        assert!(test.clear(lo, hi), "cube {i} bolder than ClearTest");
+                        for _ in 0..20 {
+                            let u = [x as f32 + rnd(), y as f32 + rnd(), z as f32 + rnd()];
+                            let v = trilinear::<f32>(&voxels, b, u);
+                            let c = <f32 as Real>::lut_coord(&l, v);
+                            let i0 = (c.floor_index() as usize).min(lut.len() - 1);
+                            let i1 = (i0 + 1).min(lut.len() - 1);
+                            assert!(
+                                lut[i0][3] == 0.0 && lut[i1][3] == 0.0,
+                                "cube {i}: {v} visible"
+                            );
+                        }
+                    }
+                }
+            }
+            assert!(clear > 100 && visible > 100, "{clear} clear, {visible} not");
+        }
+        let params = super::super::RenderParams::new(8, 8, lut.clone(), (0.0, 1.0));
+        let l = Lut::new(&params);
+        let test = ClearTest::new(&params, &l);
+        let flat = |v: f32| vec![v; b * b * b];
+        let all = clear_cubes(&test, &flat(0.2), b);
+        assert!((0..(b - 1).pow(3)).all(|j| {
+            let i = j % (b - 1) + b * ((j / (b - 1)) % (b - 1)) + b * b * (j / (b - 1).pow(2));
+            (all[i / 64] >> (i % 64)) & 1 == 1
+        }));
+        assert!(
+            clear_cubes(&test, &flat(0.9), b).is_empty(),
+            "nothing clear: no marks"
+        );
+    }
+
+    /// A cache kept across frames gives the images of a fresh one when the transfer
+    /// function changes between frames, and when a block's brick changes.
+    #[test]
+    fn march_cache_follows_the_transfer_function_and_the_blocks() {
+        let dir = tempfile::tempdir().unwrap();
+        // Clear (0) near the origin, so that level 0's first brick is mostly clear and the
+        // level-1 brick that takes its block later is not.
+        let field = |l: usize, i: [u64; 3]| {
+            // (Scene's field takes level-`l` voxel indices.)
+            if (i[0] + i[1] + i[2]) << l < 75 {
+                0.0
+            } else {
+                smooth(l, i)
+            }
+        };
+        let sc = Scene::new(dir.path(), "mc.volt", [50, 50, 50], 32, field);
+        let (pt, store) = sc.level(0, false);
+        let cam = Camera::looking_at([-30.0, -45.0, 70.0], [25.0, 25.0, 25.0]);
+        let sparse = params(40, 40, sparse_lut(), (0.0, 1.0));
+        let dense = params(40, 40, ramp_lut(), (0.0, 1.0));
+        let mut cache = MarchCache::default();
+        for p in [&sparse, &dense, &sparse, &sparse] {
+            let rays = || camera_rays(cam, 40, 40);
+            let (a, _) = render_cached(p, &pt, &sc.dg, &store, &mut cache, rays()).unwrap();
+            let (b, _) = render(p, &pt, &sc.dg, &store, rays()).unwrap();
+            assert_eq!(a, b);
+        }
+        // The same blocks holding level 1's bricks: the cache must not keep level 0's marks.
+        let (pt1, store1) = sc.level(1, false);
+        let rays = || camera_rays(cam, 40, 40);
+        let (a, sa) = render_cached(&sparse, &pt1, &sc.dg, &store1, &mut cache, rays()).unwrap();
+        let (b, _) = render(&sparse, &pt1, &sc.dg, &store1, rays()).unwrap();
+        assert!(sa.samples > 0 && a.rgba.chunks(4).any(|p| p[3] > 0.05));
+        assert_eq!(a, b);
+    }
+
     #[test]
     fn clear_distances_are_chebyshev_distances() {
         let n = 6usize;
@@ -2339,6 +2854,11 @@ mod tests {
                 }
             }
             let d = clear_distances(&bits, n);
+            if opaque.len() == n * n * n {
+                // No clear cell: nothing for a DDA to skip.
+                assert!(d.is_empty(), "density {density}");
+                continue;
+            }
             assert_eq!(d.len(), n * n * n);
             for (i, &di) in d.iter().enumerate() {
                 let c = [i % n, (i / n) % n, i / (n * n)];
@@ -2373,8 +2893,26 @@ mod tests {
                         ..params(40, 40, lut.clone(), (0.0, 1.0))
                     };
                     let rays = || camera_rays(cam, 40, 40);
-                    let (a, sa) = render_with(&p, &pt, &sc.dg, &store, rays(), true).unwrap();
-                    let (b, sb) = render_with(&p, &pt, &sc.dg, &store, rays(), false).unwrap();
+                    let (a, sa) = render_with(
+                        &p,
+                        &pt,
+                        &sc.dg,
+                        &store,
+                        &mut MarchCache::default(),
+                        rays(),
+                        true,
+                    )
+                    .unwrap();
+                    let (b, sb) = render_with(
+                        &p,
+                        &pt,
+                        &sc.dg,
+                        &store,
+                        &mut MarchCache::default(),
+                        rays(),
+                        false,
+                    )
+                    .unwrap();
                     assert_eq!(a, b, "bit for bit");
                     assert_eq!(sa.samples, sb.samples);
                     assert!(a.rgba.chunks(4).any(|p| p[3] > 0.05));
