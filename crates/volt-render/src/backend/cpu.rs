@@ -1525,9 +1525,9 @@ impl<'c, 'a, R: Real> March<'c, 'a, R> {
                     }
                 }
                 let (corner, frac) = corners_batch(b, &pos);
-                if let Some(cubes) = cubes.filter(|_| plain && opacity.is_some()) {
+                if let Some(cubes) = cubes.filter(|_| opacity.is_some()) {
                     // Every sample's corners clear (see `clear_cubes`): nothing to interpolate,
-                    // the batch adds nothing; the same as the all-clear batch below.
+                    // the batch adds nothing (shaded or not); the same as the all-clear batch below.
                     if k + (n as f64) < grid.count && self.covered == grid.t0 + k * grid.delta {
                         let mut clear = true;
                         for &c in corner.iter().take(n) {
