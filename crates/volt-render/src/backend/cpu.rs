@@ -626,6 +626,8 @@ impl MarchCache {
         }
         let lut = Lut::new(params);
         let test = ClearTest::new(params, &lut);
+        // The cubes serve the `f32` march with an opacity table only (see `Context::opacity`).
+        let cubes_used = !params.reference && params.lut.iter().all(|e| (0.0..1.0).contains(&e[3]));
         let key = {
             use std::hash::{Hash, Hasher};
             let mut h = std::collections::hash_map::DefaultHasher::new();
@@ -633,6 +635,7 @@ impl MarchCache {
             (params.lut_range.0.to_bits(), params.lut_range.1.to_bits()).hash(&mut h);
             test.visible.hash(&mut h);
             test.missing_seen.hash(&mut h);
+            cubes_used.hash(&mut h);
             h.finish()
         };
         if self.key != Some(key) {
@@ -670,7 +673,7 @@ impl MarchCache {
                 let voxels = store.block(block).expect("resident: checked above");
                 let distances = clear_distances(&cell_bits(&test, cells), n);
                 // Voxel by voxel only where some cell is clear: elsewhere no cube is.
-                let cubes = if distances.is_empty() {
+                let cubes = if distances.is_empty() || !cubes_used {
                     Vec::new()
                 } else {
                     clear_cubes(&test, voxels, b)
