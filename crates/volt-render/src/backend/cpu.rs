@@ -1187,16 +1187,8 @@ struct March<'c, 'a, R: Real> {
     t1: f64,
     /// End of the ray stretch already accounted for (see [`super`], "The sample grid").
     covered: f64,
-    color: [R; 3],
-    /// Kahan sum of the optical depth and its compensation.
-    tau: R,
-    tau_c: R,
-    /// Depth of the samples since the last flush into the Kahan sum, and their number.
-    tau_part: R,
-    pending: u32,
-    /// Transmittance before the next sample: `exp(−tau)` at a flush, carried as
-    /// `T·exp(−τ_k)` between flushes.
-    transmittance: R,
+    /// Colour, depth and transmittance so far.
+    acc: Composite<R>,
     /// The ray direction in `R`, for shading.
     dir: [R; 3],
     /// `|d · spacing|`, the world length of the unit voxel-space direction.
@@ -1239,12 +1231,14 @@ impl<'c, 'a, R: Real> March<'c, 'a, R> {
             t0,
             t1,
             covered: t0,
-            color: [R::ZERO; 3],
-            tau: R::ZERO,
-            tau_c: R::ZERO,
-            tau_part: R::ZERO,
-            pending: 0,
-            transmittance: R::ONE,
+            acc: Composite {
+                color: [R::ZERO; 3],
+                tau: R::ZERO,
+                tau_c: R::ZERO,
+                tau_part: R::ZERO,
+                pending: 0,
+                transmittance: R::ONE,
+            },
             dir: [R::of(d[0]), R::of(d[1]), R::of(d[2])],
             dir_world: R::of((dw[0] * dw[0] + dw[1] * dw[1] + dw[2] * dw[2]).sqrt()),
             level_ray: None,
@@ -1287,31 +1281,16 @@ impl<'c, 'a, R: Real> March<'c, 'a, R> {
         self.covered = self.covered.max(t_exit);
     }
 
-    /// Adds the pending depth to the Kahan sum and re-derives the transmittance from it.
-    #[inline]
-    fn flush(&mut self) {
-        if self.pending == 0 {
-            return;
-        }
-        // Kahan: the compensation keeps millions of tiny depths from being rounded away.
-        let y = self.tau_part - self.tau_c;
-        let s = self.tau + y;
-        self.tau_c = (s - self.tau) - y;
-        self.tau = s;
-        self.tau_part = R::ZERO;
-        self.pending = 0;
-        self.transmittance = R::exp_expm1(-self.tau).0;
-    }
-
     fn finish(&mut self) -> Accum {
-        self.flush();
+        let acc = &mut self.acc;
+        acc.flush();
         Accum {
             color: [
-                self.color[0].to64(),
-                self.color[1].to64(),
-                self.color[2].to64(),
+                acc.color[0].to64(),
+                acc.color[1].to64(),
+                acc.color[2].to64(),
             ],
-            tau: self.tau.to64() - self.tau_c.to64(),
+            tau: acc.tau.to64() - acc.tau_c.to64(),
         }
     }
 
@@ -1579,16 +1558,7 @@ impl<'c, 'a, R: Real> March<'c, 'a, R> {
                         }
                     }
                     if ok {
-                        // The compositing state in locals for the batch: through `self` it
-                        // was stored and reloaded every sample, on the loop-carried path.
-                        let mut st = Composite {
-                            color: self.color,
-                            tau: self.tau,
-                            tau_c: self.tau_c,
-                            tau_part: self.tau_part,
-                            pending: self.pending,
-                            transmittance: self.transmittance,
-                        };
+                        let st = &mut self.acc;
                         let mut hit = None;
                         // Transparent samples are composited too, without a branch (which
                         // mispredicts in the soft shells of features): with `α = 0` the
@@ -1614,12 +1584,6 @@ impl<'c, 'a, R: Real> March<'c, 'a, R> {
                                 break;
                             }
                         }
-                        self.color = st.color;
-                        self.tau = st.tau;
-                        self.tau_c = st.tau_c;
-                        self.tau_part = st.tau_part;
-                        self.pending = st.pending;
-                        self.transmittance = st.transmittance;
                         if let Some(j) = hit {
                             self.covered = end(j);
                             samples += j as u64 + 1;
@@ -1728,15 +1692,16 @@ impl<'c, 'a, R: Real> March<'c, 'a, R> {
                     };
                     if a0 >= R::ONE {
                         // α₀ = 1 is opaque at any step: nothing behind matters.
-                        let tr = self.transmittance;
-                        for (c, &x) in self.color.iter_mut().zip(&rgb) {
+                        let acc = &mut self.acc;
+                        let tr = acc.transmittance;
+                        for (c, &x) in acc.color.iter_mut().zip(&rgb) {
                             *c = *c + tr * x;
                         }
-                        self.transmittance = R::ZERO;
-                        self.tau = R::INFINITY;
-                        self.tau_c = R::ZERO;
-                        self.tau_part = R::ZERO;
-                        self.pending = 0;
+                        acc.transmittance = R::ZERO;
+                        acc.tau = R::INFINITY;
+                        acc.tau_c = R::ZERO;
+                        acc.tau_part = R::ZERO;
+                        acc.pending = 0;
                         stats.opaque += 1;
                         done = true;
                         break 'cells;
@@ -1768,28 +1733,9 @@ impl<'c, 'a, R: Real> March<'c, 'a, R> {
         et: Option<R>,
         stats: &mut RenderStats,
     ) -> bool {
-        let tr = self.transmittance;
-        let contrib = tr * alpha;
-        for (c, &x) in self.color.iter_mut().zip(&rgb) {
-            *c = *c + contrib * x;
-        }
-        // Between flushes T is carried as T·exp(−τ_k): one multiply instead of an exp on the
-        // loop-carried path; the flush every `R::FLUSH` visible samples bounds the drift to
-        // that many roundings (the depth itself stays exact).
-        self.tau_part = self.tau_part + tau_k;
-        self.pending += 1;
-        if self.pending >= R::FLUSH {
-            self.flush();
-        } else {
-            self.transmittance = tr * keep;
-        }
-        if let Some(th) = et {
-            if self.transmittance < th {
-                stats.early_terminated += 1;
-                return true;
-            }
-        }
-        false
+        let done = self.acc.add(rgb, alpha, keep, tau_k, et, true);
+        stats.early_terminated += done as u64;
+        done
     }
 
     /// Blinn-Phong with a headlight: light and view both along `−d`, so the half vector is
@@ -1881,19 +1827,39 @@ fn trilinear<R: Real>(voxels: &[f32], b: usize, u: [R; 3]) -> R {
     lerp(c0, c1, f[2])
 }
 
-/// [`March`]'s compositing state, copied out for a batch (see [`March::leaf`]); [`Composite::add`]
-/// is [`March::composite`] on it.
+/// A ray's compositing state.
 #[derive(Clone, Copy)]
 struct Composite<R: Real> {
+    /// Premultiplied colour.
     color: [R; 3],
+    /// Kahan sum of the optical depth and its compensation.
     tau: R,
     tau_c: R,
+    /// Depth of the samples since the last flush into the Kahan sum, and their number.
     tau_part: R,
     pending: u32,
+    /// Transmittance before the next sample: `exp(−tau)` at a flush, carried as
+    /// `T·exp(−τ_k)` between flushes.
     transmittance: R,
 }
 
 impl<R: Real> Composite<R> {
+    /// Adds the pending depth to the Kahan sum and re-derives the transmittance from it.
+    #[inline(always)]
+    fn flush(&mut self) {
+        if self.pending == 0 {
+            return;
+        }
+        // Kahan: the compensation keeps millions of tiny depths from being rounded away.
+        let y = self.tau_part - self.tau_c;
+        let s = self.tau + y;
+        self.tau_c = (s - self.tau) - y;
+        self.tau = s;
+        self.tau_part = R::ZERO;
+        self.pending = 0;
+        self.transmittance = R::exp_expm1(-self.tau).0;
+    }
+
     /// [`March::composite`], without the early-termination count (the caller counts it);
     /// a sample that is not `visible` (`alpha = 0`) does not count towards the next flush.
     #[inline(always)]
@@ -1911,16 +1877,13 @@ impl<R: Real> Composite<R> {
         self.color[0] = self.color[0] + contrib * rgb[0];
         self.color[1] = self.color[1] + contrib * rgb[1];
         self.color[2] = self.color[2] + contrib * rgb[2];
+        // Between flushes T is carried as T·exp(−τ_k): one multiply instead of an exp on the
+        // loop-carried path; the flush every `R::FLUSH` visible samples bounds the drift to
+        // that many roundings (the depth itself stays exact).
         self.tau_part = self.tau_part + tau_k;
         self.pending += visible as u32;
         if self.pending >= R::FLUSH {
-            let y = self.tau_part - self.tau_c;
-            let s = self.tau + y;
-            self.tau_c = (s - self.tau) - y;
-            self.tau = s;
-            self.tau_part = R::ZERO;
-            self.pending = 0;
-            self.transmittance = R::exp_expm1(-self.tau).0;
+            self.flush();
         } else {
             self.transmittance = tr * keep;
         }
@@ -2895,27 +2858,12 @@ mod tests {
                         reference,
                         ..params(40, 40, lut.clone(), (0.0, 1.0))
                     };
-                    let rays = || camera_rays(cam, 40, 40);
-                    let (a, sa) = render_with(
-                        &p,
-                        &pt,
-                        &sc.dg,
-                        &store,
-                        &mut MarchCache::default(),
-                        rays(),
-                        true,
-                    )
-                    .unwrap();
-                    let (b, sb) = render_with(
-                        &p,
-                        &pt,
-                        &sc.dg,
-                        &store,
-                        &mut MarchCache::default(),
-                        rays(),
-                        false,
-                    )
-                    .unwrap();
+                    let build = |wide| {
+                        let rays = camera_rays(cam, 40, 40);
+                        let mut cache = MarchCache::default();
+                        render_with(&p, &pt, &sc.dg, &store, &mut cache, rays, wide).unwrap()
+                    };
+                    let ((a, sa), (b, sb)) = (build(true), build(false));
                     assert_eq!(a, b, "bit for bit");
                     assert_eq!(sa.samples, sb.samples);
                     assert!(a.rgba.chunks(4).any(|p| p[3] > 0.05));
