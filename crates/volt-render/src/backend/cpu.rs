@@ -606,12 +606,14 @@ pub struct MarchCache {
 struct BlockMarks {
     /// The node whose brick they describe.
     node: u32,
+    /// Frames that have named the block since it took the brick (counting stops at the max).
+    uses: u32,
     /// Per macro cell `i` (x fastest): 0 when the cell may hold a visible sample, else its
     /// Chebyshev distance in cells to the nearest such cell of the block (capped at 255):
     /// the cells within `d − 1` of a cell of distance `d` are all transparent, so the march
     /// can jump across that box at once. Empty when no cell is clear.
     distances: Vec<u8>,
-    /// [`clear_cubes`]; empty when no voxel is clear.
+    /// [`clear_cubes`] from the block's second frame on; empty when no voxel is clear.
     cubes: Vec<u64>,
 }
 
@@ -644,46 +646,71 @@ impl MarchCache {
         }
         self.blocks.resize_with(store.capacity() as usize, || None);
         let mut todo = Vec::new();
+        let mut named = vec![false; self.blocks.len()];
         for &w in pt {
             if w >> STATUS_SHIFT != STATUS_DATA {
                 continue;
             }
             let block = store.block_index(data_block(w));
+            if std::mem::replace(&mut named[block as usize], true) {
+                continue;
+            }
             let Some(node) = store.node_in(block) else {
                 continue;
             };
             let slot = &mut self.blocks[block as usize];
-            if slot.as_ref().is_some_and(|m| m.node == node) {
-                continue;
+            match slot {
+                Some(m) if m.node == node => {
+                    // The cubes on a block's second frame: a single frame would spend more on
+                    // them than they save it.
+                    if m.uses == 1 {
+                        todo.push((block, false));
+                    }
+                    m.uses = m.uses.saturating_add(1);
+                }
+                _ => {
+                    *slot = Some(BlockMarks {
+                        node,
+                        uses: 1,
+                        distances: Vec::new(),
+                        cubes: Vec::new(),
+                    });
+                    todo.push((block, true));
+                }
             }
-            // Claimed now, so that a block named twice is computed once.
-            *slot = Some(BlockMarks {
-                node,
-                distances: Vec::new(),
-                cubes: Vec::new(),
-            });
-            todo.push(block);
         }
         let n = store.cells_per_axis() as usize;
         let b = store.brick() as usize;
-        let done: Vec<(u32, Vec<u8>, Vec<u64>)> = todo
+        let blocks = &self.blocks;
+        let done: Vec<(u32, Option<Vec<u8>>, Vec<u64>)> = todo
             .par_iter()
-            .map(|&block| {
-                let cells = store.cell_ranges(block).expect("resident: checked above");
-                let voxels = store.block(block).expect("resident: checked above");
-                let distances = clear_distances(&cell_bits(&test, cells), n);
+            .map(|&(block, first)| {
+                if first {
+                    let cells = store.cell_ranges(block).expect("resident: checked above");
+                    return (
+                        block,
+                        Some(clear_distances(&cell_bits(&test, cells), n)),
+                        Vec::new(),
+                    );
+                }
+                let clear = blocks[block as usize]
+                    .as_ref()
+                    .is_some_and(|m| !m.distances.is_empty());
                 // Voxel by voxel only where some cell is clear: elsewhere no cube is.
-                let cubes = if distances.is_empty() || !cubes_used {
-                    Vec::new()
-                } else {
+                let cubes = if clear && cubes_used {
+                    let voxels = store.block(block).expect("resident: checked above");
                     clear_cubes(&test, voxels, b)
+                } else {
+                    Vec::new()
                 };
-                (block, distances, cubes)
+                (block, None, cubes)
             })
             .collect();
         for (block, distances, cubes) in done {
             if let Some(m) = self.blocks[block as usize].as_mut() {
-                m.distances = distances;
+                if let Some(d) = distances {
+                    m.distances = d;
+                }
                 m.cubes = cubes;
             }
         }
@@ -794,16 +821,18 @@ fn clear_cubes(test: &ClearTest, voxels: &[f32], b: usize) -> Vec<u64> {
         .filter(|v| v.is_finite())
         .fold(0.0f32, |a, v| a.max(v.abs()));
     let e = big * (1.0 / (1u32 << 20) as f32);
-    let mut lo: Vec<u32> = Vec::with_capacity(voxels.len());
-    let mut hi: Vec<u32> = Vec::with_capacity(voxels.len());
-    for &v in voxels {
-        if v.is_nan() {
-            lo.push(0);
-            hi.push(MISSING);
-        } else {
-            lo.push((coord(v - e) - 1e-3).max(0.0) as u32);
-            hi.push(((coord(v + e) + 1e-3).ceil() as u32).min(last));
-        }
+    let mut lo = vec![0u32; voxels.len()];
+    let mut hi = vec![0u32; voxels.len()];
+    // Branch-free, and the ceiling by hand (`f32::ceil` is a libm call on baseline x86-64):
+    // one pass the compiler vectorises.
+    for ((l, h), &v) in lo.iter_mut().zip(hi.iter_mut()).zip(voxels) {
+        let a = (coord(v - e) - 1e-3).max(0.0);
+        let c = coord(v + e) + 1e-3;
+        let t = c as i32;
+        let up = (t + ((t as f32) < c) as i32) as u32;
+        let nan = v.is_nan();
+        *l = if nan { 0 } else { a as i32 as u32 };
+        *h = if nan { MISSING } else { up.min(last) };
     }
     let (sy, sz) = (b, b * b);
     for stride in [1, sy, sz] {
@@ -833,7 +862,7 @@ fn clear_cubes(test: &ClearTest, voxels: &[f32], b: usize) -> Vec<u64> {
     }
 }
 
-/// Chebyshev distances (see [`Context::transparent`]) of the `n³` cells whose transparency
+/// Chebyshev distances (see `BlockMarks::distances`) of the `n³` cells whose transparency
 /// bits are `bits` (empty for empty): the L∞ distance transform, separable into one pass per
 /// axis (`D_a(c) = min over c' on c's line along a of max(|c_a − c'_a|, D_{a−1}(c'))`).
 ///
@@ -2658,7 +2687,31 @@ mod tests {
                     cell_skipping: false,
                     ..on.clone()
                 };
-                let (a, sa) = render(&on, &pt, &sc.dg, &store, camera_rays(cam, 48, 48)).unwrap();
+                // The second frame of a kept cache: the cells' and the voxel cubes' marks.
+                let mut cache = MarchCache::default();
+                for _ in 0..2 {
+                    render_cached(
+                        &on,
+                        &pt,
+                        &sc.dg,
+                        &store,
+                        &mut cache,
+                        camera_rays(cam, 48, 48),
+                    )
+                    .unwrap();
+                }
+                let on_cubes = cache
+                    .blocks
+                    .iter()
+                    .flatten()
+                    .filter(|m| !m.cubes.is_empty());
+                assert_eq!(
+                    on_cubes.count() > 0,
+                    !reference,
+                    "cubes where they are read"
+                );
+                let rays = camera_rays(cam, 48, 48);
+                let (a, sa) = render_cached(&on, &pt, &sc.dg, &store, &mut cache, rays).unwrap();
                 let (b, sb) = render(&off, &pt, &sc.dg, &store, camera_rays(cam, 48, 48)).unwrap();
                 assert_eq!(a, b, "bit for bit");
                 assert!(a.rgba.chunks(4).any(|p| p[3] > 0.05));
