@@ -1592,9 +1592,9 @@ impl<'c, 'a, R: Real> March<'c, 'a, R> {
                         // Transparent samples are composited too, without a branch (which
                         // mispredicts in the soft shells of features): with `α = 0` the
                         // colour gains `T·0·rgb = +0`, `T` is multiplied by 1 and the depth
-                        // gains `w·τ = 0` (an entry of opacity 0 has depth 0, and a zero
-                        // interpolated opacity interpolates zero depths), all exactly; only
-                        // visible samples count towards the next flush.
+                        // gains 0 (selected, not `Δ·τ`: a zero interpolated opacity may
+                        // interpolate a depth that is not quite 0), all exactly; only visible
+                        // samples count towards the next flush.
                         for j in 0..n {
                             let i0 = i0s[j] as usize;
                             let (e0, e1) = (&op.entries[i0].0, &op.entries[i0 + 1].0);
@@ -1605,9 +1605,10 @@ impl<'c, 'a, R: Real> March<'c, 'a, R> {
                                 e[c] = lerp(R::of32(e0[c]), R::of32(e1[c]), f);
                             }
                             let a = e[3];
+                            let visible = a > R::ZERO;
                             let rgb = [e[0], e[1], e[2]];
-                            let tau_k = tau_full * e[4];
-                            if st.add(rgb, a, R::ONE - a, tau_k, et, a > R::ZERO) {
+                            let tau_k = if visible { tau_full * e[4] } else { R::ZERO };
+                            if st.add(rgb, a, R::ONE - a, tau_k, et, visible) {
                                 stats.early_terminated += 1;
                                 hit = Some(j);
                                 break;
