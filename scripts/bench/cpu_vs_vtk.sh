@@ -8,6 +8,9 @@
 # Environment:
 #   VOLUME=spheres|noise   the synthetic volume (default spheres, see below)
 #   FRAMES=7               timed frames per renderer (median reported)
+#   ROUNDS=1               rounds of (VTK, then Volt); each renderer's round of lowest median
+#                          counts (this VM's speed drifts by up to 30 % between minutes, and
+#                          alternating rounds gives both renderers the same chances)
 #   THREADS=$(nproc)       VTK threads (vtkMultiThreader global maximum); Volt uses all cores
 #   PYTHON=python3
 #
@@ -22,6 +25,8 @@
 #     identical frames (frame 0 pages the bricks in and is discarded), no shading, early
 #     termination at 0.99 opacity; per frame = cut_ms + page_ms + table_ms + render_ms from the
 #     --stats JSON lines; plus the whole-process wall time;
+#  (steps 2 and 3 are repeated ROUNDS times, alternating; each renderer's round of lowest
+#  median is the one reported, and every round's median is printed)
 #  4. prints a table, the ratio VTK/Volt (medians; also of the fastest frames and of CPU time
 #     per frame, for a loaded machine), and the similarity of the two images (mean absolute
 #     difference over RGB, 0..255, over all pixels and over the non-background ones).
@@ -42,6 +47,7 @@ here=$(cd "$(dirname "$0")/../.." && pwd)
 work=${1:-$here/target/bench-vtk}
 volume=${VOLUME:-spheres}
 frames=${FRAMES:-7}
+rounds=${ROUNDS:-1}
 threads=${THREADS:-$(nproc)}
 py=${PYTHON:-python3}
 mkdir -p "$work"
@@ -90,36 +96,46 @@ EOF
 
 echo "== $(date -Is)  $(nproc) cores  load average: $(cut -d' ' -f1-3 /proc/loadavg)  volume: $volume"
 
-# --- VTK ---
 vtk_png=$work/vtk_${volume}.png
-vtk_json=$work/vtk_${volume}.json
-$tm -o "$work/vtk.time" "$py" "$here/scripts/bench/vtk_compare.py" render "$raw" --dims 256,256,256 --size ${W}x${H} \
-  --position "$pos" --look-at "$look" --up "$up" --fov-y-deg $fov --step 0.5 \
-  --opacity "$opacity" --colormap viridis --range 0,255 --threads "$threads" \
-  --warmup 2 --frames "$frames" --png "$vtk_png" --json "$vtk_json" \
-  > "$work/vtk.out" 2> "$work/vtk.err" || { cat "$work/vtk.err" "$work/vtk.out" >&2; exit 1; }
-
-# --- Volt ---
 outdir=$work/volt_${volume}
-rm -rf "$outdir"; mkdir -p "$outdir"
-stats=$work/volt_${volume}_stats.jsonl
-rm -f "$stats"   # volt-render --stats appends to an existing file
-$tm -o "$work/volt.time" "$render" "$vol" --scene "$scene" --backend cpu --step 0.5 -o "$outdir/frame_%02d.png" \
-  --stats "$stats" --progress never --force > "$work/volt.out" 2> "$work/volt.err" \
-  || { cat "$work/volt.err" >&2; exit 1; }
+for r in $(seq "$rounds"); do
+  # --- VTK ---
+  $tm -o "$work/vtk_r$r.time" "$py" "$here/scripts/bench/vtk_compare.py" render "$raw" --dims 256,256,256 --size ${W}x${H} \
+    --position "$pos" --look-at "$look" --up "$up" --fov-y-deg $fov --step 0.5 \
+    --opacity "$opacity" --colormap viridis --range 0,255 --threads "$threads" \
+    --warmup 2 --frames "$frames" --png "$vtk_png" --json "$work/vtk_${volume}_r$r.json" \
+    > "$work/vtk.out" 2> "$work/vtk.err" || { cat "$work/vtk.err" "$work/vtk.out" >&2; exit 1; }
+
+  # --- Volt ---
+  rm -rf "$outdir"; mkdir -p "$outdir"
+  stats=$work/volt_${volume}_stats_r$r.jsonl
+  rm -f "$stats"   # volt-render --stats appends to an existing file
+  $tm -o "$work/volt_r$r.time" "$render" "$vol" --scene "$scene" --backend cpu --step 0.5 -o "$outdir/frame_%02d.png" \
+    --stats "$stats" --progress never --force > "$work/volt.out" 2> "$work/volt.err" \
+    || { cat "$work/volt.err" >&2; exit 1; }
+done
 volt_png=$outdir/frame_$(printf %02d "$frames").png
 
 echo "== load average after: $(cut -d' ' -f1-3 /proc/loadavg)"
-"$py" - "$vtk_json" "$stats" "$work/vtk.time" "$work/volt.time" "$frames" <<'EOF'
+"$py" - "$work" "$volume" "$rounds" "$frames" <<'EOF'
 import json, statistics, sys
-vtk_json, stats, n = sys.argv[1], sys.argv[2], int(sys.argv[5])
-vtk_wall, vtk_u, vtk_s = map(float, open(sys.argv[3]).read().split()[-1].split(","))
-volt_wall, volt_u, volt_s = map(float, open(sys.argv[4]).read().split()[-1].split(","))
-v = json.loads(open(vtk_json).read())
-rows = [json.loads(l) for l in open(stats) if l.strip()]
-rows.sort(key=lambda r: r["frame"])
-first, timed = rows[0], rows[1:]
+work, volume, rounds, n = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
 tot = lambda r: r["cut_ms"] + r["page_ms"] + r["table_ms"] + r["render_ms"]
+times = lambda path: map(float, open(path).read().split()[-1].split(","))
+def vtk_round(r):
+    return json.loads(open(f"{work}/vtk_{volume}_r{r}.json").read()), tuple(times(f"{work}/vtk_r{r}.time"))
+def volt_round(r):
+    rows = [json.loads(l) for l in open(f"{work}/volt_{volume}_stats_r{r}.jsonl") if l.strip()]
+    rows.sort(key=lambda x: x["frame"])
+    return rows, tuple(times(f"{work}/volt_r{r}.time"))
+vtks = [vtk_round(r) for r in range(1, rounds + 1)]
+volts = [volt_round(r) for r in range(1, rounds + 1)]
+if rounds > 1:
+    print("rounds (median ms): VTK " + " ".join(f"{statistics.median(v['frame_ms']):.1f}" for v, _ in vtks)
+          + "  |  Volt " + " ".join(f"{statistics.median([tot(x) for x in rows[1:]]):.1f}" for rows, _ in volts))
+v, (vtk_wall, vtk_u, vtk_s) = min(vtks, key=lambda p: statistics.median(p[0]["frame_ms"]))
+rows, (volt_wall, volt_u, volt_s) = min(volts, key=lambda p: statistics.median([tot(x) for x in p[0][1:]]))
+first, timed = rows[0], rows[1:]
 vt = [tot(r) for r in timed]
 vr = [r["render_ms"] for r in timed]
 vm, vvm = statistics.median(v["frame_ms"]), statistics.median(vt)
