@@ -109,8 +109,9 @@ where
         });
     }
     validate_table(pt, dg, store)?;
-    cache.update(params, pt, store);
-    let ctx = Context::new(params, pt, dg, store, cache);
+    let lut = Lut::new(params);
+    cache.update(params, &lut, pt, store);
+    let ctx = Context::new(params, lut, pt, dg, store, cache);
     let (w, h) = (params.width as usize, params.height as usize);
     let tile = params.tile as usize;
     // Fallible: an image too large for the host is an error, not an abort.
@@ -377,6 +378,7 @@ impl Lut {
 impl<'a> Context<'a> {
     fn new(
         params: &'a RenderParams,
+        lut: Lut,
         pt: &'a [u32],
         dg: &'a DeviceGeometry,
         store: &'a BrickStore,
@@ -400,7 +402,7 @@ impl<'a> Context<'a> {
             store,
             dims: [0, 1, 2].map(|a| dg.dims[a] as f64),
             levels,
-            lut: Lut::new(params),
+            lut,
             max_visits: 4 * (b[0] + b[1] + b[2]) + 64,
             resume: resume_exact(dg),
             background: [bg[0] * bg[3], bg[1] * bg[3], bg[2] * bg[3], bg[3]],
@@ -620,14 +622,13 @@ struct BlockMarks {
 impl MarchCache {
     /// Brings the marks of every block that `pt` names up to date (nothing unless
     /// [`RenderParams::cell_skipping`]); new blocks are computed in parallel.
-    fn update(&mut self, params: &RenderParams, pt: &[u32], store: &BrickStore) {
+    fn update(&mut self, params: &RenderParams, lut: &Lut, pt: &[u32], store: &BrickStore) {
         if !params.cell_skipping {
             self.key = None;
             self.blocks.clear();
             return;
         }
-        let lut = Lut::new(params);
-        let test = ClearTest::new(params, &lut);
+        let test = ClearTest::new(params, lut);
         // The cubes serve the `f32` march with an opacity table only (see `Context::opacity`).
         let cubes_used = !params.reference && params.lut.iter().all(|e| (0.0..1.0).contains(&e[3]));
         let key = {
@@ -1536,10 +1537,13 @@ impl<'c, 'a, R: Real> March<'c, 'a, R> {
                     }
                 }
                 let (corner, frac) = corners_batch(b, &pos);
+                // Where the previous sample's stretch ends: the batch follows on from it
+                // when `covered` is there (not a skip's or another level's end).
+                let e_prev = grid.t0 + k * grid.delta;
                 if let Some(cubes) = cubes.filter(|_| opacity.is_some()) {
                     // Every sample's corners clear (see `clear_cubes`): nothing to interpolate,
                     // the batch adds nothing (shaded or not); the same as the all-clear batch below.
-                    if k + (n as f64) < grid.count && self.covered == grid.t0 + k * grid.delta {
+                    if k + (n as f64) < grid.count && self.covered == e_prev {
                         let mut clear = true;
                         for &c in corner.iter().take(n) {
                             clear &= (cubes[c as usize / 64] >> (c % 64)) & 1 == 1;
@@ -1571,7 +1575,6 @@ impl<'c, 'a, R: Real> March<'c, 'a, R> {
                 // (not a skip's or another level's end). The same arithmetic as the general
                 // loop below, sample for sample.
                 if let Some(op) = opacity.filter(|_| plain) {
-                    let e_prev = grid.t0 + k * grid.delta;
                     let end = |j: usize| grid.t0 + (k + j as f64 + 1.0) * grid.delta;
                     let mut ok = k + (n as f64) < grid.count && self.covered == e_prev;
                     // `&` and `|`, not `&&` and `||`: one vectorised pass without branches.
@@ -1890,8 +1893,9 @@ impl<R: Real> Composite<R> {
         self.transmittance = R::exp_expm1(-self.tau).0;
     }
 
-    /// [`March::composite`], without the early-termination count (the caller counts it);
-    /// a sample that is not `visible` (`alpha = 0`) does not count towards the next flush.
+    /// Adds a sample as [`March::composite`] describes; true when the ray terminates early
+    /// (the caller counts it). A sample that is not `visible` (`alpha = 0`) does not count
+    /// towards the next flush.
     #[inline(always)]
     fn add(
         &mut self,
