@@ -26,7 +26,7 @@ __device__ __forceinline__ float volt_below(float x) {
 #define VOLT_WEIGHT_ZONE (1.0f / 128.0f)
 
 // The brick cache filtered at texel coordinate x, missing (NaN) when any corner of the sample's
-// interpolation cell is missing: the CPU's rule (cpu.rs `trilinear`: any NaN corner makes the
+// interpolation cell is missing: the CPU's rule (cpu.rs `corners_batch`: any NaN corner makes the
 // result NaN, whatever its weight). The texture unit drops a corner whose 8-bit weight is 0
 // (measured on H100: a valid voxel's centre beside a NaN filters to the valid value), so a
 // sample within VOLT_WEIGHT_ZONE of a texel plane can miss a NaN corner that the CPU sees. For

@@ -295,7 +295,7 @@ __device__ __forceinline__ float volt_lut_coord(const VoltFrame& f, float v) {
     return fminf(fmaxf((v - f.lut_lo) * f.lut_scale, 0.0f), f.lut_max_coord);
 }
 
-// Blinn-Phong with a headlight (March::shade): `grad` in level-0 units, `dir` the ray
+// Blinn-Phong with a headlight (March::light_batch): `grad` in level-0 units, `dir` the ray
 // direction in float, `dir_world` |d·spacing|.
 __device__ __forceinline__ void volt_shade(const VoltFrame& f, const float grad[3],
                                            const float dir[3], float dir_world, float rgb[3]) {

@@ -12,6 +12,9 @@
 #                          counts (this VM's speed drifts by up to 30 % between minutes, and
 #                          alternating rounds gives both renderers the same chances)
 #   THREADS=$(nproc)       VTK threads (vtkMultiThreader global maximum); Volt uses all cores
+#   SHADING=0              1: gradient shading on both sides (Volt's defaults: ambient 0.3,
+#                          diffuse 0.7, specular 0.2, power 32, headlight; VTK the same
+#                          coefficients with its per-voxel encoded normals), files *_shaded*
 #   PYTHON=python3
 #
 # What it does:
@@ -50,6 +53,12 @@ frames=${FRAMES:-7}
 rounds=${ROUNDS:-1}
 threads=${THREADS:-$(nproc)}
 py=${PYTHON:-python3}
+shading=${SHADING:-0}
+case $shading in
+  0) shade_json=false; vtk_shade=; tag=$volume ;;
+  1) shade_json=true; vtk_shade=--shade; tag=${volume}_shaded ;;
+  *) echo "cpu_vs_vtk.sh: SHADING must be 0 or 1, not '$shading'" >&2; exit 2 ;;
+esac
 mkdir -p "$work"
 brick=$here/target/release/volt-brick
 render=$here/target/release/volt-render
@@ -74,7 +83,7 @@ vol=$work/${volume}_256_u8.volt
 [ -f "$raw" ] || "$brick" synth "$volume" --dims 256,256,256 --dtype u8 --raw -o "$raw" --progress never
 [ -f "$vol" ] || "$brick" ingest "$raw" -o "$vol" --dims 256,256,256 --dtype u8 --progress never
 
-scene=$work/scene_${volume}.json
+scene=$work/scene_${tag}.json
 cat >"$scene" <<EOF
 {
   "image": { "width": $W, "height": $H, "background": [0, 0, 0, 1] },
@@ -89,26 +98,26 @@ cat >"$scene" <<EOF
     "opacity": [$(echo "$opacity" | sed 's/\([^:,]*\):\([^,]*\)/[\1, \2]/g')],
     "unit_length": 1
   },
-  "shading": { "enabled": false },
+  "shading": { "enabled": $shade_json },
   "quality": { "step": 0.5, "early_termination": 0.99 }
 }
 EOF
 
-echo "== $(date -Is)  $(nproc) cores  load average: $(cut -d' ' -f1-3 /proc/loadavg)  volume: $volume"
+echo "== $(date -Is)  $(nproc) cores  load average: $(cut -d' ' -f1-3 /proc/loadavg)  volume: $volume  shading: $shade_json"
 
-vtk_png=$work/vtk_${volume}.png
-outdir=$work/volt_${volume}
+vtk_png=$work/vtk_${tag}.png
+outdir=$work/volt_${tag}
 for r in $(seq "$rounds"); do
   # --- VTK ---
   $tm -o "$work/vtk_r$r.time" "$py" "$here/scripts/bench/vtk_compare.py" render "$raw" --dims 256,256,256 --size ${W}x${H} \
     --position "$pos" --look-at "$look" --up "$up" --fov-y-deg $fov --step 0.5 \
     --opacity "$opacity" --colormap viridis --range 0,255 --threads "$threads" \
-    --warmup 2 --frames "$frames" --png "$vtk_png" --json "$work/vtk_${volume}_r$r.json" \
+    --warmup 2 --frames "$frames" --png "$vtk_png" --json "$work/vtk_${tag}_r$r.json" $vtk_shade \
     > "$work/vtk.out" 2> "$work/vtk.err" || { cat "$work/vtk.err" "$work/vtk.out" >&2; exit 1; }
 
   # --- Volt ---
   rm -rf "$outdir"; mkdir -p "$outdir"
-  stats=$work/volt_${volume}_stats_r$r.jsonl
+  stats=$work/volt_${tag}_stats_r$r.jsonl
   rm -f "$stats"   # volt-render --stats appends to an existing file
   $tm -o "$work/volt_r$r.time" "$render" "$vol" --scene "$scene" --backend cpu --step 0.5 -o "$outdir/frame_%02d.png" \
     --stats "$stats" --progress never --force > "$work/volt.out" 2> "$work/volt.err" \
@@ -117,7 +126,7 @@ done
 volt_png=$outdir/frame_$(printf %02d "$frames").png
 
 echo "== load average after: $(cut -d' ' -f1-3 /proc/loadavg)"
-"$py" - "$work" "$volume" "$rounds" "$frames" <<'EOF'
+"$py" - "$work" "$tag" "$rounds" "$frames" <<'EOF'
 import json, statistics, sys
 work, volume, rounds, n = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
 tot = lambda r: r["cut_ms"] + r["page_ms"] + r["table_ms"] + r["render_ms"]

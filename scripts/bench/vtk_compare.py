@@ -125,7 +125,18 @@ def render(a):
     prop.SetScalarOpacity(otf)
     prop.SetScalarOpacityUnitDistance(1.0)
     prop.SetInterpolationTypeToLinear()
-    prop.ShadeOff()
+    if a.shade:
+        # Volt's default Blinn-Phong coefficients (backend::Shading) with VTK's default light,
+        # a headlight, as Volt's. VTK shades from per-voxel gradients computed once per volume
+        # (encoded normals), Volt from central differences at each sample: the pictures differ
+        # in detail, the work per sample is what is compared.
+        prop.ShadeOn()
+        prop.SetAmbient(0.3)
+        prop.SetDiffuse(0.7)
+        prop.SetSpecular(0.2)
+        prop.SetSpecularPower(32.0)
+    else:
+        prop.ShadeOff()
     prop.SetIndependentComponents(True)
 
     mapper = vtk.vtkFixedPointVolumeRayCastMapper()
@@ -270,6 +281,7 @@ def main():
     r.add_argument("--range", type=lambda s: [float(v) for v in s.split(",")], default=[0.0, 255.0],
                    help="LO,HI of the colour map (default 0,255)")
     r.add_argument("--threads", type=int, default=os.cpu_count() or 2)
+    r.add_argument("--shade", action="store_true", help="gradient shading on (Volt's coefficients)")
     r.add_argument("--warmup", type=int, default=2)
     r.add_argument("--frames", type=int, default=7)
     r.add_argument("--png", help="write the last frame here")

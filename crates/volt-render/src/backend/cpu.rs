@@ -38,10 +38,18 @@
 //! transfer function only, so [`render_cached`] keeps them from frame to frame.
 //!
 //! # The fast path
-//! A batch of samples without shading, missing values or samples of partial weight (the
-//! common case) skips the general loop's per-sample tests and composites every sample,
-//! transparent ones included (exactly: they add `+0` and multiply by 1), without a branch;
-//! it computes what the general loop computes, bit for bit.
+//! A batch of samples without missing values or samples of partial weight (the common case)
+//! skips the general loop's per-sample tests and composites every sample, transparent ones
+//! included (exactly: they add `+0` and multiply by 1), without a branch; it computes what the
+//! general loop computes, bit for bit.
+//!
+//! # Shading in batches
+//! Gradient shading (central differences of the interpolated field, six more trilinear reads
+//! a sample, then Blinn-Phong with `cos^shininess`) is computed for a whole batch at once, in
+//! both paths, when a sample of the batch is visible: `gradients_batch` runs the batched
+//! interpolation six times, `March::light_batch` gives every lane's `rgb·lit + spec` factors
+//! with a branch-free `powf` (`Real::powf_batch`). Lane by lane these are the one-sample
+//! forms' values, bit for bit (a test holds the one-sample forms), at a third of the cost.
 
 use rayon::prelude::*;
 use volt_format::page_table::{DeviceGeometry, Entry, STATUS_DATA, STATUS_EMPTY, STATUS_SHIFT};
@@ -950,10 +958,20 @@ trait Real:
     fn to64(self) -> f64;
     fn sqrt(self) -> Self;
     fn powf(self, e: Self) -> Self;
+    /// [`Real::powf`] of each lane, the same values.
+    #[inline(always)]
+    fn powf_batch(x: &[Self; BATCH], e: Self) -> [Self; BATCH] {
+        let mut out = *x;
+        for v in out.iter_mut() {
+            *v = v.powf(e);
+        }
+        out
+    }
     fn abs(self) -> Self;
     fn is_nan(self) -> bool;
     fn min(self, o: Self) -> Self;
     /// `⌊self⌋` as an index, for `self ≥ 0` (a truncating cast: no libm call).
+    #[cfg(test)]
     fn index(self) -> usize;
     fn of_index(i: usize) -> Self;
     /// `⌊self⌋` for `0 ≤ self < 2^23` by rounding through the mantissa (`self + 2^23` in
@@ -1004,6 +1022,28 @@ impl Real for f32 {
         f32::powf(self, e)
     }
     #[inline(always)]
+    fn powf_batch(x: &[f32; BATCH], e: f32) -> [f32; BATCH] {
+        // `powf` lane by lane without its branches, so that the batch vectorises: the valid
+        // lanes' polynomial result is selected, the others (x = 0 or denormal, rare) take
+        // libm's `powf` afterwards, as `powf` does.
+        let mut out = [0.0f32; BATCH];
+        let mut ok = [false; BATCH];
+        for j in 0..BATCH {
+            let valid = (x[j] >= f32::MIN_POSITIVE) & (e >= 0.0);
+            let y = e * log_f32(if valid { x[j] } else { 1.0 });
+            ok[j] = valid & (y <= 0.0);
+            out[j] = exp_f32_lanes(if ok[j] { y } else { 0.0 });
+        }
+        if ok.contains(&false) {
+            for j in 0..BATCH {
+                if !ok[j] {
+                    out[j] = f32::powf(x[j], e);
+                }
+            }
+        }
+        out
+    }
+    #[inline(always)]
     fn abs(self) -> f32 {
         f32::abs(self)
     }
@@ -1015,7 +1055,7 @@ impl Real for f32 {
     fn min(self, o: f32) -> f32 {
         f32::min(self, o)
     }
-    #[inline(always)]
+    #[cfg(test)]
     fn index(self) -> usize {
         // Through i32: one truncating conversion instead of the longer saturating one to a
         // 64-bit unsigned; every index here is far below 2^31.
@@ -1094,7 +1134,7 @@ impl Real for f64 {
     fn min(self, o: f64) -> f64 {
         f64::min(self, o)
     }
-    #[inline(always)]
+    #[cfg(test)]
     fn index(self) -> usize {
         self as i32 as usize
     }
@@ -1150,6 +1190,32 @@ fn exp_expm1_f32(x: f32) -> (f32, f32) {
     // 2^n by building the exponent: n ≥ −126 here, so it is a normal number.
     let scale = f32::from_bits(((n + 127) as u32) << 23);
     (scale * p + scale, scale * p + (scale - 1.0))
+}
+
+/// `exp_expm1_f32(x).0` with its branches as selects (a loop over lanes of it vectorises):
+/// the same operations, so the same value, for every `x ≤ 0`.
+#[inline(always)]
+fn exp_f32_lanes(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 355.0 / 512.0;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    let tiny = x < -87.0;
+    let xs = if tiny { 0.0 } else { x };
+    // n = 0 where `exp_expm1_f32` takes its shortcut: r = x and 2^n = 1 then, exactly.
+    let n = if xs > -0.5 * std::f32::consts::LN_2 {
+        0
+    } else {
+        (xs * LOG2E - 0.5) as i32
+    };
+    let nf = n as f32;
+    let r = (xs - nf * LN2_HI) - nf * LN2_LO;
+    let p = expm1_poly(r);
+    let scale = f32::from_bits(((n + 127) as u32) << 23);
+    if tiny {
+        0.0
+    } else {
+        scale * p + scale
+    }
 }
 
 /// `expm1(r)` for `|r| ≤ ln2/2` as `r·h(r)`, `h` the degree-5 polynomial through the
@@ -1369,8 +1435,6 @@ impl<'c, 'a, R: Real> March<'c, 'a, R> {
             R::of32(mc[3]),
         ];
         let shading = params.shading;
-        // Whether batches may take the fast path (see there).
-        let plain = shading.is_none();
         let table = &ctx.lut.table;
         let last = table.len() - 1;
         let opacity = ctx.opacity.get(level as usize);
@@ -1569,12 +1633,39 @@ impl<'c, 'a, R: Real> March<'c, 'a, R> {
                     i0s[j] = i0;
                     fs[j] = c - R::of_index(i0 as usize);
                 }
-                // The common case, without the general loop's per-sample branches: no shading,
-                // no missing value, and every sample of the batch inside the ray (not its last)
-                // and of the level's full weight, the first following the previous sample
-                // (not a skip's or another level's end). The same arithmetic as the general
-                // loop below, sample for sample.
-                if let Some(op) = opacity.filter(|_| plain) {
+                // Shading's factors for the batch, if a sample of it is visible (the others add
+                // nothing whatever their colour), for both paths below: six batched
+                // interpolations for the gradients (what one-sample trilinear reads give,
+                // vectorised; one sample at a time they cost seven times the sample's own).
+                let light = match &shading {
+                    Some(s) => {
+                        let mut any = false;
+                        for j in 0..n {
+                            let i0 = i0s[j] as usize;
+                            let i1 = (i0 + 1).min(last);
+                            let a = match opacity {
+                                Some(op) => (op.entries[i0].0[3], op.entries[i1].0[3]),
+                                None => (table[i0][3], table[i1][3]),
+                            };
+                            let a = lerp(R::of32(a.0), R::of32(a.1), fs[j]);
+                            any |= (a > R::ZERO) & !val[j].is_nan();
+                        }
+                        #[allow(clippy::manual_map)]
+                        match any {
+                            true => {
+                                Some(self.light_batch(&gradients_batch(voxels, b, &pos, lc), s))
+                            }
+                            false => None,
+                        }
+                    }
+                    None => None,
+                };
+                // The common case, without the general loop's per-sample branches: no missing
+                // value, and every sample of the batch inside the ray (not its last) and of the
+                // level's full weight, the first following the previous sample (not a skip's or
+                // another level's end). The same arithmetic as the general loop below, sample
+                // for sample, shaded or not.
+                if let Some(op) = opacity {
                     let end = |j: usize| grid.t0 + (k + j as f64 + 1.0) * grid.delta;
                     let mut ok = k + (n as f64) < grid.count && self.covered == e_prev;
                     // `&` and `|`, not `&&` and `||`: one vectorised pass without branches.
@@ -1590,33 +1681,37 @@ impl<'c, 'a, R: Real> March<'c, 'a, R> {
                         }
                     }
                     if ok {
-                        let st = &mut self.acc;
-                        let mut hit = None;
-                        // Transparent samples are composited too, without a branch (which
-                        // mispredicts in the soft shells of features): with `α = 0` the
-                        // colour gains `T·0·rgb = +0`, `T` is multiplied by 1 and the depth
-                        // gains 0 (selected, not `Δ·τ`: a zero interpolated opacity may
-                        // interpolate a depth that is not quite 0), all exactly; only visible
-                        // samples count towards the next flush.
-                        for j in 0..n {
-                            let i0 = i0s[j] as usize;
-                            let (e0, e1) = (&op.entries[i0].0, &op.entries[i0 + 1].0);
-                            let f = fs[j];
-                            // All of the entry at once (one vector operation).
-                            let mut e = [R::ZERO; 8];
-                            for c in 0..8 {
-                                e[c] = lerp(R::of32(e0[c]), R::of32(e1[c]), f);
-                            }
-                            let a = e[3];
-                            let visible = a > R::ZERO;
-                            let rgb = [e[0], e[1], e[2]];
-                            let tau_k = if visible { tau_full * e[4] } else { R::ZERO };
-                            if st.add(rgb, a, R::ONE - a, tau_k, et, visible) {
-                                stats.early_terminated += 1;
-                                hit = Some(j);
-                                break;
-                            }
-                        }
+                        // Two copies of the loop, unshaded and shaded, so that the unshaded one
+                        // (the common case) carries nothing of the shading.
+                        let hit = match &light {
+                            None => composite_batch(
+                                &mut self.acc,
+                                op,
+                                &i0s,
+                                &fs,
+                                n,
+                                tau_full,
+                                et,
+                                |_, e| [e[0], e[1], e[2]],
+                            ),
+                            Some((lit, spec)) => composite_batch(
+                                &mut self.acc,
+                                op,
+                                &i0s,
+                                &fs,
+                                n,
+                                tau_full,
+                                et,
+                                |j, e| {
+                                    [
+                                        e[0] * lit[j] + spec[j],
+                                        e[1] * lit[j] + spec[j],
+                                        e[2] * lit[j] + spec[j],
+                                    ]
+                                },
+                            ),
+                        };
+                        stats.early_terminated += hit.is_some() as u64;
                         if let Some(j) = hit {
                             self.covered = end(j);
                             samples += j as u64 + 1;
@@ -1655,6 +1750,14 @@ impl<'c, 'a, R: Real> March<'c, 'a, R> {
                     k += n as f64;
                     continue;
                 }
+                let shade = |j: usize, rgb: [R; 3]| match &light {
+                    Some((lit, spec)) => [
+                        rgb[0] * lit[j] + spec[j],
+                        rgb[1] * lit[j] + spec[j],
+                        rgb[2] * lit[j] + spec[j],
+                    ],
+                    None => rgb,
+                };
                 for j in 0..n {
                     let kk = k + j as f64;
                     let end = grid.end(kk);
@@ -1664,7 +1767,6 @@ impl<'c, 'a, R: Real> March<'c, 'a, R> {
                     }
                     self.covered = end;
                     samples += 1;
-                    let u = [pos[0][j], pos[1][j], pos[2][j]];
                     let (v, f) = (val[j], fs[j]);
                     let i0 = i0s[j] as usize;
                     let i1 = (i0 + 1).min(last);
@@ -1685,7 +1787,7 @@ impl<'c, 'a, R: Real> March<'c, 'a, R> {
                             continue;
                         }
                         let rgb = match shading {
-                            Some(s) => self.shade(voxels, b, u, lc, &s, rgb_at()),
+                            Some(_) => shade(j, rgb_at()),
                             None => rgb_at(),
                         };
                         let (q0, q1) = (op.entries[i0].0, op.entries[i1].0);
@@ -1720,7 +1822,7 @@ impl<'c, 'a, R: Real> March<'c, 'a, R> {
                         continue;
                     }
                     let rgb = match (shading, is_missing) {
-                        (Some(s), false) => self.shade(voxels, b, u, lc, &s, rgb),
+                        (Some(_), false) => shade(j, rgb),
                         _ => rgb,
                     };
                     if a0 >= R::ONE {
@@ -1774,90 +1876,51 @@ impl<'c, 'a, R: Real> March<'c, 'a, R> {
     /// Blinn-Phong with a headlight: light and view both along `−d`, so the half vector is
     /// the light direction and the highlight is `cos^shininess`. Two-sided, since the
     /// gradient's sign says nothing about which side of a feature the eye is on.
+    ///
+    /// Lighting factors per lane from the batch's gradients ([`gradients_batch`]): the
+    /// shaded colour is `rgb·lit + spec`; a lane left unshaded (a gradient too short for a
+    /// normal, or NaN from a missing neighbour) gets `(1, 0)`, which gives `rgb` exactly.
     // Always inlined: out of line it was compiled without the AVX2 build's features.
     #[inline(always)]
-    fn shade(
-        &self,
-        voxels: &[f32],
-        b: usize,
-        u: [R; 3],
-        lc: LevelConst,
-        s: &super::Shading,
-        rgb: [R; 3],
-    ) -> [R; 3] {
-        let mut grad = [R::ZERO; 3];
-        for a in 0..3 {
-            let mut up = u;
-            let mut dn = u;
-            up[a] = up[a] + R::ONE;
-            dn[a] = dn[a] - R::ONE;
-            // ±1 voxel of the leaf's level; per level-0 voxel that is 2·2^s apart.
-            grad[a] = (trilinear(voxels, b, up) - trilinear(voxels, b, dn))
-                * R::of(0.5 * lc.inv_scale[a]);
-        }
-        let gv = (grad[0] * grad[0] + grad[1] * grad[1] + grad[2] * grad[2]).sqrt();
-        // NaN (a missing neighbour) leaves the sample unshaded too.
-        if gv.is_nan() || gv <= R::of(s.min_gradient as f64 * self.ctx.lut.width.abs()) {
-            return rgb;
-        }
+    fn light_batch(&self, grad: &[[R; BATCH]; 3], s: &super::Shading) -> ([R; BATCH], [R; BATCH]) {
+        let thr = R::of(s.min_gradient as f64 * self.ctx.lut.width.abs());
         let sp = [
             R::of32(s.spacing[0]),
             R::of32(s.spacing[1]),
             R::of32(s.spacing[2]),
         ];
-        let gw = [grad[0] / sp[0], grad[1] / sp[1], grad[2] / sp[2]];
-        let gwn = (gw[0] * gw[0] + gw[1] * gw[1] + gw[2] * gw[2]).sqrt();
-        // World normal · world direction: the spacing cancels in the dot product.
-        let dot = grad[0] * self.dir[0] + grad[1] * self.dir[1] + grad[2] * self.dir[2];
-        let cos = (dot.abs() / (gwn * self.dir_world)).min(R::ONE);
-        let lit = R::of32(s.ambient) + R::of32(s.diffuse) * cos;
-        let spec = R::of32(s.specular) * cos.powf(R::of32(s.shininess));
-        [
-            rgb[0] * lit + spec,
-            rgb[1] * lit + spec,
-            rgb[2] * lit + spec,
-        ]
+        let mut lit = [R::ONE; BATCH];
+        let mut cos = [R::ONE; BATCH];
+        let mut shaded = [false; BATCH];
+        for j in 0..BATCH {
+            let g = [grad[0][j], grad[1][j], grad[2][j]];
+            let gv = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt();
+            // `>` is false for NaN.
+            let on = gv > thr;
+            let gw = [g[0] / sp[0], g[1] / sp[1], g[2] / sp[2]];
+            let gwn = (gw[0] * gw[0] + gw[1] * gw[1] + gw[2] * gw[2]).sqrt();
+            // World normal · world direction: the spacing cancels in the dot product.
+            let dot = g[0] * self.dir[0] + g[1] * self.dir[1] + g[2] * self.dir[2];
+            let c = (dot.abs() / (gwn * self.dir_world)).min(R::ONE);
+            shaded[j] = on;
+            cos[j] = if on { c } else { R::ONE };
+            lit[j] = if on {
+                R::of32(s.ambient) + R::of32(s.diffuse) * c
+            } else {
+                R::ONE
+            };
+        }
+        let p = R::powf_batch(&cos, R::of32(s.shininess));
+        let mut spec = [R::ZERO; BATCH];
+        for j in 0..BATCH {
+            spec[j] = if shaded[j] {
+                R::of32(s.specular) * p[j]
+            } else {
+                R::ZERO
+            };
+        }
+        (lit, spec)
     }
-}
-
-/// Trilinear interpolation of a `b³` brick at continuous stored-voxel coordinate `u`
-/// (voxel `j`'s centre at `j`). Any NaN corner makes the result NaN, even with a zero weight:
-/// the rule for missing samples, which the GPU renderer follows too (the texture unit alone
-/// drops zero-weight corners; `volt_sample` in kernels/render.cu re-fetches). `u` is clamped
-/// to the brick, so a position a rounding error outside it reads the border instead of
-/// panicking.
-#[inline(always)]
-fn trilinear<R: Real>(voxels: &[f32], b: usize, u: [R; 3]) -> R {
-    let top = R::of_index(b - 1);
-    let mut i = [0usize; 3];
-    let mut f = [R::ZERO; 3];
-    for a in 0..3 {
-        // Plain comparisons, not `max`/`min` (whose NaN rules cost several instructions):
-        // positions are never NaN.
-        let x = if u[a] < R::ZERO {
-            R::ZERO
-        } else if u[a] > top {
-            top
-        } else {
-            u[a]
-        };
-        // x ≥ 0, so truncation is the floor; b − 2 keeps the +1 neighbour inside.
-        let fl = x.index().min(b - 2);
-        i[a] = fl;
-        f[a] = x - R::of_index(fl);
-    }
-    let (sy, sz) = (b, b * b);
-    let base = i[0] + sy * i[1] + sz * i[2];
-    // One bounds check for the 2×2×2 neighbourhood instead of eight.
-    let s = &voxels[base..base + sz + sy + 2];
-    let v = |k: usize| R::of32(s[k]);
-    let c00 = lerp(v(0), v(1), f[0]);
-    let c10 = lerp(v(sy), v(sy + 1), f[0]);
-    let c01 = lerp(v(sz), v(sz + 1), f[0]);
-    let c11 = lerp(v(sz + sy), v(sz + sy + 1), f[0]);
-    let c0 = lerp(c00, c10, f[1]);
-    let c1 = lerp(c01, c11, f[1]);
-    lerp(c0, c1, f[2])
 }
 
 /// A ray's compositing state.
@@ -1925,10 +1988,86 @@ impl<R: Real> Composite<R> {
     }
 }
 
-/// [`trilinear`] for a batch of positions (`u[axis][lane]`), lane by lane the same
-/// arithmetic, written as loops over the lanes so that they vectorise, in two halves: this
-/// one gives per lane the index of the lowest of the eight corner voxels and the fractions
-/// along each axis, [`interpolate_batch`] the values.
+/// The fast path's compositing of a batch's first `n` samples (see `March::leaf`): the table
+/// entries `i0s`/`fs` read with one 8-wide lerp each, the colour passed through `tint` (the
+/// lane and the entry; shading), full-weight depth `tau_full·τ`; the lane where the ray
+/// terminates early, if it does.
+///
+/// Transparent samples are composited too, without a branch (which mispredicts in the soft
+/// shells of features): with `α = 0` the colour gains `T·0·rgb = +0`, `T` is multiplied by 1
+/// and the depth gains 0 (selected, not `Δ·τ`: a zero interpolated opacity may interpolate a
+/// depth that is not quite 0), all exactly; only visible samples count towards the next flush.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn composite_batch<R: Real>(
+    acc: &mut Composite<R>,
+    op: &OpacityTable,
+    i0s: &[u32; BATCH],
+    fs: &[R; BATCH],
+    n: usize,
+    tau_full: R,
+    et: Option<R>,
+    tint: impl Fn(usize, &[R; 8]) -> [R; 3],
+) -> Option<usize> {
+    for j in 0..n {
+        let i0 = i0s[j] as usize;
+        let (e0, e1) = (&op.entries[i0].0, &op.entries[i0 + 1].0);
+        let f = fs[j];
+        // All of the entry at once (one vector operation).
+        let mut e = [R::ZERO; 8];
+        for c in 0..8 {
+            e[c] = lerp(R::of32(e0[c]), R::of32(e1[c]), f);
+        }
+        let a = e[3];
+        let visible = a > R::ZERO;
+        let tau_k = if visible { tau_full * e[4] } else { R::ZERO };
+        if acc.add(tint(j, &e), a, R::ONE - a, tau_k, et, visible) {
+            return Some(j);
+        }
+    }
+    None
+}
+
+/// Central-difference gradients of the interpolated field for a batch of positions
+/// (`u[axis][lane]`, stored-voxel coordinates of a brick of level constants `lc`): per lane and
+/// axis `(f(u + e_a) − f(u − e_a))·2^-s/2`, the difference of two trilinear reads ±1 voxel
+/// of the leaf's level apart (2·2^s level-0 voxels), lane by lane the same arithmetic.
+#[inline(always)]
+fn gradients_batch<R: Real>(
+    voxels: &[f32],
+    b: usize,
+    u: &[[R; BATCH]; 3],
+    lc: LevelConst,
+) -> [[R; BATCH]; 3] {
+    let mut grad = [[R::ZERO; BATCH]; 3];
+    for a in 0..3 {
+        let (mut up, mut dn) = (*u, *u);
+        for j in 0..BATCH {
+            up[a][j] = u[a][j] + R::ONE;
+            dn[a][j] = u[a][j] - R::ONE;
+        }
+        let (cu, fu) = corners_batch(b, &up);
+        let vu = interpolate_batch(voxels, b, &cu, &fu);
+        let (cd, fd) = corners_batch(b, &dn);
+        let vd = interpolate_batch(voxels, b, &cd, &fd);
+        let scale = R::of(0.5 * lc.inv_scale[a]);
+        for j in 0..BATCH {
+            grad[a][j] = (vu[j] - vd[j]) * scale;
+        }
+    }
+    grad
+}
+
+/// Trilinear interpolation of a `b³` brick for a batch of continuous stored-voxel coordinates
+/// (`u[axis][lane]`, voxel `j`'s centre at `j`), written as loops over the lanes so that they
+/// vectorise, in two halves: this one gives per lane the index of the lowest of the eight
+/// corner voxels and the fractions along each axis, [`interpolate_batch`] the values.
+///
+/// Any NaN corner makes the result NaN, even with a zero weight: the rule for missing
+/// samples, which the GPU renderer follows too (the texture unit alone drops zero-weight
+/// corners; `volt_sample` in kernels/render.cu re-fetches). `u` is clamped to the brick, so a
+/// position a rounding error outside it reads the border instead of panicking. (The tests
+/// hold the one-sample form this must equal, `trilinear`.)
 #[inline(always)]
 fn corners_batch<R: Real>(b: usize, u: &[[R; BATCH]; 3]) -> ([u32; BATCH], [[R; BATCH]; 3]) {
     let top = R::of_index(b - 1);
@@ -1995,6 +2134,41 @@ mod tests {
     use crate::store::{load_level, write_analytic_volume};
     use std::path::Path;
     use volt_format::{BrickKind, DType, MappedFile, VoltIndex};
+
+    /// Trilinear interpolation of one position, the form that [`corners_batch`] and
+    /// [`interpolate_batch`] must equal lane by lane (the march's before it was batched).
+    fn trilinear<R: Real>(voxels: &[f32], b: usize, u: [R; 3]) -> R {
+        let top = R::of_index(b - 1);
+        let mut i = [0usize; 3];
+        let mut f = [R::ZERO; 3];
+        for a in 0..3 {
+            // Plain comparisons, not `max`/`min` (whose NaN rules cost several instructions):
+            // positions are never NaN.
+            let x = if u[a] < R::ZERO {
+                R::ZERO
+            } else if u[a] > top {
+                top
+            } else {
+                u[a]
+            };
+            // x ≥ 0, so truncation is the floor; b − 2 keeps the +1 neighbour inside.
+            let fl = x.index().min(b - 2);
+            i[a] = fl;
+            f[a] = x - R::of_index(fl);
+        }
+        let (sy, sz) = (b, b * b);
+        let base = i[0] + sy * i[1] + sz * i[2];
+        // One bounds check for the 2×2×2 neighbourhood instead of eight.
+        let s = &voxels[base..base + sz + sy + 2];
+        let v = |k: usize| R::of32(s[k]);
+        let c00 = lerp(v(0), v(1), f[0]);
+        let c10 = lerp(v(sy), v(sy + 1), f[0]);
+        let c01 = lerp(v(sz), v(sz + 1), f[0]);
+        let c11 = lerp(v(sz + sy), v(sz + sy + 1), f[0]);
+        let c0 = lerp(c00, c10, f[1]);
+        let c1 = lerp(c01, c11, f[1]);
+        lerp(c0, c1, f[2])
+    }
 
     /// A file, its index, and a ready page table, store and device geometry for one cut.
     struct Scene {
@@ -2628,6 +2802,195 @@ mod tests {
         assert!(worst.iter().all(|&w| w < 4e-7), "relative errors {worst:?}");
         assert_eq!(exp_expm1_f32(0.0), (1.0, 0.0));
         assert_eq!(exp_expm1_f32(-100.0), (0.0, -1.0));
+    }
+
+    /// The batched forms that the march runs equal, bit for bit and lane by lane, the
+    /// one-sample forms they replaced: trilinear reads (clamped at the brick's faces, NaN from
+    /// any missing corner), central-difference gradients, `powf` and `exp`.
+    #[test]
+    fn batched_forms_equal_the_one_sample_forms() {
+        fn same<R: Real>(a: R, b: R) -> bool {
+            a.to64().to_bits() == b.to64().to_bits() || (a.is_nan() && b.is_nan())
+        }
+        fn check<R: Real + std::fmt::Debug>(
+            voxels: &[f32],
+            b: usize,
+            lc: LevelConst,
+            seed: u64,
+        ) -> usize {
+            let mut rng = seed;
+            let mut next = move || {
+                rng = rng
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                (rng >> 11) as f64 / (1u64 << 53) as f64
+            };
+            let mut nan = 0;
+            for _ in 0..200 {
+                // Past the faces too, where the reads clamp.
+                let mut u = [[R::ZERO; BATCH]; 3];
+                for x in u.iter_mut().flatten() {
+                    *x = R::of(-1.5 + next() * (b as f64 + 2.0));
+                }
+                let (c, f) = corners_batch(b, &u);
+                let v = interpolate_batch(voxels, b, &c, &f);
+                let g = gradients_batch(voxels, b, &u, lc);
+                for lane in 0..BATCH {
+                    let p = [u[0][lane], u[1][lane], u[2][lane]];
+                    let one = trilinear(voxels, b, p);
+                    assert!(
+                        same(v[lane], one),
+                        "{p:?}: {:?} vs {:?}",
+                        v[lane].to64(),
+                        one.to64()
+                    );
+                    nan += one.is_nan() as usize;
+                    for a in 0..3 {
+                        let (mut up, mut dn) = (p, p);
+                        up[a] = up[a] + R::ONE;
+                        dn[a] = dn[a] - R::ONE;
+                        let d = (trilinear(voxels, b, up) - trilinear(voxels, b, dn))
+                            * R::of(0.5 * lc.inv_scale[a]);
+                        assert!(same(g[a][lane], d), "{p:?} axis {a}");
+                    }
+                }
+            }
+            nan
+        }
+        let b = 12;
+        let mut voxels: Vec<f32> = (0..b * b * b)
+            .map(|i| ((i * 7919) % 1000) as f32 * 0.37 - 50.0)
+            .collect();
+        let lc = LevelConst {
+            inv_scale: [0.5, 0.25, 1.0],
+            delta: 0.5,
+        };
+        assert_eq!(check::<f32>(&voxels, b, lc, 1), 0);
+        assert_eq!(check::<f64>(&voxels, b, lc, 2), 0);
+        for i in (0..voxels.len()).step_by(97) {
+            voxels[i] = f32::NAN;
+        }
+        assert!(
+            check::<f32>(&voxels, b, lc, 3) > 0,
+            "some reads meet a missing voxel"
+        );
+        assert!(check::<f64>(&voxels, b, lc, 4) > 0);
+
+        // exp: both sides of the shortcut's bound and of the underflow cut, and a sweep.
+        let edge = -0.5 * std::f32::consts::LN_2;
+        let mut xs = vec![0.0f32, -0.0, -87.0, -87.5, -1e-30, -200.0, f32::MIN];
+        for x0 in [edge, -87.0] {
+            let mut x = x0;
+            for _ in 0..20 {
+                xs.extend([x, -x.abs()]);
+                x = f32::from_bits(x.to_bits() + 1);
+            }
+            let mut x = x0;
+            for _ in 0..20 {
+                xs.push(x);
+                x = f32::from_bits(x.to_bits() - 1);
+            }
+        }
+        xs.extend((0..20_000).map(|k| -(k as f32) * 0.0047));
+        for &x in &xs {
+            assert_eq!(
+                exp_f32_lanes(x).to_bits(),
+                exp_expm1_f32(x).0.to_bits(),
+                "{x}"
+            );
+        }
+        // powf: zero, denormals and the normal range, integer and other exponents.
+        let mut bases = vec![0.0f32, 1e-40, f32::MIN_POSITIVE, 1.0, 0.5];
+        bases.extend((1..4000).map(|k| k as f32 / 4000.0));
+        for e in [0.0f32, 1.0, 7.5, 32.0, 128.0] {
+            for chunk in bases.chunks(BATCH) {
+                let mut x = [1.0f32; BATCH];
+                x[..chunk.len()].copy_from_slice(chunk);
+                let got = <f32 as Real>::powf_batch(&x, e);
+                for lane in 0..BATCH {
+                    assert_eq!(
+                        got[lane].to_bits(),
+                        <f32 as Real>::powf(x[lane], e).to_bits(),
+                        "{}^{e}",
+                        x[lane]
+                    );
+                }
+            }
+        }
+    }
+
+    /// `light_batch` gives, lane by lane, the colour that one-sample Blinn-Phong shading gave
+    /// (`rgb·lit + spec`, or `rgb` itself where the gradient is too short or NaN), bit for bit.
+    #[test]
+    fn batched_lighting_equals_one_sample_shading() {
+        let dir = tempfile::tempdir().unwrap();
+        let sc = Scene::new(dir.path(), "l.volt", [20, 20, 20], 16, smooth);
+        let (pt, store) = sc.level(0, false);
+        let shading = Shading {
+            spacing: [1.0, 2.5, 0.5],
+            shininess: 7.5,
+            ..Shading::default()
+        };
+        let p = RenderParams {
+            shading: Some(shading),
+            ..params(8, 8, ramp_lut(), (0.0, 4.0))
+        };
+        let lut = Lut::new(&p);
+        let cache = MarchCache::default();
+        let ctx = Context::new(&p, lut, &pt, &sc.dg, &store, &cache);
+        let d = unit([0.3, -0.8, 0.52]);
+        let march = March::<f32>::new(&ctx, [10.0, 30.0, -5.0], d, 0.0, 10.0);
+        let thr = shading.min_gradient * 4.0;
+        let one = |g: [f32; 3], rgb: [f32; 3]| -> [f32; 3] {
+            // The march's shading before it was batched.
+            let gv = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt();
+            if gv.is_nan() || gv <= thr {
+                return rgb;
+            }
+            let sp = shading.spacing;
+            let gw = [g[0] / sp[0], g[1] / sp[1], g[2] / sp[2]];
+            let gwn = (gw[0] * gw[0] + gw[1] * gw[1] + gw[2] * gw[2]).sqrt();
+            let dot = g[0] * march.dir[0] + g[1] * march.dir[1] + g[2] * march.dir[2];
+            let cos = (dot.abs() / (gwn * march.dir_world)).min(1.0);
+            let lit = shading.ambient + shading.diffuse * cos;
+            let spec = shading.specular * <f32 as Real>::powf(cos, shading.shininess);
+            rgb.map(|c| c * lit + spec)
+        };
+        let mut grads = vec![
+            [0.0, 0.0, 0.0],
+            [thr * 0.5, 0.0, 0.0],
+            [f32::NAN, 1.0, 0.0],
+            // Perpendicular to the ray: cos = 0, the `powf` of zero.
+            [0.8, 0.3, 0.0],
+        ];
+        let dots = [march.dir[0], march.dir[1], march.dir[2]];
+        grads.push(dots.map(|c| c * 3.0));
+        for k in 0..400 {
+            let t = k as f32 * 0.731;
+            grads.push([
+                t.sin() * 2.0,
+                (1.3 * t).cos() * 0.01,
+                (0.7 * t).sin() * 40.0,
+            ]);
+        }
+        let rgb = [0.25f32, 0.0, 1.0];
+        let mut unshaded = 0;
+        for chunk in grads.chunks(BATCH) {
+            let mut g = [[0.0f32; BATCH]; 3];
+            for (lane, v) in chunk.iter().enumerate() {
+                for a in 0..3 {
+                    g[a][lane] = v[a];
+                }
+            }
+            let (lit, spec) = march.light_batch(&g, &shading);
+            for (lane, v) in chunk.iter().enumerate() {
+                let got = rgb.map(|c| c * lit[lane] + spec[lane]);
+                let want = one(*v, rgb);
+                assert_eq!(got.map(f32::to_bits), want.map(f32::to_bits), "{v:?}");
+                unshaded += (want == rgb) as usize;
+            }
+        }
+        assert!(unshaded >= 3, "the unshaded cases are there");
     }
 
     #[test]
