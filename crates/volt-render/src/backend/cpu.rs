@@ -1173,44 +1173,48 @@ fn exp_expm1_f32(x: f32) -> (f32, f32) {
     if x < -87.0 {
         return (0.0, -1.0);
     }
-    const LOG2E: f32 = std::f32::consts::LOG2_E;
-    // ln 2 split so that n·LN2_HI is exact for |n| < 2^15 (Cody–Waite).
-    const LN2_HI: f32 = 355.0 / 512.0;
-    const LN2_LO: f32 = -2.121_944_4e-4;
-    // Rounds x·log2e to nearest for x ≤ 0 (truncation toward zero of y − 0.5); n = 0, the
-    // common case of one sample's depth, skips the reduction (the result is the same).
+    // n = 0, the common case of one sample's depth, skips the reduction (the result is the
+    // same).
     if x > -0.5 * std::f32::consts::LN_2 {
         let p = expm1_poly(x);
         return (p + 1.0, p);
     }
-    let n = (x * LOG2E - 0.5) as i32;
+    let (scale, p) = exp_reduced(x, exp_exponent(x));
+    (scale * p + scale, scale * p + (scale - 1.0))
+}
+
+/// ln 2 split so that `n·LN2_HI` is exact for |n| < 2^15 (Cody–Waite).
+const LN2_HI: f32 = 355.0 / 512.0;
+const LN2_LO: f32 = -2.121_944_4e-4;
+
+/// The `n` of `x = n·ln2 + r` for `−87 ≤ x ≤ 0`: x·log2e rounded to nearest (truncation toward
+/// zero of y − 0.5), and 0 above −ln2/2, where `exp_expm1_f32` takes its shortcut.
+#[inline(always)]
+fn exp_exponent(x: f32) -> i32 {
+    if x > -0.5 * std::f32::consts::LN_2 {
+        0
+    } else {
+        (x * std::f32::consts::LOG2_E - 0.5) as i32
+    }
+}
+
+/// `(2^n, expm1(r))` for `r = x − n·ln2`.
+#[inline(always)]
+fn exp_reduced(x: f32, n: i32) -> (f32, f32) {
     let nf = n as f32;
     let r = (x - nf * LN2_HI) - nf * LN2_LO;
-    let p = expm1_poly(r);
     // 2^n by building the exponent: n ≥ −126 here, so it is a normal number.
-    let scale = f32::from_bits(((n + 127) as u32) << 23);
-    (scale * p + scale, scale * p + (scale - 1.0))
+    (f32::from_bits(((n + 127) as u32) << 23), expm1_poly(r))
 }
 
 /// `exp_expm1_f32(x).0` with its branches as selects (a loop over lanes of it vectorises):
 /// the same operations, so the same value, for every `x ≤ 0`.
 #[inline(always)]
 fn exp_f32_lanes(x: f32) -> f32 {
-    const LOG2E: f32 = std::f32::consts::LOG2_E;
-    const LN2_HI: f32 = 355.0 / 512.0;
-    const LN2_LO: f32 = -2.121_944_4e-4;
     let tiny = x < -87.0;
     let xs = if tiny { 0.0 } else { x };
-    // n = 0 where `exp_expm1_f32` takes its shortcut: r = x and 2^n = 1 then, exactly.
-    let n = if xs > -0.5 * std::f32::consts::LN_2 {
-        0
-    } else {
-        (xs * LOG2E - 0.5) as i32
-    };
-    let nf = n as f32;
-    let r = (xs - nf * LN2_HI) - nf * LN2_LO;
-    let p = expm1_poly(r);
-    let scale = f32::from_bits(((n + 127) as u32) << 23);
+    // Where `exp_expm1_f32` takes its shortcut n = 0: r = x and 2^n = 1, exactly.
+    let (scale, p) = exp_reduced(xs, exp_exponent(xs));
     if tiny {
         0.0
     } else {
@@ -1254,8 +1258,6 @@ fn log1p_neg_f32(a: f32) -> f32 {
 /// `m ∈ [√½, √2)`, `log m = 2·atanh(s)`, `s = (m − 1)/(m + 1)`, `|s| ≤ 0.172`.
 #[inline(always)]
 fn log_f32(u: f32) -> f32 {
-    const LN2_HI: f32 = 355.0 / 512.0;
-    const LN2_LO: f32 = -2.121_944_4e-4;
     let bits = u.to_bits();
     let mut e = ((bits >> 23) as i32) - 127;
     let mut m = f32::from_bits((bits & 0x007f_ffff) | 0x3f80_0000);
@@ -1637,18 +1639,21 @@ impl<'c, 'a, R: Real> March<'c, 'a, R> {
                 // nothing whatever their colour), for both paths below: six batched
                 // interpolations for the gradients (what one-sample trilinear reads give,
                 // vectorised; one sample at a time they cost seven times the sample's own).
+                // A lane's interpolated opacity (`α_Δ`, or the LUT's own without a table).
+                let alpha_at = |j: usize| {
+                    let i0 = i0s[j] as usize;
+                    let i1 = (i0 + 1).min(last);
+                    let (a0, a1) = match opacity {
+                        Some(op) => (op.entries[i0].0[3], op.entries[i1].0[3]),
+                        None => (table[i0][3], table[i1][3]),
+                    };
+                    lerp(R::of32(a0), R::of32(a1), fs[j])
+                };
                 let light = match &shading {
                     Some(s) => {
                         let mut any = false;
-                        for j in 0..n {
-                            let i0 = i0s[j] as usize;
-                            let i1 = (i0 + 1).min(last);
-                            let a = match opacity {
-                                Some(op) => (op.entries[i0].0[3], op.entries[i1].0[3]),
-                                None => (table[i0][3], table[i1][3]),
-                            };
-                            let a = lerp(R::of32(a.0), R::of32(a.1), fs[j]);
-                            any |= (a > R::ZERO) & !val[j].is_nan();
+                        for (j, v) in val.iter().enumerate().take(n) {
+                            any |= (alpha_at(j) > R::ZERO) & !v.is_nan();
                         }
                         #[allow(clippy::manual_map)]
                         match any {
@@ -1725,17 +1730,8 @@ impl<'c, 'a, R: Real> March<'c, 'a, R> {
                     }
                 }
                 let mut alpha = [R::ZERO; BATCH];
-                for j in 0..BATCH {
-                    let i0 = i0s[j] as usize;
-                    let i1 = (i0 + 1).min(last);
-                    alpha[j] = match opacity {
-                        Some(op) => lerp(
-                            R::of32(op.entries[i0].0[3]),
-                            R::of32(op.entries[i1].0[3]),
-                            fs[j],
-                        ),
-                        None => lerp(R::of32(table[i0][3]), R::of32(table[i1][3]), fs[j]),
-                    };
+                for (j, a) in alpha.iter_mut().enumerate() {
+                    *a = alpha_at(j);
                 }
                 if (0..n).all(|j| alpha[j] <= R::ZERO && !val[j].is_nan()) {
                     // A batch that adds nothing (common in the soft shells of features):
