@@ -415,7 +415,8 @@ fn vti_written_by_vtk_round_trips() {
 
 /// TIFF stacks written by tifffile (crates/volt-brick/testdata/tiff/make.py): "count"
 /// (7·i mod 65536, u16) over 40×30×24 in several bricks and levels, LZW with a predictor and
-/// uncompressed; a folder of slices; an OME-TIFF time step.
+/// uncompressed; a folder of slices; OME-TIFF time steps and channels, in one file and in
+/// several.
 #[test]
 fn tiff_stacks_and_folders_round_trip() {
     let count = |n: usize, add: u16| -> Vec<u8> {
@@ -439,6 +440,19 @@ fn tiff_stacks_and_folders_round_trip() {
         &["--channel", "1"],
         "8",
         &count(7 * 5 * 4, 0),
+    );
+    // multi-file OME-TIFF: a file per time step, and a file per channel with a companion file
+    round_trip(
+        &fixtures.join("ome-multi/t0.ome.tif"),
+        &["--time", "1"],
+        "8",
+        &count(7 * 5 * 4, 1000),
+    );
+    round_trip(
+        &fixtures.join("ome-companion/set.companion.ome"),
+        &["--channel", "1"],
+        "8",
+        &count(7 * 5 * 4, 1000),
     );
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("v.volt");

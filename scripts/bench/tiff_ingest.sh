@@ -9,8 +9,10 @@
 # --raw`, NaN land), writes it with tifffile (`pip install tifffile imagecodecs numpy`) as a
 # multi-page TIFF four ways: uncompressed in one block (read in place, mappable),
 # uncompressed in 256×256 tiles (positioned reads of parts of tiles), Deflate with the
-# floating-point predictor in strips of 16 rows, and a folder of 80 single-page LZW
-# files (the horizontal predictor needs integers: the volume as u16, scaled); warms the page
+# floating-point predictor in strips of 16 rows, a folder of 80 single-page LZW
+# files (the horizontal predictor needs integers: the volume as u16, scaled), and a multi-file
+# OME-TIFF of 80 uncompressed single-plane files (`ome/z00.ome.tif`…), each with the whole
+# OME-XML and one TiffData per plane naming its file, as Bio-Formats writes them; warms the page
 # cache, then times `ingest --codec none --memory MEMORY` of each, three times, keeping the
 # median; peak RSS from GNU time.
 set -euo pipefail
@@ -47,6 +49,17 @@ if not os.path.exists(f"{work}/lzw/z79.tif"):
     os.makedirs(f"{work}/lzw", exist_ok=True)
     for k in range(80):
         tifffile.imwrite(f"{work}/lzw/z{k}.tif", u[k], compression="lzw", predictor=2, **mb)
+if not os.path.exists(f"{work}/ome/z79.ome.tif"):
+    os.makedirs(f"{work}/ome", exist_ok=True)
+    ns = 'xmlns="http://www.openmicroscopy.org/Schemas/OME/2016-06"'
+    uuid = lambda k: f"00000000-0000-4000-8000-{k:012x}"
+    td = "".join(f'<TiffData FirstZ="{k}" IFD="0" PlaneCount="1"><UUID FileName="z{k:02d}.ome.tif">'
+                 f'urn:uuid:{uuid(k)}</UUID></TiffData>' for k in range(80))
+    for k in range(80):
+        xml = (f'<?xml version="1.0" encoding="UTF-8"?><OME {ns} UUID="urn:uuid:{uuid(k)}">'
+               f'<Image ID="Image:0"><Pixels ID="Pixels:0" DimensionOrder="XYZCT" Type="float" '
+               f'SizeX="1801" SizeY="1197" SizeZ="80" SizeC="1" SizeT="1">{td}</Pixels></Image></OME>')
+        tifffile.imwrite(f"{work}/ome/z{k:02d}.ome.tif", v[k], metadata=None, description=xml, **mb)
 print("tifffile", tifffile.__version__)
 PY
 
@@ -54,13 +67,15 @@ PY
 . "$here/scripts/bench/timing.sh"
 echo "load average before: $(cut -d' ' -f1-3 /proc/loadavg); $(nproc) cores; $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2)"
 printf '%-22s %10s %8s %7s %10s\n' input size_MiB seconds cpu_s peak_rss
-for input in "$raw" "$work/plain.tif" "$work/tiled.tif" "$work/deflate.tif" "$raw16" "$work/lzw"; do
+for input in "$raw" "$work/plain.tif" "$work/tiled.tif" "$work/deflate.tif" "$raw16" "$work/lzw" \
+  "$work/ome/z00.ome.tif"; do
   args=(--codec none --memory "$memory" --progress never)
   case $input in
     *_f32.raw) args+=(--dims $dims --dtype f32) ;;
     *_u16.raw) args+=(--dims $dims --dtype u16) ;;
   esac
   if [ -d "$input" ]; then files=("$input"/*.tif); else files=("$input"); fi
+  case $input in */ome/*) files=("$work"/ome/*.tif) ;; esac
   cat "${files[@]}" >/dev/null
   r=$(median3 "$work/out.volt" "$bin" ingest "$input" -o "$work/out.volt" "${args[@]}")
   read -r t cpu m <<<"$r"

@@ -62,6 +62,7 @@ pub mod netcdf;
 pub mod netcdf;
 mod netcdf_detect;
 mod nrrd;
+mod ome;
 mod pvti;
 mod raw;
 mod stream;
@@ -482,6 +483,8 @@ fn detect(path: &Path) -> Format {
         Some("vtk") => return Format::Vtk,
         Some("vti" | "pvti") => return Format::Vti,
         Some(e) if tiff::has_extension(e) => return Format::Tiff,
+        // an OME companion file (`x.companion.ome`): the metadata of a multi-file OME-TIFF
+        Some("ome") => return Format::Tiff,
         _ => {}
     }
     if netcdf::is_netcdf(path) {

@@ -15,9 +15,13 @@
 //!   `channels` (pick one with `--channel`), `spacing` (z) with `XResolution`/
 //!   `YResolution` (pixels per unit, x and y). Stacks over 4 GiB, which ImageJ writes with
 //!   only the first page's IFD and the data of all `images` one after another, are read so.
-//! * OME-TIFF (OME-XML description): the first `Pixels` element's `SizeZ`, `SizeC` (`--channel`),
-//!   `SizeT` (`--time`), `DimensionOrder` and `PhysicalSizeX/Y/Z`; the planes in this file's
-//!   IFDs from the first.
+//! * OME-TIFF (OME-XML description, ome.rs): the first `Pixels` element's `SizeZ`, `SizeC`
+//!   (`--channel`), `SizeT` (`--time`), `DimensionOrder` and `PhysicalSizeX/Y/Z`; the planes in
+//!   this file's IFDs from the first, or where its `TiffData` elements say: in this file and in
+//!   the files they name (a multi-file OME-TIFF, opened by any of its files), with the XML in
+//!   this file or in the companion file its `BinaryOnly` names (`x.companion.ome`, which can
+//!   be opened itself). Only the planes read must be mapped; a plane mapped twice, a map past
+//!   the sizes or a file's IFDs, and a file named by UUID alone are errors.
 //! * Plain TIFF: no spacing (its resolution tags are print resolution, usually 72 dpi); pages
 //!   flagged as reduced-resolution copies or masks (`NewSubfileType`) are skipped.
 //!
@@ -37,7 +41,8 @@ use rayon::prelude::*;
 
 use super::raw::read_error;
 use super::{
-    check_box, layout, to_native, DType, Endian, InputError, Overrides, VolumeDesc, VolumeSource,
+    check_box, layout, ome, to_native, DType, Endian, InputError, Overrides, VolumeDesc,
+    VolumeSource,
 };
 
 /// Pages a volume may have (a z layer each), over all files of a series.
@@ -179,6 +184,8 @@ struct Meta {
     strides: [u64; 3],
     spacing: Option<[f64; 3]>,
     notes: Vec<String>,
+    /// OME-XML's plane map and companion file, for OME-TIFF.
+    ome: Option<ome::Ome>,
 }
 
 /// Reads one file's header and IFD chain.
@@ -827,46 +834,6 @@ fn imagej_value<'a>(d: &'a str, key: &str) -> Option<&'a str> {
         .map(|(_, v)| v.trim())
 }
 
-/// An XML element's attribute (`name="value"` or with single quotes).
-fn xml_attr<'a>(elem: &'a str, name: &str) -> Option<&'a str> {
-    let mut rest = elem;
-    while let Some(i) = rest.find(name) {
-        let before = rest[..i].chars().next_back();
-        let after = &rest[i + name.len()..];
-        let after = after.trim_start();
-        if before.is_some_and(char::is_whitespace) {
-            if let Some(v) = after.strip_prefix('=') {
-                let v = v.trim_start();
-                if let Some(q) = v.chars().next().filter(|c| *c == '"' || *c == '\'') {
-                    let v = &v[1..];
-                    return v.find(q).map(|e| &v[..e]);
-                }
-            }
-        }
-        rest = &rest[i + name.len()..];
-    }
-    None
-}
-
-/// The first `<Pixels …>` start tag of an OME-XML document (any namespace prefix).
-fn ome_pixels(d: &str) -> Option<&str> {
-    // One pass over the start tags: a name ends at the next `<` at the latest, so every byte
-    // is looked at about once (a search for "Pixels" that looked back for its `<` was
-    // quadratic on a description of many "Pixels", one for the name's end alone on many `<`).
-    for (o, _) in d.match_indices('<') {
-        let rest = &d[o + 1..];
-        let end = rest
-            .find(|c: char| c.is_whitespace() || matches!(c, '>' | '/' | '<'))
-            .unwrap_or(rest.len());
-        let name = &rest[..end];
-        if name == "Pixels" || name.ends_with(":Pixels") {
-            let close = rest.find('>').unwrap_or(rest.len());
-            return Some(&rest[end - 6..close]);
-        }
-    }
-    None
-}
-
 fn positive(v: Option<&str>) -> Option<f64> {
     v.and_then(|s| s.trim().parse::<f64>().ok())
         .filter(|v| v.is_finite() && *v > 0.0)
@@ -917,68 +884,36 @@ fn meta(description: Option<&str>, resolution: [Option<f64>; 2]) -> Result<Meta,
                 );
             }
         }
-    } else if d.trim_start().starts_with('<') && d.contains("OME") {
-        let Some(p) = ome_pixels(d) else {
-            return Ok(m);
-        };
-        m.kind = Some("OME-TIFF");
-        let size = |k: &str| -> Result<u64, String> {
-            Ok(count(xml_attr(p, k))
-                .map_err(|e| format!("OME {k}={e}"))?
-                .unwrap_or(1))
-        };
-        let (z, c, t) = (size("SizeZ")?, size("SizeC")?, size("SizeT")?);
-        let order = xml_attr(p, "DimensionOrder").unwrap_or("XYZCT");
-        let rest = order
-            .strip_prefix("XY")
-            .filter(|r| r.len() == 3 && ['Z', 'C', 'T'].iter().all(|a| r.contains(*a)));
-        let Some(rest) = rest else {
-            return Err(format!(
-                "OME DimensionOrder {order:?} is not XY followed by Z, C and T"
-            ));
-        };
-        let mut stride = 1u64;
-        let sizes = [z, c, t];
-        m.sizes = sizes;
-        for a in rest.chars() {
-            let k = match a {
-                'Z' => 0,
-                'C' => 1,
-                _ => 2,
-            };
-            m.strides[k] = stride;
-            stride = stride.saturating_mul(sizes[k]);
-        }
-        m.images = Some(stride);
-        let ps =
-            ["PhysicalSizeX", "PhysicalSizeY", "PhysicalSizeZ"].map(|k| positive(xml_attr(p, k)));
-        if ps.iter().any(Option::is_some) {
-            m.spacing = Some(ps.map(|v| v.unwrap_or(1.0)));
-            for (k, v) in ps.iter().enumerate() {
-                if v.is_none() {
-                    m.notes.push(format!(
-                        "the OME-XML gives no PhysicalSize{}: taken as 1; pass --spacing",
-                        ["X", "Y", "Z"][k]
-                    ));
-                }
-            }
-        }
-        let units: Vec<&str> = [
-            "PhysicalSizeXUnit",
-            "PhysicalSizeYUnit",
-            "PhysicalSizeZUnit",
-        ]
-        .iter()
-        .map(|k| xml_attr(p, k).unwrap_or("µm"))
-        .collect();
-        if m.spacing.is_some() && units.iter().any(|u| *u != units[0]) {
-            m.notes.push(format!(
-                "the OME-XML gives the voxel size in different units per axis ({}): the numbers are used as they are",
-                units.join(", ")
-            ));
+    } else if ome::is_ome(d) {
+        match ome::parse(d) {
+            Ok(o) => return Ok(ome_meta(o)),
+            // Metadata, not data (as for a description that cannot be read): a note, and the
+            // pages read as a plain stack.
+            Err(ome::OmeError::Syntax(e)) => m.notes.push(format!("{e}: OME metadata not used")),
+            Err(ome::OmeError::Invalid(e)) => return Err(e),
         }
     }
     Ok(m)
+}
+
+/// What OME-XML says, as a description's [`Meta`]; plain (no kind) without a `Pixels` element
+/// unless the metadata is in a companion file (`BinaryOnly`).
+fn ome_meta(o: ome::Ome) -> Meta {
+    if !o.has_pixels && o.binary_only.is_none() {
+        return Meta {
+            notes: o.notes,
+            ..Meta::default()
+        };
+    }
+    Meta {
+        kind: Some("OME-TIFF"),
+        images: Some(o.planes()),
+        sizes: o.sizes,
+        strides: o.strides,
+        spacing: o.spacing,
+        notes: o.notes.clone(),
+        ome: Some(o),
+    }
 }
 
 /// Opens a TIFF file (every page a z layer) or, for a folder, its `.tif`/`.tiff` files in
@@ -989,6 +924,10 @@ pub(crate) fn open(path: &Path, ov: &Overrides) -> Result<Box<dyn VolumeSource>,
         message,
     };
     let folder = path.is_dir();
+    if !folder && is_companion(path) {
+        super::refuse_data_flags(path, ov, "OME companion file: its XML describes the data")?;
+        return open_companion(path, ov);
+    }
     if folder && (ov.record.is_some() || ov.channel.is_some()) {
         return Err(refuse(
             "--time and --channel do not apply to a folder of slices".into(),
@@ -1045,6 +984,8 @@ pub(crate) fn open(path: &Path, ov: &Overrides) -> Result<Box<dyn VolumeSource>,
     }
     super::refuse_data_flags(path, ov, "TIFF input: its tags describe the data")?;
     let mut files = Vec::with_capacity(names.len());
+    // the files an OME-XML names besides the one given, after it
+    let mut named = Vec::new();
     let mut pages = Vec::new();
     let mut notes = Vec::new();
     let mut first_meta = None;
@@ -1084,13 +1025,19 @@ pub(crate) fn open(path: &Path, ov: &Overrides) -> Result<Box<dyn VolumeSource>,
                  another; ingest such a file on its own"
             ),
         };
-        let selected = if folder {
-            if m.sizes[1] > 1 || m.sizes[2] > 1 {
+        let (m, selected) = if folder {
+            if m.sizes[1] > 1
+                || m.sizes[2] > 1
+                || m.ome.as_ref().is_some_and(|o| o.binary_only.is_some())
+            {
                 return Err(series_of("channels or time steps"));
             }
-            scanned.pages
+            (m, scanned.pages)
         } else {
-            select(path, scanned.pages, &m, ov.record, ov.channel)?
+            let ifds = scanned.pages.len() as u64 + scanned.skipped;
+            let (m, planes) = planes_of_file(&info, scanned.pages, ifds, m, &mut named)?;
+            let selected = select(path, planes, &m, ov.record, ov.channel)?;
+            (m, selected)
         };
         if i == 0 {
             if expanded {
@@ -1106,6 +1053,7 @@ pub(crate) fn open(path: &Path, ov: &Overrides) -> Result<Box<dyn VolumeSource>,
         pages.extend(selected);
         files.push(info);
     }
+    files.append(&mut named);
     if skipped > 0 {
         notes.push(format!(
             "{skipped} reduced-resolution or mask page{} skipped",
@@ -1118,12 +1066,35 @@ pub(crate) fn open(path: &Path, ov: &Overrides) -> Result<Box<dyn VolumeSource>,
             if ignored == 1 { "y" } else { "ies" }
         ));
     }
-    // Checked above: at least one page per file.
+    assemble(
+        path,
+        ov,
+        files,
+        pages,
+        notes,
+        first_meta.unwrap_or_default(),
+    )
+}
+
+/// The volume of `pages` (z layers, in order) of `files`, as `meta` describes it.
+fn assemble(
+    path: &Path,
+    ov: &Overrides,
+    files: Vec<TiffFile>,
+    pages: Vec<Page>,
+    notes: Vec<String>,
+    meta: Meta,
+) -> Result<Box<dyn VolumeSource>, InputError> {
+    let refuse = |message: String| InputError::Invalid {
+        path: path.to_path_buf(),
+        message,
+    };
+    // At least one page: every file has one, and a selection has one per z (at least 1).
     let p0 = pages[0].clone();
     for p in &pages {
         if (p.width, p.height, p.dtype) != (p0.width, p0.height, p0.dtype) {
             let name = |p: &Page| {
-                if folder {
+                if files.len() > 1 {
                     format!("{} page {}", files[p.file].path.display(), p.number)
                 } else {
                     format!("page {}", p.number)
@@ -1144,7 +1115,6 @@ pub(crate) fn open(path: &Path, ov: &Overrides) -> Result<Box<dyn VolumeSource>,
     }
     let dims = [p0.width, p0.height, pages.len() as u64];
     layout::data_bytes(path, dims, p0.dtype)?;
-    let meta = first_meta.unwrap_or_default();
     let desc = VolumeDesc {
         dims,
         dtype: p0.dtype,
@@ -1173,6 +1143,329 @@ pub(crate) fn open(path: &Path, ov: &Overrides) -> Result<Box<dyn VolumeSource>,
     };
     src.in_place = src.contiguous()?;
     Ok(Box::new(src))
+}
+
+/// Whether `path` is an OME companion file (`x.companion.ome`): OME-XML alone, naming the
+/// TIFF files that hold the planes.
+fn is_companion(path: &Path) -> bool {
+    path.extension()
+        .and_then(|e| e.to_str())
+        .is_some_and(|e| e.eq_ignore_ascii_case("ome"))
+}
+
+/// Reads an OME companion file's XML.
+fn read_companion(path: &Path) -> Result<String, InputError> {
+    let io = |source| InputError::Io {
+        path: path.to_path_buf(),
+        action: "cannot read",
+        source,
+    };
+    let f = open_path(path)?;
+    let size = f.metadata().map_err(io)?.len();
+    if size > MAX_DESCRIPTION {
+        return Err(InputError::Invalid {
+            path: path.to_path_buf(),
+            message: format!(
+                "an OME companion file of {size} bytes: more than the {} MiB read",
+                MAX_DESCRIPTION >> 20
+            ),
+        });
+    }
+    let mut bytes = Vec::with_capacity(size as usize);
+    f.take(MAX_DESCRIPTION)
+        .read_to_end(&mut bytes)
+        .map_err(io)?;
+    String::from_utf8(bytes).map_err(|e| InputError::Invalid {
+        path: path.to_path_buf(),
+        message: format!(
+            "is not UTF-8 text (byte {}): not OME-XML",
+            e.utf8_error().valid_up_to()
+        ),
+    })
+}
+
+/// A companion file's OME-XML, which must say where its planes are.
+fn companion_meta(path: &Path) -> Result<Meta, InputError> {
+    let bad = |message: String| InputError::Invalid {
+        path: path.to_path_buf(),
+        message,
+    };
+    let o = match ome::parse(&read_companion(path)?) {
+        Ok(o) => o,
+        Err(ome::OmeError::Syntax(e) | ome::OmeError::Invalid(e)) => return Err(bad(e)),
+    };
+    if !o.has_pixels {
+        return Err(bad(
+            "its OME-XML has no Pixels element: no image to read".into()
+        ));
+    }
+    if o.tiff_data.is_empty() {
+        return Err(bad(
+            "its OME-XML has no TiffData elements: it does not say which files hold the planes"
+                .into(),
+        ));
+    }
+    Ok(ome_meta(o))
+}
+
+/// Opens a multi-file OME-TIFF by its companion file (`x.companion.ome`).
+fn open_companion(path: &Path, ov: &Overrides) -> Result<Box<dyn VolumeSource>, InputError> {
+    let m = companion_meta(path)?;
+    let mut files = Vec::new();
+    let o = m.ome.as_ref().expect("companion_meta gives OME metadata");
+    let planes = ome_planes(path, None, o, &mut files)?;
+    let pages = select(path, planes, &m, ov.record, ov.channel)?;
+    let notes = m.notes.clone();
+    assemble(path, ov, files, pages, notes, m)
+}
+
+/// The pages of a single TIFF file (`info`, file 0 of its volume, with `ifds` IFDs) as planes
+/// (plane number → page): in IFD order, or where its OME-XML's TiffData say, in this file and
+/// in the files they name (scanned here and added to `named`, files 1, 2, …); and the
+/// metadata, which is a companion file's where the file's OME-XML says so (`BinaryOnly`).
+fn planes_of_file(
+    info: &TiffFile,
+    pages: Vec<Page>,
+    ifds: u64,
+    mut m: Meta,
+    named: &mut Vec<TiffFile>,
+) -> Result<(Meta, Planes), InputError> {
+    let Some(own) = m.ome.as_ref() else {
+        return Ok((m, Planes::in_order(pages)));
+    };
+    let own_uuid = own.uuid.clone();
+    let mut xml = info.path.clone();
+    if let Some(name) = own.binary_only.clone() {
+        let rel = ome::relative_name(&name).map_err(|e| InputError::Invalid {
+            path: info.path.clone(),
+            message: format!("its OME-XML's BinaryOnly MetadataFile: {e}"),
+        })?;
+        xml = info.path.parent().unwrap_or(Path::new("")).join(rel);
+        let mut c = companion_meta(&xml)?;
+        c.notes.push(format!("OME metadata from {}", xml.display()));
+        m = c;
+    }
+    let o = m.ome.as_ref().expect("OME metadata");
+    if o.tiff_data.is_empty() {
+        return Ok((m, Planes::in_order(pages)));
+    }
+    let this = This {
+        info,
+        uuid: own_uuid,
+        pages,
+        ifds,
+    };
+    let planes = ome_planes(&xml, Some(this), o, named)?;
+    Ok((m, planes))
+}
+
+/// A file's or a plane map's planes by number (see [`select`]): those the map gives, of the
+/// `count` the sizes make; without a map, every page in IFD order.
+struct Planes {
+    count: u64,
+    by_number: std::collections::HashMap<u64, Page>,
+}
+
+impl Planes {
+    fn in_order(pages: Vec<Page>) -> Planes {
+        Planes {
+            count: pages.len() as u64,
+            by_number: (0..).zip(pages).collect(),
+        }
+    }
+}
+
+/// The TIFF file whose description holds the OME-XML (or names its companion file).
+struct This<'a> {
+    info: &'a TiffFile,
+    uuid: Option<String>,
+    pages: Vec<Page>,
+    ifds: u64,
+}
+
+/// A file the plane map reads: its pages by IFD number (`None`: a skipped page).
+struct Mapped {
+    /// As named, for messages.
+    path: PathBuf,
+    by_ifd: Vec<Option<Page>>,
+}
+
+fn by_ifd(pages: Vec<Page>, ifds: u64) -> Vec<Option<Page>> {
+    let mut out = vec![None; ifds as usize];
+    for p in pages {
+        let n = p.number as usize;
+        out[n] = Some(p);
+    }
+    out
+}
+
+/// The plane map of OME-XML (held in `xml`): plane number → page, from `this` file (file 0)
+/// and from the files the TiffData name, which are scanned and appended to `files` (numbered
+/// after `this`). Every TiffData is checked against the sizes and the files' IFDs; a plane
+/// given twice is an error; one given by none stays `None` (an error if it is read).
+fn ome_planes(
+    xml: &Path,
+    this: Option<This<'_>>,
+    o: &ome::Ome,
+    files: &mut Vec<TiffFile>,
+) -> Result<Planes, InputError> {
+    let bad = |message: String| InputError::Invalid {
+        path: xml.to_path_buf(),
+        message,
+    };
+    let n = o.planes();
+    if n > MAX_PAGES as u64 {
+        return Err(bad(format!(
+            "its OME-XML counts {n} planes: more than the {MAX_PAGES} this reader takes"
+        )));
+    }
+    // (a map, not a vector of `n`: the sizes come from the XML, the pages from the files)
+    let mut slots = Planes {
+        count: n,
+        by_number: std::collections::HashMap::new(),
+    };
+    let dir = xml.parent().unwrap_or(Path::new(""));
+    let base = usize::from(this.is_some());
+    let canonical = |p: &Path| {
+        std::fs::canonicalize(p).map_err(|source| InputError::Io {
+            path: p.to_path_buf(),
+            action: "cannot open (a file its OME-XML names)",
+            source,
+        })
+    };
+    let mut mapped = Vec::new();
+    let mut by_name = std::collections::HashMap::new();
+    let mut by_path = std::collections::HashMap::new();
+    let mut own_uuid = None;
+    let mut scanned_pages = 0usize;
+    if let Some(t) = this {
+        own_uuid = t.uuid;
+        scanned_pages = t.pages.len();
+        by_path.insert(canonical(&t.info.path)?, 0);
+        mapped.push(Mapped {
+            path: t.info.path.clone(),
+            by_ifd: by_ifd(t.pages, t.ifds),
+        });
+    }
+    for td in &o.tiff_data {
+        let at = |m: String| bad(format!("its OME-XML's TiffData at line {}: {m}", td.line));
+        let k = match (&td.file, &td.uuid) {
+            // (Bio-Formats writes a TiffData per plane, each naming its file: looked up once)
+            (Some(name), _) if by_name.contains_key(name.as_str()) => by_name[name.as_str()],
+            (Some(name), _) => {
+                let p = dir.join(ome::relative_name(name).map_err(at)?);
+                let c = canonical(&p)?;
+                let k = match by_path.get(&c) {
+                    Some(&k) => k,
+                    None => {
+                        let size = std::fs::metadata(&p)
+                            .map_err(|source| InputError::Io {
+                                path: p.clone(),
+                                action: "cannot open (a file its OME-XML names)",
+                                source,
+                            })?
+                            .len();
+                        let mut info = TiffFile {
+                            path: p.clone(),
+                            size,
+                            little: true,
+                            big: false,
+                        };
+                        let index = base + files.len();
+                        let shown = p;
+                        let budget = MAX_PAGES.saturating_sub(scanned_pages);
+                        let s = scan_file(&mut info, index, budget)?;
+                        scanned_pages += s.pages.len();
+                        let ifds = s.pages.len() as u64 + s.skipped;
+                        files.push(info);
+                        by_path.insert(c, mapped.len());
+                        mapped.push(Mapped {
+                            path: shown,
+                            by_ifd: by_ifd(s.pages, ifds),
+                        });
+                        mapped.len() - 1
+                    }
+                };
+                by_name.insert(name.as_str(), k);
+                k
+            }
+            (None, u) if base == 1 && (u.is_none() || *u == own_uuid) => 0,
+            (None, Some(u)) => {
+                return Err(at(format!(
+                    "names its file by UUID {u} alone: volt finds the files of a dataset by \
+                     the UUID's FileName"
+                )))
+            }
+            (None, None) => {
+                return Err(at(
+                    "names no file, and a companion file holds no planes itself".into(),
+                ))
+            }
+        };
+        let f = &mapped[k];
+        let name = || f.path.display().to_string();
+        let ifds = f.by_ifd.len() as u64;
+        let ifd = td.ifd.unwrap_or(0);
+        let count = td.count.unwrap_or(if td.ifd.is_some() {
+            1
+        } else {
+            ifds.saturating_sub(ifd)
+        });
+        let mut start = 0u64;
+        for a in 0..3 {
+            if td.first[a] >= o.sizes[a] {
+                return Err(at(format!(
+                    "First{} = {} but the image has {} {}",
+                    ["Z", "C", "T"][a],
+                    td.first[a],
+                    o.sizes[a],
+                    ["z planes", "channels", "time steps"][a]
+                )));
+            }
+            start += td.first[a] * o.strides[a];
+        }
+        if count > n - start {
+            return Err(at(format!(
+                "{count} planes from plane {start} on, past the image's {n} planes"
+            )));
+        }
+        if ifd.checked_add(count).is_none_or(|e| e > ifds) {
+            return Err(at(format!(
+                "IFDs {ifd}..{} of {}, which has {ifds}",
+                ifd.saturating_add(count),
+                name()
+            )));
+        }
+        for i in 0..count {
+            let Some(page) = f.by_ifd[(ifd + i) as usize].clone() else {
+                return Err(at(format!(
+                    "IFD {} of {} is a reduced-resolution or mask page, not a plane",
+                    ifd + i,
+                    name()
+                )));
+            };
+            if slots.by_number.insert(start + i, page).is_some() {
+                return Err(at(format!(
+                    "plane {} ({}) is given by an earlier TiffData too",
+                    start + i,
+                    plane_name(o, start + i)
+                )));
+            }
+        }
+    }
+    Ok(slots)
+}
+
+/// Plane `p`'s z, channel and time step, for messages.
+fn plane_name(o: &ome::Ome, p: u64) -> String {
+    let [sz, sc, st] = o.strides;
+    let [nz, nc, nt] = o.sizes;
+    format!(
+        "z {}, channel {}, time step {}",
+        p / sz % nz,
+        p / sc % nc,
+        p / st % nt
+    )
 }
 
 /// Expands an ImageJ stack beyond 4 GiB (one IFD for `images` pages whose data follow each
@@ -1263,7 +1556,7 @@ fn pick(
 /// `--channel` pick one where the description counts several.
 fn select(
     path: &Path,
-    pages: Vec<Page>,
+    mut pages: Planes,
     m: &Meta,
     record: Option<u64>,
     channel: Option<u64>,
@@ -1276,24 +1569,26 @@ fn select(
         return match (record, channel) {
             (Some(_), _) => Err(bad(format!(
                 "--time: a plain TIFF has no time axis (its {} pages are z slices)",
-                pages.len()
+                pages.count
             ))),
             (_, Some(_)) => Err(bad(format!(
                 "--channel: a plain TIFF has no channel axis (its {} pages are z slices)",
-                pages.len()
+                pages.count
             ))),
-            (None, None) => Ok(pages),
+            (None, None) => Ok((0..pages.count)
+                .filter_map(|k| pages.by_number.remove(&k))
+                .collect()),
         };
     };
     let [z, c, t] = m.sizes;
     let planes = z.saturating_mul(c).saturating_mul(t);
-    if planes != pages.len() as u64 {
+    if planes != pages.count {
         return Err(bad(format!(
             "the {kind} description counts {planes} planes ({z} z × {c} channels × {t} time \
              steps) but the file has {} pages{}",
-            pages.len(),
-            if kind == "OME-TIFF" && planes > pages.len() as u64 {
-                " (planes in other files of a multi-file OME-TIFF are not read)"
+            pages.count,
+            if kind == "OME-TIFF" && planes > pages.count {
+                " (and no TiffData elements that say which other files hold the rest)"
             } else {
                 ""
             }
@@ -1314,9 +1609,19 @@ fn select(
     })
     .map_err(bad)?;
     let [sz, sc, st] = m.strides;
-    Ok((0..z)
-        .map(|k| pages[(k * sz + ch * sc + step * st) as usize].clone())
-        .collect())
+    (0..z)
+        .map(|k| {
+            pages
+                .by_number
+                .remove(&(k * sz + ch * sc + step * st))
+                .ok_or_else(|| {
+                    bad(format!(
+                        "no TiffData of its OME-XML says where plane z {k}, channel {ch}, time \
+                         step {step} is"
+                    ))
+                })
+        })
+        .collect()
 }
 
 /// A page's chunk offsets and byte counts.

@@ -490,22 +490,6 @@ fn tiff_folders_of_more_files_than_one_read_opens() {
 }
 
 #[test]
-fn ome_pixels_is_found_in_one_pass() {
-    let p = ome_pixels("<OME><Image><ome:Pixels SizeZ='3' DimensionOrder=\"XYZCT\"><Other/>");
-    assert_eq!(p, Some("Pixels SizeZ='3' DimensionOrder=\"XYZCT\""));
-    assert_eq!(xml_attr(p.unwrap(), "SizeZ"), Some("3"));
-    assert_eq!(ome_pixels("<OME><PixelsX a='1'/><Pixels>"), Some("Pixels"));
-    assert_eq!(ome_pixels("<OME>Pixels Pixels</OME>"), None);
-    // a description of 16 MiB of "Pixels" without a tag (the search that looked back for
-    // each one's `<` took minutes on it)
-    let d = format!("<OME{}", "Pixels".repeat((16 << 20) / 6));
-    assert_eq!(ome_pixels(&d), None);
-    // and of 16 MiB of `<` (a name that ran to the next space, `>` or `/` only, did too)
-    let d = format!("{}OME", "<".repeat(16 << 20));
-    assert_eq!(ome_pixels(&d), None);
-}
-
-#[test]
 fn natural_order_compares_numbers_by_value() {
     let mut v = vec![
         "s10.tif", "s2.tif", "s1.tif", "s02.tif", "a.tif", "s1b.tif", "s100.tif",
@@ -570,4 +554,189 @@ fn predictors_undo_what_writers_do() {
         .map(|c| f32::from_be_bytes(c.try_into().unwrap()))
         .collect();
     assert_eq!(got, vals);
+}
+
+fn with(record: Option<u64>, channel: Option<u64>) -> Overrides {
+    Overrides {
+        record,
+        channel,
+        ..Overrides::default()
+    }
+}
+
+#[test]
+fn tiff_multi_file_ome_reads_the_planes_where_tiff_data_says() {
+    // one file per time step, each with the whole XML: either file gives either step
+    for file in ["t0.ome.tif", "t1.ome.tif"] {
+        let p = fixture("ome-multi").join(file);
+        for (t, vals) in [(0, "count"), (1, "count+1000")] {
+            let mut src = open(&p, &with(Some(t), None)).unwrap();
+            let d = src.desc().clone();
+            assert_eq!((d.dims, d.format), ([7, 5, 4], "tiff (OME)"), "{file}");
+            assert_eq!(d.spacing, Some([0.5, 1.0, 2.0]), "{file}");
+            assert_eq!(d.source_size, 2 * 1706, "{file}: both files count");
+            assert_eq!(read_all(&mut *src), values(vals, 4), "{file} --time {t}");
+            // a box across rows and layers, as the pipeline reads them
+            let mut part = vec![0u8; 2 * 3 * 4 * 2];
+            src.read_box(1..3, 1..4, 2..6, &mut part).unwrap();
+            assert_eq!(
+                part,
+                sub(&values(vals, 4), d.dims, 2, 1..3, 1..4, 2..6),
+                "{file}"
+            );
+        }
+        let e = open(&p, &Overrides::default()).err().unwrap().to_string();
+        assert!(e.contains("2 time steps") && e.contains("--time"), "{e}");
+    }
+    // one file per channel, the XML in a companion file: by the companion, or by either TIFF
+    let dir = fixture("ome-companion");
+    for file in ["set.companion.ome", "c0.ome.tif", "c1.ome.tif"] {
+        for (c, vals) in [(0, "count"), (1, "count+1000")] {
+            let mut src = open(&dir.join(file), &with(None, Some(c))).unwrap();
+            assert_eq!(src.desc().dims, [7, 5, 4], "{file}");
+            assert_eq!(read_all(&mut *src), values(vals, 4), "{file} --channel {c}");
+        }
+    }
+    // pages stored in reverse: TiffData put z k at IFD 3 − k
+    let mut src = open(&fixture("ome-ifd-order.ome.tif"), &Overrides::default()).unwrap();
+    assert_eq!(read_all(&mut *src), values("count", 4));
+    // a folder of such files is not a z series
+    let e = open(&fixture("ome-multi"), &Overrides::default())
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("channels or time steps"), "{e}");
+}
+
+#[test]
+fn tiff_bad_ome_plane_maps_are_named() {
+    let dir = tempfile::tempdir().unwrap();
+    for f in ["c0.ome.tif", "c1.ome.tif"] {
+        std::fs::copy(fixture("ome-companion").join(f), dir.path().join(f)).unwrap();
+    }
+    let xml = |sizes: &str, td: &str| {
+        format!(
+            "<?xml version=\"1.0\"?><OME UUID=\"urn:uuid:s\"><Image><Pixels \
+             DimensionOrder=\"XYZCT\" SizeX=\"7\" SizeY=\"5\" {sizes}>{td}</Pixels></Image></OME>"
+        )
+    };
+    let c = |k: u32, first: &str, more: &str| {
+        format!(
+            "<TiffData {first} {more}><UUID FileName=\"c{k}.ome.tif\">urn:uuid:c{k}</UUID></TiffData>"
+        )
+    };
+    let both = format!("{}{}", c(0, "FirstC=\"0\"", ""), c(1, "FirstC=\"1\"", ""));
+    for (sizes, td, ov, says) in [
+        // the good map, as a control
+        (
+            "SizeZ=\"4\" SizeC=\"2\"",
+            both.clone(),
+            with(None, Some(1)),
+            "",
+        ),
+        // a file missing
+        (
+            "SizeZ=\"4\" SizeC=\"2\"",
+            format!("{}{}", c(0, "FirstC=\"0\"", ""), c(7, "FirstC=\"1\"", "")),
+            with(None, Some(1)),
+            "c7.ome.tif: cannot open (a file its OME-XML names)",
+        ),
+        // more planes than the sizes hold
+        (
+            "SizeZ=\"3\" SizeC=\"2\"",
+            both.clone(),
+            with(None, Some(0)),
+            "TiffData at line 1: 4 planes from plane 3 on, past the image's 6 planes",
+        ),
+        // more IFDs than the file has
+        (
+            "SizeZ=\"5\" SizeC=\"2\"",
+            format!(
+                "{}{}",
+                c(0, "FirstC=\"0\"", "IFD=\"0\" PlaneCount=\"5\""),
+                c(1, "FirstC=\"1\"", "")
+            ),
+            with(None, Some(0)),
+            "IFDs 0..5 of",
+        ),
+        (
+            "SizeZ=\"4\" SizeC=\"2\"",
+            format!("{}{}", c(0, "FirstC=\"0\"", ""), c(1, "FirstC=\"0\"", "")),
+            with(None, Some(0)),
+            "plane 0 (z 0, channel 0, time step 0) is given by an earlier TiffData too",
+        ),
+        (
+            "SizeZ=\"4\" SizeC=\"2\"",
+            c(0, "FirstC=\"2\"", ""),
+            with(None, Some(0)),
+            "FirstC = 2 but the image has 2 channels",
+        ),
+        // a channel no TiffData gives: named when it is read, the other one reads
+        (
+            "SizeZ=\"4\" SizeC=\"2\"",
+            c(0, "FirstC=\"0\"", ""),
+            with(None, Some(1)),
+            "no TiffData of its OME-XML says where plane z 0, channel 1, time step 0 is",
+        ),
+        (
+            "SizeZ=\"4\" SizeC=\"2\"",
+            c(0, "FirstC=\"0\"", ""),
+            with(None, Some(0)),
+            "",
+        ),
+        (
+            "SizeZ=\"4\"",
+            "<TiffData><UUID FileName=\"/tmp/c0.ome.tif\">u</UUID></TiffData>".into(),
+            Overrides::default(),
+            "is absolute",
+        ),
+        (
+            "SizeZ=\"4\"",
+            "<TiffData><UUID>urn:uuid:c0</UUID></TiffData>".into(),
+            Overrides::default(),
+            "names its file by UUID urn:uuid:c0 alone",
+        ),
+        (
+            "SizeZ=\"4\"",
+            "<TiffData/>".into(),
+            Overrides::default(),
+            "names no file",
+        ),
+        (
+            "SizeZ=\"4\"",
+            String::new(),
+            Overrides::default(),
+            "no TiffData elements",
+        ),
+        (
+            "SizeZ=\"4\"",
+            "<TiffData".into(),
+            Overrides::default(),
+            "cannot be parsed",
+        ),
+    ] {
+        let p = dir.path().join("set.companion.ome");
+        std::fs::write(&p, xml(sizes, &td)).unwrap();
+        let r = open(&p, &ov).map(|mut s| {
+            read_all(&mut *s);
+        });
+        match (r, says) {
+            (Ok(()), "") => {}
+            (Ok(()), _) => panic!("{sizes} {td}: opened"),
+            (Err(e), _) => {
+                let e = e.to_string();
+                assert!(!says.is_empty() && e.contains(says), "{sizes} {td}: {e}");
+            }
+        }
+    }
+    // a TIFF whose BinaryOnly names a companion that is not there
+    std::fs::remove_file(dir.path().join("set.companion.ome")).unwrap();
+    let e = open(&dir.path().join("c0.ome.tif"), &Overrides::default())
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        e.contains("set.companion.ome") && e.contains("cannot open"),
+        "{e}"
+    );
 }

@@ -9,7 +9,9 @@ index, x fastest), "temp" float32 = (x + 10·y + 100·z) / 4 with NaN at (3, 2, 
 the tests compute them the same way. A series folder holds 11 slices of
 "count" over z = 0..10 (7×5×11), one file each, named so that a plain string sort gets them
 wrong (slice_2 after slice_10). The stack files hold "count" over 40×30×24 (several bricks
-and levels for the end-to-end tests)."""
+and levels for the end-to-end tests). Multi-file OME-TIFFs (ome-multi/: a file per time step;
+ome-companion/: a file per channel and the XML in set.companion.ome) and one whose TiffData put
+the planes in reverse IFD order hold "count" (+ 1000 in the second step or channel)."""
 import os
 import struct
 
@@ -101,3 +103,53 @@ i = np.arange(40 * 30 * 24)
 stack = (7 * i % 65536).astype(np.uint16).reshape(24, 30, 40)
 tifffile.imwrite("stack-lzw.tif", stack, compression="lzw", predictor=2, rowsperstrip=7, **mb)
 tifffile.imwrite("stack-plain.tif", stack, **mb)
+
+# Multi-file OME-TIFF, as Bio-Formats and Micro-Manager write it: the planes of one image
+# spread over files, the OME-XML's TiffData elements saying which file and IFD holds which
+# plane (by the UUID element's FileName).
+ns = 'xmlns="http://www.openmicroscopy.org/Schemas/OME/2016-06"'
+
+
+def ome_xml(uuid, order, sizes, tiff_data, extra=""):
+    z, c, t = sizes
+    return (f'<?xml version="1.0" encoding="UTF-8"?>\n<OME {ns} UUID="urn:uuid:{uuid}">'
+            f'<Image ID="Image:0"><Pixels ID="Pixels:0" DimensionOrder="{order}" Type="uint16" '
+            f'SizeX="{nx}" SizeY="{ny}" SizeZ="{z}" SizeC="{c}" SizeT="{t}"{extra}>'
+            f'<Channel ID="Channel:0:0" SamplesPerPixel="1"/>{tiff_data}</Pixels></Image></OME>')
+
+
+def tiff_data(first, ifd, count, name=None, uuid=None):
+    fz, fc, ft = first
+    inner = f'<UUID FileName="{name}">urn:uuid:{uuid}</UUID>' if name else ""
+    return (f'<TiffData FirstZ="{fz}" FirstC="{fc}" FirstT="{ft}" IFD="{ifd}" '
+            f'PlaneCount="{count}">{inner}</TiffData>')
+
+
+# one file per time step (XYZCT, 4 z × 2 t), each holding the whole XML; step 1 = count + 1000
+os.makedirs("ome-multi", exist_ok=True)
+ids = ["00000000-0000-4000-8000-0000000000a0", "00000000-0000-4000-8000-0000000000a1"]
+td = "".join(tiff_data((0, 0, k), 0, 4, f"t{k}.ome.tif", ids[k]) for k in range(2))
+for k in range(2):
+    tifffile.imwrite(f"ome-multi/t{k}.ome.tif", count + 1000 * k, metadata=None,
+                     description=ome_xml(ids[k], "XYZCT", (4, 1, 2), td,
+                                         ' PhysicalSizeX="0.5" PhysicalSizeZ="2"'), **mb)
+
+# one file per channel (XYZCT, 4 z × 2 c) with the XML in a companion file, each TIFF saying
+# where it is (BinaryOnly); channel 1 = count + 1000
+os.makedirs("ome-companion", exist_ok=True)
+ids = ["00000000-0000-4000-8000-0000000000c0", "00000000-0000-4000-8000-0000000000c1"]
+td = "".join(tiff_data((0, k, 0), 0, 4, f"c{k}.ome.tif", ids[k]) for k in range(2))
+with open("ome-companion/set.companion.ome", "w") as f:
+    f.write(ome_xml("00000000-0000-4000-8000-0000000000cc", "XYZCT", (4, 2, 1), td))
+for k in range(2):
+    binary_only = (f'<?xml version="1.0" encoding="UTF-8"?><OME {ns} '
+                   f'UUID="urn:uuid:{ids[k]}"><BinaryOnly MetadataFile="set.companion.ome" '
+                   f'UUID="urn:uuid:00000000-0000-4000-8000-0000000000cc"/></OME>')
+    tifffile.imwrite(f"ome-companion/c{k}.ome.tif", count + 1000 * k, metadata=None,
+                     description=binary_only, **mb)
+
+# one file whose pages are not in plane order: z k in IFD 3 − k, a TiffData per plane
+td = "".join(tiff_data((k, 0, 0), 3 - k, 1) for k in range(4))
+tifffile.imwrite("ome-ifd-order.ome.tif", count[::-1], metadata=None,
+                 description=ome_xml("00000000-0000-4000-8000-0000000000d0", "XYZCT",
+                                     (4, 1, 1), td), **mb)

@@ -1,0 +1,353 @@
+//! OME-XML, the metadata of OME-TIFF files (the first page's description, or a companion
+//! `.companion.ome` file): what the first image's `Pixels` element says about the planes.
+//!
+//! * `SizeZ`, `SizeC`, `SizeT` and `DimensionOrder` (`XY` then Z, C and T in any order, the
+//!   first of them fastest): plane `(z, c, t)` is number `z·s_z + c·s_c + t·s_t` in that order.
+//! * `PhysicalSizeX/Y/Z` (and their units, only to warn when they differ).
+//! * `TiffData` elements, which say where the planes are: `PlaneCount` planes from
+//!   `(FirstZ, FirstC, FirstT)` on, in the dimension order, lie in IFDs `IFD`, `IFD + 1`, … of
+//!   the file its `UUID` child names by `FileName` (this file without one). By the schema, `IFD`
+//!   defaults to 0, and `PlaneCount` to 1 where `IFD` is given and to all of the file's IFDs
+//!   where it is not. A multi-file OME-TIFF (one file per time step or channel, as Bio-Formats
+//!   and Micro-Manager write them) is read through them.
+//! * `BinaryOnly` (`MetadataFile`): the file's metadata is in that companion file.
+//!
+//! Parsed with `roxmltree` (no DTDs, no external entities); element names are matched without
+//! their namespace prefix.
+
+use std::path::{Component, Path};
+
+/// Nodes (elements, texts, comments) a document may have: its tree costs about 100 bytes a
+/// node beyond the text, so at most ~200 MB for the 16 MiB a description may be (real OME-XML
+/// has a few per plane: a plane map of a million planes fits).
+const MAX_NODES: u32 = 1 << 21;
+
+/// Where `TiffData` says some planes are.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub(crate) struct TiffData {
+    /// `UUID`'s `FileName`, relative to the folder of the file that holds the XML.
+    pub file: Option<String>,
+    /// `UUID`'s text (`urn:uuid:…`).
+    pub uuid: Option<String>,
+    pub ifd: Option<u64>,
+    /// `FirstZ`, `FirstC`, `FirstT`.
+    pub first: [u64; 3],
+    pub count: Option<u64>,
+    /// Its line in the XML, for messages.
+    pub line: u32,
+}
+
+/// What the OME-XML says.
+#[derive(Clone, Debug, Default)]
+pub(crate) struct Ome {
+    /// The root element's `UUID`: this file's, where the XML is a TIFF's description.
+    pub uuid: Option<String>,
+    /// `BinaryOnly`'s `MetadataFile`: the metadata is there, not here.
+    pub binary_only: Option<String>,
+    /// Whether there is a `Pixels` element (not in a `BinaryOnly` file).
+    pub has_pixels: bool,
+    /// Planes along z, channel and time, and how plane numbers step along each.
+    pub sizes: [u64; 3],
+    pub strides: [u64; 3],
+    pub spacing: Option<[f64; 3]>,
+    pub tiff_data: Vec<TiffData>,
+    pub notes: Vec<String>,
+}
+
+impl Ome {
+    /// Planes in all (z × channels × time steps).
+    pub fn planes(&self) -> u64 {
+        self.sizes.iter().fold(1u64, |a, &s| a.saturating_mul(s))
+    }
+}
+
+/// Whether a description is OME-XML (as opposed to ImageJ's or a plain one).
+pub(crate) fn is_ome(d: &str) -> bool {
+    d.trim_start().starts_with('<') && d.contains("OME")
+}
+
+/// Why OME-XML was not read.
+#[derive(Debug)]
+pub(crate) enum OmeError {
+    /// Not well-formed XML: the metadata is unusable, the pixels may still be read.
+    Syntax(String),
+    /// Well-formed, but its sizes or plane map are wrong: nothing can be trusted.
+    Invalid(String),
+}
+
+/// Parses OME-XML. Errors are messages about the XML (the caller names the file).
+pub(crate) fn parse(d: &str) -> Result<Ome, OmeError> {
+    parse_xml(d)
+        .map_err(OmeError::Invalid)?
+        .map_err(OmeError::Syntax)
+}
+
+/// [`parse`]: the outer error is the content's, the inner one the syntax's.
+fn parse_xml(d: &str) -> Result<Result<Ome, String>, String> {
+    let opts = roxmltree::ParsingOptions {
+        allow_dtd: false,
+        nodes_limit: MAX_NODES,
+        ..Default::default()
+    };
+    let doc = match roxmltree::Document::parse_with_options(d, opts) {
+        Ok(doc) => doc,
+        Err(roxmltree::Error::NodesLimitReached) => {
+            return Err(format!(
+                "its OME-XML has more than {MAX_NODES} nodes: more than this reader holds"
+            ))
+        }
+        Err(e) => return Ok(Err(format!("its OME-XML cannot be parsed ({e})"))),
+    };
+    let root = doc.root_element();
+    let mut m = Ome {
+        sizes: [1; 3],
+        strides: [1; 3],
+        ..Default::default()
+    };
+    m.uuid = root.attribute("UUID").map(str::to_owned);
+    m.binary_only = root
+        .children()
+        .find(|n| n.is_element() && local(n) == "BinaryOnly")
+        .map(|n| n.attribute("MetadataFile").unwrap_or_default().to_owned());
+    let Some(p) = root
+        .descendants()
+        .find(|n| n.is_element() && local(n) == "Pixels")
+    else {
+        return Ok(Ok(m));
+    };
+    m.has_pixels = true;
+    let line = |n: &roxmltree::Node| doc.text_pos_at(n.range().start).row;
+    let count =
+        |n: &roxmltree::Node, k: &str, default: Option<u64>| -> Result<Option<u64>, String> {
+            match n.attribute(k) {
+                None => Ok(default),
+                Some(s) => {
+                    s.trim().parse::<u64>().map(Some).map_err(|_| {
+                        format!("OME {k}={s:?} (line {}) is not a whole number", line(n))
+                    })
+                }
+            }
+        };
+    let size = |k: &str| -> Result<u64, String> {
+        match count(&p, k, Some(1))? {
+            Some(0) => Err(format!(
+                "OME {k}=0 (line {}): a size is at least 1",
+                line(&p)
+            )),
+            v => Ok(v.unwrap_or(1)),
+        }
+    };
+    m.sizes = [size("SizeZ")?, size("SizeC")?, size("SizeT")?];
+    let order = p.attribute("DimensionOrder").unwrap_or("XYZCT");
+    let rest = order
+        .strip_prefix("XY")
+        .filter(|r| r.len() == 3 && ['Z', 'C', 'T'].iter().all(|a| r.contains(*a)));
+    let Some(rest) = rest else {
+        return Err(format!(
+            "OME DimensionOrder {order:?} is not XY followed by Z, C and T"
+        ));
+    };
+    let mut stride = 1u64;
+    for a in rest.chars() {
+        let k = match a {
+            'Z' => 0,
+            'C' => 1,
+            _ => 2,
+        };
+        m.strides[k] = stride;
+        stride = stride.saturating_mul(m.sizes[k]);
+    }
+    let positive = |k: &str| {
+        p.attribute(k)
+            .and_then(|s| s.trim().parse::<f64>().ok())
+            .filter(|v| v.is_finite() && *v > 0.0)
+    };
+    let ps = ["PhysicalSizeX", "PhysicalSizeY", "PhysicalSizeZ"].map(positive);
+    if ps.iter().any(Option::is_some) {
+        m.spacing = Some(ps.map(|v| v.unwrap_or(1.0)));
+        for (k, v) in ps.iter().enumerate() {
+            if v.is_none() {
+                m.notes.push(format!(
+                    "the OME-XML gives no PhysicalSize{}: taken as 1; pass --spacing",
+                    ["X", "Y", "Z"][k]
+                ));
+            }
+        }
+        let units = [
+            "PhysicalSizeXUnit",
+            "PhysicalSizeYUnit",
+            "PhysicalSizeZUnit",
+        ]
+        .map(|k| p.attribute(k).unwrap_or("µm"));
+        if units.iter().any(|u| *u != units[0]) {
+            m.notes.push(format!(
+                "the OME-XML gives the voxel size in different units per axis ({}): the numbers \
+                 are used as they are",
+                units.join(", ")
+            ));
+        }
+    }
+    for t in p
+        .children()
+        .filter(|n| n.is_element() && local(n) == "TiffData")
+    {
+        let uuid = t.children().find(|n| n.is_element() && local(n) == "UUID");
+        let first = [
+            count(&t, "FirstZ", Some(0))?.unwrap_or(0),
+            count(&t, "FirstC", Some(0))?.unwrap_or(0),
+            count(&t, "FirstT", Some(0))?.unwrap_or(0),
+        ];
+        m.tiff_data.push(TiffData {
+            file: uuid
+                .and_then(|u| u.attribute("FileName"))
+                .map(str::to_owned),
+            uuid: uuid
+                .and_then(|u| u.text())
+                .map(|s| s.trim().to_owned())
+                .filter(|s| !s.is_empty()),
+            ifd: count(&t, "IFD", None)?,
+            first,
+            count: count(&t, "PlaneCount", None)?,
+            line: line(&t),
+        });
+    }
+    Ok(Ok(m))
+}
+
+fn local<'a>(n: &roxmltree::Node<'a, '_>) -> &'a str {
+    n.tag_name().name()
+}
+
+/// A `FileName` as a path relative to the XML's folder: no root, no prefix (`C:`), so that a
+/// file's metadata names files beside it or below it, or above it by `..` as datasets moved
+/// together do; absolute names are refused, since they break when a dataset is moved.
+pub(crate) fn relative_name(name: &str) -> Result<&Path, String> {
+    let p = Path::new(name);
+    if name.is_empty() {
+        return Err("an empty FileName".into());
+    }
+    if p.components()
+        .any(|c| matches!(c, Component::RootDir | Component::Prefix(_)))
+    {
+        return Err(format!(
+            "FileName {name:?} is absolute: OME names the files of a dataset relative to the \
+             file that lists them"
+        ));
+    }
+    Ok(p)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pixels_sizes_order_and_tiff_data() {
+        let d = r#"<?xml version="1.0" encoding="UTF-8"?>
+<OME xmlns="http://www.openmicroscopy.org/Schemas/OME/2016-06" UUID="urn:uuid:a">
+  <Image ID="Image:0"><ome:Pixels xmlns:ome="http://www.openmicroscopy.org/Schemas/OME/2016-06"
+      DimensionOrder="XYCTZ" SizeX="7" SizeY="5" SizeZ="4" SizeC="2" SizeT="3"
+      PhysicalSizeX="0.5" PhysicalSizeZ="2" PhysicalSizeZUnit="nm">
+    <ome:TiffData FirstT="1" IFD="3" PlaneCount="2"><ome:UUID FileName="b&amp;c.ome.tif">urn:uuid:b</ome:UUID></ome:TiffData>
+    <TiffData/>
+  </ome:Pixels></Image>
+  <Image ID="Image:1"><Pixels DimensionOrder="XYZCT" SizeZ="9"/></Image>
+</OME>"#;
+        let m = parse(d).unwrap();
+        assert_eq!(m.uuid.as_deref(), Some("urn:uuid:a"));
+        assert!(m.has_pixels && m.binary_only.is_none());
+        // the first image's Pixels only; C fastest, then T, then Z
+        assert_eq!(m.sizes, [4, 2, 3]);
+        assert_eq!(m.strides, [6, 1, 2]);
+        assert_eq!(m.planes(), 24);
+        assert_eq!(m.spacing, Some([0.5, 1.0, 2.0]));
+        assert_eq!(m.notes.len(), 2, "{:?}", m.notes); // no PhysicalSizeY; units differ
+        assert_eq!(
+            m.tiff_data,
+            vec![
+                TiffData {
+                    file: Some("b&c.ome.tif".into()),
+                    uuid: Some("urn:uuid:b".into()),
+                    ifd: Some(3),
+                    first: [0, 0, 1],
+                    count: Some(2),
+                    line: 6,
+                },
+                TiffData {
+                    file: None,
+                    uuid: None,
+                    ifd: None,
+                    first: [0, 0, 0],
+                    count: None,
+                    line: 7,
+                },
+            ]
+        );
+    }
+
+    #[test]
+    fn binary_only_and_errors() {
+        let m = parse(
+            "<OME UUID='urn:uuid:x'><BinaryOnly MetadataFile='set.companion.ome' UUID='urn:uuid:y'/></OME>",
+        )
+        .unwrap();
+        assert_eq!(m.binary_only.as_deref(), Some("set.companion.ome"));
+        assert!(!m.has_pixels);
+        for (d, want) in [
+            ("<OME><Image><Pixels SizeZ='0'/></Image></OME>", "SizeZ=0"),
+            (
+                "<OME><Image><Pixels SizeC='two'/></Image></OME>",
+                "SizeC=\"two\"",
+            ),
+            (
+                "<OME><Image><Pixels DimensionOrder='XYZZT'/></Image></OME>",
+                "DimensionOrder",
+            ),
+            (
+                "<OME><Image><Pixels><TiffData IFD='-1'/></Pixels></Image></OME>",
+                "IFD=\"-1\" (line 1)",
+            ),
+            ("<OME><Image><Pixels></Image></OME>", "cannot be parsed"),
+            (
+                "<!DOCTYPE OME [<!ENTITY e SYSTEM 'file:///etc/passwd'>]><OME>&e;</OME>",
+                "cannot be parsed",
+            ),
+        ] {
+            let e = match parse(d) {
+                Err(OmeError::Syntax(e)) => {
+                    assert!(want == "cannot be parsed", "{d}: {e}");
+                    e
+                }
+                Err(OmeError::Invalid(e)) => e,
+                Ok(m) => panic!("{d}: {m:?}"),
+            };
+            assert!(e.contains(want), "{d}: {e}");
+        }
+    }
+
+    #[test]
+    fn large_descriptions_parse_in_linear_time_or_are_refused() {
+        // 16 MiB of "Pixels" without a tag, and of `<` (the old hand-written search took
+        // minutes on each)
+        let d = format!("<OME>{}", "Pixels ".repeat((16 << 20) / 7));
+        assert!(matches!(parse(&d), Err(OmeError::Syntax(_))));
+        let d = format!("{}OME", "<".repeat(16 << 20));
+        assert!(matches!(parse(&d), Err(OmeError::Syntax(_))));
+        // more elements than the tree may hold: refused by name, not held
+        let d = format!("<OME>{}</OME>", "<Plane/>".repeat(MAX_NODES as usize + 1));
+        match parse(&d) {
+            Err(OmeError::Invalid(e)) => assert!(e.contains("nodes"), "{e}"),
+            other => panic!("{other:?}"),
+        }
+    }
+
+    #[test]
+    fn file_names_are_relative() {
+        assert_eq!(relative_name("a/b.tif").unwrap(), Path::new("a/b.tif"));
+        assert!(relative_name("../t1/b.tif").is_ok());
+        assert!(relative_name("/data/b.tif")
+            .unwrap_err()
+            .contains("absolute"));
+        assert!(relative_name("").is_err());
+    }
+}
