@@ -454,8 +454,34 @@ fn tiff_stacks_and_folders_round_trip() {
         "8",
         &count(7 * 5 * 4, 1000),
     );
+    // the second image of a file of two
+    round_trip(
+        &fixtures.join("ome-series.ome.tif"),
+        &["--series", "1"],
+        "8",
+        &count(7 * 5 * 4, 1000),
+    );
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("v.volt");
+    let e = brick_err(&[
+        "ingest",
+        s(&fixtures.join("stack-plain.tif")),
+        "-o",
+        s(&out),
+        "--series",
+        "1",
+    ]);
+    assert!(e.contains("--series: not an OME-TIFF file"), "{e}");
+    let e = brick_err(&[
+        "ingest",
+        s(&data("pynrrd_ball/BallBinary30x30x30.nrrd")),
+        "-o",
+        s(&out),
+        "--series",
+        "1",
+    ]);
+    assert!(e.contains("--series applies to OME-TIFF"), "{e}");
+    assert!(!out.exists());
     let e = brick_err(&[
         "ingest",
         s(&fixtures.join("ome-u16.ome.tif")),

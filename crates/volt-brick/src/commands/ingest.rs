@@ -14,8 +14,9 @@ use super::common::{parse_triple, run_ingest, BrickArgs};
 pub struct Ingest {
     /// Input volume: raw (describe it with --dims/--dtype), .nrrd, .nhdr, .mhd, .vtk
     /// (STRUCTURED_POINTS), .vti (VTK XML image data), .pvti (its parallel pieces, read as one
-    /// volume), .tif/.tiff (a stack: every page a z layer; ImageJ, OME-TIFF, BigTIFF), a folder
-    /// of .tif slices (natural name order) or .nc (NetCDF).
+    /// volume), .tif/.tiff (a stack: every page a z layer; ImageJ, OME-TIFF, BigTIFF; any file
+    /// of a multi-file OME-TIFF, or its .companion.ome), a folder of .tif slices (natural name
+    /// order) or .nc (NetCDF).
     pub input: PathBuf,
     /// Output .volt file.
     #[arg(short, long)]
@@ -42,6 +43,10 @@ pub struct Ingest {
     /// pages of their own; one value per voxel is read).
     #[arg(long)]
     pub channel: Option<u64>,
+    /// The image of an OME-TIFF whose OME-XML describes several (positions, wells, tiles),
+    /// from 0 (default: the first, with a note).
+    #[arg(long)]
+    pub series: Option<u64>,
     /// Accept a raw data file longer than header + voxels (e.g. a trailing newline).
     #[arg(long)]
     pub allow_trailing_bytes: bool,
@@ -179,6 +184,7 @@ impl Ingest {
             missing,
             allow_trailing_bytes,
             channel,
+            series,
             netcdf,
             mask,
             brick,
@@ -227,6 +233,7 @@ impl Ingest {
             // NetCDF takes --time through its options.
             record: if netcdf { None } else { *time },
             channel: *channel,
+            series: *series,
         };
         let oo = input::OpenOptions {
             allow_trailing_bytes: *allow_trailing_bytes,
@@ -251,6 +258,12 @@ impl Ingest {
             if channel.is_some() {
                 bail!(
                     "{}: --channel applies to multi-channel TIFF stacks (ImageJ, OME-TIFF) only",
+                    input.display()
+                );
+            }
+            if series.is_some() {
+                bail!(
+                    "{}: --series applies to OME-TIFF files of several images only",
                     input.display()
                 );
             }
@@ -339,6 +352,9 @@ impl Ingest {
         }
         if let (Some(o), Some(c)) = (recorded.as_object_mut(), channel) {
             o.insert("channel".into(), serde_json::json!(c));
+        }
+        if let (Some(o), Some(k)) = (recorded.as_object_mut(), series) {
+            o.insert("series".into(), serde_json::json!(k));
         }
         if let Some(o) = recorded.as_object_mut() {
             if netcdf {

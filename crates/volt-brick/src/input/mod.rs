@@ -162,6 +162,9 @@ pub struct Overrides {
     /// `--channel N`: of a multi-channel ImageJ or OME-TIFF stack (channels in pages of their
     /// own), the N-th, from 0. Other formats refuse it.
     pub channel: Option<u64>,
+    /// `--series N`: of an OME-TIFF whose OME-XML holds several images (positions, wells,
+    /// tiles), the N-th, from 0. Other formats refuse it.
+    pub series: Option<u64>,
 }
 
 /// Refuses the flags that describe the data (`--dims`, `--dtype`, `--endian`,
@@ -421,6 +424,12 @@ pub fn open_with(
         }
         f => f,
     };
+    if ov.series.is_some() && format != Format::Tiff {
+        return Err(InputError::Invalid {
+            path: path.to_path_buf(),
+            message: "--series applies to OME-TIFF files of several images only".into(),
+        });
+    }
     if ov.channel.is_some() && format != Format::Tiff {
         return Err(InputError::Invalid {
             path: path.to_path_buf(),

@@ -1,5 +1,6 @@
 //! OME-XML, the metadata of OME-TIFF files (the first page's description, or a companion
-//! `.companion.ome` file): what the first image's `Pixels` element says about the planes.
+//! `.companion.ome` file): what one image's `Pixels` element says about the planes (the first
+//! image, or the one `--series` picks where a file holds several: positions, wells, tiles).
 //!
 //! * `SizeZ`, `SizeC`, `SizeT` and `DimensionOrder` (`XY` then Z, C and T in any order, the
 //!   first of them fastest): plane `(z, c, t)` is number `z·s_z + c·s_c + t·s_t` in that order.
@@ -75,15 +76,16 @@ pub(crate) enum OmeError {
     Invalid(String),
 }
 
-/// Parses OME-XML. Errors are messages about the XML (the caller names the file).
-pub(crate) fn parse(d: &str) -> Result<Ome, OmeError> {
-    parse_xml(d)
+/// Parses OME-XML, taking image `series` (`--series`; the first without it). Errors are
+/// messages about the XML (the caller names the file).
+pub(crate) fn parse(d: &str, series: Option<u64>) -> Result<Ome, OmeError> {
+    parse_xml(d, series)
         .map_err(OmeError::Invalid)?
         .map_err(OmeError::Syntax)
 }
 
 /// [`parse`]: the outer error is the content's, the inner one the syntax's.
-fn parse_xml(d: &str) -> Result<Result<Ome, String>, String> {
+fn parse_xml(d: &str, series: Option<u64>) -> Result<Result<Ome, String>, String> {
     let opts = roxmltree::ParsingOptions {
         allow_dtd: false,
         nodes_limit: MAX_NODES,
@@ -109,12 +111,37 @@ fn parse_xml(d: &str) -> Result<Result<Ome, String>, String> {
         .children()
         .find(|n| n.is_element() && local(n) == "BinaryOnly")
         .map(|n| n.attribute("MetadataFile").unwrap_or_default().to_owned());
-    let Some(p) = root
-        .descendants()
-        .find(|n| n.is_element() && local(n) == "Pixels")
-    else {
+    // Images are the root's children; a document without any is searched for a Pixels.
+    let images: Vec<_> = root
+        .children()
+        .filter(|n| n.is_element() && local(n) == "Image")
+        .collect();
+    let k = series.unwrap_or(0);
+    let p = match (images.len() as u64, series) {
+        (0, None) => pixels_of(root),
+        (0, Some(_)) if m.binary_only.is_some() => None,
+        (n, Some(_)) if k >= n => {
+            return Err(format!(
+                "--series {k}: the OME-XML holds {n} image{}{}",
+                if n == 1 { "" } else { "s" },
+                if n > 0 {
+                    format!(" (0..{})", n - 1)
+                } else {
+                    String::new()
+                }
+            ))
+        }
+        _ => pixels_of(images[k as usize]),
+    };
+    let Some(p) = p else {
         return Ok(Ok(m));
     };
+    if images.len() > 1 && series.is_none() {
+        m.notes.push(format!(
+            "the OME-XML holds {} images: image 0 read (--series N picks another)",
+            images.len()
+        ));
+    }
     m.has_pixels = true;
     let line = |n: &roxmltree::Node| doc.text_pos_at(n.range().start).row;
     let count =
@@ -211,11 +238,23 @@ fn parse_xml(d: &str) -> Result<Result<Ome, String>, String> {
             line: line(&t),
         });
     }
+    if k > 0 && m.tiff_data.is_empty() {
+        return Err(format!(
+            "--series {k}: the OME-XML's image {k} has no TiffData: it does not say where its \
+             planes are"
+        ));
+    }
     Ok(Ok(m))
 }
 
 fn local<'a>(n: &roxmltree::Node<'a, '_>) -> &'a str {
     n.tag_name().name()
+}
+
+/// The first `Pixels` element at or below `n`.
+fn pixels_of<'a, 'i>(n: roxmltree::Node<'a, 'i>) -> Option<roxmltree::Node<'a, 'i>> {
+    n.descendants()
+        .find(|c| c.is_element() && local(c) == "Pixels")
 }
 
 /// A `FileName` as a path relative to the XML's folder: no root, no prefix (`C:`), so that a
@@ -253,7 +292,7 @@ mod tests {
   </ome:Pixels></Image>
   <Image ID="Image:1"><Pixels DimensionOrder="XYZCT" SizeZ="9"/></Image>
 </OME>"#;
-        let m = parse(d).unwrap();
+        let m = parse(d, None).unwrap();
         assert_eq!(m.uuid.as_deref(), Some("urn:uuid:a"));
         assert!(m.has_pixels && m.binary_only.is_none());
         // the first image's Pixels only; C fastest, then T, then Z
@@ -261,7 +300,8 @@ mod tests {
         assert_eq!(m.strides, [6, 1, 2]);
         assert_eq!(m.planes(), 24);
         assert_eq!(m.spacing, Some([0.5, 1.0, 2.0]));
-        assert_eq!(m.notes.len(), 2, "{:?}", m.notes); // no PhysicalSizeY; units differ
+        // two images (the first read); no PhysicalSizeY; units differ
+        assert_eq!(m.notes.len(), 3, "{:?}", m.notes);
         assert_eq!(
             m.tiff_data,
             vec![
@@ -286,9 +326,36 @@ mod tests {
     }
 
     #[test]
+    fn series_pick_an_image() {
+        let d = "<OME><Image><Pixels SizeZ='2'><TiffData PlaneCount='2'/></Pixels></Image>\
+                 <Image><Pixels SizeZ='3'><TiffData IFD='2' PlaneCount='3'/></Pixels></Image>\
+                 <Image><Pixels SizeZ='4'/></Image></OME>";
+        let m = parse(d, None).unwrap();
+        assert_eq!((m.sizes[0], m.tiff_data[0].ifd), (2, None));
+        assert!(
+            m.notes[0].contains("3 images: image 0 read"),
+            "{:?}",
+            m.notes
+        );
+        let m = parse(d, Some(1)).unwrap();
+        assert_eq!((m.sizes[0], m.tiff_data[0].ifd), (3, Some(2)));
+        assert!(m.notes.is_empty());
+        for (k, says) in [
+            (2, "image 2 has no TiffData"),
+            (3, "--series 3: the OME-XML holds 3 images (0..2)"),
+        ] {
+            match parse(d, Some(k)) {
+                Err(OmeError::Invalid(e)) => assert!(e.contains(says), "{e}"),
+                other => panic!("{k}: {other:?}"),
+            }
+        }
+    }
+
+    #[test]
     fn binary_only_and_errors() {
         let m = parse(
             "<OME UUID='urn:uuid:x'><BinaryOnly MetadataFile='set.companion.ome' UUID='urn:uuid:y'/></OME>",
+            None,
         )
         .unwrap();
         assert_eq!(m.binary_only.as_deref(), Some("set.companion.ome"));
@@ -313,7 +380,7 @@ mod tests {
                 "cannot be parsed",
             ),
         ] {
-            let e = match parse(d) {
+            let e = match parse(d, None) {
                 Err(OmeError::Syntax(e)) => {
                     assert!(want == "cannot be parsed", "{d}: {e}");
                     e
@@ -330,12 +397,12 @@ mod tests {
         // 16 MiB of "Pixels" without a tag, and of `<` (the old hand-written search took
         // minutes on each)
         let d = format!("<OME>{}", "Pixels ".repeat((16 << 20) / 7));
-        assert!(matches!(parse(&d), Err(OmeError::Syntax(_))));
+        assert!(matches!(parse(&d, None), Err(OmeError::Syntax(_))));
         let d = format!("{}OME", "<".repeat(16 << 20));
-        assert!(matches!(parse(&d), Err(OmeError::Syntax(_))));
+        assert!(matches!(parse(&d, None), Err(OmeError::Syntax(_))));
         // more elements than the tree may hold: refused by name, not held
         let d = format!("<OME>{}</OME>", "<Plane/>".repeat(MAX_NODES as usize + 1));
-        match parse(&d) {
+        match parse(&d, None) {
             Err(OmeError::Invalid(e)) => assert!(e.contains("nodes"), "{e}"),
             other => panic!("{other:?}"),
         }

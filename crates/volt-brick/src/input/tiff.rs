@@ -15,8 +15,9 @@
 //!   `channels` (pick one with `--channel`), `spacing` (z) with `XResolution`/
 //!   `YResolution` (pixels per unit, x and y). Stacks over 4 GiB, which ImageJ writes with
 //!   only the first page's IFD and the data of all `images` one after another, are read so.
-//! * OME-TIFF (OME-XML description, ome.rs): the first `Pixels` element's `SizeZ`, `SizeC`
-//!   (`--channel`), `SizeT` (`--time`), `DimensionOrder` and `PhysicalSizeX/Y/Z`; the planes in
+//! * OME-TIFF (OME-XML description, ome.rs): the first image's (or `--series`') `Pixels`
+//!   element's `SizeZ`, `SizeC` (`--channel`), `SizeT` (`--time`), `DimensionOrder` and
+//!   `PhysicalSizeX/Y/Z`; the planes in
 //!   this file's IFDs from the first, or where its `TiffData` elements say: in this file and in
 //!   the files they name (a multi-file OME-TIFF, opened by any of its files), with the XML in
 //!   this file or in the companion file its `BinaryOnly` names (`x.companion.ome`, which can
@@ -851,7 +852,11 @@ fn count(v: Option<&str>) -> Result<Option<u64>, String> {
 }
 
 /// What the first page's description says (z, channel, time planes and spacing).
-fn meta(description: Option<&str>, resolution: [Option<f64>; 2]) -> Result<Meta, String> {
+fn meta(
+    description: Option<&str>,
+    resolution: [Option<f64>; 2],
+    series: Option<u64>,
+) -> Result<Meta, String> {
     let mut m = Meta::default();
     let Some(d) = description else {
         return Ok(m);
@@ -885,7 +890,7 @@ fn meta(description: Option<&str>, resolution: [Option<f64>; 2]) -> Result<Meta,
             }
         }
     } else if ome::is_ome(d) {
-        match ome::parse(d) {
+        match ome::parse(d, series) {
             Ok(o) => return Ok(ome_meta(o)),
             // Metadata, not data (as for a description that cannot be read): a note, and the
             // pages read as a plain stack.
@@ -928,9 +933,9 @@ pub(crate) fn open(path: &Path, ov: &Overrides) -> Result<Box<dyn VolumeSource>,
         super::refuse_data_flags(path, ov, "OME companion file: its XML describes the data")?;
         return open_companion(path, ov);
     }
-    if folder && (ov.record.is_some() || ov.channel.is_some()) {
+    if folder && (ov.record.is_some() || ov.channel.is_some() || ov.series.is_some()) {
         return Err(refuse(
-            "--time and --channel do not apply to a folder of slices".into(),
+            "--time, --channel and --series do not apply to a folder of slices".into(),
         ));
     }
     let mut names = Vec::new();
@@ -1006,11 +1011,14 @@ pub(crate) fn open(path: &Path, ov: &Overrides) -> Result<Box<dyn VolumeSource>,
         };
         let mut scanned = scan_file(&mut info, i, MAX_PAGES.saturating_sub(pages.len()))?;
         skipped += scanned.skipped;
-        let m = meta(scanned.description.as_deref(), scanned.resolution).map_err(|message| {
-            InputError::Invalid {
-                path: info.path.clone(),
-                message,
-            }
+        let m = meta(
+            scanned.description.as_deref(),
+            scanned.resolution,
+            ov.series,
+        )
+        .map_err(|message| InputError::Invalid {
+            path: info.path.clone(),
+            message,
         })?;
         let expanded = expand_imagej(
             &info,
@@ -1035,7 +1043,15 @@ pub(crate) fn open(path: &Path, ov: &Overrides) -> Result<Box<dyn VolumeSource>,
             (m, scanned.pages)
         } else {
             let ifds = scanned.pages.len() as u64 + scanned.skipped;
-            let (m, planes) = planes_of_file(&info, scanned.pages, ifds, m, &mut named)?;
+            if ov.series.is_some() && m.kind != Some("OME-TIFF") {
+                return Err(InputError::Invalid {
+                    path: info.path.clone(),
+                    message: "--series: not an OME-TIFF file (--series picks one of the images \
+                              an OME-XML describes)"
+                        .into(),
+                });
+            }
+            let (m, planes) = planes_of_file(&info, scanned.pages, ifds, m, ov.series, &mut named)?;
             let selected = select(path, planes, &m, ov.record, ov.channel)?;
             (m, selected)
         };
@@ -1118,7 +1134,7 @@ fn assemble(
     let desc = VolumeDesc {
         dims,
         dtype: p0.dtype,
-        endian: p0.endian(&files[0]),
+        endian: p0.endian(&files[p0.file]),
         spacing: ov.spacing.or(meta.spacing),
         origin: None,
         format: match meta.kind {
@@ -1185,12 +1201,12 @@ fn read_companion(path: &Path) -> Result<String, InputError> {
 }
 
 /// A companion file's OME-XML, which must say where its planes are.
-fn companion_meta(path: &Path) -> Result<Meta, InputError> {
+fn companion_meta(path: &Path, series: Option<u64>) -> Result<Meta, InputError> {
     let bad = |message: String| InputError::Invalid {
         path: path.to_path_buf(),
         message,
     };
-    let o = match ome::parse(&read_companion(path)?) {
+    let o = match ome::parse(&read_companion(path)?, series) {
         Ok(o) => o,
         Err(ome::OmeError::Syntax(e) | ome::OmeError::Invalid(e)) => return Err(bad(e)),
     };
@@ -1210,7 +1226,7 @@ fn companion_meta(path: &Path) -> Result<Meta, InputError> {
 
 /// Opens a multi-file OME-TIFF by its companion file (`x.companion.ome`).
 fn open_companion(path: &Path, ov: &Overrides) -> Result<Box<dyn VolumeSource>, InputError> {
-    let m = companion_meta(path)?;
+    let m = companion_meta(path, ov.series)?;
     let mut files = Vec::new();
     let o = m.ome.as_ref().expect("companion_meta gives OME metadata");
     let planes = ome_planes(path, None, o, &mut files)?;
@@ -1228,6 +1244,7 @@ fn planes_of_file(
     pages: Vec<Page>,
     ifds: u64,
     mut m: Meta,
+    series: Option<u64>,
     named: &mut Vec<TiffFile>,
 ) -> Result<(Meta, Planes), InputError> {
     let Some(own) = m.ome.as_ref() else {
@@ -1241,7 +1258,7 @@ fn planes_of_file(
             message: format!("its OME-XML's BinaryOnly MetadataFile: {e}"),
         })?;
         xml = info.path.parent().unwrap_or(Path::new("")).join(rel);
-        let mut c = companion_meta(&xml)?;
+        let mut c = companion_meta(&xml, series)?;
         c.notes.push(format!("OME metadata from {}", xml.display()));
         m = c;
     }

@@ -597,6 +597,57 @@ fn tiff_multi_file_ome_reads_the_planes_where_tiff_data_says() {
             assert_eq!(read_all(&mut *src), values(vals, 4), "{file} --channel {c}");
         }
     }
+    // two images (positions) in one file, as tifffile writes them: --series picks one
+    let p = fixture("ome-series.ome.tif");
+    let mut src = open(&p, &Overrides::default()).unwrap();
+    assert!(
+        src.desc()
+            .notes
+            .iter()
+            .any(|n| n.contains("2 images: image 0 read")),
+        "{:?}",
+        src.desc().notes
+    );
+    assert_eq!(read_all(&mut *src), values("count", 4));
+    let ov = Overrides {
+        series: Some(1),
+        ..Overrides::default()
+    };
+    assert_eq!(
+        read_all(&mut *open(&p, &ov).unwrap()),
+        values("count+1000", 4)
+    );
+    for (file, k, says) in [
+        (
+            "ome-series.ome.tif",
+            2,
+            "--series 2: the OME-XML holds 2 images (0..1)",
+        ),
+        ("plain-u16.tif", 0, "--series: not an OME-TIFF file"),
+        (
+            "series",
+            0,
+            "--time, --channel and --series do not apply to a folder",
+        ),
+    ] {
+        let ov = Overrides {
+            series: Some(k),
+            ..Overrides::default()
+        };
+        let e = open(&fixture(file), &ov).err().unwrap().to_string();
+        assert!(e.contains(says), "{file}: {e}");
+    }
+    // and through a companion file
+    let ov = Overrides {
+        series: Some(1),
+        channel: Some(0),
+        ..Overrides::default()
+    };
+    let e = open(&fixture("ome-companion/set.companion.ome"), &ov)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("holds 1 image (0..0)"), "{e}");
     // pages stored in reverse: TiffData put z k at IFD 3 − k
     let mut src = open(&fixture("ome-ifd-order.ome.tif"), &Overrides::default()).unwrap();
     assert_eq!(read_all(&mut *src), values("count", 4));

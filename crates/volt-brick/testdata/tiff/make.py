@@ -153,3 +153,9 @@ td = "".join(tiff_data((k, 0, 0), 3 - k, 1) for k in range(4))
 tifffile.imwrite("ome-ifd-order.ome.tif", count[::-1], metadata=None,
                  description=ome_xml("00000000-0000-4000-8000-0000000000d0", "XYZCT",
                                      (4, 1, 1), td), **mb)
+
+# Two images (positions) in one OME-TIFF, as tifffile writes a file of several series: image 1
+# = count + 1000, its planes after image 0's (its TiffData say so)
+with tifffile.TiffWriter("ome-series.ome.tif", ome=True) as tw:
+    for k in range(2):
+        tw.write(count + 1000 * k, photometric="minisblack", metadata={"axes": "ZYX"})
