@@ -20,7 +20,7 @@ use std::path::{Component, Path};
 
 /// Nodes (elements, texts, comments) a document may have: its tree costs about 100 bytes a
 /// node beyond the text, so at most ~200 MB for the 16 MiB a description may be (real OME-XML
-/// has a few per plane: a plane map of a million planes fits).
+/// has a few per plane; at ~150 bytes a TiffData, 16 MiB holds about 110 k planes' map).
 const MAX_NODES: u32 = 1 << 21;
 
 /// Where `TiffData` says some planes are.
@@ -67,25 +67,33 @@ pub(crate) fn is_ome(d: &str) -> bool {
     d.trim_start().starts_with('<') && d.contains("OME")
 }
 
-/// Why OME-XML was not read.
-#[derive(Debug)]
-pub(crate) enum OmeError {
-    /// Not well-formed XML: the metadata is unusable, the pixels may still be read.
-    Syntax(String),
-    /// Well-formed, but its sizes or plane map are wrong: nothing can be trusted.
-    Invalid(String),
-}
+/// Attributes one element may have: roxmltree checks each new attribute against the element's
+/// others, so an element of tens of thousands takes seconds (real ones have a dozen).
+const MAX_ATTRIBUTES: usize = 1024;
 
 /// Parses OME-XML, taking image `series` (`--series`; the first without it). Errors are
-/// messages about the XML (the caller names the file).
-pub(crate) fn parse(d: &str, series: Option<u64>) -> Result<Ome, OmeError> {
-    parse_xml(d, series)
-        .map_err(OmeError::Invalid)?
-        .map_err(OmeError::Syntax)
-}
-
-/// [`parse`]: the outer error is the content's, the inner one the syntax's.
-fn parse_xml(d: &str, series: Option<u64>) -> Result<Result<Ome, String>, String> {
+/// messages about the XML (the caller names the file). XML that is not well-formed is an
+/// error, not a plain stack: read without its metadata, a stack of channels or time steps
+/// would silently become z layers.
+pub(crate) fn parse(d: &str, series: Option<u64>) -> Result<Ome, String> {
+    // Between a `<` and the next `>`, the `=` signs bound the attributes (values may hold
+    // some too: the bound is only stricter).
+    let (mut in_tag, mut eq) = (false, 0usize);
+    for b in d.bytes() {
+        match b {
+            b'<' => (in_tag, eq) = (true, 0),
+            b'>' => in_tag = false,
+            b'=' if in_tag => {
+                eq += 1;
+                if eq > MAX_ATTRIBUTES {
+                    return Err(format!(
+                        "its OME-XML has an element of more than {MAX_ATTRIBUTES} attributes"
+                    ));
+                }
+            }
+            _ => {}
+        }
+    }
     let opts = roxmltree::ParsingOptions {
         allow_dtd: false,
         nodes_limit: MAX_NODES,
@@ -98,7 +106,11 @@ fn parse_xml(d: &str, series: Option<u64>) -> Result<Result<Ome, String>, String
                 "its OME-XML has more than {MAX_NODES} nodes: more than this reader holds"
             ))
         }
-        Err(e) => return Ok(Err(format!("its OME-XML cannot be parsed ({e})"))),
+        Err(e) => {
+            return Err(format!(
+                "its OME-XML cannot be parsed ({e}): the order of its planes is unknown"
+            ))
+        }
     };
     let root = doc.root_element();
     let mut m = Ome {
@@ -134,7 +146,7 @@ fn parse_xml(d: &str, series: Option<u64>) -> Result<Result<Ome, String>, String
         _ => pixels_of(images[k as usize]),
     };
     let Some(p) = p else {
-        return Ok(Ok(m));
+        return Ok(m);
     };
     if images.len() > 1 && series.is_none() {
         m.notes.push(format!(
@@ -214,10 +226,19 @@ fn parse_xml(d: &str, series: Option<u64>) -> Result<Result<Ome, String>, String
             ));
         }
     }
+    // TiffData's lines, counted on from the last one (roxmltree's `text_pos_at` counts from the
+    // start each time: quadratic over a map of a TiffData per plane)
+    let (mut at, mut at_line) = (0usize, 1u32);
     for t in p
         .children()
         .filter(|n| n.is_element() && local(n) == "TiffData")
     {
+        let start = t.range().start;
+        at_line += d.as_bytes()[at..start]
+            .iter()
+            .filter(|&&b| b == b'\n')
+            .count() as u32;
+        at = start;
         let uuid = t.children().find(|n| n.is_element() && local(n) == "UUID");
         let first = [
             count(&t, "FirstZ", Some(0))?.unwrap_or(0),
@@ -235,7 +256,7 @@ fn parse_xml(d: &str, series: Option<u64>) -> Result<Result<Ome, String>, String
             ifd: count(&t, "IFD", None)?,
             first,
             count: count(&t, "PlaneCount", None)?,
-            line: line(&t),
+            line: at_line,
         });
     }
     if k > 0 && m.tiff_data.is_empty() {
@@ -244,7 +265,7 @@ fn parse_xml(d: &str, series: Option<u64>) -> Result<Result<Ome, String>, String
              planes are"
         ));
     }
-    Ok(Ok(m))
+    Ok(m)
 }
 
 fn local<'a>(n: &roxmltree::Node<'a, '_>) -> &'a str {
@@ -263,7 +284,7 @@ fn pixels_of<'a, 'i>(n: roxmltree::Node<'a, 'i>) -> Option<roxmltree::Node<'a, '
 pub(crate) fn relative_name(name: &str) -> Result<&Path, String> {
     let p = Path::new(name);
     if name.is_empty() {
-        return Err("an empty FileName".into());
+        return Err("an empty file name".into());
     }
     if p.components()
         .any(|c| matches!(c, Component::RootDir | Component::Prefix(_)))
@@ -345,7 +366,7 @@ mod tests {
             (3, "--series 3: the OME-XML holds 3 images (0..2)"),
         ] {
             match parse(d, Some(k)) {
-                Err(OmeError::Invalid(e)) => assert!(e.contains(says), "{e}"),
+                Err(e) => assert!(e.contains(says), "{e}"),
                 other => panic!("{k}: {other:?}"),
             }
         }
@@ -380,14 +401,7 @@ mod tests {
                 "cannot be parsed",
             ),
         ] {
-            let e = match parse(d, None) {
-                Err(OmeError::Syntax(e)) => {
-                    assert!(want == "cannot be parsed", "{d}: {e}");
-                    e
-                }
-                Err(OmeError::Invalid(e)) => e,
-                Ok(m) => panic!("{d}: {m:?}"),
-            };
+            let e = parse(d, None).unwrap_err();
             assert!(e.contains(want), "{d}: {e}");
         }
     }
@@ -397,15 +411,22 @@ mod tests {
         // 16 MiB of "Pixels" without a tag, and of `<` (the old hand-written search took
         // minutes on each)
         let d = format!("<OME>{}", "Pixels ".repeat((16 << 20) / 7));
-        assert!(matches!(parse(&d, None), Err(OmeError::Syntax(_))));
+        assert!(parse(&d, None).unwrap_err().contains("cannot be parsed"));
         let d = format!("{}OME", "<".repeat(16 << 20));
-        assert!(matches!(parse(&d, None), Err(OmeError::Syntax(_))));
+        assert!(parse(&d, None).unwrap_err().contains("cannot be parsed"));
         // more elements than the tree may hold: refused by name, not held
         let d = format!("<OME>{}</OME>", "<Plane/>".repeat(MAX_NODES as usize + 1));
-        match parse(&d, None) {
-            Err(OmeError::Invalid(e)) => assert!(e.contains("nodes"), "{e}"),
-            other => panic!("{other:?}"),
-        }
+        assert!(parse(&d, None).unwrap_err().contains("nodes"));
+        // an element of many attributes (roxmltree's duplicate check is quadratic in them)
+        let attrs: String = (0..=MAX_ATTRIBUTES).map(|i| format!(" a{i}='1'")).collect();
+        let d = format!("<OME><Image{attrs}/></OME>");
+        assert!(parse(&d, None).unwrap_err().contains("attributes"));
+        // a plane map of 200 k TiffData on one line (their lines counted from the start each
+        // time took minutes)
+        let td = "<TiffData IFD='0' PlaneCount='1'/>".repeat(200_000);
+        let d = format!("<OME><Image><Pixels SizeZ='200000'>{td}</Pixels></Image></OME>");
+        let m = parse(&d, None).unwrap();
+        assert_eq!((m.tiff_data.len(), m.tiff_data[199_999].line), (200_000, 1));
     }
 
     #[test]

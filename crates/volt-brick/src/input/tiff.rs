@@ -17,12 +17,15 @@
 //!   only the first page's IFD and the data of all `images` one after another, are read so.
 //! * OME-TIFF (OME-XML description, ome.rs): the first image's (or `--series`') `Pixels`
 //!   element's `SizeZ`, `SizeC` (`--channel`), `SizeT` (`--time`), `DimensionOrder` and
-//!   `PhysicalSizeX/Y/Z`; the planes in
-//!   this file's IFDs from the first, or where its `TiffData` elements say: in this file and in
-//!   the files they name (a multi-file OME-TIFF, opened by any of its files), with the XML in
-//!   this file or in the companion file its `BinaryOnly` names (`x.companion.ome`, which can
-//!   be opened itself). Only the planes read must be mapped; a plane mapped twice, a map past
-//!   the sizes or a file's IFDs, and a file named by UUID alone are errors.
+//!   `PhysicalSizeX/Y/Z`; the planes in this file's IFDs from the first, or where its
+//!   `TiffData` elements say: in this file and in the files they name (a multi-file OME-TIFF,
+//!   opened by any of its files), with the XML in this file or in the file its `BinaryOnly`
+//!   names (a companion `x.companion.ome`, which can be opened itself, or the set's master
+//!   TIFF). This file is known by its own UUID whatever its name, and a `TiffData` without a
+//!   UUID means the file that holds the XML. Only the planes read must be mapped, and the files
+//!   of the others are not opened where their `TiffData` count them (one step of a long series
+//!   opens one file). A plane mapped twice, a map past the sizes or a file's IFDs, another file
+//!   named by its UUID alone, and OME-XML that is not well-formed are errors.
 //! * Plain TIFF: no spacing (its resolution tags are print resolution, usually 72 dpi); pages
 //!   flagged as reduced-resolution copies or masks (`NewSubfileType`) are skipped.
 //!
@@ -462,7 +465,15 @@ struct Scanned {
     resolution: [Option<f64>; 2],
 }
 
-fn scan_file(info: &mut TiffFile, index: usize, budget: usize) -> Result<Scanned, InputError> {
+/// Scans a file's IFD chain into pages (`index`: the file's number in its volume; `budget`:
+/// pages it may have), with its first page's description and resolution where `metadata` asks
+/// for them (not for the files an OME-XML names, whose own XML is not used).
+fn scan_file(
+    info: &mut TiffFile,
+    index: usize,
+    budget: usize,
+    metadata: bool,
+) -> Result<Scanned, InputError> {
     let f = open_path(&info.path)?;
     let first = Scan::header(&f, info)?;
     let s = Scan {
@@ -502,7 +513,7 @@ fn scan_file(info: &mut TiffFile, index: usize, budget: usize) -> Result<Scanned
             )));
         }
         let get = |tag| entries.iter().find(|e| e.tag == tag);
-        if number == 0 {
+        if number == 0 && metadata {
             match get(DESCRIPTION) {
                 // (type sizes of ASCII and UNDEFINED are 1: the count is the length)
                 Some(e) if e.count > MAX_DESCRIPTION => out.notes.push(format!(
@@ -890,13 +901,7 @@ fn meta(
             }
         }
     } else if ome::is_ome(d) {
-        match ome::parse(d, series) {
-            Ok(o) => return Ok(ome_meta(o)),
-            // Metadata, not data (as for a description that cannot be read): a note, and the
-            // pages read as a plain stack.
-            Err(ome::OmeError::Syntax(e)) => m.notes.push(format!("{e}: OME metadata not used")),
-            Err(ome::OmeError::Invalid(e)) => return Err(e),
-        }
+        return ome::parse(d, series).map(ome_meta);
     }
     Ok(m)
 }
@@ -1009,7 +1014,7 @@ pub(crate) fn open(path: &Path, ov: &Overrides) -> Result<Box<dyn VolumeSource>,
             little: true,
             big: false,
         };
-        let mut scanned = scan_file(&mut info, i, MAX_PAGES.saturating_sub(pages.len()))?;
+        let mut scanned = scan_file(&mut info, i, MAX_PAGES.saturating_sub(pages.len()), true)?;
         skipped += scanned.skipped;
         let m = meta(
             scanned.description.as_deref(),
@@ -1034,10 +1039,16 @@ pub(crate) fn open(path: &Path, ov: &Overrides) -> Result<Box<dyn VolumeSource>,
             ),
         };
         let (m, selected) = if folder {
-            if m.sizes[1] > 1
-                || m.sizes[2] > 1
-                || m.ome.as_ref().is_some_and(|o| o.binary_only.is_some())
-            {
+            if let Some(mf) = m.ome.as_ref().and_then(|o| o.binary_only.as_ref()) {
+                return Err(InputError::Unsupported {
+                    path: info.path.clone(),
+                    message: format!(
+                        "a file of a multi-file OME-TIFF, whose metadata is in {mf:?}: ingest \
+                         that file, or one of the set's files, on its own"
+                    ),
+                });
+            }
+            if m.sizes[1] > 1 || m.sizes[2] > 1 {
                 return Err(series_of("channels or time steps"));
             }
             (m, scanned.pages)
@@ -1051,7 +1062,7 @@ pub(crate) fn open(path: &Path, ov: &Overrides) -> Result<Box<dyn VolumeSource>,
                         .into(),
                 });
             }
-            let (m, planes) = planes_of_file(&info, scanned.pages, ifds, m, ov.series, &mut named)?;
+            let (m, planes) = planes_of_file(&info, scanned.pages, ifds, m, ov, &mut named)?;
             let selected = select(path, planes, &m, ov.record, ov.channel)?;
             (m, selected)
         };
@@ -1200,16 +1211,33 @@ fn read_companion(path: &Path) -> Result<String, InputError> {
     })
 }
 
+/// Whether the file holding OME-XML is a TIFF (a set's master file) rather than a companion.
+fn xml_is_tiff(path: &Path) -> bool {
+    let mut head = [0u8; 4];
+    File::open(path).is_ok_and(|mut f| f.read_exact(&mut head).is_ok()) && has_magic(&head)
+}
+
 /// A companion file's OME-XML, which must say where its planes are.
 fn companion_meta(path: &Path, series: Option<u64>) -> Result<Meta, InputError> {
     let bad = |message: String| InputError::Invalid {
         path: path.to_path_buf(),
         message,
     };
-    let o = match ome::parse(&read_companion(path)?, series) {
-        Ok(o) => o,
-        Err(ome::OmeError::Syntax(e) | ome::OmeError::Invalid(e)) => return Err(bad(e)),
+    // (a set's metadata may also be the whole XML in one of its TIFF files, the "master")
+    let text = if xml_is_tiff(path) {
+        let mut info = TiffFile {
+            path: path.to_path_buf(),
+            size: std::fs::metadata(path).map_or(0, |m| m.len()),
+            little: true,
+            big: false,
+        };
+        scan_file(&mut info, 0, MAX_PAGES, true)?
+            .description
+            .ok_or_else(|| bad("a TIFF file without an image description: no OME-XML".into()))?
+    } else {
+        read_companion(path)?
     };
+    let o = ome::parse(&text, series).map_err(bad)?;
     if !o.has_pixels {
         return Err(bad(
             "its OME-XML has no Pixels element: no image to read".into()
@@ -1229,7 +1257,13 @@ fn open_companion(path: &Path, ov: &Overrides) -> Result<Box<dyn VolumeSource>, 
     let m = companion_meta(path, ov.series)?;
     let mut files = Vec::new();
     let o = m.ome.as_ref().expect("companion_meta gives OME metadata");
-    let planes = ome_planes(path, None, o, &mut files)?;
+    let planes = ome_planes(
+        path,
+        None,
+        o,
+        &Wanted::new(o, ov.record, ov.channel),
+        &mut files,
+    )?;
     let pages = select(path, planes, &m, ov.record, ov.channel)?;
     let notes = m.notes.clone();
     assemble(path, ov, files, pages, notes, m)
@@ -1244,9 +1278,10 @@ fn planes_of_file(
     pages: Vec<Page>,
     ifds: u64,
     mut m: Meta,
-    series: Option<u64>,
+    ov: &Overrides,
     named: &mut Vec<TiffFile>,
 ) -> Result<(Meta, Planes), InputError> {
+    let (series, record, channel) = (ov.series, ov.record, ov.channel);
     let Some(own) = m.ome.as_ref() else {
         return Ok((m, Planes::in_order(pages)));
     };
@@ -1272,7 +1307,7 @@ fn planes_of_file(
         pages,
         ifds,
     };
-    let planes = ome_planes(&xml, Some(this), o, named)?;
+    let planes = ome_planes(&xml, Some(this), o, &Wanted::new(o, record, channel), named)?;
     Ok((m, planes))
 }
 
@@ -1318,12 +1353,14 @@ fn by_ifd(pages: Vec<Page>, ifds: u64) -> Vec<Option<Page>> {
 
 /// The plane map of OME-XML (held in `xml`): plane number → page, from `this` file (file 0)
 /// and from the files the TiffData name, which are scanned and appended to `files` (numbered
-/// after `this`). Every TiffData is checked against the sizes and the files' IFDs; a plane
-/// given twice is an error; one given by none stays `None` (an error if it is read).
+/// after `this`). TiffData of planes the read does not take (`wanted`) are passed over where
+/// their count is known; the others are checked against the sizes and the files' IFDs: a plane
+/// given twice is an error; one given by none is absent (an error if it is read).
 fn ome_planes(
     xml: &Path,
     this: Option<This<'_>>,
     o: &ome::Ome,
+    wanted: &Wanted,
     files: &mut Vec<TiffFile>,
 ) -> Result<Planes, InputError> {
     let bad = |message: String| InputError::Invalid {
@@ -1355,6 +1392,10 @@ fn ome_planes(
     let mut by_path = std::collections::HashMap::new();
     let mut own_uuid = None;
     let mut scanned_pages = 0usize;
+    let xml_is_this = this.as_ref().is_some_and(|t| t.info.path == xml);
+    let xml_tiff_name = xml_is_tiff(xml)
+        .then(|| xml.file_name().map(|n| n.to_string_lossy().into_owned()))
+        .flatten();
     if let Some(t) = this {
         own_uuid = t.uuid;
         scanned_pages = t.pages.len();
@@ -1366,7 +1407,33 @@ fn ome_planes(
     }
     for td in &o.tiff_data {
         let at = |m: String| bad(format!("its OME-XML's TiffData at line {}: {m}", td.line));
-        let k = match (&td.file, &td.uuid) {
+        let mut start = 0u64;
+        for a in 0..3 {
+            if td.first[a] >= o.sizes[a] {
+                return Err(at(format!(
+                    "First{} = {} but the image has {} {}",
+                    ["Z", "C", "T"][a],
+                    td.first[a],
+                    o.sizes[a],
+                    ["z planes", "channels", "time steps"][a]
+                )));
+            }
+            start += td.first[a] * o.strides[a];
+        }
+        // Planes this read does not take: their files are not opened (a time series of many
+        // files, one step read), where the count is known without the file's IFDs.
+        let known = td.count.or(td.ifd.map(|_| 1));
+        if known.is_some_and(|c| !wanted.any_in(start, start.saturating_add(c))) {
+            continue;
+        }
+        // No UUID: the file that holds the XML, this one or a master TIFF of the set.
+        let file = match (&td.file, &td.uuid) {
+            (None, None) if !xml_is_this => xml_tiff_name.as_ref(),
+            _ => td.file.as_ref(),
+        };
+        let k = match (file, &td.uuid) {
+            // this file by its own UUID, whatever name it is given (a renamed or linked copy)
+            (_, Some(u)) if base == 1 && own_uuid.as_deref() == Some(u.as_str()) => 0,
             // (Bio-Formats writes a TiffData per plane, each naming its file: looked up once)
             (Some(name), _) if by_name.contains_key(name.as_str()) => by_name[name.as_str()],
             (Some(name), _) => {
@@ -1391,7 +1458,7 @@ fn ome_planes(
                         let index = base + files.len();
                         let shown = p;
                         let budget = MAX_PAGES.saturating_sub(scanned_pages);
-                        let s = scan_file(&mut info, index, budget)?;
+                        let s = scan_file(&mut info, index, budget, false)?;
                         scanned_pages += s.pages.len();
                         let ifds = s.pages.len() as u64 + s.skipped;
                         files.push(info);
@@ -1406,7 +1473,8 @@ fn ome_planes(
                 by_name.insert(name.as_str(), k);
                 k
             }
-            (None, u) if base == 1 && (u.is_none() || *u == own_uuid) => 0,
+            // no UUID: the file that holds the XML
+            (None, None) if xml_is_this => 0,
             (None, Some(u)) => {
                 return Err(at(format!(
                     "names its file by UUID {u} alone: volt finds the files of a dataset by \
@@ -1415,62 +1483,88 @@ fn ome_planes(
             }
             (None, None) => {
                 return Err(at(
-                    "names no file, and a companion file holds no planes itself".into(),
+                    "names no file, and the companion file that holds it has no planes".into(),
                 ))
             }
         };
         let f = &mapped[k];
         let name = || f.path.display().to_string();
         let ifds = f.by_ifd.len() as u64;
-        let ifd = td.ifd.unwrap_or(0);
-        let count = td.count.unwrap_or(if td.ifd.is_some() {
-            1
+        // Neither IFD nor PlaneCount: every plane of the file, in order (its full-resolution
+        // pages; thumbnails and masks are not planes). Otherwise exactly the IFDs named.
+        let listed: Vec<Page> = if td.ifd.is_none() && td.count.is_none() {
+            f.by_ifd.iter().flatten().cloned().collect()
         } else {
-            ifds.saturating_sub(ifd)
-        });
-        let mut start = 0u64;
-        for a in 0..3 {
-            if td.first[a] >= o.sizes[a] {
+            let ifd = td.ifd.unwrap_or(0);
+            let count = td.count.unwrap_or(1);
+            if ifd.checked_add(count).is_none_or(|e| e > ifds) {
                 return Err(at(format!(
-                    "First{} = {} but the image has {} {}",
-                    ["Z", "C", "T"][a],
-                    td.first[a],
-                    o.sizes[a],
-                    ["z planes", "channels", "time steps"][a]
+                    "IFDs {ifd}..{} of {}, which has {ifds}",
+                    ifd.saturating_add(count),
+                    name()
                 )));
             }
-            start += td.first[a] * o.strides[a];
-        }
+            (ifd..ifd + count)
+                .map(|i| {
+                    f.by_ifd[i as usize].clone().ok_or_else(|| {
+                        at(format!(
+                            "IFD {i} of {} is a reduced-resolution or mask page, not a plane",
+                            name()
+                        ))
+                    })
+                })
+                .collect::<Result<_, _>>()?
+        };
+        let count = listed.len() as u64;
         if count > n - start {
             return Err(at(format!(
                 "{count} planes from plane {start} on, past the image's {n} planes"
             )));
         }
-        if ifd.checked_add(count).is_none_or(|e| e > ifds) {
-            return Err(at(format!(
-                "IFDs {ifd}..{} of {}, which has {ifds}",
-                ifd.saturating_add(count),
-                name()
-            )));
-        }
-        for i in 0..count {
-            let Some(page) = f.by_ifd[(ifd + i) as usize].clone() else {
+        for (p, page) in (start..).zip(listed) {
+            if slots.by_number.insert(p, page).is_some() {
                 return Err(at(format!(
-                    "IFD {} of {} is a reduced-resolution or mask page, not a plane",
-                    ifd + i,
-                    name()
-                )));
-            };
-            if slots.by_number.insert(start + i, page).is_some() {
-                return Err(at(format!(
-                    "plane {} ({}) is given by an earlier TiffData too",
-                    start + i,
-                    plane_name(o, start + i)
+                    "plane {p} ({}) is given by an earlier TiffData too",
+                    plane_name(o, p)
                 )));
             }
         }
     }
     Ok(slots)
+}
+
+/// The planes a read takes: every z of one channel and time step (`sel`), or all planes when
+/// the selection is not valid for the sizes (the selection then fails, by name, in [`select`]).
+struct Wanted {
+    sel: Option<(u64, u64)>,
+    sizes: [u64; 3],
+    strides: [u64; 3],
+}
+
+impl Wanted {
+    fn new(o: &ome::Ome, record: Option<u64>, channel: Option<u64>) -> Wanted {
+        let pick = |asked: Option<u64>, n: u64| match asked {
+            Some(k) if k < n => Some(k),
+            None if n == 1 => Some(0),
+            _ => None,
+        };
+        Wanted {
+            sel: pick(channel, o.sizes[1]).zip(pick(record, o.sizes[2])),
+            sizes: o.sizes,
+            strides: o.strides,
+        }
+    }
+
+    /// Whether planes `a..b` hold one the read takes: some z with `a ≤ z·s_z + off < b`.
+    fn any_in(&self, a: u64, b: u64) -> bool {
+        let Some((c, t)) = self.sel else {
+            return a < b;
+        };
+        let off = c * self.strides[1] + t * self.strides[2];
+        let sz = self.strides[0];
+        let z = a.saturating_sub(off).div_ceil(sz);
+        z < self.sizes[0] && z * sz + off < b
+    }
 }
 
 /// Plane `p`'s z, channel and time step, for messages.

@@ -574,7 +574,13 @@ fn tiff_multi_file_ome_reads_the_planes_where_tiff_data_says() {
             let d = src.desc().clone();
             assert_eq!((d.dims, d.format), ([7, 5, 4], "tiff (OME)"), "{file}");
             assert_eq!(d.spacing, Some([0.5, 1.0, 2.0]), "{file}");
-            assert_eq!(d.source_size, 2 * 1706, "{file}: both files count");
+            // the file of the step read, and the file given (the other step's is not opened)
+            let opened = if file == format!("t{t}.ome.tif") {
+                1
+            } else {
+                2
+            };
+            assert_eq!(d.source_size, opened * 1706, "{file} --time {t}");
             assert_eq!(read_all(&mut *src), values(vals, 4), "{file} --time {t}");
             // a box across rows and layers, as the pipeline reads them
             let mut part = vec![0u8; 2 * 3 * 4 * 2];
@@ -692,6 +698,24 @@ fn tiff_bad_ome_plane_maps_are_named() {
             with(None, Some(1)),
             "c7.ome.tif: cannot open (a file its OME-XML names)",
         ),
+        // ... unless its planes are not read and its TiffData counts them (so that one step of
+        // a long series opens one file); without a count its IFDs are needed, so it is opened
+        (
+            "SizeZ=\"4\" SizeC=\"2\"",
+            format!(
+                "{}{}",
+                c(0, "FirstC=\"0\"", ""),
+                c(7, "FirstC=\"1\"", "IFD=\"0\" PlaneCount=\"4\"")
+            ),
+            with(None, Some(0)),
+            "",
+        ),
+        (
+            "SizeZ=\"4\" SizeC=\"2\"",
+            format!("{}{}", c(0, "FirstC=\"0\"", ""), c(7, "FirstC=\"1\"", "")),
+            with(None, Some(0)),
+            "c7.ome.tif: cannot open",
+        ),
         // more planes than the sizes hold
         (
             "SizeZ=\"3\" SizeC=\"2\"",
@@ -788,6 +812,87 @@ fn tiff_bad_ome_plane_maps_are_named() {
         .to_string();
     assert!(
         e.contains("set.companion.ome") && e.contains("cannot open"),
+        "{e}"
+    );
+}
+
+#[test]
+fn wanted_planes_are_those_of_the_selection() {
+    // every dimension order and selection: `any_in` against a walk over the planes
+    for order in ["XYZCT", "XYZTC", "XYCZT", "XYCTZ", "XYTZC", "XYTCZ"] {
+        let d = format!(
+            "<OME><Image><Pixels DimensionOrder='{order}' SizeZ='3' SizeC='2' SizeT='4'/></Image></OME>"
+        );
+        let o = ome::parse(&d, None).unwrap();
+        let [_, sc, st] = o.strides;
+        let [_, nc, nt] = o.sizes;
+        for (record, channel) in [
+            (Some(2), Some(1)),
+            (Some(0), Some(0)),
+            (None, Some(1)),
+            (Some(9), Some(0)),
+        ] {
+            let w = Wanted::new(&o, record, channel);
+            let takes = |p: u64| match (record, channel) {
+                (Some(t), Some(c)) if t < nt && c < nc => p / sc % nc == c && p / st % nt == t,
+                _ => true,
+            };
+            for a in 0..=24 {
+                for b in a..=24 {
+                    assert_eq!(
+                        w.any_in(a, b),
+                        (a..b).any(takes),
+                        "{order} {record:?} {channel:?} {a}..{b}"
+                    );
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn tiff_ome_sets_renamed_with_a_master_file_or_broken() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let multi = fixture("ome-multi");
+    let step = |p: &Path, t: u64| read_all(&mut *open(p, &with(Some(t), None)).unwrap());
+    // a renamed copy of t0 still finds its own planes (by its own UUID) and t1's (by name)
+    std::fs::copy(multi.join("t0.ome.tif"), d.join("renamed.ome.tif")).unwrap();
+    std::fs::copy(multi.join("t1.ome.tif"), d.join("t1.ome.tif")).unwrap();
+    assert_eq!(step(&d.join("renamed.ome.tif"), 0), values("count", 4));
+    assert_eq!(step(&d.join("renamed.ome.tif"), 1), values("count+1000", 4));
+    // BinaryOnly naming a master TIFF of the set (its XML the whole set's): c0's metadata file
+    // made a copy of t0, which names t0 and t1
+    let m = tempfile::tempdir().unwrap();
+    std::fs::copy(
+        fixture("ome-companion").join("c0.ome.tif"),
+        m.path().join("c0.ome.tif"),
+    )
+    .unwrap();
+    std::fs::copy(multi.join("t0.ome.tif"), m.path().join("set.companion.ome")).unwrap();
+    for f in ["t0.ome.tif", "t1.ome.tif"] {
+        std::fs::copy(multi.join(f), m.path().join(f)).unwrap();
+    }
+    assert_eq!(
+        step(&m.path().join("c0.ome.tif"), 1),
+        values("count+1000", 4)
+    );
+    // a folder of a set's BinaryOnly files says where the metadata is
+    let e = open(&fixture("ome-companion"), &Overrides::default())
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        e.contains("whose metadata is in \"set.companion.ome\""),
+        "{e}"
+    );
+    // OME-XML that is not well-formed: an error, not a plain stack of all pages
+    let mut bytes = std::fs::read(fixture("ome-series.ome.tif")).unwrap();
+    let at = bytes.windows(6).position(|w| w == b"</OME>").unwrap();
+    bytes[at..at + 6].copy_from_slice(b"</OMX>");
+    let e = open_bytes(d, &bytes).unwrap_err().to_string();
+    assert!(
+        e.contains("its OME-XML cannot be parsed") && e.contains("order of its planes is unknown"),
         "{e}"
     );
 }
