@@ -51,6 +51,9 @@ pub(crate) struct Ome {
     pub sizes: [u64; 3],
     pub strides: [u64; 3],
     pub spacing: Option<[f64; 3]>,
+    /// `SizeX`, `SizeY` and `Type` (`uint16`, `float`, …), to check the planes against.
+    pub size_xy: Option<[u64; 2]>,
+    pub pixel_type: Option<String>,
     pub tiff_data: Vec<TiffData>,
     pub notes: Vec<String>,
 }
@@ -71,29 +74,107 @@ pub(crate) fn is_ome(d: &str) -> bool {
 /// others, so an element of tens of thousands takes seconds (real ones have a dozen).
 const MAX_ATTRIBUTES: usize = 1024;
 
+/// Namespace declarations a document may have, and distinct prefixes among them: roxmltree
+/// copies the bindings in scope (at most one per prefix) to every element that declares one,
+/// so these bound that copying to about 64 K × 65 entries. (Bio-Formats writes a declaration
+/// per `OriginalMetadata` element, thousands in a large file, all of one default namespace.)
+const MAX_NAMESPACE_DECLARATIONS: usize = 1 << 16;
+const MAX_NAMESPACE_PREFIXES: usize = 64;
+
+/// Refuses, in one pass over the text, what would make roxmltree slow or large: elements of
+/// more than [`MAX_ATTRIBUTES`] attributes, more namespace declarations or prefixes than
+/// above. Attributes are the `=` of a tag outside its quoted values; comments, CDATA sections
+/// and processing instructions are passed over (a `>` or `=` in them, or in a value, is text).
+fn prescan(d: &str) -> Result<(), String> {
+    let b = d.as_bytes();
+    let skip_to = |from: usize, end: &str| {
+        d[from..]
+            .find(end)
+            .map_or(b.len(), |k| from + k + end.len())
+    };
+    let (mut declarations, mut prefixes) = (0usize, Vec::<&[u8]>::new());
+    let mut i = 0;
+    while let Some(k) = d[i..].find('<') {
+        i += k + 1;
+        let rest = &b[i..];
+        if rest.starts_with(b"!--") {
+            i = skip_to(i + 3, "-->");
+            continue;
+        }
+        if rest.starts_with(b"![CDATA[") {
+            i = skip_to(i + 8, "]]>");
+            continue;
+        }
+        if rest.starts_with(b"?") {
+            i = skip_to(i + 1, "?>");
+            continue;
+        }
+        // a tag (or a declaration, which roxmltree refuses): to its `>` outside quotes; the
+        // word before each `=` (read forwards: a scan back from each `=` would be quadratic)
+        let (mut attributes, mut quote) = (0usize, None);
+        let (mut word_start, mut last_word) = (i, (i, i));
+        while i < b.len() {
+            let c = b[i];
+            match quote {
+                Some(q) if c == q => {
+                    quote = None;
+                    word_start = i + 1;
+                }
+                Some(_) => {}
+                None if c == b'"' || c == b'\'' => quote = Some(c),
+                None if c == b'>' => break,
+                None if c.is_ascii_whitespace() => {
+                    if word_start < i {
+                        last_word = (word_start, i);
+                    }
+                    word_start = i + 1;
+                }
+                None if c == b'=' => {
+                    attributes += 1;
+                    if attributes > MAX_ATTRIBUTES {
+                        return Err(format!(
+                            "its OME-XML has an element of more than {MAX_ATTRIBUTES} attributes"
+                        ));
+                    }
+                    // (`name = 'v'`: the word before the spaces)
+                    let name = if word_start < i {
+                        &b[word_start..i]
+                    } else {
+                        &b[last_word.0..last_word.1]
+                    };
+                    word_start = i + 1;
+                    if let Some(prefix) = name
+                        .strip_prefix(b"xmlns")
+                        .filter(|p| p.is_empty() || p[0] == b':')
+                    {
+                        declarations += 1;
+                        if !prefixes.contains(&prefix) {
+                            prefixes.push(prefix);
+                        }
+                        if declarations > MAX_NAMESPACE_DECLARATIONS
+                            || prefixes.len() > MAX_NAMESPACE_PREFIXES
+                        {
+                            return Err(format!(
+                                "its OME-XML declares more than {MAX_NAMESPACE_DECLARATIONS} \
+                                 namespaces or {MAX_NAMESPACE_PREFIXES} prefixes"
+                            ));
+                        }
+                    }
+                }
+                None => {}
+            }
+            i += 1;
+        }
+    }
+    Ok(())
+}
+
 /// Parses OME-XML, taking image `series` (`--series`; the first without it). Errors are
 /// messages about the XML (the caller names the file). XML that is not well-formed is an
 /// error, not a plain stack: read without its metadata, a stack of channels or time steps
 /// would silently become z layers.
 pub(crate) fn parse(d: &str, series: Option<u64>) -> Result<Ome, String> {
-    // Between a `<` and the next `>`, the `=` signs bound the attributes (values may hold
-    // some too: the bound is only stricter).
-    let (mut in_tag, mut eq) = (false, 0usize);
-    for b in d.bytes() {
-        match b {
-            b'<' => (in_tag, eq) = (true, 0),
-            b'>' => in_tag = false,
-            b'=' if in_tag => {
-                eq += 1;
-                if eq > MAX_ATTRIBUTES {
-                    return Err(format!(
-                        "its OME-XML has an element of more than {MAX_ATTRIBUTES} attributes"
-                    ));
-                }
-            }
-            _ => {}
-        }
-    }
+    prescan(d)?;
     let opts = roxmltree::ParsingOptions {
         allow_dtd: false,
         nodes_limit: MAX_NODES,
@@ -177,6 +258,10 @@ pub(crate) fn parse(d: &str, series: Option<u64>) -> Result<Ome, String> {
         }
     };
     m.sizes = [size("SizeZ")?, size("SizeC")?, size("SizeT")?];
+    if p.has_attribute("SizeX") && p.has_attribute("SizeY") {
+        m.size_xy = Some([size("SizeX")?, size("SizeY")?]);
+    }
+    m.pixel_type = p.attribute("Type").map(str::to_owned);
     let order = p.attribute("DimensionOrder").unwrap_or("XYZCT");
     let rest = order
         .strip_prefix("XY")
@@ -421,12 +506,58 @@ mod tests {
         let attrs: String = (0..=MAX_ATTRIBUTES).map(|i| format!(" a{i}='1'")).collect();
         let d = format!("<OME><Image{attrs}/></OME>");
         assert!(parse(&d, None).unwrap_err().contains("attributes"));
+        // ... also where a `>` in a value would end the tag for a simple scan
+        let attrs: String = (0..=MAX_ATTRIBUTES).map(|i| format!(" a{i}='>'")).collect();
+        let d = format!("<OME><Image{attrs}/></OME>");
+        assert!(parse(&d, None).unwrap_err().contains("attributes"));
+        // but `=` and `>` in text, comments, CDATA and values are not attributes
+        let text = "=".repeat(2 * MAX_ATTRIBUTES);
+        let d = format!(
+            "<OME><!-- <a {text}> --><![CDATA[<a {text}>]]><?pi {text}?><Image Name='{text}'>\
+             {text}<Pixels SizeZ='2'/></Image></OME>"
+        );
+        assert_eq!(parse(&d, None).unwrap().sizes[0], 2);
+        // namespaces: nested declarations of new prefixes (roxmltree copies those in scope to
+        // each declaring element) are refused; thousands of one default namespace are not
+        let nested: String = (0..=MAX_NAMESPACE_PREFIXES)
+            .map(|i| format!("<e xmlns:p{i}='u'>"))
+            .collect();
+        let d = format!("<OME>{nested}</OME>");
+        assert!(parse(&d, None).unwrap_err().contains("prefixes"));
+        let many = "<OriginalMetadata xmlns='openmicroscopy.org/OriginalMetadata'/>".repeat(5000);
+        let d = format!("<OME xmlns='x'><Image><Pixels SizeZ='3'/></Image>{many}</OME>");
+        assert_eq!(parse(&d, None).unwrap().sizes[0], 3);
+        let spaced: String = (0..=MAX_NAMESPACE_PREFIXES)
+            .map(|i| format!("<e xmlns:p{i} = 'u'>"))
+            .collect();
+        let d = format!("<OME>{spaced}</OME>");
+        assert!(parse(&d, None).unwrap_err().contains("prefixes"));
+        // a long word before many `=` (a scan back from each would be quadratic)
+        let d = format!(
+            "<OME><a {}{}/></OME>",
+            "x".repeat(16 << 20),
+            "=".repeat(1000)
+        );
+        assert!(parse(&d, None).is_err());
+        let many = "<a xmlns='u'/>".repeat(MAX_NAMESPACE_DECLARATIONS + 1);
+        let d = format!("<OME>{many}</OME>");
+        assert!(parse(&d, None).unwrap_err().contains("namespaces"));
         // a plane map of 200 k TiffData on one line (their lines counted from the start each
         // time took minutes)
         let td = "<TiffData IFD='0' PlaneCount='1'/>".repeat(200_000);
         let d = format!("<OME><Image><Pixels SizeZ='200000'>{td}</Pixels></Image></OME>");
         let m = parse(&d, None).unwrap();
         assert_eq!((m.tiff_data.len(), m.tiff_data[199_999].line), (200_000, 1));
+        // and lines counted on from one TiffData to the next
+        let d =
+            "<OME><Image><Pixels SizeZ='2'>\n\n<TiffData/>\n\n<TiffData/></Pixels></Image></OME>";
+        let lines: Vec<u32> = parse(d, None)
+            .unwrap()
+            .tiff_data
+            .iter()
+            .map(|t| t.line)
+            .collect();
+        assert_eq!(lines, [3, 5]);
     }
 
     #[test]

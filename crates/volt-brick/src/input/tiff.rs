@@ -25,7 +25,8 @@
 //!   UUID means the file that holds the XML. Only the planes read must be mapped, and the files
 //!   of the others are not opened where their `TiffData` count them (one step of a long series
 //!   opens one file). A plane mapped twice, a map past the sizes or a file's IFDs, another file
-//!   named by its UUID alone, and OME-XML that is not well-formed are errors.
+//!   named by its UUID alone, planes of another size or type than the XML's (`SizeX`, `SizeY`,
+//!   `Type`), and OME-XML that is not well-formed are errors.
 //! * Plain TIFF: no spacing (its resolution tags are print resolution, usually 72 dpi); pages
 //!   flagged as reduced-resolution copies or masks (`NewSubfileType`) are skipped.
 //!
@@ -1141,6 +1142,28 @@ fn assemble(
         }
     }
     let dims = [p0.width, p0.height, pages.len() as u64];
+    // The pages are the image the OME-XML describes (not another series', or thumbnails).
+    if let Some(o) = &meta.ome {
+        let ome_type = match p0.dtype {
+            DType::U8 => "uint8",
+            DType::U16 => "uint16",
+            DType::I16 => "int16",
+            DType::U32 => "uint32",
+            DType::F32 => "float",
+            DType::F64 => "double",
+        };
+        let xy_differ = o.size_xy.is_some_and(|xy| xy != [p0.width, p0.height]);
+        let type_differs = o.pixel_type.as_deref().is_some_and(|t| t != ome_type);
+        if xy_differ || type_differs {
+            let [x, y] = o.size_xy.unwrap_or([p0.width, p0.height]);
+            return Err(refuse(format!(
+                "its OME-XML describes {x}×{y} {} planes, but they are {}×{} {ome_type} pages",
+                o.pixel_type.as_deref().unwrap_or(ome_type),
+                p0.width,
+                p0.height
+            )));
+        }
+    }
     layout::data_bytes(path, dims, p0.dtype)?;
     let desc = VolumeDesc {
         dims,
@@ -1231,9 +1254,21 @@ fn companion_meta(path: &Path, series: Option<u64>) -> Result<Meta, InputError> 
             little: true,
             big: false,
         };
-        scan_file(&mut info, 0, MAX_PAGES, true)?
-            .description
-            .ok_or_else(|| bad("a TIFF file without an image description: no OME-XML".into()))?
+        let scanned = scan_file(&mut info, 0, MAX_PAGES, true)?;
+        match scanned.description {
+            Some(d) => d,
+            // (too long or unreadable: the scan's notes say which)
+            None => {
+                return Err(bad(format!(
+                    "a TIFF file whose first page gives no OME-XML{}",
+                    scanned
+                        .notes
+                        .iter()
+                        .map(|n| format!(" ({n})"))
+                        .collect::<String>()
+                )))
+            }
+        }
     } else {
         read_companion(path)?
     };
@@ -1340,6 +1375,19 @@ struct Mapped {
     /// As named, for messages.
     path: PathBuf,
     by_ifd: Vec<Option<Page>>,
+    /// The full-resolution pages' IFDs, in order (a `TiffData` without `IFD` or `PlaneCount`).
+    full: Vec<u64>,
+}
+
+impl Mapped {
+    fn new(path: PathBuf, pages: Vec<Page>, ifds: u64) -> Mapped {
+        let full = pages.iter().map(|p| p.number).collect();
+        Mapped {
+            path,
+            by_ifd: by_ifd(pages, ifds),
+            full,
+        }
+    }
 }
 
 fn by_ifd(pages: Vec<Page>, ifds: u64) -> Vec<Option<Page>> {
@@ -1400,10 +1448,7 @@ fn ome_planes(
         own_uuid = t.uuid;
         scanned_pages = t.pages.len();
         by_path.insert(canonical(&t.info.path)?, 0);
-        mapped.push(Mapped {
-            path: t.info.path.clone(),
-            by_ifd: by_ifd(t.pages, t.ifds),
-        });
+        mapped.push(Mapped::new(t.info.path.clone(), t.pages, t.ifds));
     }
     for td in &o.tiff_data {
         let at = |m: String| bad(format!("its OME-XML's TiffData at line {}: {m}", td.line));
@@ -1432,16 +1477,17 @@ fn ome_planes(
             _ => td.file.as_ref(),
         };
         let k = match (file, &td.uuid) {
-            // this file by its own UUID, whatever name it is given (a renamed or linked copy)
-            (_, Some(u)) if base == 1 && own_uuid.as_deref() == Some(u.as_str()) => 0,
             // (Bio-Formats writes a TiffData per plane, each naming its file: looked up once)
             (Some(name), _) if by_name.contains_key(name.as_str()) => by_name[name.as_str()],
-            (Some(name), _) => {
+            (Some(name), u) => {
                 let p = dir.join(ome::relative_name(name).map_err(at)?);
-                let c = canonical(&p)?;
-                let k = match by_path.get(&c) {
-                    Some(&k) => k,
-                    None => {
+                let k = match canonical(&p) {
+                    // not there, but the UUID is this file's: a renamed or linked copy (where
+                    // the name is there, it wins: some tools give every file of a set one UUID)
+                    Err(_) if base == 1 && u.is_some() && *u == own_uuid => 0,
+                    Err(e) => return Err(e),
+                    Ok(c) if by_path.contains_key(&c) => by_path[&c],
+                    Ok(c) => {
                         let size = std::fs::metadata(&p)
                             .map_err(|source| InputError::Io {
                                 path: p.clone(),
@@ -1463,17 +1509,15 @@ fn ome_planes(
                         let ifds = s.pages.len() as u64 + s.skipped;
                         files.push(info);
                         by_path.insert(c, mapped.len());
-                        mapped.push(Mapped {
-                            path: shown,
-                            by_ifd: by_ifd(s.pages, ifds),
-                        });
+                        mapped.push(Mapped::new(shown, s.pages, ifds));
                         mapped.len() - 1
                     }
                 };
                 by_name.insert(name.as_str(), k);
                 k
             }
-            // no UUID: the file that holds the XML
+            // no name: this file by its UUID, or without a UUID the file that holds the XML
+            (None, Some(u)) if base == 1 && own_uuid.as_deref() == Some(u.as_str()) => 0,
             (None, None) if xml_is_this => 0,
             (None, Some(u)) => {
                 return Err(at(format!(
@@ -1492,35 +1536,39 @@ fn ome_planes(
         let ifds = f.by_ifd.len() as u64;
         // Neither IFD nor PlaneCount: every plane of the file, in order (its full-resolution
         // pages; thumbnails and masks are not planes). Otherwise exactly the IFDs named.
-        let listed: Vec<Page> = if td.ifd.is_none() && td.count.is_none() {
-            f.by_ifd.iter().flatten().cloned().collect()
-        } else {
-            let ifd = td.ifd.unwrap_or(0);
-            let count = td.count.unwrap_or(1);
-            if ifd.checked_add(count).is_none_or(|e| e > ifds) {
-                return Err(at(format!(
-                    "IFDs {ifd}..{} of {}, which has {ifds}",
-                    ifd.saturating_add(count),
-                    name()
-                )));
-            }
-            (ifd..ifd + count)
-                .map(|i| {
-                    f.by_ifd[i as usize].clone().ok_or_else(|| {
-                        at(format!(
-                            "IFD {i} of {} is a reduced-resolution or mask page, not a plane",
-                            name()
-                        ))
-                    })
-                })
-                .collect::<Result<_, _>>()?
+        let all = td.ifd.is_none() && td.count.is_none();
+        let (ifd, count) = match all {
+            true => (0, f.full.len() as u64),
+            false => (td.ifd.unwrap_or(0), td.count.unwrap_or(1)),
         };
-        let count = listed.len() as u64;
+        // (counted before anything is listed: a count is at most the file's IFDs)
         if count > n - start {
             return Err(at(format!(
                 "{count} planes from plane {start} on, past the image's {n} planes"
             )));
         }
+        if !all && ifd.checked_add(count).is_none_or(|e| e > ifds) {
+            return Err(at(format!(
+                "IFDs {ifd}..{} of {}, which has {ifds}",
+                ifd.saturating_add(count),
+                name()
+            )));
+        }
+        let numbers: Vec<u64> = match all {
+            true => f.full.clone(),
+            false => (ifd..ifd + count).collect(),
+        };
+        let listed = numbers
+            .into_iter()
+            .map(|i| {
+                f.by_ifd[i as usize].clone().ok_or_else(|| {
+                    at(format!(
+                        "IFD {i} of {} is a reduced-resolution or mask page, not a plane",
+                        name()
+                    ))
+                })
+            })
+            .collect::<Result<Vec<_>, _>>()?;
         for (p, page) in (start..).zip(listed) {
             if slots.by_number.insert(p, page).is_some() {
                 return Err(at(format!(

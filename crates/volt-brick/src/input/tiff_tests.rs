@@ -777,6 +777,13 @@ fn tiff_bad_ome_plane_maps_are_named() {
             Overrides::default(),
             "names no file",
         ),
+        // planes of another type than the XML's (another series, or the wrong files)
+        (
+            "SizeZ=\"4\" SizeC=\"2\" Type=\"float\"",
+            both.clone(),
+            with(None, Some(1)),
+            "its OME-XML describes 7×5 float planes, but they are 7×5 uint16 pages",
+        ),
         (
             "SizeZ=\"4\"",
             String::new(),
@@ -804,6 +811,18 @@ fn tiff_bad_ome_plane_maps_are_named() {
             }
         }
     }
+    // planes of another size than the XML's
+    let p = dir.path().join("set.companion.ome");
+    std::fs::write(
+        &p,
+        xml("SizeZ=\"4\" SizeC=\"2\"", &both).replace("SizeX=\"7\"", "SizeX=\"8\""),
+    )
+    .unwrap();
+    let e = open(&p, &with(None, Some(0))).err().unwrap().to_string();
+    assert!(
+        e.contains("describes 8×5 uint16 planes, but they are 7×5 uint16"),
+        "{e}"
+    );
     // a TIFF whose BinaryOnly names a companion that is not there
     std::fs::remove_file(dir.path().join("set.companion.ome")).unwrap();
     let e = open(&dir.path().join("c0.ome.tif"), &Overrides::default())
@@ -847,6 +866,22 @@ fn wanted_planes_are_those_of_the_selection() {
                 }
             }
         }
+        // one channel: no --channel needed, channel 0 is read
+        let d = format!(
+            "<OME><Image><Pixels DimensionOrder='{order}' SizeZ='3' SizeC='1' SizeT='4'/></Image></OME>"
+        );
+        let o = ome::parse(&d, None).unwrap();
+        let w = Wanted::new(&o, Some(2), None);
+        let st = o.strides[2];
+        for a in 0..=12 {
+            for b in a..=12 {
+                assert_eq!(
+                    w.any_in(a, b),
+                    (a..b).any(|p| p / st % 4 == 2),
+                    "{order} {a}..{b}"
+                );
+            }
+        }
     }
 }
 
@@ -877,6 +912,39 @@ fn tiff_ome_sets_renamed_with_a_master_file_or_broken() {
         step(&m.path().join("c0.ome.tif"), 1),
         values("count+1000", 4)
     );
+    // ... and a master whose TiffData carry no UUID: the master itself holds the planes
+    let n = tempfile::tempdir().unwrap();
+    std::fs::copy(
+        fixture("ome-companion").join("c0.ome.tif"),
+        n.path().join("c0.ome.tif"),
+    )
+    .unwrap();
+    std::fs::copy(
+        fixture("ome-ifd-order.ome.tif"),
+        n.path().join("set.companion.ome"),
+    )
+    .unwrap();
+    let mut src = open(&n.path().join("c0.ome.tif"), &Overrides::default()).unwrap();
+    assert_eq!(read_all(&mut *src), values("count", 4));
+    // a name that is there wins over this file's own UUID (some tools give a whole set one
+    // UUID): c0's own UUID with c1's name reads c1
+    let u = tempfile::tempdir().unwrap();
+    for f in ["c0.ome.tif", "c1.ome.tif"] {
+        std::fs::copy(fixture("ome-companion").join(f), u.path().join(f)).unwrap();
+    }
+    std::fs::write(
+        u.path().join("set.companion.ome"),
+        "<OME><Image><Pixels DimensionOrder='XYZCT' SizeX='7' SizeY='5' SizeZ='4'>\
+         <TiffData IFD='0' PlaneCount='4'><UUID FileName='c1.ome.tif'>\
+         urn:uuid:00000000-0000-4000-8000-0000000000c0</UUID></TiffData></Pixels></Image></OME>",
+    )
+    .unwrap();
+    let mut src = open(&u.path().join("c0.ome.tif"), &Overrides::default()).unwrap();
+    assert_eq!(read_all(&mut *src), values("count+1000", 4));
+    // a thumbnail before the planes: a TiffData of no IFD or count takes the full pages
+    let mut src = open(&fixture("ome-thumbnail.ome.tif"), &Overrides::default()).unwrap();
+    assert_eq!(src.desc().dims, [7, 5, 4]);
+    assert_eq!(read_all(&mut *src), values("count", 4));
     // a folder of a set's BinaryOnly files says where the metadata is
     let e = open(&fixture("ome-companion"), &Overrides::default())
         .err()

@@ -159,3 +159,11 @@ tifffile.imwrite("ome-ifd-order.ome.tif", count[::-1], metadata=None,
 with tifffile.TiffWriter("ome-series.ome.tif", ome=True) as tw:
     for k in range(2):
         tw.write(count + 1000 * k, photometric="minisblack", metadata={"axes": "ZYX"})
+
+# A thumbnail first (a reduced-resolution page, NewSubfileType 1, carrying the description),
+# then the 4 planes; one TiffData without IFD or PlaneCount: the planes are the full-resolution
+# pages, the thumbnail is not one
+xml = ome_xml("00000000-0000-4000-8000-0000000000e0", "XYZCT", (4, 1, 1), "<TiffData/>")
+with tifffile.TiffWriter("ome-thumbnail.ome.tif") as tw:
+    tw.write(count[0, :2, :3], subfiletype=1, metadata=None, description=xml, **mb)
+    tw.write(count, metadata=None, **mb)
