@@ -7,11 +7,12 @@
 //! * `PhysicalSizeX/Y/Z` (and their units, only to warn when they differ).
 //! * `TiffData` elements, which say where the planes are: `PlaneCount` planes from
 //!   `(FirstZ, FirstC, FirstT)` on, in the dimension order, lie in IFDs `IFD`, `IFD + 1`, … of
-//!   the file its `UUID` child names by `FileName` (this file without one). By the schema, `IFD`
-//!   defaults to 0, and `PlaneCount` to 1 where `IFD` is given and to all of the file's IFDs
-//!   where it is not. A multi-file OME-TIFF (one file per time step or channel, as Bio-Formats
-//!   and Micro-Manager write them) is read through them.
-//! * `BinaryOnly` (`MetadataFile`): the file's metadata is in that companion file.
+//!   the file its `UUID` child names by `FileName` (tiff.rs resolves the names). By the schema,
+//!   `IFD` defaults to 0, and `PlaneCount` to 1 where `IFD` is given and to all of the file's
+//!   planes where it is not. A multi-file OME-TIFF (one file per time step or channel, as
+//!   Bio-Formats and Micro-Manager write them) is read through them.
+//! * `BinaryOnly` (`MetadataFile`): the file's metadata is in that file (a companion
+//!   `.companion.ome`, or the set's master TIFF).
 //!
 //! Parsed with `roxmltree` (no DTDs, no external entities); element names are matched without
 //! their namespace prefix.
