@@ -282,12 +282,8 @@ pub(crate) fn parse(d: &str, series: Option<u64>) -> Result<Ome, String> {
         m.strides[k] = stride;
         stride = stride.saturating_mul(m.sizes[k]);
     }
-    let positive = |k: &str| {
-        p.attribute(k)
-            .and_then(|s| s.trim().parse::<f64>().ok())
-            .filter(|v| v.is_finite() && *v > 0.0)
-    };
-    let ps = ["PhysicalSizeX", "PhysicalSizeY", "PhysicalSizeZ"].map(positive);
+    let ps = ["PhysicalSizeX", "PhysicalSizeY", "PhysicalSizeZ"]
+        .map(|k| super::tiff::positive(p.attribute(k)));
     if ps.iter().any(Option::is_some) {
         m.spacing = Some(ps.map(|v| v.unwrap_or(1.0)));
         for (k, v) in ps.iter().enumerate() {

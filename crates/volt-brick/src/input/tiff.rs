@@ -847,7 +847,8 @@ fn imagej_value<'a>(d: &'a str, key: &str) -> Option<&'a str> {
         .map(|(_, v)| v.trim())
 }
 
-fn positive(v: Option<&str>) -> Option<f64> {
+/// A finite positive number, if `v` is one (spacings).
+pub(super) fn positive(v: Option<&str>) -> Option<f64> {
     v.and_then(|s| s.trim().parse::<f64>().ok())
         .filter(|v| v.is_finite() && *v > 0.0)
 }
@@ -1380,23 +1381,16 @@ struct Mapped {
 }
 
 impl Mapped {
+    /// `pages`: the file's full-resolution pages, of its `ifds` IFDs.
     fn new(path: PathBuf, pages: Vec<Page>, ifds: u64) -> Mapped {
         let full = pages.iter().map(|p| p.number).collect();
-        Mapped {
-            path,
-            by_ifd: by_ifd(pages, ifds),
-            full,
+        let mut by_ifd = vec![None; ifds as usize];
+        for p in pages {
+            let n = p.number as usize;
+            by_ifd[n] = Some(p);
         }
+        Mapped { path, by_ifd, full }
     }
-}
-
-fn by_ifd(pages: Vec<Page>, ifds: u64) -> Vec<Option<Page>> {
-    let mut out = vec![None; ifds as usize];
-    for p in pages {
-        let n = p.number as usize;
-        out[n] = Some(p);
-    }
-    out
 }
 
 /// The plane map of OME-XML (held in `xml`): plane number → page, from `this` file (file 0)
@@ -1441,7 +1435,8 @@ fn ome_planes(
     let mut own_uuid = None;
     let mut scanned_pages = 0usize;
     let xml_is_this = this.as_ref().is_some_and(|t| t.info.path == xml);
-    let xml_tiff_name = xml_is_tiff(xml)
+    // (only another file holding the XML can be a master TIFF: not opened again otherwise)
+    let xml_tiff_name = (!xml_is_this && xml_is_tiff(xml))
         .then(|| xml.file_name().map(|n| n.to_string_lossy().into_owned()))
         .flatten();
     if let Some(t) = this {
@@ -1591,11 +1586,8 @@ struct Wanted {
 
 impl Wanted {
     fn new(o: &ome::Ome, record: Option<u64>, channel: Option<u64>) -> Wanted {
-        let pick = |asked: Option<u64>, n: u64| match asked {
-            Some(k) if k < n => Some(k),
-            None if n == 1 => Some(0),
-            _ => None,
-        };
+        // what `select` will pick, if it can (its messages are not needed here)
+        let pick = |asked, n| pick(asked, n, "", "", "", String::new).ok();
         Wanted {
             sel: pick(channel, o.sizes[1]).zip(pick(record, o.sizes[2])),
             sizes: o.sizes,

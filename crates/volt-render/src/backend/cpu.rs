@@ -1707,13 +1707,7 @@ impl<'c, 'a, R: Real> March<'c, 'a, R> {
                                 n,
                                 tau_full,
                                 et,
-                                |j, e| {
-                                    [
-                                        e[0] * lit[j] + spec[j],
-                                        e[1] * lit[j] + spec[j],
-                                        e[2] * lit[j] + spec[j],
-                                    ]
-                                },
+                                |j, e| lit_rgb([e[0], e[1], e[2]], lit[j], spec[j]),
                             ),
                         };
                         stats.early_terminated += hit.is_some() as u64;
@@ -1747,11 +1741,7 @@ impl<'c, 'a, R: Real> March<'c, 'a, R> {
                     continue;
                 }
                 let shade = |j: usize, rgb: [R; 3]| match &light {
-                    Some((lit, spec)) => [
-                        rgb[0] * lit[j] + spec[j],
-                        rgb[1] * lit[j] + spec[j],
-                        rgb[2] * lit[j] + spec[j],
-                    ],
+                    Some((lit, spec)) => lit_rgb(rgb, lit[j], spec[j]),
                     None => rgb,
                 };
                 for j in 0..n {
@@ -2114,6 +2104,16 @@ fn interpolate_batch<R: Real>(
         out[j] = lerp(c0, c1, f[2][j]);
     }
     out
+}
+
+/// A colour lit by [`March::light_batch`]'s factors of its lane: `rgb·lit + spec`.
+#[inline(always)]
+fn lit_rgb<R: Real>(rgb: [R; 3], lit: R, spec: R) -> [R; 3] {
+    [
+        rgb[0] * lit + spec,
+        rgb[1] * lit + spec,
+        rgb[2] * lit + spec,
+    ]
 }
 
 #[inline(always)]
